@@ -1,0 +1,329 @@
+"""Batched DrosoNet ensembles: T fruit-fly networks evaluated as one tensor operation.
+
+Thesis ch. 3.1.1 (Fig. 3.1, DrosoNet), ch. 3.1.2 (Eq. 3.1-3.6, voting), ch. 4 (Eq. 4.1-4.4,
+RegionDrosoNet). One DrosoNet maps a 64x32 grayscale image ``x`` (2048 values) to place scores:
+
+1. ``F = x H``: ``H`` is a fixed random binary 2048 x h matrix, ``fan_in`` = 10% of each column is 1
+   (205 of 2048), never trained;
+2. ``O = 1[F >= the n_active-th largest F]``: the top 50% (96 of h = 192) become 1 (ties stay in);
+3. ``s = W O``: ``W`` (h -> N, no bias) is the only learned part, one output per place.
+
+An ensemble holds T such nets; net ``t`` reads input slot ``region_of_net[t]`` (one slot, the whole
+image, for DrosoNet and Voting; 41 region slots for RegionDrosoNet).
+
+Decisions where the thesis is silent (ALGORITHMS.md), each measured in the issue notes:
+
+- **Input scale.** ``x`` is the uint8 area-resized image (0..255). The top-50% threshold is invariant
+  to positive scaling, so this equals the thesis's [0, 1] input, and keeps ``F`` an exact integer.
+- **Centring** (the fly's first step, skipped by FlyNet): optional; ``F = (x - mu) H`` with ``mu``
+  the per-pixel mean of the map's reference inputs of that slot, computed as ``x H - mu H``.
+- **H from a seed.** Columns are drawn by our own counter-based hash (splitmix64), not NumPy's
+  generator, so a model file stores only the seed and the indices are identical on every NumPy version;
+  the manifest also stores a checksum of the indices, verified on load.
+- **Training.** Cross-entropy, Adam, one image per place; each net is trained independently (the loss
+  is the sum over nets of each net's mean loss). ``TrainSchedule.thesis()`` is the thesis's schedule
+  (lr 1e-3, 200 epochs; full batch as FlyNet, the thesis not giving a batch size).
+- **8-bit weights** (ch. 3.1.1, "dynamic quantization"): per-net symmetric int8 ``W``
+  (one scale per net, like PyTorch's per-tensor dynamic quantization). Inference uses the int8 values
+  directly with exact int32 accumulation; logits are ``scale * (Wq O)``.
+
+Two inference paths give bit-identical logits: :meth:`DrosoEnsemble.logits` for one query (compiled
+gathers over the sparse H and the active rows of the int8 W, :mod:`service.vpr._kernels`) and
+:meth:`DrosoEnsemble.logits_batch` for many (int8 GEMMs, ``torch._int_mm``).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import _kernels
+
+INPUT_DIM = 2048  # 64 x 32
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+Progress = Callable[[float, str], None]
+
+
+def _splitmix64(z: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser on uint64 arrays (wrapping arithmetic): a stable, seedable hash."""
+    with np.errstate(over="ignore"):
+        z = z + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def projection_indices(seed: int, n_nets: int, hidden: int, fan_in: int, input_dim: int = INPUT_DIM) -> np.ndarray:
+    """(T, h, fan_in) uint16: for each net and column of H, the sorted rows that are 1.
+
+    Column j of net t takes the ``fan_in`` rows with the smallest hash keys
+    ``splitmix64(splitmix64(splitmix64(seed) + t) + j * input_dim + i)``: a uniform random subset.
+    """
+    if not 0 < fan_in <= input_dim:
+        raise ValueError(f"fan_in must be in 1..{input_dim}, got {fan_in}")
+    base = _splitmix64(np.array([seed], dtype=np.uint64) & _M64)
+    counters = np.arange(hidden * input_dim, dtype=np.uint64).reshape(hidden, input_dim)
+    out = np.empty((n_nets, hidden, fan_in), dtype=np.uint16)
+    for t in range(n_nets):
+        with np.errstate(over="ignore"):
+            net_key = _splitmix64(base + np.uint64(t))
+            keys = _splitmix64(net_key + counters)
+        chosen = np.argpartition(keys, fan_in - 1, axis=1)[:, :fan_in]
+        out[t] = np.sort(chosen, axis=1)
+    return out
+
+
+def indices_digest(idx: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(idx).tobytes()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class TrainSchedule:
+    """How W is learned: Adam on cross-entropy, ``epochs`` passes, mini-batches of ``batch_size``
+    places (``None`` = the full map in one batch, FlyNet's choice)."""
+
+    epochs: int = 200
+    lr: float = 1e-3
+    batch_size: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
+
+    @classmethod
+    def thesis(cls) -> "TrainSchedule":
+        """Thesis ch. 3.2.1 / 4.3.4: Adam, lr 0.001, 200 epochs (full batch, as FlyNet)."""
+        return cls(epochs=200, lr=1e-3, batch_size=None)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class DrosoEnsemble:
+    """T DrosoNets over P input slots; ``fit`` learns W, ``logits``/``logits_batch`` score queries."""
+
+    def __init__(
+        self,
+        region_of_net: np.ndarray | list[int],
+        n_slots: int,
+        hidden: int = 192,
+        fan_in: int = 205,
+        n_active: int | None = None,
+        seed: int = 0,
+        quantize: bool = True,
+        centering: bool = False,
+    ) -> None:
+        self.region_of_net = np.asarray(region_of_net, dtype=np.int64)
+        self.n_nets = int(self.region_of_net.shape[0])
+        self.n_slots = int(n_slots)
+        self.hidden = int(hidden)
+        self.fan_in = int(fan_in)
+        self.n_active = int(n_active if n_active is not None else hidden // 2)
+        self.seed = int(seed)
+        self.quantize = bool(quantize)
+        self.centering = bool(centering)
+        if self.n_nets < 1 or self.n_slots < 1:
+            raise ValueError("an ensemble needs at least one net and one input slot")
+        if self.region_of_net.min() < 0 or self.region_of_net.max() >= self.n_slots:
+            raise ValueError("region_of_net refers to a slot outside 0..n_slots-1")
+        if not 0 < self.n_active <= self.hidden:
+            raise ValueError(f"n_active must be in 1..hidden, got {self.n_active}")
+        self.idx = projection_indices(self.seed, self.n_nets, self.hidden, self.fan_in)
+        self.mu = np.zeros((self.n_slots, INPUT_DIM), dtype=np.float16)
+        self.center = np.zeros((self.n_nets, self.hidden), dtype=np.float32)
+        self.w: np.ndarray | None = None  # float (T, h, N) when not quantized
+        self.wq: np.ndarray | None = None  # int8 (T, h, N) when quantized
+        self.scale: np.ndarray | None = None  # float32 (T,)
+        self.loss_history: list[float] = []
+        self._dense_h: dict[int, tuple[np.ndarray, torch.Tensor]] | None = None
+
+    # -- codes -----------------------------------------------------------------------------------
+    @property
+    def n_places(self) -> int:
+        weights = self.wq if self.quantize else self.w
+        if weights is None:
+            raise RuntimeError("ensemble is not trained")
+        return int(weights.shape[2])
+
+    def _check_inputs(self, x: np.ndarray, batched: bool) -> np.ndarray:
+        shape = (self.n_slots, INPUT_DIM)
+        if x.dtype != np.uint8 or x.shape[-2:] != shape or x.ndim != (3 if batched else 2):
+            want = ("(Q, " if batched else "(") + f"{shape[0]}, {shape[1]}) uint8"
+            raise ValueError(f"inputs must be {want}, got {x.shape} {x.dtype}")
+        return np.ascontiguousarray(x)
+
+    def _set_center(self) -> None:
+        """center[t, j] = sum of mu over column j of net t's H (so F = xH - center)."""
+        mu = self.mu.astype(np.float32)
+        self.center = np.ascontiguousarray(
+            np.take_along_axis(
+                mu[self.region_of_net][:, None, :], self.idx.astype(np.int64).reshape(self.n_nets, 1, -1), axis=2
+            ).reshape(self.n_nets, self.hidden, self.fan_in).sum(axis=2, dtype=np.float64).astype(np.float32)
+        )
+
+    def activations_batch(self, x: np.ndarray) -> torch.Tensor:
+        """(Q, T, h) float32 ``F`` of a batch of inputs (Q, P, 2048) uint8, via int8 GEMMs."""
+        x = self._check_inputs(x, batched=True)
+        q = x.shape[0]
+        # x - 128 fits int8; each column of H has exactly fan_in ones, so F shifts by 128 * fan_in.
+        xs = torch.from_numpy(x.view(np.int8) ^ np.int8(-128))  # uint8 v -> int8 v - 128, bitwise
+        out = torch.empty((q, self.n_nets, self.hidden), dtype=torch.int32)
+        for slot, (nets, dense) in self._dense_slots().items():
+            f = torch._int_mm(xs[:, slot].contiguous(), dense)  # (Q, len(nets) * h)
+            out[:, nets] = f.view(q, len(nets), self.hidden)
+        f = (out + 128 * self.fan_in).to(torch.float32)
+        return f - torch.from_numpy(self.center)
+
+    def _dense_slots(self) -> dict[int, tuple[np.ndarray, torch.Tensor]]:
+        """Per input slot: its nets and their H side by side as a dense int8 (2048, n*h) matrix."""
+        if self._dense_h is None:
+            slots: dict[int, tuple[np.ndarray, torch.Tensor]] = {}
+            for slot in np.unique(self.region_of_net):
+                nets = np.flatnonzero(self.region_of_net == slot)
+                dense = np.zeros((INPUT_DIM, len(nets) * self.hidden), dtype=np.int8)
+                for i, t in enumerate(nets):
+                    cols = np.repeat(np.arange(self.hidden) + i * self.hidden, self.fan_in)
+                    dense[self.idx[t].reshape(-1).astype(np.int64), cols] = 1
+                slots[int(slot)] = (nets, torch.from_numpy(dense))
+            self._dense_h = slots
+        return self._dense_h
+
+    def codes_batch(self, x: np.ndarray) -> torch.Tensor:
+        """(Q, T, h) int8 binary codes O (top n_active of F, ties kept)."""
+        f = self.activations_batch(x)
+        thr = torch.topk(f, self.n_active, dim=2, sorted=True).values[:, :, -1:]
+        return (f >= thr).to(torch.int8)
+
+    # -- training --------------------------------------------------------------------------------
+    def fit(
+        self,
+        x: np.ndarray,
+        schedule: TrainSchedule | None = None,
+        progress: Progress | None = None,
+        chunk: int = 1024,
+    ) -> "DrosoEnsemble":
+        """Learn W from one input per place: ``x`` is (N, P, 2048) uint8, place n = row n."""
+        schedule = schedule or TrainSchedule.thesis()
+        x = self._check_inputs(x, batched=True)
+        n = x.shape[0]
+        if n < 2:
+            raise ValueError("training needs at least 2 places")
+        if self.centering:
+            self.mu = x.mean(axis=0, dtype=np.float64).astype(np.float16)
+            self._set_center()
+        codes = torch.cat([self.codes_batch(x[i:i + chunk]) for i in range(0, n, chunk)]).to(torch.float32)
+        codes = codes.permute(1, 0, 2).contiguous()  # (T, N, h)
+        gen = torch.Generator().manual_seed(self.seed)
+        bound = 1.0 / math.sqrt(self.hidden)  # torch.nn.Linear's default initialisation
+        w = (torch.rand((self.n_nets, self.hidden, n), generator=gen) * 2 - 1) * bound
+        w.requires_grad_(True)
+        opt = torch.optim.Adam([w], lr=schedule.lr)
+        batch = schedule.batch_size or n
+        targets_all = torch.arange(n)
+        self.loss_history = []
+        for epoch in range(schedule.epochs):
+            order = torch.randperm(n, generator=gen) if batch < n else targets_all
+            epoch_loss = 0.0
+            for start in range(0, n, batch):
+                rows = order[start:start + batch]
+                opt.zero_grad(set_to_none=True)
+                # Accumulate one (mini-)batch in chunks so a full batch of a large map fits in memory.
+                for c0 in range(0, len(rows), chunk):
+                    sub = rows[c0:c0 + chunk]
+                    logits = torch.bmm(codes[:, sub], w)  # (T, b, N)
+                    loss = torch.nn.functional.cross_entropy(
+                        logits.reshape(-1, n), sub.repeat(self.n_nets), reduction="sum"
+                    ) / len(rows)
+                    loss.backward()
+                    epoch_loss += float(loss.detach()) / self.n_nets * len(rows) / n
+                opt.step()
+            self.loss_history.append(epoch_loss)
+            if progress is not None:
+                progress((epoch + 1) / schedule.epochs, f"epoch {epoch + 1}/{schedule.epochs} loss {epoch_loss:.4f}")
+        self._set_weights(w.detach().numpy())
+        return self
+
+    def _set_weights(self, w: np.ndarray) -> None:
+        w = np.ascontiguousarray(w, dtype=np.float32)
+        if self.quantize:
+            scale = np.abs(w).reshape(self.n_nets, -1).max(axis=1) / 127.0
+            scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
+            self.wq = np.clip(np.rint(w / scale[:, None, None]), -127, 127).astype(np.int8)
+            self.scale = scale
+            self.w = None
+        else:
+            self.w = w
+
+    # -- inference -------------------------------------------------------------------------------
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        """(T, N) float32 logits ``W O`` of one input (P, 2048) uint8."""
+        x = self._check_inputs(x, batched=False)
+        f = _kernels.project(x, self.region_of_net, self.idx, self.center,
+                             np.empty((self.n_nets, self.hidden), np.float32))
+        o = _kernels.binarize(f, self.n_active, np.empty((self.n_nets, self.hidden), np.uint8))
+        if self.quantize:
+            return _kernels.int8_logits(o, self.wq, self.scale, np.empty((self.n_nets, self.n_places), np.float32))
+        return torch.bmm(torch.from_numpy(o.astype(np.float32))[:, None], torch.from_numpy(self.w))[:, 0].numpy()
+
+    def logits_batch(self, x: np.ndarray) -> np.ndarray:
+        """(Q, T, N) float32 logits of a batch (Q, P, 2048) uint8; equal to :meth:`logits` per query."""
+        o = self.codes_batch(x)  # (Q, T, h) int8
+        q = o.shape[0]
+        out = torch.empty((q, self.n_nets, self.n_places), dtype=torch.float32)
+        if self.quantize:
+            wq = torch.from_numpy(self.wq)
+            for t in range(self.n_nets):
+                out[:, t] = torch._int_mm(o[:, t].contiguous(), wq[t]).to(torch.float32) * float(self.scale[t])
+        else:
+            out = torch.bmm(o.permute(1, 0, 2).to(torch.float32), torch.from_numpy(self.w)).permute(1, 0, 2)
+        return out.contiguous().numpy()
+
+    # -- persistence -----------------------------------------------------------------------------
+    def config(self) -> dict:
+        return {
+            "region_of_net": self.region_of_net.tolist(), "n_slots": self.n_slots, "hidden": self.hidden,
+            "fan_in": self.fan_in, "n_active": self.n_active, "seed": self.seed,
+            "quantize": self.quantize, "centering": self.centering,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"mu": self.mu} if self.centering else {}
+        if self.quantize:
+            out.update(wq=self.wq, scale=self.scale)
+        else:
+            out.update(w=self.w)
+        return out
+
+    def load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
+        """Restore trained state, checking every array's dtype and shape."""
+        t, h = self.n_nets, self.hidden
+
+        def get(name, shape, dtype):
+            arr = arrays.get(name)
+            if arr is None:
+                raise ValueError(f"model state lacks the array '{name}'")
+            if arr.dtype != np.dtype(dtype) or arr.shape != shape:
+                raise ValueError(f"array '{name}' is {arr.shape} {arr.dtype}, expected {shape} {np.dtype(dtype)}")
+            return np.ascontiguousarray(arr)
+
+        if self.centering:
+            self.mu = get("mu", (self.n_slots, INPUT_DIM), np.float16)
+            self._set_center()
+        if self.quantize:
+            self.wq = get("wq", (t, h, n_places), np.int8)
+            self.scale = get("scale", (t,), np.float32)
+            if not np.all(np.isfinite(self.scale)) or np.any(self.scale <= 0):
+                raise ValueError("array 'scale' holds non-positive or non-finite values")
+        else:
+            self.w = get("w", (t, h, n_places), np.float32)
+            if not np.all(np.isfinite(self.w)):
+                raise ValueError("array 'w' holds non-finite values")

@@ -1,0 +1,189 @@
+"""The DrosoNet family as techniques: DrosoNet, Voting, RegionDrosoNet and FlyNet.
+
+- ``drosonet`` (thesis ch. 3.1.1): one net on the whole 64x32 image; its logits are the similarity.
+- ``voting`` (ch. 3.1.2, Eq. 3.1-3.6): n = 32 nets on the whole image; each net's softmax keeps only
+  a window of radius r = 50% of N around its own best place; the sum is the similarity.
+- ``region_drosonet`` (ch. 4, Eq. 4.1-4.5): Z = 2 nets on each of the P = 41 regions of the grids
+  [(1,1), (1,4), (4,1), (2,4), (4,2), (4,4)]; top-K (K = 20) voting of the 82 softmax vectors.
+- ``flynet`` (Chancan et al. 2020, the thesis's baseline): one net with 64 hidden units, float weights.
+
+The batched engine is :class:`service.vpr.drosonet.DrosoEnsemble`; these classes only choose its
+layout, the inputs (whole image or regions) and the vote.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from .. import _kernels
+from ..drosonet import DrosoEnsemble, TrainSchedule, indices_digest
+from ..images import REGION_GRIDS, RegionLayout, droso_input
+from .base import Technique
+
+
+class _DrosoFamily(Technique):
+    """Shared plumbing: build the ensemble, train it, persist it; subclasses define the vote."""
+
+    n_nets_default: int = 1
+    hidden_default: int = 192
+    quantize_default: bool = True
+
+    def __init__(
+        self,
+        seed: int = 0,
+        hidden: int | None = None,
+        n_nets: int | None = None,
+        centering: bool = False,
+        epochs: int = 200,
+        lr: float = 1e-3,
+        batch_size: int | None = None,
+        quantize: bool | None = None,
+        indices_sha: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.seed = int(seed)
+        self.hidden = int(hidden or self.hidden_default)
+        self.n_nets = int(n_nets or self.n_nets_default)
+        self.centering = bool(centering)
+        self.schedule = TrainSchedule(epochs=int(epochs), lr=float(lr), batch_size=batch_size)
+        self.quantize = self.quantize_default if quantize is None else bool(quantize)
+        self.ensemble = DrosoEnsemble(
+            self._region_of_net(), self._n_slots(), hidden=self.hidden, fan_in=round(0.1 * 2048),
+            seed=self.seed, quantize=self.quantize, centering=self.centering,
+        )
+        digest = indices_digest(self.ensemble.idx)
+        if indices_sha is not None and indices_sha != digest:
+            raise ValueError(
+                f"the projection matrices regenerated from seed {self.seed} do not match the model's "
+                f"checksum ({digest} != {indices_sha}): the model was made by an incompatible build"
+            )
+        self.indices_sha = digest
+
+    # layout ----------------------------------------------------------------------------------
+    def _region_of_net(self) -> np.ndarray:
+        return np.zeros(self.n_nets, dtype=np.int64)
+
+    def _n_slots(self) -> int:
+        return 1
+
+    def _inputs(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(Q, P, 2048) uint8 network inputs."""
+        return np.stack([droso_input(im)[None] for im in images])
+
+    # vote ------------------------------------------------------------------------------------
+    def _vote(self, logits: np.ndarray) -> np.ndarray:
+        """(T, N) logits of one query -> (N,) similarity."""
+        return logits[0]
+
+    def _vote_batch(self, logits: np.ndarray) -> np.ndarray:
+        return logits[:, 0]
+
+    # Technique protocol ----------------------------------------------------------------------
+    def _fit(self, references: list[np.ndarray], progress) -> None:
+        x = self._inputs(references)
+        self.ensemble.fit(x, self.schedule, progress=progress)
+
+    def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        return self._inputs(images)
+
+    def match(self, encoded: np.ndarray) -> np.ndarray:
+        return np.asarray(self._vote(self.ensemble.logits(encoded)), dtype=np.float32)
+
+    def match_batch(self, encoded: np.ndarray, chunk: int = 64) -> np.ndarray:
+        out = np.empty((encoded.shape[0], self.n_places), dtype=np.float32)
+        for i in range(0, encoded.shape[0], chunk):
+            out[i:i + chunk] = self._vote_batch(self.ensemble.logits_batch(encoded[i:i + chunk]))
+        return out
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed, "hidden": self.hidden, "n_nets": self.n_nets, "centering": self.centering,
+            "epochs": self.schedule.epochs, "lr": self.schedule.lr, "batch_size": self.schedule.batch_size,
+            "quantize": self.quantize, "indices_sha": self.indices_sha,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.ensemble.arrays()
+
+    def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
+        self.ensemble.load_arrays(arrays, n_places)
+
+
+class DrosoNet(_DrosoFamily):
+    """A single DrosoNet (ch. 3.1.1); similarity = its logits."""
+
+    name = "drosonet"
+
+
+class FlyNet(_DrosoFamily):
+    """FlyNet (Chancan et al. 2020): the fly algorithm with 64 hidden units and float weights."""
+
+    name = "flynet"
+    hidden_default = 64
+    quantize_default = False
+
+
+class Voting(_DrosoFamily):
+    """n DrosoNets on the whole image with window voting (ch. 3.1.2, Eq. 3.1-3.6)."""
+
+    name = "voting"
+    n_nets_default = 32
+
+    def __init__(self, window_fraction: float = 0.5, **kwargs) -> None:
+        if not 0 <= window_fraction <= 1:
+            raise ValueError(f"window_fraction must be in [0, 1], got {window_fraction}")
+        self.window_fraction = float(window_fraction)
+        super().__init__(**kwargs)
+
+    def _radius(self) -> int:
+        return int(round(self.window_fraction * self.n_places))
+
+    def _vote(self, logits):
+        return _kernels.window_vote(logits, self._radius(), np.empty(logits.shape[1], np.float64))
+
+    def _vote_batch(self, logits):
+        out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
+        return _kernels.window_vote_batch(logits, self._radius(), out)
+
+    def params(self):
+        return {**super().params(), "window_fraction": self.window_fraction}
+
+
+class RegionDrosoNet(_DrosoFamily):
+    """Z DrosoNets per image region, top-K voting (ch. 4, Eq. 4.1-4.5): 41 regions x 2 = 82 nets."""
+
+    name = "region_drosonet"
+
+    def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20, **kwargs) -> None:
+        self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))
+        if nets_per_region < 1:
+            raise ValueError(f"nets_per_region must be >= 1, got {nets_per_region}")
+        if top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {top_k}")
+        self.nets_per_region = int(nets_per_region)
+        self.top_k = int(top_k)
+        kwargs["n_nets"] = self.layout.n_regions * self.nets_per_region
+        super().__init__(**kwargs)
+
+    def _region_of_net(self):
+        return np.repeat(np.arange(self.layout.n_regions), self.nets_per_region)
+
+    def _n_slots(self):
+        return self.layout.n_regions
+
+    def _inputs(self, images):
+        return self.layout.regions_batch(images)
+
+    def _vote(self, logits):
+        return _kernels.topk_vote(logits, self.top_k, np.empty(logits.shape[1], np.float64))
+
+    def _vote_batch(self, logits):
+        out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
+        return _kernels.topk_vote_batch(logits, self.top_k, out)
+
+    def params(self):
+        p = super().params()
+        p.pop("n_nets")
+        return {**p, "grids": [list(g) for g in self.layout.grids], "nets_per_region": self.nets_per_region,
+                "top_k": self.top_k}
