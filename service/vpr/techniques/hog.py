@@ -1,0 +1,141 @@
+"""HOG: one global histogram-of-oriented-gradients descriptor per image, cosine similarity.
+
+Source: VPR-Bench (Zaffar et al., "VPR-Bench: An Open-Source Visual Place Recognition Evaluation
+Framework with Quantifiable Viewpoint and Appearance Change", IJCV 2021), ``VPR_Techniques/HOG_VPR.py``;
+thesis ch. 2.1.1 (handcrafted global descriptors); ALGORITHMS.md, "Baseline techniques, training-free".
+
+Pipeline (as VPR-Bench): the image is resized to 512x512 and described by
+``cv2.HOGDescriptor(winSize=(512, 512), blockSize=(16, 16), blockStride=(8, 8), cellSize=(16, 16),
+nbins=9)`` -- 63 x 63 one-cell blocks at half-cell stride, 9 unsigned orientation bins, L2-Hys block
+normalisation: D = 35721 values. The similarity of a query q and a reference r is
+``q . r / (|q| |r|)``.
+
+Decisions recorded here:
+
+- Grayscale by default (ALGORITHMS.md and the service brief). VPR-Bench itself feeds the BGR frame
+  read by ``cv2.imread`` (OpenCV's HOG then takes, per pixel, the channel with the largest gradient);
+  ``grayscale=False`` reproduces that.
+- Resizing uses :func:`service.vpr.images.resize_gray` (area interpolation when shrinking, bilinear
+  when enlarging); VPR-Bench always uses ``cv2.resize``'s default bilinear. For frames smaller than
+  512x512 (Nordland's 64x32, the corridor's 160x120) the two are identical.
+- Reference descriptors are stored L2-normalised (float32, (N, D)), so matching a batch of queries is
+  one matrix product. An all-zero descriptor (a constant image) stays zero and scores 0 everywhere.
+- One ``cv2.HOGDescriptor`` is built per thread and reused (VPR-Bench builds one per image). Encoding
+  one 512x512 frame takes about 3 ms on one core (OpenCV 4.x; measured in
+  ``benchmarks/baselines_nordland.py``), nearly all of it in ``HOGDescriptor.compute``.
+
+Memory: 35721 float32 values = 143 kB per place (143 MB for a 1000-place map).
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from ..images import check_image, resize_gray
+from .base import Technique, as_similarity, require
+
+WIN_SIZE = (512, 512)
+BLOCK_SIZE = (16, 16)
+BLOCK_STRIDE = (8, 8)
+CELL_SIZE = (16, 16)
+N_BINS = 9
+#: 63 x 63 blocks of one 16x16 cell, 9 bins each
+DESCRIPTOR_SIZE = (
+    ((WIN_SIZE[0] - BLOCK_SIZE[0]) // BLOCK_STRIDE[0] + 1)
+    * ((WIN_SIZE[1] - BLOCK_SIZE[1]) // BLOCK_STRIDE[1] + 1)
+    * (BLOCK_SIZE[0] // CELL_SIZE[0]) * (BLOCK_SIZE[1] // CELL_SIZE[1]) * N_BINS
+)
+
+_local = threading.local()
+
+
+def _descriptor() -> cv2.HOGDescriptor:
+    """This thread's HOGDescriptor (``compute`` is not documented as thread-safe)."""
+    hog = getattr(_local, "hog", None)
+    if hog is None:
+        if not hasattr(cv2, "HOGDescriptor"):  # opencv-python-headless 5.x dropped it (ALGORITHMS.md)
+            raise RuntimeError("this OpenCV build has no cv2.HOGDescriptor: install opencv-python-headless 4.x")
+        hog = cv2.HOGDescriptor(WIN_SIZE, BLOCK_SIZE, BLOCK_STRIDE, CELL_SIZE, N_BINS)
+        _local.hog = hog
+    return hog
+
+
+def l2_normalise(x: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` scaled to unit L2 norm (float32); all-zero rows stay zero."""
+    x = np.asarray(x, dtype=np.float32)
+    norms = np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.divide(x, norms, out=np.zeros_like(x), where=norms > 0)
+
+
+class HOG(Technique):
+    """VPR-Bench's HOG: 512x512, cell 16, block 16 stride 8, 9 bins; cosine similarity."""
+
+    name = "hog"
+
+    def __init__(self, grayscale: bool = True) -> None:
+        super().__init__()
+        self.grayscale = bool(grayscale)
+        self._refs: np.ndarray | None = None  # (N, D) float32, rows L2-normalised
+
+    # -- encoding ------------------------------------------------------------------------------
+    def _prepare(self, image: np.ndarray) -> np.ndarray:
+        if self.grayscale:
+            return resize_gray(image, WIN_SIZE)
+        if image.ndim == 2:
+            return cv2.resize(image, WIN_SIZE, interpolation=cv2.INTER_LINEAR)
+        if image.shape[2] == 4:
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+        h, w = image.shape[:2]
+        interp = cv2.INTER_AREA if w >= WIN_SIZE[0] and h >= WIN_SIZE[1] else cv2.INTER_LINEAR
+        return cv2.resize(image, WIN_SIZE, interpolation=interp)
+
+    def describe(self, image: np.ndarray) -> np.ndarray:
+        """The raw (not re-normalised) (D,) float32 HOG descriptor of one image."""
+        image = check_image(image)
+        return _descriptor().compute(self._prepare(image)).reshape(-1)
+
+    def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(Q, D) float32 L2-normalised descriptors."""
+        out = np.empty((len(images), DESCRIPTOR_SIZE), dtype=np.float32)
+        for i, image in enumerate(images):
+            out[i] = self.describe(image)
+        return l2_normalise(out)
+
+    # -- fitting and matching ------------------------------------------------------------------
+    def _fit(self, references: list[np.ndarray], progress) -> None:
+        refs = np.empty((len(references), DESCRIPTOR_SIZE), dtype=np.float32)
+        for i, image in enumerate(references):
+            refs[i] = self.describe(image)
+            if progress is not None:
+                progress(i + 1, len(references))
+        self._refs = l2_normalise(refs)
+
+    def match_batch(self, encoded: Any) -> np.ndarray:
+        """(Q, N) cosine similarities: one matrix product of normalised descriptors."""
+        if self._refs is None:
+            self.n_places  # raises NotFittedError
+        q = _check_encoded(encoded, DESCRIPTOR_SIZE, self.name)
+        return as_similarity(q @ self._refs.T)
+
+    # -- persistence ---------------------------------------------------------------------------
+    def params(self) -> dict[str, Any]:
+        return {"grayscale": self.grayscale}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self._refs is None:
+            self.n_places
+        return {"descriptors": self._refs}
+
+    def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
+        self._refs = require(arrays, "descriptors", (n_places, DESCRIPTOR_SIZE), np.float32)
+
+
+def _check_encoded(encoded: Any, dim: int, name: str) -> np.ndarray:
+    """``encoded`` as a (Q, dim) float32 array; ValueError when it is something else."""
+    q = np.asarray(encoded)
+    if q.ndim != 2 or q.shape[1] != dim:
+        raise ValueError(f"{name}: encoded queries must have shape (Q, {dim}), got {q.shape}")
+    return q.astype(np.float32, copy=False)
