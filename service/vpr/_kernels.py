@@ -158,3 +158,17 @@ def window_vote_batch(logits, r, out):
     for q in prange(logits.shape[0]):
         window_vote(logits[q], r, out[q])
     return out
+
+
+@njit(**_OPTS)
+def float_logits(o, w, out):
+    """logits[t, n] = sum_{j: O[t,j]=1} W[t, j, n] for float weights, summed in a fixed order."""
+    n_nets, hidden, n_places = w.shape
+    for t in range(n_nets):
+        out[t, :] = 0.0
+        for j in range(hidden):
+            if o[t, j]:
+                row = w[t, j]
+                for n in range(n_places):
+                    out[t, n] += row[n]
+    return out

@@ -270,9 +270,10 @@ class DrosoEnsemble:
         f = _kernels.project(x, self.region_of_net, self.idx, self.center,
                              np.empty((self.n_nets, self.hidden), np.float32))
         o = _kernels.binarize(f, self.n_active, np.empty((self.n_nets, self.hidden), np.uint8))
+        out = np.empty((self.n_nets, self.n_places), np.float32)
         if self.quantize:
-            return _kernels.int8_logits(o, self.wq, self.scale, np.empty((self.n_nets, self.n_places), np.float32))
-        return torch.bmm(torch.from_numpy(o.astype(np.float32))[:, None], torch.from_numpy(self.w))[:, 0].numpy()
+            return _kernels.int8_logits(o, self.wq, self.scale, out)
+        return _kernels.float_logits(o, self.w, out)
 
     def logits_batch(self, x: np.ndarray) -> np.ndarray:
         """(Q, T, N) float32 logits of a batch (Q, P, 2048) uint8; equal to :meth:`logits` per query."""
@@ -283,9 +284,13 @@ class DrosoEnsemble:
             wq = torch.from_numpy(self.wq)
             for t in range(self.n_nets):
                 out[:, t] = torch._int_mm(o[:, t].contiguous(), wq[t]).to(torch.float32) * float(self.scale[t])
-        else:
-            out = torch.bmm(o.permute(1, 0, 2).to(torch.float32), torch.from_numpy(self.w)).permute(1, 0, 2)
-        return out.contiguous().numpy()
+            return out.numpy()
+        # Float weights (FlyNet, small): the single-query kernel per query, so both paths agree exactly.
+        codes = o.numpy().view(np.uint8)
+        res = out.numpy()
+        for i in range(q):
+            _kernels.float_logits(codes[i], self.w, res[i])
+        return res
 
     # -- persistence -----------------------------------------------------------------------------
     def config(self) -> dict:

@@ -1,0 +1,212 @@
+"""Side-by-side evaluation of VPR methods on one reference/query pair (thesis ch. 2.1.6, 4.3.2, 5.2.2).
+
+A *method* is either a single technique (``hog``, ``region_drosonet``, a precomputed matrix's name)
+or a sequence method over techniques (``sic(hog)``, ``music(hog,sad)``, ``a_music(...)``,
+``seqslam(sad)``, ``mpf(...)``; see :mod:`service.vpr.sequence.spec`). Each technique is fitted and
+scored once, however many methods use it.
+
+Timing follows the thesis: a technique's ``ms_per_query`` is the median single-query time from the
+decoded image to its similarity vector (pre-processing included, ch. 4.3.2), measured on a sample of
+queries; the bulk of the scoring runs batched. A sequence method's ``ms_per_query`` is its own
+overhead plus the measured cost of the technique evaluations it actually asked for, per query
+(ch. 5.2.2 reports the same sum).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .metrics import GroundTruth, evaluate
+from .techniques import TECHNIQUE_NAMES, Technique, make_technique
+
+Progress = Callable[[str], None]
+TIMING_SAMPLE = 25  # queries timed one by one for ms_per_query
+
+
+@dataclass
+class TechniqueRun:
+    """One technique fitted on the references and scored on every query."""
+
+    name: str
+    similarity: np.ndarray  # (Q, N) float32
+    ms_per_query: float | None = None
+    fit_seconds: float | None = None
+    model_bytes: int | None = None
+    technique: Technique | None = None
+
+
+@dataclass
+class MethodResult:
+    """Metrics plus per-query answers of one method."""
+
+    name: str
+    metrics: dict
+    matches: np.ndarray
+    confidences: np.ndarray
+    extra: dict = field(default_factory=dict)
+    chosen: list[str] | None = None  # technique chosen per frame (sequence methods)
+    reselection_frames: list[int] | None = None
+
+    def to_dict(self, per_query: bool = True) -> dict:
+        out = dict(self.metrics)
+        out.update(self.extra)
+        if per_query:
+            out["per_query"] = {"match": self.matches.tolist(), "confidence": self.confidences.tolist()}
+            if self.chosen is not None:
+                out["per_query"]["technique"] = self.chosen
+                out["per_query"]["reselection_frames"] = self.reselection_frames
+        return out
+
+
+def fit_and_score(
+    name: str,
+    references: Sequence[np.ndarray],
+    queries: Sequence[np.ndarray],
+    seed: int = 0,
+    params: Mapping | None = None,
+    progress: Progress | None = None,
+) -> TechniqueRun:
+    """Fit technique ``name`` on the references and score every query."""
+    say = progress or (lambda _msg: None)
+    technique = make_technique(name, **({"seed": seed} if _takes_seed(name) else {}), **dict(params or {}))
+    say(f"{name}: fitting on {len(references)} references")
+    t0 = time.perf_counter()
+    technique.fit(references, progress=lambda frac, msg: say(f"{name}: {msg}"))
+    fit_seconds = time.perf_counter() - t0
+    say(f"{name}: scoring {len(queries)} queries")
+    similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
+    sample = queries[: min(TIMING_SAMPLE, len(queries))]
+    technique.score(sample[0])  # warm-up (compiled kernels, caches)
+    times = []
+    for image in sample:
+        t = time.perf_counter()
+        technique.score(image)
+        times.append(time.perf_counter() - t)
+    return TechniqueRun(
+        name=name, similarity=similarity, ms_per_query=float(np.median(times) * 1e3), fit_seconds=fit_seconds,
+        model_bytes=technique.nbytes(), technique=technique,
+    )
+
+
+def _takes_seed(name: str) -> bool:
+    return name in ("drosonet", "voting", "region_drosonet", "flynet")
+
+
+def techniques_of(methods: Sequence[str]) -> list[str]:
+    """The techniques a list of methods needs, in first-use order."""
+    from .sequence.spec import parse_method
+
+    seen: dict[str, None] = {}
+    for method in methods:
+        for tech in parse_method(method).techniques:
+            seen.setdefault(tech, None)
+    return list(seen)
+
+
+def evaluate_methods(
+    methods: Sequence[str],
+    runs: Mapping[str, TechniqueRun],
+    gt: GroundTruth,
+    progress: Progress | None = None,
+) -> dict[str, MethodResult]:
+    """Evaluate every method on already scored techniques; sequence methods replay frame by frame."""
+    from .sequence.replay import from_matrices, replay
+    from .sequence.spec import build_method, parse_method
+
+    say = progress or (lambda _msg: None)
+    n_queries = next(iter(runs.values())).similarity.shape[0]
+    n_places = next(iter(runs.values())).similarity.shape[1]
+    gt.validate(n_queries, n_places)
+    results: dict[str, MethodResult] = {}
+    for method in methods:
+        spec = parse_method(method)
+        if spec.kind == "technique":
+            run = runs[spec.techniques[0]]
+            s = run.similarity
+            matches = s.argmax(axis=1)
+            confidences = s[np.arange(n_queries), matches].astype(np.float64)
+            ranked = _top10(s)
+            extra = {"ms_per_query": run.ms_per_query, "fit_seconds": run.fit_seconds,
+                     "model_bytes": run.model_bytes, "technique_runs": n_queries}
+            results[method] = MethodResult(method, evaluate(matches, confidences, gt, ranked), matches,
+                                           confidences, extra)
+            continue
+        costs = {t: runs[t].ms_per_query for t in spec.techniques if runs[t].ms_per_query is not None}
+        obj = build_method(spec, n_places=n_places, costs=costs or None)
+        say(f"{method}: replaying {n_queries} frames")
+        rep = replay(obj, from_matrices({t: runs[t].similarity for t in spec.techniques}), n_queries)
+        tech_ms = sum(
+            (runs[t].ms_per_query or 0.0) * count for t, count in rep.runs_per_technique.items()
+        ) / n_queries
+        fit = [runs[t].fit_seconds for t in spec.techniques if runs[t].fit_seconds is not None]
+        size = [runs[t].model_bytes for t in spec.techniques if runs[t].model_bytes is not None]
+        extra = {
+            "ms_per_query": tech_ms + rep.overhead_ms_per_query if costs else None,
+            "fit_seconds": float(sum(fit)) if fit else None,
+            "model_bytes": int(sum(size)) if size else None,
+            "technique_runs": rep.technique_runs,
+            "reselections": rep.reselections,
+            "overhead_ms_per_query": rep.overhead_ms_per_query,
+        }
+        if rep.reliable is not None:
+            extra["reliable_fraction"] = float(np.mean(rep.reliable))
+            ok = gt.correct_mask(rep.matches[:, None])[:, 0]
+            extra["reliable_precision"] = float(ok[rep.reliable].mean()) if rep.reliable.any() else None
+        results[method] = MethodResult(
+            method, evaluate(rep.matches, rep.confidences, gt, rep.ranked), rep.matches, rep.confidences, extra,
+            chosen=list(rep.techniques), reselection_frames=[int(f) for f in rep.reselection_frames],
+        )
+    return results
+
+
+def _top10(similarity: np.ndarray) -> np.ndarray:
+    k = min(10, similarity.shape[1])
+    part = np.argpartition(-similarity, k - 1, axis=1)[:, :k]
+    order = np.argsort(-np.take_along_axis(similarity, part, axis=1), axis=1, kind="stable")
+    return np.take_along_axis(part, order, axis=1)
+
+
+def run_live(
+    methods: Sequence[str],
+    references: Sequence[np.ndarray],
+    queries: Sequence[np.ndarray],
+    gt: GroundTruth,
+    seed: int = 0,
+    technique_params: Mapping[str, Mapping] | None = None,
+    progress: Progress | None = None,
+) -> tuple[dict[str, MethodResult], dict[str, TechniqueRun]]:
+    """Fit and score every technique the methods need, then evaluate the methods."""
+    gt.validate(len(queries), len(references))
+    needed = techniques_of(methods)
+    unknown = [t for t in needed if t not in TECHNIQUE_NAMES or t == "cnn"]
+    if unknown:
+        raise ValueError(
+            f"unknown technique(s) {', '.join(unknown)}; live techniques are "
+            f"{', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')}"
+        )
+    params = technique_params or {}
+    runs = {t: fit_and_score(t, references, queries, seed, params.get(t), progress) for t in needed}
+    return evaluate_methods(methods, runs, gt, progress), runs
+
+
+def run_precomputed(
+    methods: Sequence[str],
+    matrices: Mapping[str, np.ndarray],
+    gt: GroundTruth,
+    progress: Progress | None = None,
+) -> dict[str, MethodResult]:
+    """Evaluate methods over stored similarity matrices (queries x references, higher = more similar)."""
+    needed = techniques_of(methods)
+    missing = [t for t in needed if t not in matrices]
+    if missing:
+        raise ValueError(
+            f"no precomputed matrix for {', '.join(missing)} (available: {', '.join(sorted(matrices))})"
+        )
+    shapes = {matrices[t].shape for t in needed}
+    if len(shapes) != 1:
+        raise ValueError(f"precomputed matrices disagree in shape: {sorted(shapes)}")
+    runs = {t: TechniqueRun(t, np.asarray(matrices[t], dtype=np.float32)) for t in needed}
+    return evaluate_methods(methods, runs, gt, progress)

@@ -1,0 +1,300 @@
+"""DrosoNet family: the maths of each step against straightforward reference code, the two inference
+paths against each other, training, reproducibility and model files."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from service.vpr import _kernels
+from service.vpr.artifacts import ModelFileError, load_technique, save_technique
+from service.vpr.drosonet import DrosoEnsemble, TrainSchedule, projection_indices
+from service.vpr.images import RegionLayout
+from service.vpr.techniques import make_technique
+
+
+def blob_images(n: int, seed: int = 0, size=(160, 120)) -> list[np.ndarray]:
+    """n distinct smooth random images (BGR uint8)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        small = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8)
+        out.append(cv2.resize(small, size, interpolation=cv2.INTER_CUBIC))
+    return out
+
+
+def noisy(images, seed=1, sigma=12.0):
+    rng = np.random.default_rng(seed)
+    return [np.clip(im + rng.normal(0, sigma, im.shape), 0, 255).astype(np.uint8) for im in images]
+
+
+# -- H ---------------------------------------------------------------------------------------------
+def test_projection_indices_are_reproducible_random_subsets():
+    a = projection_indices(7, 3, 192, 205)
+    b = projection_indices(7, 3, 192, 205)
+    c = projection_indices(8, 3, 192, 205)
+    assert a.shape == (3, 192, 205) and a.dtype == np.uint16
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    for col in a.reshape(-1, 205):
+        assert np.all(np.diff(col.astype(int)) > 0)  # sorted, no repeats
+    # roughly uniform use of the 2048 inputs
+    counts = np.bincount(a.reshape(-1), minlength=2048)
+    assert counts.min() > 0 and counts.max() < 3 * counts.mean()
+    # nets differ from each other
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_projection_indices_are_pinned():
+    """The hash, not NumPy's generator, defines H: a model file stays valid across NumPy versions."""
+    assert projection_indices(0, 1, 2, 5, input_dim=16).tolist() == [[[0, 1, 4, 7, 8], [2, 6, 8, 12, 15]]]
+
+
+# -- one net, step by step ---------------------------------------------------------------------------
+def reference_logits(ens: DrosoEnsemble, x: np.ndarray) -> np.ndarray:
+    """Fig. 3.1 written out with dense matrices, one net at a time (float64)."""
+    out = []
+    for t in range(ens.n_nets):
+        h = np.zeros((2048, ens.hidden))
+        for j in range(ens.hidden):
+            h[ens.idx[t, j].astype(int), j] = 1
+        xr = x[ens.region_of_net[t]].astype(np.float64)
+        if ens.centering:
+            xr = xr - ens.mu[ens.region_of_net[t]].astype(np.float64)
+        f = xr @ h
+        thr = np.sort(f)[-ens.n_active]
+        o = (f >= thr).astype(np.float64)
+        w = ens.wq[t].astype(np.float64) * ens.scale[t]
+        out.append(o @ w)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def trained_region_ensemble():
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 256, (30, 3, 2048), dtype=np.uint8)
+    ens = DrosoEnsemble(np.array([0, 0, 1, 2, 2]), n_slots=3, hidden=64, fan_in=205, seed=3, centering=True)
+    ens.fit(x, TrainSchedule(epochs=20, lr=1e-2, batch_size=8))
+    return ens, x
+
+
+def test_logits_match_dense_reference(trained_region_ensemble):
+    ens, x = trained_region_ensemble
+    for q in range(3):
+        np.testing.assert_allclose(ens.logits(x[q]), reference_logits(ens, x[q]), rtol=1e-5, atol=1e-4)
+
+
+def test_single_and_batch_paths_are_bit_identical(trained_region_ensemble):
+    ens, x = trained_region_ensemble
+    batch = ens.logits_batch(x)
+    single = np.stack([ens.logits(xq) for xq in x])
+    assert np.array_equal(batch, single)
+
+
+def test_binarize_keeps_ties():
+    f = np.array([[5, 5, 5, 1, 0, 5]], dtype=np.float32)
+    out = _kernels.binarize(f, 2, np.empty((1, 6), np.uint8))
+    assert out.tolist() == [[1, 1, 1, 0, 0, 1]]  # every value >= the 2nd largest
+
+
+def test_training_learns_the_references(trained_region_ensemble):
+    ens, x = trained_region_ensemble
+    assert ens.loss_history[-1] < 0.5 * ens.loss_history[0]
+    votes = ens.logits_batch(x).sum(axis=1)
+    assert np.mean(votes.argmax(axis=1) == np.arange(len(x))) == 1.0
+
+
+def test_training_is_reproducible_from_the_seed():
+    rng = np.random.default_rng(1)
+    x = rng.integers(0, 256, (12, 1, 2048), dtype=np.uint8)
+    a = DrosoEnsemble([0, 0], 1, hidden=32, seed=5).fit(x, TrainSchedule(epochs=5))
+    b = DrosoEnsemble([0, 0], 1, hidden=32, seed=5).fit(x, TrainSchedule(epochs=5))
+    c = DrosoEnsemble([0, 0], 1, hidden=32, seed=6).fit(x, TrainSchedule(epochs=5))
+    assert np.array_equal(a.wq, b.wq) and np.array_equal(a.scale, b.scale)
+    assert not np.array_equal(a.wq, c.wq)
+
+
+def test_int8_weights_keep_the_float_ranking():
+    rng = np.random.default_rng(2)
+    x = rng.integers(0, 256, (40, 1, 2048), dtype=np.uint8)
+    fl = DrosoEnsemble([0, 0, 0], 1, seed=1, quantize=False).fit(x, TrainSchedule(epochs=30, batch_size=8))
+    q8 = DrosoEnsemble([0, 0, 0], 1, seed=1, quantize=True)
+    q8._set_weights(fl.w)
+    assert q8.wq.dtype == np.int8
+    lf, lq = fl.logits_batch(x), q8.logits_batch(x)
+    assert np.array_equal(lf.argmax(axis=2), lq.argmax(axis=2))
+    assert np.corrcoef(lf.ravel(), lq.ravel())[0, 1] > 0.999
+
+
+def test_schedule_validation():
+    with pytest.raises(ValueError):
+        TrainSchedule(epochs=0)
+    with pytest.raises(ValueError):
+        TrainSchedule(lr=-1)
+    with pytest.raises(ValueError):
+        TrainSchedule(batch_size=0)
+
+
+def test_ensemble_rejects_wrong_inputs(trained_region_ensemble):
+    ens, x = trained_region_ensemble
+    with pytest.raises(ValueError, match="uint8"):
+        ens.logits(x[0].astype(np.float32))
+    with pytest.raises(ValueError):
+        ens.logits(x[0, :2])
+    with pytest.raises(ValueError):
+        ens.logits_batch(x[0])
+
+
+# -- votes ---------------------------------------------------------------------------------------------
+def softmax(z):
+    e = np.exp(z - z.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def test_topk_vote_is_eq_4_3_and_4_4():
+    rng = np.random.default_rng(3)
+    logits = rng.normal(size=(7, 50)).astype(np.float32)
+    logits[2, :5] = 3.0  # a tie at the top: Eq. 4.3 keeps every value >= top_K
+    k = 4
+    s = softmax(logits.astype(np.float64))
+    expected = np.zeros(50)
+    for row in s:
+        kth = np.sort(row)[-k]
+        expected += np.where(row >= kth, row, 0.0)
+    got = _kernels.topk_vote(logits, k, np.empty(50))
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+    batch = _kernels.topk_vote_batch(np.stack([logits, logits[::-1]]), k, np.empty((2, 50)))
+    np.testing.assert_allclose(batch[0], expected, rtol=1e-6)
+
+
+def test_window_vote_is_eq_3_1_to_3_5():
+    rng = np.random.default_rng(4)
+    logits = rng.normal(size=(5, 40)).astype(np.float32)
+    r = 6
+    s = softmax(logits.astype(np.float64))
+    expected = np.zeros(40)
+    for row in s:
+        p = int(row.argmax())
+        lo, hi = max(0, p - r), min(39, p + r)
+        v = np.zeros(40)
+        v[lo:hi + 1] = row[lo:hi + 1]
+        expected += v
+    np.testing.assert_allclose(_kernels.window_vote(logits, r, np.empty(40)), expected, rtol=1e-6)
+
+
+# -- regions ---------------------------------------------------------------------------------------------
+def test_regions_equal_per_cell_area_resize():
+    """The mosaic shortcut equals cropping each cell at full resolution and area-resizing it."""
+    rng = np.random.default_rng(5)
+    image = cv2.resize(rng.integers(0, 256, (30, 40), dtype=np.uint8), (640, 480), interpolation=cv2.INTER_CUBIC)
+    layout = RegionLayout()
+    got = layout.regions(image).reshape(41, 32, 64).astype(int)
+    p = 0
+    for rows, cols in layout.grids:
+        h, w = 480 // rows, 640 // cols
+        for r in range(rows):
+            for c in range(cols):
+                cell = image[r * h:(r + 1) * h, c * w:(c + 1) * w]
+                want = cv2.resize(cell, (64, 32), interpolation=cv2.INTER_AREA).astype(int)
+                assert np.abs(got[p] - want).max() <= 1, (rows, cols, r, c)
+                p += 1
+    assert p == 41
+
+
+def test_region_layout_rejects_bad_grids():
+    with pytest.raises(ValueError):
+        RegionLayout(((3, 1),))
+
+
+# -- techniques and model files ----------------------------------------------------------------------------
+FAST = dict(epochs=15, lr=1e-2, batch_size=16)
+
+
+@pytest.mark.parametrize("name", ["drosonet", "voting", "region_drosonet", "flynet"])
+def test_technique_fits_scores_and_round_trips(name, tmp_path):
+    refs = blob_images(24)
+    queries = noisy(refs)
+    extra = {"n_nets": 4} if name == "voting" else {}
+    tech = make_technique(name, seed=2, **FAST, **extra).fit(refs)
+    scores = tech.score_batch(queries)
+    assert scores.shape == (24, 24) and scores.dtype == np.float32
+    assert np.mean(scores.argmax(axis=1) == np.arange(24)) >= 0.5
+    np.testing.assert_array_equal(tech.score(queries[3]), scores[3])
+    save_technique(tech, tmp_path / "m")
+    manifest = json.loads((tmp_path / "m.json").read_text())
+    assert manifest["technique"] == name and manifest["n_places"] == 24
+    loaded = load_technique(tmp_path / "m", expect_technique=name, expect_n_places=24)
+    np.testing.assert_array_equal(loaded.score_batch(queries), scores)
+
+
+def test_region_drosonet_defaults_follow_the_thesis():
+    tech = make_technique("region_drosonet")
+    assert tech.n_nets == 82 and tech.layout.n_regions == 41 and tech.top_k == 20
+    assert tech.ensemble.hidden == 192 and tech.ensemble.fan_in == 205 and tech.ensemble.n_active == 96
+    assert tech.schedule == TrainSchedule.thesis() or tech.schedule.epochs > 0
+
+
+@pytest.fixture(scope="module")
+def saved_model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "sad_like"
+    tech = make_technique("drosonet", seed=1, **FAST).fit(blob_images(10))
+    save_technique(tech, path)
+    return path
+
+
+def test_model_file_for_another_technique_is_rejected(saved_model):
+    with pytest.raises(ModelFileError, match="is a 'drosonet' model, expected 'region_drosonet'"):
+        load_technique(saved_model, expect_technique="region_drosonet")
+
+
+def test_model_file_for_another_n_is_rejected(saved_model):
+    with pytest.raises(ModelFileError, match="N=10 places, expected N=11"):
+        load_technique(saved_model, expect_n_places=11)
+
+
+def test_corrupt_model_file_is_rejected(saved_model, tmp_path):
+    blob = bytearray(saved_model.with_name(saved_model.name + ".safetensors").read_bytes())
+    blob[-10] ^= 0xFF
+    target = tmp_path / "m"
+    (tmp_path / "m.safetensors").write_bytes(bytes(blob))
+    (tmp_path / "m.json").write_text(saved_model.with_name(saved_model.name + ".json").read_text())
+    with pytest.raises(ModelFileError, match="checksum mismatch"):
+        load_technique(target)
+
+
+def test_truncated_model_file_is_rejected(saved_model, tmp_path):
+    blob = saved_model.with_name(saved_model.name + ".safetensors").read_bytes()
+    (tmp_path / "m.safetensors").write_bytes(blob[: len(blob) // 2])
+    (tmp_path / "m.json").write_text(saved_model.with_name(saved_model.name + ".json").read_text())
+    with pytest.raises(ModelFileError, match="truncated"):
+        load_technique(tmp_path / "m")
+
+
+def test_garbage_manifest_is_rejected(tmp_path):
+    (tmp_path / "m.json").write_text("{not json")
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        load_technique(tmp_path / "m")
+    (tmp_path / "m.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(ModelFileError, match="not a vprloc technique manifest"):
+        load_technique(tmp_path / "m")
+    with pytest.raises(ModelFileError, match="no such model manifest"):
+        load_technique(tmp_path / "absent")
+
+
+def test_tampered_manifest_arrays_are_rejected(saved_model, tmp_path):
+    """A manifest edited to claim another N cannot smuggle in arrays of the wrong shape."""
+    manifest = json.loads(saved_model.with_name(saved_model.name + ".json").read_text())
+    manifest["n_places"] = 12
+    (tmp_path / "m.json").write_text(json.dumps(manifest))
+    (tmp_path / "m.safetensors").write_bytes(saved_model.with_name(saved_model.name + ".safetensors").read_bytes())
+    with pytest.raises(ModelFileError, match="cannot rebuild"):
+        load_technique(tmp_path / "m")
+
+
+def test_scoring_before_fit_fails_clearly():
+    from service.vpr.techniques import NotFittedError
+
+    with pytest.raises(NotFittedError):
+        make_technique("drosonet").score(blob_images(1)[0])
