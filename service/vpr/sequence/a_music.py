@@ -1,0 +1,305 @@
+"""A-MuSIC: Adaptive MuSIC (thesis ch. 5.1.3, Eq. 5.4, 5.5, 5.6, Fig. 5.4, Table 5.2).
+
+A-MuSIC runs MuSIC (``music.py``) on a subset of the techniques and changes the subset only when the
+sequential consistency of the running ones degrades:
+
+- **Selection** (Eq. 5.4, 5.5): over a window of selection frames every technique runs and MuSIC's
+  choice per frame is recorded (``th``); ``rho_t`` = |th^t| / M is the share of frames on which t was
+  chosen. Techniques join the active subset by decreasing rho until the cumulative rho reaches E.
+- **Steady state**: only the active techniques run; MuSIC chooses among them.
+- **Trigger** (Eq. 5.6): per active technique and frame the error epsilon is stored; ``ch`` holds the
+  errors of the last F steady frames, ``ch'`` those of the next F' = F frames. A paired, one-tailed
+  t-test (H1: mean(ch') > mean(ch), ``scipy.stats.ttest_rel(ch', ch, alternative="greater")``) at
+  level P decides; on rejection a re-selection with all techniques runs over the next F frames.
+  ``ch`` is replaced by ``ch'`` whatever the outcome.
+- The first selection happens at the start of the sequence, with all techniques.
+- Defaults (Table 5.2, "best ratio"): K = 200, F = 25, E = 0.7, W = 3, P = 0.01.
+
+Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the first two):
+
+1. The error is ``epsilon_t = -theta_m^t / (F + 1)`` (lower consistency = higher error), theta_m^t
+   being technique t's own SIC maximum on that frame (not only the chosen technique's).
+2. A re-selection runs *all* techniques over the *next* F frames. (The thesis text also says the
+   re-selection uses "the same F' frames that triggered" it, but during those frames only the active
+   techniques ran, so they alone could never bring an inactive technique back; Fig. 5.7 shows
+   re-selection stages with all techniques running, which is what we do.)
+3. The selection window is F frames, and M in Eq. 5.5 is the number of those frames on which some
+   technique produced a match (Eq. 5.4 lists F+1 entries; the window actually counted has F).
+4. Pairing: ``ch`` and ``ch'`` are (F x |active|) arrays, element (frame offset, technique) paired
+   with the same element of the other; pairs where either value is missing (a failed technique) are
+   dropped. Right after a selection ``ch`` is initialised with the new active techniques' errors over
+   the selection window (all techniques ran there), so the first test happens F steady frames later.
+   A t-test that cannot be computed (fewer than 2 pairs, zero variance of the differences) does not
+   trigger.
+5. Ties in rho go to the cheaper technique (when costs are known), then to the one listed first. A
+   technique with rho = 0 is never added (it cannot help reach E).
+6. Failures: a failed active technique is skipped for that frame (MuSIC chooses among the others);
+   if *every* active technique fails on a frame, a re-selection with all techniques starts on the
+   next frame. Failed frames during a selection do not count in M.
+
+Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
+
+- The constructor takes per-technique costs in ms (``costs``; updatable online with
+  :meth:`AMuSIC.update_cost`) and ``budget_ms``. The steady-state subset is built as above, by
+  decreasing rho (ties: cheaper first), but a technique whose cost does not fit in what is left of
+  the budget is skipped and the next one tried, until the cumulative rho reaches E or no technique
+  is left; there is always at least one (if none fits, the cheapest). When a cost update makes the
+  current subset exceed the budget, the subset is rebuilt from the last rho at once (and ``ch`` is
+  restarted, since the pairing no longer holds).
+- A technique whose cost alone exceeds the budget is left out of re-selections too (it could never
+  be selected). A re-selection stage still runs every other technique, so its frames may exceed the
+  budget: this is the price of the thesis's selection mechanism, and :meth:`planned_cost_ms` tells
+  the caller what the next frame will cost.
+
+Reliability flag: as MuSIC's (``music.py``).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from .base import FrameResult, check_state
+from .music import DEFAULT_RELIABILITY, DEFAULT_RULE, MuSIC
+
+#: Table 5.2, "best ratio" configuration
+DEFAULT_K = 200
+DEFAULT_F = 25
+DEFAULT_E = 0.7
+DEFAULT_W = 3
+DEFAULT_P = 0.01
+
+
+class AMuSIC:
+    """Online A-MuSIC over ``techniques`` (names) for a map of ``n_places`` places."""
+
+    kind = "a_music"
+
+    def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
+                 f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
+                 rule: str = DEFAULT_RULE, confidence: str = "theta", refine: bool = False,
+                 directions: str = "forward", costs: Mapping[str, float] | None = None,
+                 budget_ms: float | None = None, **reliability: Any) -> None:
+        rel = {**DEFAULT_RELIABILITY, **reliability}
+        unknown = set(rel) - set(DEFAULT_RELIABILITY)
+        if unknown:
+            raise ValueError(f"unknown A-MuSIC option(s) {sorted(unknown)}")
+        self._music = MuSIC(techniques, n_places, k=k, f=f, w=w, rule=rule, confidence=confidence,
+                            refine=refine, directions=directions, **rel)
+        if int(f) < 1:
+            raise ValueError("A-MuSIC needs F >= 1 (the selection window and the t-test use F frames)")
+        if not 0.0 < float(e) <= 1.0:
+            raise ValueError(f"E must be in (0, 1], got {e}")
+        if not 0.0 < float(p) < 1.0:
+            raise ValueError(f"P must be in (0, 1), got {p}")
+        self.techniques = self._music.techniques
+        self.n_places = self._music.n_places
+        self.E = float(e)
+        self.P = float(p)
+        self.costs: dict[str, float] = {}
+        for name, ms in (costs or {}).items():
+            self._check_cost(name, ms)
+            self.costs[name] = float(ms)
+        if budget_ms is not None:
+            budget_ms = float(budget_ms)
+            if not budget_ms > 0:
+                raise ValueError(f"budget_ms must be > 0, got {budget_ms}")
+            missing = [t for t in self.techniques if t not in self.costs]
+            if missing:
+                raise ValueError(f"budget_ms needs a cost for every technique; missing {missing}")
+        self.budget_ms = budget_ms
+        self.reset()
+
+    # -- configuration -----------------------------------------------------------------------
+    @property
+    def F(self) -> int:
+        return self._music.F
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms}
+
+    def _check_cost(self, name: str, ms: float) -> None:
+        if name not in self.techniques:
+            raise ValueError(f"cost for unknown technique {name!r}; techniques are {list(self.techniques)}")
+        if not (isinstance(ms, (int, float)) and math.isfinite(ms) and ms >= 0):
+            raise ValueError(f"cost of {name!r} must be a finite number of ms >= 0, got {ms!r}")
+
+    def update_cost(self, name: str, ms: float) -> None:
+        """Record a newly measured cost (ms) of one technique; re-fits the subset to the budget."""
+        self._check_cost(name, ms)
+        self.costs[name] = float(ms)
+        if self.budget_ms is not None and self._phase == "steady" and self._rho is not None:
+            new = self._select(self._rho)
+            if new != self._active:
+                self._active = new
+                self._ch = None
+                self._chp = []
+
+    def planned_cost_ms(self) -> float:
+        """Sum of the known costs of the techniques wanted on the next frame."""
+        return float(sum(self.costs.get(t, 0.0) for t in self.wanted()))
+
+    # -- state -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._music.reset()
+        self._start_selection()
+        self._active: tuple[str, ...] = self._eligible()
+        self._rho: dict[str, float] | None = None
+        self._ch: np.ndarray | None = None
+        self._chp: list[np.ndarray] = []
+        self._reselections = 0  # re-selections triggered by the t-test or by failures
+        self._last_p = float("nan")
+
+    def _start_selection(self) -> None:
+        self._phase = "select"
+        self._sel_n = 0           # frames with a match in this selection window (M)
+        self._sel_seen = 0        # frames of the window so far
+        self._sel_counts = {t: 0 for t in self.techniques}
+        self._sel_errors: list[np.ndarray] = []
+
+    def _eligible(self) -> tuple[str, ...]:
+        """Techniques a selection runs: all, minus those that alone exceed the budget."""
+        if self.budget_ms is None:
+            return self.techniques
+        fits = tuple(t for t in self.techniques if self.costs[t] <= self.budget_ms)
+        return fits or (min(self.techniques, key=lambda t: (self.costs[t], self.techniques.index(t))),)
+
+    # -- online interface --------------------------------------------------------------------
+    def wanted(self) -> list[str]:
+        return list(self._eligible() if self._phase == "select" else self._active)
+
+    def step(self, vectors: Mapping[str, Any]) -> FrameResult:
+        running = tuple(self.wanted())
+        selecting = self._phase == "select"
+        ev = self._music.evaluate(vectors, running)
+        reliable = self._music.judge(ev)
+        F = self.F
+        errors = {t: -th / (F + 1) for t, th in ev.theta_m.items()}  # epsilon (gap-filling 1)
+        notes = list(ev.notes)
+        if selecting:
+            self._sel_seen += 1
+            if ev.technique:
+                self._sel_counts[ev.technique] += 1
+                self._sel_n += 1
+            self._sel_errors.append(np.array([errors.get(t, np.nan) for t in self.techniques]))
+            if self._sel_seen >= F:
+                self._finish_selection()
+                notes.append(f"selection done: rho={self._rho}, active={list(self._active)}")
+        else:
+            if not ev.technique:
+                notes.append("every active technique failed: re-selection with all techniques")
+                self._reselections += 1
+                self._start_selection()
+            else:
+                self._chp.append(np.array([errors.get(t, np.nan) for t in self._active]))
+                if len(self._chp) >= F and self._trigger():  # _trigger also replaces ch by ch'
+                    notes.append(f"t-test p={self._last_p:.3g} < P={self.P}: re-selection")
+                    self._reselections += 1
+                    self._start_selection()
+        return FrameResult(ev.match, ev.confidence, ev.technique, running, selecting,
+                           tuple(self.wanted()), reliable, ev.ranked, ev.failed, ev.frame, ev.scores,
+                           tuple(notes))
+
+    # -- selection and trigger ---------------------------------------------------------------
+    def _select(self, rho: Mapping[str, float]) -> tuple[str, ...]:
+        """Eq. 5.5 subset: by decreasing rho until the cumulative rho reaches E, within the budget."""
+        cost = {t: self.costs.get(t, 0.0) for t in self.techniques}
+        order = sorted(self.techniques, key=lambda t: (-rho[t], cost[t], self.techniques.index(t)))
+        chosen: list[str] = []
+        cum = spent = 0.0
+        for t in order:
+            if chosen and (cum >= self.E - 1e-12 or rho[t] <= 0.0):
+                break
+            if self.budget_ms is not None and spent + cost[t] > self.budget_ms:
+                continue
+            chosen.append(t)
+            cum += rho[t]
+            spent += cost[t]
+        if not chosen:  # nothing fits the budget: the cheapest technique
+            chosen = [min(self.techniques, key=lambda t: (cost[t], -rho[t], self.techniques.index(t)))]
+        return tuple(t for t in self.techniques if t in chosen)
+
+    def _finish_selection(self) -> None:
+        m = max(self._sel_n, 1)
+        self._rho = {t: self._sel_counts[t] / m for t in self.techniques}
+        self._active = self._select(self._rho)
+        idx = [self.techniques.index(t) for t in self._active]
+        errs = np.stack(self._sel_errors)[:, idx]
+        self._ch = errs[-self.F:] if len(errs) >= self.F else None
+        self._chp = []
+        self._phase = "steady"
+
+    def _trigger(self) -> bool:
+        """Paired one-tailed t-test of ch' against ch at level P (gap-filling 4)."""
+        chp = np.stack(self._chp)
+        ch = self._ch
+        self._ch = chp
+        self._chp = []
+        self._last_p = float("nan")
+        if ch is None or ch.shape != chp.shape:
+            return False
+        a, b = chp.reshape(-1), ch.reshape(-1)
+        ok = np.isfinite(a) & np.isfinite(b)
+        if ok.sum() < 2:
+            return False
+        d = a[ok] - b[ok]
+        if not np.any(d != d[0]):
+            return False  # zero variance: the test is undefined
+        p = float(stats.ttest_rel(a[ok], b[ok], alternative="greater").pvalue)
+        self._last_p = p
+        return bool(np.isfinite(p) and p < self.P)
+
+    # -- persistence -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        F = self.F
+        return {
+            "kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
+            "params": self.params, "music": self._music.state_dict(), "costs": dict(self.costs),
+            "phase": self._phase, "sel_n": self._sel_n, "sel_seen": self._sel_seen,
+            "sel_counts": dict(self._sel_counts),
+            "sel_errors": (np.stack(self._sel_errors) if self._sel_errors
+                           else np.zeros((0, len(self.techniques)))),
+            "active": list(self._active), "rho": None if self._rho is None else dict(self._rho),
+            "ch": self._ch, "chp": (np.stack(self._chp) if self._chp else np.zeros((0, len(self._active)))),
+            "reselections": self._reselections, "last_p": self._last_p, "f": F,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        check_state(state, self.kind, self.techniques, self.n_places)
+        mine = {k: v for k, v in self.params.items() if k != "budget_ms"}
+        theirs = {k: v for k, v in dict(state.get("params", {})).items() if k != "budget_ms"}
+        if mine != theirs:
+            raise ValueError(f"state dict params {theirs} != {mine}")
+        self._music.load_state_dict(state["music"])
+        for name, ms in dict(state.get("costs", {})).items():
+            self._check_cost(name, ms)
+        self.costs = {k: float(v) for k, v in dict(state.get("costs", {})).items()}
+        self._phase = str(state["phase"])
+        if self._phase not in ("select", "steady"):
+            raise ValueError(f"bad phase {self._phase!r} in state dict")
+        self._sel_n = int(state["sel_n"])
+        self._sel_seen = int(state["sel_seen"])
+        self._sel_counts = {t: int(state["sel_counts"][t]) for t in self.techniques}
+        self._sel_errors = [np.asarray(r, dtype=np.float64) for r in np.asarray(state["sel_errors"])]
+        self._active = tuple(state["active"])
+        self._rho = None if state["rho"] is None else {t: float(state["rho"][t]) for t in self.techniques}
+        self._ch = None if state["ch"] is None else np.asarray(state["ch"], dtype=np.float64)
+        self._chp = [np.asarray(r, dtype=np.float64) for r in np.asarray(state["chp"])]
+        self._reselections = int(state["reselections"])
+        self._last_p = float(state["last_p"])
+
+    @property
+    def reselections(self) -> int:
+        """Re-selections triggered so far (the first selection at the sequence start not counted)."""
+        return self._reselections
+
+    @property
+    def active(self) -> tuple[str, ...]:
+        return self._active
+
+    @property
+    def phase(self) -> str:
+        return self._phase

@@ -1,0 +1,176 @@
+"""Shared plumbing of the sequence layer: the per-frame result, input checking, single-frame matching.
+
+Every sequence method in this package is an *online* object with the same interface, so a serving
+layer (one object per robot) and the batch evaluation (:func:`~service.vpr.sequence.replay.replay`)
+drive them identically:
+
+- ``techniques`` -- the tuple of technique names the method was built over;
+- ``wanted() -> list[str]`` -- the techniques it wants scored on the next frame;
+- ``step(vectors) -> FrameResult`` -- one frame: ``vectors`` maps each wanted technique to its
+  similarity vector (length N, higher = more similar), or to ``None`` / an exception instance when the
+  technique failed on this frame (the method goes on with the others and lists it in ``failed``);
+- ``reset()`` -- forget the sequence (a new traversal starts);
+- ``state_dict()`` / ``load_state_dict()`` -- plain JSON-able values plus numpy arrays.
+
+Input handling (decisions recorded here, they apply to every method):
+
+- A vector of the wrong shape, or with no finite entry at all, counts as a *failure* of that technique
+  on that frame (it is reported in ``FrameResult.failed`` with the reason in ``FrameResult.notes``).
+- Non-finite entries (NaN, +-inf) in an otherwise usable vector are replaced by the smallest finite
+  value of the vector: an entry the technique could not score is treated as "least similar". This is
+  noted in ``FrameResult.notes``.
+- A constant vector carries no information about the place. It is not a failure: SIC stores it as a
+  row of zeros (z-scored it is 0 everywhere, Eq. 5.3 with sigma = 0 taken as "no evidence"), and the
+  method avoids choosing such a technique when another one has information (see ``sic.py``).
+
+This module imports nothing from the rest of ``service`` and does no I/O.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+#: how many ranked candidates every method exposes (Recall@5 / Recall@10 need 10)
+N_RANKED = 10
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What a sequence method says about one frame.
+
+    ``ranked`` holds the best ``N_RANKED`` place indices, best first (``ranked[0] == match``), padded
+    with -1 when the map has fewer places. ``confidence`` is the value a precision-recall sweep
+    thresholds (higher = more confident); ``-inf`` when no technique produced a vector this frame.
+    """
+
+    match: int
+    confidence: float
+    technique: str
+    active: tuple[str, ...]
+    reselected: bool
+    next_wanted: tuple[str, ...]
+    reliable: bool
+    ranked: tuple[int, ...]
+    failed: tuple[str, ...] = ()
+    #: frame index within the current sequence (0 after ``reset()``)
+    frame: int = 0
+    #: per-technique choice score of this frame (the rule the method selects by), for inspection
+    scores: Mapping[str, float] = field(default_factory=dict)
+    #: human-readable remarks: why a technique failed, replaced NaNs, constant vectors ...
+    notes: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (tuples become lists)."""
+        d = asdict(self)
+        d["scores"] = {k: float(v) for k, v in self.scores.items()}
+        return d
+
+
+def is_failure(value: Any) -> bool:
+    """``None`` or an exception instance marks a technique that failed on this frame."""
+    return value is None or isinstance(value, BaseException)
+
+
+def failure_reason(value: Any) -> str:
+    if value is None:
+        return "no vector (None)"
+    return f"{type(value).__name__}: {value}"
+
+
+def clean_vector(name: str, value: Any, n_places: int) -> tuple[np.ndarray | None, str | None]:
+    """Check one technique's input for one frame.
+
+    Returns ``(vector, note)``: ``vector`` is a float64 array of length ``n_places`` with only finite
+    values, or ``None`` when the technique counts as failed; ``note`` explains a failure or a repair.
+    """
+    if is_failure(value):
+        return None, f"{name} failed: {failure_reason(value)}"
+    try:
+        v = np.asarray(value, dtype=np.float64).reshape(-1) if np.ndim(value) <= 1 else None
+    except (TypeError, ValueError) as exc:
+        return None, f"{name} failed: not a numeric vector ({exc})"
+    if v is None or v.shape != (n_places,):
+        return None, f"{name} failed: vector of shape {np.shape(value)}, expected ({n_places},)"
+    finite = np.isfinite(v)
+    if finite.all():
+        return v, None
+    n_bad = int(v.size - finite.sum())
+    if n_bad == v.size:
+        return None, f"{name} failed: no finite value in the vector"
+    v = np.where(finite, v, v[finite].min())
+    return v, f"{name}: {n_bad} non-finite value(s) replaced by the vector's minimum"
+
+
+def top_indices(values: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the ``n`` largest values, largest first (stable for ties: lower index first)."""
+    n = min(n, values.shape[-1])
+    if n <= 0:
+        return np.empty(0, dtype=np.int64)
+    if n < values.shape[-1]:
+        part = np.argpartition(-values, n - 1)[:n]
+    else:
+        part = np.arange(values.shape[-1])
+    order = np.lexsort((part, -values[part]))
+    return part[order].astype(np.int64)
+
+
+def pad_ranked(indices, n: int = N_RANKED) -> tuple[int, ...]:
+    out = [int(i) for i in indices][:n]
+    return tuple(out + [-1] * (n - len(out)))
+
+
+class SingleFrame:
+    """No sequence information: the match is the best-scoring place of one technique.
+
+    This is what a plain technique name means in a method spec. The confidence is the best
+    similarity itself (VPR-Bench's convention for single-frame techniques).
+    """
+
+    kind = "single"
+
+    def __init__(self, technique: str, n_places: int) -> None:
+        if n_places < 1:
+            raise ValueError("n_places must be >= 1")
+        self.techniques = (str(technique),)
+        self.n_places = int(n_places)
+        self.reset()
+
+    def reset(self) -> None:
+        self._frame = 0
+
+    def wanted(self) -> list[str]:
+        return list(self.techniques)
+
+    def step(self, vectors: Mapping[str, Any]) -> FrameResult:
+        (name,) = self.techniques
+        v, note = clean_vector(name, vectors.get(name), self.n_places)
+        frame = self._frame
+        self._frame += 1
+        notes = (note,) if note else ()
+        if v is None:
+            return FrameResult(0, float("-inf"), "", self.techniques, False, self.techniques, False,
+                               pad_ranked([]), (name,), frame, {}, notes)
+        ranked = top_indices(v, N_RANKED)
+        return FrameResult(int(ranked[0]), float(v[ranked[0]]), name, self.techniques, False,
+                           self.techniques, False, pad_ranked(ranked), (), frame,
+                           {name: float(v[ranked[0]])}, notes)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
+                "frame": self._frame}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        check_state(state, self.kind, self.techniques, self.n_places)
+        self._frame = int(state["frame"])
+
+
+def check_state(state: Mapping[str, Any], kind: str, techniques, n_places: int) -> None:
+    """Refuse a state dict saved by a differently configured method."""
+    if state.get("kind") != kind:
+        raise ValueError(f"state dict is for {state.get('kind')!r}, not {kind!r}")
+    if tuple(state.get("techniques", ())) != tuple(techniques):
+        raise ValueError(f"state dict techniques {state.get('techniques')} != {list(techniques)}")
+    if int(state.get("n_places", -1)) != n_places:
+        raise ValueError(f"state dict n_places {state.get('n_places')} != {n_places}")

@@ -1,0 +1,166 @@
+"""Method strings, as the CLI and the serving layer name a sequence method.
+
+Grammar (whitespace is ignored, keys are case-insensitive)::
+
+    spec     := technique | kind "(" techniques [";" options] ")"
+    kind     := "sic" | "seqslam" | "music" | "a_music" | "mpf"
+    options  := key "=" value { ("," | ";") key "=" value }
+
+Examples: ``hog`` (single frame, no sequence layer), ``sic(hog)``, ``sic(hog;K=200;F=20;W=1)``,
+``seqslam(sad)``, ``music(hog,cohog,calc,netvlad;rule=theta)``,
+``a_music(hog,cohog,calc,netvlad;budget_ms=50)``, ``mpf(hog,sad)``.
+
+:func:`parse` returns a :class:`MethodSpec` (kind, techniques, params); :func:`build` turns it into
+the online object. Unknown kinds, unknown or ill-typed parameters, and wrong technique counts raise
+``ValueError`` with a message naming the problem and what is allowed.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from .a_music import AMuSIC
+from .base import SingleFrame
+from .mpf import MPF
+from .music import CONFIDENCES, RELIABILITY_RULES, RULES, MuSIC
+from .seqslam import SeqSLAM
+from .sic import DIRECTIONS, SIC
+
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_CALL = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\((.*)\)$", re.S)
+
+
+def _bool(text: str) -> bool:
+    t = text.lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected a boolean (true/false), got {text!r}")
+
+
+def _choice(options) -> Callable[[str], str]:
+    def parse(text: str) -> str:
+        if text not in options:
+            raise ValueError(f"expected one of {list(options)}, got {text!r}")
+        return text
+    return parse
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 0:
+        raise ValueError(f"expected an integer >= 0, got {text!r}")
+    return v
+
+
+_SIC_KEYS: dict[str, Callable[[str], Any]] = {
+    "k": _positive_int, "f": _positive_int, "w": _positive_int, "refine": _bool,
+    "directions": _choice(DIRECTIONS), "confidence": _choice(CONFIDENCES),
+    "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
+    "reliable_tol": _positive_int, "reliable_frames": _positive_int,
+}
+_KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
+    "single": {},
+    "sic": _SIC_KEYS,
+    "music": {**_SIC_KEYS, "rule": _choice(RULES)},
+    "a_music": {**_SIC_KEYS, "rule": _choice(RULES), "e": float, "p": float, "budget_ms": float},
+    "seqslam": {"ds": _positive_int, "vmin": float, "vmax": float, "vstep": float,
+                "enhance_window": _positive_int, "match_window": _positive_int},
+    "mpf": {"seq_len": _positive_int, "max_jump": _positive_int, "match_window": _positive_int},
+}
+_ONE_TECHNIQUE = ("single", "sic", "seqslam")
+KINDS = tuple(k for k in _KEYS if k != "single")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    kind: str
+    techniques: tuple[str, ...]
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        if self.kind == "single":
+            return self.techniques[0]
+        opts = ";".join(f"{k}={v}" for k, v in self.params.items())
+        return f"{self.kind}({','.join(self.techniques)}{';' + opts if opts else ''})"
+
+
+def parse(text: str) -> MethodSpec:
+    """Parse a method string (see the module docstring); ``ValueError`` on any problem."""
+    if not isinstance(text, str):
+        raise ValueError(f"method spec must be a string, got {type(text).__name__}")
+    s = re.sub(r"\s+", "", text)
+    if not s:
+        raise ValueError("empty method spec")
+    if "(" not in s and ")" not in s:
+        if not _NAME.match(s):
+            raise ValueError(f"bad technique name {text!r} (letters, digits, '_', '-', '.')")
+        if s.lower() in KINDS:
+            raise ValueError(f"{s!r} is a method: write {s}(technique, ...)")
+        return MethodSpec("single", (s,), {})
+    m = _CALL.match(s)
+    if not m:
+        raise ValueError(f"cannot parse method spec {text!r}: expected kind(t1,t2,...;key=value)")
+    kind = m.group(1).lower().replace("-", "_")
+    if kind == "amusic":
+        kind = "a_music"
+    if kind not in KINDS:
+        raise ValueError(f"unknown method {m.group(1)!r}; known methods: {', '.join(KINDS)}")
+    body = m.group(2)
+    tech_part, _, opt_part = body.partition(";")
+    techniques = tuple(t for t in tech_part.split(",")) if tech_part else ()
+    if not techniques or any(not t for t in techniques):
+        raise ValueError(f"{kind}(...) needs technique names separated by commas, got {tech_part!r}")
+    for t in techniques:
+        if not _NAME.match(t):
+            raise ValueError(f"bad technique name {t!r} in {text!r}")
+    if len(set(techniques)) != len(techniques):
+        raise ValueError(f"duplicate technique in {text!r}")
+    if kind in _ONE_TECHNIQUE and len(techniques) != 1:
+        raise ValueError(f"{kind}(...) takes exactly one technique, got {len(techniques)}")
+    allowed = _KEYS[kind]
+    params: dict[str, Any] = {}
+    for item in re.split(r"[;,]", opt_part) if opt_part else []:
+        if not item:
+            continue
+        key, eq, value = item.partition("=")
+        key = key.lower()
+        if not eq or not key or not value:
+            raise ValueError(f"bad option {item!r} in {text!r}: expected key=value")
+        if key not in allowed:
+            raise ValueError(f"unknown parameter {key!r} for {kind}; allowed: {', '.join(sorted(allowed)) or 'none'}")
+        if key in params:
+            raise ValueError(f"parameter {key!r} given twice in {text!r}")
+        try:
+            params[key] = allowed[key](value)
+        except ValueError as exc:
+            raise ValueError(f"bad value for {key} in {text!r}: {exc}") from None
+    return MethodSpec(kind, techniques, params)
+
+
+def build(spec: MethodSpec | str, n_places: int, costs: Mapping[str, float] | None = None):
+    """The online method object for ``spec`` over a map of ``n_places`` places.
+
+    ``costs`` (technique -> ms) is used by A-MuSIC's latency budget; other methods ignore it.
+    Invalid parameter values (e.g. E outside (0, 1]) raise ``ValueError`` from the constructor.
+    """
+    if isinstance(spec, str):
+        spec = parse(spec)
+    kw = dict(spec.params)
+    t = spec.techniques
+    if spec.kind == "single":
+        return SingleFrame(t[0], n_places)
+    if spec.kind == "sic":
+        return SIC(t[0], n_places, **kw)
+    if spec.kind == "music":
+        return MuSIC(t, n_places, **kw)
+    if spec.kind == "a_music":
+        c = {k: v for k, v in (costs or {}).items() if k in t}
+        return AMuSIC(t, n_places, costs=c or None, **kw)
+    if spec.kind == "seqslam":
+        return SeqSLAM(t[0], n_places, **kw)
+    if spec.kind == "mpf":
+        return MPF(t, n_places, **kw)
+    raise ValueError(f"unknown method kind {spec.kind!r}")
