@@ -6,7 +6,7 @@ precision (Eq. 2.1) and a recall (Eq. 2.2) per threshold: the PR curve. Two conv
 exist and their numbers are NOT comparable, so every name here says which one it is:
 
 * VPR-Bench (Zaffar et al. 2021; used by the thesis's group): scikit-learn's
-  ``precision_recall_curve(y_true=top1_correct, probas_pred=confidence)``. Its recall counts correct
+  ``precision_recall_curve(y_true=top1_correct, y_score=confidence)``. Its recall counts correct
   accepted matches among all *correct* matches, so a technique that is right on 10% of the queries can
   still reach recall 1. AUC is ``sklearn.metrics.auc(recall, precision)`` (trapezoids, including
   scikit-learn's final point precision 1, recall 0). PMR is the precision at the highest threshold
@@ -26,6 +26,9 @@ Details that matter for exact figures:
 
 * Ties in confidence form one threshold (a tied group is accepted or rejected as a whole), as in
   scikit-learn.
+* The final point (precision 1, recall 0) counts in both AUCs, as in VPR-Bench and in the tutorial
+  (whose curve starts there). So a run whose confidences are all equal, a single point, still gets
+  (precision + 1) / 2 in VPR-Bench's AUC; kept for comparability with published figures.
 * No correct match at all: scikit-learn sets the recall to 1 everywhere (with a warning), which gives
   a technique that is never right an AUC of 0.5. Here the recall is 0 at every threshold instead, so
   AUC, R@100P and EP are 0 (PMR is 0 as well).
