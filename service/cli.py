@@ -120,7 +120,7 @@ def _print_table(results: dict, out=sys.stdout) -> None:
 
 def cmd_eval(args) -> int:
     from .vpr import evaluation
-    from .vpr.sequence.spec import parse_method
+    from .vpr.sequence.spec import parse as parse_method
 
     methods = split_methods(args.methods)
     for m in methods:

@@ -172,3 +172,48 @@ def float_logits(o, w, out):
                 for n in range(n_places):
                     out[t, n] += row[n]
     return out
+
+
+@njit(**_OPTS)
+def float_logits(o, w, out):
+    """logits[t, n] = sum_{j: O[t,j]=1} W[t, j, n] for float weights, summed in a fixed order."""
+    n_nets, hidden, n_places = w.shape
+    for t in range(n_nets):
+        out[t, :] = 0.0
+        for j in range(hidden):
+            if o[t, j]:
+                row = w[t, j]
+                for n in range(n_places):
+                    out[t, n] += row[n]
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def softmax_xent_grad(logits, targets, inv_batch):
+    """In place: logits[t, b] <- (softmax(logits[t, b]) - onehot(targets[b])) * inv_batch.
+
+    Returns the summed cross-entropy of every (net, row). One pass per row, rows in parallel: the
+    gradient of the mean cross-entropy of a (mini-)batch w.r.t. the logits, for all nets at once.
+    """
+    n_nets, n_rows, n_places = logits.shape
+    losses = np.zeros(n_nets * n_rows)
+    for i in prange(n_nets * n_rows):
+        t = i // n_rows
+        b = i % n_rows
+        row = logits[t, b]
+        m = row[0]
+        for n in range(n_places):
+            if row[n] > m:
+                m = row[n]
+        z = 0.0
+        for n in range(n_places):
+            e = np.exp(np.float64(row[n] - m))
+            row[n] = e
+            z += e
+        target = targets[b]
+        losses[i] = -np.log(row[target] / z)
+        scale = inv_batch / z
+        for n in range(n_places):
+            row[n] = row[n] * scale
+        row[target] -= inv_batch
+    return losses.sum()

@@ -220,31 +220,35 @@ class DrosoEnsemble:
         if self.centering:
             self.mu = x.mean(axis=0, dtype=np.float64).astype(np.float16)
             self._set_center()
-        codes = torch.cat([self.codes_batch(x[i:i + chunk]) for i in range(0, n, chunk)]).to(torch.float32)
-        codes = codes.permute(1, 0, 2).contiguous()  # (T, N, h)
+        codes = torch.cat([self.codes_batch(x[i:i + chunk]) for i in range(0, n, chunk)])
+        codes = codes.permute(1, 0, 2).to(torch.bfloat16).contiguous()  # (T, N, h), binary: exact in bf16
         gen = torch.Generator().manual_seed(self.seed)
         bound = 1.0 / math.sqrt(self.hidden)  # torch.nn.Linear's default initialisation
         w = (torch.rand((self.n_nets, self.hidden, n), generator=gen) * 2 - 1) * bound
-        w.requires_grad_(True)
-        opt = torch.optim.Adam([w], lr=schedule.lr)
+        w.grad = torch.zeros_like(w)
+        opt = torch.optim.Adam([w], lr=schedule.lr, fused=True)
         batch = schedule.batch_size or n
-        targets_all = torch.arange(n)
+        # rows per GEMM chunk: bound the (T, rows, N) float32 logits to ~1 GB however large the map
+        rows_per_chunk = max(1, min(batch, (1 << 28) // (self.n_nets * n)))
         self.loss_history = []
         for epoch in range(schedule.epochs):
-            order = torch.randperm(n, generator=gen) if batch < n else targets_all
+            order = torch.randperm(n, generator=gen) if batch < n else torch.arange(n)
             epoch_loss = 0.0
             for start in range(0, n, batch):
                 rows = order[start:start + batch]
-                opt.zero_grad(set_to_none=True)
-                # Accumulate one (mini-)batch in chunks so a full batch of a large map fits in memory.
-                for c0 in range(0, len(rows), chunk):
-                    sub = rows[c0:c0 + chunk]
-                    logits = torch.bmm(codes[:, sub], w)  # (T, b, N)
-                    loss = torch.nn.functional.cross_entropy(
-                        logits.reshape(-1, n), sub.repeat(self.n_nets), reduction="sum"
-                    ) / len(rows)
-                    loss.backward()
-                    epoch_loss += float(loss.detach()) / self.n_nets * len(rows) / n
+                w.grad.zero_()
+                w_bf = w.detach().to(torch.bfloat16)
+                for c0 in range(0, len(rows), rows_per_chunk):
+                    sub = rows[c0:c0 + rows_per_chunk]
+                    c_sub = codes[:, sub]  # (T, b, h)
+                    logits = torch.bmm(c_sub, w_bf)  # (T, b, N), float32 accumulation, bf16 out
+                    grad = torch.softmax(logits, dim=2, dtype=torch.float32)
+                    picked = grad[:, torch.arange(len(sub)), sub]  # p of each row's own place
+                    epoch_loss += float(-torch.log(picked.clamp_min(1e-30)).sum()) / self.n_nets / n
+                    # d(mean cross-entropy)/d logits = (softmax - onehot) / batch
+                    grad[:, torch.arange(len(sub)), sub] -= 1.0
+                    grad = grad.to(torch.bfloat16).mul_(1.0 / len(rows))
+                    w.grad += torch.bmm(c_sub.transpose(1, 2), grad).to(torch.float32)  # C^T dL/dlogits
                 opt.step()
             self.loss_history.append(epoch_loss)
             if progress is not None:

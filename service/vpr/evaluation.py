@@ -97,7 +97,7 @@ def _takes_seed(name: str) -> bool:
 
 def techniques_of(methods: Sequence[str]) -> list[str]:
     """The techniques a list of methods needs, in first-use order."""
-    from .sequence.spec import parse_method
+    from .sequence.spec import parse as parse_method
 
     seen: dict[str, None] = {}
     for method in methods:
@@ -114,7 +114,8 @@ def evaluate_methods(
 ) -> dict[str, MethodResult]:
     """Evaluate every method on already scored techniques; sequence methods replay frame by frame."""
     from .sequence.replay import from_matrices, replay
-    from .sequence.spec import build_method, parse_method
+    from .sequence.spec import build as build_method
+    from .sequence.spec import parse as parse_method
 
     say = progress or (lambda _msg: None)
     n_queries = next(iter(runs.values())).similarity.shape[0]
@@ -123,7 +124,7 @@ def evaluate_methods(
     results: dict[str, MethodResult] = {}
     for method in methods:
         spec = parse_method(method)
-        if spec.kind == "technique":
+        if spec.kind == "single":
             run = runs[spec.techniques[0]]
             s = run.similarity
             matches = s.argmax(axis=1)
@@ -151,12 +152,13 @@ def evaluate_methods(
             "reselections": rep.reselections,
             "overhead_ms_per_query": rep.overhead_ms_per_query,
         }
-        if rep.reliable is not None:
+        if len(rep.reliable):
             extra["reliable_fraction"] = float(np.mean(rep.reliable))
             ok = gt.correct_mask(rep.matches[:, None])[:, 0]
             extra["reliable_precision"] = float(ok[rep.reliable].mean()) if rep.reliable.any() else None
         results[method] = MethodResult(
-            method, evaluate(rep.matches, rep.confidences, gt, rep.ranked), rep.matches, rep.confidences, extra,
+            method, evaluate(rep.matches, rep.finite_confidences(), gt, rep.ranked), rep.matches,
+            rep.finite_confidences(), extra,
             chosen=list(rep.techniques), reselection_frames=[int(f) for f in rep.reselection_frames],
         )
     return results
