@@ -1,0 +1,154 @@
+"""Python client for robots: stream frames, get places back.
+
+    from service.client import LocalizationClient
+
+    with LocalizationClient("127.0.0.1:50051", api_key) as client:
+        with client.session(robot_id="robot-1", map_id="office") as session:
+            for image in camera:                  # numpy uint8 image, or PNG/JPEG bytes
+                match = session.localize(image)   # dict: place_index, place_name, confidence, ...
+
+``session.localize`` sends one frame and waits for its answer (one frame in flight), which is what a
+robot's control loop wants and never makes the server drop frames. ``session.send`` /
+``session.receive`` decouple the two for clients that stream at a fixed rate. A frame the server
+cannot use comes back as ``{"error": code, "message": ...}`` and the session goes on.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from typing import Iterator
+
+import cv2
+import grpc
+import numpy as np
+
+from .rpc.gen.vprloc.v1 import localization_pb2 as pb
+from .rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
+
+_END = object()
+
+
+def encode_frame(image, seq: int, timestamp: float | None = None, jpeg_quality: int = 90) -> pb.Frame:
+    """A Frame message from PNG/JPEG bytes, or from a numpy image (grayscale sent raw, colour as JPEG)."""
+    ts = time.time() if timestamp is None else timestamp
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        return pb.Frame(seq=seq, timestamp=ts, encoded=bytes(image))
+    arr = np.asarray(image)
+    if arr.dtype == np.uint8 and arr.ndim == 2:
+        h, w = arr.shape
+        return pb.Frame(seq=seq, timestamp=ts, raw=pb.RawImage(width=w, height=h, data=arr.tobytes()))
+    ok, buf = cv2.imencode(".jpg", arr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    if not ok:
+        raise ValueError("cannot encode the image as JPEG")
+    return pb.Frame(seq=seq, timestamp=ts, encoded=buf.tobytes())
+
+
+def answer_dict(resp: pb.LocalizeResponse) -> dict:
+    which = resp.WhichOneof("msg")
+    if which == "match":
+        m = resp.match
+        return {"seq": m.seq, "place_index": m.place_index, "place_name": m.place_name,
+                "confidence": m.confidence, "technique": m.technique, "active": list(m.active),
+                "reselected": m.reselected, "reliable": m.reliable, "latency_ms": m.latency_ms,
+                "failed": list(m.failed), "dropped_before": m.dropped_before}
+    if which == "error":
+        return {"seq": resp.error.seq, "error": resp.error.code, "message": resp.error.message}
+    raise ValueError(f"unexpected response {which}")
+
+
+class StreamSession:
+    """One open ``Localize`` stream."""
+
+    def __init__(self, stub, metadata, robot_id: str, map_id: str, map_version: int = 0,
+                 techniques=(), latency_budget_ms: float = 0.0, method: str = "", reset: bool = False,
+                 timeout: float | None = None):
+        self._requests: queue.Queue = queue.Queue()
+        open_msg = pb.OpenSession(robot_id=robot_id, map_id=map_id, map_version=map_version, reset=reset,
+                                  options=pb.SessionOptions(techniques=list(techniques),
+                                                            latency_budget_ms=latency_budget_ms, method=method))
+        self._requests.put(pb.LocalizeRequest(open=open_msg))
+        self._call = stub.Localize(self._iter_requests(), metadata=metadata, timeout=timeout)
+        self._responses = iter(self._call)
+        first = next(self._responses)
+        s = first.session
+        self.info = {"session_id": s.session_id, "map_version": s.map_version, "n_places": s.n_places,
+                     "techniques": list(s.techniques), "active": list(s.active), "resumed": s.resumed,
+                     "frames": s.frames}
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def _iter_requests(self) -> Iterator[pb.LocalizeRequest]:
+        while True:
+            item = self._requests.get()
+            if item is _END:
+                return
+            yield item
+
+    def send(self, image, seq: int | None = None) -> int:
+        """Queue one frame; returns its sequence number."""
+        with self._lock:
+            self._seq = self._seq + 1 if seq is None else seq
+            seq = self._seq
+        self._requests.put(pb.LocalizeRequest(frame=encode_frame(image, seq)))
+        return seq
+
+    def receive(self) -> dict:
+        """The next answer (blocks)."""
+        return answer_dict(next(self._responses))
+
+    def localize(self, image) -> dict:
+        """Send one frame and wait for its answer."""
+        self.send(image)
+        return self.receive()
+
+    def close(self) -> None:
+        self._requests.put(_END)
+        try:
+            for _ in self._responses:
+                pass
+        except grpc.RpcError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class LocalizationClient:
+    def __init__(self, target: str = "127.0.0.1:50051", api_key: str | None = None, max_message_mb: int = 16):
+        self.channel = grpc.insecure_channel(target, options=[
+            ("grpc.max_send_message_length", max_message_mb << 20),
+            ("grpc.max_receive_message_length", max_message_mb << 20),
+        ])
+        self.stub = pb_grpc.LocalizationStub(self.channel)
+        self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
+
+    def session(self, robot_id: str, map_id: str, **options) -> StreamSession:
+        return StreamSession(self.stub, self.metadata, robot_id, map_id, **options)
+
+    def localize_once(self, robot_id: str, map_id: str, image, seq: int = 1, **options) -> dict:
+        req = pb.LocalizeOnceRequest(
+            open=pb.OpenSession(robot_id=robot_id, map_id=map_id, options=pb.SessionOptions(**options)),
+            frame=encode_frame(image, seq))
+        return answer_dict(self.stub.LocalizeOnce(req, metadata=self.metadata))
+
+    def get_session(self, robot_id: str, map_id: str):
+        return self.stub.GetSession(pb.SessionRef(robot_id=robot_id, map_id=map_id), metadata=self.metadata)
+
+    def reset_session(self, robot_id: str, map_id: str):
+        return self.stub.ResetSession(pb.SessionRef(robot_id=robot_id, map_id=map_id), metadata=self.metadata)
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        grpc.channel_ready_future(self.channel).result(timeout=timeout)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

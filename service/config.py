@@ -1,0 +1,61 @@
+"""Service configuration: every setting is an environment variable ``VPRLOC_<NAME>`` and a CLI flag.
+
+Precedence: command-line flag > environment variable > default. The defaults are the embedded,
+single-node setup: data (models store and SQLite database) under ``./models_store``, HTTP on 8000,
+gRPC on 50051, auth on.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VPRLOC_", extra="ignore")
+
+    data_dir: Path = Field(Path("models_store"), description="models store and SQLite file")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/vprloc.sqlite")
+    host: str = Field("127.0.0.1", description="address both servers bind to")
+    http_port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    auth: bool = Field(True, description="require API keys (off only for local experiments)")
+
+    # sessions
+    session_ttl_s: float = Field(300.0, gt=0, description="a robot reconnecting within this resumes its sequence")
+    max_sessions: int = Field(256, ge=1)
+    # frames
+    max_frame_bytes: int = Field(8 << 20, ge=1024)
+    max_frame_pixels: int = Field(4096 * 4096, ge=64)
+    # gRPC server
+    max_concurrent_rpcs: int = Field(512, ge=1)
+    keepalive_time_ms: int = Field(30_000, ge=1000)
+    keepalive_timeout_ms: int = Field(10_000, ge=1000)
+    shutdown_grace_s: float = Field(5.0, ge=0)
+    # technique workers and models
+    technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
+    technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")
+    registry_capacity: int = Field(4, ge=1, description="map versions kept loaded (LRU)")
+    default_techniques: tuple[str, ...] = ("region_drosonet", "hog", "sad")
+
+    # client side
+    grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
+    http: str | None = Field(None, description="client verbs: HTTP API base URL")
+    api_key: str | None = Field(None, description="client verbs: API key")
+
+    @field_validator("default_techniques", mode="before")
+    @classmethod
+    def _split(cls, value):
+        if isinstance(value, str):
+            return tuple(v.strip() for v in value.split(",") if v.strip())
+        return value
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'vprloc.sqlite').resolve()}"
+
+
+def load_settings(**overrides) -> Settings:
+    """Settings from the environment, with non-None ``overrides`` (CLI flags) on top."""
+    return Settings(**{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,147 @@
+"""The per-frame localization pipeline, independent of the transport (gRPC today).
+
+One frame: decode once (size- and pixel-checked before decoding), ask the robot's A-MuSIC session which
+techniques it wants, score the decoded image with exactly those techniques on their worker pools, feed
+the vectors to the session (thesis ch. 5.1.3), answer with the match. Only the wanted techniques run,
+so A-MuSIC's saving is real here, not only in evaluation. Measured technique costs feed the sessions'
+latency budgets.
+"""
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import Metrics
+from .sessions import Session, SessionOptions, SessionRegistry
+from .vpr.images import ImageError, check_image, decode_image, to_gray
+from .workers import WorkerPools
+
+
+class FrameRejected(Exception):
+    """A frame that cannot be used; the stream goes on. ``code`` is machine-readable."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class FrameInput:
+    seq: int
+    encoded: bytes | None = None
+    raw: tuple[int, int, bytes] | None = None  # (width, height, data)
+    received: float = 0.0  # time.perf_counter() when the frame arrived
+
+
+def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int) -> np.ndarray:
+    """The frame as a grayscale uint8 image, or :class:`FrameRejected`."""
+    if frame.raw is not None:
+        width, height, data = frame.raw
+        if width <= 0 or height <= 0:
+            raise FrameRejected("INVALID_SHAPE", f"raw frame has shape {width}x{height}")
+        if width * height > max_pixels:
+            raise FrameRejected("TOO_LARGE", f"{width}x{height} exceeds the limit of {max_pixels} pixels")
+        if len(data) != width * height:
+            raise FrameRejected("INVALID_SHAPE",
+                                f"raw frame {width}x{height} needs {width * height} bytes, got {len(data)}")
+        image = np.frombuffer(data, dtype=np.uint8).reshape(height, width)
+        try:
+            return check_image(image, f"frame {frame.seq}")
+        except ImageError as exc:
+            raise FrameRejected("INVALID_IMAGE", str(exc)) from None
+    data = frame.encoded or b""
+    if not data:
+        raise FrameRejected("EMPTY", f"frame {frame.seq} has no image data")
+    if len(data) > max_bytes:
+        raise FrameRejected("TOO_LARGE", f"frame {frame.seq} is {len(data)} bytes (limit {max_bytes})")
+    try:
+        return to_gray(decode_image(data, what=f"frame {frame.seq}", max_pixels=max_pixels))
+    except ImageError as exc:
+        code = "TOO_LARGE" if "exceeds the limit" in str(exc) else "INVALID_IMAGE"
+        raise FrameRejected(code, str(exc)) from None
+
+
+class Localizer:
+    def __init__(self, registry, sessions: SessionRegistry, pools: WorkerPools, metrics: Metrics,
+                 max_frame_bytes: int, max_frame_pixels: int):
+        self.registry = registry
+        self.sessions = sessions
+        self.pools = pools
+        self.metrics = metrics
+        self.max_frame_bytes = max_frame_bytes
+        self.max_frame_pixels = max_frame_pixels
+        self._busy: dict[str, asyncio.Lock] = {}
+
+    # -- sessions ------------------------------------------------------------------------------
+    async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
+                   reset: bool = False):
+        """Load the map version (lazily, off the event loop) and open or resume the robot's session."""
+        loop = asyncio.get_running_loop()
+        loaded = await loop.run_in_executor(None, self.registry.get, map_id, version or None)
+        for name, ms in getattr(loaded, "costs_ms", {}).items():
+            self.pools.seed_cost(name, ms)
+        costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
+        session, resumed = self.sessions.open(
+            robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
+            reset=reset, costs=costs,
+        )
+        self.metrics.active_sessions.set(len(self.sessions))
+        return session, loaded, resumed
+
+    # -- frames --------------------------------------------------------------------------------
+    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
+        """Localize one frame; raises FrameRejected for a frame that cannot be used."""
+        loop = asyncio.get_running_loop()
+        received = frame.received or time.perf_counter()
+        map_label = session.map_id
+        try:
+            image = await loop.run_in_executor(self.pools.decode, decode_frame, frame, self.max_frame_bytes,
+                                               self.max_frame_pixels)
+        except FrameRejected:
+            self.metrics.frames.labels(map_label, "rejected").inc()
+            raise
+        lock = self._busy.setdefault(session.session_id, asyncio.Lock())
+        async with lock:  # a session's frames go through its sequence state one at a time
+            wanted = list(session.method.wanted())
+            outputs = await asyncio.gather(
+                *(self._score(name, loaded.techniques[name], image) for name in wanted), return_exceptions=True
+            )
+            vectors = dict(zip(wanted, outputs))
+            if hasattr(session.method, "update_cost") and getattr(session.method, "budget_ms", None):
+                for name in wanted:
+                    cost = self.pools.pool(name).cost_ms
+                    if cost is not None:
+                        session.method.update_cost(name, cost)
+            with session.lock:
+                result = session.method.step(vectors)
+            latency_ms = (time.perf_counter() - received) * 1e3
+            names = loaded.place_names
+            answer = {
+                "seq": frame.seq, "place_index": int(result.match),
+                "place_name": names[result.match] if 0 <= result.match < len(names) else "",
+                "confidence": float(result.confidence) if np.isfinite(result.confidence) else float("-inf"),
+                "technique": result.technique, "active": list(result.active), "reselected": bool(result.reselected),
+                "reliable": bool(result.reliable), "latency_ms": latency_ms, "failed": list(result.failed),
+                "dropped_before": int(dropped_before),
+            }
+            session.record(answer)
+        self.metrics.frames.labels(map_label, "answered").inc()
+        self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
+        return answer
+
+    async def _score(self, name: str, technique, image: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        try:
+            return await self.pools.pool(name).run(lambda: technique.score(image))
+        except Exception:
+            self.metrics.technique_failures.labels(name).inc()
+            raise
+        finally:
+            self.metrics.technique_seconds.labels(name).observe(time.perf_counter() - t0)
+
+    def forget(self, session: Session) -> None:
+        self._busy.pop(session.session_id, None)

@@ -1,0 +1,371 @@
+"""The gRPC server: a thin ``vprloc.v1.Localization`` servicer over :class:`service.localizer.Localizer`.
+
+- **Auth** (:class:`AuthInterceptor`): ``authorization: Bearer <key>`` metadata is checked before a
+  handler runs (so a stream reads nothing without a valid key); robot scope or higher. Health checks
+  and reflection are open.
+- **Streams**: the first message opens the session; frames are read by a separate task into a small
+  mailbox of ``mailbox_depth`` frames. When a newer frame arrives and the mailbox is full, the oldest
+  waiting frame is dropped (the newest frame wins), counted, and reported in the next answer: server
+  memory per stream is bounded whatever the client's rate.
+- **Errors**: a frame that cannot be used gets a ``FrameError`` answer and the stream goes on; an
+  unknown map or version is NOT_FOUND, a map still training FAILED_PRECONDITION, bad options
+  INVALID_ARGUMENT, too many sessions RESOURCE_EXHAUSTED.
+- **Health**: the standard ``grpc.health.v1`` service, overall and per map (service name
+  ``vprloc.map.<map>``), plus reflection; keepalive, message-size limits and
+  ``maximum_concurrent_rpcs`` from the settings.
+- **Graceful shutdown** (:meth:`GrpcServer.stop`): health goes NOT_SERVING, streams stop reading,
+  answer the frames they already accepted and end with UNAVAILABLE ("reconnect to resume"), then the
+  server stops.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import time
+from typing import Callable
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import aio as health_aio
+from grpc_reflection.v1alpha import reflection
+
+from ..localizer import FrameInput, FrameRejected, Localizer
+from ..sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
+from .gen.vprloc.v1 import localization_pb2 as pb
+from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
+
+log = logging.getLogger("vprloc.rpc")
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Localization"].full_name
+OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+
+
+def map_health_name(map_id: str) -> str:
+    return f"vprloc.map.{map_id}"
+
+
+class AuthInterceptor(grpc.aio.ServerInterceptor):
+    """Rejects calls without a valid ``authorization: Bearer <key>`` of a sufficient scope."""
+
+    def __init__(self, verify: Callable[[str], object | None], required_scope: str = "robot",
+                 scope_allows: Callable[[str, str], bool] | None = None):
+        self.verify = verify
+        self.required_scope = required_scope
+        self.scope_allows = scope_allows or (lambda granted, required: True)
+        self._cache: dict[str, tuple[float, object]] = {}
+
+    def _principal(self, token: str):
+        now = time.monotonic()
+        hit = self._cache.get(token)
+        if hit and now - hit[0] < 30.0:
+            return hit[1]
+        principal = self.verify(token)
+        if principal is not None:
+            self._cache[token] = (now, principal)
+        return principal
+
+    async def intercept_service(self, continuation, details):
+        if details.method.startswith(OPEN_METHODS):
+            return await continuation(details)
+        metadata = {k.lower(): v for k, v in (details.invocation_metadata or ())}
+        header = metadata.get("authorization", "")
+        code, message = None, None
+        if not header:
+            code, message = grpc.StatusCode.UNAUTHENTICATED, "missing 'authorization: Bearer <key>' metadata"
+        elif not header.startswith("Bearer ") or not header[7:].strip():
+            code, message = grpc.StatusCode.UNAUTHENTICATED, "authorization metadata must be 'Bearer <key>'"
+        else:
+            principal = self._principal(header[7:].strip())
+            if principal is None:
+                code, message = grpc.StatusCode.UNAUTHENTICATED, "invalid or revoked API key"
+            elif not self.scope_allows(getattr(principal, "scope", ""), self.required_scope):
+                code, message = grpc.StatusCode.PERMISSION_DENIED, f"key scope lacks '{self.required_scope}'"
+        handler = await continuation(details)
+        if code is None or handler is None:
+            return handler
+        return _aborting_handler(handler, code, message)
+
+
+def _aborting_handler(handler, code, message):
+    async def abort_unary(request, context):
+        await context.abort(code, message)
+
+    async def abort_stream(request_iterator, context):
+        await context.abort(code, message)
+        yield  # pragma: no cover - makes this an async generator
+
+    async def abort_unary_stream(request, context):
+        await context.abort(code, message)
+        yield  # pragma: no cover
+
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(abort_stream)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(abort_unary_stream)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(abort_unary)
+    return grpc.unary_unary_rpc_method_handler(abort_unary)
+
+
+def _frame_input(frame: pb.Frame, received: float) -> FrameInput:
+    which = frame.WhichOneof("image")
+    if which == "raw":
+        return FrameInput(frame.seq, raw=(frame.raw.width, frame.raw.height, frame.raw.data), received=received)
+    return FrameInput(frame.seq, encoded=frame.encoded if which == "encoded" else b"", received=received)
+
+
+def _options(open_msg: pb.OpenSession) -> SessionOptions:
+    o = open_msg.options
+    return SessionOptions(tuple(o.techniques), float(o.latency_budget_ms), o.method or "a_music")
+
+
+def _session_info(session, resumed: bool = False) -> pb.SessionInfo:
+    info = session.info()
+    return pb.SessionInfo(
+        session_id=info["session_id"], robot_id=info["robot_id"], map_id=info["map_id"],
+        map_version=info["map_version"], n_places=info["n_places"], techniques=info["techniques"],
+        active=info["active"], resumed=resumed, frames=info["frames"], dropped_frames=info["dropped_frames"],
+        method=info["method"], latency_budget_ms=info["latency_budget_ms"], last_seen=info["last_seen"],
+    )
+
+
+def _match(answer: dict) -> pb.Match:
+    return pb.Match(**{k: answer[k] for k in (
+        "seq", "place_index", "place_name", "confidence", "technique", "active", "reselected", "reliable",
+        "latency_ms", "failed", "dropped_before")})
+
+
+class Mailbox:
+    """Frames waiting for a stream's processor: at most ``depth``; the oldest is dropped on overflow."""
+
+    def __init__(self, depth: int):
+        self.frames: collections.deque = collections.deque()
+        self.depth = depth
+        self.dropped = 0
+        self.closed = False
+        self._event = asyncio.Event()
+
+    def put(self, item) -> None:
+        if len(self.frames) >= self.depth:
+            self.frames.popleft()
+            self.dropped += 1
+        self.frames.append(item)
+        self._event.set()
+
+    def close(self) -> None:
+        self.closed = True
+        self._event.set()
+
+    async def get(self):
+        """The next frame, or None once closed and empty."""
+        while not self.frames:
+            if self.closed:
+                return None
+            self._event.clear()
+            await self._event.wait()
+        return self.frames.popleft()
+
+    def take_dropped(self) -> int:
+        n, self.dropped = self.dropped, 0
+        return n
+
+
+class LocalizationServicer(pb_grpc.LocalizationServicer):
+    def __init__(self, localizer: Localizer, mailbox_depth: int = 1):
+        self.localizer = localizer
+        self.mailbox_depth = mailbox_depth
+        self.draining = asyncio.Event()
+        self._streams: set[Mailbox] = set()
+
+    async def _open(self, open_msg: pb.OpenSession, context):
+        if not open_msg.map_id:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.map_id is required")
+        if not open_msg.robot_id:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.robot_id is required")
+        try:
+            return await self.localizer.open(open_msg.robot_id, open_msg.map_id, open_msg.map_version,
+                                             _options(open_msg), reset=open_msg.reset)
+        except TooManySessions as exc:
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
+        except SessionError as exc:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+        except Exception as exc:  # store errors carry their own status
+            code = _store_status(exc)
+            if code is None:
+                log.exception("opening a session failed")
+                await context.abort(grpc.StatusCode.INTERNAL, f"cannot open the session: {exc}")
+            await context.abort(code, str(exc))
+
+    async def Localize(self, request_iterator, context):
+        if self.draining.is_set():
+            await context.abort(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to resume")
+        try:
+            first = await request_iterator.__anext__()
+        except StopAsyncIteration:
+            return
+        if first.WhichOneof("msg") != "open":
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message must be OpenSession")
+        session, loaded, resumed = await self._open(first.open, context)
+        metrics = self.localizer.metrics
+        yield pb.LocalizeResponse(session=_session_info(session, resumed))
+        mailbox = Mailbox(self.mailbox_depth)
+        self._streams.add(mailbox)
+        session.streams += 1
+        metrics.open_streams.inc()
+        protocol_error: list[str] = []
+
+        async def reader():
+            try:
+                async for req in request_iterator:
+                    if self.draining.is_set():
+                        break
+                    if req.WhichOneof("msg") != "frame":
+                        protocol_error.append("OpenSession may only be the first message")
+                        break
+                    mailbox.put(_frame_input(req.frame, time.perf_counter()))
+            except (asyncio.CancelledError, grpc.aio.AioRpcError):
+                pass
+            finally:
+                mailbox.close()
+
+        task = asyncio.create_task(reader())
+        try:
+            while True:
+                frame = await mailbox.get()
+                if frame is None:
+                    break
+                dropped = mailbox.take_dropped()
+                if dropped:
+                    session.dropped += dropped
+                    metrics.dropped.labels(session.map_id).inc(dropped)
+                try:
+                    answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
+                    yield pb.LocalizeResponse(match=_match(answer))
+                except FrameRejected as exc:
+                    yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message))
+            if protocol_error:
+                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, protocol_error[0])
+            if self.draining.is_set():
+                await context.abort(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to resume")
+        finally:
+            task.cancel()
+            self._streams.discard(mailbox)
+            session.streams -= 1
+            metrics.open_streams.dec()
+
+    async def LocalizeOnce(self, request, context):
+        session, loaded, _ = await self._open(request.open, context)
+        session.streams += 1
+        try:
+            answer = await self.localizer.process(session, loaded, _frame_input(request.frame, time.perf_counter()))
+            return pb.LocalizeResponse(match=_match(answer))
+        except FrameRejected as exc:
+            return pb.LocalizeResponse(error=pb.FrameError(seq=request.frame.seq, code=exc.code, message=exc.message))
+        finally:
+            session.streams -= 1
+
+    async def GetSession(self, request, context):
+        try:
+            return _session_info(self.localizer.sessions.get(request.robot_id, request.map_id))
+        except SessionNotFound as exc:
+            await context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+
+    async def ResetSession(self, request, context):
+        try:
+            return _session_info(self.localizer.sessions.reset(request.robot_id, request.map_id))
+        except SessionNotFound as exc:
+            await context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+
+    def begin_drain(self) -> None:
+        """Stop reading new frames on every stream; accepted frames are still answered."""
+        self.draining.set()
+        for mailbox in list(self._streams):
+            mailbox.close()
+
+
+def _store_status(exc: Exception):
+    """gRPC status for the models store's errors (matched by class name to keep rpc/ thin)."""
+    names = {type(exc).__name__} | {c.__name__ for c in type(exc).__mro__}
+    if "VersionNotReady" in names:
+        return grpc.StatusCode.FAILED_PRECONDITION
+    if names & {"MapNotFound", "VersionNotFound"}:
+        return grpc.StatusCode.NOT_FOUND
+    return None
+
+
+class GrpcServer:
+    """Owns the grpc.aio server, the health service and the servicer."""
+
+    def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None):
+        self.settings = settings
+        self.localizer = localizer
+        interceptors = []
+        if settings.auth:
+            if verify is None:
+                raise ValueError("auth is on but no key verifier was given")
+            interceptors.append(AuthInterceptor(verify, "robot", scope_allows))
+        limit = settings.max_frame_bytes + 64 * 1024
+        self.server = grpc.aio.server(
+            interceptors=interceptors,
+            maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
+            options=[
+                ("grpc.max_receive_message_length", limit),
+                ("grpc.max_send_message_length", 4 << 20),
+                ("grpc.keepalive_time_ms", settings.keepalive_time_ms),
+                ("grpc.keepalive_timeout_ms", settings.keepalive_timeout_ms),
+                ("grpc.keepalive_permit_without_calls", 1),
+                ("grpc.http2.min_ping_interval_without_data_ms", 5000),
+                ("grpc.http2.max_pings_without_data", 0),
+            ],
+        )
+        self.servicer = LocalizationServicer(localizer)
+        pb_grpc.add_LocalizationServicer_to_server(self.servicer, self.server)
+        self.health = health_aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
+            self.server,
+        )
+        self._maps = maps or (lambda: [])
+        self._health_task: asyncio.Task | None = None
+        self.port: int | None = None
+
+    async def start(self, host: str, port: int) -> int:
+        self.port = self.server.add_insecure_port(f"{host}:{port}")
+        if self.port == 0:
+            raise RuntimeError(f"cannot bind gRPC to {host}:{port}")
+        await self.server.start()
+        await self.health.set("", health_pb2.HealthCheckResponse.SERVING)
+        await self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        await self.refresh_map_health()
+        self._health_task = asyncio.create_task(self._health_loop())
+        log.info("gRPC listening on %s:%s", host, self.port)
+        return self.port
+
+    async def refresh_map_health(self) -> None:
+        registry = self.localizer.registry
+        for map_id in self._maps():
+            ready = False
+            try:
+                ready = bool(registry.ready(map_id))
+            except Exception:  # a broken map is simply not ready
+                ready = False
+            status = health_pb2.HealthCheckResponse.SERVING if ready else health_pb2.HealthCheckResponse.NOT_SERVING
+            await self.health.set(map_health_name(map_id), status)
+
+    async def _health_loop(self) -> None:
+        while True:
+            await asyncio.sleep(5.0)
+            try:
+                await self.refresh_map_health()
+            except Exception:
+                log.exception("refreshing per-map health failed")
+
+    async def stop(self, grace: float | None = None) -> None:
+        """Graceful shutdown: NOT_SERVING, drain the streams, then stop."""
+        grace = self.settings.shutdown_grace_s if grace is None else grace
+        if self._health_task:
+            self._health_task.cancel()
+        await self.health.enter_graceful_shutdown()
+        self.servicer.begin_drain()
+        await self.server.stop(grace)
