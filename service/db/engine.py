@@ -1,0 +1,142 @@
+"""Engines, sessions and migrations for SQLite (the embedded default) and PostgreSQL.
+
+The database URL, in order of precedence (:func:`resolve_database_url`):
+
+1. an explicit URL (``--database-url``, a setting, a test fixture);
+2. the ``VPRLOC_DATABASE_URL`` environment variable;
+3. the embedded default, a SQLite file ``<data_dir>/vprloc.sqlite`` next to the models store.
+
+SQLite connections get ``foreign_keys=ON`` (SQLite leaves foreign keys unenforced unless asked,
+per connection), WAL journaling (readers do not block the writer, so the dashboard can read while
+a worker writes progress) and a busy timeout (a writer waits for the lock instead of failing at
+once). Keep the file on a local disk: WAL needs shared memory and does not work over a network
+file system. For several nodes use PostgreSQL: ``postgresql+psycopg://user:pass@host/db``
+(psycopg 3; plain ``postgresql://`` and ``postgres://`` URLs are read as psycopg 3 too).
+
+Migrations are Alembic scripts in the repository's top-level ``migrations/`` folder. :func:`migrate`
+finds it next to the ``service`` package (``Path(service.__file__).parents[1] / "migrations"``),
+which is the repository in a source checkout and in an editable install (``pip install -e .``).
+A plain wheel install does not carry ``migrations/``; :func:`migrate` then says so. From a shell,
+``vprloc migrate`` or ``alembic upgrade head`` (run in the repository) do the same.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Optional, Union
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+import service
+
+#: Environment variable that names the database when no explicit URL is given.
+DATABASE_URL_ENV = "VPRLOC_DATABASE_URL"
+#: File name of the embedded SQLite database inside the data directory.
+SQLITE_FILENAME = "vprloc.sqlite"
+#: How long a SQLite connection waits for another connection's write lock before failing.
+SQLITE_BUSY_TIMEOUT_MS = 30_000
+#: The Alembic scripts: ``<repository>/migrations`` (see the module docstring).
+MIGRATIONS_DIR = Path(service.__file__).resolve().parents[1] / "migrations"
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+def default_database_url(data_dir: PathLike) -> str:
+    """The embedded default: ``sqlite:///<data_dir>/vprloc.sqlite`` with an absolute path.
+
+    The path is made absolute so that worker processes started from another directory open the
+    same file.
+    """
+    return f"sqlite:///{Path(data_dir).resolve() / SQLITE_FILENAME}"
+
+
+def resolve_database_url(url: Optional[str] = None, *, data_dir: PathLike = "models_store") -> str:
+    """The URL to use: ``url`` if given, else ``$VPRLOC_DATABASE_URL``, else the SQLite default."""
+    return url or os.environ.get(DATABASE_URL_ENV) or default_database_url(data_dir)
+
+
+def normalize_url(url: Union[str, URL]) -> URL:
+    """Parse ``url``; PostgreSQL URLs without a driver get psycopg 3 (``postgresql+psycopg``).
+
+    SQLAlchemy's default PostgreSQL driver is psycopg2, which vprloc does not install; and
+    ``postgres://`` is what many hosting platforms hand out.
+    """
+    parsed = make_url(url)
+    if parsed.drivername in ("postgres", "postgresql"):
+        parsed = parsed.set(drivername="postgresql+psycopg")
+    return parsed
+
+
+def _sqlite_on_connect(dbapi_connection: Any, _connection_record: Any) -> None:
+    """Per-connection SQLite settings (see the module docstring for why each)."""
+    cursor = dbapi_connection.cursor()
+    try:
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        cursor.execute("PRAGMA journal_mode=WAL")  # persistent per file; 'memory' for :memory:
+    finally:
+        cursor.close()
+
+
+def make_engine(url: Union[str, URL], **engine_kwargs: Any) -> Engine:
+    """An engine for ``url``, set up for vprloc (extra keyword arguments go to ``create_engine``).
+
+    SQLite: every connection gets foreign keys on, WAL and a busy timeout, and the database's
+    folder is created if missing. PostgreSQL: pooled connections are checked before use
+    (``pool_pre_ping``), so a database restart costs one retry, not a failed request.
+    """
+    parsed = normalize_url(url)
+    backend = parsed.get_backend_name()
+    if backend == "sqlite":
+        database = parsed.database
+        if database and database != ":memory:" and not database.startswith("file:"):
+            Path(database).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(parsed, **engine_kwargs)
+        event.listen(engine, "connect", _sqlite_on_connect)
+        return engine
+    if backend == "postgresql":
+        engine_kwargs.setdefault("pool_pre_ping", True)
+        return create_engine(parsed, **engine_kwargs)
+    raise ValueError(
+        f"unsupported database {parsed.drivername!r}: use a sqlite:/// or postgresql+psycopg:// URL"
+    )
+
+
+def session_factory(engine: Engine) -> sessionmaker[Session]:
+    """Sessions bound to ``engine``.
+
+    ``expire_on_commit=False``: objects keep their loaded values after commit, so a repository
+    function can commit and return the rows it wrote (e.g. to an API response) without a reload.
+    """
+    return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+def alembic_config(url: Union[str, URL]) -> Config:
+    """An Alembic configuration for ``url`` that needs no ``alembic.ini``.
+
+    The URL travels in ``config.attributes`` (not the ini's ``sqlalchemy.url``, where ``%`` in a
+    password would be read as interpolation); ``migrations/env.py`` reads it from there first.
+    """
+    if not (MIGRATIONS_DIR / "env.py").is_file():
+        raise FileNotFoundError(
+            f"Alembic migrations not found at {MIGRATIONS_DIR}: run from a source checkout or an "
+            "editable install (pip install -e .), which keep migrations/ next to the service package"
+        )
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    config.attributes["url"] = normalize_url(url).render_as_string(hide_password=False)
+    return config
+
+
+def migrate(url: Union[str, URL], revision: str = "head") -> None:
+    """Bring the database at ``url`` to ``revision`` (default: the newest), like ``alembic upgrade``.
+
+    Safe to call at every start and from several processes at once: the migration holds a database
+    lock (SQLite's write lock, a PostgreSQL advisory lock), so the second caller waits, then finds
+    the schema current and does nothing.
+    """
+    command.upgrade(alembic_config(url), revision)
