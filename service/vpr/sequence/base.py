@@ -82,19 +82,26 @@ def failure_reason(value: Any) -> str:
 def clean_vector(name: str, value: Any, n_places: int) -> tuple[np.ndarray | None, str | None]:
     """Check one technique's input for one frame.
 
-    Returns ``(vector, note)``: ``vector`` is a float64 array of length ``n_places`` with only finite
-    values, or ``None`` when the technique counts as failed; ``note`` explains a failure or a repair.
+    Returns ``(vector, note)``: ``vector`` is a C-contiguous float32 or float64 array (float32 input
+    is kept as it is, anything else becomes float64) of length ``n_places`` with only finite values,
+    or ``None`` when the technique counts as failed; ``note`` explains a failure or a repair.
     """
     if is_failure(value):
         return None, f"{name} failed: {failure_reason(value)}"
     try:
-        v = np.asarray(value, dtype=np.float64).reshape(-1) if np.ndim(value) <= 1 else None
+        v = np.asarray(value)
+        if v.dtype != np.float32 and v.dtype != np.float64:
+            v = v.astype(np.float64)
     except (TypeError, ValueError) as exc:
         return None, f"{name} failed: not a numeric vector ({exc})"
-    if v is None or v.shape != (n_places,):
-        return None, f"{name} failed: vector of shape {np.shape(value)}, expected ({n_places},)"
+    if v.shape != (n_places,):
+        return None, f"{name} failed: vector of shape {v.shape}, expected ({n_places},)"
+    if not v.flags.c_contiguous:
+        v = np.ascontiguousarray(v)
+    if np.isfinite(np.add.reduce(v, dtype=np.float64)):  # one cheap pass; a finite sum means no NaN/inf
+        return v, None
     finite = np.isfinite(v)
-    if finite.all():
+    if finite.all():  # the sum overflowed, the values are fine
         return v, None
     n_bad = int(v.size - finite.sum())
     if n_bad == v.size:

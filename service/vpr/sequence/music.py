@@ -187,7 +187,7 @@ class MuSIC:
             match = min(self._prev_match + 1, self.n_places - 1) if self._prev_match >= 0 else 0
             return Evaluation(t, "", int(match), float("-inf"), pad_ranked([match]), tuple(failed),
                               tuple(notes))
-        out = self._bank.observe(t, present, np.stack(rows))
+        out = self._bank.observe(t, present, rows)
         n = np.maximum(out.n_frames, 1)
         if self.rule == "theta":
             score = out.theta_m / n
@@ -235,17 +235,17 @@ class MuSIC:
 
     # -- persistence -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        arrays = self._bank.state_arrays()
-        return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
-                "params": self.params, "frame": self._frame, "prev_match": self._prev_match,
-                "agree_run": self._agree_run, "sic_hist": arrays["hist"],
-                "sic_frame_of": arrays["frame_of"]}
+        state = {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
+                 "params": self.params, "frame": self._frame, "prev_match": self._prev_match,
+                 "agree_run": self._agree_run}
+        state.update({f"sic_{k}": v for k, v in self._bank.state_arrays().items()})
+        return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         check_state(state, self.kind, self.techniques, self.n_places)
         if dict(state.get("params", {})) != self.params:
             raise ValueError(f"state dict params {state.get('params')} != {self.params}")
-        self._bank.load_state_arrays({"hist": state["sic_hist"], "frame_of": state["sic_frame_of"]})
+        self._bank.load_state_arrays({k[4:]: v for k, v in state.items() if k.startswith("sic_")})
         self._frame = int(state["frame"])
         self._prev_match = int(state["prev_match"])
         self._agree_run = int(state["agree_run"])

@@ -9,17 +9,18 @@ For the current frame q of one technique, with similarity vectors z-scored on th
 The window is inclusive and clipped to [0, N-1]; a term whose window is empty (k-f+W < 0), or whose
 frame is older than the history or was not scored by this technique, is skipped (adds 0).
 
-Implementation (cost independent of N for fixed K, thesis Fig. 5.5):
+Implementation (the search is independent of N for fixed K, thesis Fig. 5.5):
 
-- When a vector arrives it is z-scored and its sliding-window maximum (width 2W+1, clipped) is
-  stored once in a ring buffer of F+1 rows. The window maximum commutes with the positive affine
-  z-scoring, so it is taken on the raw vector. This is O(N) per frame, like the z-scoring and the
-  top-K the thesis needs anyway; nothing is O(N*F).
-- theta for the K candidates is then one gather of K*(F+1) stored window maxima and a sum: the
-  search is O(K*F), whatever N. Rows are padded with F zeros on both sides and a permanently zero
-  row stands for missing frames, so "skipped" terms need no branches (they gather a 0).
-- One :class:`SICBank` holds the rings of several techniques and evaluates them in one vectorised
-  pass (MuSIC runs SIC on every technique each frame).
+- Each technique keeps a ring buffer of its last F+1 raw vectors (float32) with their mean and std;
+  Eq. 5.3 is applied to the few values SIC reads, ``(max - mu) / sigma`` (exact: the window maximum
+  commutes with the positive affine z-scoring).
+- Per frame the O(N) work is reading the new vector (mean, std, copy into the ring) and its top-K
+  (numpy's argpartition); nothing is O(N*F). The search then reads K*(F+1) windows of 2W+1 values:
+  O(K F W), whatever N. While N < K*(F+1) it is cheaper to store each vector's sliding-window
+  maxima once (O(N)) and read one value per window; both paths read the same float32 maxima, so
+  they give identical theta. The inner loop is compiled with numba (``_kernels.py``).
+- At large N the K*(F+1) reads are scattered over F+1 vectors of N floats and become cache misses;
+  ``benchmarks/sequence_overhead.py`` measures what that costs.
 
 Gap-filling decisions (not in the thesis; each is an option or a documented default):
 
@@ -53,8 +54,8 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d
 
+from . import _kernels as _k
 from .base import N_RANKED
 
 #: thesis defaults for SIC / MuSIC (ch. 5.2.3); A-MuSIC's Table 5.2 uses F = 25, W = 3
@@ -81,7 +82,14 @@ class SICFrame:
 
 
 class SICBank:
-    """Ring buffers and the vectorised theta search for ``n_techniques`` techniques over N places."""
+    """Ring buffers and the theta search for ``n_techniques`` techniques over N places.
+
+    Storage per technique: the last F+1 raw vectors (float32), each with its mean and std (Eq. 5.3
+    is applied when a value is gathered: ``(max - mu) / sigma``, exact because the window maximum
+    commutes with the positive affine z-scoring), and -- only while N < K * (F+1) * directions,
+    where it is cheaper -- the sliding-window maxima of each stored vector. Whichever way the window
+    maximum is obtained it is the same float32 value, so both paths give identical theta.
+    """
 
     def __init__(self, n_places: int, n_techniques: int, k: int = DEFAULT_K, f: int = DEFAULT_F,
                  w: int = DEFAULT_W, refine: bool = False, directions: str = "forward") -> None:
@@ -101,125 +109,75 @@ class SICBank:
         self.W = int(w)
         self.refine = bool(refine)
         self.directions = directions
-        # row layout: [F zeros][N + 2W window maxima, extended index e = j + W][F zeros]
-        self._row = self.n_places + 2 * self.W + 2 * self.F
-        self._fs = np.arange(self.F + 1, dtype=np.int64)
+        n_dir = 2 if directions == "both" else 1
+        #: precompute window maxima per stored vector (O(N (2W+1))) only when that is cheaper than
+        #: taking them per candidate (O(K (F+1) (2W+1) directions))
+        self.use_wmax = self.W > 0 and self.n_places < self.K * (self.F + 1) * n_dir
         self.reset()
 
     # -- state -------------------------------------------------------------------------------
     def reset(self) -> None:
-        T, F = self.n_techniques, self.F
-        # slot F+1 of every technique stays zero: missing frames gather from it
-        self.hist = np.zeros((T, F + 2, self._row), dtype=np.float32)
-        self.frame_of = np.full((T, F + 1), -1, dtype=np.int64)
+        T, F1, N, W = self.n_techniques, self.F + 1, self.n_places, self.W
+        self.raw = np.zeros((T, F1, N), dtype=np.float32)
+        self.wmax = np.zeros((T, F1, N + 2 * W) if self.use_wmax else (1, 1, 1), dtype=np.float32)
+        self.mu = np.zeros((T, F1), dtype=np.float64)
+        self.sd = np.zeros((T, F1), dtype=np.float64)   # 0 = constant vector (contributes nothing)
+        self.frame_of = np.full((T, F1), -1, dtype=np.int64)
+        # per-frame scratch and outputs (not state)
+        self._cand = np.empty(self.K, dtype=np.int64)
+        self._theta = np.empty(self.K)
+        self._stats = np.empty((T, 6))
+        self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
+        self._flags = np.empty(T, dtype=np.int64)
+
+    _STATE = ("raw", "wmax", "mu", "sd", "frame_of")
 
     def state_arrays(self) -> dict[str, np.ndarray]:
-        return {"hist": self.hist.copy(), "frame_of": self.frame_of.copy()}
+        return {name: getattr(self, name).copy() for name in self._STATE}
 
     def load_state_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
-        hist = np.asarray(arrays["hist"], dtype=np.float32)
-        frame_of = np.asarray(arrays["frame_of"], dtype=np.int64)
-        if hist.shape != self.hist.shape or frame_of.shape != self.frame_of.shape:
-            raise ValueError(f"SIC state shapes {hist.shape}/{frame_of.shape} do not match "
-                             f"{self.hist.shape}/{self.frame_of.shape} (different N, F or W?)")
-        self.hist = hist.copy()
-        self.frame_of = frame_of.copy()
+        missing = [name for name in self._STATE if name not in arrays]
+        if missing:
+            raise ValueError(f"SIC state is missing {missing}")
+        for name in self._STATE:
+            cur = getattr(self, name)
+            new = np.asarray(arrays[name], dtype=cur.dtype)
+            if new.shape != cur.shape:
+                raise ValueError(f"SIC state {name} has shape {new.shape}, expected {cur.shape} "
+                                 "(different N, K, F, W or directions?)")
+        for name in self._STATE:
+            setattr(self, name, np.array(arrays[name], dtype=getattr(self, name).dtype))
 
     # -- one frame ---------------------------------------------------------------------------
-    def observe(self, t: int, present: Sequence[int], vectors: np.ndarray) -> SICFrame:
+    def observe(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray]) -> SICFrame:
         """Store the frame-``t`` vectors of the techniques ``present`` and run Eq. 5.1 / 5.2.
 
-        ``vectors``: (P, N) finite float array, row i for technique ``present[i]``. Frames must be
-        observed in increasing ``t``; a technique may skip frames.
+        ``vectors[i]``: finite float32/float64 vector of length N for technique ``present[i]``.
+        Frames must come in increasing ``t``; a technique may skip frames.
         """
-        N, K, F, W = self.n_places, self.K, self.F, self.W
-        present = np.asarray(present, dtype=np.int64)
-        V = np.asarray(vectors, dtype=np.float64).reshape(len(present), N)
+        N, K = self.n_places, self.K
         P = len(present)
-        slot = t % (F + 1)
-
-        # Eq. 5.3 z-scoring, applied to the window maxima (max commutes with a positive affine map)
-        mu = V.mean(axis=1)
-        sd = V.std(axis=1)
-        scale = np.maximum(np.abs(V).max(axis=1), 1e-300)
-        degenerate = ~(sd > 1e-12 * scale)
-        if W > 0:
-            padded = np.full((P, N + 2 * W), -np.inf)
-            padded[:, W:W + N] = V
-            wmax = maximum_filter1d(padded, size=2 * W + 1, axis=1, mode="nearest")
-        else:
-            wmax = V
-        safe_sd = np.where(degenerate, 1.0, sd)
-        rows = (wmax - mu[:, None]) / safe_sd[:, None]
-        rows[degenerate] = 0.0
-        self.hist[present, slot, F:F + N + 2 * W] = rows
-        self.frame_of[present, slot] = t
-
-        # the K candidates of the current vector
-        if K < N:
-            cand = np.argpartition(-V, K - 1, axis=1)[:, :K]
-        else:
-            cand = np.broadcast_to(np.arange(N), (P, N)).copy()
-        informative = np.ones(P, dtype=bool)
-        if degenerate.any():
-            prev_slot = (t - 1) % (F + 1)
-            for i in np.flatnonzero(degenerate):
-                p = present[i]
-                if t >= 1 and self.frame_of[p, prev_slot] == t - 1 and self.hist[p, prev_slot].any():
-                    # the previous frame's window maxima, shifted one place forward
-                    prev = self.hist[p, prev_slot, F + W:F + W + N]
-                    shifted = np.concatenate(([-np.inf], prev[:-1])) if N > 1 else prev
-                    cand[i] = np.argpartition(-shifted, K - 1)[:K] if K < N else np.arange(N)
-                else:
-                    informative[i] = False
-
-        # Eq. 5.1: one gather of K * (F+1) window maxima per technique and direction
-        t_f = t - self._fs
-        slots = t_f % (F + 1)
-        valid = (self.frame_of[present][:, slots] == t_f[None, :]) & (t_f >= 0)[None, :]
-        slot_idx = np.where(valid, slots[None, :], F + 1)
-        base = (present[:, None] * (F + 2) + slot_idx) * self._row + (F + W)
-        flat = self.hist.reshape(-1)
-        theta = np.take(flat, cand[:, :, None] + (base - self._fs)[:, None, :]).sum(axis=2, dtype=np.float64)
-        if self.directions == "both":
-            back = np.take(flat, cand[:, :, None] + (base + self._fs)[:, None, :]).sum(axis=2, dtype=np.float64)
-            theta = np.maximum(theta, back)
-        n_frames = valid.sum(axis=1)
-
-        # Eq. 5.2 and the ranked list
-        rows_i = np.arange(P)
-        n_rank = min(N_RANKED, K)
-        if n_rank < K:
-            top = np.argpartition(-theta, n_rank - 1, axis=1)[:, :n_rank]
-        else:
-            top = np.broadcast_to(np.arange(K), (P, K)).copy()
-        top = np.take_along_axis(top, np.argsort(-np.take_along_axis(theta, top, axis=1), axis=1,
-                                                 kind="stable"), axis=1)
-        ranked = np.take_along_axis(cand, top, axis=1)
-        best = ranked[:, 0]                      # m = argmax theta (Eq. 5.2)
-        theta_m = theta[rows_i, top[:, 0]]
-
-        # calibrated scores (music.py)
-        sd_t = theta.std(axis=1)
-        standing = np.where(sd_t > 0, (theta_m - theta.mean(axis=1)) / np.where(sd_t > 0, sd_t, 1.0), 0.0)
-        far = np.abs(cand - best[:, None]) > 2 * W + 2
-        far_best = np.where(far, theta, -np.inf).max(axis=1)
-        far_best = np.where(np.isfinite(far_best), far_best, theta.min(axis=1))
-        margin = theta_m - far_best
-
-        match = best.copy()
-        if self.refine and W > 0:
-            win = best[:, None] + np.arange(-W, W + 1)[None, :]
-            ok = (win >= 0) & (win < N)
-            vals = np.where(ok, np.take_along_axis(V, np.clip(win, 0, N - 1), axis=1), -np.inf)
-            match = win[rows_i, np.argmax(vals, axis=1)]
-            match = np.where(degenerate, best, match)  # a constant vector has nothing to refine on
+        stats, ranked, flags = self._stats[:P], self._ranked[:P], self._flags[:P]
+        cand, theta, both = self._cand, self._theta, self.directions == "both"
+        raw, wmax, mu, sd, frame_of = self.raw, self.wmax, self.mu, self.sd, self.frame_of
+        for i in range(P):
+            v = vectors[i]
+            if K < N:
+                cand[:] = np.argpartition(v, N - K)[N - K:]
+            flags[i] = _k.sic_frame(v, int(present[i]), int(t), K, self.F, self.W, both, self.refine,
+                                    self.use_wmax, raw, wmax, mu, sd, frame_of, cand, theta,
+                                    ranked[i], stats[i])
+        degenerate = flags >= 1
+        match = stats[:, 0].astype(np.int64)
         if K < N_RANKED or self.refine:
-            ranked = self._finish_ranked(ranked, match, V, degenerate)
-        return SICFrame(present, match.astype(np.int64), theta_m, n_frames, standing, margin,
-                        ranked, informative, degenerate, sd_t)
+            ranked = self._finish_ranked(ranked, match, vectors, degenerate)
+        else:
+            ranked = ranked.copy()
+        return SICFrame(np.asarray(present, dtype=np.int64), match, stats[:, 1].copy(),
+                        stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
+                        ranked, flags != 2, degenerate, stats[:, 5].copy())
 
-    def _finish_ranked(self, ranked: np.ndarray, match: np.ndarray, V: np.ndarray,
+    def _finish_ranked(self, ranked: np.ndarray, match: np.ndarray, vectors,
                        degenerate: np.ndarray) -> np.ndarray:
         """Refined match first; pad to 10 with the best current similarities when K < 10."""
         n_out = min(N_RANKED, self.n_places)
@@ -227,8 +185,8 @@ class SICBank:
         for i in range(len(match)):
             seq = [int(match[i])] + [int(c) for c in ranked[i] if c != match[i]]
             if len(seq) < n_out and not degenerate[i]:
-                extra = np.argpartition(-V[i], n_out - 1)[:n_out] if n_out < self.n_places else np.arange(self.n_places)
-                extra = extra[np.argsort(-V[i][extra], kind="stable")]
+                v = np.asarray(vectors[i])
+                extra = np.argsort(-v, kind="stable")[:n_out + len(seq)]
                 seen = set(seq)
                 seq += [int(c) for c in extra if c not in seen]
             out[i, :min(len(seq), n_out)] = seq[:n_out]

@@ -1,0 +1,257 @@
+"""Compiled (numba) inner loop of SIC (thesis Eq. 5.1-5.3): one technique, one frame.
+
+``sic_frame`` stores the new vector in the technique's ring buffer, takes its K best places, sums
+the z-scored window maxima of the last F+1 frames along each candidate's trajectory, and ranks the
+candidates. Per frame it reads the vector a few times (mean, std, copy, top-K: O(N)) and does
+O(K (F+1) (2W+1)) work for the search -- or O(N (2W+1)) for the window maxima when that is smaller
+-- never O(N F). See ``sic.py`` for the definition and the decisions.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _better(v, i, j):
+    """Place i ranks before place j: larger value, ties to the lower index."""
+    return v[i] > v[j] or (v[i] == v[j] and i < j)
+
+
+@njit(cache=True)
+def _sift(v, heap, pos, k):
+    while True:
+        left = 2 * pos + 1
+        if left >= k:
+            return
+        c = left
+        right = left + 1
+        if right < k and _better(v, heap[left], heap[right]):
+            c = right  # the worse child
+        if _better(v, heap[pos], heap[c]):
+            tmp = heap[pos]
+            heap[pos] = heap[c]
+            heap[c] = tmp
+            pos = c
+        else:
+            return
+
+
+@njit(cache=True)
+def topk(v, n, k, out, shift):
+    """out[:k] = the k best of v[:n] (any order) + shift; a min-heap whose root is the worst kept."""
+    for i in range(k):
+        out[i] = i
+    for start in range(k // 2 - 1, -1, -1):
+        _sift(v, out, start, k)
+    for i in range(k, n):
+        if _better(v, i, out[0]):
+            out[0] = i
+            _sift(v, out, 0, k)
+    if shift != 0:
+        for i in range(k):
+            out[i] += shift
+
+
+@njit(cache=True)
+def _window_max(row, c, W, N):
+    lo = c - W
+    if lo < 0:
+        lo = 0
+    hi = c + W
+    if hi > N - 1:
+        hi = N - 1
+    m = row[lo]
+    for j in range(lo + 1, hi + 1):
+        if row[j] > m:
+            m = row[j]
+    return m
+
+
+@njit(cache=True)
+def _sliding_max(row, W, out):
+    """out[e] = max(row[e-2W .. e] clipped to [0, N-1]) for e in [0, N+2W): the window maximum
+    around place e - W, for the extended centres -W .. N-1+W (van Herk / Gil-Werman, O(N))."""
+    N = row.shape[0]
+    w = 2 * W + 1
+    L = N + 4 * W  # row padded with 2W -inf on each side
+    pref = np.empty(L, dtype=row.dtype)
+    suf = np.empty(L, dtype=row.dtype)
+    ninf = -np.inf
+    for i in range(L):
+        j = i - 2 * W
+        x = row[j] if 0 <= j < N else ninf
+        pref[i] = x if i % w == 0 else max(pref[i - 1], x)
+    for i in range(L - 1, -1, -1):
+        j = i - 2 * W
+        x = row[j] if 0 <= j < N else ninf
+        suf[i] = x if (i % w == w - 1 or i == L - 1) else max(suf[i + 1], x)
+    # out[e] covers padded positions [e, e + 2W]
+    for e in range(N + 2 * W):
+        out[e] = max(suf[e], pref[e + 2 * W])
+
+
+@njit(cache=True, fastmath=True)
+def _stats(v):
+    """Mean, population std (two passes) and max |v| of a finite vector; fastmath lets the
+    reductions vectorise (the inputs are finite, checked before)."""
+    n = v.shape[0]
+    s = 0.0
+    amax = 0.0
+    for i in range(n):
+        x = float(v[i])
+        s += x
+        amax = max(amax, abs(x))
+    m = s / n
+    q = 0.0
+    for i in range(n):
+        d = float(v[i]) - m
+        q += d * d
+    return m, math.sqrt(q / n), amax
+
+
+@njit(cache=True)
+def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
+              cand, theta, ranked_out, stats):
+    """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
+    takes them with numpy's argpartition, faster than a heap here); for a constant vector they are
+    replaced. Returns 0 (normal), 1 (constant vector, candidates from the
+    previous frame) or 2 (constant vector, no usable history). ``stats`` receives
+    [match, theta_m, n_frames, standing, margin, std(theta)]; ``ranked_out`` the top candidates."""
+    N = v.shape[0]
+    F1 = F + 1
+    slot = t % F1
+
+    # Eq. 5.3 statistics
+    m_, sd_, amax = _stats(v)
+    degenerate = not (sd_ > 1e-12 * max(amax, 1e-300))
+
+    # store the frame
+    for i in range(N):
+        raw[p, slot, i] = v[i]
+    mu[p, slot] = m_
+    sd[p, slot] = 0.0 if degenerate else sd_
+    frame_of[p, slot] = t
+    if use_wmax:
+        _sliding_max(raw[p, slot], W, wmax[p, slot])
+
+    # the K candidates
+    flags = 0
+    if K >= N:
+        for i in range(K):
+            cand[i] = i
+        if degenerate:
+            flags = 1
+    elif not degenerate:
+        pass  # the caller's top-K
+    else:
+        prev = (t - 1) % F1
+        if t >= 1 and F >= 1 and frame_of[p, prev] == t - 1 and sd[p, prev] > 0.0:
+            # the previous frame's best places, moved one place forward (sequential assumption)
+            topk(raw[p, prev], N - 1, K, cand, 1)
+            flags = 1
+        else:
+            for i in range(K):
+                cand[i] = i
+            flags = 2
+
+    # Eq. 5.1
+    for i in range(K):
+        theta[i] = 0.0
+    back = np.zeros(K if both else 1)
+    n_fr = 0
+    for f in range(F1):
+        tf = t - f
+        if tf < 0:
+            break
+        sl = tf % F1
+        if frame_of[p, sl] != tf:
+            continue
+        n_fr += 1
+        sdf = sd[p, sl]
+        if sdf == 0.0:
+            continue  # a constant vector carries no evidence
+        mf = mu[p, sl]
+        row = raw[p, sl]
+        for i in range(K):
+            c = cand[i] - f
+            if c + W >= 0:
+                if use_wmax:
+                    x = wmax[p, sl, c + W]
+                else:
+                    x = _window_max(row, c, W, N)
+                theta[i] += (float(x) - mf) / sdf
+            if both:
+                c = cand[i] + f
+                if c - W <= N - 1:
+                    if use_wmax:
+                        x = wmax[p, sl, c + W]
+                    else:
+                        x = _window_max(row, c, W, N)
+                    back[i] += (float(x) - mf) / sdf
+    if both:
+        for i in range(K):
+            if back[i] > theta[i]:
+                theta[i] = back[i]
+
+    # Eq. 5.2 and the ranking
+    n_rank = ranked_out.shape[0]
+    taken = np.zeros(K, dtype=np.bool_)
+    first = -1
+    for r in range(n_rank):
+        b = -1
+        for i in range(K):
+            if taken[i]:
+                continue
+            if b < 0 or theta[i] > theta[b]:
+                b = i
+            elif theta[i] == theta[b]:
+                # exact ties are common (neighbouring candidates share the same window maxima):
+                # the better current similarity wins, then the lower place index
+                vi = v[cand[i]]
+                vb = v[cand[b]]
+                if vi > vb or (vi == vb and cand[i] < cand[b]):
+                    b = i
+        taken[b] = True
+        ranked_out[r] = cand[b]
+        if r == 0:
+            first = b
+    best = cand[first]
+    th_m = theta[first]
+
+    # calibrated scores (music.py)
+    tm = 0.0
+    for i in range(K):
+        tm += theta[i]
+    tm /= K
+    tv = 0.0
+    tmin = theta[0]
+    far = -np.inf
+    for i in range(K):
+        d = theta[i] - tm
+        tv += d * d
+        if theta[i] < tmin:
+            tmin = theta[i]
+        if abs(cand[i] - best) > 2 * W + 2 and theta[i] > far:
+            far = theta[i]
+    tsd = math.sqrt(tv / K)
+    if far == -np.inf:
+        far = tmin
+
+    match = best
+    if refine and W > 0 and not degenerate:
+        lo = max(best - W, 0)
+        hi = min(best + W, N - 1)
+        match = lo
+        for j in range(lo + 1, hi + 1):
+            if v[j] > v[match]:
+                match = j
+    stats[0] = match
+    stats[1] = th_m
+    stats[2] = n_fr
+    stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
+    stats[4] = th_m - far
+    stats[5] = tsd
+    return flags
