@@ -183,6 +183,166 @@ def _load_traversals(args, say):
                                  "n_references": len(references), "n_queries": len(queries)}
 
 
+# -- service verbs -----------------------------------------------------------------------------
+def _settings(args):
+    from .config import load_settings
+
+    return load_settings(
+        data_dir=getattr(args, "data_dir", None), database_url=getattr(args, "database_url", None),
+        http_port=getattr(args, "http_port", None), grpc_port=getattr(args, "grpc_port", None),
+        host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
+        api_key=getattr(args, "key", None),
+    )
+
+
+def cmd_serve(args) -> int:
+    import asyncio
+    import logging
+
+    from .app import serve
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    settings = _settings(args)
+    if args.no_auth:
+        settings.auth = False
+    asyncio.run(serve(settings))
+    return 0
+
+
+def cmd_migrate(args) -> int:
+    from .db.engine import migrate
+
+    settings = _settings(args)
+    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    migrate(settings.resolved_database_url)
+    print(f"database at head: {settings.resolved_database_url}")
+    return 0
+
+
+def cmd_keys_create(args) -> int:
+    from .auth import KeyStore
+    from .db.engine import make_engine, migrate, session_factory
+
+    settings = _settings(args)
+    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    url = settings.resolved_database_url
+    if settings.database_url is None:
+        migrate(url)
+    engine = make_engine(url)
+    try:
+        plaintext, key = KeyStore(session_factory(engine)).create(args.scope, args.name or f"{args.scope} key")
+    finally:
+        engine.dispose()
+    print(f"created {args.scope} key {key.prefix}... (shown once; store it now)", file=sys.stderr)
+    print(plaintext)
+    return 0
+
+
+def _read_upload(folder: str):
+    from .vpr.datasets import list_images
+
+    return [(p.name, p.read_bytes()) for p in list_images(folder)]
+
+
+def cmd_map_create(args) -> int:
+    settings = _settings(args)
+    if settings.http:
+        from .http_client import ApiClient
+
+        info = ApiClient(settings.http, settings.api_key).create_map(args.name, _read_upload(args.reference))
+        print(json.dumps(info))
+        return 0
+    from .store import ModelsStore
+
+    names = None
+    if args.place_names:
+        names = [line.strip() for line in Path(args.place_names).read_text().splitlines() if line.strip()]
+    info = ModelsStore(settings.data_dir).create_version(args.name, _read_upload(args.reference), place_names=names)
+    print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}")
+    return 0
+
+
+def _technique_list(text: str | None, settings) -> tuple[str, ...]:
+    if not text:
+        return tuple(settings.default_techniques)
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def cmd_map_train(args) -> int:
+    settings = _settings(args)
+    techniques = _technique_list(args.techniques, settings)
+    if settings.http:
+        from .http_client import ApiClient
+
+        api = ApiClient(settings.http, settings.api_key)
+        job = api.train_map(args.name, args.version, techniques)
+        print(f"training job {job['id']} queued")
+        if args.wait:
+            job = api.wait_job(job["id"], progress=Reporter(args.quiet))
+            print(f"training job {job['id']}: {job['status']}")
+            return 0 if job["status"] == "succeeded" else 1
+        return 0
+    from .store import ModelsStore
+
+    store = ModelsStore(settings.data_dir)
+    say = Reporter(args.quiet)
+    version = args.version or store.versions(args.name)[-1].version
+    info = store.train_version(args.name, version, techniques=techniques, seed=args.seed,
+                               progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
+    print(f"map {info.map} version {info.version}: {info.status} ({', '.join(techniques)})")
+    return 0
+
+
+def cmd_localize(args) -> int:
+    from .client import LocalizationClient
+    from .vpr.datasets import list_images
+
+    settings = _settings(args)
+    files = list_images(args.query)
+    say = Reporter(args.quiet)
+    frames = []
+    options = {}
+    if args.techniques:
+        options["techniques"] = _technique_list(args.techniques, settings)
+    if args.budget_ms:
+        options["latency_budget_ms"] = args.budget_ms
+    if args.method:
+        options["method"] = args.method
+    with LocalizationClient(settings.grpc, settings.api_key) as client:
+        with client.session(args.robot_id, args.map, reset=not args.resume, **options) as session:
+            say(f"session {session.info['session_id']} on {args.map} v{session.info['map_version']} "
+                f"({session.info['n_places']} places, techniques {', '.join(session.info['techniques'])})")
+            for i, path in enumerate(files):
+                answer = session.localize(path.read_bytes())
+                frames.append(answer)
+                if "error" in answer:
+                    say(f"frame {answer['seq']}: {answer['error']}: {answer['message']}")
+                elif i % 25 == 0 or i == len(files) - 1:
+                    say(f"frame {i + 1}/{len(files)}: place {answer['place_index']} ({answer['technique']}, "
+                        f"{answer['latency_ms']:.1f} ms)")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"frames": frames}, indent=1))
+    answered = [f for f in frames if "error" not in f]
+    print(f"{len(answered)}/{len(frames)} frames answered")
+    if args.tolerance is not None or args.ground_truth:
+        from .vpr.metrics import GroundTruth
+
+        matches = [f.get("place_index", -1) for f in frames]
+        n_ref = max(max(matches) + 1, len(frames))
+        gt = (GroundTruth.from_json(args.ground_truth) if args.ground_truth
+              else GroundTruth.from_tolerance(len(frames), n_ref, args.tolerance))
+        correct = sum(gt.is_correct(q, m) for q, m in enumerate(matches) if m >= 0)
+        print(f"R@1 {correct / len(frames):.3f}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    return run_demo(_settings(args), places=args.places, once=args.once, seed=args.seed, say=Reporter(args.quiet))
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -217,7 +377,92 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--plot-selection", metavar="PNG", help="write the technique chosen per frame (MuSIC/A-MuSIC)")
     ev.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ev.set_defaults(func=cmd_eval)
+
+    def server_flags(p, ports=True):
+        p.add_argument("--data-dir", help="models store and SQLite file (VPRLOC_DATA_DIR; default ./models_store)")
+        p.add_argument("--database-url", help="SQLAlchemy URL (VPRLOC_DATABASE_URL; default SQLite in --data-dir)")
+        if ports:
+            p.add_argument("--host", help="bind address (VPRLOC_HOST; default 127.0.0.1)")
+            p.add_argument("--http-port", type=_positive_int, help="HTTP port (VPRLOC_HTTP_PORT; default 8000)")
+            p.add_argument("--grpc-port", type=_positive_int, help="gRPC port (VPRLOC_GRPC_PORT; default 50051)")
+
+    def client_flags(p):
+        p.add_argument("--grpc", help="gRPC target HOST:PORT (VPRLOC_GRPC; default 127.0.0.1:50051)")
+        p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's API")
+        p.add_argument("--key", help="API key (VPRLOC_API_KEY)")
+        p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+    sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
+    server_flags(sv)
+    sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
+    sv.set_defaults(func=cmd_serve)
+
+    mg = sub.add_parser("migrate", help="bring the database schema to the latest migration")
+    server_flags(mg, ports=False)
+    mg.set_defaults(func=cmd_migrate)
+
+    keys = sub.add_parser("keys", help="API keys").add_subparsers(dest="keys_command", required=True)
+    kc = keys.add_parser("create", help="create a key; prints it once, on the last line")
+    kc.add_argument("--scope", required=True, choices=["robot", "operator", "admin"])
+    kc.add_argument("--name", help="a label for the key")
+    server_flags(kc, ports=False)
+    kc.set_defaults(func=cmd_keys_create)
+
+    maps = sub.add_parser("map", help="maps: create from a reference traversal, train").add_subparsers(
+        dest="map_command", required=True)
+    mc = maps.add_parser("create", help="create a new map version from a folder of reference images")
+    mc.add_argument("name")
+    mc.add_argument("--reference", required=True, help="folder of reference images (route order = filename order)")
+    mc.add_argument("--place-names", help="text file, one place name per line (default: the file names)")
+    server_flags(mc, ports=False)
+    client_flags(mc)
+    mc.set_defaults(func=cmd_map_create)
+    mt = maps.add_parser("train", help="train a map version's techniques")
+    mt.add_argument("name")
+    mt.add_argument("--version", type=_positive_int, help="default: the newest version")
+    mt.add_argument("--techniques", help="comma-separated (default: VPRLOC_DEFAULT_TECHNIQUES)")
+    mt.add_argument("--seed", type=_positive_int, default=0)
+    mt.add_argument("--wait", action="store_true", help="with --http: wait for the job to finish")
+    server_flags(mt, ports=False)
+    client_flags(mt)
+    mt.set_defaults(func=cmd_map_train)
+
+    lo = sub.add_parser("localize", help="stream a folder of frames over gRPC as a robot would")
+    lo.add_argument("--map", required=True)
+    lo.add_argument("--query", required=True, help="folder of frames (filename order)")
+    lo.add_argument("--json", metavar="OUT", help="write the per-frame answers")
+    lo.add_argument("--robot-id", default="cli-robot")
+    lo.add_argument("--techniques", help="comma-separated subset of the map's techniques")
+    lo.add_argument("--method", choices=["a_music", "music", "single"])
+    lo.add_argument("--budget-ms", type=float, help="A-MuSIC latency budget per frame")
+    lo.add_argument("--resume", action="store_true", help="continue the robot's previous sequence")
+    lgt = lo.add_mutually_exclusive_group()
+    lgt.add_argument("--tolerance", type=_positive_int, help="print R@1 against aligned ground truth")
+    lgt.add_argument("--ground-truth", help="print R@1 against a ground-truth JSON")
+    client_flags(lo)
+    lo.set_defaults(func=cmd_localize)
+
+    dm = sub.add_parser("demo", help="synthetic route -> map -> training -> server -> a robot streaming over gRPC")
+    dm.add_argument("--places", type=_positive_int, default=200)
+    dm.add_argument("--seed", type=_positive_int, default=0)
+    dm.add_argument("--once", action="store_true", help="exit after the robot's run instead of serving on")
+    dm.add_argument("--quiet", action="store_true")
+    server_flags(dm)
+    dm.set_defaults(func=cmd_demo)
     return parser
+
+
+def _known_error(exc: Exception) -> str | None:
+    """One-line text for errors a user can cause (store and gRPC errors), None for bugs."""
+    import grpc
+
+    if isinstance(exc, grpc.RpcError) and hasattr(exc, "code"):
+        return f"{exc.code().name}: {exc.details()}"
+    try:
+        from .store import StoreError
+    except ImportError:
+        return None
+    return str(exc) if isinstance(exc, StoreError) else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -233,8 +478,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CLIError as exc:
         print(f"vprloc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+    except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError) as exc:
         print(f"vprloc: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:
+        message = _known_error(exc)
+        if message is None:
+            raise
+        print(f"vprloc: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("vprloc: interrupted", file=sys.stderr)

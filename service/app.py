@@ -1,0 +1,114 @@
+"""The server process: one asyncio loop serving HTTP (uvicorn) and gRPC (grpc.aio) over shared state.
+
+:class:`ServiceContext` builds every long-lived part once — models store, map registry, database and
+API keys, session registry, technique worker pools, metrics, the localizer — and both transports use
+it. ``vprloc serve`` runs :func:`serve`; tests start a context on free ports with :meth:`start`.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from pathlib import Path
+
+from .config import Settings
+from .localizer import Localizer
+from .metrics import Metrics
+from .sessions import SessionRegistry
+from .workers import WorkerPools
+
+log = logging.getLogger("vprloc")
+
+
+class ServiceContext:
+    def __init__(self, settings: Settings):
+        from .auth import KeyStore, scope_allows
+        from .db.engine import make_engine, migrate, session_factory
+        from .store import MapRegistry, ModelsStore
+
+        self.settings = settings
+        self.data_dir = Path(settings.data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.store = ModelsStore(self.data_dir)
+        self.store.recover()
+        self.registry = MapRegistry(self.store, capacity=settings.registry_capacity)
+        self.database_url = settings.resolved_database_url
+        if settings.database_url is None:
+            migrate(self.database_url)  # the embedded default migrates itself; production runs `vprloc migrate`
+        self.engine = make_engine(self.database_url)
+        self.db = session_factory(self.engine)
+        self.keys = KeyStore(self.db)
+        self.scope_allows = scope_allows
+        self.metrics = Metrics()
+        self.sessions = SessionRegistry(settings.session_ttl_s, settings.max_sessions)
+        restored = self.sessions.restore(self.sessions_dir)
+        if restored:
+            log.info("restored %d saved sessions", restored)
+        self.pools = WorkerPools(settings.technique_workers, settings.technique_queue)
+        self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
+                                   settings.max_frame_bytes, settings.max_frame_pixels)
+        self.grpc = None
+        self.http = None
+        self.started = False
+        self.draining = False
+        self.grpc_port: int | None = None
+        self.http_port: int | None = None
+
+    @property
+    def sessions_dir(self) -> Path:
+        return self.data_dir / "sessions"
+
+    def verify_key(self, token: str):
+        return self.keys.verify(token)
+
+    async def start(self, grpc_port: int | None = None, http_port: int | None = None) -> None:
+        import uvicorn
+
+        from .api import create_app
+        from .rpc.server import GrpcServer
+
+        s = self.settings
+        self.grpc = GrpcServer(s, self.localizer, verify=self.verify_key, scope_allows=self.scope_allows,
+                               maps=self.store.list_maps)
+        self.grpc_port = await self.grpc.start(s.host, s.grpc_port if grpc_port is None else grpc_port)
+        config = uvicorn.Config(create_app(self), host=s.host, port=s.http_port if http_port is None else http_port,
+                                log_level="warning", lifespan="off")
+        self.http = uvicorn.Server(config)
+        self._http_task = asyncio.create_task(self.http.serve())
+        while not self.http.started:
+            if self._http_task.done():
+                self._http_task.result()  # raises the bind error
+                raise RuntimeError("HTTP server exited at start")
+            await asyncio.sleep(0.02)
+        self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
+        self.started = True
+        log.info("HTTP listening on %s:%s", s.host, self.http_port)
+
+    async def stop(self) -> None:
+        """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
+        self.draining = True
+        if self.grpc is not None:
+            await self.grpc.stop()
+        saved = self.sessions.save(self.sessions_dir)
+        log.info("saved %d sessions", saved)
+        if self.http is not None:
+            self.http.should_exit = True
+            await self._http_task
+        self.pools.shutdown()
+        self.engine.dispose()
+        self.started = False
+
+
+async def serve(settings: Settings, ready_message: bool = True) -> None:
+    ctx = ServiceContext(settings)
+    await ctx.start()
+    if ready_message:
+        print(f"vprloc serving: gRPC {settings.host}:{ctx.grpc_port}, HTTP http://{settings.host}:{ctx.http_port} "
+              f"(data in {ctx.data_dir})", flush=True)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await stop.wait()
+    print("vprloc: shutting down (draining streams)", flush=True)
+    await ctx.stop()
