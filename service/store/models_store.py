@@ -1,0 +1,905 @@
+"""The models store: maps made of immutable, numbered versions on disk.
+
+A *map* is a named reference traversal; each upload of it is a new *version* holding the original
+reference images, one name per place and, once trained, one model file per technique::
+
+    <root>/maps/<map>/v<version>/
+        references/000000.<ext>    the uploaded reference images, original bytes, route order
+        places.json                {"names": [...]}, one name per place
+        artifacts/<technique>.safetensors + <technique>.json   (format of service.vpr.artifacts)
+        manifest.json              status, checksums and timings (see VersionInfo)
+        .lock                      flock held by the process training this version
+    <root>/locks/<map>.lock        flock that serialises version allocation and deletion in a map
+    <root>/locks/<map>.last        the last version number issued for the map
+    <root>/tmp/                    staging areas (same filesystem as maps/, so renames are atomic)
+
+A version goes ``created -> training -> ready`` or ``-> failed``; a failed version may be trained
+again; a ready version never changes.
+
+Guarantees (POSIX filesystem with rename and flock; Linux local disks and NFSv4 qualify):
+
+- **Whole or nothing.** ``create_version`` decodes every image before it writes a byte, stages the
+  version under ``tmp/`` and renames it into ``maps/<map>/v<N>``; a reader never sees a partial
+  version. ``train_version`` stages the model files in ``artifacts.tmp-<pid>-<rand>/``, fsyncs
+  them and renames the folder to ``artifacts/`` before the manifest says ``ready``; a failed or
+  cancelled training leaves no ``artifacts/``.
+- **Atomic manifest.** ``manifest.json`` is replaced by write-to-temporary + fsync + ``os.replace``:
+  readers see the old or the new manifest, never a mix.
+- **Distinct, never reused version numbers.** The next number is ``max(existing, last issued) + 1``,
+  chosen under the map's flock, so concurrent creators (threads or processes) get distinct
+  versions, and a number freed by a deletion is not issued again: ``(map, version)`` always names
+  the same content, which lets caches such as :class:`~service.store.registry.MapRegistry` key on it.
+- **Crash recovery.** The trainer holds the version's ``.lock`` for the whole training, and a
+  creator holds the lock of its staging folder; a lock nobody holds means its owner died.
+  ``recover()`` (call it at start-up) marks such ``training`` versions ``failed`` and removes their
+  staging leftovers, without touching work a live process still holds.
+
+Readers take no lock: every file they read is either immutable or replaced atomically.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import inspect
+import json
+import os
+import re
+import secrets
+import shutil
+import socket
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
+from ..vpr.datasets import SUPPORTED_EXTENSIONS
+from ..vpr.images import ImageError, decode_image
+from ..vpr.techniques import TECHNIQUE_NAMES, Technique, make_technique, technique_class
+
+MAP_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
+"""Valid map names: lower-case letters, digits, ``_ . -``; 1 to 64 characters, not starting with a
+punctuation mark (so a name is never ``.``, ``..`` or a hidden file)."""
+
+DEFAULT_TECHNIQUES: tuple[str, ...] = ("region_drosonet", "hog", "sad", "cohog")
+"""What ``train_version`` fits unless told otherwise: the thesis's ensemble and the baselines
+A-MuSIC chooses among."""
+
+MIN_PLACES = 2
+MAX_PLACE_NAME = 256
+MANIFEST_FORMAT = "vprloc-map-version"
+MANIFEST_VERSION = 1
+
+Status = Literal["created", "training", "ready", "failed"]
+ProgressCallback = Callable[[float, str, str], None]
+"""``progress(fraction, stage, message)``: fraction of the whole training in [0, 1]; stage is
+``"references"``, ``"fit:<technique>"``, ``"commit"`` or ``"ready"``. An exception raised by the
+callback cancels the training."""
+
+# Rough relative fitting costs, used only to spread the progress fraction over the techniques.
+_FIT_WEIGHTS: dict[str, float] = {"region_drosonet": 20.0, "voting": 10.0, "drosonet": 2.0, "flynet": 2.0, "cnn": 5.0}
+_REFERENCES_SHARE = 0.02  # of the progress bar: decoding the references
+_COMMIT_SHARE = 0.02  # of the progress bar: writing the manifest
+
+# First bytes of the formats OpenCV decodes, to name stored files by their content.
+_MAGIC: tuple[tuple[bytes, str], ...] = (
+    (b"\x89PNG\r\n\x1a\n", ".png"),
+    (b"\xff\xd8\xff", ".jpg"),
+    (b"II*\x00", ".tif"),
+    (b"MM\x00*", ".tif"),
+    (b"BM", ".bmp"),
+    (b"P5", ".pgm"),
+    (b"P6", ".ppm"),
+)
+
+
+# ------------------------------------------------------------------------------------ errors
+
+class StoreError(Exception):
+    """Base class of the models store's errors; the message is meant for the operator."""
+
+
+class MapNotFound(StoreError):
+    """No map of that name (or the name is not a valid map name)."""
+
+
+class VersionNotFound(StoreError):
+    """The map exists but has no such version."""
+
+
+class VersionNotReady(StoreError):
+    """The version (or, for "latest", any version of the map) has not finished training."""
+
+
+class InvalidUpload(StoreError):
+    """A map upload was refused (bad name, bad image, too few images, bad place names); nothing was stored."""
+
+
+class InvalidParameters(StoreError):
+    """A training request names an unknown technique or parameters its constructor rejects."""
+
+
+class VersionConflict(StoreError):
+    """The operation conflicts with the version's state: it is ready (immutable) or being trained."""
+
+
+# ------------------------------------------------------------------------------------ records
+
+@dataclass(frozen=True)
+class TechniqueRecord:
+    """One trained technique of a version, as the manifest records it."""
+
+    params: Mapping[str, Any]  # the fitted technique's own (complete) constructor parameters
+    sha256: str  # of artifacts/<technique>.safetensors
+    bytes: int  # size of that file
+    fit_seconds: float
+
+
+@dataclass(frozen=True)
+class VersionInfo:
+    """The manifest of one map version, plus where it lives."""
+
+    map: str
+    version: int
+    status: Status
+    n_places: int
+    techniques: Mapping[str, TechniqueRecord]
+    references_sha256: str
+    created_at: str  # ISO 8601, UTC
+    ready_at: str | None
+    error: str | None
+    path: Path
+    trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
+
+    @property
+    def ready(self) -> bool:
+        return self.status == "ready"
+
+    def to_manifest(self) -> dict[str, Any]:
+        return {
+            "format": MANIFEST_FORMAT,
+            "format_version": MANIFEST_VERSION,
+            "map": self.map,
+            "version": self.version,
+            "status": self.status,
+            "n_places": self.n_places,
+            "techniques": {
+                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds}
+                for name, r in self.techniques.items()
+            },
+            "references_sha256": self.references_sha256,
+            "created_at": self.created_at,
+            "ready_at": self.ready_at,
+            "error": self.error,
+            "trainer": dict(self.trainer) if self.trainer is not None else None,
+        }
+
+    @classmethod
+    def from_manifest(cls, data: Mapping[str, Any], path: Path) -> "VersionInfo":
+        """Parse a manifest; ValueError/KeyError/TypeError when it is malformed."""
+        if data.get("format", MANIFEST_FORMAT) != MANIFEST_FORMAT:
+            raise ValueError(f"not a map version manifest (format {data.get('format')!r})")
+        if data.get("format_version", MANIFEST_VERSION) != MANIFEST_VERSION:
+            raise ValueError(f"manifest format version {data.get('format_version')} is not supported")
+        status = data["status"]
+        if status not in ("created", "training", "ready", "failed"):
+            raise ValueError(f"unknown status {status!r}")
+        techniques = {
+            str(name): TechniqueRecord(
+                params=dict(r["params"]), sha256=str(r["sha256"]), bytes=int(r["bytes"]),
+                fit_seconds=float(r["fit_seconds"]),
+            )
+            for name, r in dict(data.get("techniques") or {}).items()
+        }
+        return cls(
+            map=str(data["map"]), version=int(data["version"]), status=status, n_places=int(data["n_places"]),
+            techniques=techniques, references_sha256=str(data["references_sha256"]),
+            created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
+            path=path, trainer=data.get("trainer"),
+        )
+
+
+@dataclass
+class RecoveryReport:
+    """What :meth:`ModelsStore.recover` did."""
+
+    failed: list[tuple[str, int]] = field(default_factory=list)  # versions marked failed
+    removed: list[Path] = field(default_factory=list)  # leftover staging folders and files removed
+
+
+# ------------------------------------------------------------------------------------ the store
+
+class ModelsStore:
+    """Versioned maps on disk under ``root`` (see the module docstring for layout and guarantees)."""
+
+    def __init__(self, root: str | os.PathLike[str] = "./models_store") -> None:
+        self.root = Path(root)
+        self._maps = self.root / "maps"
+        self._locks = self.root / "locks"
+        self._tmp = self.root / "tmp"
+        for folder in (self._maps, self._locks, self._tmp):
+            folder.mkdir(parents=True, exist_ok=True)
+
+    # -- creating ------------------------------------------------------------------------------
+    def create_version(
+        self,
+        map_name: str,
+        images: Sequence[tuple[str, bytes]],
+        place_names: Sequence[str] | None = None,
+    ) -> VersionInfo:
+        """Store a new version of ``map_name`` from ``(filename, bytes)`` pairs in route order.
+
+        Every image is decoded and checked first; any problem raises :class:`InvalidUpload` naming
+        the file, and nothing is stored. ``place_names`` defaults to the file names. Returns the new
+        version, status ``created``.
+        """
+        _check_map_name(map_name, InvalidUpload)
+        if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
+            raise InvalidUpload("images must be a sequence of (filename, bytes) pairs")
+        if len(images) < MIN_PLACES:
+            raise InvalidUpload(f"a map needs at least {MIN_PLACES} reference images, got {len(images)}")
+        files: list[tuple[str, bytes]] = []
+        digests: list[str] = []
+        for i, item in enumerate(images):
+            filename, data = _check_upload_item(i, item)
+            try:
+                decode_image(data, what=f"image {i} ({filename!r})")
+            except ImageError as err:
+                raise InvalidUpload(str(err)) from err
+            files.append((filename, data))
+            digests.append(hashlib.sha256(data).hexdigest())
+        names = _check_place_names([f for f, _ in files] if place_names is None else place_names, len(files))
+
+        staging, lock_fd = self._new_staging(map_name)
+        try:
+            refs = staging / "references"
+            refs.mkdir()
+            digits = max(6, len(str(len(files) - 1)))
+            for i, (filename, data) in enumerate(files):
+                _write_file(refs / f"{i:0{digits}d}{_extension(filename, data)}", data)
+            _fsync_dir(refs)
+            _write_file(staging / "places.json", json.dumps({"names": names}, indent=1).encode())
+            with self._map_lock(map_name):
+                version = self._next_version(map_name)
+                final = self._maps / map_name / f"v{version}"
+                info = VersionInfo(
+                    map=map_name, version=version, status="created", n_places=len(files), techniques={},
+                    references_sha256=_digest_of_digests(digests), created_at=_now(), ready_at=None,
+                    error=None, path=final,
+                )
+                _write_file(staging / "manifest.json", _manifest_bytes(info))
+                _fsync_dir(staging)
+                final.parent.mkdir(exist_ok=True)
+                os.rename(staging, final)  # the target cannot exist: numbers are allocated under the lock
+                _fsync_dir(final.parent)
+                self._record_last_version(map_name, version)
+            return info
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        finally:
+            os.close(lock_fd)
+
+    def _new_staging(self, map_name: str) -> tuple[Path, int]:
+        """A fresh staging folder ``tmp/create-...`` and the descriptor of the flock held on its
+        ``.lock``. The folder is set up under a dot-name and renamed, so recover() never sees a
+        ``create-`` folder whose lock was not yet taken."""
+        name = f"create-{map_name}-{os.getpid()}-{secrets.token_hex(4)}"
+        hidden = self._tmp / f".{name}"
+        hidden.mkdir()
+        lock_fd = _try_flock(hidden / ".lock")
+        assert lock_fd is not None  # a folder we have just made is ours alone
+        os.rename(hidden, self._tmp / name)
+        return self._tmp / name, lock_fd
+
+    # -- training ------------------------------------------------------------------------------
+    def train_version(
+        self,
+        map_name: str,
+        version: int,
+        techniques: Sequence[str] = DEFAULT_TECHNIQUES,
+        params: Mapping[str, Mapping[str, Any]] | None = None,
+        progress: ProgressCallback | None = None,
+        seed: int = 0,
+    ) -> VersionInfo:
+        """Fit ``techniques`` on the version's references, store their model files, mark it ready.
+
+        ``params`` gives constructor parameters per technique, e.g. ``{"region_drosonet":
+        {"epochs": 40, "lr": 0.005}}``; ``seed`` goes to every technique that takes one and is not
+        given one in ``params``. While running the status is ``training``. On any exception,
+        including one raised by ``progress`` (cancellation, recorded as ``cancelled: ...``), the
+        version is marked ``failed`` with the error, no ``artifacts/`` is left, and the exception
+        propagates unchanged. A ready version, or one another process is training, raises
+        :class:`VersionConflict`; a failed one may be trained again.
+        """
+        unfitted = _build_techniques(techniques, params, seed)
+        vdir = self._version_dir(map_name, version)
+        lock_fd = _try_flock(vdir / ".lock")
+        if lock_fd is None:
+            raise VersionConflict(f"map '{map_name}' v{version} is being trained by another process")
+        try:
+            info = self._read_info(vdir)
+            if info.status == "ready":
+                raise VersionConflict(f"map '{map_name}' v{version} is ready; a ready version is immutable")
+            self._clear_artifacts(vdir)  # leftovers of a training that died (we hold the lock)
+            info = replace(
+                info, status="training", techniques={}, ready_at=None, error=None,
+                trainer={"pid": os.getpid(), "host": socket.gethostname(), "started_at": _now()},
+            )
+            self._write_info(info)
+            report = _ProgressReporter(progress)
+            staging = vdir / f"artifacts.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+            try:
+                records = self._fit_all(info, unfitted, staging, report)
+                report(1.0 - _COMMIT_SHARE, "commit", "publishing the model files")
+                _fsync_tree(staging)
+                os.rename(staging, vdir / "artifacts")
+                _fsync_dir(vdir)
+                info = replace(info, status="ready", techniques=records, ready_at=_now(), error=None)
+                self._write_info(info)
+            except BaseException as exc:
+                shutil.rmtree(staging, ignore_errors=True)
+                if report.raised(exc):
+                    error = f"cancelled: {exc}" if str(exc) else "cancelled"
+                else:
+                    error = _describe(exc)
+                try:
+                    self._clear_artifacts(vdir)
+                    self._write_info(replace(info, status="failed", techniques={}, ready_at=None, error=error))
+                except OSError:
+                    pass  # the lock is released below: recover() will mark it failed
+                raise
+            try:
+                report(1.0, "ready", f"{len(records)} technique(s) trained")
+            except Exception:
+                pass  # a cancellation arriving now is too late: the version is ready
+            return info
+        finally:
+            os.close(lock_fd)
+
+    def _fit_all(
+        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: "_ProgressReporter"
+    ) -> dict[str, TechniqueRecord]:
+        report(0.0, "references", f"decoding {info.n_places} reference images")
+        references = self.load_references(info.map, info.version)
+        if len(references) != info.n_places:
+            raise StoreError(f"{info.path}: {len(references)} reference files, the manifest records {info.n_places}")
+        staging.mkdir()
+        weights = [_FIT_WEIGHTS.get(name, 1.0) for name in unfitted]
+        span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
+        start = _REFERENCES_SHARE
+        records: dict[str, TechniqueRecord] = {}
+        for (name, tech), weight in zip(unfitted.items(), weights):
+            share = span * weight / sum(weights)
+            stage = f"fit:{name}"
+            report(start, stage, f"fitting {name} on {info.n_places} places")
+            t0 = time.perf_counter()
+            tech.fit(references, progress=_technique_progress(report, stage, start, share))
+            fit_seconds = time.perf_counter() - t0
+            saved = save_technique(tech, staging / name)
+            records[name] = TechniqueRecord(
+                params=tech.params(), sha256=saved["sha256"], bytes=saved["bytes"], fit_seconds=round(fit_seconds, 3)
+            )
+            start += share
+            report(start, stage, f"{name} fitted in {fit_seconds:.1f} s ({saved['bytes']} bytes)")
+        return records
+
+    # -- reading -------------------------------------------------------------------------------
+    def list_maps(self) -> list[str]:
+        """Names of the maps that have at least one version, sorted."""
+        return sorted(
+            p.name for p in self._maps.iterdir()
+            if p.is_dir() and MAP_NAME_PATTERN.match(p.name) and any(self._version_dirs(p.name))
+        )
+
+    def versions(self, map_name: str) -> list[VersionInfo]:
+        """Every version of the map, oldest first. A version whose manifest cannot be read is
+        reported as ``failed`` with the reason, so one damaged version does not hide the others."""
+        dirs = sorted(self._version_dirs(map_name))
+        if not dirs:
+            raise MapNotFound(f"no map named '{map_name}'")
+        out = []
+        for version, vdir in dirs:
+            try:
+                out.append(self._read_info(vdir))
+            except StoreError as err:
+                out.append(VersionInfo(
+                    map=map_name, version=version, status="failed", n_places=0, techniques={},
+                    references_sha256="", created_at="", ready_at=None, error=str(err), path=vdir,
+                ))
+        return out
+
+    def version_info(self, map_name: str, version: int | None = None) -> VersionInfo:
+        """The given version (any status), or with ``version=None`` the latest ready one."""
+        if version is not None:
+            return self._read_info(self._version_dir(map_name, version))
+        infos = self.versions(map_name)
+        ready = [v for v in infos if v.ready]
+        if not ready:
+            latest = infos[-1]
+            raise VersionNotReady(
+                f"map '{map_name}' has no ready version (latest: v{latest.version}, {latest.status})"
+            )
+        return ready[-1]
+
+    def reference_paths(self, map_name: str, version: int) -> list[Path]:
+        """The stored reference image files of a version, in route order."""
+        refs = self._version_dir(map_name, version) / "references"
+        return sorted((p for p in refs.iterdir() if p.is_file()), key=lambda p: p.name)
+
+    def load_references(self, map_name: str, version: int) -> list[np.ndarray]:
+        """The decoded reference images of a version (grayscale or BGR uint8), in route order."""
+        return [decode_image(p.read_bytes(), what=str(p)) for p in self.reference_paths(map_name, version)]
+
+    def place_names(self, map_name: str, version: int) -> list[str]:
+        """One name per place, in route order."""
+        path = self._version_dir(map_name, version) / "places.json"
+        try:
+            names = json.loads(path.read_text())["names"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise StoreError(f"{path}: unreadable place names ({err})") from err
+        return [str(n) for n in names]
+
+    def artifact_path(self, map_name: str, version: int, technique: str) -> Path:
+        """Where a technique's model file lives (``<path>.safetensors`` + ``<path>.json``)."""
+        return self._version_dir(map_name, version) / "artifacts" / technique
+
+    def load_artifact(self, map_name: str, version: int, technique: str) -> Technique:
+        """Load one trained technique of a ready version.
+
+        The model file's own manifest must record the checksum the version manifest records (a
+        file swapped for another, even a valid one, is refused); then
+        :func:`~service.vpr.artifacts.load_technique` checks the bytes against it, the technique
+        name and N. Raises :class:`VersionNotReady`, :class:`StoreError` for a technique the
+        version lacks, or :class:`~service.vpr.artifacts.ModelFileError`.
+        """
+        info = self.version_info(map_name, version)
+        if not info.ready:
+            raise VersionNotReady(f"map '{map_name}' v{version} is {info.status}, not ready")
+        record = info.techniques.get(technique)
+        if record is None:
+            raise StoreError(
+                f"map '{map_name}' v{version} has no '{technique}' model (it has: {', '.join(info.techniques) or 'none'})"
+            )
+        path = self.artifact_path(map_name, version, technique)
+        file_manifest = read_manifest(path)
+        if file_manifest["sha256"] != record.sha256 or file_manifest["bytes"] != record.bytes:
+            raise ModelFileError(f"{path}.safetensors: does not match the checksum recorded in {info.path / 'manifest.json'}")
+        return load_technique(path, expect_technique=technique, expect_n_places=info.n_places)
+
+    def verify(self, map_name: str, version: int) -> list[str]:
+        """Check a version's files against its manifest; returns the problems found (empty = intact).
+
+        Checks the reference files (count and ``references_sha256``), the place names (count), and
+        for every technique the manifest records: its model file's size and SHA-256, and that the
+        model file's own manifest is present and records the same checksum.
+        """
+        info = self.version_info(map_name, version)
+        problems: list[str] = []
+        paths = self.reference_paths(map_name, version)
+        if len(paths) != info.n_places:
+            problems.append(f"{len(paths)} reference files, the manifest records {info.n_places}")
+        if _digest_of_digests([_sha256_file(p) for p in paths]) != info.references_sha256:
+            problems.append("the reference images do not match references_sha256")
+        try:
+            if len(self.place_names(map_name, version)) != info.n_places:
+                problems.append(f"places.json does not hold {info.n_places} names")
+        except StoreError as err:
+            problems.append(str(err))
+        for name, record in info.techniques.items():
+            path = self.artifact_path(map_name, version, name)
+            tensors = path.with_name(name + ".safetensors")
+            if not tensors.is_file():
+                problems.append(f"{name}: model file {tensors.name} is missing")
+                continue
+            if tensors.stat().st_size != record.bytes:
+                problems.append(f"{name}: {tensors.stat().st_size} bytes, the manifest records {record.bytes}")
+            elif _sha256_file(tensors) != record.sha256:
+                problems.append(f"{name}: checksum mismatch (the model file is corrupt)")
+            try:
+                if read_manifest(path)["sha256"] != record.sha256:
+                    problems.append(f"{name}: {name}.json records another checksum than the version manifest")
+            except ModelFileError as err:
+                problems.append(f"{name}: {err}")
+        if info.ready and not info.techniques:
+            problems.append("ready but no technique recorded")
+        return problems
+
+    # -- deleting ------------------------------------------------------------------------------
+    def delete_version(self, map_name: str, version: int) -> None:
+        """Remove one version (VersionConflict while it is being trained). Its number is not reused."""
+        with self._map_lock(map_name):
+            vdir = self._version_dir(map_name, version)
+            lock_fd = _try_flock(vdir / ".lock")
+            if lock_fd is None:
+                raise VersionConflict(f"map '{map_name}' v{version} is being trained; cancel the training first")
+            try:
+                doomed = self._tmp / f"deleted-{map_name}-v{version}-{secrets.token_hex(4)}"
+                os.rename(vdir, doomed)  # disappears atomically for readers
+            finally:
+                os.close(lock_fd)
+            _remove_empty_dir(self._maps / map_name)
+        shutil.rmtree(doomed, ignore_errors=True)
+
+    def delete_map(self, map_name: str) -> None:
+        """Remove a map and all its versions (VersionConflict while one is being trained). Its
+        version numbers are not reused should a map of the same name be created again."""
+        with self._map_lock(map_name):
+            dirs = list(self._version_dirs(map_name))
+            if not dirs:
+                raise MapNotFound(f"no map named '{map_name}'")
+            fds: list[int] = []
+            try:
+                for version, vdir in dirs:
+                    fd = _try_flock(vdir / ".lock")
+                    if fd is None:
+                        raise VersionConflict(f"map '{map_name}' v{version} is being trained; cancel the training first")
+                    fds.append(fd)
+                doomed = self._tmp / f"deleted-{map_name}-{secrets.token_hex(4)}"
+                os.rename(self._maps / map_name, doomed)
+            finally:
+                for fd in fds:
+                    os.close(fd)
+        shutil.rmtree(doomed, ignore_errors=True)
+
+    # -- recovery ------------------------------------------------------------------------------
+    def recover(self) -> RecoveryReport:
+        """Clean up after processes that died: call at start-up (safe while other processes work).
+
+        Versions left ``training`` whose lock nobody holds are marked ``failed``; staging folders
+        of dead creators and trainers, half-deleted versions and stray manifest temporaries are
+        removed. Anything a live process holds a lock on is left alone.
+        """
+        report = RecoveryReport()
+        for entry in sorted(self._tmp.iterdir()):
+            if entry.name.startswith("create-"):
+                fd = _try_flock(entry / ".lock")
+                if fd is None:
+                    continue  # its creator is still writing
+                shutil.rmtree(entry, ignore_errors=True)
+                os.close(fd)
+                report.removed.append(entry)
+            elif entry.name.startswith("deleted-"):
+                shutil.rmtree(entry, ignore_errors=True)
+                report.removed.append(entry)
+        for map_dir in sorted(p for p in self._maps.iterdir() if p.is_dir()):
+            for version, vdir in sorted(self._version_dirs(map_dir.name)):
+                fd = _try_flock(vdir / ".lock")
+                if fd is None:
+                    continue  # being trained right now
+                try:
+                    try:
+                        info: VersionInfo | None = self._read_info(vdir)
+                    except StoreError:
+                        info = None  # reported as failed by versions(); left for an operator to look at
+                    # artifacts/ counts only once the manifest says ready (a trainer that died
+                    # between publishing it and writing the manifest leaves it behind)
+                    keep = info is None or info.status == "ready"
+                    report.removed.extend(self._clear_artifacts(vdir, keep_published=keep))
+                    if info is not None and info.status == "training":
+                        self._write_info(replace(
+                            info, status="failed", techniques={}, ready_at=None,
+                            error="training interrupted: the training process died",
+                        ))
+                        report.failed.append((map_dir.name, version))
+                finally:
+                    os.close(fd)
+            with self._map_lock(map_dir.name):
+                _remove_empty_dir(map_dir)
+        return report
+
+    # -- internals -----------------------------------------------------------------------------
+    def _version_dirs(self, map_name: str) -> Iterator[tuple[int, Path]]:
+        """(version, folder) of every version of a map, in no particular order."""
+        _check_map_name(map_name, MapNotFound)
+        map_dir = self._maps / map_name
+        if not map_dir.is_dir():
+            return
+        for entry in map_dir.iterdir():
+            m = re.fullmatch(r"v([1-9][0-9]*)", entry.name)
+            if m and entry.is_dir():
+                yield int(m.group(1)), entry
+
+    def _version_dir(self, map_name: str, version: int) -> Path:
+        """The folder of an existing version; MapNotFound / VersionNotFound otherwise."""
+        _check_map_name(map_name, MapNotFound)
+        if not (self._maps / map_name).is_dir():
+            raise MapNotFound(f"no map named '{map_name}'")
+        if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+            raise VersionNotFound(f"map '{map_name}' has no version {version!r} (versions are numbered from 1)")
+        vdir = self._maps / map_name / f"v{version}"
+        if not vdir.is_dir():
+            raise VersionNotFound(f"map '{map_name}' has no version {version}")
+        return vdir
+
+    def _read_info(self, vdir: Path) -> VersionInfo:
+        path = vdir / "manifest.json"
+        try:
+            return VersionInfo.from_manifest(json.loads(path.read_text()), vdir)
+        except FileNotFoundError as err:
+            if not vdir.is_dir():
+                raise VersionNotFound(f"{vdir}: no such version (deleted?)") from err
+            raise StoreError(f"{path}: manifest is missing") from err
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            raise StoreError(f"{path}: unreadable manifest ({err})") from err
+
+    def _write_info(self, info: VersionInfo) -> None:
+        _atomic_write(info.path / "manifest.json", _manifest_bytes(info))
+
+    def _clear_artifacts(self, vdir: Path, keep_published: bool = False) -> list[Path]:
+        """Remove artifact staging folders and manifest temporaries (and, unless
+        ``keep_published``, ``artifacts/`` itself); the caller holds the version lock."""
+        removed = []
+        for entry in vdir.iterdir():
+            stray = entry.name.startswith("artifacts.tmp-") or (
+                entry.name.startswith(".manifest.json.") and entry.name.endswith(".tmp")
+            )
+            if stray or (entry.name == "artifacts" and not keep_published):
+                if entry.name == "artifacts":  # vanish atomically, then delete
+                    moved = vdir / f"artifacts.tmp-stale-{secrets.token_hex(4)}"
+                    os.rename(entry, moved)
+                    entry = moved
+                if entry.is_dir():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink(missing_ok=True)
+                removed.append(entry)
+        return removed
+
+    @contextmanager
+    def _map_lock(self, map_name: str) -> Iterator[None]:
+        """Exclusive flock serialising version allocation and deletion within one map."""
+        fd = os.open(self._locks / f"{map_name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing releases the flock
+
+    def _next_version(self, map_name: str) -> int:
+        """max(existing, last issued) + 1; call under the map lock."""
+        last = 0
+        try:
+            last = int((self._locks / f"{map_name}.last").read_text().strip() or 0)
+        except (FileNotFoundError, ValueError):
+            pass
+        existing = max((v for v, _ in self._version_dirs(map_name)), default=0)
+        return max(last, existing) + 1
+
+    def _record_last_version(self, map_name: str, version: int) -> None:
+        _atomic_write(self._locks / f"{map_name}.last", f"{version}\n".encode())
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+class _ProgressReporter:
+    """Calls the user's progress callback and remembers an exception it raised (= cancellation)."""
+
+    def __init__(self, callback: ProgressCallback | None) -> None:
+        self._callback = callback
+        self._raised: BaseException | None = None
+
+    def __call__(self, fraction: float, stage: str, message: str) -> None:
+        if self._callback is None:
+            return
+        try:
+            self._callback(min(max(float(fraction), 0.0), 1.0), stage, message)
+        except BaseException as exc:
+            self._raised = exc
+            raise
+
+    def raised(self, exc: BaseException) -> bool:
+        """Whether ``exc`` is (or was caused by) an exception the callback raised."""
+        seen: BaseException | None = exc
+        while seen is not None:
+            if seen is self._raised:
+                return True
+            seen = seen.__cause__ or seen.__context__
+        return False
+
+
+def _technique_progress(
+    report: _ProgressReporter, stage: str, start: float, share: float
+) -> Callable[[Any, Any], None]:
+    """Adapt a technique's own progress calls to the store's overall fraction.
+
+    The techniques report in two ways: the DrosoNet family calls ``progress(fraction, message)``,
+    the baselines call ``progress(done, total)``; both are accepted.
+    """
+    def adapter(a: Any, b: Any) -> None:
+        if isinstance(b, str):
+            fraction, message = float(a), b
+        else:
+            fraction, message = (float(a) / float(b) if b else 1.0), f"{a}/{b}"
+        report(start + share * min(max(fraction, 0.0), 1.0), stage, message)
+
+    return adapter
+
+
+def _build_techniques(
+    names: Sequence[str], params: Mapping[str, Mapping[str, Any]] | None, seed: int
+) -> dict[str, Technique]:
+    """Unfitted techniques, validated before any state changes; InvalidParameters otherwise."""
+    if isinstance(names, str):
+        names = [names]
+    names = list(names)
+    if not names:
+        raise InvalidParameters("no technique to train")
+    if len(set(names)) != len(names):
+        raise InvalidParameters(f"techniques listed twice: {names}")
+    unknown = [n for n in names if n not in TECHNIQUE_NAMES]
+    if unknown:
+        raise InvalidParameters(f"unknown technique(s) {', '.join(unknown)} (known: {', '.join(TECHNIQUE_NAMES)})")
+    params = dict(params or {})
+    stray = [n for n in params if n not in names]
+    if stray:
+        raise InvalidParameters(f"parameters given for technique(s) not being trained: {', '.join(stray)}")
+    out: dict[str, Technique] = {}
+    for name in names:
+        p = params.get(name) or {}
+        if not isinstance(p, Mapping):
+            raise InvalidParameters(f"{name}: parameters must be a mapping, got {type(p).__name__}")
+        kwargs = dict(p)
+        if "seed" not in kwargs and _accepts_seed(technique_class(name)):
+            kwargs["seed"] = seed
+        try:
+            out[name] = make_technique(name, **kwargs)
+        except (TypeError, ValueError) as err:
+            raise InvalidParameters(f"{name}: invalid parameters {dict(p)}: {err}") from err
+    return out
+
+
+def _accepts_seed(cls: type) -> bool:
+    """Whether ``cls(seed=...)`` is accepted, following ``**kwargs`` up the class hierarchy."""
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(klass.__init__).parameters
+        if "seed" in parameters:
+            return True
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+            return False
+    return False
+
+
+def _check_map_name(name: object, error: type[StoreError]) -> None:
+    if not isinstance(name, str) or not MAP_NAME_PATTERN.match(name):
+        raise error(
+            f"invalid map name {name!r}: use 1 to 64 lower-case letters, digits, '_', '.' or '-', "
+            "starting with a letter or digit"
+        )
+
+
+def _check_upload_item(i: int, item: object) -> tuple[str, bytes]:
+    if not isinstance(item, (tuple, list)) or len(item) != 2:
+        raise InvalidUpload(f"image {i}: expected a (filename, bytes) pair")
+    filename, data = item
+    if not isinstance(filename, str) or not filename:
+        raise InvalidUpload(f"image {i}: the file name must be a non-empty string")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InvalidUpload(f"image {i} ({filename!r}): expected bytes, got {type(data).__name__}")
+    return filename, bytes(data)
+
+
+def _check_place_names(names: Sequence[str], n: int) -> list[str]:
+    if isinstance(names, str):
+        raise InvalidUpload("place_names must be a list of names, not a string")
+    names = list(names)
+    if len(names) != n:
+        raise InvalidUpload(f"{len(names)} place names for {n} images: give exactly one name per image")
+    for i, name in enumerate(names):
+        if not isinstance(name, str) or not name.strip():
+            raise InvalidUpload(f"place name {i}: must be a non-empty string, got {name!r}")
+        if len(name) > MAX_PLACE_NAME or any(ord(c) < 32 for c in name):
+            raise InvalidUpload(f"place name {i}: at most {MAX_PLACE_NAME} printable characters, got {name[:40]!r}...")
+    seen: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if name in seen:
+            raise InvalidUpload(f"place names must be unique: {name!r} names places {seen[name]} and {i}")
+        seen[name] = i
+    return names
+
+
+def _extension(filename: str, data: bytes) -> str:
+    """The stored file's extension: from the content where recognised, else the upload's own."""
+    for magic, ext in _MAGIC:
+        if data.startswith(magic):
+            return ext
+    suffix = Path(filename).suffix.lower()
+    return suffix if suffix in SUPPORTED_EXTENSIONS else ".img"
+
+
+def _digest_of_digests(digests: Sequence[str]) -> str:
+    """SHA-256 of the files' SHA-256 hex digests, one per line, in route order: the same as
+    ``sha256sum references/* | cut -c1-64 | sha256sum``."""
+    return hashlib.sha256("".join(d + "\n" for d in digests).encode()).hexdigest()
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _manifest_bytes(info: VersionInfo) -> bytes:
+    return (json.dumps(info.to_manifest(), indent=2, sort_keys=True) + "\n").encode()
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "xb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Replace ``path`` by ``data``: temporary file, fsync, rename, fsync of the folder."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        _write_file(tmp, data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: Path) -> None:
+    """fsync every file and folder under ``root`` (and ``root`` itself)."""
+    for folder, _dirs, files in os.walk(root):
+        for name in files:
+            fd = os.open(os.path.join(folder, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _fsync_dir(Path(folder))
+
+
+def _try_flock(path: Path) -> int | None:
+    """Open ``path`` (created if needed) and take an exclusive flock without waiting.
+
+    Returns the descriptor (close it to release) or None when someone else holds the lock. flock
+    locks belong to the open file, so two opens conflict even within one process.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as err:
+        os.close(fd)
+        if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            return None
+        raise
+    return fd
+
+
+def _remove_empty_dir(path: Path) -> None:
+    try:
+        path.rmdir()
+    except OSError:
+        pass  # not empty, or already gone
