@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import warnings
 import zipfile
 from typing import Any, Sequence
 
@@ -74,7 +75,10 @@ class _TorchScriptRunner:
 
         self._torch = torch
         try:
-            self._module = torch.jit.load(io.BytesIO(blob), map_location="cpu")
+            with warnings.catch_warnings():
+                # torch >= 2.9 deprecates TorchScript in favour of torch.export; it still loads
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._module = torch.jit.load(io.BytesIO(blob), map_location="cpu")
         except Exception as exc:
             raise CNNModelError(f"{path}: not a loadable TorchScript model ({type(exc).__name__}: {exc})") from exc
         self._module.eval()

@@ -14,7 +14,9 @@ Descriptor (every image, reference or query):
    both are reproduced by default (``magnitude="vprbench"``); ``magnitude="l2"`` uses
    ``sqrt(gx^2 + gy^2)`` instead;
 4. 32 x 32 cells of 16x16 pixels, 8 signed orientation bins of 45 degrees: each pixel's magnitude is
-   split linearly between the two bins whose centres (0, 45, ..., 315 degrees) bracket its angle;
+   split linearly between the two bins whose centres (0, 45, ..., 315 degrees) bracket its angle (an
+   angle of exactly 360, which ``cv2.phase`` returns for a tiny negative gy, counts as 0 degrees;
+   hog.pyx sends it to bin 7 -- a few pixels per image, a change of a few 1e-3 in a block value);
 5. 31 x 31 = 961 blocks of 2x2 cells at a one-cell stride, each the 32 values
    ``[cell(i, j), cell(i, j+1), cell(i+1, j), cell(i+1, j+1)]``, L2-normalised (a zero block stays zero).
 
@@ -36,11 +38,22 @@ count.
 Encoded query layout: a (961, 33) float32 array per image -- columns 0..31 the region descriptors,
 column 32 the goodness (1.0 or 0.0) -- so a batch is one (Q, 961, 33) array.
 
-Cost: matching is 961 x 961 x 32 multiply-adds per good-region fraction per reference (about
-59 MFLOP for a full query), done as one matrix product per reference with ``torch.mm`` (about
-0.6 ms per reference on one core at full goodness; the product block is at most ``max_rows`` x 961
-floats, so memory is bounded whatever N and the batch size). A map stores 961 x 32 float32 values =
-123 kB per place.
+Cost: a query's good regions (G of 961) against one reference are G x 961 x 32 multiply-adds (59 MFLOP
+when all count), done as ``torch.matmul`` of the stacked good regions of all queries in the batch
+against REF_BATCH references at a time, then a max over the reference regions. About 0.6 ms per
+reference per full query on one idle core (AVX-512), so ~0.4 s per query at N = 1000 with Nordland's
+~65% good regions. Memory stays bounded whatever N and the batch: the live product is at most
+``max_rows`` x REF_BATCH x 961 floats and the maxima buffer REF_CHUNK_BYTES. A map stores 961 x 32
+float32 values = 123 kB per place.
+
+Threads: the products are small (~5 ms each), and torch's intra-op thread pool makes them *slower*
+when the machine's cores are busy -- measured 4 to 10x slower with 2 threads than with 1 while other
+processes used the second core. Serve CoHOG with ``torch.set_num_threads(1)`` and parallelise across
+queries; the benchmark and the CI test do so. (This module does not change the process-wide setting.)
+
+Measured on the Nordland dev data (winter vs summer, tolerance 1): places 1000..1099 R@1 0.24 (HOG
+0.73 on the same places); ``magnitude="l2"`` 0.25, entropy threshold 0 (every region counts) 0.20.
+The full dev-block figure is in ``benchmarks/results/baselines_nordland.json``.
 """
 from __future__ import annotations
 
@@ -64,7 +77,8 @@ DEPTH = 4 * BINS  # 32 values per region
 ENTROPY_SIZE = 100
 ENTROPY_RADIUS = 5
 ENTROPY_THRESHOLD = 0.4
-DEFAULT_MAX_ROWS = 2048
+DEFAULT_MAX_ROWS = 1024
+REF_BATCH = 4  # references per matrix product (measured best on one core: 1.04 ms/ref against 1.2 for 1)
 REF_CHUNK_BYTES = 4 * 2**20  # bound on the buffer of per-reference maxima
 MAGNITUDES = ("vprbench", "l2")
 
@@ -229,22 +243,24 @@ class CoHOG(Technique):
         counts = np.array([g.size for g in goods], dtype=np.float64)
         sums = np.zeros((n_q, n), dtype=np.float64)
         refs = torch.from_numpy(self._refs_t)
-        ref_step = max(1, REF_CHUNK_BYTES // (4 * min(self.max_rows, rows.shape[0])))
         with torch.inference_mode():
-            # Row blocks of at most max_rows query regions x reference chunks: the live product is
-            # max_rows x 961 floats and the per-chunk maxima ref_step x max_rows floats.
+            # Row blocks of at most max_rows query regions; each product takes REF_BATCH references,
+            # so the live product is max_rows x REF_BATCH x 961 floats (16 MB at the defaults) and
+            # the per-reference maxima are reduced to per-query sums every ref_chunk references.
             for r0 in range(0, rows.shape[0], self.max_rows):
                 block = torch.from_numpy(rows[r0:r0 + self.max_rows])
                 m = block.shape[0]
-                own = owner[r0:r0 + m]
+                own = owner[r0:r0 + m]  # ascending, so each query's rows are one run
                 starts = np.concatenate([[0], np.flatnonzero(np.diff(own)) + 1])
-                best = torch.empty((min(ref_step, n), m), dtype=torch.float32)
-                for c0 in range(0, n, ref_step):
-                    c1 = min(n, c0 + ref_step)
-                    for j in range(c0, c1):
-                        torch.amax(torch.mm(block, refs[j]), dim=1, out=best[j - c0])
-                    b = best[:c1 - c0].numpy()
-                    sums[own[starts], c0:c1] += np.add.reduceat(b, starts, axis=1, dtype=np.float64).T
+                ref_chunk = max(REF_BATCH, REF_CHUNK_BYTES // (4 * m) // REF_BATCH * REF_BATCH)
+                best = torch.empty((min(ref_chunk, n), m), dtype=torch.float32)
+                for c0 in range(0, n, ref_chunk):
+                    c1 = min(n, c0 + ref_chunk)
+                    for b0 in range(c0, c1, REF_BATCH):
+                        b1 = min(c1, b0 + REF_BATCH)
+                        torch.amax(torch.matmul(block, refs[b0:b1]), dim=2, out=best[b0 - c0:b1 - c0])
+                    part = np.add.reduceat(best[:c1 - c0].numpy(), starts, axis=1, dtype=np.float64)
+                    sums[own[starts], c0:c1] += part.T
         return as_similarity(sums / counts[:, None])
 
     # -- persistence ---------------------------------------------------------------------------

@@ -14,17 +14,27 @@ Decisions recorded here:
 
 - A flat patch (standard deviation below ``1e-6`` grey levels, e.g. a black tunnel frame) becomes all
   zeros rather than NaN.
+- ``mode="minmax"`` offers OpenSeqSLAM's other normalisation (``normalization.mode = 0``: each patch
+  stretched linearly to [0, 1], a flat patch to zeros), because it measured much better on Nordland.
 - OpenSeqSLAM rounds the normalised patches back to integers around 127 (``127 + round(z)``), which
   quantises z-scores to whole units; we keep them as float32. The population standard deviation is
   used (MATLAB's ``std`` uses N - 1): that scales every value by the same constant and changes no ranking.
-- Matching is vectorised over queries and references and chunked over references so that the
-  (queries x references x 2048) difference block stays below ``chunk_bytes``.
+- Measured on the Nordland dev block (places 1000..1999, winter queries against the summer map,
+  tolerance 1, single-frame R@1): z-score 8x8 (the default) 0.118; the same rounded as OpenSeqSLAM does
+  0.086; min-max 8x8 0.314; z-score 16x16 0.202; raw grey levels without normalisation 0.045.
+  ALGORITHMS.md quotes 0.22 for "SAD"; no 8x8 z-score variant tried here reproduces it. The default
+  stays the specified z-score; the better ``minmax`` mode is available (a decision for the sequence
+  layer's owners, who consume these vectors).
+- Matching is vectorised over queries and references with ``torch.cdist(p=1)`` (no
+  queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
+  2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
 """
 from __future__ import annotations
 
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 
 from ..images import check_image, resize_gray
 from .base import Technique, as_similarity, require
@@ -33,23 +43,34 @@ SIZE = (64, 32)  # (width, height)
 PATCH = 8
 DIM = SIZE[0] * SIZE[1]
 FLAT_STD = 1e-6
-DEFAULT_CHUNK_BYTES = 32 * 2**20
+DEFAULT_CHUNK = 4096  # references per cdist call
 
 
-def patch_normalise(gray: np.ndarray, patch: int = PATCH) -> np.ndarray:
-    """(..., H, W) grayscale -> float32, each ``patch`` x ``patch`` block to zero mean, unit std.
+MODES = ("zscore", "minmax")
 
+
+def patch_normalise(gray: np.ndarray, patch: int = PATCH, mode: str = "zscore") -> np.ndarray:
+    """(..., H, W) grayscale -> float32, every ``patch`` x ``patch`` block normalised on its own.
+
+    ``zscore``: zero mean, unit (population) standard deviation; ``minmax``: linearly onto [0, 1].
     H and W must be multiples of ``patch``. Flat blocks become zeros.
     """
+    if mode not in MODES:
+        raise ValueError(f"patch normalisation mode must be one of {MODES}, got {mode!r}")
     x = np.asarray(gray, dtype=np.float32)
     *lead, h, w = x.shape
     if h % patch or w % patch:
         raise ValueError(f"image size {w}x{h} is not a multiple of the patch side {patch}")
     blocks = x.reshape(*lead, h // patch, patch, w // patch, patch)
-    mean = blocks.mean(axis=(-3, -1), keepdims=True)
-    centred = blocks - mean
-    std = np.sqrt((centred * centred).mean(axis=(-3, -1), keepdims=True))
-    out = np.divide(centred, std, out=np.zeros_like(centred), where=std > FLAT_STD)
+    axes = (-3, -1)
+    if mode == "zscore":
+        shifted = blocks - blocks.mean(axis=axes, keepdims=True)
+        scale = np.sqrt((shifted * shifted).mean(axis=axes, keepdims=True))
+    else:
+        low = blocks.min(axis=axes, keepdims=True)
+        shifted = blocks - low
+        scale = blocks.max(axis=axes, keepdims=True) - low
+    out = np.divide(shifted, scale, out=np.zeros_like(shifted), where=scale > FLAT_STD)
     return out.reshape(*lead, h, w)
 
 
@@ -58,11 +79,14 @@ class SAD(Technique):
 
     name = "sad"
 
-    def __init__(self, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> None:
+    def __init__(self, mode: str = "zscore", chunk: int = DEFAULT_CHUNK) -> None:
         super().__init__()
-        if int(chunk_bytes) < DIM * 4:
-            raise ValueError(f"chunk_bytes must be at least {DIM * 4}")
-        self.chunk_bytes = int(chunk_bytes)
+        if mode not in MODES:
+            raise ValueError(f"sad: mode must be one of {MODES}, got {mode!r}")
+        if int(chunk) < 1:
+            raise ValueError("sad: chunk must be >= 1")
+        self.mode = mode
+        self.chunk = int(chunk)
         self._refs: np.ndarray | None = None  # (N, 2048) float32
 
     def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
@@ -70,7 +94,7 @@ class SAD(Technique):
         if len(images) == 0:
             return np.empty((0, DIM), dtype=np.float32)
         thumbs = np.stack([resize_gray(check_image(im), SIZE) for im in images])
-        return patch_normalise(thumbs).reshape(len(images), DIM)
+        return patch_normalise(thumbs, PATCH, self.mode).reshape(len(images), DIM)
 
     def _fit(self, references: list[np.ndarray], progress) -> None:
         self._refs = self.encode_batch(references)
@@ -78,23 +102,18 @@ class SAD(Technique):
             progress(len(references), len(references))
 
     def match_batch(self, encoded: Any) -> np.ndarray:
-        """(Q, N) similarities ``-mean|q - r|``, chunked over references."""
+        """(Q, N) similarities ``-mean|q - r|``: ``torch.cdist(p=1)`` over chunks of references."""
         refs = self._fitted_refs()
         q = np.asarray(encoded)
         if q.ndim != 2 or q.shape[1] != DIM:
             raise ValueError(f"sad: encoded queries must have shape (Q, {DIM}), got {q.shape}")
-        q = q.astype(np.float32, copy=False)
-        n = refs.shape[0]
-        out = np.empty((q.shape[0], n), dtype=np.float32)
-        # Bound the (queries, refs, 2048) float32 block: chunk queries too if one query x all refs is large.
-        per_ref = DIM * 4
-        q_step = max(1, min(q.shape[0], self.chunk_bytes // (per_ref * min(n, 64))))
-        for q0 in range(0, q.shape[0], q_step):
-            qb = q[q0:q0 + q_step]
-            r_step = max(1, self.chunk_bytes // (per_ref * qb.shape[0]))
-            for r0 in range(0, n, r_step):
-                diff = np.abs(qb[:, None, :] - refs[None, r0:r0 + r_step, :])
-                out[q0:q0 + q_step, r0:r0 + r_step] = -diff.mean(axis=2)
+        q = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))
+        out = np.empty((q.shape[0], refs.shape[0]), dtype=np.float32)
+        with torch.inference_mode():
+            for r0 in range(0, refs.shape[0], self.chunk):
+                block = torch.from_numpy(refs[r0:r0 + self.chunk])
+                out[:, r0:r0 + self.chunk] = torch.cdist(q, block, p=1).numpy()
+        out *= np.float32(-1.0 / DIM)
         return as_similarity(out)
 
     def _fitted_refs(self) -> np.ndarray:
@@ -103,10 +122,11 @@ class SAD(Technique):
         return self._refs
 
     def params(self) -> dict[str, Any]:
-        return {"chunk_bytes": self.chunk_bytes}
+        return {"mode": self.mode, "chunk": self.chunk}
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"thumbnails": self._fitted_refs()}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
-        self._refs = require(arrays, "thumbnails", (n_places, DIM), np.float32)
+        # a writable copy: safetensors hands out read-only buffers, which torch.from_numpy warns about
+        self._refs = np.array(require(arrays, "thumbnails", (n_places, DIM), np.float32))
