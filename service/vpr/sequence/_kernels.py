@@ -119,7 +119,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     takes them with numpy's argpartition, faster than a heap here); for a constant vector they are
     replaced. Returns 0 (normal), 1 (constant vector, candidates from the
     previous frame) or 2 (constant vector, no usable history). ``stats`` receives
-    [match, theta_m, n_frames, standing, margin, std(theta)]; ``ranked_out`` the top candidates."""
+    [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates."""
     N = v.shape[0]
     F1 = F + 1
     slot = t % F1
@@ -254,4 +254,9 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
     stats[4] = th_m - far
     stats[5] = tsd
+    # the current frame's own term (f = 0) of theta_m
+    if degenerate:
+        stats[6] = 0.0
+    else:
+        stats[6] = (float(_window_max(raw[p, slot], best, W, N)) - m_) / sd_
     return flags

@@ -70,6 +70,7 @@ DEFAULT_F = 25
 DEFAULT_E = 0.7
 DEFAULT_W = 3
 DEFAULT_P = 0.01
+ERRORS = ("theta", "current")
 
 
 class AMuSIC:
@@ -81,7 +82,7 @@ class AMuSIC:
                  f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
                  rule: str = DEFAULT_RULE, confidence: str = "theta", refine: bool = False,
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
-                 budget_ms: float | None = None, **reliability: Any) -> None:
+                 budget_ms: float | None = None, error: str = "theta", **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:
@@ -94,6 +95,9 @@ class AMuSIC:
             raise ValueError(f"E must be in (0, 1], got {e}")
         if not 0.0 < float(p) < 1.0:
             raise ValueError(f"P must be in (0, 1), got {p}")
+        if error not in ERRORS:
+            raise ValueError(f"unknown error {error!r}; choose one of {ERRORS}")
+        self.error = error
         self.techniques = self._music.techniques
         self.n_places = self._music.n_places
         self.E = float(e)
@@ -119,7 +123,8 @@ class AMuSIC:
 
     @property
     def params(self) -> dict[str, Any]:
-        return {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms}
+        return {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms,
+                "error": self.error}
 
     def _check_cost(self, name: str, ms: float) -> None:
         if name not in self.techniques:
@@ -177,7 +182,10 @@ class AMuSIC:
         ev = self._music.evaluate(vectors, running)
         reliable = self._music.judge(ev)
         F = self.F
-        errors = {t: -th / (F + 1) for t, th in ev.theta_m.items()}  # epsilon (gap-filling 1)
+        if self.error == "theta":  # epsilon (gap-filling 1)
+            errors = {t: -th / (F + 1) for t, th in ev.theta_m.items()}
+        else:
+            errors = {t: -c for t, c in ev.current.items()}
         notes = list(ev.notes)
         if selecting:
             self._sel_seen += 1

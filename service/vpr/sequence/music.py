@@ -60,7 +60,7 @@ CONFIDENCES = ("theta", "score")
 RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 
 #: measured on corridor (HOG, CoHOG, CALC, NetVLAD) and Nordland dev (HOG, SAD); see benchmarks/
-DEFAULT_RULE = "standing"
+DEFAULT_RULE = "zmargin"
 #: default reliability flag
 DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": 2,
                        "reliable_frames": 2}
@@ -79,6 +79,7 @@ class Evaluation:
     notes: tuple[str, ...]
     scores: dict[str, float] = field(default_factory=dict)
     theta_m: dict[str, float] = field(default_factory=dict)
+    current: dict[str, float] = field(default_factory=dict)
     standing: float = 0.0
     margin: float = 0.0
 
@@ -210,7 +211,8 @@ class MuSIC:
         return Evaluation(t, name, int(out.match[c]), conf, pad_ranked(out.ranked[c]), tuple(failed),
                           tuple(notes), {nm: float(s) for nm, s in zip(names, score)},
                           {nm: float(s) for nm, s in zip(names, out.theta_m)},
-                          float(out.standing[c]), float(out.margin[c] / n[c]))
+                          {nm: float(s) for nm, s in zip(names, out.current)},
+                          standing=float(out.standing[c]), margin=float(out.margin[c] / n[c]))
 
     def judge(self, ev: Evaluation) -> bool:
         """The reliability flag of one evaluated frame (updates the agreement run)."""

@@ -79,6 +79,7 @@ class SICFrame:
     informative: np.ndarray    # (P,) False for a constant vector with no usable history
     degenerate: np.ndarray     # (P,) True for a constant vector
     theta_sd: np.ndarray       # (P,) std of theta over the K candidates
+    current: np.ndarray        # (P,) the current frame's own term (f = 0) of theta_m
 
 
 class SICBank:
@@ -126,7 +127,7 @@ class SICBank:
         # per-frame scratch and outputs (not state)
         self._cand = np.empty(self.K, dtype=np.int64)
         self._theta = np.empty(self.K)
-        self._stats = np.empty((T, 6))
+        self._stats = np.empty((T, 7))
         self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
         self._flags = np.empty(T, dtype=np.int64)
 
@@ -175,7 +176,7 @@ class SICBank:
             ranked = ranked.copy()
         return SICFrame(np.asarray(present, dtype=np.int64), match, stats[:, 1].copy(),
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
-                        ranked, flags != 2, degenerate, stats[:, 5].copy())
+                        ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
 
     def _finish_ranked(self, ranked: np.ndarray, match: np.ndarray, vectors,
                        degenerate: np.ndarray) -> np.ndarray:
