@@ -73,6 +73,7 @@ A-MuSIC chooses among."""
 
 MIN_PLACES = 2
 MAX_PLACE_NAME = 256
+MAX_DESCRIPTION = 2000
 MANIFEST_FORMAT = "vprloc-map-version"
 MANIFEST_VERSION = 1
 
@@ -156,6 +157,7 @@ class VersionInfo:
     error: str | None
     path: Path
     trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
+    description: str = ""  # free text given at creation
 
     @property
     def ready(self) -> bool:
@@ -178,6 +180,7 @@ class VersionInfo:
             "ready_at": self.ready_at,
             "error": self.error,
             "trainer": dict(self.trainer) if self.trainer is not None else None,
+            "description": self.description,
         }
 
     @classmethod
@@ -201,7 +204,7 @@ class VersionInfo:
             map=str(data["map"]), version=int(data["version"]), status=status, n_places=int(data["n_places"]),
             techniques=techniques, references_sha256=str(data["references_sha256"]),
             created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
-            path=path, trainer=data.get("trainer"),
+            path=path, trainer=data.get("trainer"), description=str(data.get("description") or ""),
         )
 
 
@@ -232,14 +235,17 @@ class ModelsStore:
         map_name: str,
         images: Sequence[tuple[str, bytes]],
         place_names: Sequence[str] | None = None,
+        description: str = "",
     ) -> VersionInfo:
         """Store a new version of ``map_name`` from ``(filename, bytes)`` pairs in route order.
 
         Every image is decoded and checked first; any problem raises :class:`InvalidUpload` naming
-        the file, and nothing is stored. ``place_names`` defaults to the file names. Returns the new
-        version, status ``created``.
+        the file, and nothing is stored. ``place_names`` defaults to the file names; ``description``
+        is free text kept in the manifest. Returns the new version, status ``created``.
         """
         _check_map_name(map_name, InvalidUpload)
+        if not isinstance(description, str) or len(description) > MAX_DESCRIPTION:
+            raise InvalidUpload(f"description must be a string of at most {MAX_DESCRIPTION} characters")
         if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
             raise InvalidUpload("images must be a sequence of (filename, bytes) pairs")
         if len(images) < MIN_PLACES:
@@ -271,7 +277,7 @@ class ModelsStore:
                 info = VersionInfo(
                     map=map_name, version=version, status="created", n_places=len(files), techniques={},
                     references_sha256=_digest_of_digests(digests), created_at=_now(), ready_at=None,
-                    error=None, path=final,
+                    error=None, path=final, description=description,
                 )
                 _write_file(staging / "manifest.json", _manifest_bytes(info))
                 _fsync_dir(staging)

@@ -186,6 +186,11 @@ class MapRegistry:
             raise VersionNotReady(f"map '{map_name}' has no ready version")
         first_error: Exception | None = None
         for info in reversed(candidates):
+            hit = self._cached(map_name, info.version)  # e.g. loaded before by an explicit get
+            if hit is not None:
+                if first_error is None:
+                    self._clear_error(map_name)
+                return hit
             try:
                 loaded = self._load_or_record(info, record=first_error is None)
             except Exception as err:
