@@ -123,7 +123,7 @@ def test_create_train_load_round_trip(store, upload, route):
     assert store.version_info("street").version == 1
     assert store.place_names("street", 1) == [name for name, _ in upload]
     decoded = store.load_references("street", 1)
-    assert all(np.array_equal(a, decode_image(d)) for a, (_, d) in zip(decoded, upload))
+    assert all(np.array_equal(a, decode_image(d)) for a, (_, d) in zip(decoded, upload, strict=True))
 
     loaded = MapRegistry(store).get("street")
     assert (loaded.map, loaded.version, loaded.n_places) == ("street", 1, 12)

@@ -184,7 +184,7 @@ class VersionInfo:
         }
 
     @classmethod
-    def from_manifest(cls, data: Mapping[str, Any], path: Path) -> "VersionInfo":
+    def from_manifest(cls, data: Mapping[str, Any], path: Path) -> VersionInfo:
         """Parse a manifest; ValueError/KeyError/TypeError when it is malformed."""
         if data.get("format", MANIFEST_FORMAT) != MANIFEST_FORMAT:
             raise ValueError(f"not a map version manifest (format {data.get('format')!r})")
@@ -282,9 +282,9 @@ class ModelsStore:
                 _write_file(staging / "manifest.json", _manifest_bytes(info))
                 _fsync_dir(staging)
                 final.parent.mkdir(exist_ok=True)
+                self._record_last_version(map_name, version)  # first: a failed rename only skips a number
                 os.rename(staging, final)  # the target cannot exist: numbers are allocated under the lock
                 _fsync_dir(final.parent)
-                self._record_last_version(map_name, version)
             return info
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
@@ -370,7 +370,7 @@ class ModelsStore:
             os.close(lock_fd)
 
     def _fit_all(
-        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: "_ProgressReporter"
+        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: _ProgressReporter
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
         references = self.load_references(info.map, info.version)
@@ -381,7 +381,8 @@ class ModelsStore:
         span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
         start = _REFERENCES_SHARE
         records: dict[str, TechniqueRecord] = {}
-        for (name, tech), weight in zip(unfitted.items(), weights):
+        for name, weight in zip(list(unfitted), weights, strict=True):
+            tech = unfitted.pop(name)  # dropped once saved: only one fitted technique in memory at a time
             share = span * weight / sum(weights)
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
@@ -471,12 +472,15 @@ class ModelsStore:
         record = info.techniques.get(technique)
         if record is None:
             raise StoreError(
-                f"map '{map_name}' v{version} has no '{technique}' model (it has: {', '.join(info.techniques) or 'none'})"
+                f"map '{map_name}' v{version} has no '{technique}' model "
+                f"(it has: {', '.join(info.techniques) or 'none'})"
             )
         path = self.artifact_path(map_name, version, technique)
         file_manifest = read_manifest(path)
         if file_manifest["sha256"] != record.sha256 or file_manifest["bytes"] != record.bytes:
-            raise ModelFileError(f"{path}.safetensors: does not match the checksum recorded in {info.path / 'manifest.json'}")
+            raise ModelFileError(
+                f"{path}.safetensors: does not match the checksum recorded in {info.path / 'manifest.json'}"
+            )
         return load_technique(path, expect_technique=technique, expect_n_places=info.n_places)
 
     def verify(self, map_name: str, version: int) -> list[str]:
@@ -545,7 +549,9 @@ class ModelsStore:
                 for version, vdir in dirs:
                     fd = _try_flock(vdir / ".lock")
                     if fd is None:
-                        raise VersionConflict(f"map '{map_name}' v{version} is being trained; cancel the training first")
+                        raise VersionConflict(
+                            f"map '{map_name}' v{version} is being trained; cancel the training first"
+                        )
                     fds.append(fd)
                 doomed = self._tmp / f"deleted-{map_name}-{secrets.token_hex(4)}"
                 os.rename(self._maps / map_name, doomed)
@@ -574,7 +580,7 @@ class ModelsStore:
             elif entry.name.startswith("deleted-"):
                 shutil.rmtree(entry, ignore_errors=True)
                 report.removed.append(entry)
-        for map_dir in sorted(p for p in self._maps.iterdir() if p.is_dir()):
+        for map_dir in sorted(p for p in self._maps.iterdir() if p.is_dir() and MAP_NAME_PATTERN.match(p.name)):
             for version, vdir in sorted(self._version_dirs(map_dir.name)):
                 fd = _try_flock(vdir / ".lock")
                 if fd is None:
@@ -766,7 +772,7 @@ def _accepts_seed(cls: type) -> bool:
     for klass in cls.__mro__:
         if "__init__" not in vars(klass):
             continue
-        parameters = inspect.signature(klass.__init__).parameters
+        parameters = inspect.signature(vars(klass)["__init__"]).parameters
         if "seed" in parameters:
             return True
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
