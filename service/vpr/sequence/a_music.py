@@ -51,6 +51,13 @@ Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
   budget: this is the price of the thesis's selection mechanism, and :meth:`planned_cost_ms` tells
   the caller what the next frame will cost.
 
+7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the default). It is a moving sum
+   over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
+   are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
+   frames at P = 0.01; Nordland dev: 11 against 4). ``error="current"`` uses only the current
+   frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
+   without the overlap -- and is part of the ``"tuned"`` preset.
+
 Reliability flag: as MuSIC's (``music.py``).
 """
 from __future__ import annotations
@@ -71,6 +78,15 @@ DEFAULT_E = 0.7
 DEFAULT_W = 3
 DEFAULT_P = 0.01
 ERRORS = ("theta", "current")
+#: parameter sets: Table 5.2 with the thesis's choice rule and ALGORITHMS.md's error, and ours,
+#: chosen by measurement (``benchmarks/sequence_corridor.py``, ``benchmarks/sequence_nordland.py``):
+#: W=1 because W=3 lets the match wander (Nordland dev R@1 0.56 -> 0.94), E=0.5 because on both
+#: data sets one or two techniques carry the route, error="current" because the thesis error
+#: triggers spurious re-selections (see ``ERRORS`` and ``test_sequence_a_music.py``).
+PRESETS = {
+    "thesis": {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "error": "theta"},
+    "tuned": {"k": 200, "f": 25, "w": 1, "e": 0.5, "p": 0.01, "rule": "zmargin", "error": "current"},
+}
 
 
 class AMuSIC:

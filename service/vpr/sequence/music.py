@@ -59,11 +59,24 @@ RULES = ("theta", "standing", "margin", "zmargin")
 CONFIDENCES = ("theta", "score")
 RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 
-#: measured on corridor (HOG, CoHOG, CALC, NetVLAD) and Nordland dev (HOG, SAD); see benchmarks/
+#: The default choice rule, by measurement (R@1, MuSIC K=200 W=1; ``benchmarks/sequence_corridor.py``
+#: and ``benchmarks/sequence_nordland.py``). Nordland dev, HOG + SAD, F=20: theta 0.842, standing
+#: 0.901, margin 0.918, zmargin 0.941 (HOG+SIC alone 0.927); F=25: 0.892 / 0.952 / 0.966 / 0.973
+#: (HOG+SIC 0.957). Corridor, four techniques: all four rules 1.000 at W=1. Between the two rules of
+#: ALGORITHMS.md, margin beat standing here (ALGORITHMS.md's quick test had them level).
 DEFAULT_RULE = "zmargin"
-#: default reliability flag
+#: The default reliability flag: the match agrees (within 2 places) with the sequence-predicted
+#: place on 5 frames in a row. Measured precision of the flagged matches (coverage in brackets),
+#: K=200 F=25 W=1, zmargin: Nordland dev MuSIC(hog,sad) 0.997 (0.92) against 0.973 for all matches,
+#: HOG+SIC 0.996 (0.85) against 0.957; corridor HOG+SIC 1.000 (0.87) against 0.910. Standing >= 2
+#: was less precise (0.977 / 0.981 / 0.934), margin-based flags covered far fewer frames.
 DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": 2,
-                       "reliable_frames": 2}
+                       "reliable_frames": 5}
+#: parameter sets: the thesis's (ch. 5.2.3) and ours, chosen by measurement on corridor and Nordland
+PRESETS = {
+    "thesis": {"k": 200, "f": 20, "w": 1, "rule": "theta"},
+    "tuned": {"k": 200, "f": 25, "w": 1, "rule": "zmargin"},
+}
 
 
 @dataclass

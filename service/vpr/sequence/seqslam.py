@@ -22,10 +22,12 @@ Decisions for the online setting (OpenSeqSLAM searches offline, with future fram
 - Each enhanced column is shifted so its minimum is 0 (OpenSeqSLAM shifts the whole matrix by its
   global minimum, which an online method cannot know); the shift adds the same constant to every
   full trajectory, so the argmin is unchanged and the uniqueness ratio stays in [0, 1].
-- A trajectory that leaves the map (n - floor(v j) < 0), and frames before the sequence start or on
-  which the technique failed, contribute no term; scores are *means* over the terms present (not
-  OpenSeqSLAM's infinite penalty), so the first places of the map and the first frames of a sequence
-  can still be matched.
+- Frames before the sequence start, or on which the technique failed, are left out of every
+  trajectory alike (the score is the mean over the frames present). A trajectory that leaves the map
+  (n - floor(v j) < 0) gets, for that frame, the frame's mean enhanced difference -- a neutral value
+  -- instead of OpenSeqSLAM's infinite penalty, so the first places of the map can still be matched.
+  (Averaging over the in-map terms only was tried first: on synthetic routes it pulled matches to the
+  first places of the map, whose shorter trajectories have more extreme means.)
 - ``ds`` counts the frames of the trajectory including the current one.
 """
 from __future__ import annotations
@@ -137,22 +139,23 @@ class SeqSLAM:
     def _search(self, t: int) -> np.ndarray:
         N = self.n_places
         frames = t - np.arange(self.ds)
-        valid = (frames >= 0) & (self._frame_of[frames % self.ds] == frames)
+        valid = np.flatnonzero((frames >= 0) & (self._frame_of[frames % self.ds] == frames))
+        rows = [self._hist[frames[j] % self.ds] for j in valid]
+        means = [float(r.mean()) for r in rows]
+        base = float(sum(means))
         best = np.full(N, np.inf)
         acc = np.empty(N)
-        cnt = np.empty(N)
         for offs in self._offsets:
-            acc.fill(0.0)
-            cnt.fill(0.0)
-            for j in np.flatnonzero(valid):
+            # a term that falls off the start of the map counts as the frame's mean value
+            acc.fill(base)
+            for j, row, mean in zip(valid, rows, means):
                 o = int(offs[j])
                 if o >= N:
                     continue
-                row = self._hist[frames[j] % self.ds]
                 acc[o:] += row[:N - o]
-                cnt[o:] += 1.0
-            np.minimum(best, acc / cnt, out=best)  # cnt >= 1: the current frame is always present
-        return best
+                acc[o:] -= mean
+            np.minimum(best, acc, out=best)
+        return best / len(valid)
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,

@@ -8,7 +8,9 @@ Grammar (whitespace is ignored, keys are case-insensitive)::
 
 Examples: ``hog`` (single frame, no sequence layer), ``sic(hog)``, ``sic(hog;K=200;F=20;W=1)``,
 ``seqslam(sad)``, ``music(hog,cohog,calc,netvlad;rule=theta)``,
-``a_music(hog,cohog,calc,netvlad;budget_ms=50)``, ``mpf(hog,sad)``.
+``a_music(hog,cohog,calc,netvlad;budget_ms=50)``, ``a_music(hog,sad;preset=tuned)``,
+``mpf(hog,sad)``. ``preset=thesis|tuned`` (sic, music, a_music) selects a parameter set of
+``music.PRESETS`` / ``a_music.PRESETS``; keys given explicitly override the preset.
 
 :func:`parse` returns a :class:`MethodSpec` (kind, techniques, params); :func:`build` turns it into
 the online object. Unknown kinds, unknown or ill-typed parameters, and wrong technique counts raise
@@ -20,10 +22,12 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from .a_music import AMuSIC
+from .a_music import ERRORS, AMuSIC
+from .a_music import PRESETS as A_MUSIC_PRESETS
 from .base import SingleFrame
 from .mpf import MPF
 from .music import CONFIDENCES, RELIABILITY_RULES, RULES, MuSIC
+from .music import PRESETS as MUSIC_PRESETS
 from .seqslam import SeqSLAM
 from .sic import DIRECTIONS, SIC
 
@@ -60,12 +64,14 @@ _SIC_KEYS: dict[str, Callable[[str], Any]] = {
     "directions": _choice(DIRECTIONS), "confidence": _choice(CONFIDENCES),
     "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
     "reliable_tol": _positive_int, "reliable_frames": _positive_int,
+    "preset": _choice(tuple(MUSIC_PRESETS)),
 }
 _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "single": {},
     "sic": _SIC_KEYS,
     "music": {**_SIC_KEYS, "rule": _choice(RULES)},
-    "a_music": {**_SIC_KEYS, "rule": _choice(RULES), "e": float, "p": float, "budget_ms": float},
+    "a_music": {**_SIC_KEYS, "rule": _choice(RULES), "e": float, "p": float, "budget_ms": float,
+                "error": _choice(ERRORS), "preset": _choice(tuple(A_MUSIC_PRESETS))},
     "seqslam": {"ds": _positive_int, "vmin": float, "vmax": float, "vstep": float,
                 "enhance_window": _positive_int, "match_window": _positive_int},
     "mpf": {"seq_len": _positive_int, "max_jump": _positive_int, "match_window": _positive_int},
@@ -149,6 +155,12 @@ def build(spec: MethodSpec | str, n_places: int, costs: Mapping[str, float] | No
     if isinstance(spec, str):
         spec = parse(spec)
     kw = dict(spec.params)
+    preset = kw.pop("preset", None)
+    if preset is not None:  # a preset first, explicit keys override it
+        base = dict((A_MUSIC_PRESETS if spec.kind == "a_music" else MUSIC_PRESETS)[preset])
+        if spec.kind == "sic":
+            base.pop("rule", None)
+        kw = {**base, **kw}
     t = spec.techniques
     if spec.kind == "single":
         return SingleFrame(t[0], n_places)
