@@ -163,9 +163,9 @@ def test_topk_vote_is_eq_4_3_and_4_4():
     for row in s:
         kth = np.sort(row)[-k]
         expected += np.where(row >= kth, row, 0.0)
-    got = _kernels.topk_vote(logits, k, np.empty(50))
+    got = _kernels.topk_vote(s.astype(np.float32), k, np.empty(50))
     np.testing.assert_allclose(got, expected, rtol=1e-6)
-    batch = _kernels.topk_vote_batch(np.stack([logits, logits[::-1]]), k, np.empty((2, 50)))
+    batch = _kernels.topk_vote_batch(np.stack([s, s[::-1]]).astype(np.float32), k, np.empty((2, 50)))
     np.testing.assert_allclose(batch[0], expected, rtol=1e-6)
 
 
@@ -181,7 +181,7 @@ def test_window_vote_is_eq_3_1_to_3_5():
         v = np.zeros(40)
         v[lo:hi + 1] = row[lo:hi + 1]
         expected += v
-    np.testing.assert_allclose(_kernels.window_vote(logits, r, np.empty(40)), expected, rtol=1e-6)
+    np.testing.assert_allclose(_kernels.window_vote(s.astype(np.float32), r, np.empty(40)), expected, rtol=1e-6)
 
 
 # -- regions ---------------------------------------------------------------------------------------------

@@ -31,14 +31,39 @@ def project(x, region, idx, center, out):
 
 
 @njit(**_OPTS)
+def _select_kth_largest(values, k):
+    """The k-th largest entry of a scratch array (reordered in place): Hoare quickselect, O(n)."""
+    lo, hi = 0, values.shape[0] - 1
+    target = values.shape[0] - k  # index of the k-th largest in ascending order
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if target <= j:
+            hi = j
+        elif target >= i:
+            lo = i
+        else:
+            break
+    return values[target]
+
+
+@njit(**_OPTS)
 def binarize(f, n_active, out):
     """O[t] = 1 where F[t] >= its n_active-th largest value, else 0 (ties keep every equal value)."""
     n_nets, hidden = f.shape
     tmp = np.empty(hidden, dtype=f.dtype)
     for t in range(n_nets):
         tmp[:] = f[t]
-        tmp.sort()
-        thr = tmp[hidden - n_active]
+        thr = _select_kth_largest(tmp, n_active)
         for j in range(hidden):
             out[t, j] = 1 if f[t, j] >= thr else 0
     return out
@@ -48,7 +73,7 @@ def binarize(f, n_active, out):
 def int8_logits(o, wq, scale, out):
     """logits[t, n] = scale[t] * sum_{j: O[t,j]=1} Wq[t, j, n]  (the int8 layer W O, exact in int32)."""
     n_nets, hidden, n_places = wq.shape
-    acc = np.empty(n_places, dtype=np.int32)
+    acc = np.empty(n_places, dtype=np.int16)  # |sum| <= hidden * 127 = 24384 < 2**15 for hidden <= 258
     for t in range(n_nets):
         acc[:] = 0
         for j in range(hidden):
@@ -60,21 +85,6 @@ def int8_logits(o, wq, scale, out):
         for n in range(n_places):
             out[t, n] = np.float32(acc[n]) * s
     return out
-
-
-@njit(**_OPTS)
-def _softmax_row(row, out):
-    m = row[0]
-    for n in range(row.shape[0]):
-        if row[n] > m:
-            m = row[n]
-    z = 0.0
-    for n in range(row.shape[0]):
-        e = np.exp(np.float64(row[n] - m))
-        out[n] = e
-        z += e
-    for n in range(row.shape[0]):
-        out[n] = out[n] / z
 
 
 @njit(**_OPTS)
@@ -110,15 +120,14 @@ def _sift(heap, i, k):
 
 
 @njit(**_OPTS)
-def topk_vote(logits, k, out):
-    """Eq. 4.3-4.4: v = sum_t s^t restricted to s^t_n >= top_K(s^t), with s^t = softmax(logits[t])."""
-    n_nets, n_places = logits.shape
+def topk_vote(probs, k, out):
+    """Eq. 4.3-4.4: v = sum_t s^t restricted to s^t_n >= top_K(s^t); ``probs`` (T, N) = softmax rows."""
+    n_nets, n_places = probs.shape
     k = min(k, n_places)
-    p = np.empty(n_places, dtype=np.float64)
-    heap = np.empty(k, dtype=np.float64)
+    heap = np.empty(k, dtype=probs.dtype)
     out[:] = 0.0
     for t in range(n_nets):
-        _softmax_row(logits[t], p)
+        p = probs[t]
         thr = _kth_largest(p, k, heap)
         for n in range(n_places):
             if p[n] >= thr:
@@ -127,13 +136,12 @@ def topk_vote(logits, k, out):
 
 
 @njit(**_OPTS)
-def window_vote(logits, r, out):
+def window_vote(probs, r, out):
     """Eq. 3.1-3.5: v = sum_d s^d kept only within [p^d - r, p^d + r], p^d = argmax s^d."""
-    n_nets, n_places = logits.shape
-    p = np.empty(n_places, dtype=np.float64)
+    n_nets, n_places = probs.shape
     out[:] = 0.0
     for d in range(n_nets):
-        _softmax_row(logits[d], p)
+        p = probs[d]
         best = 0
         for n in range(n_places):
             if p[n] > p[best]:
@@ -146,17 +154,17 @@ def window_vote(logits, r, out):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def topk_vote_batch(logits, k, out):
+def topk_vote_batch(probs, k, out):
     """topk_vote for every query of a (Q, T, N) batch, queries in parallel."""
-    for q in prange(logits.shape[0]):
-        topk_vote(logits[q], k, out[q])
+    for q in prange(probs.shape[0]):
+        topk_vote(probs[q], k, out[q])
     return out
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def window_vote_batch(logits, r, out):
-    for q in prange(logits.shape[0]):
-        window_vote(logits[q], r, out[q])
+def window_vote_batch(probs, r, out):
+    for q in prange(probs.shape[0]):
+        window_vote(probs[q], r, out[q])
     return out
 
 

@@ -149,6 +149,8 @@ class DrosoEnsemble:
             raise ValueError("region_of_net refers to a slot outside 0..n_slots-1")
         if not 0 < self.n_active <= self.hidden:
             raise ValueError(f"n_active must be in 1..hidden, got {self.n_active}")
+        if self.quantize and self.hidden > 258:
+            raise ValueError("int8 inference accumulates in int16: hidden must be <= 258 when quantize=True")
         self.idx = projection_indices(self.seed, self.n_nets, self.hidden, self.fan_in)
         self.mu = np.zeros((self.n_slots, INPUT_DIM), dtype=np.float16)
         self.center = np.zeros((self.n_nets, self.hidden), dtype=np.float32)

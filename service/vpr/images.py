@@ -146,16 +146,16 @@ class RegionLayout:
     def regions_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(Q, P, 2048) uint8 region inputs of several images."""
         wc, hc = DROSO_SIZE
-        mosaic = np.stack([resize_gray(im, (4 * wc, 4 * hc)) for im in images]).astype(np.float32)
-        q = mosaic.shape[0]
-        out = np.empty((q, self.n_regions, hc, wc), dtype=np.float32)
-        p = 0
-        for rows, cols in self.grids:
-            # A cell of this grid covers (4/rows) x (4/cols) mosaic cells: box-average by those factors.
-            fy, fx = 4 // rows, 4 // cols
-            small = mosaic.reshape(q, 4 * hc // fy, fy, 4 * wc // fx, fx).mean(axis=(2, 4))
-            # small is (q, 4*hc/fy, 4*wc/fx) = (q, rows*hc, cols*wc): cut it into rows x cols cells.
-            cells = small.reshape(q, rows, hc, cols, wc).transpose(0, 1, 3, 2, 4).reshape(q, rows * cols, hc, wc)
-            out[:, p:p + rows * cols] = cells
-            p += rows * cols
-        return np.rint(out).astype(np.uint8).reshape(q, self.n_regions, wc * hc)
+        out = np.empty((len(images), self.n_regions, hc, wc), dtype=np.uint8)
+        for i, image in enumerate(images):
+            mosaic = resize_gray(image, (4 * wc, 4 * hc)).astype(np.float32)
+            p = 0
+            for rows, cols in self.grids:
+                # A cell of this grid covers (4/rows) x (4/cols) mosaic cells. Area-resizing the mosaic by
+                # those integer factors is an exact box average; it gives (rows*hc, cols*wc) = the cells.
+                small = cv2.resize(mosaic, (cols * wc, rows * hc), interpolation=cv2.INTER_AREA)
+                cells = small.reshape(rows, hc, cols, wc).transpose(0, 2, 1, 3).reshape(rows * cols, hc, wc)
+                np.rint(cells, out=cells)
+                out[i, p:p + rows * cols] = cells
+                p += rows * cols
+        return out.reshape(len(images), self.n_regions, wc * hc)

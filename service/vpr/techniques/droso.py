@@ -15,11 +15,17 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 
 from .. import _kernels
 from ..drosonet import DrosoEnsemble, TrainSchedule, indices_digest
 from ..images import REGION_GRIDS, RegionLayout, droso_input
 from .base import Technique
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Row-wise softmax over the last axis (torch's vectorised kernel; same result for any batch shape)."""
+    return torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
 
 
 class _DrosoFamily(Technique):
@@ -143,11 +149,11 @@ class Voting(_DrosoFamily):
         return int(round(self.window_fraction * self.n_places))
 
     def _vote(self, logits):
-        return _kernels.window_vote(logits, self._radius(), np.empty(logits.shape[1], np.float64))
+        return _kernels.window_vote(softmax(logits), self._radius(), np.empty(logits.shape[1], np.float64))
 
     def _vote_batch(self, logits):
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
-        return _kernels.window_vote_batch(logits, self._radius(), out)
+        return _kernels.window_vote_batch(softmax(logits), self._radius(), out)
 
     def params(self):
         return {**super().params(), "window_fraction": self.window_fraction}
@@ -179,11 +185,11 @@ class RegionDrosoNet(_DrosoFamily):
         return self.layout.regions_batch(images)
 
     def _vote(self, logits):
-        return _kernels.topk_vote(logits, self.top_k, np.empty(logits.shape[1], np.float64))
+        return _kernels.topk_vote(softmax(logits), self.top_k, np.empty(logits.shape[1], np.float64))
 
     def _vote_batch(self, logits):
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
-        return _kernels.topk_vote_batch(logits, self.top_k, out)
+        return _kernels.topk_vote_batch(softmax(logits), self.top_k, out)
 
     def params(self):
         p = super().params()
