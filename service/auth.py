@@ -1,0 +1,252 @@
+"""API keys: making them, storing them hashed, checking them in constant time, and scopes.
+
+A key looks like ``vprloc_`` followed by 43 URL-safe base64 characters (32 random bytes from
+:mod:`secrets`). Clients send it as ``authorization: Bearer vprloc_...`` over HTTP and gRPC.
+The server keeps only
+
+* the *prefix*: the first 8 characters of the random part (``vprloc_`` itself would tell keys
+  apart by one character), shown in listings and used to find the key's row; and
+* the *hash*: sha256 of the whole key, in hex.
+
+Why a plain sha256 and not bcrypt/scrypt/argon2: slow, salted hashes protect *low-entropy secrets*
+(passwords people choose) against offline guessing after a database leak. A key here has 256 bits
+from a CSPRNG; guessing one is out of reach at any hash speed, and precomputed tables are useless
+against inputs that were never guessable, so neither slowness nor a salt adds protection. A slow
+hash would instead add tens of milliseconds to every request and stream a robot opens. This is
+the same reasoning, and the same choice, as GitHub's and Stripe's API tokens.
+
+Checking a key: find the row by prefix (the prefix is not secret), then compare the stored hash
+with the hash of the presented key using :func:`hmac.compare_digest`, whose running time does not
+depend on where the two differ, so response times leak nothing about the stored hash.
+
+Scopes are ordered, each allowing what the ones below it allow: ``robot < operator < admin``
+(see :class:`service.db.models.Scope` for what each may do).
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import secrets
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Callable, Optional, Union
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.db.models import ApiKey, Scope, utcnow
+
+__all__ = [
+    "KEY_PREFIX",
+    "KeyStore",
+    "Principal",
+    "Scope",
+    "generate_key",
+    "hash_key",
+    "key_prefix",
+    "parse_scope",
+    "scope_allows",
+]
+
+#: Every key starts with this, so a leaked key is recognisable (e.g. by secret scanners).
+KEY_PREFIX = "vprloc_"
+#: Random bytes per key: 256 bits.
+KEY_RANDOM_BYTES = 32
+#: Length of the stored lookup prefix, taken from the start of the key's random part.
+LOOKUP_PREFIX_LENGTH = 8
+
+_RANDOM_PART_LENGTH = 43  # len(base64url(32 bytes)) without "=" padding
+_KEY_PATTERN = re.compile(rf"{KEY_PREFIX}[A-Za-z0-9_-]{{{_RANDOM_PART_LENGTH}}}")
+_LOOKUP_PREFIX_PATTERN = re.compile(rf"[A-Za-z0-9_-]{{{LOOKUP_PREFIX_LENGTH}}}")
+_SCOPE_RANK: dict[Scope, int] = {Scope.ROBOT: 0, Scope.OPERATOR: 1, Scope.ADMIN: 2}
+_MAX_NAME_LENGTH = 200  # ApiKey.name is VARCHAR(200)
+
+
+def generate_key() -> str:
+    """A new random API key: ``vprloc_`` + 32 bytes from :mod:`secrets`, URL-safe base64."""
+    return KEY_PREFIX + secrets.token_urlsafe(KEY_RANDOM_BYTES)
+
+
+def _check_key_format(plaintext: str) -> None:
+    """Raise ValueError, saying what is wrong, unless ``plaintext`` has the shape of a key."""
+    if not isinstance(plaintext, str) or not plaintext:
+        raise ValueError("API key is empty")
+    if not plaintext.startswith(KEY_PREFIX):
+        raise ValueError(f"API key must start with {KEY_PREFIX!r}")
+    if _KEY_PATTERN.fullmatch(plaintext) is None:
+        raise ValueError(
+            f"API key must be {KEY_PREFIX!r} followed by {_RANDOM_PART_LENGTH} URL-safe base64 "
+            f"characters (A-Z a-z 0-9 - _), got {len(plaintext) - len(KEY_PREFIX)} characters"
+        )
+
+
+def key_prefix(plaintext: str) -> str:
+    """The stored lookup prefix of a key: the first 8 characters after ``vprloc_``.
+
+    Raises ValueError if ``plaintext`` is not shaped like a key.
+    """
+    _check_key_format(plaintext)
+    return plaintext[len(KEY_PREFIX) : len(KEY_PREFIX) + LOOKUP_PREFIX_LENGTH]
+
+
+def hash_key(plaintext: str) -> str:
+    """sha256 of the key's UTF-8 bytes, lowercase hex: what the database stores.
+
+    Raises ValueError if ``plaintext`` is not shaped like a key.
+    """
+    _check_key_format(plaintext)
+    return hashlib.sha256(plaintext.encode("utf-8")).hexdigest()
+
+
+def parse_scope(scope: Union[Scope, str]) -> Scope:
+    """``scope`` as a :class:`Scope`; raises ValueError for anything else."""
+    try:
+        return Scope(scope)
+    except ValueError:
+        expected = ", ".join(member.value for member in Scope)
+        raise ValueError(f"unknown scope {scope!r}: expected one of {expected}") from None
+
+
+def scope_allows(granted: Union[Scope, str], required: Union[Scope, str]) -> bool:
+    """Whether a key of scope ``granted`` may do what needs ``required`` (robot < operator < admin).
+
+    >>> scope_allows("admin", "robot"), scope_allows("robot", "operator")
+    (True, False)
+    """
+    return _SCOPE_RANK[parse_scope(granted)] >= _SCOPE_RANK[parse_scope(required)]
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who a request comes from: the verified key, without its secret."""
+
+    key_id: int
+    prefix: str
+    scope: Scope
+    name: str
+
+    def allows(self, required: Union[Scope, str]) -> bool:
+        """Whether this principal's scope covers ``required``."""
+        return scope_allows(self.scope, required)
+
+
+class KeyStore:
+    """API keys in the database: create, verify, revoke, list.
+
+    Thread-safe (it holds nothing but the session factory); every call runs in a session of its
+    own. Rows returned are detached copies, safe to read after the call.
+
+    Args:
+        session_factory: makes sessions, e.g. :func:`service.db.session_factory`.
+        clock: the current time as an aware datetime (tests pass a fake one).
+    """
+
+    #: ``last_used_at`` is written at most this often per key, so that checking a key on every
+    #: request does not also mean a write on every request.
+    LAST_USED_RESOLUTION = timedelta(minutes=1)
+    #: A new key whose prefix is taken (odds about n / 2**48 for n keys) is drawn again, this often.
+    CREATE_ATTEMPTS = 5
+
+    def __init__(
+        self, session_factory: Callable[[], Session], *, clock: Callable[[], datetime] = utcnow
+    ) -> None:
+        self._sessions = session_factory
+        self._clock = clock
+
+    def create(self, scope: Union[Scope, str], name: str) -> tuple[str, ApiKey]:
+        """Make and store a key; returns ``(plaintext, row)``.
+
+        The plaintext exists only in the return value: show it to the user once, it cannot be
+        recovered later. Raises ValueError for an unknown scope or an empty or over-long name.
+        """
+        granted = parse_scope(scope)
+        if not isinstance(name, str) or not name.strip():
+            raise ValueError("API key name is empty: say who or what holds the key, e.g. 'robot-17'")
+        name = name.strip()
+        if len(name) > _MAX_NAME_LENGTH:
+            raise ValueError(f"API key name is {len(name)} characters long; at most {_MAX_NAME_LENGTH}")
+        for attempt in range(1, self.CREATE_ATTEMPTS + 1):
+            plaintext = generate_key()
+            row = ApiKey(
+                prefix=key_prefix(plaintext),
+                hash=hash_key(plaintext),
+                scope=granted,
+                name=name,
+                created_at=self._clock(),
+            )
+            try:
+                with self._sessions() as session, session.begin():
+                    session.add(row)
+                    session.flush()  # assigns row.id
+                    session.expunge(row)  # keep its values whatever the factory's expire_on_commit
+            except IntegrityError:
+                # The only unique column is the prefix, so it is taken: draw another key.
+                if attempt == self.CREATE_ATTEMPTS:
+                    raise
+                continue
+            return plaintext, row
+        raise AssertionError("unreachable")  # the loop returns or raises
+
+    def verify(self, plaintext: str) -> Optional[Principal]:
+        """The principal of a valid, unrevoked key, else None.
+
+        None for anything that is not such a key: malformed (see :func:`key_prefix` for the
+        reason, e.g. to tell a client), unknown, wrong secret or revoked. A request handler can
+        then treat every failure alike (401 / UNAUTHENTICATED) and cannot be made to crash by
+        what a client sends. Updates ``last_used_at`` at most once per
+        :attr:`LAST_USED_RESOLUTION`.
+        """
+        try:
+            prefix = key_prefix(plaintext)
+        except ValueError:
+            return None
+        presented_hash = hash_key(plaintext)
+        with self._sessions() as session, session.begin():
+            row = session.scalars(select(ApiKey).where(ApiKey.prefix == prefix)).one_or_none()
+            if row is None:
+                return None
+            if not hmac.compare_digest(row.hash, presented_hash):
+                return None
+            if row.revoked_at is not None:
+                return None
+            now = self._clock()
+            if row.last_used_at is None or now - row.last_used_at >= self.LAST_USED_RESOLUTION:
+                row.last_used_at = now
+            return Principal(key_id=row.id, prefix=row.prefix, scope=row.scope, name=row.name)
+
+    def revoke(self, prefix: str) -> bool:
+        """Revoke the key with this prefix (or pass the whole key); it fails verification from now on.
+
+        Returns True if the key was revoked now, False if it already was. Raises ValueError for
+        something that is neither a prefix nor a key, LookupError if no key has this prefix.
+        """
+        lookup = self._lookup_prefix(prefix)
+        with self._sessions() as session, session.begin():
+            row = session.scalars(select(ApiKey).where(ApiKey.prefix == lookup)).one_or_none()
+            if row is None:
+                raise LookupError(f"no API key with prefix {lookup!r}")
+            if row.revoked_at is not None:
+                return False
+            row.revoked_at = self._clock()
+            return True
+
+    @staticmethod
+    def _lookup_prefix(prefix_or_key: str) -> str:
+        """The 8-character prefix from a prefix or a whole key; ValueError for anything else."""
+        if not isinstance(prefix_or_key, str) or not prefix_or_key:
+            raise ValueError("API key prefix is empty")
+        if prefix_or_key.startswith(KEY_PREFIX):
+            return key_prefix(prefix_or_key)
+        if _LOOKUP_PREFIX_PATTERN.fullmatch(prefix_or_key) is None:
+            raise ValueError(
+                f"API key prefix must be {LOOKUP_PREFIX_LENGTH} URL-safe base64 characters "
+                f"(as `vprloc keys list` shows them), got {prefix_or_key!r}"
+            )
+        return prefix_or_key
+
+    def list(self) -> list[ApiKey]:
+        """Every key, revoked ones included, oldest first. Rows hold the hash, never the key."""
+        with self._sessions() as session:
+            return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
