@@ -179,8 +179,16 @@ def _load_traversals(args, say):
     say(f"reading {args.reference} and {args.query}")
     _, references = load_traversal(args.reference)
     _, queries = load_traversal(args.query)
-    return references, queries, {"reference": str(args.reference), "query": str(args.query),
-                                 "n_references": len(references), "n_queries": len(queries)}
+    dataset = {"reference": str(args.reference), "query": str(args.query)}
+    if args.slice:
+        start, end = args.slice
+        if end > min(len(references), len(queries)):
+            raise CLIError(f"--slice {start}:{end} is beyond the traversals "
+                           f"({len(references)} references, {len(queries)} queries)")
+        references, queries = references[start:end], queries[start:end]
+        dataset["slice"] = [start, end]
+    dataset.update(n_references=len(references), n_queries=len(queries))
+    return references, queries, dataset
 
 
 # -- service verbs -----------------------------------------------------------------------------
@@ -353,6 +361,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _slice(text: str) -> tuple[int, int]:
+    try:
+        start, end = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END, got '{text}'") from None
+    if not 0 <= start < end:
+        raise argparse.ArgumentTypeError(f"need 0 <= START < END, got {start}:{end}")
+    return start, end
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vprloc", description="Visual place recognition localization service")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -371,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--methods", required=True,
                     help="comma-separated: drosonet, voting, region_drosonet, flynet, hog, cohog, sad, "
                          "precomputed names, sic(t), seqslam(t), music(t1,t2), a_music(t1,t2[;budget_ms=X]), mpf(t1,t2)")
+    ev.add_argument("--slice", type=_slice, metavar="START:END",
+                    help="use places START..END-1 of both traversals (e.g. Nordland's dev block 1000:2000)")
     ev.add_argument("--seed", type=_positive_int, default=0, help="seed of the trained techniques (default 0)")
     ev.add_argument("--json", metavar="OUT", help="write the results as JSON")
     ev.add_argument("--plot", metavar="PNG", help="write the PR curves of all methods")
