@@ -28,9 +28,9 @@ import hashlib
 import hmac
 import re
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Callable, Optional, Union
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -100,7 +100,7 @@ def hash_key(plaintext: str) -> str:
     return hashlib.sha256(plaintext.encode("utf-8")).hexdigest()
 
 
-def parse_scope(scope: Union[Scope, str]) -> Scope:
+def parse_scope(scope: Scope | str) -> Scope:
     """``scope`` as a :class:`Scope`; raises ValueError for anything else."""
     try:
         return Scope(scope)
@@ -109,7 +109,7 @@ def parse_scope(scope: Union[Scope, str]) -> Scope:
         raise ValueError(f"unknown scope {scope!r}: expected one of {expected}") from None
 
 
-def scope_allows(granted: Union[Scope, str], required: Union[Scope, str]) -> bool:
+def scope_allows(granted: Scope | str, required: Scope | str) -> bool:
     """Whether a key of scope ``granted`` may do what needs ``required`` (robot < operator < admin).
 
     >>> scope_allows("admin", "robot"), scope_allows("robot", "operator")
@@ -127,7 +127,7 @@ class Principal:
     scope: Scope
     name: str
 
-    def allows(self, required: Union[Scope, str]) -> bool:
+    def allows(self, required: Scope | str) -> bool:
         """Whether this principal's scope covers ``required``."""
         return scope_allows(self.scope, required)
 
@@ -155,7 +155,7 @@ class KeyStore:
         self._sessions = session_factory
         self._clock = clock
 
-    def create(self, scope: Union[Scope, str], name: str) -> tuple[str, ApiKey]:
+    def create(self, scope: Scope | str, name: str) -> tuple[str, ApiKey]:
         """Make and store a key; returns ``(plaintext, row)``.
 
         The plaintext exists only in the return value: show it to the user once, it cannot be
@@ -189,7 +189,7 @@ class KeyStore:
             return plaintext, row
         raise AssertionError("unreachable")  # the loop returns or raises
 
-    def verify(self, plaintext: str) -> Optional[Principal]:
+    def verify(self, plaintext: str) -> Principal | None:
         """The principal of a valid, unrevoked key, else None.
 
         None for anything that is not such a key: malformed (see :func:`key_prefix` for the

@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import os
 import secrets
-from typing import Iterator, Optional
+from collections.abc import Iterator
 
 import pytest
 from sqlalchemy import create_engine
@@ -40,7 +40,7 @@ _DEFAULT_ADMIN_URLS = (
 
 
 @functools.lru_cache(maxsize=1)
-def _postgres_admin_url() -> tuple[Optional[str], str]:
+def _postgres_admin_url() -> tuple[str | None, str]:
     """``(url, "")`` of a PostgreSQL that answers, or ``(None, why not)``; tried once per run."""
     explicit = os.environ.get(POSTGRES_URL_ENV)
     candidates = (explicit,) if explicit else _DEFAULT_ADMIN_URLS

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+from collections.abc import Iterator
 from datetime import datetime, timedelta, timezone
-from typing import Iterator
 
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
@@ -22,7 +22,9 @@ from service.auth import (
     scope_allows,
 )
 from service.db import ApiKey, make_engine, migrate, session_factory
-from tests.db_fixtures import database_url, migrated_database_url, postgres_url, sqlite_url  # noqa: F401
+
+# The database fixtures (sqlite_url, postgres_url, database_url, ...); harmless if conftest loads them too.
+pytest_plugins = ["tests.db_fixtures"]
 
 
 class FakeClock:
@@ -245,7 +247,9 @@ def test_a_taken_prefix_draws_a_new_key(store: KeyStore, monkeypatch: pytest.Mon
     monkeypatch.setattr(auth, "generate_key", lambda: next(draws))
     plaintext, _ = store.create("robot", "b")
     assert plaintext == fresh
-    assert store.verify(existing).name == "a" and store.verify(fresh).name == "b"
+    first, second = store.verify(existing), store.verify(fresh)
+    assert first is not None and first.name == "a"
+    assert second is not None and second.name == "b"
 
 
 def test_key_store_on_both_backends(migrated_database_url: str) -> None:

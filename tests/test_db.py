@@ -9,9 +9,9 @@ import io
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 from alembic import command
@@ -43,7 +43,10 @@ from service.db import (
     resolve_database_url,
     session_factory,
 )
-from tests.db_fixtures import database_url, migrated_database_url, postgres_url, sqlite_url  # noqa: F401
+from service.db.engine import SQLITE_BUSY_TIMEOUT_MS
+
+# The database fixtures (sqlite_url, postgres_url, database_url, ...); harmless if conftest loads them too.
+pytest_plugins = ["tests.db_fixtures"]
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,7 +98,7 @@ def test_every_migration_up_and_down(database_url: str) -> None:
     assert _table_names(database_url) == set(Base.metadata.tables)
 
     for revision in reversed(revisions):
-        command.downgrade(config, revision.down_revision or "base")
+        command.downgrade(config, "-1")
         assert _current_revision(database_url) == revision.down_revision
     assert _table_names(database_url) == set()
 
@@ -195,7 +198,7 @@ def test_sqlite_uses_wal_and_enforces_foreign_keys(sqlite_url: str) -> None:
             for connection in (first, second):
                 assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
                 assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
-                assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() > 0
+                assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() == SQLITE_BUSY_TIMEOUT_MS
         with session_factory(engine)() as session:
             session.add(MapVersion(map_id=12345, version=1))  # no such map
             with pytest.raises(IntegrityError, match="FOREIGN KEY"):

@@ -11,15 +11,15 @@ naming convention (which Alembic applies to migrations too) must not rewrite it.
 """
 from __future__ import annotations
 
-from typing import Sequence, Union
+from collections.abc import Sequence
 
 import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0001"
-down_revision: Union[str, Sequence[str], None] = None
-branch_labels: Union[str, Sequence[str], None] = None
-depends_on: Union[str, Sequence[str], None] = None
+down_revision: str | Sequence[str] | None = None
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
 
 MAP_VERSION_STATUSES = ("created", "training", "ready", "failed")
 JOB_KINDS = ("train", "evaluate")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 from alembic import command
 from alembic.config import Config
@@ -42,7 +42,7 @@ SQLITE_BUSY_TIMEOUT_MS = 30_000
 #: The Alembic scripts: ``<repository>/migrations`` (see the module docstring).
 MIGRATIONS_DIR = Path(service.__file__).resolve().parents[1] / "migrations"
 
-PathLike = Union[str, "os.PathLike[str]"]
+PathLike = str | os.PathLike[str]
 
 
 def default_database_url(data_dir: PathLike) -> str:
@@ -54,12 +54,12 @@ def default_database_url(data_dir: PathLike) -> str:
     return f"sqlite:///{Path(data_dir).resolve() / SQLITE_FILENAME}"
 
 
-def resolve_database_url(url: Optional[str] = None, *, data_dir: PathLike = "models_store") -> str:
+def resolve_database_url(url: str | None = None, *, data_dir: PathLike = "models_store") -> str:
     """The URL to use: ``url`` if given, else ``$VPRLOC_DATABASE_URL``, else the SQLite default."""
     return url or os.environ.get(DATABASE_URL_ENV) or default_database_url(data_dir)
 
 
-def normalize_url(url: Union[str, URL]) -> URL:
+def normalize_url(url: str | URL) -> URL:
     """Parse ``url``; PostgreSQL URLs without a driver get psycopg 3 (``postgresql+psycopg``).
 
     SQLAlchemy's default PostgreSQL driver is psycopg2, which vprloc does not install; and
@@ -82,7 +82,7 @@ def _sqlite_on_connect(dbapi_connection: Any, _connection_record: Any) -> None:
         cursor.close()
 
 
-def make_engine(url: Union[str, URL], **engine_kwargs: Any) -> Engine:
+def make_engine(url: str | URL, **engine_kwargs: Any) -> Engine:
     """An engine for ``url``, set up for vprloc (extra keyword arguments go to ``create_engine``).
 
     SQLite: every connection gets foreign keys on, WAL and a busy timeout, and the database's
@@ -115,7 +115,7 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
-def alembic_config(url: Union[str, URL]) -> Config:
+def alembic_config(url: str | URL) -> Config:
     """An Alembic configuration for ``url`` that needs no ``alembic.ini``.
 
     The URL travels in ``config.attributes`` (not the ini's ``sqlalchemy.url``, where ``%`` in a
@@ -132,7 +132,7 @@ def alembic_config(url: Union[str, URL]) -> Config:
     return config
 
 
-def migrate(url: Union[str, URL], revision: str = "head") -> None:
+def migrate(url: str | URL, revision: str = "head") -> None:
     """Bring the database at ``url`` to ``revision`` (default: the newest), like ``alembic upgrade``.
 
     Safe to call at every start and from several processes at once: the migration holds a database

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import enum
 from datetime import datetime, timezone
-from typing import Any, Optional
+from typing import Any
 
 from sqlalchemy import (
     JSON,
@@ -69,7 +69,7 @@ class UTCDateTime(TypeDecorator[datetime]):
     impl = DateTime(timezone=True)
     cache_ok = True
 
-    def process_bind_param(self, value: Optional[datetime], dialect: Dialect) -> Optional[datetime]:
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is None:
             return None
         if value.tzinfo is None:
@@ -77,7 +77,7 @@ class UTCDateTime(TypeDecorator[datetime]):
         value = value.astimezone(timezone.utc)
         return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
 
-    def process_result_value(self, value: Optional[datetime], dialect: Dialect) -> Optional[datetime]:
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is None:
             return None
         if value.tzinfo is None:
@@ -203,12 +203,12 @@ class MapVersion(Base):
     #: Technique names built for this version, e.g. ``["region_drosonet", "hog", "sad"]``.
     techniques: Mapped[list[Any]] = mapped_column(default=list)
     #: Path of the trained artifact, relative to the models store root; set once ready.
-    artifact_path: Mapped[Optional[str]] = mapped_column(Text)
+    artifact_path: Mapped[str | None] = mapped_column(Text)
     #: sha256 (hex) of the artifact's JSON manifest, to detect a changed or partial artifact.
-    manifest_sha256: Mapped[Optional[str]] = mapped_column(String(64))
-    error: Mapped[Optional[str]] = mapped_column(Text)
+    manifest_sha256: Mapped[str | None] = mapped_column(String(64))
+    error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
-    ready_at: Mapped[Optional[datetime]] = mapped_column()
+    ready_at: Mapped[datetime | None] = mapped_column()
 
     map: Mapped[Map] = relationship(back_populates="versions")
 
@@ -240,31 +240,31 @@ class Job(Base):
         _enum_column_type(JobStatus), default=JobStatus.QUEUED, server_default=JobStatus.QUEUED.value
     )
     #: The version trained or evaluated; kept as NULL when that version is deleted.
-    map_version_id: Mapped[Optional[int]] = mapped_column(
+    map_version_id: Mapped[int | None] = mapped_column(
         ForeignKey("map_versions.id", ondelete="SET NULL"), index=True
     )
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
     #: Current stage, e.g. ``"train region_drosonet"``; free text set by the worker.
-    stage: Mapped[Optional[str]] = mapped_column(String(200))
+    stage: Mapped[str | None] = mapped_column(String(200))
     #: Fraction done, 0..1.
     progress: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
-    message: Mapped[Optional[str]] = mapped_column(Text)
+    message: Mapped[str | None] = mapped_column(Text)
     #: The last lines of the job's log, for the dashboard.
     log_tail: Mapped[str] = mapped_column(Text, default="", server_default="")
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     max_attempts: Mapped[int] = mapped_column(Integer, default=3, server_default="3")
-    worker_id: Mapped[Optional[str]] = mapped_column(String(200))
-    heartbeat_at: Mapped[Optional[datetime]] = mapped_column()
+    worker_id: Mapped[str | None] = mapped_column(String(200))
+    heartbeat_at: Mapped[datetime | None] = mapped_column()
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
-    started_at: Mapped[Optional[datetime]] = mapped_column()
-    finished_at: Mapped[Optional[datetime]] = mapped_column()
+    started_at: Mapped[datetime | None] = mapped_column()
+    finished_at: Mapped[datetime | None] = mapped_column()
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    result: Mapped[Optional[dict[str, Any]]] = mapped_column()
-    error: Mapped[Optional[str]] = mapped_column(Text)
+    result: Mapped[dict[str, Any] | None] = mapped_column()
+    error: Mapped[str | None] = mapped_column(Text)
     #: Wall-clock limit of one attempt; NULL means no limit.
-    timeout_seconds: Mapped[Optional[int]] = mapped_column(Integer)
+    timeout_seconds: Mapped[int | None] = mapped_column(Integer)
 
-    map_version: Mapped[Optional[MapVersion]] = relationship()
+    map_version: Mapped[MapVersion | None] = relationship()
 
     def __repr__(self) -> str:
         return f"Job(id={self.id!r}, kind={self.kind!r}, status={self.status!r})"
@@ -311,8 +311,8 @@ class ApiKey(Base):
     #: Who or what holds the key, e.g. ``"robot-17"`` or ``"alice"``.
     name: Mapped[str] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
-    revoked_at: Mapped[Optional[datetime]] = mapped_column()
-    last_used_at: Mapped[Optional[datetime]] = mapped_column()
+    revoked_at: Mapped[datetime | None] = mapped_column()
+    last_used_at: Mapped[datetime | None] = mapped_column()
 
     def __repr__(self) -> str:
         return f"ApiKey(id={self.id!r}, prefix={self.prefix!r}, scope={self.scope!r}, name={self.name!r})"
