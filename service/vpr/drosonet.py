@@ -90,9 +90,6 @@ class TrainSchedule:
     epochs: int = 200
     lr: float = 1e-3
     batch_size: int | None = None
-    #: 0 = one-hot targets (the thesis). r > 0 spreads each place's target over places n-r..n+r
-    #: (triangular weights): neighbouring frames of a route look alike, and the ground truth accepts them.
-    target_radius: int = 0
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -101,15 +98,6 @@ class TrainSchedule:
             raise ValueError(f"lr must be a positive number, got {self.lr}")
         if self.batch_size is not None and self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
-        if self.target_radius < 0:
-            raise ValueError(f"target_radius must be >= 0, got {self.target_radius}")
-
-    def target_weights(self) -> list[tuple[int, float]]:
-        """(offset, weight) pairs of the training target around each place; weights sum to 1."""
-        r = self.target_radius
-        raw = [(d, float(r + 1 - abs(d))) for d in range(-r, r + 1)]
-        total = sum(w for _, w in raw)
-        return [(d, w / total) for d, w in raw]
 
     @classmethod
     def thesis(cls) -> "TrainSchedule":
@@ -244,7 +232,6 @@ class DrosoEnsemble:
         batch = schedule.batch_size or n
         # rows per GEMM chunk: bound the (T, rows, N) float32 logits to ~1 GB however large the map
         rows_per_chunk = max(1, min(batch, (1 << 28) // (self.n_nets * n)))
-        targets = schedule.target_weights()
         self.loss_history = []
         for epoch in range(schedule.epochs):
             order = torch.randperm(n, generator=gen) if batch < n else torch.arange(n)
@@ -258,13 +245,10 @@ class DrosoEnsemble:
                     c_sub = codes[:, sub]  # (T, b, h)
                     logits = torch.bmm(c_sub, w_bf)  # (T, b, N), float32 accumulation, bf16 out
                     grad = torch.softmax(logits, dim=2, dtype=torch.float32)
-                    # d(mean cross-entropy)/d logits = (softmax - target) / batch
-                    arange = torch.arange(len(sub))
-                    for offset, weight in targets:
-                        cols = (sub + offset).clamp(0, n - 1)
-                        picked = grad[:, arange, cols]
-                        epoch_loss += float(-(weight * torch.log(picked.clamp_min(1e-30))).sum()) / self.n_nets / n
-                        grad[:, arange, cols] -= weight
+                    # d(mean cross-entropy)/d logits = (softmax - onehot) / batch
+                    own = (slice(None), torch.arange(len(sub)), sub)  # each row's own place
+                    epoch_loss += float(-torch.log(grad[own].clamp_min(1e-30)).sum()) / self.n_nets / n
+                    grad[own] -= 1.0
                     grad = grad.to(torch.bfloat16).mul_(1.0 / len(rows))
                     w.grad += torch.bmm(c_sub.transpose(1, 2), grad).to(torch.float32)  # C^T dL/dlogits
                 opt.step()

@@ -13,6 +13,7 @@ overhead plus the measured cost of the technique evaluations it actually asked f
 """
 from __future__ import annotations
 
+import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
@@ -20,7 +21,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .metrics import GroundTruth, evaluate
-from .techniques import TECHNIQUE_NAMES, Technique, make_technique
+from .techniques import TECHNIQUE_NAMES, Technique, make_technique, technique_class
 
 Progress = Callable[[str], None]
 TIMING_SAMPLE = 25  # queries timed one by one for ms_per_query
@@ -71,7 +72,10 @@ def fit_and_score(
 ) -> TechniqueRun:
     """Fit technique ``name`` on the references and score every query."""
     say = progress or (lambda _msg: None)
-    technique = make_technique(name, **({"seed": seed} if _takes_seed(name) else {}), **dict(params or {}))
+    kwargs = dict(params or {})
+    if _takes_seed(name):
+        kwargs.setdefault("seed", seed)
+    technique = make_technique(name, **kwargs)
     say(f"{name}: fitting on {len(references)} references")
     t0 = time.perf_counter()
     technique.fit(references, progress=lambda frac, msg: say(f"{name}: {msg}"))
@@ -92,7 +96,8 @@ def fit_and_score(
 
 
 def _takes_seed(name: str) -> bool:
-    return name in ("drosonet", "voting", "region_drosonet", "flynet")
+    """Whether the technique's constructor has a ``seed`` (the trained ones do)."""
+    return "seed" in inspect.signature(technique_class(name)).parameters
 
 
 def techniques_of(methods: Sequence[str]) -> list[str]:

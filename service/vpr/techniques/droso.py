@@ -44,7 +44,6 @@ class _DrosoFamily(Technique):
         epochs: int = 200,
         lr: float = 1e-3,
         batch_size: int | None = None,
-        target_radius: int = 0,
         quantize: bool | None = None,
         indices_sha: str | None = None,
     ) -> None:
@@ -53,8 +52,7 @@ class _DrosoFamily(Technique):
         self.hidden = int(hidden or self.hidden_default)
         self.n_nets = int(n_nets or self.n_nets_default)
         self.centering = bool(centering)
-        self.schedule = TrainSchedule(epochs=int(epochs), lr=float(lr), batch_size=batch_size,
-                                      target_radius=int(target_radius))
+        self.schedule = TrainSchedule(epochs=int(epochs), lr=float(lr), batch_size=batch_size)
         self.quantize = self.quantize_default if quantize is None else bool(quantize)
         self.ensemble = DrosoEnsemble(
             self._region_of_net(), self._n_slots(), hidden=self.hidden, fan_in=round(0.1 * 2048),
@@ -108,7 +106,6 @@ class _DrosoFamily(Technique):
         return {
             "seed": self.seed, "hidden": self.hidden, "n_nets": self.n_nets, "centering": self.centering,
             "epochs": self.schedule.epochs, "lr": self.schedule.lr, "batch_size": self.schedule.batch_size,
-            "target_radius": self.schedule.target_radius,
             "quantize": self.quantize, "indices_sha": self.indices_sha,
         }
 
