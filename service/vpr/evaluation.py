@@ -13,7 +13,6 @@ overhead plus the measured cost of the technique evaluations it actually asked f
 """
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
@@ -96,8 +95,8 @@ def fit_and_score(
 
 
 def _takes_seed(name: str) -> bool:
-    """Whether the technique's constructor has a ``seed`` (the trained ones do)."""
-    return "seed" in inspect.signature(technique_class(name)).parameters
+    """Whether the technique is trained from a seed (``Technique.seeded``)."""
+    return technique_class(name).seeded
 
 
 def techniques_of(methods: Sequence[str]) -> list[str]:

@@ -33,6 +33,8 @@ class Technique(abc.ABC):
     name: ClassVar[str]
     #: bumped when the meaning of a technique's stored arrays changes; checked on load
     format_version: ClassVar[int] = 1
+    #: True for techniques whose constructor takes a ``seed`` (random initialisation, training)
+    seeded: ClassVar[bool] = False
 
     def __init__(self) -> None:
         self._n_places: int | None = None

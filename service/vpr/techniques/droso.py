@@ -31,6 +31,7 @@ def softmax(logits: np.ndarray) -> np.ndarray:
 class _DrosoFamily(Technique):
     """Shared plumbing: build the ensemble, train it, persist it; subclasses define the vote."""
 
+    seeded = True
     n_nets_default: int = 1
     hidden_default: int = 192
     quantize_default: bool = True
