@@ -95,21 +95,50 @@ def _sliding_max(row, W, out):
 
 @njit(cache=True, fastmath=True)
 def _stats(v):
-    """Mean, population std (two passes) and max |v| of a finite vector; fastmath lets the
-    reductions vectorise (the inputs are finite, checked before)."""
+    """Mean and population std (two passes) of a finite vector; fastmath lets both reductions
+    vectorise (the inputs are finite, checked before)."""
     n = v.shape[0]
     s = 0.0
-    amax = 0.0
     for i in range(n):
-        x = float(v[i])
-        s += x
-        amax = max(amax, abs(x))
+        s += v[i]
     m = s / n
     q = 0.0
     for i in range(n):
-        d = float(v[i]) - m
+        d = v[i] - m
         q += d * d
-    return m, math.sqrt(q / n), amax
+    return m, math.sqrt(q / n)
+
+
+# reassociation only (no "nnan"/"ninf"): the sum vectorises and NaN/inf still propagate
+@njit(cache=True, fastmath={"reassoc", "nsz", "contract"})
+def finite_sum(v):
+    """Sum of v in float64; non-finite iff v holds a NaN or an inf (or the sum overflows)."""
+    s = 0.0
+    for i in range(v.shape[0]):
+        s += v[i]
+    return s
+
+
+def top_k_indices(v: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k largest values of v (any order; the same set as numpy's argpartition for
+    distinct values, and deterministic). For long vectors a threshold from a strided sample first
+    keeps the candidates (one vectorised comparison), and argpartition then runs on
+    those few; if the sample's threshold keeps fewer than k, the full argpartition is used."""
+    n = v.shape[0]
+    if k >= n:
+        return np.arange(n)
+    if n < 20000:
+        return np.argpartition(v, n - k)[n - k:]
+    step = max(1, n // (16 * k))
+    sample = v[::step]
+    m = sample.shape[0]
+    r = min(m, int(m * k / n * 2) + 8)       # twice the expected rank of the k-th value, plus slack
+    thr = np.partition(sample, m - r)[m - r]
+    idx = np.flatnonzero(v >= thr)
+    count = idx.shape[0]
+    if count < k:
+        return np.argpartition(v, n - k)[n - k:]
+    return idx[np.argpartition(v[idx], count - k)[count - k:]]
 
 
 @njit(cache=True)
@@ -125,8 +154,8 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     slot = t % F1
 
     # Eq. 5.3 statistics
-    m_, sd_, amax = _stats(v)
-    degenerate = not (sd_ > 1e-12 * max(amax, 1e-300))
+    m_, sd_ = _stats(v)
+    degenerate = not (sd_ > 1e-12 * abs(m_)) or sd_ == 0.0
 
     # store the frame
     for i in range(N):

@@ -84,8 +84,10 @@ ERRORS = ("theta", "current")
 #: data sets one or two techniques carry the route, error="current" because the thesis error
 #: triggers spurious re-selections (see ``ERRORS`` and ``test_sequence_a_music.py``).
 PRESETS = {
-    "thesis": {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "error": "theta"},
-    "tuned": {"k": 200, "f": 25, "w": 1, "e": 0.5, "p": 0.01, "rule": "zmargin", "error": "current"},
+    "thesis": {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
+               "error": "theta"},
+    "tuned": {"k": 200, "f": 25, "w": 1, "e": 0.5, "p": 0.01, "rule": "zmargin", "confidence": "score",
+              "error": "current"},
 }
 
 
@@ -96,7 +98,7 @@ class AMuSIC:
 
     def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
                  f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
-                 rule: str = DEFAULT_RULE, confidence: str = "theta", refine: bool = False,
+                 rule: str = DEFAULT_RULE, confidence: str | None = None, refine: bool = False,
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
                  budget_ms: float | None = None, error: str = "theta", **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}

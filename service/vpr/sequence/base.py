@@ -27,10 +27,13 @@ This module imports nothing from the rest of ``service`` and does no I/O.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
+
+from ._kernels import finite_sum
 
 #: how many ranked candidates every method exposes (Recall@5 / Recall@10 need 10)
 N_RANKED = 10
@@ -98,7 +101,7 @@ def clean_vector(name: str, value: Any, n_places: int) -> tuple[np.ndarray | Non
         return None, f"{name} failed: vector of shape {v.shape}, expected ({n_places},)"
     if not v.flags.c_contiguous:
         v = np.ascontiguousarray(v)
-    if np.isfinite(np.add.reduce(v, dtype=np.float64)):  # one cheap pass; a finite sum means no NaN/inf
+    if math.isfinite(finite_sum(v)):  # one cheap pass; a finite sum means no NaN/inf
         return v, None
     finite = np.isfinite(v)
     if finite.all():  # the sum overflowed, the values are fine

@@ -30,7 +30,7 @@ Gap-filling decisions:
   If every technique fails the result has ``confidence = -inf``, ``technique = ""`` and, as the match,
   the previous match moved one place forward (the sequential assumption), or 0 on the first frame.
 - ``confidence="theta"`` reports the chosen technique's raw theta_m (thesis, Eq. 5.2);
-  ``confidence="score"`` reports the choice score instead.
+  ``confidence="score"`` reports the choice score instead (the default, see ``DEFAULT_CONFIDENCE``).
 - Ties between techniques go to the one listed first.
 
 Reliability flag (thesis ch. 6.2.3, future work: an online signal of whether a match is right).
@@ -65,6 +65,12 @@ RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 #: (HOG+SIC 0.957). Corridor, four techniques: all four rules 1.000 at W=1. Between the two rules of
 #: ALGORITHMS.md, margin beat standing here (ALGORITHMS.md's quick test had them level).
 DEFAULT_RULE = "zmargin"
+#: The default confidence, by measurement (zmargin rule, K=200 W=1): VPR-Bench / standard AUC with
+#: "score" against "theta": Nordland dev MuSIC(hog,sad) F=25 0.997/0.970 vs 0.986/0.959, F=20
+#: 0.997/0.938 vs 0.962/0.905; HOG+SIC F=20 0.998/0.925 vs 0.969/0.899, SAD+SIC 0.985/0.829 vs
+#: 0.976/0.822; corridor MuSIC 1.0 either way, CALC+SIC F=20 0.950/0.719 vs 0.927/0.702, but
+#: HOG+SIC F=20 0.948/0.786 vs 0.984/0.816. With the thesis rule "theta" is better (the preset).
+DEFAULT_CONFIDENCE = "score"
 #: The default reliability flag: the match agrees (within 2 places) with the sequence-predicted
 #: place on 5 frames in a row. Measured precision of the flagged matches (coverage in brackets),
 #: K=200 F=25 W=1, zmargin: Nordland dev MuSIC(hog,sad) 0.997 (0.92) against 0.973 for all matches,
@@ -74,8 +80,8 @@ DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "rel
                        "reliable_frames": 5}
 #: parameter sets: the thesis's (ch. 5.2.3) and ours, chosen by measurement on corridor and Nordland
 PRESETS = {
-    "thesis": {"k": 200, "f": 20, "w": 1, "rule": "theta"},
-    "tuned": {"k": 200, "f": 25, "w": 1, "rule": "zmargin"},
+    "thesis": {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta"},
+    "tuned": {"k": 200, "f": 25, "w": 1, "rule": "zmargin", "confidence": "score"},
 }
 
 
@@ -109,7 +115,7 @@ class MuSIC:
 
     def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
                  f: int = DEFAULT_F, w: int = DEFAULT_W, rule: str = DEFAULT_RULE,
-                 confidence: str = "theta", refine: bool = False, directions: str = "forward",
+                 confidence: str | None = None, refine: bool = False, directions: str = "forward",
                  reliable_rule: str = DEFAULT_RELIABILITY["reliable_rule"],
                  reliable_threshold: float = DEFAULT_RELIABILITY["reliable_threshold"],
                  reliable_tol: int = DEFAULT_RELIABILITY["reliable_tol"],
@@ -121,6 +127,8 @@ class MuSIC:
             raise ValueError(f"duplicate technique names in {list(techniques)}")
         if rule not in RULES:
             raise ValueError(f"unknown MuSIC rule {rule!r}; choose one of {RULES}")
+        if confidence is None:
+            confidence = DEFAULT_CONFIDENCE
         if confidence not in CONFIDENCES:
             raise ValueError(f"unknown confidence {confidence!r}; choose one of {CONFIDENCES}")
         if reliable_rule not in RELIABILITY_RULES:

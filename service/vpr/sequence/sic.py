@@ -164,7 +164,9 @@ class SICBank:
         for i in range(P):
             v = vectors[i]
             if K < N:
-                cand[:] = np.argpartition(v, N - K)[N - K:]
+                # ascending place order: the history reads then walk each stored vector forward
+                # (the results do not depend on the order)
+                cand[:] = np.sort(_k.top_k_indices(v, K))
             flags[i] = _k.sic_frame(v, int(present[i]), int(t), K, self.F, self.W, both, self.refine,
                                     self.use_wmax, raw, wmax, mu, sd, frame_of, cand, theta,
                                     ranked[i], stats[i])
@@ -198,7 +200,9 @@ class SIC:
     """Online SIC over one technique: MuSIC with a single technique (same interface and results).
 
     ``SIC("hog", n_places, k=200, f=20, w=1)``; see :class:`~service.vpr.sequence.music.MuSIC` for
-    every keyword (``refine``, ``directions``, ``confidence``, reliability options).
+    every keyword (``refine``, ``directions``, ``confidence``, reliability options). With one
+    technique there is nothing to choose: ``rule`` only defines the score that
+    ``confidence="score"`` reports.
     """
 
     kind = "sic"
@@ -206,7 +210,6 @@ class SIC:
     def __init__(self, technique: str, n_places: int, **kwargs: Any) -> None:
         from .music import MuSIC  # music.py builds on this module
 
-        kwargs.pop("rule", None)  # one technique: nothing to choose
         self._m = MuSIC([technique], n_places, **kwargs)
         self._m.kind = self.kind
 

@@ -64,13 +64,13 @@ _SIC_KEYS: dict[str, Callable[[str], Any]] = {
     "directions": _choice(DIRECTIONS), "confidence": _choice(CONFIDENCES),
     "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
     "reliable_tol": _positive_int, "reliable_frames": _positive_int,
-    "preset": _choice(tuple(MUSIC_PRESETS)),
+    "preset": _choice(tuple(MUSIC_PRESETS)), "rule": _choice(RULES),
 }
 _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "single": {},
     "sic": _SIC_KEYS,
-    "music": {**_SIC_KEYS, "rule": _choice(RULES)},
-    "a_music": {**_SIC_KEYS, "rule": _choice(RULES), "e": float, "p": float, "budget_ms": float,
+    "music": _SIC_KEYS,
+    "a_music": {**_SIC_KEYS, "e": float, "p": float, "budget_ms": float,
                 "error": _choice(ERRORS), "preset": _choice(tuple(A_MUSIC_PRESETS))},
     "seqslam": {"ds": _positive_int, "vmin": float, "vmax": float, "vstep": float,
                 "enhance_window": _positive_int, "match_window": _positive_int},
@@ -158,8 +158,6 @@ def build(spec: MethodSpec | str, n_places: int, costs: Mapping[str, float] | No
     preset = kw.pop("preset", None)
     if preset is not None:  # a preset first, explicit keys override it
         base = dict((A_MUSIC_PRESETS if spec.kind == "a_music" else MUSIC_PRESETS)[preset])
-        if spec.kind == "sic":
-            base.pop("rule", None)
         kw = {**base, **kw}
     t = spec.techniques
     if spec.kind == "single":
