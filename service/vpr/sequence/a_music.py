@@ -37,6 +37,13 @@ Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the fir
    if *every* active technique fails on a frame, a re-selection with all techniques starts on the
    next frame. Failed frames during a selection do not count in M.
 
+7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the default). It is a moving sum
+   over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
+   are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
+   frames at P = 0.01; Nordland dev: 11 against 4). ``error="current"`` uses only the current
+   frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
+   without the overlap -- and is part of the ``"tuned"`` preset.
+
 Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
 
 - The constructor takes per-technique costs in ms (``costs``; updatable online with
@@ -50,13 +57,9 @@ Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
   be selected). A re-selection stage still runs every other technique, so its frames may exceed the
   budget: this is the price of the thesis's selection mechanism, and :meth:`planned_cost_ms` tells
   the caller what the next frame will cost.
-
-7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the default). It is a moving sum
-   over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
-   are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
-   frames at P = 0.01; Nordland dev: 11 against 4). ``error="current"`` uses only the current
-   frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
-   without the overlap -- and is part of the ``"tuned"`` preset.
+- Measured on corridor with VPR-Bench's stored costs (HOG 13.5, CoHOG 134, CALC 54, NetVLAD 3070 ms;
+  ``benchmarks/sequence_corridor.py``, tuned preset): no budget -> NetVLAD, R@1 1.000, 3115 ms per
+  frame on average; 200 ms -> CoHOG, R@1 0.991, 156 ms; 60 ms -> HOG, R@1 0.928, 31 ms.
 
 Reliability flag: as MuSIC's (``music.py``).
 """
@@ -92,7 +95,18 @@ PRESETS = {
 
 
 class AMuSIC:
-    """Online A-MuSIC over ``techniques`` (names) for a map of ``n_places`` places."""
+    """Online A-MuSIC over ``techniques`` (names) for a map of ``n_places`` places.
+
+    The serving layer holds one per robot: ``wanted()`` names the techniques to run on the next frame,
+    ``step(vectors)`` takes their vectors (``None`` or an exception instance = failed this frame;
+    a name that is not one of the techniques is a ``ValueError``; a known technique that was not
+    wanted is ignored) and returns a :class:`~service.vpr.sequence.base.FrameResult` whose
+    ``active`` lists the techniques that ran on this frame, ``reselected`` says whether the frame
+    belongs to a selection stage, and ``next_wanted`` repeats ``wanted()`` for the next frame.
+    Keywords: ``k, f, w, e, p`` (Table 5.2), ``rule``, ``confidence``, ``refine``, ``directions``
+    (``music.py``, ``sic.py``), ``error`` (see decision 7), ``costs`` / ``budget_ms``, and the
+    reliability options of ``music.py``. ``PRESETS["tuned"]`` holds our measured choice.
+    """
 
     kind = "a_music"
 

@@ -15,8 +15,11 @@ Choice rules (``rule=``):
 Why calibrate: theta sums z-scores, and a technique whose z-scored vectors are heavier-tailed gets
 larger theta whatever its accuracy. ALGORITHMS.md measured on Nordland dev (HOG + SAD) that the
 thesis rule picks SAD on all 1000 frames (MuSIC R@1 0.83, below HOG+SIC's 0.93) while "standing"
-(0.945) and "margin" (0.944) beat the best single technique. The default is chosen by our own
-measurement on real data, recorded at ``DEFAULT_RULE`` below.
+(0.945) and "margin" (0.944) beat the best single technique. We reproduce the failure (SAD on
+1000/1000 frames, R@1 0.842) but not the size of the fix at F = 20: standing 0.901, margin 0.918,
+both below HOG+SIC's 0.927; zmargin 0.941 is above it (at F = 25 all three are above HOG+SIC's
+0.957: 0.952 / 0.966 / 0.973). Our SAD (the service's, R@1 0.118 single frame) is weaker than the
+0.22 ALGORITHMS.md quotes. The default is recorded at ``DEFAULT_RULE`` below.
 
 Gap-filling decisions:
 
