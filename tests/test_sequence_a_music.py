@@ -198,3 +198,15 @@ def test_invalid_parameters():
         AMuSIC(["a"], 10, colour="red")
     with pytest.raises(ValueError, match="error"):
         AMuSIC(["a"], 10, error="guess")
+
+
+def test_robot_carried_away_recovers_and_small_maps_work():
+    path = np.concatenate([np.arange(0, 150), np.arange(220, 290)])
+    mats = {t: noisy_diagonal(220, N, noise, seed=s, path=path)
+            for s, (t, noise) in enumerate((("good", 0.35), ("ok", 0.8)))}
+    r = replay(AMuSIC(list(mats), N, f=F, w=1, error="current"), from_matrices(mats), 220)
+    ok = np.abs(r.matches - path) <= 1
+    assert int(np.argmax(ok[150:])) <= F and ok[150 + F:].mean() > 0.95
+    small = {t: noisy_diagonal(60, 8, 0.2, seed=s, path=np.arange(60) % 8) for s, t in enumerate("ab")}
+    rs = replay(AMuSIC(["a", "b"], 8, f=10, w=1), from_matrices(small), 60)   # N = 8 < K = 200
+    assert rs.ranked.shape == (60, 10) and (rs.ranked[:, 8:] == -1).all()

@@ -120,3 +120,12 @@ def test_invalid_parameters():
         MPF(["a", "a"], 10)
     with pytest.raises(ValueError):
         MPF(["a"], 10, seq_len=0)
+
+
+def test_agreement_flag_of_the_baselines():
+    S = noisy_diagonal(Q, N, 0.5, seed=6)
+    for method in (SeqSLAM("a", N), MPF(["a"], N)):
+        r = replay(method, from_matrices({"a": S}), Q)
+        ok = np.abs(r.matches - PATH) <= 1
+        assert 0.3 < r.reliable.mean() < 1.0 and ok[r.reliable].mean() >= ok.mean()
+        assert not r.reliable[:5].any()   # needs 5 agreeing frames first

@@ -131,3 +131,10 @@ def test_invalid_options():
         MuSIC([], 10)
     with pytest.raises(ValueError):
         MuSIC(["a"], 10, reliable_rule="gut")
+
+
+def test_reversed_traversal_with_both_directions():
+    path = np.arange(N - 1, -1, -1)
+    mats = {t: noisy_diagonal(Q, N, 0.7, seed=s, path=path) for s, t in enumerate("ab")}
+    r = replay(MuSIC(["a", "b"], N, directions="both"), from_matrices(mats), Q)
+    assert correct_rate(r.matches, path) > 0.9

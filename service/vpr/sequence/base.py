@@ -135,7 +135,8 @@ class SingleFrame:
     """No sequence information: the match is the best-scoring place of one technique.
 
     This is what a plain technique name means in a method spec. The confidence is the best
-    similarity itself (VPR-Bench's convention for single-frame techniques).
+    similarity itself (VPR-Bench's convention for single-frame techniques); ``reliable`` is the
+    sequence-agreement flag (:class:`SequenceAgreement`).
     """
 
     kind = "single"
@@ -149,31 +150,65 @@ class SingleFrame:
 
     def reset(self) -> None:
         self._frame = 0
+        self._agree = SequenceAgreement(self.n_places)
 
     def wanted(self) -> list[str]:
         return list(self.techniques)
 
     def step(self, vectors: Mapping[str, Any]) -> FrameResult:
         (name,) = self.techniques
+        unknown = [k for k in vectors if k != name]
+        if unknown:
+            raise ValueError(f"unknown technique(s) {unknown}; this method runs {name!r}")
         v, note = clean_vector(name, vectors.get(name), self.n_places)
         frame = self._frame
         self._frame += 1
         notes = (note,) if note else ()
         if v is None:
+            self._agree.update(0, valid=False)
             return FrameResult(0, float("-inf"), "", self.techniques, False, self.techniques, False,
                                pad_ranked([]), (name,), frame, {}, notes)
         ranked = top_indices(v, N_RANKED)
-        return FrameResult(int(ranked[0]), float(v[ranked[0]]), name, self.techniques, False,
-                           self.techniques, False, pad_ranked(ranked), (), frame,
-                           {name: float(v[ranked[0]])}, notes)
+        m = int(ranked[0])
+        return FrameResult(m, float(v[m]), name, self.techniques, False, self.techniques,
+                           self._agree.update(m), pad_ranked(ranked), (), frame, {name: float(v[m])},
+                           notes)
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
-                "frame": self._frame}
+                "frame": self._frame, **self._agree.state()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         check_state(state, self.kind, self.techniques, self.n_places)
         self._frame = int(state["frame"])
+        self._agree.load(state)
+
+
+class SequenceAgreement:
+    """The ``"agree"`` reliability flag of ``music.py`` for the methods without their own signal
+    (single frame, SeqSLAM, MPF): a match is reliable when, for ``frames`` frames in a row, it lay
+    within ``tol`` places of the previous match moved one place forward."""
+
+    def __init__(self, n_places: int, tol: int = 2, frames: int = 5) -> None:
+        self.n_places, self.tol, self.frames = int(n_places), int(tol), int(frames)
+        self.reset()
+
+    def reset(self) -> None:
+        self.prev = -1
+        self.run = 0
+
+    def update(self, match: int, valid: bool = True) -> bool:
+        agrees = valid and self.prev >= 0 and abs(match - min(self.prev + 1, self.n_places - 1)) <= self.tol
+        self.run = self.run + 1 if agrees else 0
+        self.prev = int(match)
+        return valid and self.run >= self.frames
+
+    def state(self) -> dict[str, int]:
+        return {"prev_match": self.prev, "agree_run": self.run}
+
+    def load(self, state: Mapping[str, Any]) -> None:
+        self.prev = int(state.get("prev_match", -1))
+        self.run = int(state.get("agree_run", 0))
 
 
 def check_state(state: Mapping[str, Any], kind: str, techniques, n_places: int) -> None:

@@ -22,6 +22,8 @@ Decisions (not fixed by the MPF paper as used by the thesis):
   technique is left out of the mean; if all fail, the frame's cost row is zero (the HMM still moves).
 - Paths may start anywhere on the first decoded frame (uniform prior); the first frames of a
   sequence use the frames available.
+- ``FrameResult.technique`` names the fused techniques ("a+b+c"); ``reliable`` is the
+  sequence-agreement flag of ``base.SequenceAgreement``.
 """
 from __future__ import annotations
 
@@ -29,7 +31,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .base import FrameResult, N_RANKED, check_state, clean_vector, pad_ranked, top_indices
+from .base import (FrameResult, N_RANKED, SequenceAgreement, check_state, clean_vector, pad_ranked,
+                   top_indices)
 
 DEFAULT_SEQ_LEN = 20
 DEFAULT_MAX_JUMP = 5
@@ -64,6 +67,7 @@ class MPF:
     def reset(self) -> None:
         self._costs = np.zeros((self.seq_len, self.n_places), dtype=np.float64)
         self._frame = 0
+        self._agree = SequenceAgreement(self.n_places)
 
     def wanted(self) -> list[str]:
         return list(self.techniques)
@@ -111,13 +115,15 @@ class MPF:
         conf = (second - float(V[m])) / n_dec
         if not used:
             conf = float("-inf")
+        reliable = self._agree.update(m, valid=bool(used))
         return FrameResult(m, conf, "+".join(n for n in self.techniques if n not in failed) if used else "",
-                           self.techniques, False, self.techniques, False, pad_ranked(ranked),
+                           self.techniques, False, self.techniques, reliable, pad_ranked(ranked),
                            tuple(failed), t, {}, tuple(notes))
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
-                "params": self.params, "frame": self._frame, "costs": self._costs.copy()}
+                "params": self.params, "frame": self._frame, "costs": self._costs.copy(),
+                **self._agree.state()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         check_state(state, self.kind, self.techniques, self.n_places)
@@ -128,3 +134,4 @@ class MPF:
             raise ValueError(f"state dict cost history shape {costs.shape} != {self._costs.shape}")
         self._costs = costs.copy()
         self._frame = int(state["frame"])
+        self._agree.load(state)

@@ -29,6 +29,7 @@ Decisions for the online setting (OpenSeqSLAM searches offline, with future fram
   (Averaging over the in-map terms only was tried first: on synthetic routes it pulled matches to the
   first places of the map, whose shorter trajectories have more extreme means.)
 - ``ds`` counts the frames of the trajectory including the current one.
+- ``reliable`` is the sequence-agreement flag of ``base.SequenceAgreement`` (SeqSLAM has no other).
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .base import FrameResult, N_RANKED, check_state, clean_vector, pad_ranked, top_indices
+from .base import (FrameResult, N_RANKED, SequenceAgreement, check_state, clean_vector, pad_ranked,
+                   top_indices)
 
 DEFAULT_DS = 10
 DEFAULT_VMIN = 0.8
@@ -103,6 +105,7 @@ class SeqSLAM:
         self._hist = np.zeros((self.ds, self.n_places), dtype=np.float64)
         self._frame_of = np.full(self.ds, -1, dtype=np.int64)
         self._frame = 0
+        self._agree = SequenceAgreement(self.n_places)
 
     def wanted(self) -> list[str]:
         return list(self.techniques)
@@ -117,6 +120,7 @@ class SeqSLAM:
         v, note = clean_vector(name, vectors.get(name), self.n_places)
         notes = (note,) if note else ()
         if v is None:
+            self._agree.update(0, valid=False)
             return FrameResult(0, float("-inf"), "", self.techniques, False, self.techniques, False,
                                pad_ranked([]), (name,), t, {}, notes)
         dd = contrast_enhance(v.max() - v, self.enhance_window)
@@ -133,7 +137,7 @@ class SeqSLAM:
         best = float(score[m])
         second = float(score[outside].min()) if outside.any() else best
         conf = 1.0 - best / second if second > 0 else 0.0
-        return FrameResult(m, conf, name, self.techniques, False, self.techniques, False,
+        return FrameResult(m, conf, name, self.techniques, False, self.techniques, self._agree.update(m),
                            pad_ranked(ranked), (), t, {name: conf}, notes)
 
     def _search(self, t: int) -> np.ndarray:
@@ -160,7 +164,7 @@ class SeqSLAM:
     def state_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
                 "params": self.params, "frame": self._frame, "hist": self._hist.copy(),
-                "frame_of": self._frame_of.copy()}
+                "frame_of": self._frame_of.copy(), **self._agree.state()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         check_state(state, self.kind, self.techniques, self.n_places)
@@ -172,3 +176,4 @@ class SeqSLAM:
         self._hist = hist.copy()
         self._frame_of = np.asarray(state["frame_of"], dtype=np.int64).copy()
         self._frame = int(state["frame"])
+        self._agree.load(state)
