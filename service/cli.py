@@ -222,8 +222,10 @@ def cmd_migrate(args) -> int:
 
     settings = _settings(args)
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    from sqlalchemy.engine import make_url
+
     migrate(settings.resolved_database_url)
-    print(f"database at head: {settings.resolved_database_url}")
+    print(f"database at head: {make_url(settings.resolved_database_url).render_as_string(hide_password=True)}")
     return 0
 
 

@@ -53,7 +53,9 @@ class Settings(BaseSettings):
 
     @property
     def resolved_database_url(self) -> str:
-        return self.database_url or f"sqlite:///{(self.data_dir / 'vprloc.sqlite').resolve()}"
+        from .db.engine import default_database_url
+
+        return self.database_url or default_database_url(self.data_dir)
 
 
 def load_settings(**overrides) -> Settings:

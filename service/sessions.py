@@ -30,6 +30,8 @@ from .vpr.sequence.spec import build as build_method
 from .vpr.sequence.spec import parse as parse_method
 
 METHODS = ("a_music", "music", "single")
+#: parameter set of the sequence layer for live sessions (measured best; see service/vpr/sequence)
+SEQUENCE_PRESET = "tuned"
 
 
 class SessionError(Exception):
@@ -65,13 +67,16 @@ class SessionOptions:
         return SessionOptions(techniques, float(self.latency_budget_ms), method)
 
     def method_spec(self) -> str:
+        """The sequence method string (``service.vpr.sequence.spec``); sessions use the tuned preset."""
         t = ",".join(self.techniques)
-        if self.method == "single" or len(self.techniques) == 1:
-            return self.techniques[0] if self.method == "single" else f"sic({t})"
+        if self.method == "single":
+            return self.techniques[0]
+        if len(self.techniques) == 1:
+            return f"sic({t};preset={SEQUENCE_PRESET})"
         if self.method == "music":
-            return f"music({t})"
+            return f"music({t};preset={SEQUENCE_PRESET})"
         budget = f";budget_ms={self.latency_budget_ms:g}" if self.latency_budget_ms > 0 else ""
-        return f"a_music({t}{budget})"
+        return f"a_music({t};preset={SEQUENCE_PRESET}{budget})"
 
 
 @dataclass

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 
+pytest_plugins = ["tests.db_fixtures"]
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(__import__("os").environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data"))
 

@@ -38,6 +38,7 @@ from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 log = logging.getLogger("vprloc.rpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Localization"].full_name
 OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+KEY_CACHE_S = 5.0  # a verified key is re-checked after this long (a revoked key stops within it)
 
 
 def map_health_name(map_id: str) -> str:
@@ -57,7 +58,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
     def _principal(self, token: str):
         now = time.monotonic()
         hit = self._cache.get(token)
-        if hit and now - hit[0] < 30.0:
+        if hit and now - hit[0] < KEY_CACHE_S:
             return hit[1]
         principal = self.verify(token)
         if principal is not None:
@@ -304,7 +305,9 @@ class GrpcServer:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")
             interceptors.append(AuthInterceptor(verify, "robot", scope_allows))
-        limit = settings.max_frame_bytes + 64 * 1024
+        # The transport limit sits well above the frame limit, so an oversized frame gets a per-frame
+        # TOO_LARGE answer and the stream goes on; only a message past twice the limit ends the stream.
+        limit = 2 * settings.max_frame_bytes + 64 * 1024
         self.server = grpc.aio.server(
             interceptors=interceptors,
             maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
