@@ -89,10 +89,10 @@ def main() -> None:
         res["single"][t] = m
         print(line(f"single {t}", m))
 
-    sic_cfgs = {"thesis K200 F20 W1": dict(k=200, f=20, w=1),
-                "table5.2 K200 F25 W3": dict(k=200, f=25, w=3),
-                "table5.2 K200 F25 W3 refine": dict(k=200, f=25, w=3, refine=True),
-                "tuned K200 F25 W1": dict(k=200, f=25, w=1)}
+    sic_cfgs = {"thesis K200 F20 W1 conf=theta": dict(k=200, f=20, w=1, confidence="theta"),
+                "table5.2 K200 F25 W3 conf=theta": dict(k=200, f=25, w=3, confidence="theta"),
+                "table5.2 K200 F25 W3 refine conf=theta": dict(k=200, f=25, w=3, refine=True, confidence="theta"),
+                "tuned K200 F25 W1 conf=score": dict(k=200, f=25, w=1)}
     res["sic"] = {}
     for cfg, kw in sic_cfgs.items():
         for t in TECHNIQUES:

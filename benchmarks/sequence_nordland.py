@@ -74,11 +74,11 @@ def main() -> None:
         res["single"][t] = m
         print(line(f"single {t}", m))
     res["sic"] = {}
-    for cfg, kw in {"thesis K200 F20 W1": dict(k=200, f=20, w=1),
-                    "table5.2 K200 F25 W3": dict(k=200, f=25, w=3),
-                    "table5.2 K200 F25 W3 refine": dict(k=200, f=25, w=3, refine=True),
-                    "tuned K200 F25 W1": dict(k=200, f=25, w=1),
-                    "K200 F20 W1 refine": dict(k=200, f=20, w=1, refine=True)}.items():
+    for cfg, kw in {"thesis K200 F20 W1 conf=theta": dict(k=200, f=20, w=1, confidence="theta"),
+                    "table5.2 K200 F25 W3 conf=theta": dict(k=200, f=25, w=3, confidence="theta"),
+                    "table5.2 K200 F25 W3 refine conf=theta": dict(k=200, f=25, w=3, refine=True, confidence="theta"),
+                    "tuned K200 F25 W1 conf=score": dict(k=200, f=25, w=1),
+                    "K200 F20 W1 refine conf=theta": dict(k=200, f=20, w=1, refine=True, confidence="theta")}.items():
         for t in techs:
             m = run(SIC(t, n, **kw), mats, gt)
             res["sic"][f"{t} {cfg}"] = m
