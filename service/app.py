@@ -26,6 +26,9 @@ class ServiceContext:
         from .db.engine import make_engine, migrate, session_factory
         from .store import MapRegistry, ModelsStore
 
+        import torch
+
+        torch.set_num_threads(1)  # frames run in parallel on the worker pools; see techniques/droso.py
         self.settings = settings
         self.data_dir = Path(settings.data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -45,6 +48,12 @@ class ServiceContext:
         if restored:
             log.info("restored %d saved sessions", restored)
         self.pools = WorkerPools(settings.technique_workers, settings.technique_queue)
+        from .api.uploads import UploadLimits
+        from .jobs import ExecutorSettings
+
+        self.upload_limits = UploadLimits()
+        self.executor_settings = ExecutorSettings()
+        self.executor = None  # a service.jobs.LocalExecutor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
                                    settings.max_frame_bytes, settings.max_frame_pixels)
         self.grpc = None
@@ -60,6 +69,16 @@ class ServiceContext:
 
     def verify_key(self, token: str):
         return self.keys.verify(token)
+
+    def _job_finished(self, job) -> None:
+        """Executor hook: a map whose training succeeded swaps its new version in for new sessions."""
+        from .db.models import JobKind, JobStatus
+
+        if job.kind == JobKind.TRAIN and job.status == JobStatus.SUCCEEDED:
+            try:
+                self.registry.refresh(job.params["map"])
+            except Exception:  # the registry records why; serving keeps the old version
+                log.exception("loading map %s after training failed", job.params.get("map"))
 
     async def start(self, grpc_port: int | None = None, http_port: int | None = None) -> None:
         import uvicorn
@@ -81,12 +100,22 @@ class ServiceContext:
                 raise RuntimeError("HTTP server exited at start")
             await asyncio.sleep(0.02)
         self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
+        if self.executor_settings.embedded:
+            from .jobs import LocalExecutor
+
+            # started once gRPC is up; workers are spawned (never forked) so serving latency holds
+            self.executor = LocalExecutor(self.database_url, self.data_dir, self.executor_settings,
+                                          on_finished=self._job_finished)
+            self.executor.start()
         self.started = True
         log.info("HTTP listening on %s:%s", s.host, self.http_port)
 
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
+        if self.executor is not None:
+            await asyncio.to_thread(self.executor.stop)  # running jobs are requeued for the next start
+            self.executor = None
         if self.grpc is not None:
             await self.grpc.stop()
         saved = self.sessions.save(self.sessions_dir)

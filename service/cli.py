@@ -488,6 +488,11 @@ def _known_error(exc: Exception) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import torch
+
+    # Inference parallelises over queries and frames in our own threads; torch's intra-op pool only adds
+    # wake-up latency on small ops (training raises it for its large GEMMs). See techniques/droso.py.
+    torch.set_num_threads(1)
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None:

@@ -7,7 +7,7 @@ bit-identical codes and logits.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 _OPTS = dict(cache=True, nogil=True, fastmath=False, boundscheck=False)
 
@@ -153,17 +153,17 @@ def window_vote(probs, r, out):
     return out
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(**_OPTS)
 def topk_vote_batch(probs, k, out):
-    """topk_vote for every query of a (Q, T, N) batch, queries in parallel."""
-    for q in prange(probs.shape[0]):
+    """topk_vote for every query of a (Q, T, N) batch (callers parallelise over chunks of queries)."""
+    for q in range(probs.shape[0]):
         topk_vote(probs[q], k, out[q])
     return out
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(**_OPTS)
 def window_vote_batch(probs, r, out):
-    for q in prange(probs.shape[0]):
+    for q in range(probs.shape[0]):
         window_vote(probs[q], r, out[q])
     return out
 

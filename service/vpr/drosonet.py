@@ -33,8 +33,10 @@ gathers over the sparse H and the active rows of the int8 W, :mod:`service.vpr._
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
+import os
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -76,6 +78,17 @@ def projection_indices(seed: int, n_nets: int, hidden: int, fan_in: int, input_d
         chosen = np.argpartition(keys, fan_in - 1, axis=1)[:, :fan_in]
         out[t] = np.sort(chosen, axis=1)
     return out
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Run a block with torch's intra-op pool at ``n`` threads, then restore the previous setting."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def indices_digest(idx: np.ndarray) -> str:
@@ -177,10 +190,11 @@ class DrosoEnsemble:
         x = self._check_inputs(x, batched=True)
         q = x.shape[0]
         # x - 128 fits int8; each column of H has exactly fan_in ones, so F shifts by 128 * fan_in.
-        xs = torch.from_numpy(x.view(np.int8) ^ np.int8(-128))  # uint8 v -> int8 v - 128, bitwise
+        # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
+        xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
         out = torch.empty((q, self.n_nets, self.hidden), dtype=torch.int32)
         for slot, (nets, dense) in self._dense_slots().items():
-            f = torch._int_mm(xs[:, slot].contiguous(), dense)  # (Q, len(nets) * h)
+            f = torch._int_mm(xs[slot], dense)  # (Q, len(nets) * h)
             out[:, nets] = f.view(q, len(nets), self.hidden)
         f = (out + 128 * self.fan_in).to(torch.float32)
         return f - torch.from_numpy(self.center)
@@ -201,9 +215,11 @@ class DrosoEnsemble:
 
     def codes_batch(self, x: np.ndarray) -> torch.Tensor:
         """(Q, T, h) int8 binary codes O (top n_active of F, ties kept)."""
-        f = self.activations_batch(x)
-        thr = torch.topk(f, self.n_active, dim=2, sorted=True).values[:, :, -1:]
-        return (f >= thr).to(torch.int8)
+        f = self.activations_batch(x).numpy()
+        out = np.empty(f.shape, dtype=np.int8)
+        for i in range(f.shape[0]):  # the compiled quickselect of the single-query path, per query
+            _kernels.binarize(f[i], self.n_active, out[i])
+        return torch.from_numpy(out)
 
     # -- training --------------------------------------------------------------------------------
     def fit(
@@ -216,6 +232,11 @@ class DrosoEnsemble:
         """Learn W from one input per place: ``x`` is (N, P, 2048) uint8, place n = row n."""
         schedule = schedule or TrainSchedule.thesis()
         x = self._check_inputs(x, batched=True)
+        with _torch_threads(os.cpu_count() or 1):  # training GEMMs are large: use every core
+            self._fit(x, schedule, progress, chunk)
+        return self
+
+    def _fit(self, x: np.ndarray, schedule: TrainSchedule, progress: Progress | None, chunk: int) -> None:
         n = x.shape[0]
         if n < 2:
             raise ValueError("training needs at least 2 places")
@@ -256,7 +277,6 @@ class DrosoEnsemble:
             if progress is not None:
                 progress((epoch + 1) / schedule.epochs, f"epoch {epoch + 1}/{schedule.epochs} loss {epoch_loss:.4f}")
         self._set_weights(w.detach().numpy())
-        return self
 
     def _set_weights(self, w: np.ndarray) -> None:
         w = np.ascontiguousarray(w, dtype=np.float32)
@@ -288,8 +308,9 @@ class DrosoEnsemble:
         out = torch.empty((q, self.n_nets, self.n_places), dtype=torch.float32)
         if self.quantize:
             wq = torch.from_numpy(self.wq)
+            o_t = o.permute(1, 0, 2).contiguous()  # (T, Q, h): one contiguous code matrix per net
             for t in range(self.n_nets):
-                out[:, t] = torch._int_mm(o[:, t].contiguous(), wq[t]).to(torch.float32) * float(self.scale[t])
+                torch.mul(torch._int_mm(o_t[t], wq[t]), float(self.scale[t]), out=out[:, t])
             return out.numpy()
         # Float weights (FlyNet, small): the single-query kernel per query, so both paths agree exactly.
         codes = o.numpy().view(np.uint8)

@@ -1,0 +1,161 @@
+"""RegionDrosoNet speed: single-query latency (one thread) against a straightforward per-net PyTorch
+implementation measured in the same run, batch throughput (both cores), model size.
+
+    python benchmarks/drosonet_speed.py [--places 1000] [--repeats 300]
+
+Frames are 640x480 grayscale, already decoded (the issue's setting); the map is N places. Weights come
+from a short training run: speed does not depend on what was learned. Prints a table and writes
+benchmarks/results/drosonet_speed.json. The machine is shared: medians, and ratios against the
+baseline measured in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from service.vpr import _kernels
+from service.vpr.techniques import make_technique
+from service.vpr.techniques.droso import softmax
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [cv2.resize(rng.integers(0, 256, (12, 16), dtype=np.uint8), (640, 480), interpolation=cv2.INTER_CUBIC)
+            for _ in range(n)]
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+class PerNetTorch:
+    """The straightforward implementation: a Python loop over the 82 nets, each a dense H matmul, a
+    top-50% threshold and a dynamically quantised int8 ``nn.Linear`` (the thesis's PyTorch setup),
+    then softmax, top-K and the sum."""
+
+    def __init__(self, tech):
+        ens = tech.ensemble
+        self.layout, self.k = tech.layout, tech.top_k
+        self.nets = []
+        for t in range(ens.n_nets):
+            h = torch.zeros(2048, ens.hidden)
+            h[torch.from_numpy(ens.idx[t].astype(np.int64)).reshape(-1),
+              torch.arange(ens.hidden).repeat_interleave(ens.fan_in)] = 1.0
+            lin = torch.nn.Linear(ens.hidden, ens.n_places, bias=False)
+            with torch.no_grad():
+                lin.weight.copy_(torch.from_numpy(ens.wq[t].astype(np.float32).T * ens.scale[t]))
+            qlin = torch.ao.quantization.quantize_dynamic(torch.nn.Sequential(lin), {torch.nn.Linear}, dtype=torch.qint8)
+            self.nets.append((int(ens.region_of_net[t]), h, torch.from_numpy(ens.center[t]), qlin))
+        self.n_active = ens.n_active
+        self.n_places = ens.n_places
+
+    @torch.no_grad()
+    def score(self, image: np.ndarray) -> np.ndarray:
+        regions = torch.from_numpy(self.layout.regions(image).astype(np.float32))
+        votes = torch.zeros(self.n_places)
+        for region, h, center, qlin in self.nets:
+            f = regions[region] @ h - center
+            thr = torch.topk(f, self.n_active).values[-1]
+            o = (f >= thr).float()
+            s = torch.softmax(qlin(o[None])[0], dim=0)
+            top = torch.topk(s, self.k)
+            votes.index_add_(0, top.indices, top.values)
+        return votes.numpy()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--places", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--batch", type=int, default=2000, help="queries for the throughput run")
+    args = ap.parse_args()
+
+    refs = frames(args.places)
+    tech = make_technique("region_drosonet", epochs=2, lr=1e-2).fit(refs)
+    queries = frames(64, seed=1)
+    q = queries[0]
+    ens = tech.ensemble
+
+    # -- one thread ----------------------------------------------------------------------------------
+    torch.set_num_threads(1)
+    import numba
+
+    numba.set_num_threads(1)
+    x = tech.encode(q)
+    f = np.empty((ens.n_nets, ens.hidden), np.float32)
+    o = np.empty((ens.n_nets, ens.hidden), np.uint8)
+    lg = np.empty((ens.n_nets, args.places), np.float32)
+    r = args.repeats
+    parts = {
+        "pre-processing (41 regions)": median_ms(lambda: tech.encode(q), r),
+        "  of which mosaic resize": median_ms(lambda: cv2.resize(q, (256, 128), interpolation=cv2.INTER_AREA), r),
+        "H projection (82 nets)": median_ms(lambda: _kernels.project(x, ens.region_of_net, ens.idx, ens.center, f), r),
+        "top-50% codes": median_ms(lambda: _kernels.binarize(f, ens.n_active, o), r),
+        "int8 W O": median_ms(lambda: _kernels.int8_logits(o, ens.wq, ens.scale, lg), r),
+        "softmax": median_ms(lambda: softmax(lg), r),
+        "top-K vote": median_ms(lambda: _kernels.topk_vote(softmax(lg), tech.top_k, np.empty(args.places)), r),
+        "match (nets + vote)": median_ms(lambda: tech.match(x), r),
+    }
+    ours = median_ms(lambda: tech.score(q), r)
+    baseline = PerNetTorch(tech)
+    base_ms = median_ms(lambda: baseline.score(q), max(20, r // 10))
+    agree = np.mean([np.argmax(baseline.score(im)) == np.argmax(tech.score(im)) for im in queries[:20]])
+
+    # -- both cores ----------------------------------------------------------------------------------
+    torch.set_num_threads(2)
+    numba.set_num_threads(2)
+    batch = [queries[i % len(queries)] for i in range(args.batch)]
+    tech.score_batch(batch[:64])
+    t0 = time.perf_counter()
+    tech.score_batch(batch)
+    throughput = args.batch / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    enc = tech.encode_batch(batch)
+    enc_qps = args.batch / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    tech.match_batch(enc)
+    match_qps = args.batch / (time.perf_counter() - t0)
+
+    result = {
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                    "load_avg_1m": os.getloadavg()[0]},
+        "places": args.places,
+        "single_query_ms": {"region_drosonet": ours, "per_net_pytorch_baseline": base_ms,
+                            "speedup": base_ms / ours, "argmax_agreement": float(agree), "parts": parts},
+        "batch_queries_per_s": {"end_to_end": throughput, "pre_processing_only": enc_qps, "match_only": match_qps},
+        "model_bytes_int8": tech.nbytes(),
+        "thesis": {"region_drosonet_ms": 9.0, "voting32_ms": 3.0, "drosonet_ms": 1.0, "cpu": "Intel 12900K"},
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "drosonet_speed.json").write_text(json.dumps(result, indent=1))
+    print(f"RegionDrosoNet, N={args.places}, 640x480 grayscale frame, one thread (load avg {result['machine']['load_avg_1m']:.1f})")
+    print(f"{'stage':32s} {'median ms':>10s}")
+    for name, ms in parts.items():
+        print(f"{name:32s} {ms:10.3f}")
+    print(f"{'score (frame -> voted match)':32s} {ours:10.3f}")
+    print(f"{'per-net PyTorch baseline':32s} {base_ms:10.3f}   speed-up x{base_ms / ours:.1f}, argmax agreement {agree:.2f}")
+    print(f"thesis (12900K): 9 ms per match")
+    print(f"batch, both cores: {throughput:.0f} queries/s end to end "
+          f"(pre-processing alone {enc_qps:.0f}/s, nets+vote alone {match_qps:.0f}/s)")
+    print(f"model size (int8): {tech.nbytes() / 1e6:.2f} MB ({tech.nbytes() / 2**20:.2f} MiB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
