@@ -59,16 +59,18 @@ def run(name: str, refs, queries, tolerance: int) -> dict:
     tech.fit(refs)
     fit_s = time.perf_counter() - t0
     tech.score(queries[0])  # warm-up (first-call allocations, lazy imports)
-    enc_t, match_t = [], []
+    enc_t, match_t, enc_cpu, match_cpu = [], [], [], []
     sims = np.empty((len(queries), tech.n_places), dtype=np.float32)
     for i, q in enumerate(queries):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         e = tech.encode(q)
-        t1 = time.perf_counter()
+        c1, t1 = time.thread_time(), time.perf_counter()
         sims[i] = tech.match(e)
-        t2 = time.perf_counter()
+        c2, t2 = time.thread_time(), time.perf_counter()
         enc_t.append(t1 - t0)
         match_t.append(t2 - t1)
+        enc_cpu.append(c1 - c0)
+        match_cpu.append(c2 - c1)
     gt = GroundTruth.from_tolerance(len(queries), tech.n_places, tolerance)
     m = evaluate_similarity(sims, gt)
     correct = np.abs(sims.argmax(axis=1) - np.arange(len(queries))) <= tolerance
@@ -81,6 +83,8 @@ def run(name: str, refs, queries, tolerance: int) -> dict:
         "auc_standard": m.get("auc"),
         "encode_ms_median": 1e3 * statistics.median(enc_t),
         "match_ms_median": 1e3 * statistics.median(match_t),
+        "encode_cpu_ms_median": 1e3 * statistics.median(enc_cpu),
+        "match_cpu_ms_median": 1e3 * statistics.median(match_cpu),
         "encode_ms_p90": 1e3 * float(np.percentile(enc_t, 90)),
         "match_ms_p90": 1e3 * float(np.percentile(match_t, 90)),
         "fit_s": fit_s,
@@ -109,12 +113,14 @@ def main(argv=None) -> int:
         results.append(r)
         print(f"{name}: R@1 {r['recall_at_1']:.3f}  encode {r['encode_ms_median']:.2f} ms  "
               f"match {r['match_ms_median']:.2f} ms", flush=True)
-    header = f"{'technique':<10}{'R@1':>7}{'R@5':>7}{'AUC(VPR-Bench)':>16}{'AUC(std)':>10}{'encode ms':>11}{'match ms':>10}{'fit s':>8}"
+    header = (f"{'technique':<10}{'R@1':>7}{'R@5':>7}{'AUC(VPR-Bench)':>16}{'AUC(std)':>10}"
+              f"{'encode ms':>11}{'(cpu)':>8}{'match ms':>10}{'(cpu)':>8}{'fit s':>8}")
     print(f"\nNordland winter vs summer, places {args.start}..{args.start + args.places - 1}, tolerance {args.tolerance}, one thread")
     print(header)
     for r in results:
         print(f"{r['technique']:<10}{r['recall_at_1']:>7.3f}{r['recall_at_5']:>7.3f}{r['auc_vprbench']:>16.3f}"
-              f"{r['auc_standard']:>10.3f}{r['encode_ms_median']:>11.2f}{r['match_ms_median']:>10.2f}{r['fit_s']:>8.1f}")
+              f"{r['auc_standard']:>10.3f}{r['encode_ms_median']:>11.2f}{r['encode_cpu_ms_median']:>8.2f}"
+              f"{r['match_ms_median']:>10.2f}{r['match_cpu_ms_median']:>8.2f}{r['fit_s']:>8.1f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "benchmark": "baselines_nordland",
@@ -124,7 +130,10 @@ def main(argv=None) -> int:
         "n_places": args.places,
         "tolerance": args.tolerance,
         "threads": 1,
-        "timing": "median per query over all queries; encode from the decoded image, match = one similarity vector",
+        "timing": ("median per query over all queries; encode from the decoded image, match = one similarity "
+                   "vector; *_ms = wall clock, *_cpu_ms = this thread's CPU time (excludes time descheduled "
+                   "on a shared machine)"),
+        "load_average_at_end": os.getloadavg(),
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version(),
                     "numpy": np.__version__, "opencv": cv2.__version__, "torch": torch.__version__},
         "command": "python benchmarks/baselines_nordland.py " + " ".join(argv if argv is not None else sys.argv[1:]),

@@ -672,9 +672,43 @@ def one_torch_thread():
 def test_nordland_cohog_sub_block(nordland_dir, one_torch_thread):
     """CoHOG costs ~0.5 s per query at N = 1000, so CI uses places 1000..1099 (full block: the benchmark).
 
-    Measured on this sub-block: CoHOG 0.24, HOG 0.73 -- CoHOG's best-match-anywhere regions lose the
-    layout that HOG keeps, and Nordland's 64x32 frames are blown up 8x to 512x512 before either sees them.
+    Measured on this sub-block: CoHOG 0.24, HOG 0.73 (full block: CoHOG 0.080, HOG 0.500) -- CoHOG's
+    best-match-anywhere regions lose the layout HOG keeps; the corridor test shows the implementation
+    reproduces VPR-Bench's own CoHOG.
     """
     refs, queries = nordland_block(nordland_dir, 1000, 100)
     r1 = recall_at_1(CoHOG().fit(refs).score_batch(queries))
     assert 0.18 <= r1 <= 0.32, r1
+
+
+# -- real data: VPR-Bench's own similarity matrices on corridor ----------------------------------------
+def corridor_images(root: Path, part: str) -> list[np.ndarray]:
+    return [read_image(str(p)) for p in sorted((root / part).glob("*.jpg"))]
+
+
+@pytest.mark.realdata
+def test_corridor_cohog_reproduces_vprbench(corridor_dir, one_torch_thread):
+    """VPR-Bench's precomputed CoHOG matrix (real skimage, real hog.pyx) against ours, 111 x 111.
+
+    Measured: correlation 0.99983, largest difference 0.0028, same top-1 on 96% of the queries
+    (the residue: JPEG decoding, hog.pyx's bin-7 quirk at 360 degrees, float32 here against float64).
+    """
+    refs, queries = corridor_images(corridor_dir, "reference"), corridor_images(corridor_dir, "query")
+    published = np.load(corridor_dir / "precomputed" / "CoHOG.npy")
+    S = CoHOG().fit(refs).score_batch(queries)
+    assert S.shape == published.shape == (111, 111)
+    assert np.abs(S - published).max() < 0.01
+    assert np.corrcoef(S.ravel(), published.ravel())[0, 1] > 0.999
+    assert np.mean(S.argmax(axis=1) == published.argmax(axis=1)) >= 0.9
+
+
+@pytest.mark.realdata
+def test_corridor_hog_reproduces_vprbench(corridor_dir):
+    """VPR-Bench's HOG saw the BGR frame: ``grayscale=False`` reproduces its matrix (corr 0.996)."""
+    refs, queries = corridor_images(corridor_dir, "reference"), corridor_images(corridor_dir, "query")
+    published = np.load(corridor_dir / "precomputed" / "HOG.npy")
+    colour = HOG(grayscale=False).fit(refs).score_batch(queries)
+    assert np.abs(colour - published).max() < 0.02
+    assert np.corrcoef(colour.ravel(), published.ravel())[0, 1] > 0.99
+    gray = HOG().fit(refs).score_batch(queries)  # the service default: close, not identical
+    assert np.corrcoef(gray.ravel(), published.ravel())[0, 1] > 0.9

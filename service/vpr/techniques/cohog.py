@@ -51,9 +51,15 @@ when the machine's cores are busy -- measured 4 to 10x slower with 2 threads tha
 processes used the second core. Serve CoHOG with ``torch.set_num_threads(1)`` and parallelise across
 queries; the benchmark and the CI test do so. (This module does not change the process-wide setting.)
 
-Measured on the Nordland dev data (winter vs summer, tolerance 1): places 1000..1099 R@1 0.24 (HOG
-0.73 on the same places); ``magnitude="l2"`` 0.25, entropy threshold 0 (every region counts) 0.20.
-The full dev-block figure is in ``benchmarks/results/baselines_nordland.json``.
+Checked against VPR-Bench's precomputed CoHOG matrix of the corridor dataset (computed with the real
+skimage and hog.pyx): correlation 0.99983, largest difference 0.0028, same top-1 match on 96% of the
+queries, R@1 0.631 against 0.622 (tests/test_baselines.py).
+
+Measured on the Nordland dev data (winter vs summer, tolerance 1): the full block (places
+1000..1999) R@1 0.080 against HOG's 0.500 (benchmarks/baselines_nordland.py); places 1000..1099 R@1
+0.24 (HOG 0.73), ``magnitude="l2"`` 0.25, entropy threshold 0 (every region counts) 0.20. CoHOG's
+best-match-anywhere regions discard the layout HOG keeps, and Nordland's 64x32 frames are blown up
+8x before either sees them; nothing suggests an implementation error (see the corridor check).
 """
 from __future__ import annotations
 
