@@ -655,7 +655,7 @@ def test_nordland_dev_block_hog_and_sad(nordland_dir):
     hog = recall_at_1(HOG().fit(refs).score_batch(queries))
     sad = recall_at_1(SAD().fit(refs).score_batch(queries))
     assert 0.47 <= hog <= 0.53, hog  # measured 0.500 (benchmarks/baselines_nordland.py)
-    assert 0.09 <= sad <= 0.15, sad  # measured 0.118; see sad.py on ALGORITHMS.md's 0.22
+    assert 0.09 <= sad <= 0.15, sad  # measured 0.118; ALGORITHMS.md's 0.22 is the transposed figure (sad.py)
     assert 0.28 <= recall_at_1(SAD(mode="minmax").fit(refs).score_batch(queries)) <= 0.35  # measured 0.314
 
 

@@ -22,9 +22,11 @@ Decisions recorded here:
 - Measured on the Nordland dev block (places 1000..1999, winter queries against the summer map,
   tolerance 1, single-frame R@1): z-score 8x8 (the default) 0.118; the same rounded as OpenSeqSLAM does
   0.086; min-max 8x8 0.314; z-score 16x16 0.202; raw grey levels without normalisation 0.045.
-  ALGORITHMS.md quotes 0.22 for "SAD"; no 8x8 z-score variant tried here reproduces it. The default
-  stays the specified z-score; the better ``minmax`` mode is available (a decision for the sequence
-  layer's owners, who consume these vectors).
+  ALGORITHMS.md quotes 0.22: that is the figure with the roles swapped -- summer queries against a
+  winter map, i.e. the argmax taken along the other axis of the same matrix -- which gives 0.222 here
+  (for HOG the swap gives 0.395, and ALGORITHMS.md's 0.50 is the right orientation, so only the SAD
+  figure looks transposed). The default stays the specified z-score; the better ``minmax`` mode is
+  available (a decision for the sequence layer's owners, who consume these vectors).
 - Matching is vectorised over queries and references with ``torch.cdist(p=1)`` (no
   queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
   2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
