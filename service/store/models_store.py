@@ -718,18 +718,10 @@ class _ProgressReporter:
 
 def _technique_progress(
     report: _ProgressReporter, stage: str, start: float, share: float
-) -> Callable[[Any, Any], None]:
-    """Adapt a technique's own progress calls to the store's overall fraction.
-
-    The techniques report in two ways: the DrosoNet family calls ``progress(fraction, message)``,
-    the baselines call ``progress(done, total)``; both are accepted.
-    """
-    def adapter(a: Any, b: Any) -> None:
-        if isinstance(b, str):
-            fraction, message = float(a), b
-        else:
-            fraction, message = (float(a) / float(b) if b else 1.0), f"{a}/{b}"
-        report(start + share * min(max(fraction, 0.0), 1.0), stage, message)
+) -> Callable[[float, str], None]:
+    """Adapt a technique's ``progress(fraction, message)`` calls to the store's overall fraction."""
+    def adapter(fraction: float, message: str) -> None:
+        report(start + share * min(max(float(fraction), 0.0), 1.0), stage, message)
 
     return adapter
 

@@ -22,7 +22,13 @@ Decisions where the thesis is silent (ALGORITHMS.md), each measured in the issue
   the manifest also stores a checksum of the indices, verified on load.
 - **Training.** Cross-entropy, Adam, one image per place; each net is trained independently (the loss
   is the sum over nets of each net's mean loss). ``TrainSchedule.thesis()`` is the thesis's schedule
-  (lr 1e-3, 200 epochs; full batch as FlyNet, the thesis not giving a batch size).
+  (lr 1e-3, 200 epochs; full batch as FlyNet, the thesis not giving a batch size). The default,
+  ``DEFAULT_SCHEDULE`` (lr 1e-2, 60 full-batch epochs), was chosen on the Nordland dev block
+  (1000 places, winter vs summer, tolerance 1), RegionDrosoNet R@1 / VPR-Bench AUC / standard AUC:
+  thesis schedule 0.322 / 0.604 / 0.193; lr 1e-2 x 30 epochs 0.306 / 0.603; x 60 epochs 0.359 / 0.681
+  / 0.244 (seed 1: 0.357 / 0.682); x 100 epochs 0.371 / 0.703 / 0.260; lr 2e-2 x 60 0.321 / 0.589;
+  mini-batches of 32, lr 1e-3 x 30 epochs 0.326 / 0.627 but 5x slower (Adam updates all of W per step).
+  The thesis's schedule is under-trained (Adam moves a weight by about lr per step: 200 x 1e-3).
 - **8-bit weights** (ch. 3.1.1, "dynamic quantization"): per-net symmetric int8 ``W``
   (one scale per net, like PyTorch's per-tensor dynamic quantization). Inference uses the int8 values
   directly with exact int32 accumulation; logits are ``scale * (Wq O)``.
@@ -119,6 +125,10 @@ class TrainSchedule:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: measured on real data to beat the thesis's schedule in a fraction of its time (module docstring)
+DEFAULT_SCHEDULE = TrainSchedule(epochs=60, lr=1e-2, batch_size=None)
 
 
 class DrosoEnsemble:
@@ -230,7 +240,7 @@ class DrosoEnsemble:
         chunk: int = 1024,
     ) -> "DrosoEnsemble":
         """Learn W from one input per place: ``x`` is (N, P, 2048) uint8, place n = row n."""
-        schedule = schedule or TrainSchedule.thesis()
+        schedule = schedule or DEFAULT_SCHEDULE
         x = self._check_inputs(x, batched=True)
         with _torch_threads(os.cpu_count() or 1):  # training GEMMs are large: use every core
             self._fit(x, schedule, progress, chunk)

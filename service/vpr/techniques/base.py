@@ -41,7 +41,11 @@ class Technique(abc.ABC):
 
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, references: Sequence[np.ndarray], progress=None) -> "Technique":
-        """Build the technique's map from the reference images; returns self."""
+        """Build the technique's map from the reference images; returns self.
+
+        ``progress(fraction, message)``, if given, is called as the work advances (fraction in [0, 1]);
+        an exception it raises aborts the fit (that is how a job is cancelled).
+        """
         if len(references) < 2:
             raise ValueError(f"{self.name}: a map needs at least 2 reference images, got {len(references)}")
         refs = [check_image(im, f"reference {i}") for i, im in enumerate(references)]

@@ -273,7 +273,8 @@ class CNNDescriptor(Technique):
         for i in range(0, len(references), 64):
             chunks.append(self.encode_batch(references[i:i + 64]))
             if progress is not None:
-                progress(min(i + 64, len(references)), len(references))
+                progress(min(i + 64, len(references)) / len(references),
+                         f"{min(i + 64, len(references))}/{len(references)} references")
         self._refs = np.concatenate(chunks)
 
     def match_batch(self, encoded: Any) -> np.ndarray:

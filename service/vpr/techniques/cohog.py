@@ -223,7 +223,7 @@ class CoHOG(Technique):
         for i, image in enumerate(references):
             refs_t[i] = self._describe(image)[0].T
             if progress is not None:
-                progress(i + 1, len(references))
+                progress((i + 1) / len(references), f"{i + 1}/{len(references)} references")
         self._refs_t = refs_t
 
     @staticmethod

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .. import _kernels
-from ..drosonet import DrosoEnsemble, TrainSchedule, indices_digest
+from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
 from ..images import REGION_GRIDS, RegionLayout, droso_input
 from .base import Technique
 
@@ -66,8 +66,8 @@ class _DrosoFamily(Technique):
         hidden: int | None = None,
         n_nets: int | None = None,
         centering: bool = False,
-        epochs: int = 200,
-        lr: float = 1e-3,
+        epochs: int = DEFAULT_SCHEDULE.epochs,
+        lr: float = DEFAULT_SCHEDULE.lr,
         batch_size: int | None = None,
         quantize: bool | None = None,
         indices_sha: str | None = None,

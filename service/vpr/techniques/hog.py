@@ -113,7 +113,7 @@ class HOG(Technique):
         for i, image in enumerate(references):
             refs[i] = self.describe(image)
             if progress is not None:
-                progress(i + 1, len(references))
+                progress((i + 1) / len(references), f"{i + 1}/{len(references)} references")
         self._refs = l2_normalise(refs)
 
     def match_batch(self, encoded: Any) -> np.ndarray:

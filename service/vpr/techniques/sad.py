@@ -101,7 +101,7 @@ class SAD(Technique):
     def _fit(self, references: list[np.ndarray], progress) -> None:
         self._refs = self.encode_batch(references)
         if progress is not None:
-            progress(len(references), len(references))
+            progress(1.0, f"{len(references)}/{len(references)} references")
 
     def match_batch(self, encoded: Any) -> np.ndarray:
         """(Q, N) similarities ``-mean|q - r|``: ``torch.cdist(p=1)`` over chunks of references."""
