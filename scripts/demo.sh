@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Installs vprloc into ./.venv and runs the main job on the embedded default: an evaluation of the
-# DrosoNet family and the baselines on a synthetic route that vprloc draws itself.
+# Installs vprloc into ./.venv and runs the main job on the embedded default: `vprloc demo` draws a
+# synthetic route, builds and trains its map, starts the server (gRPC 50051, HTTP 8000), streams the
+# second traversal through gRPC as a robot would, prints the accuracy and keeps serving (Ctrl-C stops;
+# pass --once to exit after the robot's run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-exec vprloc eval --synthetic 300 --methods "region_drosonet,voting,drosonet,hog,sad,sic(sad),music(region_drosonet,hog,sad)" \
-  --json out/demo.json --plot out/demo_pr.png "$@"
+exec vprloc demo "$@"
