@@ -205,11 +205,11 @@ def _settings(args):
 
 def cmd_serve(args) -> int:
     import asyncio
-    import logging
 
+    from . import logs
     from .app import serve
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    logs.configure()
     settings = _settings(args)
     if args.no_auth:
         settings.auth = False

@@ -208,6 +208,9 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message must be OpenSession")
         session, loaded, resumed = await self._open(first.open, context)
         metrics = self.localizer.metrics
+        ids = {"robot_id": session.robot_id, "session_id": session.session_id, "map_id": session.map_id,
+               "map_version": session.map_version}
+        log.info("stream opened%s", " (resumed)" if resumed else "", extra=ids)
         yield pb.LocalizeResponse(session=_session_info(session, resumed))
         mailbox = Mailbox(self.mailbox_depth)
         self._streams.add(mailbox)
@@ -243,6 +246,7 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
                     yield pb.LocalizeResponse(match=_match(answer))
                 except FrameRejected as exc:
+                    log.info("frame rejected: %s", exc.message, extra=ids)
                     yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message))
             if protocol_error:
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, protocol_error[0])
@@ -253,6 +257,7 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
             self._streams.discard(mailbox)
             session.streams -= 1
             metrics.open_streams.dec()
+            log.info("stream closed", extra={**ids, "frames": session.frames, "dropped": session.dropped})
 
     async def LocalizeOnce(self, request, context):
         session, loaded, _ = await self._open(request.open, context)
