@@ -1,0 +1,71 @@
+"""Dependencies injected into the routers: the service context, a DB session, the caller.
+
+Auth is the gRPC side's: an API key sent as ``authorization: Bearer <key>``, verified by
+:class:`service.auth.KeyStore`, with ordered scopes robot < operator < admin. Every route except
+the liveness/readiness probes needs a key; :func:`require_scope` adds the scope a route needs.
+With auth switched off (``--no-auth``, local experiments only) every caller is a local admin.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from ..auth import Principal
+from ..db.models import Scope
+
+bearer = HTTPBearer(auto_error=False, description="an API key: `authorization: Bearer vprloc_...`")
+
+#: The principal of every request when auth is off.
+AUTH_DISABLED = Principal(key_id=0, prefix="", scope=Scope.ADMIN, name="auth disabled")
+
+
+def get_ctx(request: Request):
+    """The running :class:`service.app.ServiceContext`."""
+    return request.app.state.ctx
+
+
+def get_db(ctx=Depends(get_ctx)) -> Iterator[Session]:
+    """A database session for the request, closed afterwards."""
+    with ctx.db() as session:
+        yield session
+
+
+def current_principal(
+    ctx=Depends(get_ctx),
+    credentials: HTTPAuthorizationCredentials | None = Depends(bearer),
+) -> Principal:
+    """The verified caller; 401 without a valid, unrevoked key."""
+    if not ctx.settings.auth:
+        return AUTH_DISABLED
+    if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing 'authorization: Bearer <key>' header",
+                            headers={"WWW-Authenticate": "Bearer"})
+    principal = ctx.keys.verify(credentials.credentials)
+    if principal is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid or revoked API key",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return principal
+
+
+def require_scope(scope: Scope | str) -> Callable[..., Principal]:
+    """A dependency: the caller, who must hold ``scope`` or a higher one (403 otherwise)."""
+    required = Scope(scope)
+
+    def dependency(principal: Principal = Depends(current_principal)) -> Principal:
+        if not principal.allows(required):
+            raise HTTPException(status.HTTP_403_FORBIDDEN,
+                                f"this needs a key of scope '{required.value}' or higher; "
+                                f"key {principal.prefix or '-'} has '{Scope(principal.scope).value}'")
+        return principal
+
+    return dependency
+
+
+Reader = Annotated[Principal, Depends(require_scope(Scope.ROBOT))]
+Operator = Annotated[Principal, Depends(require_scope(Scope.OPERATOR))]
+Admin = Annotated[Principal, Depends(require_scope(Scope.ADMIN))]
+DB = Annotated[Session, Depends(get_db)]

@@ -1,0 +1,191 @@
+"""Evaluation jobs: a query traversal plus ground truth against a map version, every method side by side.
+
+The queries are uploaded (image parts or a zip, validated like a map upload) or, for admins only,
+named by a server-side folder (``query_path``). The ground truth is a tolerance (aligned
+traversals, query q matches references q-K..q+K) or a JSON file ``{"query_to_reference": [...]}``.
+Methods are everything ``vprloc eval`` accepts. The results are ``vprloc eval``'s JSON document,
+plus the PR-curve and selection-pattern PNGs.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+from pathlib import Path as FilePath
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, File, Form, HTTPException, Path, Query, Request, UploadFile, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+from sqlalchemy import select
+
+from ...cli import CLIError, split_methods
+from ...db.models import Evaluation, Job, JobKind, Scope, utcnow
+from ...jobs import catalog, tasks
+from ...jobs.queue import JobQueue
+from ...vpr.datasets import list_images
+from ...vpr.evaluation import techniques_of
+from ...vpr.metrics import GroundTruth
+from ...vpr.techniques import TECHNIQUE_NAMES
+from ..deps import DB, Operator, get_ctx
+from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
+from ..uploads import UploadRejected, collect_images
+from .jobs import JobId, get_job
+from .maps import read_parts
+
+router = APIRouter(prefix="/evaluations", tags=["evaluations"],
+                   responses={401: {"model": Problem}, 403: {"model": Problem}})
+
+#: Largest ground-truth JSON accepted.
+MAX_GROUND_TRUTH_BYTES = 64 << 20
+PLOTS = {"pr": tasks.PR_PLOT, "selection": tasks.SELECTION_PLOT}
+
+
+def parse_methods(text: str) -> list[str]:
+    """``vprloc eval``'s --methods, checked: known syntax and live techniques only."""
+    from ...vpr.sequence.spec import parse as parse_method
+
+    try:
+        methods = split_methods(text)
+        for method in methods:
+            parse_method(method)
+        needed = techniques_of(methods)
+    except (CLIError, ValueError) as err:
+        raise UploadRejected(400, f"methods: {err}") from err
+    unknown = [t for t in needed if t not in TECHNIQUE_NAMES or t == "cnn"]
+    if unknown:
+        raise UploadRejected(400, f"methods: unknown technique(s) {', '.join(unknown)}; live techniques are "
+                                  f"{', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')}")
+    return methods
+
+
+def parse_ground_truth(data: bytes | None, tolerance: int | None, n_queries: int, n_references: int) -> dict | None:
+    """The ground truth as job parameters; 400 when it does not fit the queries and the map."""
+    if data is not None and tolerance is not None:
+        raise UploadRejected(400, "give either tolerance or a ground_truth file, not both")
+    try:
+        if data is None:
+            GroundTruth.from_tolerance(n_queries, n_references, 1 if tolerance is None else tolerance)
+            return None
+        if len(data) > MAX_GROUND_TRUTH_BYTES:
+            raise UploadRejected(413, f"ground_truth is {len(data)} bytes; the limit is {MAX_GROUND_TRUTH_BYTES}")
+        doc = json.loads(data)
+        if not isinstance(doc, dict):
+            raise ValueError('expected a JSON object {"query_to_reference": [[...], ...]}')
+        gt = GroundTruth.from_json(doc, n_references=n_references)
+        gt.validate(n_queries, n_references)
+        return doc
+    except (ValueError, TypeError, KeyError) as err:
+        raise UploadRejected(400, f"ground truth: {err}") from err
+
+
+def save_queries(root: FilePath, images: list[tuple[str, bytes]]) -> FilePath:
+    """Write validated query images in route order as ``000000<ext>`` ... under ``root/queries``."""
+    folder = root / "queries"
+    folder.mkdir(parents=True)
+    digits = max(6, len(str(len(images))))
+    for i, (name, data) in enumerate(images):
+        (folder / f"{i:0{digits}d}{FilePath(name).suffix.lower()}").write_bytes(data)
+    return folder
+
+
+def evaluation_out(request: Request, db, job: Job) -> EvaluationOut:
+    row = db.scalars(select(Evaluation).where(Evaluation.job_id == job.id)).first()
+    plots = (job.result or {}).get("plots", [])
+    urls = {key: str(request.url_for("evaluation_plot", job_id=job.id, plot=key))
+            for key, filename in PLOTS.items() if filename in plots}
+    return EvaluationOut(job=JobOut.of(job, utcnow()), results=row.results if row else None, plots=urls)
+
+
+@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=EvaluationOut,
+             responses={400: {"model": Problem}, 404: {"model": Problem}, 413: {"model": Problem}},
+             summary="Start an evaluation of methods on a query traversal against a map version")
+async def start_evaluation(
+    request: Request,
+    principal: Operator,
+    map: Annotated[str, Form(pattern=MAP_NAME)],
+    methods: Annotated[str, Form(max_length=2000, description="as vprloc eval --methods, e.g. hog,sic(hog)")],
+    version: Annotated[int | None, Form(ge=1, le=2**31 - 1, description="default: the newest version")] = None,
+    files: Annotated[list[UploadFile] | None, File(description="query images")] = None,
+    archive: Annotated[UploadFile | None, File(description="a zip of query images")] = None,
+    query_path: Annotated[str | None, Form(max_length=4096, description="admins: a server-side folder")] = None,
+    tolerance: Annotated[int | None, Form(ge=0, le=10_000)] = None,
+    ground_truth: Annotated[UploadFile | None, File(description='JSON {"query_to_reference": [[...]]}')] = None,
+    seed: Annotated[int, Form(ge=0, le=2**31 - 1)] = 0,
+    technique_params: Annotated[str | None, Form(max_length=20_000, description="JSON {technique: {...}}")] = None,
+    ctx=Depends(get_ctx),
+) -> EvaluationOut:
+    method_list = parse_methods(methods)
+    versions = ctx.store.versions(map)
+    info = versions[-1] if version is None else ctx.store.version_info(map, version)
+    params_doc = {}
+    if technique_params:
+        try:
+            params_doc = json.loads(technique_params)
+        except json.JSONDecodeError as err:
+            raise UploadRejected(400, f"technique_params: not valid JSON ({err})") from err
+        if not isinstance(params_doc, dict) or not all(isinstance(v, dict) for v in params_doc.values()):
+            raise UploadRejected(400, "technique_params: expected {technique: {parameter: value}}")
+    parts = await read_parts(files)
+    archive_bytes = await archive.read() if archive is not None else None
+    gt_bytes = await ground_truth.read() if ground_truth is not None else None
+    job_dir = FilePath(ctx.data_dir).resolve() / "evaluations" / secrets.token_hex(8)
+    if query_path is not None:
+        if not principal.allows(Scope.ADMIN):
+            raise HTTPException(status.HTTP_403_FORBIDDEN, "query_path (a server-side folder) needs an admin key")
+        if parts or archive_bytes is not None:
+            raise UploadRejected(400, "give either uploaded queries or query_path, not both")
+        folder = FilePath(query_path)
+        if not folder.is_absolute() or not folder.is_dir():
+            raise UploadRejected(400, f"query_path {query_path!r} is not an absolute path to a folder")
+        n_queries = len(list_images(folder))
+        if n_queries == 0:
+            raise UploadRejected(400, f"query_path {query_path!r} holds no images")
+        images = None
+    else:
+        images = await run_in_threadpool(collect_images, parts, archive_bytes, ctx.upload_limits, "query upload")
+        n_queries = len(images)
+    gt_doc = parse_ground_truth(gt_bytes, tolerance, n_queries, info.n_places)  # before anything is stored
+    if images is None:
+        queries_dir, label = folder, str(folder)
+    else:
+        queries_dir = await run_in_threadpool(save_queries, job_dir, images)
+        label = f"upload of {n_queries} images"
+    params = {
+        "map": info.map, "version": info.version, "methods": method_list, "seed": seed,
+        "queries_dir": str(queries_dir), "query_label": label, "output_dir": str(job_dir / "out"),
+        "tolerance": None if gt_doc is not None else (1 if tolerance is None else tolerance),
+        "ground_truth": gt_doc, "technique_params": params_doc,
+    }
+    version_id = catalog.sync_version(ctx.db, info).id
+    job = JobQueue(ctx.db).submit(JobKind.EVALUATE, params, map_version_id=version_id,
+                                  max_attempts=ctx.executor_settings.max_attempts,
+                                  timeout_seconds=ctx.executor_settings.default_timeout_s)
+    with ctx.db() as db:
+        return evaluation_out(request, db, job)
+
+
+@router.get("", response_model=EvaluationList, summary="List evaluation jobs, newest first")
+def list_evaluations(_: Operator, db: DB, limit: Annotated[int, Query(ge=1, le=500)] = 50,
+                     offset: Annotated[int, Query(ge=0, le=2**31)] = 0) -> EvaluationList:
+    jobs = db.scalars(select(Job).where(Job.kind == JobKind.EVALUATE)
+                      .order_by(Job.created_at.desc(), Job.id.desc()).offset(offset).limit(limit))
+    now = utcnow()
+    return EvaluationList(evaluations=[JobOut.of(j, now) for j in jobs])
+
+
+@router.get("/{job_id}", response_model=EvaluationOut, responses={404: {"model": Problem}},
+            summary="Read an evaluation: its job and, once done, the results")
+def read_evaluation(job_id: JobId, request: Request, _: Operator, db: DB) -> EvaluationOut:
+    return evaluation_out(request, db, get_job(db, job_id, JobKind.EVALUATE))
+
+
+@router.get("/{job_id}/plots/{plot}", name="evaluation_plot", response_class=FileResponse,
+            responses={404: {"model": Problem}, 200: {"content": {"image/png": {}}}},
+            summary="Download a plot of a finished evaluation (pr: PR curves, selection: techniques chosen)")
+def evaluation_plot(job_id: JobId, plot: Literal["pr", "selection"], _: Operator, db: DB) -> FileResponse:
+    job = get_job(db, job_id, JobKind.EVALUATE)
+    filename = PLOTS[plot]
+    if filename not in (job.result or {}).get("plots", []):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"evaluation {job_id} has no {plot} plot "
+                                                       f"(status {job.status.value})")
+    return FileResponse(FilePath(job.params["output_dir"]) / filename, media_type="image/png")

@@ -1,0 +1,53 @@
+"""Health probes and Prometheus metrics.
+
+``/health/live`` and ``/health/ready`` answer without a key (load balancers and orchestrators
+probe them) and say nothing about the maps; per-map readiness and ``/metrics`` need a key like every
+other read (Prometheus sends one with ``authorization: {credentials: ...}`` in its scrape config).
+"""
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import Gauge
+
+from ...jobs.executor import queue_depth
+from ..deps import Reader, get_ctx
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/api/v1/health/live", summary="Liveness: the process answers")
+def live() -> dict:
+    return {"status": "live"}
+
+
+@router.get("/api/v1/health/ready", summary="Readiness: serving and not draining (503 otherwise)")
+def ready(ctx=Depends(get_ctx)) -> Response:
+    ok = ctx.started and not ctx.draining
+    return JSONResponse({"status": "ready" if ok else "not ready"}, status_code=200 if ok else 503)
+
+
+@router.get("/api/v1/health/maps", summary="Per-map readiness: whether each map has a loaded version")
+def maps_ready(_: Reader, ctx=Depends(get_ctx)) -> dict:
+    maps = {}
+    for name in ctx.store.list_maps():
+        maps[name] = {"ready": bool(ctx.registry.ready(name)), "version": ctx.registry.current_version(name),
+                      "last_error": ctx.registry.last_error(name)}
+    return {"maps": maps}
+
+
+@router.get("/metrics", include_in_schema=False)
+def metrics(_: Reader, ctx=Depends(get_ctx)) -> Response:
+    ctx.metrics.models_loaded.set(len(ctx.registry.loaded()))
+    ctx.metrics.active_sessions.set(len(ctx.sessions))
+    _jobs_queued(ctx).set(queue_depth(ctx.db))
+    return Response(ctx.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+def _jobs_queued(ctx) -> Gauge:
+    """The ``vprloc_jobs_queued`` gauge, registered once on the server's metrics registry."""
+    gauge = getattr(ctx.metrics, "jobs_queued", None)
+    if gauge is None:
+        gauge = Gauge("vprloc_jobs_queued", "Jobs waiting for a worker.", registry=ctx.metrics.registry)
+        ctx.metrics.jobs_queued = gauge
+    return gauge

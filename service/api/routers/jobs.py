@@ -1,0 +1,117 @@
+"""Training jobs (and every job's status): start, list, read, cancel.
+
+A job is a row in the ``jobs`` table; an executor claims it and runs it in a worker process
+(:mod:`service.jobs`). Reading a job shows its status, stage, progress (0..1), message, timings,
+attempts and the tail of its log.
+"""
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, status
+from sqlalchemy import select
+
+from ...db.models import Job, JobKind, JobStatus, utcnow
+from ...jobs import catalog
+from ...jobs.queue import JobQueue
+from ...store.models_store import InvalidParameters
+from ...vpr.techniques import TECHNIQUE_NAMES, make_technique
+from ..deps import DB, Operator, get_ctx
+from ..schemas import JobList, JobOut, Problem, TrainRequest
+
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses={401: {"model": Problem}, 403: {"model": Problem}})
+
+JobId = Annotated[int, Path(ge=1, le=2**63 - 1)]
+ACTIVE = (JobStatus.QUEUED, JobStatus.RUNNING)
+
+
+def check_techniques(techniques: list[str], params: dict[str, dict]) -> None:
+    """Refuse unknown techniques and parameters their constructors reject, before queueing."""
+    if len(set(techniques)) != len(techniques):
+        raise InvalidParameters(f"techniques listed twice: {techniques}")
+    unknown = [t for t in techniques if t not in TECHNIQUE_NAMES or t == "cnn"]
+    if unknown:
+        raise InvalidParameters(f"unknown technique(s) {', '.join(unknown)} "
+                                f"(known: {', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')})")
+    stray = [t for t in params if t not in techniques]
+    if stray:
+        raise InvalidParameters(f"parameters given for technique(s) not being trained: {', '.join(stray)}")
+    for name, kwargs in params.items():
+        try:
+            make_technique(name, **kwargs)
+        except (TypeError, ValueError) as err:
+            raise InvalidParameters(f"{name}: invalid parameters {kwargs}: {err}") from err
+
+
+def get_job(db, job_id: int, kind: JobKind | None = None) -> Job:
+    job = db.get(Job, job_id)
+    if job is None or (kind is not None and job.kind != kind):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no {kind.value + ' ' if kind else ''}job {job_id}")
+    return job
+
+
+@router.post("/train", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut,
+             responses={400: {"model": Problem}, 404: {"model": Problem}, 409: {"model": Problem}},
+             summary="Start training a map version")
+def start_training(request: TrainRequest, _: Operator, db: DB, ctx=Depends(get_ctx)) -> JobOut:
+    versions = ctx.store.versions(request.map)
+    info = versions[-1] if request.version is None else ctx.store.version_info(request.map, request.version)
+    if info.ready:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"map '{info.map}' v{info.version} is already trained (a ready version is immutable); "
+                            "upload a new version to train again")
+    techniques = list(request.techniques or ctx.settings.default_techniques)
+    check_techniques(techniques, request.params)
+    version_id = catalog.sync_version(ctx.db, info).id
+    busy = db.scalar(select(Job.id).where(Job.kind == JobKind.TRAIN, Job.map_version_id == version_id,
+                                          Job.status.in_(ACTIVE)))
+    if busy is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"map '{info.map}' v{info.version} already has training job {busy}")
+    job = JobQueue(ctx.db).submit(
+        JobKind.TRAIN,
+        {"map": info.map, "version": info.version, "techniques": techniques, "params": request.params,
+         "seed": request.seed},
+        map_version_id=version_id,
+        max_attempts=request.max_attempts or ctx.executor_settings.max_attempts,
+        timeout_seconds=request.timeout_seconds or ctx.executor_settings.default_timeout_s,
+    )
+    return JobOut.of(job, utcnow())
+
+
+@router.get("", response_model=JobList, summary="List jobs, newest first")
+def list_jobs(
+    _: Operator, db: DB,
+    kind: JobKind | None = None,
+    job_status: Annotated[JobStatus | None, Query(alias="status")] = None,
+    map: Annotated[str | None, Query(max_length=64)] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
+) -> JobList:
+    query = select(Job).order_by(Job.created_at.desc(), Job.id.desc())
+    if kind is not None:
+        query = query.where(Job.kind == kind)
+    if job_status is not None:
+        query = query.where(Job.status == job_status)
+    if map is None:
+        jobs = list(db.scalars(query.offset(offset).limit(limit)))
+    else:  # the map lives in the JSON params: filtered here, portable across SQLite and PostgreSQL
+        jobs = [j for j in db.scalars(query) if (j.params or {}).get("map") == map][offset:offset + limit]
+    now = utcnow()
+    return JobList(jobs=[JobOut.of(j, now) for j in jobs])
+
+
+@router.get("/{job_id}", response_model=JobOut, responses={404: {"model": Problem}}, summary="Read a job")
+def read_job(job_id: JobId, _: Operator, db: DB) -> JobOut:
+    return JobOut.of(get_job(db, job_id), utcnow())
+
+
+@router.post("/{job_id}/cancel", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut,
+             responses={404: {"model": Problem}, 409: {"model": Problem}},
+             summary="Cancel a job (queued: at once; running: stopped within a few seconds)")
+def cancel_job(job_id: JobId, _: Operator, db: DB, ctx=Depends(get_ctx)) -> JobOut:
+    job = get_job(db, job_id)
+    if job.status not in ACTIVE:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} has already {job.status.value}")
+    updated = JobQueue(ctx.db).cancel(job_id)
+    assert updated is not None
+    return JobOut.of(updated, utcnow())

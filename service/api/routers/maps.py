@@ -1,0 +1,113 @@
+"""Maps and map versions: upload a reference traversal (zip or image list), list, read, delete.
+
+The models store's files are the truth; each change is mirrored into the ``maps`` and
+``map_versions`` rows (:mod:`service.jobs.catalog`) so jobs can reference versions.
+"""
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Form, Path, Response, UploadFile, status
+from fastapi.concurrency import run_in_threadpool
+
+from ...jobs import catalog
+from ..deps import Operator, Reader, get_ctx
+from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
+from ..uploads import UploadRejected, collect_images
+
+router = APIRouter(prefix="/maps", tags=["maps"], responses={401: {"model": Problem}, 403: {"model": Problem}})
+
+MapName = Annotated[str, Path(pattern=MAP_NAME, description="map name: a-z 0-9 _ . - (1-64)")]
+VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1)]
+
+
+def map_out(ctx, name: str) -> MapOut:
+    """A map's versions from the store, with its newest ready one."""
+    versions = ctx.store.versions(name)
+    ready = [v.version for v in versions if v.ready]
+    return MapOut(name=name, versions=[VersionOut.of(v) for v in versions], ready_version=max(ready) if ready else None)
+
+
+async def read_parts(parts: list[UploadFile] | None) -> list[tuple[str, bytes]]:
+    """``(filename, bytes)`` of the uploaded file parts (the body size is already bounded)."""
+    out = []
+    for part in parts or []:
+        out.append((part.filename or "", await part.read()))
+    return out
+
+
+def parse_place_names(text: str | None) -> list[str] | None:
+    """Place names as a JSON list of strings or one name per line; None when not given."""
+    if text is None or not text.strip():
+        return None
+    if text.lstrip().startswith("["):
+        try:
+            names = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise UploadRejected(400, f"place_names: not valid JSON ({err})") from err
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise UploadRejected(400, "place_names: expected a JSON list of strings")
+        return names
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
+
+@router.get("", response_model=MapList, summary="List maps and their versions")
+def list_maps(_: Reader, ctx=Depends(get_ctx)) -> MapList:
+    return MapList(maps=[map_out(ctx, name) for name in ctx.store.list_maps()])
+
+
+@router.get("/{name}", response_model=MapOut, responses={404: {"model": Problem}}, summary="Read a map")
+def read_map(name: MapName, _: Reader, ctx=Depends(get_ctx)) -> MapOut:
+    return map_out(ctx, name)
+
+
+@router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
+               responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map and all its versions")
+def delete_map(name: MapName, _: Operator, ctx=Depends(get_ctx)) -> Response:
+    ctx.store.delete_map(name)
+    ctx.registry.evict(name)
+    catalog.delete_map(ctx.db, name)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post(
+    "/{name}/versions", status_code=status.HTTP_201_CREATED, response_model=VersionOut,
+    responses={400: {"model": Problem}, 413: {"model": Problem}},
+    summary="Upload a reference traversal as a new version of the map (created if new)",
+    description="Send the images as repeated `files` parts and/or one zip `archive`; route order is "
+                "filename order. Every image is validated before anything is stored.",
+)
+async def create_version(
+    name: MapName,
+    _: Operator,
+    files: Annotated[list[UploadFile] | None, File(description="reference images")] = None,
+    archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
+    place_names: Annotated[str | None, Form(description="JSON list of names or one per line")] = None,
+    description: Annotated[str, Form(max_length=2000)] = "",
+    ctx=Depends(get_ctx),
+) -> VersionOut:
+    limits = ctx.upload_limits
+    parts = await read_parts(files)
+    archive_bytes = await archive.read() if archive is not None else None
+    names = parse_place_names(place_names)
+    images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
+    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description)
+    await run_in_threadpool(catalog.sync_version, ctx.db, info)
+    return VersionOut.of(info)
+
+
+@router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
+            summary="Read a map version")
+def read_version(name: MapName, version: VersionNumber, _: Reader, ctx=Depends(get_ctx)) -> VersionOut:
+    return VersionOut.of(ctx.store.version_info(name, version))
+
+
+@router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
+               responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
+def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx=Depends(get_ctx)) -> Response:
+    ctx.store.delete_version(name, version)
+    if ctx.registry.current_version(name) == version:
+        ctx.registry.evict(name)
+    catalog.delete_version(ctx.db, name, version)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,152 @@
+"""Request and response bodies of the HTTP API (pydantic), kept apart from the ORM models."""
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..db.models import Job, JobKind, JobStatus
+from ..store.models_store import VersionInfo
+
+MAP_NAME = r"^[a-z0-9][a-z0-9_.-]{0,63}$"
+
+
+class Problem(BaseModel):
+    """Every error answer: ``{"detail": "what went wrong"}``."""
+
+    detail: str | list[Any]
+
+
+class VersionOut(BaseModel):
+    """One map version, as the models store records it."""
+
+    map: str
+    version: int
+    status: str = Field(description="created | training | ready | failed")
+    n_places: int
+    techniques: dict[str, dict[str, Any]] = Field(description="technique -> {fit_seconds, bytes, params}")
+    created_at: str
+    ready_at: str | None
+    error: str | None
+    description: str
+
+    @classmethod
+    def of(cls, info: VersionInfo) -> VersionOut:
+        return cls(
+            map=info.map, version=info.version, status=info.status, n_places=info.n_places,
+            techniques={name: {"fit_seconds": r.fit_seconds, "bytes": r.bytes, "params": dict(r.params)}
+                        for name, r in info.techniques.items()},
+            created_at=info.created_at, ready_at=info.ready_at, error=info.error, description=info.description,
+        )
+
+
+class MapOut(BaseModel):
+    """A map and its versions, oldest first."""
+
+    name: str
+    versions: list[VersionOut]
+    ready_version: int | None = Field(description="the newest ready version (what robots localize against)")
+
+
+class MapList(BaseModel):
+    maps: list[MapOut]
+
+
+class TrainRequest(BaseModel):
+    """Start training a map version."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    map: str = Field(pattern=MAP_NAME, description="map name")
+    version: int | None = Field(None, ge=1, le=2**31 - 1, description="default: the newest version")
+    techniques: list[str] | None = Field(None, min_length=1, max_length=16,
+                                         description="default: the server's default techniques")
+    params: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description='per technique, e.g. {"region_drosonet": {"epochs": 40, "lr": 0.005}}')
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    max_attempts: int | None = Field(None, ge=1, le=10, description="attempts when a worker dies")
+    timeout_seconds: int | None = Field(None, ge=1, le=7 * 24 * 3600, description="limit of one attempt")
+
+
+class JobOut(BaseModel):
+    """A training or evaluation job: its state, progress, timings and log tail."""
+
+    id: int
+    kind: JobKind
+    status: JobStatus
+    map: str | None
+    version: int | None
+    stage: str | None
+    progress: float = Field(ge=0, le=1)
+    message: str | None
+    error: str | None
+    attempts: int
+    max_attempts: int
+    worker_id: str | None
+    cancel_requested: bool
+    timeout_seconds: int | None
+    created_at: datetime
+    started_at: datetime | None
+    heartbeat_at: datetime | None
+    finished_at: datetime | None
+    queued_seconds: float | None = Field(description="created -> started (current attempt)")
+    run_seconds: float | None = Field(description="started -> finished, or -> now while running")
+    params: dict[str, Any]
+    result: dict[str, Any] | None
+    log_tail: str
+
+    @classmethod
+    def of(cls, job: Job, now: datetime) -> JobOut:
+        params = dict(job.params or {})
+        end = job.finished_at or (now if job.status == JobStatus.RUNNING else None)
+        return cls(
+            id=job.id, kind=job.kind, status=job.status, map=params.get("map"), version=params.get("version"),
+            stage=job.stage, progress=job.progress, message=job.message, error=job.error, attempts=job.attempts,
+            max_attempts=job.max_attempts, worker_id=job.worker_id, cancel_requested=job.cancel_requested,
+            timeout_seconds=job.timeout_seconds, created_at=job.created_at, started_at=job.started_at,
+            heartbeat_at=job.heartbeat_at, finished_at=job.finished_at,
+            queued_seconds=(job.started_at - job.created_at).total_seconds() if job.started_at else None,
+            run_seconds=(end - job.started_at).total_seconds() if job.started_at and end else None,
+            params={k: v for k, v in params.items() if k not in ("ground_truth",)},
+            result=job.result, log_tail=job.log_tail or "",
+        )
+
+
+class JobList(BaseModel):
+    jobs: list[JobOut]
+
+
+class EvaluationOut(BaseModel):
+    """An evaluation job and, once it succeeded, ``vprloc eval``'s JSON and links to the plots."""
+
+    job: JobOut
+    results: dict[str, Any] | None = Field(description="{dataset, seed, methods: {method: metrics + per_query}}")
+    plots: dict[str, str] = Field(description="plot name -> URL (pr, selection)")
+
+
+class EvaluationList(BaseModel):
+    evaluations: list[JobOut]
+
+
+class SessionOut(BaseModel):
+    """A live robot session: its map, techniques, the active subset and recent answers."""
+
+    model_config = ConfigDict(extra="allow")
+
+    session_id: str
+    robot_id: str
+    map_id: str
+    map_version: int
+    n_places: int
+    techniques: list[str]
+    active: list[str]
+    frames: int
+    dropped_frames: int
+    method: str
+    last_seen: float
+    recent: list[dict[str, Any]]
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionOut]

@@ -1,0 +1,216 @@
+"""Upload limits and validation: every check runs before a byte is stored or an archive extracted.
+
+An upload is a zip archive or a list of image files (multipart). :func:`collect_images` turns
+either into ``(filename, bytes)`` pairs in route order (sorted by name) after checking, in order:
+
+1. the request body size (:class:`BodySizeLimit`, an ASGI middleware: ``Content-Length`` first,
+   then the bytes actually received, so a chunked body cannot slip past);
+2. the number of images;
+3. for a zip: each entry's name (no absolute path, no drive letter, no ``..``, no backslash, no
+   NUL), its type (regular files only: no symlinks or other special entries), its compression
+   ratio, the declared total uncompressed size; then each entry is read in bounded chunks, so an
+   archive that lies about its sizes is stopped at the limit, not after inflating it;
+4. every image: decoded with the pixel limit checked against the header first (a 30000x30000 PNG
+   is refused before its pixels are allocated), non-images refused by name;
+5. an empty upload, and duplicate names (the order would be ambiguous).
+
+Each rejection is an :class:`UploadRejected` carrying the HTTP status (400 for malformed, 413 for
+too large) and a message naming the file and the limit.
+"""
+from __future__ import annotations
+
+import io
+import stat
+import zipfile
+from collections.abc import Sequence
+from pathlib import PurePosixPath
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from ..vpr.datasets import SUPPORTED_EXTENSIONS
+from ..vpr.images import ImageError, decode_image
+
+_READ_CHUNK = 1 << 16
+
+
+class UploadLimits(BaseSettings):
+    """Upload limits, from ``VPRLOC_UPLOAD_<NAME>`` environment variables."""
+
+    model_config = SettingsConfigDict(env_prefix="VPRLOC_UPLOAD_", extra="ignore")
+
+    max_body_bytes: int = Field(512 << 20, ge=1024, description="largest request body")
+    max_images: int = Field(20_000, ge=2, description="images per upload")
+    max_uncompressed_bytes: int = Field(1 << 30, ge=1024, description="total size of the images once extracted")
+    max_compression_ratio: float = Field(100.0, gt=1, description="uncompressed / compressed size of a zip entry")
+    max_image_pixels: int = Field(4096 * 4096, ge=64, description="width x height of one image")
+    max_name_length: int = Field(255, ge=8, description="characters of a file or zip entry name")
+
+
+class UploadRejected(Exception):
+    """An upload refused before anything was stored; ``status`` is the HTTP status to answer."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+def check_name(name: str, limits: UploadLimits, what: str = "entry") -> str:
+    """Refuse unsafe or odd names; return the name with ``/`` separators."""
+    if not name or len(name) > limits.max_name_length:
+        raise UploadRejected(400, f"{what} name {name[:60]!r} is empty or longer than {limits.max_name_length} characters")
+    if "\x00" in name or "\\" in name:
+        raise UploadRejected(400, f"{what} {name[:60]!r}: NUL or backslash in the name")
+    if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        raise UploadRejected(400, f"{what} {name[:60]!r}: absolute paths are not allowed")
+    if ".." in PurePosixPath(name).parts:
+        raise UploadRejected(400, f"{what} {name[:60]!r}: '..' (path traversal) is not allowed")
+    return name
+
+
+def _is_junk(name: str) -> bool:
+    """Entries archivers add on their own (macOS resource forks, hidden files) are skipped."""
+    parts = PurePosixPath(name).parts
+    return parts[0] == "__MACOSX" or any(part.startswith(".") for part in parts)
+
+
+def read_zip(data: bytes, limits: UploadLimits) -> list[tuple[str, bytes]]:
+    """The image entries of a zip archive as ``(name, bytes)``, every limit checked first."""
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, ValueError) as err:
+        raise UploadRejected(400, f"not a readable zip archive ({err})") from err
+    with archive:
+        entries = []
+        for info in archive.infolist():
+            check_name(info.filename, limits, "zip entry")
+            mode = info.external_attr >> 16
+            kind = stat.S_IFMT(mode)
+            if kind == stat.S_IFLNK:
+                raise UploadRejected(400, f"zip entry {info.filename!r} is a symbolic link: links are not allowed")
+            if info.is_dir():
+                continue
+            if kind not in (0, stat.S_IFREG):
+                raise UploadRejected(400, f"zip entry {info.filename!r} is not a regular file (mode {oct(mode)})")
+            if _is_junk(info.filename):
+                continue
+            if info.flag_bits & 0x1:
+                raise UploadRejected(400, f"zip entry {info.filename!r} is encrypted")
+            if info.file_size > limits.max_compression_ratio * max(info.compress_size, 1):
+                raise UploadRejected(
+                    413, f"zip entry {info.filename!r} expands {info.file_size} bytes from {info.compress_size}: "
+                         f"compression ratio above the limit of {limits.max_compression_ratio:g} (zip bomb?)")
+            entries.append(info)
+        if len(entries) > limits.max_images:
+            raise UploadRejected(413, f"{len(entries)} files in the archive; the limit is {limits.max_images} images")
+        declared = sum(info.file_size for info in entries)
+        if declared > limits.max_uncompressed_bytes:
+            raise UploadRejected(413, f"the archive expands to {declared} bytes; the limit is "
+                                      f"{limits.max_uncompressed_bytes} bytes uncompressed")
+        files, total = [], 0
+        for info in entries:
+            chunks, size = [], 0
+            with archive.open(info) as stream:
+                while chunk := stream.read(_READ_CHUNK):
+                    size += len(chunk)
+                    total += len(chunk)
+                    if size > info.file_size or total > limits.max_uncompressed_bytes:
+                        raise UploadRejected(413, f"zip entry {info.filename!r} inflates beyond its declared size "
+                                                  "or the uncompressed limit (zip bomb?)")
+                    chunks.append(chunk)
+            files.append((info.filename, b"".join(chunks)))
+    return files
+
+
+def collect_images(
+    files: Sequence[tuple[str, bytes]], archive: bytes | None, limits: UploadLimits, what: str = "upload",
+) -> list[tuple[str, bytes]]:
+    """Validated ``(filename, bytes)`` images in route (filename) order from files and/or a zip."""
+    if len(files) > limits.max_images:
+        raise UploadRejected(413, f"{len(files)} files uploaded; the limit is {limits.max_images} images")
+    items = [(check_name(name, limits, "file"), data) for name, data in files]
+    if archive is not None:
+        items += read_zip(archive, limits)
+    if not items:
+        raise UploadRejected(400, f"empty {what}: no images (send 'files' parts or a zip 'archive')")
+    if len(items) > limits.max_images:
+        raise UploadRejected(413, f"{len(items)} images; the limit is {limits.max_images}")
+    total = sum(len(data) for _, data in items)
+    if total > limits.max_uncompressed_bytes:
+        raise UploadRejected(413, f"{total} bytes of images; the limit is {limits.max_uncompressed_bytes}")
+    names = [name for name, _ in items]
+    if len(set(names)) != len(names):
+        duplicate = next(n for n in names if names.count(n) > 1)
+        raise UploadRejected(400, f"file name {duplicate!r} appears twice: the route order would be ambiguous")
+    items.sort(key=lambda item: item[0])
+    for name, data in items:
+        if PurePosixPath(name).suffix.lower() not in SUPPORTED_EXTENSIONS:
+            raise UploadRejected(400, f"{name!r} is not an image file (accepted: {', '.join(SUPPORTED_EXTENSIONS)})")
+        try:
+            decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
+        except ImageError as err:
+            status = 413 if "exceeds the limit" in str(err) else 400
+            raise UploadRejected(status, str(err)) from err
+    return items
+
+
+class BodySizeLimit:
+    """ASGI middleware: 413 for a request body above ``max_bytes`` (declared or actually sent)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None:
+            try:
+                too_big = int(declared) > self.max_bytes
+            except ValueError:
+                await _json_error(send, 400, "invalid Content-Length header")
+                return
+            if too_big:
+                await _json_error(send, 413, f"request body of {int(declared)} bytes; the limit is {self.max_bytes}")
+                return
+        received = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    raise _BodyTooLarge()
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except _BodyTooLarge:
+            if not started:
+                await _json_error(send, 413, f"request body above the limit of {self.max_bytes} bytes")
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+async def _json_error(send: Send, status: int, message: str) -> None:
+    import json
+
+    body = json.dumps({"detail": message}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})

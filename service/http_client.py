@@ -1,0 +1,140 @@
+"""A small client of the HTTP API (httpx), used by ``vprloc map create/train --http`` and ``vprloc eval --http``."""
+from __future__ import annotations
+
+import io
+import json
+import time
+import zipfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+#: Terminal job states.
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+class ApiError(Exception):
+    """The API answered with an error status; the message is the server's ``detail``."""
+
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(f"HTTP {status}: {detail}")
+        self.status = status
+        self.detail = detail
+
+
+def zip_images(images: Sequence[tuple[str, bytes]]) -> bytes:
+    """A stored (uncompressed) zip of ``(filename, bytes)``: one part instead of thousands."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name, data in images:
+            archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+class ApiClient:
+    """``ApiClient("http://host:8000", key)``; every method raises :class:`ApiError` on a 4xx/5xx."""
+
+    def __init__(self, base_url: str, key: str | None, timeout: float = 600.0) -> None:
+        headers = {"authorization": f"Bearer {key}"} if key else {}
+        self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> ApiClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check(self, response: httpx.Response) -> httpx.Response:
+        if response.status_code >= 400:
+            try:
+                detail = response.json().get("detail")
+            except (ValueError, AttributeError):
+                detail = response.text
+            raise ApiError(response.status_code, detail if isinstance(detail, str) else json.dumps(detail))
+        return response
+
+    # -- maps ----------------------------------------------------------------------------------
+    def create_map(self, name: str, images: Sequence[tuple[str, bytes]], place_names: Sequence[str] | None = None,
+                   description: str = "") -> dict[str, Any]:
+        """Upload a reference traversal as a new version of map ``name``; returns the version."""
+        data = {"description": description}
+        if place_names is not None:
+            data["place_names"] = json.dumps(list(place_names))
+        files = {"archive": ("references.zip", zip_images(images), "application/zip")}
+        return self._check(self.http.post(f"/api/v1/maps/{name}/versions", data=data, files=files)).json()
+
+    def get_map(self, name: str) -> dict[str, Any]:
+        return self._check(self.http.get(f"/api/v1/maps/{name}")).json()
+
+    # -- jobs ----------------------------------------------------------------------------------
+    def train_map(self, name: str, version: int | None, techniques: Sequence[str],
+                  params: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0) -> dict[str, Any]:
+        """Queue a training job for the version (default: the newest); returns the job."""
+        body = {"map": name, "version": version, "techniques": list(techniques), "params": dict(params or {}),
+                "seed": seed}
+        return self._check(self.http.post("/api/v1/jobs/train", json=body)).json()
+
+    def job(self, job_id: int) -> dict[str, Any]:
+        return self._check(self.http.get(f"/api/v1/jobs/{job_id}")).json()
+
+    def cancel_job(self, job_id: int) -> dict[str, Any]:
+        return self._check(self.http.post(f"/api/v1/jobs/{job_id}/cancel")).json()
+
+    def wait_job(self, job_id: int, progress: Callable[[str], None] | None = None, poll_s: float = 1.0,
+                 timeout_s: float | None = None) -> dict[str, Any]:
+        """Poll until the job ends; ``progress`` gets a line whenever stage, message or progress change."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        last = None
+        while True:
+            job = self.job(job_id)
+            seen = (job["status"], job["stage"], job["message"], round(job["progress"], 2))
+            if progress is not None and seen != last:
+                progress(f"job {job_id} {job['status']}: {job['stage'] or '-'}: {job['message'] or ''} "
+                         f"({job['progress']:.0%})")
+            last = seen
+            if job["status"] in FINISHED:
+                return job
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"job {job_id} still {job['status']} after {timeout_s} s")
+            time.sleep(poll_s)
+
+    # -- evaluations ---------------------------------------------------------------------------
+    def evaluate(self, map_name: str, methods: Sequence[str], queries: Sequence[tuple[str, bytes]] | None = None,
+                 *, query_path: str | Path | None = None, version: int | None = None, tolerance: int | None = None,
+                 ground_truth: Mapping[str, Any] | None = None, seed: int = 0,
+                 technique_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+        """Queue an evaluation of ``methods`` against a map version; returns ``{"job": ..., ...}``.
+
+        Give the queries as ``(filename, bytes)`` (sent as one zip) or, with an admin key, as a
+        server-side ``query_path``; the ground truth as a ``tolerance`` or a ``ground_truth`` dict.
+        """
+        data: dict[str, Any] = {"map": map_name, "methods": ",".join(methods), "seed": str(seed)}
+        if version is not None:
+            data["version"] = str(version)
+        if tolerance is not None:
+            data["tolerance"] = str(tolerance)
+        if technique_params:
+            data["technique_params"] = json.dumps(technique_params)
+        if query_path is not None:
+            data["query_path"] = str(query_path)
+        files = {}
+        if queries is not None:
+            files["archive"] = ("queries.zip", zip_images(queries), "application/zip")
+        if ground_truth is not None:
+            files["ground_truth"] = ("ground_truth.json", json.dumps(ground_truth).encode(), "application/json")
+        return self._check(self.http.post("/api/v1/evaluations", data=data, files=files or None)).json()
+
+    def evaluation(self, job_id: int) -> dict[str, Any]:
+        return self._check(self.http.get(f"/api/v1/evaluations/{job_id}")).json()
+
+    def download(self, url: str, path: str | Path) -> Path:
+        """Save a plot (or any file the API links to) to ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(self._check(self.http.get(url)).content)
+        return path

@@ -1,0 +1,128 @@
+"""What a job does, once a worker process runs it: train a map version, or evaluate methods on it.
+
+Both are plain functions of the job's parameters, a models store and a progress callback; they
+know nothing of processes or the queue (see :mod:`service.jobs.worker` for that). A progress
+callback that raises stops the work there (that is how cancellation reaches a training between
+epochs); the store then leaves the version ``failed`` with no artifacts.
+
+Job parameters (``jobs.params``), as the API writes them:
+
+* ``train``: ``{"map", "version", "techniques": [...], "params": {technique: {...}}, "seed"}``.
+* ``evaluate``: ``{"map", "version", "methods": [...], "queries_dir", "tolerance" | "ground_truth",
+  "seed", "technique_params", "output_dir"}``; the result is ``vprloc eval``'s JSON document, and
+  ``output_dir`` receives ``results.json``, ``pr.png`` and, when a method chooses techniques,
+  ``selection.png``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..store.models_store import ModelsStore
+from ..vpr.evaluation import TIMING_SAMPLE, TechniqueRun, evaluate_methods, fit_and_score, techniques_of
+from ..vpr.metrics import GroundTruth
+from ..vpr.techniques import Technique
+
+#: ``progress(fraction, stage, message)``, the models store's convention.
+Progress = Callable[[float, str, str], None]
+
+#: Files an evaluation writes to its output folder.
+RESULTS_JSON = "results.json"
+PR_PLOT = "pr.png"
+SELECTION_PLOT = "selection.png"
+
+
+def train(store: ModelsStore, params: Mapping[str, Any], progress: Progress) -> dict[str, Any]:
+    """Train the version named by ``params``; returns a summary for the job's result."""
+    info = store.train_version(
+        params["map"], int(params["version"]), techniques=list(params["techniques"]),
+        params=params.get("params") or {}, progress=progress, seed=int(params.get("seed", 0)),
+    )
+    return {
+        "map": info.map, "version": info.version, "status": info.status,
+        "techniques": {name: {"fit_seconds": r.fit_seconds, "bytes": r.bytes} for name, r in info.techniques.items()},
+    }
+
+
+def ground_truth_of(params: Mapping[str, Any], n_queries: int, n_references: int) -> GroundTruth:
+    """The job's ground truth: aligned within ``tolerance``, or the given ``query_to_reference`` lists."""
+    if params.get("ground_truth") is not None:
+        gt = GroundTruth.from_json(params["ground_truth"], n_references=n_references)
+    else:
+        gt = GroundTruth.from_tolerance(n_queries, n_references, int(params.get("tolerance", 1)))
+    gt.validate(n_queries, n_references)
+    return gt
+
+
+def score_fitted(name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None) -> TechniqueRun:
+    """Score every query with an already fitted (e.g. loaded) technique, timed as
+    :func:`service.vpr.evaluation.fit_and_score` times it (median single-query time after a warm-up)."""
+    similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
+    sample = queries[: min(TIMING_SAMPLE, len(queries))]
+    technique.score(sample[0])
+    times = []
+    for image in sample:
+        t = time.perf_counter()
+        technique.score(image)
+        times.append(time.perf_counter() - t)
+    return TechniqueRun(name=name, similarity=similarity, ms_per_query=float(np.median(times) * 1e3),
+                        fit_seconds=fit_seconds, model_bytes=technique.nbytes(), technique=technique)
+
+
+def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) -> dict[str, Any]:
+    """Evaluate ``params["methods"]`` on the queries against the map version; returns the CLI's JSON.
+
+    Techniques the version has trained are loaded from its artifacts (the model robots localize
+    with); any other technique a method needs is fitted on the version's references with the job's
+    seed and parameters, as ``vprloc eval`` fits it.
+    """
+    from ..plots import plot_pr_curves, plot_selection
+    from ..vpr.datasets import load_traversal
+
+    map_name, version = params["map"], int(params["version"])
+    methods = list(params["methods"])
+    seed = int(params.get("seed", 0))
+    technique_params = params.get("technique_params") or {}
+    info = store.version_info(map_name, version)
+    trained = dict(info.techniques) if info.ready else {}
+    progress(0.01, "references", f"decoding {info.n_places} reference images")
+    references = store.load_references(map_name, version)
+    progress(0.03, "queries", f"decoding the queries in {params['queries_dir']}")
+    _, queries = load_traversal(params["queries_dir"])
+    gt = ground_truth_of(params, len(queries), len(references))
+    needed = techniques_of(methods)
+    runs: dict[str, TechniqueRun] = {}
+    for i, name in enumerate(needed):
+        fraction = 0.05 + 0.85 * i / len(needed)
+        stage = f"score:{name}"
+        if name in trained:
+            progress(fraction, stage, f"{name}: loading the trained model, scoring {len(queries)} queries")
+            technique = store.load_artifact(map_name, version, name)
+            runs[name] = score_fitted(name, technique, queries, trained[name].fit_seconds)
+        else:
+            progress(fraction, stage, f"{name}: not trained in v{version}; fitting on the references")
+            runs[name] = fit_and_score(name, references, queries, seed, technique_params.get(name),
+                                       progress=lambda msg, f=fraction, s=stage: progress(f, s, msg))
+    progress(0.9, "methods", f"evaluating {len(methods)} method(s)")
+    results = evaluate_methods(methods, runs, gt, progress=lambda msg: progress(0.9, "methods", msg))
+    doc = {
+        "dataset": {"map": map_name, "version": version, "query": str(params.get("query_label") or params["queries_dir"]),
+                    "n_references": len(references), "n_queries": len(queries)},
+        "seed": seed,
+        "methods": {name: res.to_dict(per_query=True) for name, res in results.items()},
+    }
+    out = Path(params["output_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    progress(0.95, "plots", "drawing the PR curves and the selection pattern")
+    plot_pr_curves(results, gt, str(out / PR_PLOT))
+    plots = [PR_PLOT]
+    if plot_selection(results, str(out / SELECTION_PLOT)):
+        plots.append(SELECTION_PLOT)
+    (out / RESULTS_JSON).write_text(json.dumps(doc, indent=1))
+    doc["plots"] = plots
+    return doc

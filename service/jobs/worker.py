@@ -1,0 +1,195 @@
+"""A worker process: runs one claimed job, reporting heartbeats and progress to the jobs table.
+
+Started by :class:`service.jobs.executor.LocalExecutor` with the multiprocessing *spawn* context
+(a fresh interpreter: no inherited gRPC threads, locks or CUDA state). It
+
+1. takes the job over from its executor (``worker_id`` becomes ``host:executor_pid/own_pid``);
+2. asks the kernel to kill it if the executor dies (``PR_SET_PDEATHSIG``), and also checks its
+   parent pid in the heartbeat thread, so a server killed with ``kill -9`` leaves no orphan
+   training that would keep a version locked and a heartbeat fresh;
+3. heart-beats every ``heartbeat_s`` from a thread (a long epoch does not look like death), and
+   exits at once when the row is no longer its own (it was presumed dead and recovered);
+4. reports progress at most every ``progress_interval_s``, and raises :class:`JobCancelled` from
+   the progress callback once a cancel was requested, which stops a training between epochs;
+5. writes the outcome: ``succeeded`` with a result, ``cancelled``, or ``failed`` with the error.
+   An error of the job itself (bad parameters, unreadable data) is not retried: only a lost
+   worker is.
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import threading
+import time
+import traceback
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from ..db.engine import make_engine, session_factory
+from ..db.models import Evaluation, JobKind, JobStatus
+from ..store.models_store import ModelsStore, StoreError
+from . import catalog, tasks
+from .config import ExecutorSettings
+from .queue import JobQueue, worker_id_of
+
+log = logging.getLogger("vprloc.jobs")
+
+#: Exit status of a worker that found its job taken away (presumed dead, recovered elsewhere).
+EXIT_JOB_LOST = 3
+#: Exit status of a worker whose executor died.
+EXIT_ORPHANED = 4
+LOG_LINES = 200
+
+
+class JobCancelled(Exception):
+    """Raised from the progress callback once the job's cancellation was requested."""
+
+
+class _JobLost(BaseException):
+    """The job row no longer names this worker: stop without writing anything."""
+
+
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when the thread that started it ends (best effort elsewhere)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class _Reporter:
+    """The progress callback of one job: throttled DB writes, a log tail, the cancel check."""
+
+    def __init__(self, queue: JobQueue, job_id: int, worker: str, interval_s: float) -> None:
+        self.queue, self.job_id, self.worker, self.interval_s = queue, job_id, worker, interval_s
+        self.lines: deque[str] = deque(maxlen=LOG_LINES)
+        self.cancelled = threading.Event()
+        self.t0 = time.monotonic()
+        self._last_write = 0.0
+        self._last_stage = ""
+        self._last_message = ""
+        self._lock = threading.Lock()
+
+    def log(self, message: str) -> None:
+        with self._lock:
+            self.lines.append(f"[{time.monotonic() - self.t0:7.1f}s] {message}")
+
+    @property
+    def tail(self) -> str:
+        with self._lock:
+            return "\n".join(self.lines)
+
+    def __call__(self, fraction: float, stage: str, message: str) -> None:
+        if message != self._last_message:
+            self.log(f"{stage}: {message}")
+            self._last_message = message
+        now = time.monotonic()
+        if stage != self._last_stage or now - self._last_write >= self.interval_s:
+            self._last_stage, self._last_write = stage, now
+            flag = self.queue.report(self.job_id, self.worker, fraction, stage, message, self.tail)
+            if flag is None:
+                raise _JobLost()
+            if flag:
+                self.cancelled.set()
+        if self.cancelled.is_set():
+            raise JobCancelled("cancel requested")
+
+
+def _heartbeat(queue: JobQueue, job_id: int, worker: str, parent_pid: int, every_s: float,
+               reporter: _Reporter, stop: threading.Event) -> None:
+    while not stop.wait(every_s):
+        if os.getppid() != parent_pid:
+            os._exit(EXIT_ORPHANED)  # the executor died: its restart recovers this job
+        try:
+            flag = queue.heartbeat(job_id, worker)
+        except Exception:  # a database hiccup: try again next beat; staleness decides in the end
+            log.exception("heartbeat of job %s failed", job_id)
+            continue
+        if flag is None:
+            os._exit(EXIT_JOB_LOST)
+        if flag:
+            reporter.cancelled.set()
+
+
+def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent_pid: int,
+            settings: dict[str, Any]) -> None:
+    """Process entry point (must be importable for spawn): run job ``job_id`` claimed by ``executor``."""
+    _die_with_parent()
+    if os.getppid() != parent_pid:
+        os._exit(EXIT_ORPHANED)
+    config = ExecutorSettings(**settings)
+    engine = make_engine(database_url)
+    sessions = session_factory(engine)
+    queue = JobQueue(sessions)
+    worker = worker_id_of(executor, os.getpid())
+    if not queue.reassign(job_id, executor, worker):
+        os._exit(EXIT_JOB_LOST)
+    job = queue.get(job_id)
+    assert job is not None
+    store = ModelsStore(Path(data_dir))
+    reporter = _Reporter(queue, job_id, worker, config.progress_interval_s)
+    reporter.log(f"attempt {job.attempts} of {job.max_attempts} in worker {worker}")
+    stop = threading.Event()
+    beat = threading.Thread(target=_heartbeat, daemon=True,
+                            args=(queue, job_id, worker, parent_pid, config.heartbeat_s, reporter, stop))
+    beat.start()
+    try:
+        status, result, error = JobStatus.SUCCEEDED, None, None
+        try:
+            result = _dispatch(job.kind, dict(job.params), store, sessions, job_id, reporter)
+        except JobCancelled:
+            status, error = JobStatus.CANCELLED, "cancelled on request"
+        except _JobLost:
+            os._exit(EXIT_JOB_LOST)
+        except Exception as exc:  # the job's own failure: recorded, not retried
+            status, error = JobStatus.FAILED, _describe(exc)
+            reporter.log(traceback.format_exc(limit=8))
+        if job.kind == JobKind.TRAIN:
+            _mirror(store, sessions, job.params)
+        reporter.log(f"{status.value}" + (f": {error}" if error else ""))
+        queue.finish(job_id, worker, status, result=result, error=error,
+                     message=error or "done", log_tail=reporter.tail)
+    finally:
+        stop.set()
+        engine.dispose()
+
+
+def _dispatch(kind: JobKind, params: dict[str, Any], store: ModelsStore, sessions, job_id: int,
+              reporter: _Reporter) -> dict[str, Any]:
+    if kind == JobKind.TRAIN:
+        _mirror(store, sessions, params, training=True)
+        return tasks.train(store, params, reporter)
+    doc = tasks.evaluate(store, params, reporter)
+    version_id = catalog.version_row_id(sessions, params["map"], int(params["version"]))
+    evaluation_id = None
+    if version_id is not None:
+        with sessions() as session, session.begin():
+            row = Evaluation(job_id=job_id, map_version_id=version_id, methods=list(params["methods"]),
+                             results=doc)
+            session.add(row)
+            session.flush()
+            evaluation_id = row.id
+    summary = {name: {k: v for k, v in res.items() if k != "per_query"} for name, res in doc["methods"].items()}
+    return {"evaluation_id": evaluation_id, "plots": doc["plots"], "metrics": summary}
+
+
+def _mirror(store: ModelsStore, sessions, params: dict[str, Any], training: bool = False) -> None:
+    """Bring the version's row in step with the store (``training`` while this worker starts)."""
+    try:
+        info = store.version_info(params["map"], int(params["version"]))
+    except StoreError:
+        return
+    if training and info.status != "ready":
+        from dataclasses import replace
+
+        info = replace(info, status="training", error=None)
+    catalog.sync_version(sessions, info)
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return text if isinstance(exc, (StoreError, ValueError)) else f"{type(exc).__name__}: {text}"
