@@ -129,6 +129,8 @@ def cmd_eval(args) -> int:
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
     say = Reporter(args.quiet)
+    if args.http or args.map:
+        return _eval_over_http(args, methods, say)
     if args.precomputed:
         if args.reference or args.query or args.synthetic:
             raise CLIError("--precomputed excludes --reference, --query and --synthetic")
@@ -162,6 +164,49 @@ def cmd_eval(args) -> int:
         if not plot_selection(results, args.plot_selection):
             raise CLIError("--plot-selection needs at least one music/a_music method in --methods")
         say(f"wrote {args.plot_selection}")
+    return 0
+
+
+def _eval_over_http(args, methods: list[str], say) -> int:
+    """``vprloc eval --http URL --map NAME --query DIR``: an evaluation job on the server."""
+    from .http_client import ApiClient
+
+    settings = _settings(args)
+    if not (settings.http and args.map and args.query):
+        raise CLIError("evaluating through the API needs --http URL (or VPRLOC_HTTP), --map NAME and --query DIR")
+    if args.reference or args.precomputed or args.synthetic or args.slice:
+        raise CLIError("with --http the map is the reference: --reference, --precomputed, --synthetic and --slice do not apply")
+    ground_truth = None
+    if args.ground_truth:
+        path = Path(args.ground_truth)
+        if not path.is_file():
+            raise CLIError(f"{path}: ground-truth file not found")
+        ground_truth = json.loads(path.read_text())
+    with ApiClient(settings.http, settings.api_key) as api:
+        if args.query_on_server:
+            submitted = api.evaluate(args.map, methods, query_path=str(Path(args.query).resolve()),
+                                     version=args.map_version, tolerance=args.tolerance, ground_truth=ground_truth,
+                                     seed=args.seed)
+        else:
+            say(f"uploading the queries in {args.query}")
+            submitted = api.evaluate(args.map, methods, _read_upload(args.query), version=args.map_version,
+                                     tolerance=args.tolerance, ground_truth=ground_truth, seed=args.seed)
+        job = api.wait_job(submitted["job"]["id"], progress=say)
+        if job["status"] != "succeeded":
+            raise CLIError(f"evaluation job {job['id']} {job['status']}: {job['error']}")
+        evaluation = api.evaluation(job["id"])
+        doc = evaluation["results"]
+        _print_table({name: {k: v for k, v in res.items() if k != "per_query"} for name, res in doc["methods"].items()})
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(doc, indent=1))
+            say(f"wrote {args.json}")
+        for flag, plot in ((args.plot, "pr"), (args.plot_selection, "selection")):
+            if flag:
+                if plot not in evaluation["plots"]:
+                    raise CLIError(f"the evaluation has no {plot} plot (selection needs a music/a_music method)")
+                api.download(evaluation["plots"][plot], flag)
+                say(f"wrote {flag}")
     return 0
 
 
@@ -303,6 +348,31 @@ def cmd_map_train(args) -> int:
     return 0
 
 
+def cmd_worker(args) -> int:
+    """Run the job executor on its own (another machine sharing the database and models store)."""
+    import logging
+    import signal
+
+    from .db.engine import migrate
+    from .jobs import ExecutorSettings, LocalExecutor
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    settings = _settings(args)
+    Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+    if settings.database_url is None:
+        migrate(settings.resolved_database_url)
+    overrides = {"concurrency": args.concurrency} if args.concurrency else {}
+    executor = LocalExecutor(settings.resolved_database_url, settings.data_dir, ExecutorSettings(**overrides))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: executor.request_stop())
+    print(f"vprloc worker: running jobs from {settings.data_dir} "
+          f"({executor.settings.concurrency} at a time)", flush=True)
+    executor.run_forever()
+    executor.stop()
+    print("vprloc worker: stopped (running jobs requeued)", flush=True)
+    return 0
+
+
 def cmd_localize(args) -> int:
     from .client import LocalizationClient
     from .vpr.datasets import list_images
@@ -398,6 +468,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--plot", metavar="PNG", help="write the PR curves of all methods")
     ev.add_argument("--plot-selection", metavar="PNG", help="write the technique chosen per frame (MuSIC/A-MuSIC)")
     ev.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    api = ev.add_argument_group("through the HTTP API (an evaluation job against a stored map)")
+    api.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): submit an evaluation job instead")
+    api.add_argument("--key", help="API key (VPRLOC_API_KEY), operator scope (admin for --query-on-server)")
+    api.add_argument("--map", help="the map to evaluate against (its references and trained models)")
+    api.add_argument("--map-version", type=_positive_int, help="default: the newest version")
+    api.add_argument("--query-on-server", action="store_true",
+                     help="--query names a folder on the server instead of one to upload (admin key)")
     ev.set_defaults(func=cmd_eval)
 
     def server_flags(p, ports=True):
@@ -449,6 +526,11 @@ def build_parser() -> argparse.ArgumentParser:
     client_flags(mt)
     mt.set_defaults(func=cmd_map_train)
 
+    wk = sub.add_parser("worker", help="run training and evaluation jobs from the shared database (no serving)")
+    server_flags(wk, ports=False)
+    wk.add_argument("--concurrency", type=_positive_int, help="jobs at once (VPRLOC_JOBS_CONCURRENCY; default 1)")
+    wk.set_defaults(func=cmd_worker)
+
     lo = sub.add_parser("localize", help="stream a folder of frames over gRPC as a robot would")
     lo.add_argument("--map", required=True)
     lo.add_argument("--query", required=True, help="folder of frames (filename order)")
@@ -496,7 +578,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None:
-        if args.synthetic:
+        if args.synthetic or args.http or args.map:
+            # synthetic routes are aligned; an evaluation job defaults to tolerance 1 on the server
             args.tolerance = 1
         else:
             parser.error("eval needs --tolerance K or --ground-truth FILE")

@@ -96,7 +96,7 @@ class LocalExecutor:
     def stop(self, timeout: float = 10.0) -> None:
         """Stop claiming; terminate running workers and requeue their jobs (they resume elsewhere)."""
         self._stop.set()
-        if self._thread is not None:
+        if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
         for run in list(self._running.values()):
             self._terminate(run)
@@ -104,6 +104,10 @@ class LocalExecutor:
             self._after_worker_gone(run)
         self._running.clear()
         self.engine.dispose()
+
+    def request_stop(self) -> None:
+        """Ask the loop to end after its current tick (safe from a signal handler)."""
+        self._stop.set()
 
     def run_forever(self) -> None:
         """Supervise in this thread until :meth:`stop` is called from another (``vprloc worker``)."""
