@@ -258,3 +258,32 @@ def test_graceful_shutdown_answers_accepted_frames_and_sessions_resume_after_res
             with c.session("robot-restart", "route") as s:
                 assert s.info["resumed"] and s.info["frames"] == 5
                 assert "error" not in s.localize(frames[5])
+
+
+def test_prometheus_metrics_and_structured_logs(server, client, trained, capsys):
+    import json as _json
+    import logging
+
+    import httpx
+
+    from service import logs
+
+    _, _, queries = trained
+    records = []
+    handler = logging.Handler()
+    handler.emit = lambda record: records.append(logs.JsonFormatter().format(record))
+    logging.getLogger("vprloc.rpc").addHandler(handler)
+    logging.getLogger("vprloc.rpc").setLevel(logging.INFO)
+    try:
+        with client.session("robot-metrics", "route", reset=True) as s:
+            s.localize(encode_all(queries[:1], ".jpg")[0])
+    finally:
+        logging.getLogger("vprloc.rpc").removeHandler(handler)
+    operator = server.create_key("operator")
+    text = httpx.get(f"{server.http_url}/metrics", headers={"authorization": f"Bearer {operator}"}).text
+    assert 'vprloc_frames_total{map="route",outcome="answered"}' in text
+    assert "vprloc_frame_latency_seconds_bucket" in text and "vprloc_active_sessions" in text
+    assert "vprloc_models_loaded" in text and "vprloc_dropped_frames_total" in text or "vprloc_open_streams" in text
+    opened = [_json.loads(r) for r in records if "stream opened" in r]
+    assert opened and opened[-1]["robot_id"] == "robot-metrics" and opened[-1]["map_id"] == "route"
+    assert opened[-1]["session_id"]
