@@ -22,9 +22,11 @@ from __future__ import annotations
 import io
 import stat
 import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import PurePosixPath
 
+from fastapi import HTTPException
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -112,14 +114,17 @@ def read_zip(data: bytes, limits: UploadLimits) -> list[tuple[str, bytes]]:
         files, total = [], 0
         for info in entries:
             chunks, size = [], 0
-            with archive.open(info) as stream:
-                while chunk := stream.read(_READ_CHUNK):
-                    size += len(chunk)
-                    total += len(chunk)
-                    if size > info.file_size or total > limits.max_uncompressed_bytes:
-                        raise UploadRejected(413, f"zip entry {info.filename!r} inflates beyond its declared size "
-                                                  "or the uncompressed limit (zip bomb?)")
-                    chunks.append(chunk)
+            try:
+                with archive.open(info) as stream:  # zipfile stops at the declared size, then checks the CRC
+                    while chunk := stream.read(_READ_CHUNK):
+                        size += len(chunk)
+                        total += len(chunk)
+                        if size > info.file_size or total > limits.max_uncompressed_bytes:
+                            raise UploadRejected(413, f"zip entry {info.filename!r} inflates beyond its declared "
+                                                      "size or the uncompressed limit (zip bomb?)")
+                        chunks.append(chunk)
+            except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as err:
+                raise UploadRejected(400, f"zip entry {info.filename!r} is corrupt or unsupported ({err})") from err
             files.append((info.filename, b"".join(chunks)))
     return files
 
@@ -187,7 +192,7 @@ class BodySizeLimit:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
-                    raise _BodyTooLarge()
+                    raise _BodyTooLarge(f"request body above the limit of {self.max_bytes} bytes")
             return message
 
         async def tracking_send(message: Message) -> None:
@@ -198,13 +203,16 @@ class BodySizeLimit:
 
         try:
             await self.app(scope, counting_receive, tracking_send)
-        except _BodyTooLarge:
+        except _BodyTooLarge as exc:  # raised where no exception handler sits (e.g. another middleware)
             if not started:
-                await _json_error(send, 413, f"request body above the limit of {self.max_bytes} bytes")
+                await _json_error(send, 413, str(exc.detail))
 
 
-class _BodyTooLarge(Exception):
-    pass
+class _BodyTooLarge(HTTPException):
+    """Raised from ``receive``: an HTTPException, so FastAPI's body parsing passes it on as a 413."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(413, message)
 
 
 async def _json_error(send: Send, status: int, message: str) -> None:
