@@ -107,12 +107,32 @@ class ServiceContext:
             self.executor = LocalExecutor(self.database_url, self.data_dir, self.executor_settings,
                                           on_finished=self._job_finished)
             self.executor.start()
+        self._watch_task = asyncio.create_task(self._watch_versions())
         self.started = True
         log.info("HTTP listening on %s:%s", s.host, self.http_port)
+
+    async def _watch_versions(self) -> None:
+        """Swap in newer ready versions of loaded maps, however they were trained (a job of this
+        server, `vprloc map train` on the data dir, a worker on another machine). Open streams keep the
+        version they opened with; new sessions get the new one; a version that fails to load leaves
+        the old one serving (the registry records why)."""
+        while True:
+            await asyncio.sleep(self.settings.version_watch_s)
+            for loaded in self.registry.loaded():
+                try:
+                    newest = self.store.version_info(loaded.map).version
+                    if newest != self.registry.current_version(loaded.map):
+                        await asyncio.to_thread(self.registry.refresh, loaded.map)
+                        log.info("map %s now serves version %s", loaded.map,
+                                 self.registry.current_version(loaded.map), extra={"map_id": loaded.map})
+                except Exception:
+                    log.exception("checking map %s for a new version failed", loaded.map)
 
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
+        if getattr(self, "_watch_task", None) is not None:
+            self._watch_task.cancel()
         if self.executor is not None:
             await asyncio.to_thread(self.executor.stop)  # running jobs are requeued for the next start
             self.executor = None

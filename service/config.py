@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")
     registry_capacity: int = Field(4, ge=1, description="map versions kept loaded (LRU)")
+    version_watch_s: float = Field(5.0, gt=0, description="how often loaded maps are checked for a newer version")
     default_techniques: tuple[str, ...] = ("region_drosonet", "hog", "sad")
 
     # client side

@@ -287,3 +287,48 @@ def test_prometheus_metrics_and_structured_logs(server, client, trained, capsys)
     opened = [_json.loads(r) for r in records if "stream opened" in r]
     assert opened and opened[-1]["robot_id"] == "robot-metrics" and opened[-1]["map_id"] == "route"
     assert opened[-1]["session_id"]
+
+
+def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
+    """A newer version trained on the data dir is picked up by the server: open streams keep theirs,
+    new sessions get it; a newer version whose artifact is corrupt leaves the old one serving."""
+    import shutil
+
+    data_dir, refs, queries = trained
+    local = tmp_path / "data"
+    shutil.copytree(data_dir, local)
+    frames = encode_all(queries[:12], ".jpg")
+    settings = Settings(data_dir=local, version_watch_s=0.3)
+    store = ModelsStore(local)
+    upload = [(f"p{i:04d}.png", b) for i, b in enumerate(encode_all(refs))]
+    with RunningServer(settings) as srv:
+        key = srv.create_key("robot")
+        with LocalizationClient(srv.grpc_target, key) as c:
+            with c.session("robot-swap", "route", reset=True) as s:
+                assert s.info["map_version"] == 1
+                for f in frames[:4]:
+                    assert "error" not in s.localize(f)
+                v2 = store.create_version("route", upload).version
+                store.train_version("route", v2, techniques=("hog", "sad"))
+                deadline = time.time() + 20
+                while srv.ctx.registry.current_version("route") != v2 and time.time() < deadline:
+                    assert "error" not in s.localize(frames[4])  # the open stream keeps answering
+                    time.sleep(0.1)
+                assert srv.ctx.registry.current_version("route") == v2
+                for f in frames[5:]:
+                    answer = s.localize(f)
+                    assert "error" not in answer
+                assert c.get_session("robot-swap", "route").map_version == 1
+            with c.session("robot-new", "route") as s2:
+                assert s2.info["map_version"] == v2 and set(s2.info["techniques"]) == {"hog", "sad"}
+            # a corrupt newer version: the server keeps serving v2
+            v3 = store.create_version("route", upload).version
+            store.train_version("route", v3, techniques=("sad",))
+            artifact = next((local / "maps" / "route" / f"v{v3}" / "artifacts").glob("*.safetensors"))
+            artifact.write_bytes(artifact.read_bytes()[:100])
+            time.sleep(1.5)
+            assert srv.ctx.registry.current_version("route") == v2
+            assert srv.ctx.registry.last_error("route")
+            with c.session("robot-after", "route") as s3:
+                assert s3.info["map_version"] == v2
+                assert "error" not in s3.localize(frames[0])
