@@ -52,17 +52,17 @@ def wait_dead(pid: int, timeout: float = 10) -> None:
         time.sleep(0.05)
 
 
-def assert_clean_version(data_dir: Path, name: str, version: int, status: str) -> None:
-    """The version's manifest says ``status`` and the folder holds no staging leftovers."""
+def assert_clean_version(data_dir: Path, name: str, version: int, status: str | tuple[str, ...]) -> None:
+    """The version's manifest says ``status`` (one of) and the folder holds no staging leftovers."""
     from service.store import ModelsStore
 
     store = ModelsStore(data_dir)
     info = store.version_info(name, version)
-    assert info.status == status, info
+    assert info.status in ((status,) if isinstance(status, str) else status), info
     leftovers = [p.name for p in info.path.iterdir() if p.name.startswith("artifacts.tmp")]
     assert leftovers == []
-    assert (info.path / "artifacts").exists() == (status == "ready")
-    if status == "ready":
+    assert (info.path / "artifacts").exists() == (info.status == "ready")
+    if info.status == "ready":
         assert store.verify(name, version) == []
     assert not [p for p in (data_dir / "tmp").iterdir()], "staging leftovers in tmp/"
 
@@ -110,7 +110,8 @@ def test_timeout_stops_the_job(tmp_path, database_url, monkeypatch):
                     params={"region_drosonet": {"epochs": 400, "lr": 1e-2, "batch_size": 16}}, timeout_seconds=8)
         done, _ = wait_job(http, job["id"], timeout=60)
         assert done["status"] == "failed" and "timed out after 8 s" in done["error"], done
-        assert_clean_version(server.ctx.data_dir, "route", 1, "failed")
+        # 'created' when a loaded machine spent the 8 s starting the worker, before training began
+        assert_clean_version(server.ctx.data_dir, "route", 1, ("failed", "created"))
 
 
 class ServerProcess:

@@ -21,7 +21,7 @@ from ..schemas import JobList, JobOut, Problem, TrainRequest
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses={401: {"model": Problem}, 403: {"model": Problem}})
 
-JobId = Annotated[int, Path(ge=1, le=2**63 - 1)]
+JobId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 ACTIVE = (JobStatus.QUEUED, JobStatus.RUNNING)
 
 
