@@ -54,4 +54,7 @@ def create_app(ctx) -> FastAPI:
     app.include_router(health.router)
     for router in (maps.router, jobs.router, evaluations.router, sessions.router):
         app.include_router(router, prefix=API_PREFIX)
+    from ..web import mount_dashboard
+
+    mount_dashboard(app, ctx)
     return app
