@@ -8,7 +8,7 @@ With auth switched off (``--no-auth``, local experiments only) every caller is a
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -17,27 +17,31 @@ from sqlalchemy.orm import Session
 from ..auth import Principal
 from ..db.models import Scope
 
+if TYPE_CHECKING:
+    from ..app import ServiceContext
+
 bearer = HTTPBearer(auto_error=False, description="an API key: `authorization: Bearer vprloc_...`")
 
 #: The principal of every request when auth is off.
 AUTH_DISABLED = Principal(key_id=0, prefix="", scope=Scope.ADMIN, name="auth disabled")
 
 
-def get_ctx(request: Request):
+def get_ctx(request: Request) -> ServiceContext:
     """The running :class:`service.app.ServiceContext`."""
     return request.app.state.ctx
 
 
-def get_db(ctx=Depends(get_ctx)) -> Iterator[Session]:
+Ctx = Annotated["ServiceContext", Depends(get_ctx)]
+_Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+
+
+def get_db(ctx: Ctx) -> Iterator[Session]:
     """A database session for the request, closed afterwards."""
     with ctx.db() as session:
         yield session
 
 
-def current_principal(
-    ctx=Depends(get_ctx),
-    credentials: HTTPAuthorizationCredentials | None = Depends(bearer),
-) -> Principal:
+def current_principal(ctx: Ctx, credentials: _Credentials) -> Principal:
     """The verified caller; 401 without a valid, unrevoked key."""
     if not ctx.settings.auth:
         return AUTH_DISABLED
@@ -55,7 +59,7 @@ def require_scope(scope: Scope | str) -> Callable[..., Principal]:
     """A dependency: the caller, who must hold ``scope`` or a higher one (403 otherwise)."""
     required = Scope(scope)
 
-    def dependency(principal: Principal = Depends(current_principal)) -> Principal:
+    def dependency(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
         if not principal.allows(required):
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 f"this needs a key of scope '{required.value}' or higher; "

@@ -62,7 +62,8 @@ class UploadRejected(Exception):
 def check_name(name: str, limits: UploadLimits, what: str = "entry") -> str:
     """Refuse unsafe or odd names; return the name with ``/`` separators."""
     if not name or len(name) > limits.max_name_length:
-        raise UploadRejected(400, f"{what} name {name[:60]!r} is empty or longer than {limits.max_name_length} characters")
+        raise UploadRejected(
+            400, f"{what} name {name[:60]!r} is empty or longer than {limits.max_name_length} characters")
     if "\x00" in name or "\\" in name:
         raise UploadRejected(400, f"{what} {name[:60]!r}: NUL or backslash in the name")
     if name.startswith("/") or (len(name) > 1 and name[1] == ":"):

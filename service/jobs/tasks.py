@@ -59,7 +59,9 @@ def ground_truth_of(params: Mapping[str, Any], n_queries: int, n_references: int
     return gt
 
 
-def score_fitted(name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None) -> TechniqueRun:
+def score_fitted(
+    name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None
+) -> TechniqueRun:
     """Score every query with an already fitted (e.g. loaded) technique, timed as
     :func:`service.vpr.evaluation.fit_and_score` times it (median single-query time after a warm-up)."""
     similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
@@ -72,6 +74,11 @@ def score_fitted(name: str, technique: Technique, queries: Sequence[np.ndarray],
         times.append(time.perf_counter() - t)
     return TechniqueRun(name=name, similarity=similarity, ms_per_query=float(np.median(times) * 1e3),
                         fit_seconds=fit_seconds, model_bytes=technique.nbytes(), technique=technique)
+
+
+def _at(progress: Progress, fraction: float, stage: str) -> Callable[[str], None]:
+    """A message-only progress callback that reports at a fixed fraction and stage."""
+    return lambda message: progress(fraction, stage, message)
 
 
 def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) -> dict[str, Any]:
@@ -107,11 +114,12 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
         else:
             progress(fraction, stage, f"{name}: not trained in v{version}; fitting on the references")
             runs[name] = fit_and_score(name, references, queries, seed, technique_params.get(name),
-                                       progress=lambda msg, f=fraction, s=stage: progress(f, s, msg))
+                                       progress=_at(progress, fraction, stage))
     progress(0.9, "methods", f"evaluating {len(methods)} method(s)")
     results = evaluate_methods(methods, runs, gt, progress=lambda msg: progress(0.9, "methods", msg))
     doc = {
-        "dataset": {"map": map_name, "version": version, "query": str(params.get("query_label") or params["queries_dir"]),
+        "dataset": {"map": map_name, "version": version,
+                    "query": str(params.get("query_label") or params["queries_dir"]),
                     "n_references": len(references), "n_queries": len(queries)},
         "seed": seed,
         "methods": {name: res.to_dict(per_query=True) for name, res in results.items()},

@@ -13,7 +13,7 @@ import secrets
 from pathlib import Path as FilePath
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, File, Form, HTTPException, Path, Query, Request, UploadFile, status
+from fastapi import APIRouter, File, Form, HTTPException, Query, Request, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy import select
@@ -26,7 +26,7 @@ from ...vpr.datasets import list_images
 from ...vpr.evaluation import techniques_of
 from ...vpr.metrics import GroundTruth
 from ...vpr.techniques import TECHNIQUE_NAMES
-from ..deps import DB, Operator, get_ctx
+from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
 from ..uploads import UploadRejected, collect_images
 from .jobs import JobId, get_job
@@ -102,6 +102,7 @@ def evaluation_out(request: Request, db, job: Job) -> EvaluationOut:
 async def start_evaluation(
     request: Request,
     principal: Operator,
+    ctx: Ctx,
     map: Annotated[str, Form(pattern=MAP_NAME)],
     methods: Annotated[str, Form(max_length=2000, description="as vprloc eval --methods, e.g. hog,sic(hog)")],
     version: Annotated[int | None, Form(ge=1, le=2**31 - 1, description="default: the newest version")] = None,
@@ -112,7 +113,6 @@ async def start_evaluation(
     ground_truth: Annotated[UploadFile | None, File(description='JSON {"query_to_reference": [[...]]}')] = None,
     seed: Annotated[int, Form(ge=0, le=2**31 - 1)] = 0,
     technique_params: Annotated[str | None, Form(max_length=20_000, description="JSON {technique: {...}}")] = None,
-    ctx=Depends(get_ctx),
 ) -> EvaluationOut:
     method_list = parse_methods(methods)
     versions = ctx.store.versions(map)

@@ -6,12 +6,12 @@ other read (Prometheus sends one with ``authorization: {credentials: ...}`` in i
 """
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import Gauge
 
 from ...jobs.executor import queue_depth
-from ..deps import Reader, get_ctx
+from ..deps import Ctx, Reader
 
 router = APIRouter(tags=["health"])
 
@@ -22,13 +22,13 @@ def live() -> dict:
 
 
 @router.get("/api/v1/health/ready", summary="Readiness: serving and not draining (503 otherwise)")
-def ready(ctx=Depends(get_ctx)) -> Response:
+def ready(ctx: Ctx) -> Response:
     ok = ctx.started and not ctx.draining
     return JSONResponse({"status": "ready" if ok else "not ready"}, status_code=200 if ok else 503)
 
 
 @router.get("/api/v1/health/maps", summary="Per-map readiness: whether each map has a loaded version")
-def maps_ready(_: Reader, ctx=Depends(get_ctx)) -> dict:
+def maps_ready(_: Reader, ctx: Ctx) -> dict:
     maps = {}
     for name in ctx.store.list_maps():
         maps[name] = {"ready": bool(ctx.registry.ready(name)), "version": ctx.registry.current_version(name),
@@ -37,7 +37,7 @@ def maps_ready(_: Reader, ctx=Depends(get_ctx)) -> dict:
 
 
 @router.get("/metrics", include_in_schema=False)
-def metrics(_: Reader, ctx=Depends(get_ctx)) -> Response:
+def metrics(_: Reader, ctx: Ctx) -> Response:
     ctx.metrics.models_loaded.set(len(ctx.registry.loaded()))
     ctx.metrics.active_sessions.set(len(ctx.sessions))
     _jobs_queued(ctx).set(queue_depth(ctx.db))

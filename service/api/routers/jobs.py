@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, status
 from sqlalchemy import select
 
 from ...db.models import Job, JobKind, JobStatus, utcnow
@@ -16,7 +16,7 @@ from ...jobs import catalog
 from ...jobs.queue import JobQueue
 from ...store.models_store import InvalidParameters
 from ...vpr.techniques import TECHNIQUE_NAMES, make_technique
-from ..deps import DB, Operator, get_ctx
+from ..deps import DB, Ctx, Operator
 from ..schemas import JobList, JobOut, Problem, TrainRequest
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses={401: {"model": Problem}, 403: {"model": Problem}})
@@ -53,7 +53,7 @@ def get_job(db, job_id: int, kind: JobKind | None = None) -> Job:
 @router.post("/train", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut,
              responses={400: {"model": Problem}, 404: {"model": Problem}, 409: {"model": Problem}},
              summary="Start training a map version")
-def start_training(request: TrainRequest, _: Operator, db: DB, ctx=Depends(get_ctx)) -> JobOut:
+def start_training(request: TrainRequest, _: Operator, db: DB, ctx: Ctx) -> JobOut:
     versions = ctx.store.versions(request.map)
     info = versions[-1] if request.version is None else ctx.store.version_info(request.map, request.version)
     if info.ready:
@@ -66,7 +66,8 @@ def start_training(request: TrainRequest, _: Operator, db: DB, ctx=Depends(get_c
     busy = db.scalar(select(Job.id).where(Job.kind == JobKind.TRAIN, Job.map_version_id == version_id,
                                           Job.status.in_(ACTIVE)))
     if busy is not None:
-        raise HTTPException(status.HTTP_409_CONFLICT, f"map '{info.map}' v{info.version} already has training job {busy}")
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"map '{info.map}' v{info.version} already has training job {busy}")
     job = JobQueue(ctx.db).submit(
         JobKind.TRAIN,
         {"map": info.map, "version": info.version, "techniques": techniques, "params": request.params,
@@ -108,7 +109,7 @@ def read_job(job_id: JobId, _: Operator, db: DB) -> JobOut:
 @router.post("/{job_id}/cancel", status_code=status.HTTP_202_ACCEPTED, response_model=JobOut,
              responses={404: {"model": Problem}, 409: {"model": Problem}},
              summary="Cancel a job (queued: at once; running: stopped within a few seconds)")
-def cancel_job(job_id: JobId, _: Operator, db: DB, ctx=Depends(get_ctx)) -> JobOut:
+def cancel_job(job_id: JobId, _: Operator, db: DB, ctx: Ctx) -> JobOut:
     job = get_job(db, job_id)
     if job.status not in ACTIVE:
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} has already {job.status.value}")

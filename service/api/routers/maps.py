@@ -8,11 +8,11 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, File, Form, Path, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 
 from ...jobs import catalog
-from ..deps import Operator, Reader, get_ctx
+from ..deps import Ctx, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
 from ..uploads import UploadRejected, collect_images
 
@@ -53,18 +53,19 @@ def parse_place_names(text: str | None) -> list[str] | None:
 
 
 @router.get("", response_model=MapList, summary="List maps and their versions")
-def list_maps(_: Reader, ctx=Depends(get_ctx)) -> MapList:
+def list_maps(_: Reader, ctx: Ctx) -> MapList:
     return MapList(maps=[map_out(ctx, name) for name in ctx.store.list_maps()])
 
 
 @router.get("/{name}", response_model=MapOut, responses={404: {"model": Problem}}, summary="Read a map")
-def read_map(name: MapName, _: Reader, ctx=Depends(get_ctx)) -> MapOut:
+def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
     return map_out(ctx, name)
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
-               responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map and all its versions")
-def delete_map(name: MapName, _: Operator, ctx=Depends(get_ctx)) -> Response:
+               responses={404: {"model": Problem}, 409: {"model": Problem}},
+               summary="Delete a map and all its versions")
+def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
     ctx.store.delete_map(name)
     ctx.registry.evict(name)
     catalog.delete_map(ctx.db, name)
@@ -81,11 +82,11 @@ def delete_map(name: MapName, _: Operator, ctx=Depends(get_ctx)) -> Response:
 async def create_version(
     name: MapName,
     _: Operator,
+    ctx: Ctx,
     files: Annotated[list[UploadFile] | None, File(description="reference images")] = None,
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
     place_names: Annotated[str | None, Form(description="JSON list of names or one per line")] = None,
     description: Annotated[str, Form(max_length=2000)] = "",
-    ctx=Depends(get_ctx),
 ) -> VersionOut:
     limits = ctx.upload_limits
     parts = await read_parts(files)
@@ -99,13 +100,13 @@ async def create_version(
 
 @router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
             summary="Read a map version")
-def read_version(name: MapName, version: VersionNumber, _: Reader, ctx=Depends(get_ctx)) -> VersionOut:
+def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> VersionOut:
     return VersionOut.of(ctx.store.version_info(name, version))
 
 
 @router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
-def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx=Depends(get_ctx)) -> Response:
+def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
     ctx.store.delete_version(name, version)
     if ctx.registry.current_version(name) == version:
         ctx.registry.evict(name)
