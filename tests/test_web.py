@@ -316,13 +316,36 @@ def test_live_sessions_update_without_reload(page, server, shots):
             screenshot(page, shots, "sessions")
 
 
+def test_a_failed_job_shows_its_reason(page, server):
+    from service.db.models import Job, JobKind, JobStatus, utcnow
+
+    with server.ctx.db() as db, db.begin():
+        job = Job(kind=JobKind.TRAIN, status=JobStatus.FAILED, params={"map": "route", "version": 1, "techniques": ["hog"]},
+                  created_at=utcnow(), started_at=utcnow(), finished_at=utcnow(), attempts=3, max_attempts=3,
+                  progress=0.4, stage="fit:hog", message="worker died",
+                  error="worker died 3 times (last: killed by signal 9, out of memory?)", log_tail="[ 0.1s] fit:hog: 8/20")
+        db.add(job)
+        db.flush()
+        job_id = job.id
+    page.goto(f"/ui/jobs/{job_id}")
+    expect(page.locator("#job-live [data-field=status]")).to_have_text("failed")
+    expect(page.locator("#job-result .error")).to_contain_text("killed by signal 9")
+    expect(page.locator("#job-live [data-cancel]")).to_be_hidden()
+    no_stack_trace(page)
+    # and cancelling a finished job is refused with the API's sentence, not a stack trace
+    response = page.request.post(f"/api/v1/jobs/{job_id}/cancel", headers={"x-vprloc-dashboard": "1"})
+    assert response.status == 409 and "already failed" in response.json()["detail"]
+    # without the dashboard's header a cookie-only POST is not authenticated (request forgery guard)
+    assert page.request.post(f"/api/v1/jobs/{job_id}/cancel").status == 401
+
+
 def test_screenshots_and_accessibility_of_every_page(page, server, shots):
     pages = {"maps": "/ui/maps", "jobs": "/ui/jobs", "evaluations": "/ui/evaluations", "sessions": "/ui/sessions",
              "error": "/ui/jobs/999999"}
     if "train_job" in STATE:
         pages.update({"map": "/ui/maps/route", "job": f"/ui/jobs/{STATE['train_job']}",
                       "evaluation": f"/ui/evaluations/{STATE['evaluation']}"})
-    report = {}
+    report, minor = {}, {}
     for name, path in pages.items():
         page.goto(path)
         page.wait_for_load_state("networkidle")
@@ -332,10 +355,14 @@ def test_screenshots_and_accessibility_of_every_page(page, server, shots):
         # nothing overflows the phone's width
         page.set_viewport_size({"width": 390, "height": 844})
         overflow = page.evaluate("document.documentElement.scrollWidth - document.documentElement.clientWidth")
+        if AXE_JS.exists():  # at the phone's size (tables scroll inside their box there) and the desktop's
+            report[f"{name}-phone"] = axe_violations(page)
+            minor[f"{name}-phone"] = axe_violations(page, ("moderate", "minor"))
         page.set_viewport_size({"width": 1280, "height": 800})
         assert overflow <= 0, f"{path} scrolls sideways on a phone by {overflow}px"
         if AXE_JS.exists():
             report[name] = axe_violations(page)
+            minor[name] = axe_violations(page, ("moderate", "minor"))
     if not AXE_JS.exists():
         pytest.skip(f"axe-core not installed at {AXE_JS} (npm install --prefix ~/.cache/vprloc-npm axe-core, "
                     "or set VPRLOC_AXE_JS); screenshots were taken")
@@ -345,7 +372,8 @@ def test_screenshots_and_accessibility_of_every_page(page, server, shots):
     anonymous.goto("/ui/signin")
     report["signin"] = axe_violations(anonymous)
     context.close()
-    print(json.dumps(report, indent=1))
+    print("axe serious/critical:", json.dumps(report, indent=1))
+    print("axe moderate/minor (reported, not failed):", json.dumps({k: v for k, v in minor.items() if v}, indent=1))
     assert not any(report.values()), report
 
 

@@ -81,7 +81,7 @@ def screenshot(page, folder: Path, name: str) -> list[Path]:
 
 
 def axe_violations(page, impacts=("serious", "critical")) -> list[dict]:
-    """axe-core's WCAG 2 A/AA violations of the current page with one of ``impacts``."""
+    """axe-core's WCAG 2.1 A/AA and best-practice violations of the current page with one of ``impacts``."""
     if page.evaluate("typeof window.axe") == "undefined":
         page.add_script_tag(content=AXE_JS.read_text())
     result = page.evaluate("""async () => {
