@@ -208,3 +208,19 @@ def test_vprloc_worker_runs_jobs_and_survives_kill(tmp_path, database_url):
         worker.terminate()
         server.terminate()
     assert_clean_version(data, "route", 1, "ready")
+
+
+def test_graceful_restart_requeues_without_spending_an_attempt(tmp_path, database_url, monkeypatch):
+    data = tmp_path / "data"
+    with api_server(data, database_url, monkeypatch) as server:
+        http = client(server)
+        upload(http, "route", route(20)[0])
+        job = train(http, "route", techniques=("region_drosonet",), params=SLOW, max_attempts=1)
+        pid = worker_pid(wait_mid_training(http, job["id"]))
+        server.stop()  # SIGTERM-like shutdown: the executor stops its workers and requeues their jobs
+        wait_dead(pid)
+    with api_server(data, database_url, monkeypatch) as server:
+        http = client(server)
+        done, _ = wait_job(http, job["id"])
+        assert done["status"] == "succeeded" and done["attempts"] == 1, done
+    assert_clean_version(data, "route", 1, "ready")

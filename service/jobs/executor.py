@@ -94,13 +94,14 @@ class LocalExecutor:
         self._thread.start()
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Stop claiming; terminate running workers and requeue their jobs (they resume elsewhere)."""
+        """Stop claiming; terminate running workers and requeue their jobs without spending an attempt
+        (they start again on the next executor)."""
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
         for run in list(self._running.values()):
             self._terminate(run)
-            self.queue.take_back(run.job_id, run.worker, "the executor stopped")
+            self.queue.take_back(run.job_id, run.worker, "the executor stopped", count_attempt=False)
             self._after_worker_gone(run)
         self._running.clear()
         self.engine.dispose()

@@ -232,23 +232,30 @@ class JobQueue:
                 recovered.append(outcome)
         return recovered
 
-    def take_back(self, job_id: int, worker: str, reason: str) -> Recovered | None:
-        """Recover one running job held by ``worker`` (e.g. its process was seen exiting)."""
+    def take_back(self, job_id: int, worker: str, reason: str, count_attempt: bool = True) -> Recovered | None:
+        """Recover one running job held by ``worker`` (e.g. its process was seen exiting).
+
+        ``count_attempt=False`` (a graceful shutdown stopped it) requeues it without spending an attempt.
+        """
         job = self.get(job_id)
         if job is None or job.status != JobStatus.RUNNING or job.worker_id != worker:
             return None
-        return self._take_back(job, reason, utcnow())
+        return self._take_back(job, reason, utcnow(), count_attempt)
 
-    def _take_back(self, job: Job, reason: str, now: datetime) -> Recovered | None:
+    def _take_back(self, job: Job, reason: str, now: datetime, count_attempt: bool = True) -> Recovered | None:
         """Requeue (attempts left), fail (none left) or cancel (requested) a running job, if still as seen."""
+        values: dict[str, Any] = {}
         if job.cancel_requested:
             status, verb = JobStatus.CANCELLED, "cancelled"
+        elif not count_attempt:
+            status, verb = JobStatus.QUEUED, "requeued"
+            values["attempts"] = max(0, job.attempts - 1)
         elif job.attempts < job.max_attempts:
             status, verb = JobStatus.QUEUED, f"requeued (attempt {job.attempts} of {job.max_attempts} lost)"
         else:
             status, verb = JobStatus.FAILED, f"failed after {job.attempts} attempt(s)"
         message = f"{verb}: {reason}"
-        values: dict[str, Any] = {"status": status, "message": message, "worker_id": None}
+        values.update(status=status, message=message, worker_id=None)
         if status == JobStatus.QUEUED:
             values.update(stage="queued", progress=0.0, started_at=None, heartbeat_at=None)
         else:
