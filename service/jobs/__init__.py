@@ -8,7 +8,7 @@
 * :mod:`service.jobs.tasks` — what a training and an evaluation do;
 * :mod:`service.jobs.catalog` — the ``maps``/``map_versions`` rows kept in step with the store.
 
-A Ray executor is not implemented (see the module docstring of :mod:`service.jobs.executor`).
+A Ray executor is not implemented (what it would take: the docstring of :mod:`service.jobs.executor`).
 """
 from .config import ExecutorSettings
 from .executor import LocalExecutor

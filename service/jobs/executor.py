@@ -15,6 +15,14 @@ One supervisor thread loops every ``poll_s``:
 
 The server runs one in-process (``ServiceContext.start``); ``vprloc worker`` runs the same class as
 a process of its own, sharing the database and the models store.
+
+Ray: **not implemented.** ``--executor ray`` / ``RAY_ADDRESS`` are not read anywhere. Doing it
+properly needs (1) a way to train a slice of RegionDrosoNet's 82 nets with bit-identical results
+(today :meth:`service.vpr.drosonet.DrosoEnsemble._fit` draws every net's initial weights and the
+batch order from one generator, so a slice must draw the full tensor and keep its rows), (2) an
+executor that claims a job like this one and fans the slices out as Ray tasks, merging their
+weights before ``save_technique``, and (3) a test against a local Ray instance comparing the model
+with this executor's.
 """
 from __future__ import annotations
 

@@ -25,6 +25,7 @@ import threading
 import time
 import traceback
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -184,8 +185,6 @@ def _mirror(store: ModelsStore, sessions, params: dict[str, Any], training: bool
     except StoreError:
         return
     if training and info.status != "ready":
-        from dataclasses import replace
-
         info = replace(info, status="training", error=None)
     catalog.sync_version(sessions, info)
 
