@@ -339,6 +339,43 @@ def test_a_failed_job_shows_its_reason(page, server):
     assert page.request.post(f"/api/v1/jobs/{job_id}/cancel").status == 401
 
 
+def test_admin_evaluates_a_server_side_folder(browser, server, tmp_path):
+    if "train_job" not in STATE:
+        pytest.skip("needs the map trained by test_upload_train_and_evaluate_a_synthetic_route")
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    for i, data in enumerate(encode_all(STATE["queries"], ".png")):
+        (folder / f"q{i:03d}.png").write_bytes(data)
+    context = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=server.http_url)
+    page = context.new_page()
+    sign_in(page, server.create_key("admin"))
+    page.goto("/ui/evaluations")
+    page.select_option("#eval-map", "route@1")
+    page.fill("#eval-path", "relative/path")
+    for box in page.locator("input[name=method]").all():
+        box.set_checked(box.get_attribute("value") in ("hog", "sic(hog)"))
+    page.click("#eval-form button[type=submit]")
+    expect(page.locator("#eval-form [data-form-error]")).to_contain_text("absolute path")
+    page.fill("#eval-path", str(folder))
+    page.click("#eval-form button[type=submit]")
+    page.wait_for_url(re.compile(r"/ui/evaluations/\d+$"), timeout=60_000)
+    check_results(page, ["hog", "sic(hog)"])
+    expect(page.locator("main > p").nth(1)).to_contain_text(str(folder))
+    context.close()
+
+
+def test_pages_send_security_headers_and_refuse_cross_site_sign_in(page, server):
+    response = page.goto("/ui/maps")
+    csp = response.headers["content-security-policy"]
+    assert "script-src 'self'" in csp and "frame-ancestors 'none'" in csp
+    assert response.headers["x-content-type-options"] == "nosniff"
+    import httpx
+
+    forged = httpx.post(f"{server.http_url}/ui/signin", data={"key": server.create_key("operator")},
+                        headers={"origin": "https://evil.example"})
+    assert forged.status_code == 403 and "set-cookie" not in forged.headers
+
+
 def test_screenshots_and_accessibility_of_every_page(page, server, shots):
     pages = {"maps": "/ui/maps", "jobs": "/ui/jobs", "evaluations": "/ui/evaluations", "sessions": "/ui/sessions",
              "error": "/ui/jobs/999999"}

@@ -83,7 +83,7 @@ def screenshot(page, folder: Path, name: str) -> list[Path]:
 def axe_violations(page, impacts=("serious", "critical")) -> list[dict]:
     """axe-core's WCAG 2.1 A/AA and best-practice violations of the current page with one of ``impacts``."""
     if page.evaluate("typeof window.axe") == "undefined":
-        page.add_script_tag(content=AXE_JS.read_text())
+        page.evaluate(AXE_JS.read_text())  # evaluated through the devtools protocol: the pages' CSP stays on
     result = page.evaluate("""async () => {
         const r = await axe.run(document, {runOnly: {type: 'tag', values: ['wcag2a', 'wcag2aa', 'wcag21a', 'wcag21aa', 'best-practice']}});
         return r.violations.map(v => ({id: v.id, impact: v.impact, help: v.help,

@@ -164,12 +164,23 @@ templates.env.filters.update(num=fmt_num, bytes=fmt_bytes, time=fmt_time, second
 templates.env.globals.update(RESULT_COLUMNS=RESULT_COLUMNS, ACTIVE=ACTIVE)
 
 
+#: Headers of every page: scripts and styles from this server only, no framing, no sniffing.
+PAGE_HEADERS = {
+    "cache-control": "no-store",
+    "content-security-policy": "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+                               "img-src 'self' data:; object-src 'none'; base-uri 'none'; form-action 'self'; "
+                               "frame-ancestors 'none'",
+    "x-content-type-options": "nosniff",
+    "referrer-policy": "same-origin",
+}
+
+
 def render(request: Request, name: str, status: int = 200, **context) -> HTMLResponse:
     viewer = getattr(request.state, "viewer", None)
     context.setdefault("viewer", viewer)
     context.setdefault("nav", name.split(".")[0].rstrip("s").replace("_", ""))
     response = templates.TemplateResponse(request, name, context, status_code=status)
-    response.headers["cache-control"] = "no-store"
+    response.headers.update(PAGE_HEADERS)
     return response
 
 
@@ -229,6 +240,10 @@ def mount_dashboard(app: FastAPI, ctx) -> None:
 
     @router.post("/ui/signin")
     async def signin(request: Request, key: str = Form(""), next: str = Form("/ui/maps")) -> Response:
+        origin = request.headers.get("origin")
+        hosts = {request.headers.get("host"), request.headers.get("x-forwarded-host")}
+        if origin and urlsplit(origin).netloc not in hosts:  # a sign-in posted from another site
+            return error_page(request, 403, "Sign-in is only accepted from this server's own sign-in page.")
         key = key.strip()
         principal = ctx.keys.verify(key) if key else None
         error = None
