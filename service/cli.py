@@ -562,6 +562,10 @@ def _known_error(exc: Exception) -> str | None:
 
     if isinstance(exc, grpc.RpcError) and hasattr(exc, "code"):
         return f"{exc.code().name}: {exc.details()}"
+    from .http_client import ApiError
+
+    if isinstance(exc, ApiError):
+        return str(exc)
     try:
         from .store import StoreError
     except ImportError:
