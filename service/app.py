@@ -107,6 +107,7 @@ class ServiceContext:
             self.executor = LocalExecutor(self.database_url, self.data_dir, self.executor_settings,
                                           on_finished=self._job_finished)
             self.executor.start()
+        self._failed_versions: dict[str, int] = {}
         self._watch_task = asyncio.create_task(self._watch_versions())
         self.started = True
         log.info("HTTP listening on %s:%s", s.host, self.http_port)
@@ -118,15 +119,22 @@ class ServiceContext:
         the old one serving (the registry records why)."""
         while True:
             await asyncio.sleep(self.settings.version_watch_s)
-            for loaded in self.registry.loaded():
+            for name in {loaded.map for loaded in self.registry.loaded()}:
                 try:
-                    newest = self.store.version_info(loaded.map).version
-                    if newest != self.registry.current_version(loaded.map):
-                        await asyncio.to_thread(self.registry.refresh, loaded.map)
-                        log.info("map %s now serves version %s", loaded.map,
-                                 self.registry.current_version(loaded.map), extra={"map_id": loaded.map})
+                    before = self.registry.current_version(name)
+                    newest = (await asyncio.to_thread(self.store.version_info, name)).version
+                    if newest == before or newest == self._failed_versions.get(name):
+                        continue
+                    await asyncio.to_thread(self.registry.refresh, name)
+                    after = self.registry.current_version(name)
+                    if after == before:  # the newer version did not load: don't retry it every tick
+                        self._failed_versions[name] = newest
+                        log.warning("map %s v%s failed to load; v%s keeps serving: %s", name, newest, before,
+                                    self.registry.last_error(name), extra={"map_id": name})
+                    else:
+                        log.info("map %s now serves version %s", name, after, extra={"map_id": name})
                 except Exception:
-                    log.exception("checking map %s for a new version failed", loaded.map)
+                    log.exception("checking map %s for a new version failed", name)
 
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""

@@ -53,7 +53,8 @@ def answer_dict(resp: pb.LocalizeResponse) -> dict:
                 "reselected": m.reselected, "reliable": m.reliable, "latency_ms": m.latency_ms,
                 "failed": list(m.failed), "dropped_before": m.dropped_before}
     if which == "error":
-        return {"seq": resp.error.seq, "error": resp.error.code, "message": resp.error.message}
+        return {"seq": resp.error.seq, "error": resp.error.code, "message": resp.error.message,
+                "dropped_before": resp.error.dropped_before}
     raise ValueError(f"unexpected response {which}")
 
 

@@ -74,7 +74,7 @@ class Localizer:
         self.metrics = metrics
         self.max_frame_bytes = max_frame_bytes
         self.max_frame_pixels = max_frame_pixels
-        self._busy: dict[str, asyncio.Lock] = {}
+        self._warmed: set[int] = set()
 
     # -- sessions ------------------------------------------------------------------------------
     async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
@@ -82,8 +82,8 @@ class Localizer:
         """Load the map version (lazily, off the event loop) and open or resume the robot's session."""
         loop = asyncio.get_running_loop()
         loaded = await loop.run_in_executor(None, self.registry.get, map_id, version or None)
-        for name, ms in getattr(loaded, "costs_ms", {}).items():
-            self.pools.seed_cost(name, ms)
+        if id(loaded) not in self._warmed:
+            await loop.run_in_executor(None, self._warm_up, loaded)
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
         session, resumed = self.sessions.open(
             robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
@@ -91,6 +91,18 @@ class Localizer:
         )
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed
+
+    def _warm_up(self, loaded) -> None:
+        """Score one blank VGA frame with each technique of a newly loaded map version: compiled
+        kernels and caches are ready before the first robot frame, and the pools get a first cost
+        for the latency budgets. (The very first call in a process costs ~0.6 s.)"""
+        blank = np.full((480, 640), 128, dtype=np.uint8)
+        for name, technique in loaded.techniques.items():
+            technique.score(blank)
+            t0 = time.perf_counter()
+            technique.score(blank)
+            self.pools.seed_cost(name, (time.perf_counter() - t0) * 1e3)
+        self._warmed.add(id(loaded))
 
     # -- frames --------------------------------------------------------------------------------
     async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
@@ -104,8 +116,7 @@ class Localizer:
         except FrameRejected:
             self.metrics.frames.labels(map_label, "rejected").inc()
             raise
-        lock = self._busy.setdefault(session.session_id, asyncio.Lock())
-        async with lock:  # a session's frames go through its sequence state one at a time
+        async with session.busy:  # a session's frames go through its sequence state one at a time
             wanted = list(session.method.wanted())
             outputs = await asyncio.gather(
                 *(self._score(name, loaded.techniques[name], image) for name in wanted), return_exceptions=True
@@ -142,6 +153,3 @@ class Localizer:
             raise
         finally:
             self.metrics.technique_seconds.labels(name).observe(time.perf_counter() - t0)
-
-    def forget(self, session: Session) -> None:
-        self._busy.pop(session.session_id, None)

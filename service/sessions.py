@@ -15,6 +15,7 @@ newer version being swapped in never changes an open session under its feet.
 """
 from __future__ import annotations
 
+import asyncio
 import json
 import threading
 import time
@@ -96,7 +97,8 @@ class Session:
     dropped: int = 0
     streams: int = 0
     recent: deque = field(default_factory=lambda: deque(maxlen=20))
-    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # guards the sequence state
+    busy: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)  # one frame at a time
     last_latency_ms: float = 0.0
 
     @property

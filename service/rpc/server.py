@@ -247,7 +247,8 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     yield pb.LocalizeResponse(match=_match(answer))
                 except FrameRejected as exc:
                     log.info("frame rejected: %s", exc.message, extra=ids)
-                    yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message))
+                    yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message,
+                                                                  dropped_before=dropped))
             if protocol_error:
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, protocol_error[0])
             if self.draining.is_set():

@@ -117,14 +117,16 @@ class Match(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., place_index: _Optional[int] = ..., place_name: _Optional[str] = ..., confidence: _Optional[float] = ..., technique: _Optional[str] = ..., active: _Optional[_Iterable[str]] = ..., reselected: _Optional[bool] = ..., reliable: _Optional[bool] = ..., latency_ms: _Optional[float] = ..., failed: _Optional[_Iterable[str]] = ..., dropped_before: _Optional[int] = ...) -> None: ...
 
 class FrameError(_message.Message):
-    __slots__ = ("seq", "code", "message")
+    __slots__ = ("seq", "code", "message", "dropped_before")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     CODE_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_BEFORE_FIELD_NUMBER: _ClassVar[int]
     seq: int
     code: str
     message: str
-    def __init__(self, seq: _Optional[int] = ..., code: _Optional[str] = ..., message: _Optional[str] = ...) -> None: ...
+    dropped_before: int
+    def __init__(self, seq: _Optional[int] = ..., code: _Optional[str] = ..., message: _Optional[str] = ..., dropped_before: _Optional[int] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
     __slots__ = ("session", "match", "error")
