@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from service.client import LocalizationClient
 from service.db.models import Job, Map, MapVersion
 from service.vpr.evaluation import run_live
 from service.vpr.metrics import GroundTruth
@@ -71,6 +72,16 @@ def test_upload_train_evaluate_equals_run_live(server):
     for plot in ("pr", "selection"):
         png = http.get(evaluation["plots"][plot])
         assert png.status_code == 200 and png.content.startswith(b"\x89PNG"), plot
+
+    # a robot localizes on the freshly trained map over gRPC; the API lists its live session
+    with LocalizationClient(server.grpc_target, server.create_key("robot")) as robot:
+        with robot.session("robot-7", "route", reset=True) as session:
+            answers = [session.localize(frame) for _, frame in query_files[:3]]
+            listed = http.get("/api/v1/sessions").json()["sessions"]
+    assert [(s["robot_id"], s["map_id"], s["map_version"], s["frames"]) for s in listed] == [("robot-7", "route", 1, 3)]
+    assert listed[0]["active"] and set(listed[0]["active"]) <= set(listed[0]["techniques"])
+    assert [r["place_index"] for r in listed[0]["recent"]] == [a["place_index"] for a in answers]
+    assert http.get("/api/v1/health/maps").json()["maps"]["route"]["ready"]
 
 
 def test_maps_list_read_delete_and_place_names(server):
