@@ -97,6 +97,15 @@ def sign_in(page, key: str) -> None:
     page.wait_for_url(re.compile(r"/ui/maps"))
 
 
+def wait_true(page, expression: str, timeout_s: float = 30.0) -> None:
+    """Poll ``expression`` through page.evaluate (wait_for_function would eval() in the page, which its CSP forbids)."""
+    deadline = time.monotonic() + timeout_s
+    while not page.evaluate(expression):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"still false after {timeout_s} s: {expression}")
+        page.wait_for_timeout(100)
+
+
 def no_stack_trace(page) -> None:
     text = page.inner_text("body")
     assert "Traceback" not in text and 'File "' not in text, text[:2000]
@@ -158,7 +167,7 @@ def check_results(page, methods: list[str], timeout_ms: int = TRAIN_TIMEOUT_MS) 
     for plot in ("#pr-plot", "#selection-plot"):
         img = page.locator(plot)
         expect(img).to_be_visible()
-        page.wait_for_function(f"document.querySelector('{plot}').complete && "
+        wait_true(page, f"document.querySelector('{plot}').complete && "
                                f"document.querySelector('{plot}').naturalWidth > 100")
 
 
@@ -198,12 +207,12 @@ def test_upload_train_and_evaluate_a_synthetic_route(page, files, shots, server)
     expect(page.locator("#v1 .badge")).to_have_text("created")
     thumbs = page.locator("#v1 .thumbs img")
     expect(thumbs).to_have_count(6)
-    page.wait_for_function("[...document.querySelectorAll('#v1 .thumbs img')].every(i => i.complete && i.naturalWidth > 0)")
+    wait_true(page, "[...document.querySelectorAll('#v1 .thumbs img')].every(i => i.complete && i.naturalWidth > 0)")
     job = start_training(page, 1, ("region_drosonet", "hog", "sad"), epochs=5)
     screenshot(page, shots, "job-running")
     wait_done(page)
     expect(page.locator("#loss-plot")).to_be_visible(timeout=30_000)
-    page.wait_for_function("document.querySelector('#loss-plot').complete && document.querySelector('#loss-plot').naturalWidth > 0")
+    wait_true(page, "document.querySelector('#loss-plot').complete && document.querySelector('#loss-plot').naturalWidth > 0")
     expect(page.locator("#job-live [data-field=eta]")).to_have_text("done")
     screenshot(page, shots, "job-done")
     STATE["train_job"] = job
@@ -449,6 +458,10 @@ def test_corridor_reference_upload_train_and_evaluate(page, shots):
     t0 = time.monotonic()
     wait_done(page, timeout_ms=600_000)
     print(f"corridor training through the dashboard: {time.monotonic() - t0:.1f} s")
+    page.wait_for_selector("#job-result section")
+    # the loss curve comes from the job's log tail until the job result records the loss itself
+    print("corridor loss curve shown:", page.locator("#loss-plot").count() == 1)
+    screenshot(page, shots, "corridor-job")
     methods = ["region_drosonet", "hog", "sad", "a_music(region_drosonet,hog,sad)"]
     start_evaluation(page, "corridor@1", queries, methods, ground_truth=corridor / "ground_truth.json")
     check_results(page, methods, timeout_ms=600_000)

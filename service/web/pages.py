@@ -399,61 +399,65 @@ def make_thumbnail(store, name: str, version: int, index: int, width: int = 160)
     return data.tobytes() if ok else None
 
 
-def loss_curves(job: dict) -> dict[str, list[float]]:
-    """Training loss per technique: from the job's result when it records one, else from its log."""
+def loss_curves(job: dict) -> dict[str, list[tuple[int, float]]]:
+    """Training loss per technique as ``(epoch, loss)``: from the job's result when it records one
+    (``result.loss_history`` or ``result.techniques[t].loss_history``), else parsed from its log tail
+    (which holds the last 8000 characters of the log, so a long log may show only the last epochs)."""
     if job.get("kind") != "train" or job.get("status") != "succeeded":
         return {}
     result = job.get("result") or {}
-    curves: dict[str, list[float]] = {}
+    curves: dict[str, list[tuple[int, float]]] = {}
     if isinstance(result.get("loss_history"), list):
-        curves["loss"] = [float(x) for x in result["loss_history"]]
+        curves["loss"] = [(i + 1, float(x)) for i, x in enumerate(result["loss_history"])]
     for name, tech in (result.get("techniques") or {}).items():
         if isinstance(tech, dict) and isinstance(tech.get("loss_history"), list):
-            curves[name] = [float(x) for x in tech["loss_history"]]
+            curves[name] = [(i + 1, float(x)) for i, x in enumerate(tech["loss_history"])]
     if curves:
         return curves
     by_stage: dict[str, dict[int, float]] = {}
     for match in LOSS_LINE.finditer(job.get("log_tail") or ""):
         stage, epoch, _, loss = match.groups()
         by_stage.setdefault(stage.split(":")[-1], {})[int(epoch)] = float(loss)
-    return {stage: [points[e] for e in sorted(points)] for stage, points in by_stage.items() if len(points) >= 2}
+    return {stage: sorted(points.items()) for stage, points in by_stage.items() if len(points) >= 2}
 
 
-def svg_plot(curves: dict[str, list[float]], width: int = 640, height: int = 280) -> str:
+def svg_plot(curves: dict[str, list[tuple[int, float]]], width: int = 640, height: int = 280) -> str:
     """A small line plot (SVG) of loss against epoch, one line per technique."""
     colors = ("#1f5fa8", "#b3471d", "#2e7d32", "#6a3d9a", "#8a6d00")
     left, right, top, bottom = 56, 16, 16, 36
-    values = [v for c in curves.values() for v in c if math.isfinite(v)]
+    values = [v for c in curves.values() for _, v in c if math.isfinite(v)]
     lo, hi = (min(values), max(values)) if values else (0.0, 1.0)
     if hi - lo < 1e-12:
         hi = lo + 1.0
-    n = max(len(c) for c in curves.values())
+    first = min(e for c in curves.values() for e, _ in c)
+    last = max(e for c in curves.values() for e, _ in c)
     pw, ph = width - left - right, height - top - bottom
 
-    def x(i: int) -> float:
-        return left + pw * (i / max(n - 1, 1))
+    def x(epoch: int) -> float:
+        return left + pw * ((epoch - first) / max(last - first, 1))
 
     def y(v: float) -> float:
         return top + ph * (1 - (v - lo) / (hi - lo))
 
+    font = 'font-family="sans-serif" font-size="11" fill="#1b1f24"'
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" width="{width}" '
            f'height="{height}" role="img" aria-label="training loss per epoch">',
            f'<rect x="0" y="0" width="{width}" height="{height}" fill="#fff"/>',
            f'<line x1="{left}" y1="{top + ph}" x2="{left + pw}" y2="{top + ph}" stroke="#333"/>',
-           f'<line x1="{left}" y1="{top}" x2="{left}" y2="{top + ph}" stroke="#333"/>']
+           f'<line x1="{left}" y1="{top}" x2="{left}" y2="{top + ph}" stroke="#333"/>',
+           f'<text x="12" y="{top + ph / 2:.0f}" {font} transform="rotate(-90 12 {top + ph / 2:.0f})" '
+           f'text-anchor="middle">loss</text>']
     for frac in (0, 0.5, 1):
         v = lo + (hi - lo) * frac
-        out.append(f'<text x="{left - 6}" y="{y(v) + 4:.1f}" font-size="11" text-anchor="end" '
-                   f'font-family="sans-serif">{v:.3g}</text>')
-    out.append(f'<text x="{left}" y="{height - 10}" font-size="11" font-family="sans-serif">epoch 1</text>')
-    out.append(f'<text x="{left + pw}" y="{height - 10}" font-size="11" text-anchor="end" '
-               f'font-family="sans-serif">epoch {n}</text>')
+        out.append(f'<text x="{left - 6}" y="{y(v) + 4:.1f}" {font} text-anchor="end">{v:.3g}</text>')
+    out.append(f'<text x="{left}" y="{height - 10}" {font}>epoch {first}</text>')
+    out.append(f'<text x="{left + pw}" y="{height - 10}" {font} text-anchor="end">epoch {last}</text>')
     for k, (name, curve) in enumerate(curves.items()):
         color = colors[k % len(colors)]
-        points = " ".join(f"{x(i):.1f},{y(v):.1f}" for i, v in enumerate(curve) if math.isfinite(v))
+        points = " ".join(f"{x(e):.1f},{y(v):.1f}" for e, v in curve if math.isfinite(v))
         out.append(f'<polyline fill="none" stroke="{color}" stroke-width="2" points="{points}"/>')
-        out.append(f'<text x="{left + pw - 4}" y="{top + 14 + 14 * k}" font-size="12" text-anchor="end" '
-                   f'fill="{color}" font-family="sans-serif">{_xml(name)}</text>')
+        out.append(f'<text x="{left + pw - 4}" y="{top + 14 + 14 * k}" font-family="sans-serif" font-size="12" '
+                   f'text-anchor="end" fill="{color}">{_xml(name)}</text>')
     out.append("</svg>")
     return "".join(out)
 
