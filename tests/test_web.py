@@ -130,12 +130,23 @@ def start_training(page, version: int, techniques: tuple[str, ...], epochs: int 
     return int(page.url.rsplit("/", 1)[1])
 
 
-def wait_done(page, timeout_ms: int = TRAIN_TIMEOUT_MS) -> None:
-    """The live status reaches 100% and 'succeeded' with no page reload."""
+def wait_done(page, timeout_ms: int = TRAIN_TIMEOUT_MS) -> set[int]:
+    """The live status reaches 100% and 'succeeded' with no page reload; returns the percentages seen."""
     page.evaluate("window.__sameDocument = true")
-    expect(page.locator("#progress")).to_have_attribute("aria-valuenow", "100", timeout=timeout_ms)
+    seen = set()
+    deadline = time.monotonic() + timeout_ms / 1e3
+    while time.monotonic() < deadline:
+        value = int(page.locator("#progress").get_attribute("aria-valuenow"))
+        seen.add(value)
+        if value == 100:
+            break
+        page.wait_for_timeout(200)
+    expect(page.locator("#progress")).to_have_attribute("aria-valuenow", "100", timeout=5_000)
     expect(page.locator("#job-live [data-field=status]")).to_have_text("succeeded", timeout=30_000)
     assert page.evaluate("window.__sameDocument === true"), "the page reloaded instead of updating in place"
+    job = page.request.get("/api/v1/jobs/" + page.url.rsplit("/", 1)[1]).json()
+    assert job["status"] == "succeeded" and job["progress"] == 1.0  # the bar shows the API's figure
+    return seen
 
 
 def start_evaluation(page, map_version: str, queries, methods: list[str], ground_truth: Path | None = None) -> int:
@@ -210,7 +221,9 @@ def test_upload_train_and_evaluate_a_synthetic_route(page, files, shots, server)
     wait_true(page, "[...document.querySelectorAll('#v1 .thumbs img')].every(i => i.complete && i.naturalWidth > 0)")
     job = start_training(page, 1, ("region_drosonet", "hog", "sad"), epochs=5)
     screenshot(page, shots, "job-running")
-    wait_done(page)
+    seen = wait_done(page)
+    print(f"progress bar values seen while training: {sorted(seen)}")
+    assert any(0 < v < 100 for v in seen), f"the bar jumped straight to 100%: {sorted(seen)}"
     expect(page.locator("#loss-plot")).to_be_visible(timeout=30_000)
     wait_true(page, "document.querySelector('#loss-plot').complete && document.querySelector('#loss-plot').naturalWidth > 0")
     expect(page.locator("#job-live [data-field=eta]")).to_have_text("done")
