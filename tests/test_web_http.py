@@ -127,3 +127,13 @@ def test_errors_are_pages_with_a_sentence(server):
         response = http.get(path)
         assert response.status_code == status, (path, response.status_code)
         assert text in response.text and "Traceback" not in response.text
+
+
+def test_with_auth_off_the_pages_need_no_sign_in(tmp_path, monkeypatch):
+    monkeypatch.setenv("VPRLOC_JOBS_EMBEDDED", "0")
+    with RunningServer(Settings(data_dir=tmp_path, auth=False)) as srv:
+        http = httpx.Client(base_url=srv.http_url, timeout=30)
+        for path in PAGES:
+            response = http.get(path)
+            assert response.status_code == 200, (path, response.text[:300])
+        assert "auth disabled" in http.get("/ui/maps").text

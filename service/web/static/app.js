@@ -217,8 +217,9 @@
     }
     async function finish() {
       try {
-        var response = await fetch(live.dataset.fragment, { credentials: "same-origin" });
-        if (response.ok) document.getElementById("job-result").innerHTML = await response.text();
+        var response = await fetch(live.dataset.fragment, { credentials: "same-origin", redirect: "manual" });
+        if (response.ok && response.type !== "opaqueredirect") document.getElementById("job-result").innerHTML = await response.text();
+        else { actionError.textContent = "The job has finished; reload the page to see its results (sign in again if asked)."; actionError.hidden = false; }
       } catch (err) { /* the page still shows the status */ }
     }
     async function tick() {
