@@ -23,20 +23,21 @@ from tests.api_support import TEST_ENV, api_server, client, route, train, upload
 pytestmark = pytest.mark.timeout(600)
 
 #: Long enough to be killed in the middle (tens of epochs on 20 places), short enough to rerun.
-SLOW = {"region_drosonet": {"epochs": 30, "lr": 1e-2, "batch_size": 16}}
+SLOW = {"region_drosonet": {"epochs": 60, "lr": 1e-2, "batch_size": 16}}
 REPO = Path(__file__).resolve().parents[1]
 
 
-def wait_mid_training(http: httpx.Client, job_id: int, fraction: float = 0.15, timeout: float = 120) -> dict:
-    """Wait until the job trains RegionDrosoNet past ``fraction``; returns the job."""
+def wait_mid_training(http: httpx.Client, job_id: int, timeout: float = 120) -> dict:
+    """Wait until the job has trained RegionDrosoNet's first epoch (of many); returns the job."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job = http.get(f"/api/v1/jobs/{job_id}").json()
-        if job["status"] == "running" and job["stage"] == "fit:region_drosonet" and job["progress"] > fraction:
+        if job["status"] == "running" and job["stage"] == "fit:region_drosonet" and "epoch" in (job["message"] or ""):
+            assert job["progress"] < 0.9, job
             return job
         assert job["status"] in ("queued", "running"), job
         time.sleep(0.1)
-    raise AssertionError(f"job {job_id} never got past {fraction:.0%}")
+    raise AssertionError(f"job {job_id} never reached an epoch of RegionDrosoNet")
 
 
 def worker_pid(job: dict) -> int:

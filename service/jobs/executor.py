@@ -109,8 +109,8 @@ class LocalExecutor:
             self._thread.join(timeout)
         for run in list(self._running.values()):
             self._terminate(run)
+            self._clean_store(run)
             self.queue.take_back(run.job_id, run.worker, "the executor stopped", count_attempt=False)
-            self._after_worker_gone(run)
         self._running.clear()
         self.engine.dispose()
 
@@ -164,12 +164,13 @@ class LocalExecutor:
         if not run.process.is_alive():
             run.process.join()
             del self._running[run.job_id]
+            self._clean_store(run)  # before the job row changes: whoever sees it end sees a clean store
             lost = self.queue.take_back(run.job_id, run.worker, f"its worker process exited ({run.process.exitcode})")
             if lost is None:  # the worker may have died before taking the job over
                 lost = self.queue.take_back(run.job_id, executor_id(), "its worker process died at start")
             if lost is not None:
                 log.warning("job %s: %s", run.job_id, lost.reason)
-            self._after_worker_gone(run)
+            self._notify(run)
             return
         row = self.queue.get(run.job_id)
         if row is None or row.status != JobStatus.RUNNING:
@@ -185,11 +186,12 @@ class LocalExecutor:
             self._end(run, JobStatus.FAILED, f"timed out after {run.timeout_s:g} s")
 
     def _end(self, run: _Running, status: JobStatus, message: str) -> None:
-        worker = run.worker
-        if not self.queue.finish(run.job_id, worker, status, error=message, message=message):
-            self.queue.finish(run.job_id, executor_id(), status, error=message, message=message)
+        """Record the end of a job whose worker was stopped here (cancel after grace, timeout)."""
         self._running.pop(run.job_id, None)
-        self._after_worker_gone(run)
+        self._clean_store(run)
+        if not self.queue.finish(run.job_id, run.worker, status, error=message, message=message):
+            self.queue.finish(run.job_id, executor_id(), status, error=message, message=message)
+        self._notify(run)
 
     def _terminate(self, run: _Running) -> None:
         if run.process.is_alive():
@@ -199,11 +201,14 @@ class LocalExecutor:
             run.process.kill()
             run.process.join(TERMINATE_GRACE_S)
 
-    def _after_worker_gone(self, run: _Running) -> None:
-        """Clean the store after a worker stopped (killed or finished) and mirror the version."""
+    def _clean_store(self, run: _Running) -> None:
+        """After a training worker stopped (killed or finished): recover its version, mirror it."""
         if run.kind == JobKind.TRAIN:
             self.store.recover()
             self._mirror(run.params)
+
+    def _notify(self, run: _Running) -> None:
+        """Call ``on_finished`` if the job reached an end state."""
         row = self.queue.get(run.job_id)
         if row is not None and row.status in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED) \
                 and self.on_finished is not None:

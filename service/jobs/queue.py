@@ -116,7 +116,13 @@ class JobQueue:
 
     # -- the worker's side --------------------------------------------------------------------
     def claim(self, claimer: str) -> Job | None:
-        """Atomically take the oldest queued job for ``claimer``; None when the queue is empty."""
+        """Atomically take the oldest queued job for ``claimer``; None when the queue is empty.
+
+        A plain read first: an idle executor polling the queue then never takes SQLite's write lock.
+        """
+        with self._sessions() as session:
+            if session.scalar(select(Job.id).where(Job.status == JobStatus.QUEUED).limit(1)) is None:
+                return None
         oldest = select(Job.id).where(Job.status == JobStatus.QUEUED).order_by(Job.created_at, Job.id).limit(1)
         if self.engine.dialect.name == "postgresql":
             oldest = oldest.with_for_update(skip_locked=True)
