@@ -34,14 +34,27 @@ def frames(n: int, seed: int = 0) -> list[np.ndarray]:
             for _ in range(n)]
 
 
+CPU_TIMES: dict[int, float] = {}
+
+
 def median_ms(fn, repeats: int) -> float:
+    """Median wall-clock ms of ``fn``; the median of this thread's CPU time is kept in CPU_TIMES
+    (on a shared machine the wall clock includes time the thread was descheduled)."""
     fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    CPU_TIMES[id(fn)] = float(np.median(cpu) * 1e3)
+    return float(np.median(wall) * 1e3)
+
+
+def timed(fn, repeats: int) -> dict:
+    """{"wall_ms", "cpu_ms"} medians of one function."""
+    wall = median_ms(fn, repeats)
+    return {"wall_ms": wall, "cpu_ms": CPU_TIMES.pop(id(fn))}
 
 
 class PerNetTorch:
@@ -102,19 +115,21 @@ def main() -> int:
     o = np.empty((ens.n_nets, ens.hidden), np.uint8)
     lg = np.empty((ens.n_nets, args.places), np.float32)
     r = args.repeats
+    probs = softmax(lg)
     parts = {
-        "pre-processing (41 regions)": median_ms(lambda: tech.encode(q), r),
-        "  of which mosaic resize": median_ms(lambda: cv2.resize(q, (256, 128), interpolation=cv2.INTER_AREA), r),
-        "H projection (82 nets)": median_ms(lambda: _kernels.project(x, ens.region_of_net, ens.idx, ens.center, f), r),
-        "top-50% codes": median_ms(lambda: _kernels.binarize(f, ens.n_active, o), r),
-        "int8 W O": median_ms(lambda: _kernels.int8_logits(o, ens.wq, ens.scale, lg), r),
-        "softmax": median_ms(lambda: softmax(lg), r),
-        "top-K vote": median_ms(lambda: _kernels.topk_vote(softmax(lg), tech.top_k, np.empty(args.places)), r),
-        "match (nets + vote)": median_ms(lambda: tech.match(x), r),
+        "pre-processing (41 regions)": timed(lambda: tech.encode(q), r),
+        "  of which mosaic resize": timed(lambda: cv2.resize(q, (256, 128), interpolation=cv2.INTER_AREA), r),
+        "H projection (82 nets)": timed(lambda: _kernels.project(x, ens.region_of_net, ens.idx, ens.center, f), r),
+        "top-50% codes": timed(lambda: _kernels.binarize(f, ens.n_active, o), r),
+        "int8 W O": timed(lambda: _kernels.int8_logits(o, ens.wq, ens.scale, lg), r),
+        "softmax": timed(lambda: softmax(lg), r),
+        "top-K vote": timed(lambda: _kernels.topk_vote(probs, tech.top_k, np.empty(args.places)), r),
+        "match (nets + vote)": timed(lambda: tech.match(x), r),
     }
-    ours = median_ms(lambda: tech.score(q), r)
+    ours_t = timed(lambda: tech.score(q), r)
     baseline = PerNetTorch(tech)
-    base_ms = median_ms(lambda: baseline.score(q), max(20, r // 10))
+    base_t = timed(lambda: baseline.score(q), max(20, r // 10))
+    ours, base_ms = ours_t["wall_ms"], base_t["wall_ms"]
     agree = np.mean([np.argmax(baseline.score(im)) == np.argmax(tech.score(im)) for im in queries[:20]])
 
     # -- both cores ----------------------------------------------------------------------------------
@@ -136,8 +151,9 @@ def main() -> int:
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                     "load_avg_1m": os.getloadavg()[0]},
         "places": args.places,
-        "single_query_ms": {"region_drosonet": ours, "per_net_pytorch_baseline": base_ms,
-                            "speedup": base_ms / ours, "argmax_agreement": float(agree), "parts": parts},
+        "single_query_ms": {"region_drosonet": ours_t, "per_net_pytorch_baseline": base_t,
+                            "speedup_wall": base_ms / ours, "speedup_cpu": base_t["cpu_ms"] / ours_t["cpu_ms"],
+                            "argmax_agreement": float(agree), "parts": parts},
         "batch_queries_per_s": {"end_to_end": throughput, "pre_processing_only": enc_qps, "match_only": match_qps},
         "model_bytes_int8": tech.nbytes(),
         "thesis": {"region_drosonet_ms": 9.0, "voting32_ms": 3.0, "drosonet_ms": 1.0, "cpu": "Intel 12900K"},
@@ -145,11 +161,12 @@ def main() -> int:
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "drosonet_speed.json").write_text(json.dumps(result, indent=1))
     print(f"RegionDrosoNet, N={args.places}, 640x480 grayscale frame, one thread (load avg {result['machine']['load_avg_1m']:.1f})")
-    print(f"{'stage':32s} {'median ms':>10s}")
-    for name, ms in parts.items():
-        print(f"{name:32s} {ms:10.3f}")
-    print(f"{'score (frame -> voted match)':32s} {ours:10.3f}")
-    print(f"{'per-net PyTorch baseline':32s} {base_ms:10.3f}   speed-up x{base_ms / ours:.1f}, argmax agreement {agree:.2f}")
+    print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}   (medians)")
+    for name, t in parts.items():
+        print(f"{name:32s} {t['wall_ms']:9.3f} {t['cpu_ms']:9.3f}")
+    print(f"{'score (frame -> voted match)':32s} {ours:9.3f} {ours_t['cpu_ms']:9.3f}")
+    print(f"{'per-net PyTorch baseline':32s} {base_ms:9.3f} {base_t['cpu_ms']:9.3f}   speed-up x{base_ms / ours:.1f} "
+          f"(cpu x{base_t['cpu_ms'] / ours_t['cpu_ms']:.1f}), argmax agreement {agree:.2f}")
     print(f"thesis (12900K): 9 ms per match")
     print(f"batch, both cores: {throughput:.0f} queries/s end to end "
           f"(pre-processing alone {enc_qps:.0f}/s, nets+vote alone {match_qps:.0f}/s)")
