@@ -119,7 +119,7 @@ def test_cancel_a_running_training_within_seconds(server):
     http = client(server, "operator")
     upload(http, "slow", ref_files)
     job = train(http, "slow", techniques=("region_drosonet",),
-                params={"region_drosonet": {"epochs": 400, "lr": 1e-2, "batch_size": 16}})
+                params={"region_drosonet": {"epochs": 100_000, "lr": 1e-2, "batch_size": 16}})
     wait_job(http, job["id"], until=("running",))
     while "epoch" not in (http.get(f"/api/v1/jobs/{job['id']}").json()["message"] or ""):
         time.sleep(0.1)  # past the first epoch (and its warm-up): the next epoch's callback sees the cancel

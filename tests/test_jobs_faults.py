@@ -108,7 +108,7 @@ def test_timeout_stops_the_job(tmp_path, database_url, monkeypatch):
         http = client(server)
         upload(http, "route", refs)
         job = train(http, "route", techniques=("region_drosonet",),
-                    params={"region_drosonet": {"epochs": 400, "lr": 1e-2, "batch_size": 16}}, timeout_seconds=8)
+                    params={"region_drosonet": {"epochs": 100_000, "lr": 1e-2, "batch_size": 16}}, timeout_seconds=8)
         done, _ = wait_job(http, job["id"], timeout=60)
         assert done["status"] == "failed" and "timed out after 8 s" in done["error"], done
         # 'created' when a loaded machine spent the 8 s starting the worker, before training began
