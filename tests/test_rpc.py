@@ -78,7 +78,12 @@ def test_raw_grayscale_frames(client, trained):
     gray = cv2.cvtColor(refs[5], cv2.COLOR_BGR2GRAY)
     with client.session("robot-raw", "route", method="single", techniques=["hog"], reset=True) as session:
         answer = session.localize(gray)
+        # a bad frame in a one-technique session is its own error and the stream goes on
+        bad = session.localize(b"not an image")
+        again = session.localize(gray)
     assert "error" not in answer and answer["place_index"] == 5
+    assert bad["error"] == "INVALID_IMAGE"
+    assert again["place_index"] == 5
 
 
 def test_bad_frames_get_errors_and_the_stream_goes_on(client, trained):
