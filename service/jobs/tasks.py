@@ -16,17 +16,13 @@ Job parameters (``jobs.params``), as the API writes them:
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..store.models_store import ModelsStore
-from ..vpr.evaluation import TIMING_SAMPLE, TechniqueRun, evaluate_methods, fit_and_score, techniques_of
+from ..vpr.evaluation import TechniqueRun, evaluate_methods, fit_and_score, score_fitted, techniques_of
 from ..vpr.metrics import GroundTruth
-from ..vpr.techniques import Technique
 
 #: ``progress(fraction, stage, message)``, the models store's convention.
 Progress = Callable[[float, str, str], None]
@@ -57,23 +53,6 @@ def ground_truth_of(params: Mapping[str, Any], n_queries: int, n_references: int
         gt = GroundTruth.from_tolerance(n_queries, n_references, int(params.get("tolerance", 1)))
     gt.validate(n_queries, n_references)
     return gt
-
-
-def score_fitted(
-    name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None
-) -> TechniqueRun:
-    """Score every query with an already fitted (e.g. loaded) technique, timed as
-    :func:`service.vpr.evaluation.fit_and_score` times it (median single-query time after a warm-up)."""
-    similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
-    sample = queries[: min(TIMING_SAMPLE, len(queries))]
-    technique.score(sample[0])
-    times = []
-    for image in sample:
-        t = time.perf_counter()
-        technique.score(image)
-        times.append(time.perf_counter() - t)
-    return TechniqueRun(name=name, similarity=similarity, ms_per_query=float(np.median(times) * 1e3),
-                        fit_seconds=fit_seconds, model_bytes=technique.nbytes(), technique=technique)
 
 
 def _at(progress: Progress, fraction: float, stage: str) -> Callable[[str], None]:

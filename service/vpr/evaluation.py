@@ -80,6 +80,14 @@ def fit_and_score(
     technique.fit(references, progress=lambda frac, msg: say(f"{name}: {msg}"))
     fit_seconds = time.perf_counter() - t0
     say(f"{name}: scoring {len(queries)} queries")
+    return score_fitted(name, technique, queries, fit_seconds)
+
+
+def score_fitted(
+    name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None = None
+) -> TechniqueRun:
+    """Score every query with a fitted (or loaded) technique: batched for the similarity matrix, and
+    ``ms_per_query`` = median single-query time over a sample, after a warm-up (ch. 4.3.2)."""
     similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
     sample = queries[: min(TIMING_SAMPLE, len(queries))]
     technique.score(sample[0])  # warm-up (compiled kernels, caches)

@@ -71,6 +71,15 @@ class FrameResult:
         return d
 
 
+def only_technique(techniques: tuple[str, ...], vectors: Mapping[str, Any]) -> str:
+    """The one technique of a single-technique method; ValueError if ``vectors`` names another."""
+    (name,) = techniques
+    unknown = [k for k in vectors if k != name]
+    if unknown:
+        raise ValueError(f"unknown technique(s) {unknown}; this method runs {name!r}")
+    return name
+
+
 def is_failure(value: Any) -> bool:
     """``None`` or an exception instance marks a technique that failed on this frame."""
     return value is None or isinstance(value, BaseException)
@@ -156,10 +165,7 @@ class SingleFrame:
         return list(self.techniques)
 
     def step(self, vectors: Mapping[str, Any]) -> FrameResult:
-        (name,) = self.techniques
-        unknown = [k for k in vectors if k != name]
-        if unknown:
-            raise ValueError(f"unknown technique(s) {unknown}; this method runs {name!r}")
+        name = only_technique(self.techniques, vectors)
         v, note = clean_vector(name, vectors.get(name), self.n_places)
         frame = self._frame
         self._frame += 1

@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .base import (FrameResult, N_RANKED, SequenceAgreement, check_state, clean_vector, pad_ranked,
+from .base import (FrameResult, N_RANKED, SequenceAgreement, check_state, clean_vector, only_technique, pad_ranked,
                    top_indices)
 
 DEFAULT_DS = 10
@@ -111,10 +111,7 @@ class SeqSLAM:
         return list(self.techniques)
 
     def step(self, vectors: Mapping[str, Any]) -> FrameResult:
-        (name,) = self.techniques
-        unknown = [k for k in vectors if k != name]
-        if unknown:
-            raise ValueError(f"unknown technique(s) {unknown}; this method runs {name!r}")
+        name = only_technique(self.techniques, vectors)
         t = self._frame
         self._frame += 1
         v, note = clean_vector(name, vectors.get(name), self.n_places)
