@@ -116,6 +116,34 @@ def test_training_is_reproducible_from_the_seed():
     assert not np.array_equal(a.wq, c.wq)
 
 
+@pytest.mark.parametrize("batch_size", [None, 8])
+def test_training_a_slice_of_the_nets_gives_their_rows_of_the_full_training(batch_size):
+    """What lets a cluster split one map's training into per-net tasks (the Ray executor)."""
+    rng = np.random.default_rng(4)
+    x = rng.integers(0, 256, (30, 3, 2048), dtype=np.uint8)
+    schedule = TrainSchedule(epochs=4, lr=1e-2, batch_size=batch_size)
+    ens = DrosoEnsemble([0, 0, 1, 1, 2, 2], 3, hidden=32, seed=9)
+    full = ens.train_weights(x, schedule)
+    parts = [ens.train_weights(x, schedule, nets=nets) for nets in ([0, 1], [2], [3, 4, 5])]
+    assert np.array_equal(np.concatenate(parts), full)
+    merged = DrosoEnsemble([0, 0, 1, 1, 2, 2], 3, hidden=32, seed=9)
+    merged.set_weights(np.concatenate(parts))
+    fitted = DrosoEnsemble([0, 0, 1, 1, 2, 2], 3, hidden=32, seed=9).fit(x, schedule)
+    assert np.array_equal(merged.wq, fitted.wq) and np.array_equal(merged.scale, fitted.scale)
+
+
+def test_training_rejects_bad_net_slices_and_weights():
+    x = np.zeros((4, 1, 2048), dtype=np.uint8)
+    ens = DrosoEnsemble([0, 0], 1, hidden=32)
+    for nets in ([], [2], [-1], [[0]]):
+        with pytest.raises(ValueError, match="net indices"):
+            ens.train_weights(x, TrainSchedule(epochs=1), nets=nets)
+    with pytest.raises(ValueError, match=r"weights must be \(2, 32"):
+        ens.set_weights(np.zeros((1, 32, 4), np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        ens.set_weights(np.full((2, 32, 4), np.nan, np.float32))
+
+
 def test_int8_weights_keep_the_float_ranking():
     rng = np.random.default_rng(2)
     x = rng.integers(0, 256, (40, 1, 2048), dtype=np.uint8)

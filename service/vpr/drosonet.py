@@ -195,19 +195,24 @@ class DrosoEnsemble:
             ).reshape(self.n_nets, self.hidden, self.fan_in).sum(axis=2, dtype=np.float64).astype(np.float32)
         )
 
-    def activations_batch(self, x: np.ndarray) -> torch.Tensor:
-        """(Q, T, h) float32 ``F`` of a batch of inputs (Q, P, 2048) uint8, via int8 GEMMs."""
+    def activations_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
+        """(Q, T', h) float32 ``F`` of a batch of inputs (Q, P, 2048) uint8, via int8 GEMMs, for the
+        nets ``nets`` (default: all, T' = T)."""
         x = self._check_inputs(x, batched=True)
         q = x.shape[0]
+        wanted = np.zeros(self.n_nets, dtype=bool)
+        wanted[np.arange(self.n_nets) if nets is None else nets] = True
         # x - 128 fits int8; each column of H has exactly fan_in ones, so F shifts by 128 * fan_in.
         # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
         xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
-        out = torch.empty((q, self.n_nets, self.hidden), dtype=torch.int32)
-        for slot, (nets, dense) in self._dense_slots().items():
-            f = torch._int_mm(xs[slot], dense)  # (Q, len(nets) * h)
-            out[:, nets] = f.view(q, len(nets), self.hidden)
-        f = (out + 128 * self.fan_in).to(torch.float32)
-        return f - torch.from_numpy(self.center)
+        out = torch.zeros((q, self.n_nets, self.hidden), dtype=torch.int32)
+        for slot, (slot_nets, dense) in self._dense_slots().items():
+            if not wanted[slot_nets].any():
+                continue
+            f = torch._int_mm(xs[slot], dense)  # (Q, len(slot_nets) * h)
+            out[:, slot_nets] = f.view(q, len(slot_nets), self.hidden)
+        f = (out + 128 * self.fan_in).to(torch.float32) - torch.from_numpy(self.center)
+        return f if nets is None else f[:, torch.from_numpy(np.asarray(nets, dtype=np.int64))]
 
     def _dense_slots(self) -> dict[int, tuple[np.ndarray, torch.Tensor]]:
         """Per input slot: its nets and their H side by side as a dense int8 (2048, n*h) matrix."""
@@ -223,9 +228,9 @@ class DrosoEnsemble:
             self._dense_h = slots
         return self._dense_h
 
-    def codes_batch(self, x: np.ndarray) -> torch.Tensor:
-        """(Q, T, h) int8 binary codes O (top n_active of F, ties kept)."""
-        f = self.activations_batch(x).numpy()
+    def codes_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
+        """(Q, T', h) int8 binary codes O (top n_active of F, ties kept) of ``nets`` (default: all)."""
+        f = np.ascontiguousarray(self.activations_batch(x, nets).numpy())
         out = np.empty(f.shape, dtype=np.int8)
         for i in range(f.shape[0]):  # the compiled quickselect of the single-query path, per query
             _kernels.binarize(f[i], self.n_active, out[i])
@@ -240,32 +245,62 @@ class DrosoEnsemble:
         chunk: int = 1024,
     ) -> "DrosoEnsemble":
         """Learn W from one input per place: ``x`` is (N, P, 2048) uint8, place n = row n."""
-        schedule = schedule or DEFAULT_SCHEDULE
-        x = self._check_inputs(x, batched=True)
-        with _torch_threads(os.cpu_count() or 1):  # training GEMMs are large: use every core
-            self._fit(x, schedule, progress, chunk)
+        self.set_weights(self.train_weights(x, schedule, progress=progress, chunk=chunk))
         return self
 
-    def _fit(self, x: np.ndarray, schedule: TrainSchedule, progress: Progress | None, chunk: int) -> None:
-        n = x.shape[0]
-        if n < 2:
+    def train_weights(
+        self,
+        x: np.ndarray,
+        schedule: TrainSchedule | None = None,
+        nets: np.ndarray | list[int] | None = None,
+        progress: Progress | None = None,
+        chunk: int = 1024,
+    ) -> np.ndarray:
+        """Train the float W of ``nets`` (default: all) and return it, (len(nets), h, N) float32.
+
+        Each net's result depends only on the seed, its own index and its inputs: its initial
+        weights come from a generator seeded by ``(seed, net)`` and no step mixes nets (Adam and
+        the loss gradient are per net). Training a slice of the nets therefore gives exactly the
+        rows that training all of them gives, which lets a cluster train one map's nets in
+        independent tasks (:mod:`service.jobs.ray_executor`) and :meth:`set_weights` merge them.
+        """
+        schedule = schedule or DEFAULT_SCHEDULE
+        x = self._check_inputs(x, batched=True)
+        nets = np.arange(self.n_nets) if nets is None else np.asarray(nets, dtype=np.int64)
+        if nets.ndim != 1 or nets.size == 0 or nets.min() < 0 or nets.max() >= self.n_nets:
+            raise ValueError(f"nets must be a non-empty list of net indices in 0..{self.n_nets - 1}")
+        if x.shape[0] < 2:
             raise ValueError("training needs at least 2 places")
         if self.centering:
             self.mu = x.mean(axis=0, dtype=np.float64).astype(np.float16)
             self._set_center()
-        codes = torch.cat([self.codes_batch(x[i:i + chunk]) for i in range(0, n, chunk)])
-        codes = codes.permute(1, 0, 2).to(torch.bfloat16).contiguous()  # (T, N, h), binary: exact in bf16
-        gen = torch.Generator().manual_seed(self.seed)
-        bound = 1.0 / math.sqrt(self.hidden)  # torch.nn.Linear's default initialisation
-        w = (torch.rand((self.n_nets, self.hidden, n), generator=gen) * 2 - 1) * bound
+        with _torch_threads(os.cpu_count() or 1):  # training GEMMs are large: use every core
+            return self._train(x, schedule, nets, progress, chunk)
+
+    def initial_weights(self, net: int, n_places: int) -> torch.Tensor:
+        """Net ``net``'s initial W, (h, N) float32: ``torch.nn.Linear``'s default uniform initialisation,
+        from a generator seeded by ``splitmix64(splitmix64(seed) + net)``."""
+        key = _splitmix64(_splitmix64(np.array([self.seed], dtype=np.uint64) & _M64) + np.uint64(net))
+        gen = torch.Generator().manual_seed(int(key[0] >> np.uint64(1)))  # manual_seed takes < 2**63
+        bound = 1.0 / math.sqrt(self.hidden)
+        return (torch.rand((self.hidden, n_places), generator=gen) * 2 - 1) * bound
+
+    def _train(self, x: np.ndarray, schedule: TrainSchedule, nets: np.ndarray, progress: Progress | None,
+               chunk: int) -> np.ndarray:
+        n = x.shape[0]
+        codes = torch.cat([self.codes_batch(x[i:i + chunk], nets=nets) for i in range(0, n, chunk)])
+        codes = codes.permute(1, 0, 2).to(torch.bfloat16).contiguous()  # (T', N, h), binary: exact in bf16
+        n_nets = len(nets)
+        w = torch.stack([self.initial_weights(int(t), n) for t in nets])
         w.grad = torch.zeros_like(w)
         opt = torch.optim.Adam([w], lr=schedule.lr, fused=True)
         batch = schedule.batch_size or n
-        # rows per GEMM chunk: bound the (T, rows, N) float32 logits to ~1 GB however large the map
-        rows_per_chunk = max(1, min(batch, (1 << 28) // (self.n_nets * n)))
-        self.loss_history = []
+        order_gen = torch.Generator().manual_seed(self.seed)  # the mini-batch order, shared by all nets
+        # rows per GEMM chunk: bound the (T', rows, N) float32 logits to ~1 GB however large the map
+        rows_per_chunk = max(1, min(batch, (1 << 28) // (n_nets * n)))
+        self.loss_history = []  # per epoch: the mean over these nets of each net's mean cross-entropy
         for epoch in range(schedule.epochs):
-            order = torch.randperm(n, generator=gen) if batch < n else torch.arange(n)
+            order = torch.randperm(n, generator=order_gen) if batch < n else torch.arange(n)
             epoch_loss = 0.0
             for start in range(0, n, batch):
                 rows = order[start:start + batch]
@@ -273,12 +308,12 @@ class DrosoEnsemble:
                 w_bf = w.detach().to(torch.bfloat16)
                 for c0 in range(0, len(rows), rows_per_chunk):
                     sub = rows[c0:c0 + rows_per_chunk]
-                    c_sub = codes[:, sub]  # (T, b, h)
-                    logits = torch.bmm(c_sub, w_bf)  # (T, b, N), float32 accumulation, bf16 out
+                    c_sub = codes[:, sub]  # (T', b, h)
+                    logits = torch.bmm(c_sub, w_bf)  # (T', b, N), float32 accumulation, bf16 out
                     grad = torch.softmax(logits, dim=2, dtype=torch.float32)
                     # d(mean cross-entropy)/d logits = (softmax - onehot) / batch
                     own = (slice(None), torch.arange(len(sub)), sub)  # each row's own place
-                    epoch_loss += float(-torch.log(grad[own].clamp_min(1e-30)).sum()) / self.n_nets / n
+                    epoch_loss += float(-torch.log(grad[own].clamp_min(1e-30)).sum()) / n_nets / n
                     grad[own] -= 1.0
                     grad = grad.to(torch.bfloat16).mul_(1.0 / len(rows))
                     w.grad += torch.bmm(c_sub.transpose(1, 2), grad).to(torch.float32)  # C^T dL/dlogits
@@ -286,7 +321,16 @@ class DrosoEnsemble:
             self.loss_history.append(epoch_loss)
             if progress is not None:
                 progress((epoch + 1) / schedule.epochs, f"epoch {epoch + 1}/{schedule.epochs} loss {epoch_loss:.4f}")
-        self._set_weights(w.detach().numpy())
+        return w.detach().numpy()
+
+    def set_weights(self, w: np.ndarray) -> None:
+        """Install trained float W, (T, h, N): kept as is, or quantised to int8 (one scale per net)."""
+        w = np.asarray(w)
+        if w.ndim != 3 or w.shape[:2] != (self.n_nets, self.hidden) or w.shape[2] < 2:
+            raise ValueError(f"weights must be ({self.n_nets}, {self.hidden}, N >= 2), got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("weights hold non-finite values")
+        self._set_weights(w)
 
     def _set_weights(self, w: np.ndarray) -> None:
         w = np.ascontiguousarray(w, dtype=np.float32)
