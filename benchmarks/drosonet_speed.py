@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from service.vpr import _kernels
+from service.vpr.images import mosaic
 from service.vpr.techniques import make_technique
-from service.vpr.techniques.droso import softmax
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -115,20 +115,28 @@ def main() -> int:
     o = np.empty((ens.n_nets, ens.hidden), np.uint8)
     lg = np.empty((ens.n_nets, args.places), np.float32)
     r = args.repeats
-    probs = softmax(lg)
+    m = mosaic(q)
+    grids = np.asarray(tech.layout.grids, dtype=np.int64)
+    _kernels.project(x, ens.region_of_net, ens.idx, ens.center, f)
+    _kernels.binarize(f, ens.n_active, o)
+    acc = ens.int_logits_batch(x[None]).numpy()
+    # The stages alone, on one query (warm caches; the fused match streams them per net)
     parts = {
         "pre-processing (41 regions)": timed(lambda: tech.encode(q), r),
-        "  of which mosaic resize": timed(lambda: cv2.resize(q, (256, 128), interpolation=cv2.INTER_AREA), r),
+        "  of which mosaic shrink": timed(lambda: mosaic(q), r),
+        "  of which 41 cells": timed(lambda: _kernels.region_cells(m, grids, 32, 64, np.empty((41, 2048), np.uint8)), r),
         "H projection (82 nets)": timed(lambda: _kernels.project(x, ens.region_of_net, ens.idx, ens.center, f), r),
         "top-50% codes": timed(lambda: _kernels.binarize(f, ens.n_active, o), r),
         "int8 W O": timed(lambda: _kernels.int8_logits(o, ens.wq, ens.scale, lg), r),
-        "softmax": timed(lambda: softmax(lg), r),
-        "top-K vote": timed(lambda: _kernels.topk_vote(probs, tech.top_k, np.empty(args.places)), r),
-        "match (nets + vote)": timed(lambda: tech.match(x), r),
+        "softmax + top-K vote": timed(
+            lambda: _kernels.int_topk_vote_batch(acc, ens.scale, tech.top_k, np.empty((1, args.places))), r),
+        "match (fused nets + vote)": timed(lambda: tech.match(x), r),
     }
-    ours_t = timed(lambda: tech.score(q), r)
+    # frame -> voted match, a different query frame each call (as a robot's stream is)
+    cycle = iter(range(10**9))
+    ours_t = timed(lambda: tech.score(queries[next(cycle) % len(queries)]), r)
     baseline = PerNetTorch(tech)
-    base_t = timed(lambda: baseline.score(q), max(20, r // 10))
+    base_t = timed(lambda: baseline.score(queries[next(cycle) % len(queries)]), max(20, r // 10))
     ours, base_ms = ours_t["wall_ms"], base_t["wall_ms"]
     agree = np.mean([np.argmax(baseline.score(im)) == np.argmax(tech.score(im)) for im in queries[:20]])
 

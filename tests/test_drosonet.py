@@ -212,6 +212,71 @@ def test_window_vote_is_eq_3_1_to_3_5():
     np.testing.assert_allclose(_kernels.window_vote(s.astype(np.float32), r, np.empty(40)), expected, rtol=1e-6)
 
 
+def test_kth_largest_counts_ties_and_handles_negatives():
+    keys = np.array([-7, 3, 3, 3, -2, 9, 0], dtype=np.int16)
+    assert [_kernels._kth_largest_i16(keys, k) for k in range(1, 8)] == [9, 3, 3, 3, 0, -2, -7]
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        a = rng.integers(-30000, 30000, 500).astype(np.int32)
+        k = int(rng.integers(1, 501))
+        assert _kernels._kth_largest_i32(a, k) == np.sort(a)[-k]
+
+
+def test_own_exp_is_accurate():
+    x = np.linspace(-100, 0, 20001).astype(np.float32)
+    got = _kernels.exp_below(x, np.float32(0.0), np.empty_like(x)).astype(np.float64)
+    want = np.exp(np.maximum(x.astype(np.float64), -87.0))
+    assert np.max(np.abs(got - want) / want) < 3e-7
+
+
+def dense_region_votes(ens, x, k):
+    """Eq. 4.3-4.4 in float64 from the reference logits: softmax per net, keep values >= its top-K."""
+    votes = np.zeros(ens.n_places)
+    for row in reference_logits(ens, x):
+        s = np.exp(row - row.max())
+        s /= s.sum()
+        votes += np.where(s >= np.sort(s)[-k], s, 0.0)
+    return votes
+
+
+def test_fused_int8_vote_is_eq_4_3_and_4_4_and_batch_equals_single():
+    rng = np.random.default_rng(6)
+    x = rng.integers(0, 256, (40, 4, 2048), dtype=np.uint8)
+    ens = DrosoEnsemble(np.repeat(np.arange(4), 2), n_slots=4, hidden=64, seed=2).fit(
+        x, TrainSchedule(epochs=10, lr=1e-2))
+    single = np.stack([ens.topk_votes(xq, 5) for xq in x[:6]])
+    for q in range(6):
+        np.testing.assert_allclose(single[q], dense_region_votes(ens, x[q], 5), rtol=2e-6, atol=1e-9)
+    assert np.array_equal(ens.topk_votes_batch(x[:6], 5), single)
+    assert np.array_equal(ens.int_logits_batch(x[:6]).numpy() * ens.scale[None, :, None], ens.logits_batch(x[:6]))
+    fl = DrosoEnsemble([0, 0], 1, quantize=False).fit(x[:, :1], TrainSchedule(epochs=2))
+    with pytest.raises(RuntimeError, match="quantised"):
+        fl.topk_votes(x[0, :1], 5)
+
+
+@pytest.mark.parametrize("size", [(640, 480), (1280, 720), (300, 200), (257, 129), (1921, 1081)])
+def test_mosaic_is_opencvs_area_shrink_in_integers(size):
+    from service.vpr.images import mosaic
+
+    rng = np.random.default_rng(size[0])
+    for image in (rng.integers(0, 256, size[::-1], dtype=np.uint8),
+                  cv2.resize(rng.integers(0, 256, (9, 13), dtype=np.uint8), size, interpolation=cv2.INTER_CUBIC)):
+        got = mosaic(image).astype(int)
+        want = cv2.resize(image, (256, 128), interpolation=cv2.INTER_AREA).astype(int)
+        assert np.abs(got - want).max() <= 1 and np.mean(got != want) < 1e-3  # differ only at exact halves
+    with pytest.raises(ValueError, match="area shrink"):
+        _kernels.area_taps(10, 20)
+
+
+def test_mosaic_of_small_or_colour_frames():
+    from service.vpr.images import mosaic
+
+    small = np.random.default_rng(1).integers(0, 256, (32, 64), dtype=np.uint8)
+    assert np.array_equal(mosaic(small), cv2.resize(small, (256, 128), interpolation=cv2.INTER_LINEAR))
+    colour = np.random.default_rng(2).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    assert np.array_equal(mosaic(colour), mosaic(cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)))
+
+
 # -- regions ---------------------------------------------------------------------------------------------
 def test_regions_equal_per_cell_area_resize():
     """The mosaic shortcut equals cropping each cell at full resolution and area-resizing it."""

@@ -355,23 +355,48 @@ class DrosoEnsemble:
             return _kernels.int8_logits(o, self.wq, self.scale, out)
         return _kernels.float_logits(o, self.w, out)
 
-    def logits_batch(self, x: np.ndarray) -> np.ndarray:
-        """(Q, T, N) float32 logits of a batch (Q, P, 2048) uint8; equal to :meth:`logits` per query."""
+    def int_logits_batch(self, x: np.ndarray) -> torch.Tensor:
+        """(Q, T, N) int16 ``Wq O`` of a batch, exact (int8 GEMMs with int32 accumulation); the logits
+        are these times ``scale``. Only for quantised ensembles."""
+        if not self.quantize:
+            raise RuntimeError("integer logits need an int8 (quantised) ensemble")
         o = self.codes_batch(x)  # (Q, T, h) int8
         q = o.shape[0]
-        out = torch.empty((q, self.n_nets, self.n_places), dtype=torch.float32)
+        out = torch.empty((q, self.n_nets, self.n_places), dtype=torch.int16)
+        wq = torch.from_numpy(self.wq)
+        o_t = o.permute(1, 0, 2).contiguous()  # (T, Q, h): one contiguous code matrix per net
+        for t in range(self.n_nets):
+            out[:, t] = torch._int_mm(o_t[t], wq[t])  # |value| <= h * 127 < 2**15: exact in int16
+        return out
+
+    def logits_batch(self, x: np.ndarray) -> np.ndarray:
+        """(Q, T, N) float32 logits of a batch (Q, P, 2048) uint8; equal to :meth:`logits` per query."""
         if self.quantize:
-            wq = torch.from_numpy(self.wq)
-            o_t = o.permute(1, 0, 2).contiguous()  # (T, Q, h): one contiguous code matrix per net
-            for t in range(self.n_nets):
-                torch.mul(torch._int_mm(o_t[t], wq[t]), float(self.scale[t]), out=out[:, t])
-            return out.numpy()
+            a = self.int_logits_batch(x)
+            return (a.to(torch.float32) * torch.from_numpy(self.scale)[None, :, None]).numpy()
         # Float weights (FlyNet, small): the single-query kernel per query, so both paths agree exactly.
+        o = self.codes_batch(x)
         codes = o.numpy().view(np.uint8)
-        res = out.numpy()
-        for i in range(q):
+        res = np.empty((o.shape[0], self.n_nets, self.n_places), np.float32)
+        for i in range(o.shape[0]):
             _kernels.float_logits(codes[i], self.w, res[i])
         return res
+
+    def topk_votes(self, x: np.ndarray, k: int) -> np.ndarray:
+        """(N,) float64 top-K softmax vote of every net (Eq. 4.3-4.4) for one input (P, 2048) uint8,
+        int8 ensembles only: the whole chain fused per net (:func:`service.vpr._kernels.region_votes`)."""
+        if not self.quantize:
+            raise RuntimeError("the fused vote needs an int8 (quantised) ensemble")
+        x = self._check_inputs(x, batched=False)
+        out = np.empty(self.n_places, np.float64)
+        return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self.n_active, self.wq,
+                                     self.scale, int(k), out)
+
+    def topk_votes_batch(self, x: np.ndarray, k: int) -> np.ndarray:
+        """(Q, N) float64: :meth:`topk_votes` of each input of a batch, bit-identical per query."""
+        a = self.int_logits_batch(x).numpy()
+        out = np.empty((a.shape[0], self.n_places), np.float64)
+        return _kernels.int_topk_vote_batch(a, self.scale, int(k), out)
 
     # -- persistence -----------------------------------------------------------------------------
     def config(self) -> dict:

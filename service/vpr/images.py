@@ -10,7 +10,8 @@ Images are numpy ``uint8`` arrays, either ``(H, W)`` grayscale or ``(H, W, 3)`` 
 Region cropping (a decision recorded here): every grid of Eq. 4.5 has 1, 2 or 4 rows and 1, 2 or 4
 columns, so every cell is a union of cells of the 4x4 grid. We therefore resize the full-resolution
 frame once, with area interpolation, to 256x128 (a 4x4 mosaic of 64x32 cells) and build every region
-by exact box-averaging of that mosaic. For a frame at least 256x128 this equals cropping each cell
+by exact box-averaging of that mosaic (both steps in integers, :mod:`service.vpr._kernels`). For a
+frame at least 256x128 this equals cropping each cell
 from the full-resolution frame and area-resizing it to 64x32 (an area-resize output pixel is the mean
 of its input footprint; the mean of k equal adjacent footprints is the mean of their union), up to
 float rounding; it costs one resize instead of 41. Smaller frames (e.g. Nordland's 64x32 PNGs) are
@@ -18,11 +19,14 @@ upscaled to 256x128 with bilinear interpolation first, as a per-cell resize woul
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
 import cv2
 import numpy as np
+
+from . import _kernels
 
 DROSO_SIZE = (64, 32)  # (width, height), thesis ch. 3.1.1
 REGION_GRIDS: tuple[tuple[int, int], ...] = ((1, 1), (1, 4), (4, 1), (2, 4), (4, 2), (4, 4))  # Eq. 4.5
@@ -146,16 +150,31 @@ class RegionLayout:
     def regions_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(Q, P, 2048) uint8 region inputs of several images."""
         wc, hc = DROSO_SIZE
-        out = np.empty((len(images), self.n_regions, hc, wc), dtype=np.uint8)
+        grids = np.asarray(self.grids, dtype=np.int64)
+        out = np.empty((len(images), self.n_regions, hc * wc), dtype=np.uint8)
         for i, image in enumerate(images):
-            mosaic = resize_gray(image, (4 * wc, 4 * hc)).astype(np.float32)
-            p = 0
-            for rows, cols in self.grids:
-                # A cell of this grid covers (4/rows) x (4/cols) mosaic cells. Area-resizing the mosaic by
-                # those integer factors is an exact box average; it gives (rows*hc, cols*wc) = the cells.
-                small = cv2.resize(mosaic, (cols * wc, rows * hc), interpolation=cv2.INTER_AREA)
-                cells = small.reshape(rows, hc, cols, wc).transpose(0, 2, 1, 3).reshape(rows * cols, hc, wc)
-                np.rint(cells, out=cells)
-                out[i, p:p + rows * cols] = cells
-                p += rows * cols
-        return out.reshape(len(images), self.n_regions, wc * hc)
+            # Each cell of a grid covers (4/rows) x (4/cols) mosaic cells: an exact box average of the
+            # mosaic by those integer factors, rounded half to even, gives the cells (compiled).
+            _kernels.region_cells(mosaic(image), grids, hc, wc, out[i])
+        return out
+
+
+def mosaic(image: np.ndarray) -> np.ndarray:
+    """The 256x128 (4x4 cells of 64x32) grayscale mosaic of a frame: an exact integer area shrink
+    (equal to OpenCV's INTER_AREA up to its float rounding at exact halves, compiled, about 0.6x its
+    time for 640x480), or OpenCV's bilinear upscale for a frame smaller than the mosaic."""
+    gray = to_gray(image)
+    h, w = gray.shape
+    size = (4 * DROSO_SIZE[0], 4 * DROSO_SIZE[1])
+    if (w, h) == size:
+        return gray
+    if w < size[0] or h < size[1]:
+        return cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR)
+    iy, wy, dy, ix, wx, dx = _shrink_taps(h, w, size[1], size[0])
+    return _kernels.area_shrink(np.ascontiguousarray(gray), iy, wy, ix, wx, dy * dx,
+                                np.empty((size[1], size[0]), dtype=np.uint8))
+
+
+@functools.lru_cache(maxsize=16)
+def _shrink_taps(h: int, w: int, out_h: int, out_w: int) -> tuple:
+    return (*_kernels.area_taps(h, out_h), *_kernels.area_taps(w, out_w))

@@ -214,6 +214,21 @@ class RegionDrosoNet(_DrosoFamily):
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
         return _kernels.topk_vote_batch(softmax(logits), self.top_k, out)
 
+    # int8 ensembles (the default) vote from the exact integer logits, every stage fused per net
+    def match(self, encoded: np.ndarray) -> np.ndarray:
+        if not self.quantize:
+            return super().match(encoded)
+        return self.ensemble.topk_votes(encoded, self.top_k).astype(np.float32)
+
+    def match_batch(self, encoded: np.ndarray, chunk: int = 128) -> np.ndarray:
+        if not self.quantize:
+            return super().match_batch(encoded, chunk)
+
+        def one(block: np.ndarray) -> np.ndarray:
+            return self.ensemble.topk_votes_batch(block, self.top_k).astype(np.float32)
+
+        return np.concatenate(parallel_map(one, _chunks(encoded, chunk)))
+
     def params(self):
         p = super().params()
         p.pop("n_nets")
