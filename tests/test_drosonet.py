@@ -220,6 +220,14 @@ def test_kth_largest_counts_ties_and_handles_negatives():
         a = rng.integers(-30000, 30000, 500).astype(np.int32)
         k = int(rng.integers(1, 501))
         assert _kernels._kth_largest_i32(a, k) == np.sort(a)[-k]
+    scratch = np.empty(2000, np.int16)
+    for trial in range(200):  # the sampled shortcut of the vote: same answer, ties and all
+        n = int(rng.integers(1, 2000))
+        a = rng.integers(-50, 50 if trial % 2 else 30000, n).astype(np.int16)
+        if trial % 5 == 0:
+            a[:] = 7  # all equal
+        k = int(rng.integers(1, min(n, 60) + 1))
+        assert _kernels._kth_largest_i16_filtered(a, k, scratch[:n]) == np.sort(a)[-k], (n, k)
 
 
 def test_own_exp_is_accurate():

@@ -43,13 +43,7 @@ def _kth_largest_of(dtype):
         return c
 
     @njit(**_OPTS)
-    def kth(keys, k):
-        lo = np.int64(keys[0])
-        hi = lo
-        for i in range(keys.shape[0]):
-            v = np.int64(keys[i])
-            lo = min(lo, v)
-            hi = max(hi, v)
+    def bisect(keys, k, lo, hi):
         while lo < hi:  # invariant: count(keys >= lo) >= k > count(keys >= hi + 1)
             mid = (lo + hi + 1) >> 1
             if count_at_least(keys, dtype(mid)) >= k:
@@ -58,11 +52,45 @@ def _kth_largest_of(dtype):
                 hi = mid - 1
         return dtype(lo)
 
-    return kth
+    @njit(**_OPTS)
+    def kth(keys, k):
+        lo = np.int64(keys[0])
+        hi = lo
+        for i in range(keys.shape[0]):
+            v = np.int64(keys[i])
+            lo = min(lo, v)
+            hi = max(hi, v)
+        return bisect(keys, k, lo, hi)
+
+    @njit(**_OPTS)
+    def kth_filtered(keys, k, scratch):
+        """``kth`` for k much smaller than len(keys): bisect a strided sample of len/8 keys to a guess
+        g that about 3k keys reach, copy out the keys >= g, and bisect those; when fewer than k keys
+        reach g (unlikely), bisect all of them. Same result, fewer full passes. scratch: len(keys)."""
+        n = keys.shape[0]
+        step = 8
+        m = n // step
+        if k * 16 > n or m < 16:
+            return kth(keys, k)
+        sample = scratch[:m]
+        for i in range(m):
+            sample[i] = keys[i * step]
+        g = kth(sample, min(m, 3 * k // step + 2))
+        c = 0
+        for i in range(n):  # branch-free compaction of the keys >= g into scratch[m:]
+            scratch[m + c] = keys[i]
+            c += 1 if keys[i] >= g else 0
+            if m + c >= n:
+                break
+        if c < k or m + c >= n:
+            return kth(keys, k)
+        return kth(scratch[m:m + c], k)
+
+    return kth, kth_filtered
 
 
-_kth_largest_i16 = _kth_largest_of(np.int16)
-_kth_largest_i32 = _kth_largest_of(np.int32)
+_kth_largest_i16, _kth_largest_i16_filtered = _kth_largest_of(np.int16)
+_kth_largest_i32, _ = _kth_largest_of(np.int32)
 
 
 @njit(**_OPTS)
@@ -86,6 +114,26 @@ def binarize(f, n_active, out):
         thr = _kth_largest_i32(keys, n_active)
         for j in range(hidden):
             out[t, j] = 1 if keys[j] >= thr else 0
+    return out
+
+
+@njit(**_OPTS)
+def binarize_products(g, offset, nets, center, n_active, out):
+    """Batch codes from one slot's GEMM: F[q, t] = float32(g[q, i*h:(i+1)*h] + offset) - center[t] for
+    t = nets[i], then :func:`binarize`'s threshold; writes out[q, t] (Q, T, h) int8."""
+    n_queries = g.shape[0]
+    hidden = out.shape[2]
+    f = np.empty(hidden, dtype=np.float32)
+    keys = np.empty(hidden, dtype=np.int32)
+    for q in range(n_queries):
+        for i in range(nets.shape[0]):
+            t = nets[i]
+            for j in range(hidden):
+                f[j] = np.float32(g[q, i * hidden + j] + offset) - center[t, j]
+            _float_keys(f, keys)
+            thr = _kth_largest_i32(keys, n_active)
+            for j in range(hidden):
+                out[q, t, j] = 1 if keys[j] >= thr else 0
     return out
 
 
@@ -255,7 +303,7 @@ def _lane_sum(e):
 
 
 @njit(**_OPTS)
-def _vote_row(a, scale, k, logits, e, out):
+def _vote_row(a, scale, k, logits, e, scratch, out):
     """Add a net's top-K softmax values to ``out``: a (N,) int16 integer logits, scale their factor."""
     n = a.shape[0]
     top = a[0]
@@ -264,10 +312,9 @@ def _vote_row(a, scale, k, logits, e, out):
         logits[i] = np.float32(a[i]) * scale
     exp_below(logits, np.float32(top) * scale, e)
     z = _lane_sum(e)
-    thr = _kth_largest_i16(a, k)
-    for i in range(n):
-        if a[i] >= thr:
-            out[i] += e[i] / z
+    thr = _kth_largest_i16_filtered(a, k, scratch)
+    for i in range(n):  # branch-free, so it vectorises: adding 0.0 leaves out[i] as it is
+        out[i] += np.float64(e[i] / z) if a[i] >= thr else 0.0
 
 
 @njit(**_OPTS)
@@ -282,6 +329,7 @@ def region_votes(x, region, idx, center, n_active, wq, scale, k, out):
     acc = np.empty(n_places, dtype=np.int16)  # |sum| <= hidden * 127 < 2**15 (hidden <= 258)
     logits = np.empty(n_places, dtype=np.float32)
     e = np.empty(n_places, dtype=np.float32)
+    scratch = np.empty(n_places, dtype=np.int16)
     out[:] = 0.0
     for t in range(n_nets):
         xr = x[region[t]]
@@ -298,7 +346,7 @@ def region_votes(x, region, idx, center, n_active, wq, scale, k, out):
                 row = wq[t, j]
                 for n in range(n_places):
                     acc[n] += row[n]
-        _vote_row(acc, scale[t], k, logits, e, out)
+        _vote_row(acc, scale[t], k, logits, e, scratch, out)
     return out
 
 
@@ -309,10 +357,11 @@ def int_topk_vote_batch(a, scale, k, out):
     k = min(k, n_places)
     logits = np.empty(n_places, dtype=np.float32)
     e = np.empty(n_places, dtype=np.float32)
+    scratch = np.empty(n_places, dtype=np.int16)
     for q in range(n_queries):
         out[q, :] = 0.0
         for t in range(n_nets):
-            _vote_row(a[q, t], scale[t], k, logits, e, out[q])
+            _vote_row(a[q, t], scale[t], k, logits, e, scratch, out[q])
     return out
 
 

@@ -195,6 +195,16 @@ class DrosoEnsemble:
             ).reshape(self.n_nets, self.hidden, self.fan_in).sum(axis=2, dtype=np.float64).astype(np.float32)
         )
 
+    def _slot_products(self, x: np.ndarray, wanted: np.ndarray):
+        """For each input slot holding a wanted net: (slot's nets, (Q, len * h) int32 ``(x - 128) H``),
+        by int8 GEMMs. x - 128 fits int8; each column of H has exactly fan_in ones, so the product is
+        ``x H - 128 * fan_in``."""
+        # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
+        xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
+        for slot, (slot_nets, dense) in self._dense_slots().items():
+            if wanted[slot_nets].any():
+                yield slot_nets, torch._int_mm(xs[slot], dense)
+
     def activations_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
         """(Q, T', h) float32 ``F`` of a batch of inputs (Q, P, 2048) uint8, via int8 GEMMs, for the
         nets ``nets`` (default: all, T' = T)."""
@@ -202,14 +212,8 @@ class DrosoEnsemble:
         q = x.shape[0]
         wanted = np.zeros(self.n_nets, dtype=bool)
         wanted[np.arange(self.n_nets) if nets is None else nets] = True
-        # x - 128 fits int8; each column of H has exactly fan_in ones, so F shifts by 128 * fan_in.
-        # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
-        xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
         out = torch.zeros((q, self.n_nets, self.hidden), dtype=torch.int32)
-        for slot, (slot_nets, dense) in self._dense_slots().items():
-            if not wanted[slot_nets].any():
-                continue
-            f = torch._int_mm(xs[slot], dense)  # (Q, len(slot_nets) * h)
+        for slot_nets, f in self._slot_products(x, wanted):
             out[:, slot_nets] = f.view(q, len(slot_nets), self.hidden)
         f = (out + 128 * self.fan_in).to(torch.float32) - torch.from_numpy(self.center)
         return f if nets is None else f[:, torch.from_numpy(np.asarray(nets, dtype=np.int64))]
@@ -229,12 +233,18 @@ class DrosoEnsemble:
         return self._dense_h
 
     def codes_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
-        """(Q, T', h) int8 binary codes O (top n_active of F, ties kept) of ``nets`` (default: all)."""
-        f = np.ascontiguousarray(self.activations_batch(x, nets).numpy())
-        out = np.empty(f.shape, dtype=np.int8)
-        for i in range(f.shape[0]):  # the compiled quickselect of the single-query path, per query
-            _kernels.binarize(f[i], self.n_active, out[i])
-        return torch.from_numpy(out)
+        """(Q, T', h) int8 binary codes O (top n_active of F, ties kept) of ``nets`` (default: all):
+        each slot's GEMM result goes straight into the compiled binarisation of the single-query path
+        (the same float32 F and the same threshold, so the codes are identical)."""
+        x = self._check_inputs(x, batched=True)
+        nets = np.arange(self.n_nets) if nets is None else np.asarray(nets, dtype=np.int64)
+        wanted = np.zeros(self.n_nets, dtype=bool)
+        wanted[nets] = True
+        out = np.zeros((x.shape[0], self.n_nets, self.hidden), dtype=np.int8)
+        for slot_nets, f in self._slot_products(x, wanted):
+            _kernels.binarize_products(f.numpy(), 128 * self.fan_in, slot_nets, self.center, self.n_active, out)
+        return torch.from_numpy(out if len(nets) == self.n_nets and np.array_equal(nets, np.arange(self.n_nets))
+                                else np.ascontiguousarray(out[:, nets]))
 
     # -- training --------------------------------------------------------------------------------
     def fit(
