@@ -21,7 +21,7 @@ import torch
 
 from .. import _kernels
 from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
-from ..images import REGION_GRIDS, RegionLayout, droso_input
+from ..images import REGION_GRIDS, RegionLayout, check_image, droso_input
 from .base import Technique
 
 
@@ -121,12 +121,20 @@ class _DrosoFamily(Technique):
     def match(self, encoded: np.ndarray) -> np.ndarray:
         return np.asarray(self._vote(self.ensemble.logits(encoded)), dtype=np.float32)
 
+    def _match_block(self, block: np.ndarray) -> np.ndarray:
+        """(Q, N) float32 similarities of a block of encoded queries, on the calling thread."""
+        return np.asarray(self._vote_batch(self.ensemble.logits_batch(block)), dtype=np.float32)
+
     def match_batch(self, encoded: np.ndarray, chunk: int = 128) -> np.ndarray:
         """Chunks of queries in parallel threads (the int8 GEMMs and kernels release the GIL)."""
-        def one(block: np.ndarray) -> np.ndarray:
-            return np.asarray(self._vote_batch(self.ensemble.logits_batch(block)), dtype=np.float32)
+        return np.concatenate(parallel_map(self._match_block, _chunks(encoded, chunk)))
 
-        return np.concatenate(parallel_map(one, _chunks(encoded, chunk)))
+    def score_batch(self, images: Sequence[np.ndarray], chunk: int = 64) -> np.ndarray:
+        """Each thread takes a chunk of images through pre-processing and matching in one go (better
+        for the caches, and no thread waits for the whole batch to be pre-processed)."""
+        self.n_places  # raises NotFittedError early
+        images = [check_image(im, f"query {i}") for i, im in enumerate(images)]
+        return np.concatenate(parallel_map(lambda c: self._match_block(self._inputs(c)), _chunks(images, chunk)))
 
     def params(self) -> dict[str, Any]:
         return {
@@ -220,14 +228,10 @@ class RegionDrosoNet(_DrosoFamily):
             return super().match(encoded)
         return self.ensemble.topk_votes(encoded, self.top_k).astype(np.float32)
 
-    def match_batch(self, encoded: np.ndarray, chunk: int = 128) -> np.ndarray:
+    def _match_block(self, block: np.ndarray) -> np.ndarray:
         if not self.quantize:
-            return super().match_batch(encoded, chunk)
-
-        def one(block: np.ndarray) -> np.ndarray:
-            return self.ensemble.topk_votes_batch(block, self.top_k).astype(np.float32)
-
-        return np.concatenate(parallel_map(one, _chunks(encoded, chunk)))
+            return super()._match_block(block)
+        return self.ensemble.topk_votes_batch(block, self.top_k).astype(np.float32)
 
     def params(self):
         p = super().params()
