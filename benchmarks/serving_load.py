@@ -16,8 +16,9 @@ Phases (each prints a table; all results go to ``benchmarks/results/serving_load
 
 1. **per-frame cost**, offline in this process on the same map, one 640x480 JPEG, median of 200:
    decode (``cv2.imdecode``; also the server's whole decode path), regions (``technique.encode``),
-   nets (``ensemble.logits``), vote (``technique._vote``), session (the server's A-MuSIC session object,
-   ``step`` with a ready vector).
+   nets (``ensemble.logits``: projection, codes, int8 W O), vote (softmax and top-K from the integer
+   logits), nets and vote fused as the server runs them (``technique.match``), session (the server's
+   A-MuSIC session object, ``step`` with a ready vector).
 2. **steady**: ``--robots`` streams at ``--rate`` Hz for ``--seconds``: server-side latency (answers'
    ``latency_ms``), client round trip, frames sent / answered / dropped (``dropped_before`` plus frames
    never answered), achieved aggregate rate, server and generator CPU.
@@ -711,6 +712,7 @@ def frame_costs(data_dir: Path, version: int, jpegs: list[bytes], repeats: int, 
     from service.localizer import FrameInput, decode_frame
     from service.sessions import SessionOptions, new_method
     from service.store import ModelsStore
+    from service.vpr import _kernels
 
     torch.set_num_threads(1)  # as the server does
     store = ModelsStore(data_dir)
@@ -721,7 +723,7 @@ def frame_costs(data_dir: Path, version: int, jpegs: list[bytes], repeats: int, 
     buf = np.frombuffer(jpeg, np.uint8)
     gray = decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels)
     encoded = tech.encode(gray)
-    logits = tech.ensemble.logits(encoded)
+    acc = tech.ensemble.int_logits_batch(encoded[None]).numpy()
     options = SessionOptions((TECH,), 0.0, "a_music").validate((TECH,))
     method = new_method(options, n)
     vectors = [tech.score(decode_frame(FrameInput(i, encoded=j), settings.max_frame_bytes, settings.max_frame_pixels))
@@ -735,19 +737,21 @@ def frame_costs(data_dir: Path, version: int, jpegs: list[bytes], repeats: int, 
             lambda: decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels),
             repeats),
         "regions (technique.encode)": median_ms(lambda: tech.encode(gray), repeats),
-        "nets (ensemble.logits)": median_ms(lambda: tech.ensemble.logits(encoded), repeats),
-        "vote (technique._vote)": median_ms(lambda: tech._vote(logits), repeats),
+        "nets (ensemble.logits: projection, codes, int8 W O)": median_ms(lambda: tech.ensemble.logits(encoded), repeats),
+        "vote (softmax + top-K from the integer logits)": median_ms(
+            lambda: _kernels.int_topk_vote_batch(acc, tech.ensemble.scale, tech.top_k, np.empty((1, n))), repeats),
+        "nets + vote fused (technique.match, as served)": median_ms(lambda: tech.match(encoded), repeats),
         "session (A-MuSIC step)": median_ms(lambda: method.step({TECH: vectors[next(it) % len(vectors)]}), repeats),
         "score (technique.score, end to end)": median_ms(lambda: tech.score(gray), repeats),
     }
-    parts["sum (server decode + regions + nets + vote + session)"] = (
+    parts["sum (server decode + regions + fused nets and vote + session)"] = (
         parts["decode (server: checks + imdecode + gray)"] + parts["regions (technique.encode)"]
-        + parts["nets (ensemble.logits)"] + parts["vote (technique._vote)"] + parts["session (A-MuSIC step)"])
+        + parts["nets + vote fused (technique.match, as served)"] + parts["session (A-MuSIC step)"])
     return {"places": n, "jpeg_bytes": len(jpeg), "frame": f"{SIZE[0]}x{SIZE[1]} {'grayscale' if gray_frames else 'colour'} JPEG q90",
             "method": method.__class__.__name__, "repeats": repeats, "median_ms": parts,
             "cores": os.cpu_count(),
             "compute_bound_aggregate_hz": (os.cpu_count() or 1) * 1e3
-            / parts["sum (server decode + regions + nets + vote + session)"]}
+            / parts["sum (server decode + regions + fused nets and vote + session)"]}
 
 
 # -- output ----------------------------------------------------------------------------------------
