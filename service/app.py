@@ -21,7 +21,7 @@ log = logging.getLogger("vprloc")
 
 
 class ServiceContext:
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, executor_settings=None):
         from .auth import KeyStore, scope_allows
         from .db.engine import make_engine, migrate, session_factory
         from .store import MapRegistry, ModelsStore
@@ -52,8 +52,8 @@ class ServiceContext:
         from .jobs import ExecutorSettings
 
         self.upload_limits = UploadLimits()
-        self.executor_settings = ExecutorSettings()
-        self.executor = None  # a service.jobs.LocalExecutor once started (unless VPRLOC_JOBS_EMBEDDED=0)
+        self.executor_settings = executor_settings or ExecutorSettings()
+        self.executor = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
                                    settings.max_frame_bytes, settings.max_frame_pixels)
         self.grpc = None
@@ -101,10 +101,11 @@ class ServiceContext:
             await asyncio.sleep(0.02)
         self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
         if self.executor_settings.embedded:
-            from .jobs import LocalExecutor
+            from .jobs import make_executor
 
-            # started once gRPC is up; workers are spawned (never forked) so serving latency holds
-            self.executor = LocalExecutor(self.database_url, self.data_dir, self.executor_settings,
+            # started once gRPC is up; workers are spawned (never forked) so serving latency holds;
+            # with the Ray executor each worker is a Ray driver (this process never connects to Ray)
+            self.executor = make_executor(self.database_url, self.data_dir, self.executor_settings,
                                           on_finished=self._job_finished)
             self.executor.start()
         self._failed_versions: dict[str, int] = {}
@@ -156,8 +157,8 @@ class ServiceContext:
         self.started = False
 
 
-async def serve(settings: Settings, ready_message: bool = True) -> None:
-    ctx = ServiceContext(settings)
+async def serve(settings: Settings, ready_message: bool = True, executor_settings=None) -> None:
+    ctx = ServiceContext(settings, executor_settings)
     await ctx.start()
     if ready_message:
         print(f"vprloc serving: gRPC {settings.host}:{ctx.grpc_port}, HTTP http://{settings.host}:{ctx.http_port} "

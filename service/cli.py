@@ -247,6 +247,18 @@ def _settings(args):
     )
 
 
+def _executor_settings(args, **overrides):
+    """Executor settings from ``VPRLOC_JOBS_*`` / ``RAY_ADDRESS``, overridden by ``--executor`` and
+    ``--ray-address``."""
+    from .jobs import ExecutorSettings
+
+    if getattr(args, "executor", None):
+        overrides["executor"] = args.executor
+    if getattr(args, "ray_address", None):
+        overrides["ray_address"] = args.ray_address
+    return ExecutorSettings(**overrides)
+
+
 def cmd_serve(args) -> int:
     import asyncio
 
@@ -257,7 +269,7 @@ def cmd_serve(args) -> int:
     settings = _settings(args)
     if args.no_auth:
         settings.auth = False
-    asyncio.run(serve(settings))
+    asyncio.run(serve(settings, executor_settings=_executor_settings(args)))
     return 0
 
 
@@ -353,7 +365,7 @@ def cmd_worker(args) -> int:
     import signal
 
     from .db.engine import migrate
-    from .jobs import ExecutorSettings, LocalExecutor
+    from .jobs import make_executor
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = _settings(args)
@@ -361,10 +373,10 @@ def cmd_worker(args) -> int:
     if settings.database_url is None:
         migrate(settings.resolved_database_url)
     overrides = {"concurrency": args.concurrency} if args.concurrency else {}
-    executor = LocalExecutor(settings.resolved_database_url, settings.data_dir, ExecutorSettings(**overrides))
+    executor = make_executor(settings.resolved_database_url, settings.data_dir, _executor_settings(args, **overrides))
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: executor.request_stop())
-    print(f"vprloc worker: running jobs from {settings.data_dir} "
+    print(f"vprloc worker: running jobs from {settings.data_dir} {executor.describe()} "
           f"({executor.settings.concurrency} at a time)", flush=True)
     executor.run_forever()
     executor.stop()
@@ -484,6 +496,13 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--http-port", type=_positive_int, help="HTTP port (VPRLOC_HTTP_PORT; default 8000)")
             p.add_argument("--grpc-port", type=_positive_int, help="gRPC port (VPRLOC_GRPC_PORT; default 50051)")
 
+    def executor_flags(p):
+        p.add_argument("--executor", choices=["local", "ray"],
+                       help="run jobs in local worker processes or on a Ray cluster (VPRLOC_JOBS_EXECUTOR; "
+                            "default: ray when RAY_ADDRESS is set, else local)")
+        p.add_argument("--ray-address", help="Ray cluster address host:port (RAY_ADDRESS; default 'auto': "
+                                             "a cluster started on this machine with `ray start`)")
+
     def client_flags(p):
         p.add_argument("--grpc", help="gRPC target HOST:PORT (VPRLOC_GRPC; default 127.0.0.1:50051)")
         p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's API")
@@ -493,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
     server_flags(sv)
     sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
+    executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 
     mg = sub.add_parser("migrate", help="bring the database schema to the latest migration")
@@ -528,6 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     wk = sub.add_parser("worker", help="run training and evaluation jobs from the shared database (no serving)")
     server_flags(wk, ports=False)
     wk.add_argument("--concurrency", type=_positive_int, help="jobs at once (VPRLOC_JOBS_CONCURRENCY; default 1)")
+    executor_flags(wk)
     wk.set_defaults(func=cmd_worker)
 
     lo = sub.add_parser("localize", help="stream a folder of frames over gRPC as a robot would")

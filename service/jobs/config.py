@@ -2,17 +2,32 @@
 
 Kept apart from :class:`service.config.Settings` so the executor can run in a process of its own
 (``vprloc worker``) with nothing but a database URL and a models store.
+
+Which executor: ``VPRLOC_JOBS_EXECUTOR`` (``local`` or ``ray``); unset, it is ``ray`` when a Ray
+address is given (``RAY_ADDRESS``, Ray's own variable, or ``VPRLOC_JOBS_RAY_ADDRESS``), else ``local``.
 """
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Literal
+
+from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 class ExecutorSettings(BaseSettings):
-    """How the local executor runs jobs."""
+    """How the executor runs jobs."""
 
-    model_config = SettingsConfigDict(env_prefix="VPRLOC_JOBS_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="VPRLOC_JOBS_", extra="ignore", populate_by_name=True)
+
+    executor: Literal["local", "ray"] | None = Field(
+        None, description="local worker processes, or a Ray cluster (None: ray when a Ray address is set)")
+    ray_address: str | None = Field(
+        None, validation_alias=AliasChoices("ray_address", "VPRLOC_JOBS_RAY_ADDRESS", "RAY_ADDRESS"),
+        description="the Ray cluster to connect to (host:port of its GCS; 'auto': one started on this machine)")
+    ray_slices: int | None = Field(
+        None, ge=1, description="Ray tasks one ensemble's training is split into (None: the cluster's CPUs)")
+    ray_task_retries: int = Field(
+        2, ge=0, description="times Ray reruns a training task whose worker process died")
 
     embedded: bool = Field(True, description="the server runs an executor itself (off: only `vprloc worker`s run jobs)")
     concurrency: int = Field(1, ge=1, description="jobs run at once by one executor (one process each)")
@@ -23,3 +38,10 @@ class ExecutorSettings(BaseSettings):
     progress_interval_s: float = Field(0.5, ge=0, description="at most one progress write per this interval")
     default_timeout_s: int | None = Field(None, gt=0, description="wall-clock limit of one attempt (None: no limit)")
     max_attempts: int = Field(3, ge=1, description="attempts of a job before a dead worker marks it failed")
+
+    @property
+    def resolved_executor(self) -> Literal["local", "ray"]:
+        """``executor``, or ``ray`` when unset and a Ray address is given, else ``local``."""
+        if self.executor is not None:
+            return self.executor
+        return "ray" if self.ray_address else "local"

@@ -16,13 +16,12 @@ One supervisor thread loops every ``poll_s``:
 The server runs one in-process (``ServiceContext.start``); ``vprloc worker`` runs the same class as
 a process of its own, sharing the database and the models store.
 
-Ray: **not implemented.** ``--executor ray`` / ``RAY_ADDRESS`` are not read anywhere. Doing it
-properly needs (1) a way to train a slice of RegionDrosoNet's 82 nets with bit-identical results
-(today :meth:`service.vpr.drosonet.DrosoEnsemble._fit` draws every net's initial weights and the
-batch order from one generator, so a slice must draw the full tensor and keep its rows), (2) an
-executor that claims a job like this one and fans the slices out as Ray tasks, merging their
-weights before ``save_technique``, and (3) a test against a local Ray instance comparing the model
-with this executor's.
+What a worker process does with its job is its :class:`~service.jobs.worker.Backend`: this class
+runs the work in the process itself; :class:`~service.jobs.ray_executor.RayExecutor` is this class
+with a backend that makes the process a Ray driver and trains ensembles' nets as Ray tasks. Every
+duty above is shared: the Ray executor's driver *is* the supervised worker process, so reaping,
+cancelling, timing out and recovering it work the same, and Ray stops a dead driver's tasks.
+:func:`make_executor` picks one from the settings (``executor``, or ``ray`` when ``RAY_ADDRESS`` is set).
 """
 from __future__ import annotations
 
@@ -34,6 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -43,12 +43,14 @@ from ..store.models_store import ModelsStore, StoreError
 from . import catalog
 from .config import ExecutorSettings
 from .queue import JobQueue, executor_id, worker_id_of
-from .worker import run_job
+from .worker import EXIT_BACKEND_UNAVAILABLE, Backend, run_job
 
 log = logging.getLogger("vprloc.jobs")
 
 #: How long a terminated worker gets between SIGTERM and SIGKILL.
 TERMINATE_GRACE_S = 2.0
+#: Why a worker process exited without finishing its job, by exit status (else the status itself).
+_EXIT_REASONS = {EXIT_BACKEND_UNAVAILABLE: "its worker could not start its backend (see the log)"}
 
 
 @dataclass
@@ -77,6 +79,9 @@ class LocalExecutor:
         on_finished: called in the supervisor thread with each job row that reached an end state
             here, e.g. to refresh the server's map registry after a training.
     """
+
+    #: what the worker processes do the work with (made in each process from the settings)
+    backend: ClassVar[type[Backend]] = Backend
 
     def __init__(self, database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
                  on_finished: Callable[[Job], None] | None = None) -> None:
@@ -123,6 +128,9 @@ class LocalExecutor:
         self._recover_others()
         self._loop()
 
+    def describe(self) -> str:
+        return "in local worker processes"
+
     @property
     def running_jobs(self) -> dict[int, int | None]:
         """Job id -> worker pid of the jobs this executor runs now."""
@@ -152,7 +160,7 @@ class LocalExecutor:
         process = self._mp.Process(
             target=run_job, name=f"vprloc-job-{job.id}", daemon=True,
             args=(self.database_url, str(self.data_dir), job.id, executor_id(), os.getpid(),
-                  self.settings.model_dump()),
+                  self.settings.model_dump(), self.backend),
         )
         process.start()
         timeout = job.timeout_seconds or self.settings.default_timeout_s
@@ -165,7 +173,9 @@ class LocalExecutor:
             run.process.join()
             del self._running[run.job_id]
             self._clean_store(run)  # before the job row changes: whoever sees it end sees a clean store
-            lost = self.queue.take_back(run.job_id, run.worker, f"its worker process exited ({run.process.exitcode})")
+            code = run.process.exitcode
+            lost = self.queue.take_back(run.job_id, run.worker,
+                                        _EXIT_REASONS.get(code, f"its worker process exited ({code})"))
             if lost is None:  # the worker may have died before taking the job over
                 lost = self.queue.take_back(run.job_id, executor_id(), "its worker process died at start")
             if lost is not None:
@@ -234,6 +244,19 @@ class LocalExecutor:
             job = self.queue.get(item.job_id)
             if job is not None and job.kind == JobKind.TRAIN:
                 self._mirror(dict(job.params))
+
+
+def make_executor(database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
+                  on_finished: Callable[[Job], None] | None = None) -> LocalExecutor:
+    """The executor the settings ask for: :class:`LocalExecutor`, or the Ray executor when
+    ``settings.resolved_executor`` is ``ray`` (``--executor ray``, ``VPRLOC_JOBS_EXECUTOR=ray`` or
+    ``RAY_ADDRESS`` set without ``VPRLOC_JOBS_EXECUTOR=local``)."""
+    settings = settings or ExecutorSettings()
+    if settings.resolved_executor == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(database_url, data_dir, settings, on_finished)
+    return LocalExecutor(database_url, data_dir, settings, on_finished)
 
 
 def queue_depth(sessions: sessionmaker[Session]) -> int:

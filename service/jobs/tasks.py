@@ -20,7 +20,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from ..store.models_store import ModelsStore
+from ..store.models_store import FitFunction, ModelsStore
 from ..vpr.evaluation import TechniqueRun, evaluate_methods, fit_and_score, score_fitted, techniques_of
 from ..vpr.metrics import GroundTruth
 
@@ -33,11 +33,16 @@ PR_PLOT = "pr.png"
 SELECTION_PLOT = "selection.png"
 
 
-def train(store: ModelsStore, params: Mapping[str, Any], progress: Progress) -> dict[str, Any]:
-    """Train the version named by ``params``; returns a summary for the job's result."""
+def train(store: ModelsStore, params: Mapping[str, Any], progress: Progress,
+          fit: FitFunction | None = None) -> dict[str, Any]:
+    """Train the version named by ``params``; returns a summary for the job's result.
+
+    ``fit`` (default: in this process) is how each technique is fitted, see
+    :meth:`ModelsStore.train_version`; the Ray executor passes one that trains on a cluster.
+    """
     info = store.train_version(
         params["map"], int(params["version"]), techniques=list(params["techniques"]),
-        params=params.get("params") or {}, progress=progress, seed=int(params.get("seed", 0)),
+        params=params.get("params") or {}, progress=progress, seed=int(params.get("seed", 0)), fit=fit,
     )
     return {
         "map": info.map, "version": info.version, "status": info.status,

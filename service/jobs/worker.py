@@ -14,6 +14,10 @@ Started by :class:`service.jobs.executor.LocalExecutor` with the multiprocessing
 5. writes the outcome: ``succeeded`` with a result, ``cancelled``, or ``failed`` with the error.
    An error of the job itself (bad parameters, unreadable data) is not retried: only a lost
    worker is.
+
+The work itself is done by a :class:`Backend`: :class:`Backend` runs it in this process;
+:class:`service.jobs.ray_executor.RayBackend` connects this process to a Ray cluster as a driver and
+trains there. Everything above is the same for both.
 """
 from __future__ import annotations
 
@@ -42,6 +46,8 @@ log = logging.getLogger("vprloc.jobs")
 EXIT_JOB_LOST = 3
 #: Exit status of a worker whose executor died.
 EXIT_ORPHANED = 4
+#: Exit status of a worker whose backend could not start (e.g. the Ray cluster is unreachable).
+EXIT_BACKEND_UNAVAILABLE = 5
 LOG_LINES = 200
 
 
@@ -51,6 +57,35 @@ class JobCancelled(Exception):
 
 class _JobLost(BaseException):
     """The job row no longer names this worker: stop without writing anything."""
+
+
+class BackendUnavailable(Exception):
+    """The backend cannot do any work now (e.g. no Ray cluster answers): the job is given back to
+    the executor (requeued while attempts remain), not failed as a job error."""
+
+
+class Backend:
+    """Does a job's work in this process (the local executor). Subclasses may do it elsewhere.
+
+    Made once per job in the worker process from the executor settings; :meth:`close` at the end.
+    """
+
+    name = "local"
+
+    def __init__(self, settings: ExecutorSettings) -> None:
+        self.settings = settings
+
+    def describe(self) -> str:
+        return "in this process"
+
+    def train(self, store: ModelsStore, params: dict[str, Any], progress: tasks.Progress) -> dict[str, Any]:
+        return tasks.train(store, params, progress)
+
+    def evaluate(self, store: ModelsStore, params: dict[str, Any], progress: tasks.Progress) -> dict[str, Any]:
+        return tasks.evaluate(store, params, progress)
+
+    def close(self) -> None:
+        pass
 
 
 def _die_with_parent() -> None:
@@ -117,8 +152,9 @@ def _heartbeat(queue: JobQueue, job_id: int, worker: str, parent_pid: int, every
 
 
 def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent_pid: int,
-            settings: dict[str, Any]) -> None:
-    """Process entry point (must be importable for spawn): run job ``job_id`` claimed by ``executor``."""
+            settings: dict[str, Any], backend_class: type[Backend] = Backend) -> None:
+    """Process entry point (must be importable for spawn): run job ``job_id`` claimed by ``executor``
+    with a ``backend_class(settings)``."""
     _die_with_parent()
     if os.getppid() != parent_pid:
         os._exit(EXIT_ORPHANED)
@@ -138,10 +174,18 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
     beat = threading.Thread(target=_heartbeat, daemon=True,
                             args=(queue, job_id, worker, parent_pid, config.heartbeat_s, reporter, stop))
     beat.start()
+    backend: Backend | None = None
     try:
+        try:
+            backend = backend_class(config)
+        except BackendUnavailable as exc:  # not the job's fault: the executor requeues it (or fails it)
+            reporter.log(f"backend {backend_class.name} unavailable: {exc}")
+            queue.report(job_id, worker, 0.0, "claimed", f"backend unavailable: {exc}", reporter.tail)
+            os._exit(EXIT_BACKEND_UNAVAILABLE)
+        reporter.log(f"running {backend.describe()}")
         status, result, error = JobStatus.SUCCEEDED, None, None
         try:
-            result = _dispatch(job.kind, dict(job.params), store, sessions, job_id, reporter)
+            result = _dispatch(job.kind, dict(job.params), store, sessions, job_id, reporter, backend)
         except JobCancelled:
             status, error = JobStatus.CANCELLED, "cancelled on request"
         except _JobLost:
@@ -156,15 +200,17 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
                      message=error or "done", log_tail=reporter.tail)
     finally:
         stop.set()
+        if backend is not None:
+            backend.close()
         engine.dispose()
 
 
 def _dispatch(kind: JobKind, params: dict[str, Any], store: ModelsStore, sessions, job_id: int,
-              reporter: _Reporter) -> dict[str, Any]:
+              reporter: _Reporter, backend: Backend) -> dict[str, Any]:
     if kind == JobKind.TRAIN:
         _mirror(store, sessions, params, training=True)
-        return tasks.train(store, params, reporter)
-    doc = tasks.evaluate(store, params, reporter)
+        return backend.train(store, params, reporter)
+    doc = backend.evaluate(store, params, reporter)
     version_id = catalog.version_row_id(sessions, params["map"], int(params["version"]))
     evaluation_id = None
     if version_id is not None:

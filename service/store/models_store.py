@@ -82,6 +82,10 @@ ProgressCallback = Callable[[float, str, str], None]
 """``progress(fraction, stage, message)``: fraction of the whole training in [0, 1]; stage is
 ``"references"``, ``"fit:<technique>"``, ``"commit"`` or ``"ready"``. An exception raised by the
 callback cancels the training."""
+FitFunction = Callable[[Technique, Sequence[np.ndarray], Callable[[float, str], None]], None]
+"""``fit(technique, references, progress)``: fits the technique in place, as ``technique.fit(references,
+progress=progress)`` does (the default). A caller may train elsewhere, e.g. :mod:`service.jobs.ray_executor`
+fans a DrosoNet ensemble's nets out to a cluster; the store saves the result the same way."""
 
 # Rough relative fitting costs, used only to spread the progress fraction over the techniques.
 _FIT_WEIGHTS: dict[str, float] = {"region_drosonet": 20.0, "voting": 10.0, "drosonet": 2.0, "flynet": 2.0, "cnn": 5.0}
@@ -313,6 +317,7 @@ class ModelsStore:
         params: Mapping[str, Mapping[str, Any]] | None = None,
         progress: ProgressCallback | None = None,
         seed: int = 0,
+        fit: FitFunction | None = None,
     ) -> VersionInfo:
         """Fit ``techniques`` on the version's references, store their model files, mark it ready.
 
@@ -322,7 +327,8 @@ class ModelsStore:
         including one raised by ``progress`` (cancellation, recorded as ``cancelled: ...``), the
         version is marked ``failed`` with the error, no ``artifacts/`` is left, and the exception
         propagates unchanged. A ready version, or one another process is training, raises
-        :class:`VersionConflict`; a failed one may be trained again.
+        :class:`VersionConflict`; a failed one may be trained again. ``fit`` replaces how each
+        technique is fitted (see :data:`FitFunction`); everything else, saving included, is unchanged.
         """
         unfitted = _build_techniques(techniques, params, seed)
         vdir = self._version_dir(map_name, version)
@@ -342,7 +348,7 @@ class ModelsStore:
             report = _ProgressReporter(progress)
             staging = vdir / f"artifacts.tmp-{os.getpid()}-{secrets.token_hex(4)}"
             try:
-                records = self._fit_all(info, unfitted, staging, report)
+                records = self._fit_all(info, unfitted, staging, report, fit or _fit_here)
                 report(1.0 - _COMMIT_SHARE, "commit", "publishing the model files")
                 _fsync_tree(staging)
                 os.rename(staging, vdir / "artifacts")
@@ -370,7 +376,8 @@ class ModelsStore:
             os.close(lock_fd)
 
     def _fit_all(
-        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: _ProgressReporter
+        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: _ProgressReporter,
+        fit: FitFunction,
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
         references = self.load_references(info.map, info.version)
@@ -387,7 +394,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            tech.fit(references, progress=_technique_progress(report, stage, start, share))
+            fit(tech, references, _technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
@@ -714,6 +721,11 @@ class _ProgressReporter:
                 return True
             seen = seen.__cause__ or seen.__context__
         return False
+
+
+def _fit_here(technique: Technique, references: Sequence[np.ndarray], progress: Callable[[float, str], None]) -> None:
+    """The default :data:`FitFunction`: fit in this process."""
+    technique.fit(references, progress=progress)
 
 
 def _technique_progress(
