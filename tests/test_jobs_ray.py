@@ -195,8 +195,10 @@ def model_files(data: Path, version: int) -> dict[str, str]:
 
 
 def ray_executor(data: Path, url: str, address: str) -> RayExecutor:
+    """An in-process Ray executor with quick polls; one torch thread per task (two tasks on two cores:
+    more threads would oversubscribe them; on 40 places the model does not depend on it)."""
     settings = ExecutorSettings(poll_s=0.2, heartbeat_s=0.5, stale_s=6, cancel_grace_s=6, progress_interval_s=0.2,
-                                executor="ray", ray_address=address)
+                                executor="ray", ray_address=address, ray_task_threads=1)
     return RayExecutor(url, data, settings)
 
 

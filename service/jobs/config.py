@@ -26,6 +26,10 @@ class ExecutorSettings(BaseSettings):
         description="the Ray cluster to connect to (host:port of its GCS; 'auto': one started on this machine)")
     ray_slices: int | None = Field(
         None, ge=1, description="Ray tasks one ensemble's training is split into (None: the cluster's CPUs)")
+    ray_task_threads: int | None = Field(
+        None, ge=1, description="torch threads of one training task (None: this host's CPU count, so that the "
+                                "model is byte-identical to the local executor's here; the float sums of a "
+                                "training depend on the thread count)")
     ray_task_retries: int = Field(
         2, ge=0, description="times Ray reruns a training task whose worker process died")
 

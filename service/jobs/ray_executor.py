@@ -16,6 +16,9 @@ as for a local fit (seam: :mod:`service.jobs.net_training`). Tasks write nothing
 the artifacts, atomically, as today. Other techniques (hog, sad, cohog) and evaluations run in the
 driver process, as with the local executor (they need the store's files, not a cluster).
 
+* **threads** — a training's float sums depend on torch's thread count, so each task trains with
+  ``ray_task_threads`` threads, by default this host's CPU count: the model the local executor would
+  train here, byte for byte (fewer threads per task are faster on small nodes, see :func:`_cpu_count_as`);
 * **progress** — a small actor (:class:`_Channel`, no CPU) receives every task's per-epoch progress;
   the driver polls it and reports the mean fraction through the job's progress callback;
 * **cancellation** — the callback raises once a cancel was requested; the driver then raises the
@@ -77,11 +80,14 @@ class TrainingCancelled(Exception):
 def _cpu_count_as(n: int) -> Iterator[None]:
     """Make ``os.cpu_count()`` answer ``n`` in this process for the block.
 
-    :meth:`DrosoEnsemble.train_weights` sizes torch's thread pool by ``os.cpu_count()``; a Ray task
-    owns only its ``num_cpus``, and two 1-CPU tasks with 2 threads each on a 2-core node trained
-    ~10x slower than one thread each (measured: 17 against ~2 ms per epoch on 40 places). A Ray
-    worker process runs one task at a time, so the patch touches nothing else. To be replaced by a
-    thread-count argument of ``train_weights``.
+    :meth:`DrosoEnsemble.train_weights` sizes torch's thread pool by ``os.cpu_count()``, and its float
+    sums depend on that count: at N=1000 and 60 epochs, 1 and 2 threads give different weights (by up
+    to 0.017), while any slicing of the nets at one thread count gives the same rows. So a task must
+    train with the thread count of the training it should reproduce (:class:`RayBackend`: the local
+    executor's on the driver's host), or with its own CPUs when speed matters more (two 1-CPU tasks
+    at 2 threads each on a 2-core node trained ~10x slower per epoch on 40 places than at 1 thread).
+    A Ray worker process runs one task at a time, so the patch touches nothing else. To be replaced
+    by a thread-count argument of ``train_weights``.
     """
     saved = os.cpu_count
     os.cpu_count = lambda: n
@@ -117,8 +123,9 @@ def _remote_parts():
 
         @ray.remote(num_cpus=1)
         def train_slice(config: dict[str, Any], x: np.ndarray, schedule: dict[str, Any], nets: list[int],
-                        channel, key: int) -> tuple[np.ndarray, np.ndarray | None]:
-            """Train nets ``nets`` of the ensemble ``config`` on ``x``; (their float W, the input means)."""
+                        threads: int | None, channel, key: int) -> tuple[np.ndarray, np.ndarray | None]:
+            """Train nets ``nets`` of the ensemble ``config`` on ``x`` with ``threads`` torch threads
+            (None: the task's CPUs); returns (their float W, the input means)."""
             ensemble = DrosoEnsemble(**config)
             last = [0.0]
 
@@ -131,8 +138,9 @@ def _remote_parts():
                 if ray.get(channel.report.remote(key, fraction, message)):
                     raise TrainingCancelled("cancel requested")
 
-            cpus = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1)) or 1
-            with _cpu_count_as(cpus):
+            if threads is None:
+                threads = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1)) or 1
+            with _cpu_count_as(threads):
                 w = ensemble.train_weights(x, TrainSchedule(**schedule), nets=nets, progress=progress)
             return w, (ensemble.mu if ensemble.centering else None)
 
@@ -147,11 +155,15 @@ class RayNetTrainer:
     """A :data:`~service.jobs.net_training.NetTrainer` that trains slices of the nets as Ray tasks.
 
     Needs a connected driver (``ray.init`` done). ``slices``: tasks per training (None: the
-    cluster's CPUs at the time); ``poll_s``: how often progress is relayed (and cancellation seen).
+    cluster's CPUs at the time); ``poll_s``: how often progress is relayed (and cancellation seen);
+    ``threads``: torch threads per task (None: its CPUs, 1), see :func:`_cpu_count_as` for why the
+    model depends on it.
     """
 
-    def __init__(self, slices: int | None = None, task_retries: int = 2, poll_s: float = 0.5) -> None:
+    def __init__(self, slices: int | None = None, task_retries: int = 2, poll_s: float = 0.5,
+                 threads: int | None = None) -> None:
         self.slices = slices
+        self.threads = threads
         self.task_retries = task_retries
         self.poll_s = poll_s
 
@@ -171,7 +183,7 @@ class RayNetTrainer:
         channel = channel_class.remote()
         x_ref = ray.put(np.ascontiguousarray(x))
         task = train_slice.options(max_retries=self.task_retries, retry_exceptions=False)
-        pending = {task.remote(ensemble.config(), x_ref, schedule.to_dict(), nets, channel, i): i
+        pending = {task.remote(ensemble.config(), x_ref, schedule.to_dict(), nets, self.threads, channel, i): i
                    for i, nets in enumerate(slices)}
         done: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
         try:
@@ -234,7 +246,8 @@ class RayBackend(Backend):
         except Exception as err:  # ConnectionError, or a RuntimeError when nothing runs at 'auto'
             raise BackendUnavailable(f"cannot connect to the Ray cluster at {self.address}: {err}") from err
         poll = min(0.5, max(0.05, settings.progress_interval_s))
-        self.trainer = RayNetTrainer(settings.ray_slices, settings.ray_task_retries, poll)
+        threads = settings.ray_task_threads or os.cpu_count() or 1  # as the local executor's training here
+        self.trainer = RayNetTrainer(settings.ray_slices, settings.ray_task_retries, poll, threads)
 
     def describe(self) -> str:
         import ray
