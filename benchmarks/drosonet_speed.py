@@ -141,8 +141,8 @@ def main() -> int:
     agree = np.mean([np.argmax(baseline.score(im)) == np.argmax(tech.score(im)) for im in queries[:20]])
 
     # -- both cores ----------------------------------------------------------------------------------
-    torch.set_num_threads(2)
-    numba.set_num_threads(2)
+    # both cores: one thread per chunk of queries (parallel_map, VPRLOC_THREADS = cores); torch stays at
+    # one intra-op thread, as the CLI and the server set it, so the two levels do not oversubscribe
     batch = [queries[i % len(queries)] for i in range(args.batch)]
     tech.score_batch(batch[:64])
     t0 = time.perf_counter()
