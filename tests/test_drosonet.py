@@ -138,6 +138,8 @@ def test_training_rejects_bad_net_slices_and_weights():
     for nets in ([], [2], [-1], [[0]]):
         with pytest.raises(ValueError, match="net indices"):
             ens.train_weights(x, TrainSchedule(epochs=1), nets=nets)
+    with pytest.raises(ValueError, match="threads"):
+        ens.train_weights(x, TrainSchedule(epochs=1), threads=0)
     with pytest.raises(ValueError, match=r"weights must be \(2, 32"):
         ens.set_weights(np.zeros((1, 32, 4), np.float32))
     with pytest.raises(ValueError, match="non-finite"):

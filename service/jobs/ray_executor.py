@@ -18,7 +18,8 @@ driver process, as with the local executor (they need the store's files, not a c
 
 * **threads** — a training's float sums depend on torch's thread count, so each task trains with
   ``ray_task_threads`` threads, by default this host's CPU count: the model the local executor would
-  train here, byte for byte (fewer threads per task are faster on small nodes, see :func:`_cpu_count_as`);
+  train here, byte for byte (fewer threads per task are faster on small nodes; see the ``threads``
+  argument of :meth:`~service.vpr.drosonet.DrosoEnsemble.train_weights`);
 * **progress** — a small actor (:class:`_Channel`, no CPU) receives every task's per-epoch progress;
   the driver polls it and reports the mean fraction through the job's progress callback;
 * **cancellation** — the callback raises once a cancel was requested; the driver then raises the
@@ -36,11 +37,10 @@ Every node needs this package installed (same version) and Ray from the ``ray`` 
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -74,27 +74,6 @@ def ray_available() -> bool:
 
 class TrainingCancelled(Exception):
     """Raised inside a Ray task, between epochs, once the driver raised the cancel flag."""
-
-
-@contextlib.contextmanager
-def _cpu_count_as(n: int) -> Iterator[None]:
-    """Make ``os.cpu_count()`` answer ``n`` in this process for the block.
-
-    :meth:`DrosoEnsemble.train_weights` sizes torch's thread pool by ``os.cpu_count()``, and its float
-    sums depend on that count: at N=1000 and 60 epochs, 1 and 2 threads give different weights (by up
-    to 0.017), while any slicing of the nets at one thread count gives the same rows. So a task must
-    train with the thread count of the training it should reproduce (:class:`RayBackend`: the local
-    executor's on the driver's host), or with its own CPUs when speed matters more (two 1-CPU tasks
-    at 2 threads each on a 2-core node trained ~10x slower per epoch on 40 places than at 1 thread).
-    A Ray worker process runs one task at a time, so the patch touches nothing else. To be replaced
-    by a thread-count argument of ``train_weights``.
-    """
-    saved = os.cpu_count
-    os.cpu_count = lambda: n
-    try:
-        yield
-    finally:
-        os.cpu_count = saved
 
 
 def _remote_parts():
@@ -140,8 +119,7 @@ def _remote_parts():
 
             if threads is None:
                 threads = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1)) or 1
-            with _cpu_count_as(threads):
-                w = ensemble.train_weights(x, TrainSchedule(**schedule), nets=nets, progress=progress)
+            w = ensemble.train_weights(x, TrainSchedule(**schedule), nets=nets, progress=progress, threads=threads)
             return w, (ensemble.mu if ensemble.centering else None)
 
         _REMOTE = (_Channel, train_slice)
@@ -156,8 +134,8 @@ class RayNetTrainer:
 
     Needs a connected driver (``ray.init`` done). ``slices``: tasks per training (None: the
     cluster's CPUs at the time); ``poll_s``: how often progress is relayed (and cancellation seen);
-    ``threads``: torch threads per task (None: its CPUs, 1), see :func:`_cpu_count_as` for why the
-    model depends on it.
+    ``threads``: torch threads per task (None: its CPUs, 1); the model depends on it, see
+    :meth:`~service.vpr.drosonet.DrosoEnsemble.train_weights`.
     """
 
     def __init__(self, slices: int | None = None, task_retries: int = 2, poll_s: float = 0.5,

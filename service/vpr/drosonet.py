@@ -265,6 +265,7 @@ class DrosoEnsemble:
         nets: np.ndarray | list[int] | None = None,
         progress: Progress | None = None,
         chunk: int = 1024,
+        threads: int | None = None,
     ) -> np.ndarray:
         """Train the float W of ``nets`` (default: all) and return it, (len(nets), h, N) float32.
 
@@ -273,6 +274,10 @@ class DrosoEnsemble:
         the loss gradient are per net). Training a slice of the nets therefore gives exactly the
         rows that training all of them gives, which lets a cluster train one map's nets in
         independent tasks (:mod:`service.jobs.ray_executor`) and :meth:`set_weights` merge them.
+
+        ``threads``: torch's intra-op threads for the training GEMMs (default: every core). The float
+        sums of a GEMM depend on how it is split across threads (1 and 2 threads give weights that
+        differ by up to 0.017 at N=1000 and 60 epochs), so the same model needs the same count.
         """
         schedule = schedule or DEFAULT_SCHEDULE
         x = self._check_inputs(x, batched=True)
@@ -284,7 +289,9 @@ class DrosoEnsemble:
         if self.centering:
             self.mu = x.mean(axis=0, dtype=np.float64).astype(np.float16)
             self._set_center()
-        with _torch_threads(os.cpu_count() or 1):  # training GEMMs are large: use every core
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        with _torch_threads(threads or os.cpu_count() or 1):  # training GEMMs are large: every core
             return self._train(x, schedule, nets, progress, chunk)
 
     def initial_weights(self, net: int, n_places: int) -> torch.Tensor:
