@@ -19,15 +19,20 @@ def project(x, region, idx, center, out):
     x: (P, D) uint8 region inputs; region: (T,) int; idx: (T, h, f) uint16 row indices of the ones
     in each column of H; center: (T, h) float32; out: (T, h) float32.
     """
-    n_nets, hidden, fan_in = idx.shape
-    for t in range(n_nets):
-        xr = x[region[t]]
-        for j in range(hidden):
-            acc = 0
-            for k in range(fan_in):
-                acc += np.int32(xr[idx[t, j, k]])
-            out[t, j] = np.float32(acc) - center[t, j]
+    for t in range(idx.shape[0]):
+        _project_net(x[region[t]], idx[t], center[t], out[t])
     return out
+
+
+@njit(**_OPTS)
+def _project_net(xr, idx, center, out):
+    """One net's F: out[j] = sum_k xr[idx[j, k]] - center[j] (exact integer sums)."""
+    hidden, fan_in = idx.shape
+    for j in range(hidden):
+        acc = 0
+        for k in range(fan_in):
+            acc += np.int32(xr[idx[j, k]])
+        out[j] = np.float32(acc) - center[j]
 
 
 def _kth_largest_of(dtype):
@@ -321,7 +326,7 @@ def _vote_row(a, scale, k, logits, e, scratch, out):
 def region_votes(x, region, idx, center, n_active, wq, scale, k, out):
     """One query, every stage fused per net (Fig. 3.1 and Eq. 4.3-4.4): F = xH - center, O = top
     n_active of F, a = Wq O (int16, exact), then the net's top-K softmax vote into ``out`` (N,) float64."""
-    n_nets, hidden, fan_in = idx.shape
+    n_nets, hidden = idx.shape[0], idx.shape[1]
     n_places = wq.shape[2]
     k = min(k, n_places)
     f = np.empty(hidden, dtype=np.float32)
@@ -332,12 +337,7 @@ def region_votes(x, region, idx, center, n_active, wq, scale, k, out):
     scratch = np.empty(n_places, dtype=np.int16)
     out[:] = 0.0
     for t in range(n_nets):
-        xr = x[region[t]]
-        for j in range(hidden):
-            s = 0
-            for q in range(fan_in):
-                s += np.int32(xr[idx[t, j, q]])
-            f[j] = np.float32(s) - center[t, j]
+        _project_net(x[region[t]], idx[t], center[t], f)
         _float_keys(f, keys)
         thr = _kth_largest_i32(keys, n_active)
         acc[:] = 0
