@@ -47,7 +47,10 @@ class ServiceContext:
         restored = self.sessions.restore(self.sessions_dir)
         if restored:
             log.info("restored %d saved sessions", restored)
-        self.pools = WorkerPools(settings.technique_workers, settings.technique_queue)
+        self.pools = WorkerPools(settings.technique_workers, settings.technique_queue,
+                                 process_techniques=settings.process_techniques,
+                                 processes=settings.technique_processes, data_dir=str(self.data_dir),
+                                 max_frame_bytes=settings.max_frame_bytes, max_frame_pixels=settings.max_frame_pixels)
         from .api.uploads import UploadLimits
         from .jobs import ExecutorSettings
 
@@ -87,6 +90,7 @@ class ServiceContext:
         from .rpc.server import GrpcServer
 
         s = self.settings
+        await self.pools.start_processes()  # technique worker processes up before the first robot
         self.grpc = GrpcServer(s, self.localizer, verify=self.verify_key, scope_allows=self.scope_allows,
                                maps=self.store.list_maps)
         self.grpc_port = await self.grpc.start(s.host, s.grpc_port if grpc_port is None else grpc_port)

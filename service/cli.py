@@ -243,7 +243,8 @@ def _settings(args):
         data_dir=getattr(args, "data_dir", None), database_url=getattr(args, "database_url", None),
         http_port=getattr(args, "http_port", None), grpc_port=getattr(args, "grpc_port", None),
         host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
-        api_key=getattr(args, "key", None),
+        api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
+        technique_processes=getattr(args, "technique_processes", None),
     )
 
 
@@ -512,6 +513,11 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
     server_flags(sv)
     sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
+    sv.add_argument("--process-techniques", help="techniques to score in worker processes, decode included, "
+                                                  "outside the server's GIL, e.g. region_drosonet "
+                                                  "(VPRLOC_PROCESS_TECHNIQUES; default: none, threads)")
+    sv.add_argument("--technique-processes", type=_positive_int,
+                    help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
     executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 

@@ -7,9 +7,10 @@ gRPC on 50051, auth on.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -36,20 +37,33 @@ class Settings(BaseSettings):
     # technique workers and models
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")
+    process_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="techniques scored in worker processes (decode included), outside the server's GIL")
+    technique_processes: int = Field(2, ge=1, description="worker processes per technique in process_techniques")
     registry_capacity: int = Field(4, ge=1, description="map versions kept loaded (LRU)")
     version_watch_s: float = Field(5.0, gt=0, description="how often loaded maps are checked for a newer version")
-    default_techniques: tuple[str, ...] = ("region_drosonet", "hog", "sad")
+    default_techniques: Annotated[tuple[str, ...], NoDecode] = ("region_drosonet", "hog", "sad")  # env: a,b,c
 
     # client side
     grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
     http: str | None = Field(None, description="client verbs: HTTP API base URL")
     api_key: str | None = Field(None, description="client verbs: API key")
 
-    @field_validator("default_techniques", mode="before")
+    @field_validator("default_techniques", "process_techniques", mode="before")
     @classmethod
     def _split(cls, value):
         if isinstance(value, str):
             return tuple(v.strip() for v in value.split(",") if v.strip())
+        return value
+
+    @field_validator("process_techniques")
+    @classmethod
+    def _known_techniques(cls, value):
+        from .vpr.techniques import TECHNIQUE_NAMES
+
+        unknown = [v for v in value if v not in TECHNIQUE_NAMES]
+        if unknown:
+            raise ValueError(f"unknown technique(s) {unknown}; known: {', '.join(TECHNIQUE_NAMES)}")
         return value
 
     @property

@@ -28,6 +28,9 @@ class FrameRejected(Exception):
         self.code = code
         self.message = message
 
+    def __reduce__(self):  # crosses the boundary of a technique worker process intact
+        return (FrameRejected, (self.code, self.message))
+
 
 @dataclass
 class FrameInput:
@@ -84,6 +87,9 @@ class Localizer:
         loaded = await loop.run_in_executor(None, self.registry.get, map_id, version or None)
         if id(loaded) not in self._warmed:
             await loop.run_in_executor(None, self._warm_up, loaded)
+            for name in loaded.techniques:
+                if self.pools.remote(name):  # its worker processes load the version and warm up
+                    await self.pools.pool(name).warm(loaded.map, loaded.version)
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
         session, resumed = self.sessions.open(
             robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
@@ -98,6 +104,8 @@ class Localizer:
         for the latency budgets. (The very first call in a process costs ~0.6 s.)"""
         blank = np.full((480, 640), 128, dtype=np.uint8)
         for name, technique in loaded.techniques.items():
+            if self.pools.remote(name):
+                continue  # warmed in its worker processes (open)
             technique.score(blank)
             t0 = time.perf_counter()
             technique.score(blank)
@@ -110,17 +118,23 @@ class Localizer:
         loop = asyncio.get_running_loop()
         received = frame.received or time.perf_counter()
         map_label = session.map_id
+        image = None  # decoded here unless every technique of the map decodes in its worker processes
         try:
-            image = await loop.run_in_executor(self.pools.decode, decode_frame, frame, self.max_frame_bytes,
-                                               self.max_frame_pixels)
+            if not all(self.pools.remote(name) for name in loaded.techniques):
+                image = await loop.run_in_executor(self.pools.decode, decode_frame, frame, self.max_frame_bytes,
+                                                   self.max_frame_pixels)
         except FrameRejected:
             self.metrics.frames.labels(map_label, "rejected").inc()
             raise
         async with session.busy:  # a session's frames go through its sequence state one at a time
             wanted = list(session.method.wanted())
             outputs = await asyncio.gather(
-                *(self._score(name, loaded.techniques[name], image) for name in wanted), return_exceptions=True
+                *(self._score(name, loaded, image, frame) for name in wanted), return_exceptions=True
             )
+            rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
+            if rejected is not None:  # a worker process found the frame unusable: nothing is stepped
+                self.metrics.frames.labels(map_label, "rejected").inc()
+                raise rejected
             vectors = dict(zip(wanted, outputs))
             if hasattr(session.method, "update_cost") and getattr(session.method, "budget_ms", None):
                 for name in wanted:
@@ -144,10 +158,16 @@ class Localizer:
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer
 
-    async def _score(self, name: str, technique, image: np.ndarray) -> np.ndarray:
+    async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
         t0 = time.perf_counter()
+        pool = self.pools.pool(name)
         try:
-            return await self.pools.pool(name).run(lambda: technique.score(image))
+            if self.pools.remote(name):
+                return await pool.run_frame(loaded.map, loaded.version, frame)
+            technique = loaded.techniques[name]
+            return await pool.run(lambda: technique.score(image))
+        except FrameRejected:
+            raise
         except Exception:
             self.metrics.technique_failures.labels(name).inc()
             raise

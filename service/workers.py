@@ -74,20 +74,107 @@ class TechniquePool:
         self.executor.shutdown(wait=False, cancel_futures=True)
 
 
-class WorkerPools:
-    """One :class:`TechniquePool` per technique name, created on first use."""
+class ProcessTechniquePool(TechniquePool):
+    """A technique's pool of worker *processes* (spawned), for techniques whose per-frame cost should
+    not share the server's GIL: the frame's encoded bytes go to a worker, which decodes it, loads the
+    map version's artifact from the models store on first use (:mod:`service.score_worker`) and
+    returns the scores with its own measured cost. A worker that dies breaks only the frames it had:
+    the pool is rebuilt for the next frame. Admission (``queue_limit``) is as for threads."""
 
-    def __init__(self, workers: int = 2, queue_limit: int = 64):
+    def __init__(self, name: str, workers: int, queue_limit: int, data_dir: str, max_frame_bytes: int,
+                 max_frame_pixels: int):
+        super().__init__(name, 1, queue_limit)
+        self.executor.shutdown(wait=False)
+        self._workers = workers
+        self._initargs = (str(data_dir), int(max_frame_bytes), int(max_frame_pixels))
+        self.restarts = 0
+        self.executor = self._new_executor()
+
+    def _new_executor(self):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        from . import score_worker
+
+        return ProcessPoolExecutor(max_workers=self._workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=score_worker.init, initargs=self._initargs)
+
+    async def _call(self, fn, *args):
+        from concurrent.futures.process import BrokenProcessPool
+
+        executor = self.executor
+        try:
+            return await asyncio.get_running_loop().run_in_executor(executor, fn, *args)
+        except BrokenProcessPool:
+            with self._lock:
+                if self.executor is executor:  # the first frame to see it rebuilds the pool
+                    self.restarts += 1
+                    self.executor = self._new_executor()
+            raise
+
+    async def run_frame(self, map_id: str, version: int, frame) -> np.ndarray:
+        """Scores of one frame (a :class:`service.localizer.FrameInput`) with this technique."""
+        from . import score_worker
+
+        self._admit()
+        ms: float | None = None
+        try:
+            out, ms = await self._call(score_worker.score, map_id, version, self.name, frame.seq, frame.encoded,
+                                       frame.raw)
+            return out
+        finally:
+            self._release(ms)
+
+    async def warm(self, map_id: str, version: int) -> None:
+        """Load the version in every worker (one warm-up task each; they overlap, so each worker
+        takes one) and seed the cost."""
+        from . import score_worker
+
+        costs = await asyncio.gather(*(self._call(score_worker.warm, map_id, version, self.name)
+                                       for _ in range(self._workers)))
+        if self.cost_ms is None:
+            self.cost_ms = float(np.median(costs))
+
+
+class WorkerPools:
+    """One :class:`TechniquePool` per technique name, created on first use; the techniques named in
+    ``process_techniques`` get a :class:`ProcessTechniquePool` of ``processes`` workers instead."""
+
+    def __init__(self, workers: int = 2, queue_limit: int = 64, process_techniques: tuple[str, ...] = (),
+                 processes: int = 2, data_dir: str | None = None, max_frame_bytes: int = 0,
+                 max_frame_pixels: int = 0):
         self.workers = workers
         self.queue_limit = queue_limit
+        self.process_techniques = frozenset(process_techniques)
+        if self.process_techniques and data_dir is None:
+            raise ValueError("technique worker processes need the models store's data dir")
+        self._process_args = (processes, data_dir, max_frame_bytes, max_frame_pixels)
         self._pools: dict[str, TechniquePool] = {}
         self._lock = threading.Lock()
         self.decode = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="decode")
 
+    async def start_processes(self) -> None:
+        """Spawn every technique worker process now (each imports the engine, ~1-2 s), not at a
+        robot's first frame."""
+        from . import score_worker
+
+        for name in sorted(self.process_techniques):
+            pool = self.pool(name)
+            await asyncio.gather(*(pool._call(score_worker.ready) for _ in range(pool._workers)))
+
+    def remote(self, name: str) -> bool:
+        """Does this technique run in worker processes (and decode the frame there)?"""
+        return name in self.process_techniques
+
     def pool(self, name: str) -> TechniquePool:
         with self._lock:
             if name not in self._pools:
-                self._pools[name] = TechniquePool(name, self.workers, self.queue_limit)
+                if name in self.process_techniques:
+                    processes, data_dir, max_bytes, max_pixels = self._process_args
+                    self._pools[name] = ProcessTechniquePool(name, processes, self.queue_limit, data_dir,
+                                                             max_bytes, max_pixels)
+                else:
+                    self._pools[name] = TechniquePool(name, self.workers, self.queue_limit)
             return self._pools[name]
 
     def costs(self) -> dict[str, float]:

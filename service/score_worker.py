@@ -1,0 +1,77 @@
+"""The inside of a technique worker *process*: decode a frame and score it with one technique of one
+map version, loaded from the models store on first use and kept (a few versions, LRU).
+
+Used by :class:`service.workers.ProcessTechniquePool` when a technique is listed in
+``VPRLOC_PROCESS_TECHNIQUES``: the frame's bytes cross the process boundary, the decode and the
+technique run outside the server's GIL, and only the (N,) score vector comes back. Map versions are
+immutable (:mod:`service.store.models_store`), so a worker's copy can never be stale: a new version is
+a new key.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+_STATE: dict = {}
+_CACHE: "OrderedDict[tuple[str, int, str], object]" = OrderedDict()
+CACHE_VERSIONS = 4
+
+
+def init(data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
+    """Process initialiser: one intra-op thread (this process is one of the pool's parallel workers)."""
+    import cv2
+    import torch
+
+    from . import localizer, store  # noqa: F401  (import the engine now, not at the first frame)
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    _STATE.update(data_dir=data_dir, max_frame_bytes=max_frame_bytes, max_frame_pixels=max_frame_pixels)
+
+
+def ready() -> int:
+    """A no-op task: its answer means this worker process has started and imported the engine."""
+    import os
+    import time as _time
+
+    _time.sleep(0.05)  # long enough that each of a pool's start-up tasks lands on its own worker
+    return os.getpid()
+
+
+def _technique(map_id: str, version: int, name: str):
+    key = (map_id, version, name)
+    tech = _CACHE.get(key)
+    if tech is None:
+        from .store import ModelsStore
+
+        tech = ModelsStore(_STATE["data_dir"]).load_artifact(map_id, version, name)
+        _CACHE[key] = tech
+        while len(_CACHE) > CACHE_VERSIONS:
+            _CACHE.popitem(last=False)
+    _CACHE.move_to_end(key)
+    return tech
+
+
+def score(map_id: str, version: int, name: str, seq: int, encoded: bytes | None,
+          raw: tuple[int, int, bytes] | None) -> tuple[np.ndarray, float]:
+    """(scores, ms of this technique's work) of one frame; raises FrameRejected for a bad frame."""
+    from .localizer import FrameInput, decode_frame
+
+    image = decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
+                         _STATE["max_frame_pixels"])
+    tech = _technique(map_id, version, name)
+    t0 = time.perf_counter()
+    out = tech.score(image)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def warm(map_id: str, version: int, name: str) -> float:
+    """Load the technique and score a blank VGA frame twice; returns the second call's ms."""
+    tech = _technique(map_id, version, name)
+    blank = np.full((480, 640), 128, dtype=np.uint8)
+    tech.score(blank)
+    t0 = time.perf_counter()
+    tech.score(blank)
+    return (time.perf_counter() - t0) * 1e3
