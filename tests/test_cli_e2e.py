@@ -67,6 +67,7 @@ def test_corridor_through_the_cli(corridor_dir, served, tmp_path):
     proc = run("localize", "--map", "corridor", "--query", corridor_dir / "query", "--json", out,
                "--grpc", target, "--key", key, "--ground-truth", corridor_dir / "ground_truth.json", "--quiet")
     r1 = float(proc.stdout.strip().splitlines()[-1].split()[-1])
+    print(f"\ncorridor through the CLI, default session: R@1 {r1:.3f}")
     assert r1 >= 0.9, proc.stdout
     frames = json.loads(out.read_text())["frames"]
     assert len(frames) == 111 and set(frames[0]) >= {"seq", "place_index", "place_name", "confidence", "technique",
