@@ -26,9 +26,10 @@ class Overloaded(RuntimeError):
 
 
 class TechniquePool:
-    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None):
+    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None,
+                 executor=None):
         self.name = name
-        self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
+        self.executor = executor or ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
         self.queue_limit = queue_limit
         self._inflight = 0
         self._lock = threading.Lock()
@@ -83,12 +84,10 @@ class ProcessTechniquePool(TechniquePool):
 
     def __init__(self, name: str, workers: int, queue_limit: int, data_dir: str, max_frame_bytes: int,
                  max_frame_pixels: int):
-        super().__init__(name, 1, queue_limit)
-        self.executor.shutdown(wait=False)
         self._workers = workers
         self._initargs = (str(data_dir), int(max_frame_bytes), int(max_frame_pixels))
         self.restarts = 0
-        self.executor = self._new_executor()
+        super().__init__(name, workers, queue_limit, executor=self._new_executor())
 
     def _new_executor(self):
         import multiprocessing
