@@ -167,7 +167,7 @@ class Localizer:
             technique = loaded.techniques[name]
             return await pool.run(lambda: technique.score(image))
         except FrameRejected:
-            raise
+            raise  # the frame's fault (found by a worker process), not the technique's
         except Exception:
             self.metrics.technique_failures.labels(name).inc()
             raise

@@ -9,6 +9,7 @@ a new key.
 """
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict
 
@@ -33,10 +34,7 @@ def init(data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
 
 def ready() -> int:
     """A no-op task: its answer means this worker process has started and imported the engine."""
-    import os
-    import time as _time
-
-    _time.sleep(0.05)  # long enough that each of a pool's start-up tasks lands on its own worker
+    time.sleep(0.05)  # long enough that each of a pool's start-up tasks lands on its own worker
     return os.getpid()
 
 

@@ -124,6 +124,12 @@ class ProcessTechniquePool(TechniquePool):
         finally:
             self._release(ms)
 
+    async def start(self) -> None:
+        """Spawn every worker now (one start-up task each)."""
+        from . import score_worker
+
+        await asyncio.gather(*(self._call(score_worker.ready) for _ in range(self._workers)))
+
     async def warm(self, map_id: str, version: int) -> None:
         """Load the version in every worker (one warm-up task each; they overlap, so each worker
         takes one) and seed the cost."""
@@ -155,11 +161,8 @@ class WorkerPools:
     async def start_processes(self) -> None:
         """Spawn every technique worker process now (each imports the engine, ~1-2 s), not at a
         robot's first frame."""
-        from . import score_worker
-
         for name in sorted(self.process_techniques):
-            pool = self.pool(name)
-            await asyncio.gather(*(pool._call(score_worker.ready) for _ in range(pool._workers)))
+            await self.pool(name).start()
 
     def remote(self, name: str) -> bool:
         """Does this technique run in worker processes (and decode the frame there)?"""

@@ -20,7 +20,8 @@ from service.config import Settings
 from service.vpr.datasets import synthetic_route
 from tests.conftest import SHARED_DATA
 from tests.serving import RunningServer, encode_all
-from tests.web_support import AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, screenshot, zip_bytes
+from tests.web_support import (AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, screenshot, sign_in,
+                               zip_bytes)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -88,13 +89,6 @@ def page(browser, server, operator_key):
     sign_in(page, operator_key)
     yield page
     context.close()
-
-
-def sign_in(page, key: str) -> None:
-    page.goto("/ui/signin")
-    page.fill("#key", key)
-    page.click("#signin-form button[type=submit]")
-    page.wait_for_url(re.compile(r"/ui/maps"))
 
 
 def wait_true(page, expression: str, timeout_s: float = 30.0) -> None:

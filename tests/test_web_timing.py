@@ -21,7 +21,7 @@ from service.jobs import catalog
 from service.jobs.queue import JobQueue
 from service.vpr.datasets import synthetic_route
 from tests.serving import RunningServer, encode_all
-from tests.web_support import WEB_TEST_ENV, chromium, require_browser
+from tests.web_support import WEB_TEST_ENV, chromium, require_browser, sign_in
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -93,10 +93,7 @@ def test_page_loads_with_50_maps_and_200_jobs(loaded, tmp_path):
     with chromium() as browser:
         context = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=loaded.http_url)
         page = context.new_page()
-        page.goto("/ui/signin")
-        page.fill("#key", loaded.create_key("operator"))
-        page.click("#signin-form button[type=submit]")
-        page.wait_for_url("**/ui/maps")
+        sign_in(page, loaded.create_key("operator"))
         for name in PAGES:
             loads = []
             for _ in range(3):
@@ -140,10 +137,7 @@ def test_grpc_latency_while_the_live_views_poll(loaded, tmp_path):
     with chromium() as browser:
         context = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=loaded.http_url)
         first = context.new_page()
-        first.goto("/ui/signin")
-        first.fill("#key", loaded.create_key("operator"))
-        first.click("#signin-form button[type=submit]")
-        first.wait_for_url("**/ui/maps")
+        sign_in(first, loaded.create_key("operator"))
         first.goto("/ui/sessions")  # polls /api/v1/sessions every second
         for path in (f"/ui/jobs/{loaded.active_job}", "/ui/jobs"):  # poll the job every second / active rows
             context.new_page().goto(path)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -90,3 +91,11 @@ def axe_violations(page, impacts=("serious", "critical")) -> list[dict]:
                                       nodes: v.nodes.slice(0, 3).map(n => n.target.join(' '))}));
     }""")
     return [v for v in result if v["impact"] in impacts]
+
+
+def sign_in(page, key: str) -> None:
+    """Sign in through the dashboard's form (page's base URL is the server) and land on the maps page."""
+    page.goto("/ui/signin")
+    page.fill("#key", key)
+    page.click("#signin-form button[type=submit]")
+    page.wait_for_url(re.compile(r"/ui/maps"))

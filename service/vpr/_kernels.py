@@ -95,7 +95,7 @@ def _kth_largest_of(dtype):
 
 
 _kth_largest_i16, _kth_largest_i16_filtered = _kth_largest_of(np.int16)
-_kth_largest_i32, _ = _kth_largest_of(np.int32)
+_kth_largest_i32, _kth_largest_i32_filtered = _kth_largest_of(np.int32)
 
 
 @njit(**_OPTS)
@@ -161,49 +161,20 @@ def int8_logits(o, wq, scale, out):
 
 
 @njit(**_OPTS)
-def _kth_largest(values, k, heap):
-    """The k-th largest value of ``values`` via a size-k min-heap (O(N log k), no full sort)."""
-    for i in range(k):
-        heap[i] = values[i]
-    # heapify
-    for start in range(k // 2 - 1, -1, -1):
-        _sift(heap, start, k)
-    for i in range(k, values.shape[0]):
-        v = values[i]
-        if v > heap[0]:
-            heap[0] = v
-            _sift(heap, 0, k)
-    return heap[0]
-
-
-@njit(**_OPTS)
-def _sift(heap, i, k):
-    while True:
-        left = 2 * i + 1
-        if left >= k:
-            return
-        child = left
-        if left + 1 < k and heap[left + 1] < heap[left]:
-            child = left + 1
-        if heap[child] < heap[i]:
-            heap[i], heap[child] = heap[child], heap[i]
-            i = child
-        else:
-            return
-
-
-@njit(**_OPTS)
 def topk_vote(probs, k, out):
-    """Eq. 4.3-4.4: v = sum_t s^t restricted to s^t_n >= top_K(s^t); ``probs`` (T, N) = softmax rows."""
+    """Eq. 4.3-4.4: v = sum_t s^t restricted to s^t_n >= top_K(s^t); ``probs`` (T, N) float32 softmax
+    rows (the float-weight path; int8 ensembles vote from their integer logits, below)."""
     n_nets, n_places = probs.shape
     k = min(k, n_places)
-    heap = np.empty(k, dtype=probs.dtype)
+    keys = np.empty(n_places, dtype=np.int32)
+    scratch = np.empty(n_places, dtype=np.int32)
     out[:] = 0.0
     for t in range(n_nets):
         p = probs[t]
-        thr = _kth_largest(p, k, heap)
+        _float_keys(p, keys)
+        thr = _kth_largest_i32_filtered(keys, k, scratch)
         for n in range(n_places):
-            if p[n] >= thr:
+            if keys[n] >= thr:
                 out[n] += p[n]
     return out
 

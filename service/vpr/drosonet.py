@@ -205,19 +205,6 @@ class DrosoEnsemble:
             if wanted[slot_nets].any():
                 yield slot_nets, torch._int_mm(xs[slot], dense)
 
-    def activations_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
-        """(Q, T', h) float32 ``F`` of a batch of inputs (Q, P, 2048) uint8, via int8 GEMMs, for the
-        nets ``nets`` (default: all, T' = T)."""
-        x = self._check_inputs(x, batched=True)
-        q = x.shape[0]
-        wanted = np.zeros(self.n_nets, dtype=bool)
-        wanted[np.arange(self.n_nets) if nets is None else nets] = True
-        out = torch.zeros((q, self.n_nets, self.hidden), dtype=torch.int32)
-        for slot_nets, f in self._slot_products(x, wanted):
-            out[:, slot_nets] = f.view(q, len(slot_nets), self.hidden)
-        f = (out + 128 * self.fan_in).to(torch.float32) - torch.from_numpy(self.center)
-        return f if nets is None else f[:, torch.from_numpy(np.asarray(nets, dtype=np.int64))]
-
     def _dense_slots(self) -> dict[int, tuple[np.ndarray, torch.Tensor]]:
         """Per input slot: its nets and their H side by side as a dense int8 (2048, n*h) matrix."""
         if self._dense_h is None:
@@ -237,14 +224,12 @@ class DrosoEnsemble:
         each slot's GEMM result goes straight into the compiled binarisation of the single-query path
         (the same float32 F and the same threshold, so the codes are identical)."""
         x = self._check_inputs(x, batched=True)
-        nets = np.arange(self.n_nets) if nets is None else np.asarray(nets, dtype=np.int64)
         wanted = np.zeros(self.n_nets, dtype=bool)
-        wanted[nets] = True
+        wanted[slice(None) if nets is None else nets] = True
         out = np.zeros((x.shape[0], self.n_nets, self.hidden), dtype=np.int8)
         for slot_nets, f in self._slot_products(x, wanted):
             _kernels.binarize_products(f.numpy(), 128 * self.fan_in, slot_nets, self.center, self.n_active, out)
-        return torch.from_numpy(out if len(nets) == self.n_nets and np.array_equal(nets, np.arange(self.n_nets))
-                                else np.ascontiguousarray(out[:, nets]))
+        return torch.from_numpy(out if nets is None else np.ascontiguousarray(out[:, np.asarray(nets, np.int64)]))
 
     # -- training --------------------------------------------------------------------------------
     def fit(
