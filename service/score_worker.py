@@ -3,13 +3,17 @@ map version, loaded from the models store on first use and kept (a few versions,
 
 Used by :class:`service.workers.ProcessTechniquePool` when a technique is listed in
 ``VPRLOC_PROCESS_TECHNIQUES``: the frame's bytes cross the process boundary, the decode and the
-technique run outside the server's GIL, and only the (N,) score vector comes back. Map versions are
+technique run outside the server's GIL, and only the (N,) score vector comes back. :func:`main` is the
+process: it answers the requests on its connection one at a time and exits when the server closes it
+(or dies). Map versions are
 immutable (:mod:`service.store.models_store`), so a worker's copy can never be stale: a new version is
 a new key.
 """
 from __future__ import annotations
 
 import os
+import pickle
+import signal
 import time
 from collections import OrderedDict
 
@@ -32,9 +36,33 @@ def init(data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
     _STATE.update(data_dir=data_dir, max_frame_bytes=max_frame_bytes, max_frame_pixels=max_frame_pixels)
 
 
+def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
+    """The worker process: ``(id, op, args)`` requests in, ``(id, ok, value)`` answers out, in order;
+    an exception (a bad frame's :class:`FrameRejected` included) is the answer's value."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when its workers stop (Ctrl-C drains)
+    init(data_dir, max_frame_bytes, max_frame_pixels)
+    ops = {"score": score, "warm": warm, "ready": ready}
+    while True:
+        try:
+            req_id, op, args = pickle.loads(conn.recv_bytes())
+        except (EOFError, OSError):
+            return  # the server closed the connection or exited
+        try:
+            reply = (req_id, True, ops[op](*args))
+        except Exception as exc:  # noqa: BLE001 - every failure goes back to the frame that caused it
+            reply = (req_id, False, exc)
+        try:
+            data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # an exception that does not pickle goes back as its text
+            data = pickle.dumps((req_id, False, RuntimeError(f"{type(exc).__name__}: {reply[2]!r}")))
+        try:
+            conn.send_bytes(data)
+        except OSError:
+            return
+
+
 def ready() -> int:
-    """A no-op task: its answer means this worker process has started and imported the engine."""
-    time.sleep(0.05)  # long enough that each of a pool's start-up tasks lands on its own worker
+    """A no-op request: its answer means this worker process has started and imported the engine."""
     return os.getpid()
 
 

@@ -13,6 +13,7 @@ sessions' latency budgets use (thesis ch. 5.4: cost-aware technique selection).
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -25,11 +26,11 @@ class Overloaded(RuntimeError):
     """The technique's pool is full; the frame is not scored by it."""
 
 
-class TechniquePool:
-    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None,
-                 executor=None):
+class _Admission:
+    """What every technique pool shares: a bound on frames in flight and a measured cost."""
+
+    def __init__(self, name: str, queue_limit: int, initial_cost_ms: float | None = None):
         self.name = name
-        self.executor = executor or ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
         self.queue_limit = queue_limit
         self._inflight = 0
         self._lock = threading.Lock()
@@ -51,6 +52,18 @@ class TechniquePool:
                 self.runs += 1
                 self.cost_ms = ms if self.cost_ms is None else 0.9 * self.cost_ms + 0.1 * ms
 
+    @property
+    def inflight(self) -> int:
+        return self._inflight
+
+
+class TechniquePool(_Admission):
+    """A technique's bounded pool of threads (in the server's process)."""
+
+    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None):
+        super().__init__(name, queue_limit, initial_cost_ms)
+        self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
+
     async def run(self, fn: Callable[[], np.ndarray]) -> np.ndarray:
         self._admit()
         loop = asyncio.get_running_loop()
@@ -67,78 +80,178 @@ class TechniquePool:
         finally:
             self._release(ms)
 
-    @property
-    def inflight(self) -> int:
-        return self._inflight
-
     def shutdown(self) -> None:
         self.executor.shutdown(wait=False, cancel_futures=True)
 
 
-class ProcessTechniquePool(TechniquePool):
+class WorkerDied(RuntimeError):
+    """The technique worker process that had the frame died before answering."""
+
+
+class _WorkerProcess:
+    """One spawned worker and the parent's end of its socket (read and written on the event loop)."""
+
+    def __init__(self, proc, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
+        self.proc = proc
+        self.reader = reader
+        self.writer = writer
+        self.pending: dict[int, asyncio.Future] = {}
+        self.alive = True
+        self.read_task: asyncio.Task | None = None
+
+
+class ProcessTechniquePool(_Admission):
     """A technique's pool of worker *processes* (spawned), for techniques whose per-frame cost should
     not share the server's GIL: the frame's encoded bytes go to a worker, which decodes it, loads the
     map version's artifact from the models store on first use (:mod:`service.score_worker`) and
-    returns the scores with its own measured cost. A worker that dies breaks only the frames it had:
-    the pool is rebuilt for the next frame. Admission (``queue_limit``) is as for threads."""
+    returns the scores with its own measured cost.
+
+    Each worker has one socket to this process, read and written by the event loop itself:
+    length-prefixed pickled requests ``(id, op, args)`` one way and ``(id, ok, value)`` answers the
+    other (``multiprocessing.Connection``'s framing, which the worker uses as is). There is no feeder
+    or result thread, so a frame costs the server one write and one read on the loop (about a third of
+    ``ProcessPoolExecutor``'s CPU per frame: x2.2 less in ``benchmarks/worker_ipc.py``). A frame goes to the
+    worker with the fewest frames in flight. A worker that dies (its socket reaches EOF) fails only
+    the frames it had (:class:`WorkerDied`) and is replaced at once; admission (``queue_limit``) is as
+    for threads. The pool belongs to the event loop that started it."""
 
     def __init__(self, name: str, workers: int, queue_limit: int, data_dir: str, max_frame_bytes: int,
                  max_frame_pixels: int):
-        self._workers = workers
+        super().__init__(name, queue_limit)
+        self._n_workers = workers
         self._initargs = (str(data_dir), int(max_frame_bytes), int(max_frame_pixels))
+        self._workers: list[_WorkerProcess] = []
+        self._next_id = 0
+        self._closed = False
         self.restarts = 0
-        super().__init__(name, workers, queue_limit, executor=self._new_executor())
 
-    def _new_executor(self):
+    # -- workers ---------------------------------------------------------------------------------
+    async def _spawn(self) -> _WorkerProcess:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        import socket
 
         from . import score_worker
 
-        return ProcessPoolExecutor(max_workers=self._workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=score_worker.init, initargs=self._initargs)
+        ctx = multiprocessing.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=True)  # a socketpair on POSIX
+        proc = ctx.Process(target=score_worker.main, args=(child, *self._initargs), daemon=True,
+                           name=f"vprloc-{self.name}")
+        proc.start()
+        child.close()
+        sock = socket.socket(fileno=os.dup(parent.fileno()))
+        parent.close()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        reader, writer = await asyncio.open_unix_connection(sock=sock, limit=1 << 20)
+        worker = _WorkerProcess(proc, reader, writer)
+        worker.read_task = asyncio.create_task(self._read_answers(worker))
+        return worker
 
-    async def _call(self, fn, *args):
-        from concurrent.futures.process import BrokenProcessPool
+    async def _read_answers(self, worker: _WorkerProcess) -> None:
+        import pickle
+        import struct
 
-        executor = self.executor
         try:
-            return await asyncio.get_running_loop().run_in_executor(executor, fn, *args)
-        except BrokenProcessPool:
-            with self._lock:
-                if self.executor is executor:  # the first frame to see it rebuilds the pool
-                    self.restarts += 1
-                    self.executor = self._new_executor()
-            raise
+            while True:
+                (size,) = struct.unpack("!i", await worker.reader.readexactly(4))
+                if size == -1:
+                    (size,) = struct.unpack("!Q", await worker.reader.readexactly(8))
+                req_id, ok, value = pickle.loads(await worker.reader.readexactly(size))
+                future = worker.pending.pop(req_id, None)
+                if future is not None and not future.done():
+                    future.set_result(value) if ok else future.set_exception(value)
+        except (asyncio.IncompleteReadError, ConnectionError, OSError):
+            pass  # EOF: the worker exited or was killed
+        finally:
+            await self._lost(worker)
 
+    async def _lost(self, worker: _WorkerProcess) -> None:
+        worker.alive = False
+        worker.writer.close()
+        pid = worker.proc.pid
+        for future in worker.pending.values():
+            if not future.done():
+                future.set_exception(WorkerDied(f"{self.name}: worker process {pid} died"))
+        worker.pending.clear()
+        if self._closed or worker not in self._workers:
+            return
+        self.restarts += 1
+        await asyncio.get_running_loop().run_in_executor(None, worker.proc.join, 5)
+        replacement = await self._spawn()
+        self._workers[self._workers.index(worker)] = replacement
+
+    def pids(self) -> list[int]:
+        """Process ids of the live workers."""
+        return [w.proc.pid for w in self._workers if w.alive]
+
+    async def _request(self, worker: _WorkerProcess | None, op: str, *args):
+        import pickle
+        import struct
+
+        if self._closed:
+            raise RuntimeError(f"{self.name}: the worker pool is shut down")
+        if not self._workers:
+            await self.start()
+        if worker is None:
+            live = [w for w in self._workers if w.alive]
+            if not live:
+                raise WorkerDied(f"{self.name}: no live worker process (being replaced)")
+            worker = min(live, key=lambda w: len(w.pending))
+        self._next_id += 1
+        req_id = self._next_id
+        payload = pickle.dumps((req_id, op, args), protocol=pickle.HIGHEST_PROTOCOL)
+        future = asyncio.get_running_loop().create_future()
+        worker.pending[req_id] = future
+        if len(payload) > 0x7FFFFFFF:
+            worker.writer.write(struct.pack("!iQ", -1, len(payload)))
+        else:
+            worker.writer.write(struct.pack("!i", len(payload)))
+        worker.writer.write(payload)
+        try:
+            return await future
+        finally:
+            worker.pending.pop(req_id, None)
+
+    # -- the pool's interface --------------------------------------------------------------------
     async def run_frame(self, map_id: str, version: int, frame) -> np.ndarray:
         """Scores of one frame (a :class:`service.localizer.FrameInput`) with this technique."""
-        from . import score_worker
-
         self._admit()
         ms: float | None = None
         try:
-            out, ms = await self._call(score_worker.score, map_id, version, self.name, frame.seq, frame.encoded,
-                                       frame.raw)
+            out, ms = await self._request(None, "score", map_id, version, self.name, frame.seq, frame.encoded,
+                                          frame.raw)
             return out
         finally:
             self._release(ms)
 
     async def start(self) -> None:
-        """Spawn every worker now (one start-up task each)."""
-        from . import score_worker
-
-        await asyncio.gather(*(self._call(score_worker.ready) for _ in range(self._workers)))
+        """Spawn every worker now and wait until each has imported the engine."""
+        if self._workers:
+            return
+        self._workers = [await self._spawn() for _ in range(self._n_workers)]
+        await asyncio.gather(*(self._request(w, "ready") for w in self._workers))
 
     async def warm(self, map_id: str, version: int) -> None:
-        """Load the version in every worker (one warm-up task each; they overlap, so each worker
-        takes one) and seed the cost."""
-        from . import score_worker
-
-        costs = await asyncio.gather(*(self._call(score_worker.warm, map_id, version, self.name)
-                                       for _ in range(self._workers)))
-        if self.cost_ms is None:
+        """Load the version in every worker and seed the cost."""
+        if not self._workers:
+            await self.start()
+        costs = await asyncio.gather(*(self._request(w, "warm", map_id, version, self.name)
+                                       for w in self._workers if w.alive))
+        if self.cost_ms is None and costs:
             self.cost_ms = float(np.median(costs))
+
+    def shutdown(self) -> None:
+        """Close every worker's socket (a worker exits at EOF) and reap the processes."""
+        self._closed = True
+        for w in self._workers:
+            w.writer.close()
+            if w.read_task is not None:
+                w.read_task.cancel()
+        for w in self._workers:
+            w.proc.join(timeout=5)
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join(timeout=5)
+        self._workers = []
 
 
 class WorkerPools:
@@ -154,7 +267,7 @@ class WorkerPools:
         if self.process_techniques and data_dir is None:
             raise ValueError("technique worker processes need the models store's data dir")
         self._process_args = (processes, data_dir, max_frame_bytes, max_frame_pixels)
-        self._pools: dict[str, TechniquePool] = {}
+        self._pools: dict[str, TechniquePool | ProcessTechniquePool] = {}
         self._lock = threading.Lock()
         self.decode = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="decode")
 
@@ -168,7 +281,7 @@ class WorkerPools:
         """Does this technique run in worker processes (and decode the frame there)?"""
         return name in self.process_techniques
 
-    def pool(self, name: str) -> TechniquePool:
+    def pool(self, name: str) -> TechniquePool | ProcessTechniquePool:
         with self._lock:
             if name not in self._pools:
                 if name in self.process_techniques:

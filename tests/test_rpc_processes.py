@@ -78,7 +78,7 @@ def test_a_killed_worker_process_costs_only_its_frames(trained):
             with client.session("robot-kill", "route", techniques=["region_drosonet"], reset=True) as session:
                 before = [session.localize(f) for f in frames[:5]]
                 pool = srv.ctx.pools.pool("region_drosonet")
-                pids = list(pool.executor._processes)  # the worker processes of the pool
+                pids = pool.pids()  # the worker processes of the pool
                 os.kill(pids[0], signal.SIGKILL)
                 time.sleep(0.5)
                 after = [session.localize(f) for f in frames[5:15]]
