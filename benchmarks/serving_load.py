@@ -890,6 +890,7 @@ def main(argv=None) -> int:
     sys.stdout.reconfigure(line_buffering=True)
 
     result: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                    "server_env": {k: v for k, v in os.environ.items() if k.startswith("VPRLOC_")},
                     "machine_before": machine()}
     tmp = Path(tempfile.mkdtemp(prefix="vprloc-load-"))
     data_dir = tmp / "data"

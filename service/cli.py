@@ -245,6 +245,7 @@ def _settings(args):
         host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
+        max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
     )
 
 
@@ -445,6 +446,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not value >= 0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text}")
+    return value
+
+
 def _slice(text: str) -> tuple[int, int]:
     try:
         start, end = (int(v) for v in text.split(":"))
@@ -518,6 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "(VPRLOC_PROCESS_TECHNIQUES; default: none, threads)")
     sv.add_argument("--technique-processes", type=_positive_int,
                     help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
+    sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
+                    help="drop a streamed frame that waited this long for a worker, instead of answering "
+                         "it late; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
     executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 

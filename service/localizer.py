@@ -4,20 +4,24 @@ One frame: decode once (size- and pixel-checked before decoding), ask the robot'
 techniques it wants, score the decoded image with exactly those techniques on their worker pools, feed
 the vectors to the session (thesis ch. 5.1.3), answer with the match. Only the wanted techniques run,
 so A-MuSIC's saving is real here, not only in evaluation. Measured technique costs feed the sessions'
-latency budgets.
+latency budgets. A streamed frame carries a deadline (``max_frame_age_ms`` after it arrived): a
+technique that only gets to it later does not score it (:class:`FrameStale`), and a frame that no
+technique scored in time is dropped, when the robot has already sent a newer one, like a frame that newer
+one replaced: under overload the answers stay fresh instead of queueing behind each other.
 """
 from __future__ import annotations
 
 import asyncio
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from .metrics import Metrics
 from .sessions import Session, SessionOptions, SessionRegistry
 from .vpr.images import ImageError, check_image, decode_image, to_gray
-from .workers import WorkerPools
+from .workers import FrameStale, WorkerPools, check_deadline
 
 
 class FrameRejected(Exception):
@@ -38,6 +42,7 @@ class FrameInput:
     encoded: bytes | None = None
     raw: tuple[int, int, bytes] | None = None  # (width, height, data)
     received: float = 0.0  # time.perf_counter() when the frame arrived
+    deadline: float | None = None  # time.perf_counter() after which no technique starts on it
 
 
 def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int) -> np.ndarray:
@@ -113,11 +118,24 @@ class Localizer:
         self._warmed.add(id(loaded))
 
     # -- frames --------------------------------------------------------------------------------
-    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
-        """Localize one frame; raises FrameRejected for a frame that cannot be used."""
+    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0,
+                      superseded: Callable[[], bool] | None = None) -> dict:
+        """Localize one frame; raises FrameRejected for a frame that cannot be used, and FrameStale
+        for a frame past its deadline that ``superseded()`` says a newer frame of the robot replaces
+        (a frame with nothing newer behind it is answered, late, rather than never)."""
         loop = asyncio.get_running_loop()
         received = frame.received or time.perf_counter()
         map_label = session.map_id
+
+        def drop_if_superseded() -> None:  # the frame missed its deadline
+            if superseded is not None and superseded():
+                self.metrics.frames.labels(map_label, "stale").inc()
+                raise FrameStale(f"frame {frame.seq} is past its deadline and a newer frame waits")
+
+        try:
+            check_deadline("frame", frame.deadline)
+        except FrameStale:
+            drop_if_superseded()
         image = None  # decoded here unless every technique of the map decodes in its worker processes
         try:
             if not all(self.pools.remote(name) for name in loaded.techniques):
@@ -128,9 +146,11 @@ class Localizer:
             raise
         async with session.busy:  # a session's frames go through its sequence state one at a time
             wanted = list(session.method.wanted())
-            outputs = await asyncio.gather(
-                *(self._score(name, loaded, image, frame) for name in wanted), return_exceptions=True
-            )
+            outputs = await self._score_all(wanted, loaded, image, frame)
+            if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
+                drop_if_superseded()
+                frame.deadline = None  # nothing newer to answer instead: this one is answered, late
+                outputs = await self._score_all(wanted, loaded, image, frame)
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
             if rejected is not None:  # a worker process found the frame unusable: nothing is stepped
                 self.metrics.frames.labels(map_label, "rejected").inc()
@@ -158,6 +178,11 @@ class Localizer:
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer
 
+    async def _score_all(self, wanted: list[str], loaded, image, frame: FrameInput) -> list:
+        """Each wanted technique's vector, or the exception it raised, in ``wanted`` order."""
+        return await asyncio.gather(*(self._score(name, loaded, image, frame) for name in wanted),
+                                    return_exceptions=True)
+
     async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
         t0 = time.perf_counter()
         pool = self.pools.pool(name)
@@ -165,9 +190,9 @@ class Localizer:
             if self.pools.remote(name):
                 return await pool.run_frame(loaded.map, loaded.version, frame)
             technique = loaded.techniques[name]
-            return await pool.run(lambda: technique.score(image))
-        except FrameRejected:
-            raise  # the frame's fault (found by a worker process), not the technique's
+            return await pool.run(lambda: technique.score(image), deadline=frame.deadline)
+        except (FrameRejected, FrameStale):
+            raise  # the frame's fault (found by a worker process) or its age, not the technique's
         except Exception:
             self.metrics.technique_failures.labels(name).inc()
             raise

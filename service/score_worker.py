@@ -81,9 +81,13 @@ def _technique(map_id: str, version: int, name: str):
 
 
 def score(map_id: str, version: int, name: str, seq: int, encoded: bytes | None,
-          raw: tuple[int, int, bytes] | None) -> tuple[np.ndarray, float]:
-    """(scores, ms of this technique's work) of one frame; raises FrameRejected for a bad frame."""
+          raw: tuple[int, int, bytes] | None, deadline: float | None = None) -> tuple[np.ndarray, float]:
+    """(scores, ms of this technique's work) of one frame; raises FrameRejected for a bad frame and
+    FrameStale, before any work, when the worker reaches the frame after its deadline."""
     from .localizer import FrameInput, decode_frame
+    from .workers import check_deadline
+
+    check_deadline(name, deadline)
 
     image = decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
                          _STATE["max_frame_pixels"])

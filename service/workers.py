@@ -26,6 +26,19 @@ class Overloaded(RuntimeError):
     """The technique's pool is full; the frame is not scored by it."""
 
 
+class FrameStale(RuntimeError):
+    """The frame waited past its deadline before this technique could start on it: not scored."""
+
+
+def check_deadline(name: str, deadline: float | None) -> None:
+    """Raise :class:`FrameStale` if ``deadline`` (a ``time.perf_counter()`` instant; on Linux the
+    same monotonic clock in every process) has passed."""
+    if deadline is not None:
+        late = time.perf_counter() - deadline
+        if late > 0:
+            raise FrameStale(f"{name}: frame started {late * 1e3:.1f} ms past its deadline")
+
+
 class _Admission:
     """What every technique pool shares: a bound on frames in flight and a measured cost."""
 
@@ -64,12 +77,15 @@ class TechniquePool(_Admission):
         super().__init__(name, queue_limit, initial_cost_ms)
         self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
 
-    async def run(self, fn: Callable[[], np.ndarray]) -> np.ndarray:
+    async def run(self, fn: Callable[[], np.ndarray], deadline: float | None = None) -> np.ndarray:
+        """``fn()`` on a worker thread; :class:`FrameStale` without running it if the thread only
+        gets to it after ``deadline``."""
         self._admit()
         loop = asyncio.get_running_loop()
         ms: float | None = None
 
         def timed():
+            check_deadline(self.name, deadline)
             t0 = time.perf_counter()
             out = fn()
             return out, (time.perf_counter() - t0) * 1e3
@@ -109,7 +125,7 @@ class ProcessTechniquePool(_Admission):
     Each worker has one socket to this process, read and written by the event loop itself:
     length-prefixed pickled requests ``(id, op, args)`` one way and ``(id, ok, value)`` answers the
     other (``multiprocessing.Connection``'s framing, which the worker uses as is). There is no feeder
-    or result thread, so a frame costs the server one write and one read on the loop (about a third of
+    or result thread, so a frame costs the server one write and one read on the loop (about half of
     ``ProcessPoolExecutor``'s CPU per frame: x2.2 less in ``benchmarks/worker_ipc.py``). A frame goes to the
     worker with the fewest frames in flight. A worker that dies (its socket reaches EOF) fails only
     the frames it had (:class:`WorkerDied`) and is replaced at once; admission (``queue_limit``) is as
@@ -218,7 +234,7 @@ class ProcessTechniquePool(_Admission):
         ms: float | None = None
         try:
             out, ms = await self._request(None, "score", map_id, version, self.name, frame.seq, frame.encoded,
-                                          frame.raw)
+                                          frame.raw, frame.deadline)
             return out
         finally:
             self._release(ms)

@@ -91,3 +91,35 @@ def test_a_killed_worker_process_costs_only_its_frames(trained):
 def test_unknown_process_technique_is_a_settings_error(tmp_path):
     with pytest.raises(ValueError, match="unknown technique"):
         Settings(data_dir=tmp_path, process_techniques="region_drosonet,no_such")
+
+
+def test_a_worker_process_scores_as_in_process_and_refuses_a_stale_frame(trained):
+    import asyncio
+
+    from service.localizer import FrameInput
+    from service.store import ModelsStore
+    from service.workers import FrameStale, ProcessTechniquePool
+
+    data_dir, _, queries = trained
+    frames = encode_all(queries[:3], ".jpg")
+    local = ModelsStore(data_dir).load_artifact("route", 1, "region_drosonet")
+
+    async def scenario():
+        pool = ProcessTechniquePool("region_drosonet", 1, 8, str(data_dir), 200_000, 2_000_000)
+        try:
+            await pool.start()
+            scores = [await pool.run_frame("route", 1, FrameInput(i, encoded=f)) for i, f in enumerate(frames)]
+            with pytest.raises(FrameStale, match="past its deadline"):
+                await pool.run_frame("route", 1, FrameInput(9, encoded=frames[0], deadline=time.perf_counter() - 1e-3))
+            return scores, pool.runs
+        finally:
+            pool.shutdown()
+
+    scores, runs = asyncio.run(scenario())
+    import cv2
+
+    for f, s in zip(frames, scores):
+        expected = local.score(cv2.cvtColor(cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR),
+                                            cv2.COLOR_BGR2GRAY))
+        assert np.array_equal(s, expected)
+    assert runs == 3  # the stale frame was not scored

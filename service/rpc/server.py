@@ -6,7 +6,9 @@
 - **Streams**: the first message opens the session; frames are read by a separate task into a small
   mailbox of ``mailbox_depth`` frames. When a newer frame arrives and the mailbox is full, the oldest
   waiting frame is dropped (the newest frame wins), counted, and reported in the next answer: server
-  memory per stream is bounded whatever the client's rate.
+  memory per stream is bounded whatever the client's rate. A frame that waited longer than
+  ``max_frame_age_ms`` for the technique workers is dropped the same way when a newer frame of the
+  stream waits (fresh answers under overload rather than a queue of late ones).
 - **Errors**: a frame that cannot be used gets a ``FrameError`` answer and the stream goes on; an
   unknown map or version is NOT_FOUND, a map still training FAILED_PRECONDITION, bad options
   INVALID_ARGUMENT, too many sessions RESOURCE_EXHAUSTED.
@@ -31,6 +33,7 @@ from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
 from ..localizer import FrameInput, FrameRejected, Localizer
+from ..workers import FrameStale
 from ..sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
@@ -108,11 +111,14 @@ def _aborting_handler(handler, code, message):
     return grpc.unary_unary_rpc_method_handler(abort_unary)
 
 
-def _frame_input(frame: pb.Frame, received: float) -> FrameInput:
+def _frame_input(frame: pb.Frame, received: float, max_age_s: float = 0.0) -> FrameInput:
     which = frame.WhichOneof("image")
+    deadline = received + max_age_s if max_age_s > 0 else None
     if which == "raw":
-        return FrameInput(frame.seq, raw=(frame.raw.width, frame.raw.height, frame.raw.data), received=received)
-    return FrameInput(frame.seq, encoded=frame.encoded if which == "encoded" else b"", received=received)
+        return FrameInput(frame.seq, raw=(frame.raw.width, frame.raw.height, frame.raw.data), received=received,
+                          deadline=deadline)
+    return FrameInput(frame.seq, encoded=frame.encoded if which == "encoded" else b"", received=received,
+                      deadline=deadline)
 
 
 def _options(open_msg: pb.OpenSession) -> SessionOptions:
@@ -172,9 +178,10 @@ class Mailbox:
 
 
 class LocalizationServicer(pb_grpc.LocalizationServicer):
-    def __init__(self, localizer: Localizer, mailbox_depth: int = 1):
+    def __init__(self, localizer: Localizer, mailbox_depth: int = 1, max_frame_age_ms: float = 0.0):
         self.localizer = localizer
         self.mailbox_depth = mailbox_depth
+        self.max_frame_age_s = max_frame_age_ms / 1e3  # streams only: a unary call has no newer frame
         self.draining = asyncio.Event()
         self._streams: set[Mailbox] = set()
 
@@ -226,25 +233,32 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     if req.WhichOneof("msg") != "frame":
                         protocol_error.append("OpenSession may only be the first message")
                         break
-                    mailbox.put(_frame_input(req.frame, time.perf_counter()))
+                    mailbox.put(_frame_input(req.frame, time.perf_counter(), self.max_frame_age_s))
             except (asyncio.CancelledError, grpc.aio.AioRpcError):
                 pass
             finally:
                 mailbox.close()
 
         task = asyncio.create_task(reader())
+        stale = 0  # frames dropped for their age since the last answer (already counted in session.dropped)
         try:
             while True:
                 frame = await mailbox.get()
                 if frame is None:
                     break
-                dropped = mailbox.take_dropped()
-                if dropped:
-                    session.dropped += dropped
-                    metrics.dropped.labels(session.map_id).inc(dropped)
+                replaced = mailbox.take_dropped()
+                if replaced:
+                    session.dropped += replaced
+                    metrics.dropped.labels(session.map_id).inc(replaced)
+                dropped, stale = replaced + stale, 0
                 try:
-                    answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
+                    answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped,
+                                                          superseded=lambda: bool(mailbox.frames))
                     yield pb.LocalizeResponse(match=_match(answer))
+                except FrameStale:
+                    stale = dropped + 1  # reported with the next answer
+                    session.dropped += 1
+                    metrics.dropped.labels(session.map_id).inc()
                 except FrameRejected as exc:
                     log.info("frame rejected: %s", exc.message, extra=ids)
                     yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message,
@@ -327,7 +341,7 @@ class GrpcServer:
                 ("grpc.http2.max_pings_without_data", 0),
             ],
         )
-        self.servicer = LocalizationServicer(localizer)
+        self.servicer = LocalizationServicer(localizer, max_frame_age_ms=settings.max_frame_age_ms)
         pb_grpc.add_LocalizationServicer_to_server(self.servicer, self.server)
         self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
