@@ -225,6 +225,7 @@ class Robot:
         self.period = 1.0 / spec["rate"]
         self.frames = spec["frames"]
         self.sent = self.answered = self.errors = self.dropped_reported = 0
+        self.stale = 0  # STALE answers: the server dropped the frame for its wait (max_frame_age_ms)
         self.duplicates = self.out_of_order = self.unknown_seq = self.gap_mismatches = 0
         self.unaccounted = 0  # sent on a stream but neither answered nor reported dropped when it ended
         self.skipped_disconnected = self.late_skipped = 0
@@ -278,8 +279,12 @@ class Robot:
                 now = time.perf_counter()
                 which = resp.WhichOneof("msg")
                 if which == "error":
-                    self.errors += 1
-                    seq, dropped = resp.error.seq, 0
+                    seq, dropped = resp.error.seq, resp.error.dropped_before
+                    self.dropped_reported += dropped
+                    if resp.error.code == "STALE":
+                        self.stale += 1
+                    else:
+                        self.errors += 1
                 elif which == "match":
                     m = resp.match
                     seq, dropped = m.seq, m.dropped_before
@@ -296,7 +301,7 @@ class Robot:
                     continue
                 if seq <= prev:
                     self.out_of_order += 1
-                elif which == "match" and dropped != seq - prev - 1:
+                elif dropped != seq - prev - 1:
                     self.gap_mismatches += 1
                 if which == "match":
                     self.answered += 1
@@ -415,7 +420,7 @@ class Robot:
 
     def result(self) -> dict:
         return {k: getattr(self, k) for k in (
-            "robot_id", "sent", "answered", "errors", "dropped_reported", "duplicates", "out_of_order",
+            "robot_id", "sent", "answered", "errors", "stale", "dropped_reported", "duplicates", "out_of_order",
             "unknown_seq", "gap_mismatches", "unaccounted", "skipped_disconnected", "late_skipped",
             "latency_ms", "rtt_ms", "lateness_ms", "connects", "breaks", "open_failures", "last_send",
             "first_after_reconnect_ms")}
@@ -536,8 +541,9 @@ def summarise(name: str, rate: float, outs: list[dict], server_cpu_s: float, act
         "phase": name, "robots": len(robots), "rate_hz": rate, "target_aggregate_hz": rate * len(robots),
         "wall_s": wall, "send_s": send_s,
         "sent": sent, "answered": answered, "frame_errors": total("errors"), "dropped_reported": dropped,
-        "unanswered": unaccounted, "dropped_total": dropped + unaccounted,
-        "drop_fraction": (dropped + unaccounted) / sent if sent else None,
+        "stale_answers": total("stale"), "unanswered": unaccounted,
+        "dropped_total": dropped + unaccounted + total("stale"),
+        "drop_fraction": (dropped + unaccounted + total("stale")) / sent if sent else None,
         "aggregate_sent_hz": sent / send_s if send_s > 0 else None,
         "aggregate_answered_hz": answered / send_s if send_s > 0 else None,
         "server_latency_ms": {"p50": pct(lat, 50), "p90": pct(lat, 90), "p99": pct(lat, 99),
@@ -765,7 +771,8 @@ def print_phase(s: dict) -> None:
     print(f"\n== {s['phase']}: {s['robots']} robots x {s['rate_hz']:g} Hz "
           f"(target {s['target_aggregate_hz']:.0f} frames/s), {s['wall_s']:.1f} s")
     print(f"  frames      sent {s['sent']}, answered {s['answered']}, errors {s['frame_errors']}, "
-          f"dropped {s['dropped_total']} (reported {s['dropped_reported']} + never answered {s['unanswered']})"
+          f"dropped {s['dropped_total']} (reported {s['dropped_reported']} + STALE answers {s['stale_answers']} "
+          f"+ never answered {s['unanswered']})"
           f" = {_f(100 * s['drop_fraction'] if s['drop_fraction'] is not None else None, '{:.2f}')} %")
     print(f"  rate        sent {_f(s['aggregate_sent_hz'])}/s, answered {_f(s['aggregate_answered_hz'])}/s")
     print(f"  server lat  p50 {_f(lat['p50'], '{:.2f}')} ms, p90 {_f(lat['p90'], '{:.2f}')}, "

@@ -530,8 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--technique-processes", type=_positive_int,
                     help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
-                    help="drop a streamed frame that waited this long for a worker, instead of answering "
-                         "it late; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
+                    help="a streamed frame that waited this long for the technique workers gets a STALE "
+                         "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
     executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 

@@ -35,8 +35,8 @@ class Settings(BaseSettings):
     keepalive_timeout_ms: int = Field(10_000, ge=1000)
     shutdown_grace_s: float = Field(5.0, ge=0)
     max_frame_age_ms: float = Field(
-        250.0, ge=0, description="a streamed frame that waited this long before its technique started is "
-        "dropped (counted, reported in the next answer) instead of answered late; 0: never")
+        250.0, ge=0, description="a streamed frame that waited this long for the technique workers gets a "
+        "STALE error answer instead of a late match; 0: never")
     # technique workers and models
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")

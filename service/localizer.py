@@ -6,15 +6,15 @@ the vectors to the session (thesis ch. 5.1.3), answer with the match. Only the w
 so A-MuSIC's saving is real here, not only in evaluation. Measured technique costs feed the sessions'
 latency budgets. A streamed frame carries a deadline (``max_frame_age_ms`` after it arrived): a
 technique that only gets to it later does not score it (:class:`FrameStale`), and a frame that no
-technique scored in time is dropped, when the robot has already sent a newer one, like a frame that newer
-one replaced: under overload the answers stay fresh instead of queueing behind each other.
+technique scored in time gets a ``STALE`` error answer and is not stepped: under overload the frames
+that are answered stay fresh instead of every frame queueing behind the others (measured:
+``benchmarks/serving_load.py``).
 """
 from __future__ import annotations
 
 import asyncio
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -118,24 +118,23 @@ class Localizer:
         self._warmed.add(id(loaded))
 
     # -- frames --------------------------------------------------------------------------------
-    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0,
-                      superseded: Callable[[], bool] | None = None) -> dict:
-        """Localize one frame; raises FrameRejected for a frame that cannot be used, and FrameStale
-        for a frame past its deadline that ``superseded()`` says a newer frame of the robot replaces
-        (a frame with nothing newer behind it is answered, late, rather than never)."""
+    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
+        """Localize one frame; raises FrameRejected for a frame that cannot be used or (code ``STALE``)
+        that no technique could start on before its deadline."""
         loop = asyncio.get_running_loop()
         received = frame.received or time.perf_counter()
         map_label = session.map_id
 
-        def drop_if_superseded() -> None:  # the frame missed its deadline
-            if superseded is not None and superseded():
-                self.metrics.frames.labels(map_label, "stale").inc()
-                raise FrameStale(f"frame {frame.seq} is past its deadline and a newer frame waits")
+        def stale() -> FrameRejected:
+            self.metrics.frames.labels(map_label, "stale").inc()
+            waited = (time.perf_counter() - received) * 1e3
+            return FrameRejected("STALE", f"frame {frame.seq} waited {waited:.0f} ms for the technique workers "
+                                          "(server overloaded); not localized")
 
         try:
             check_deadline("frame", frame.deadline)
         except FrameStale:
-            drop_if_superseded()
+            raise stale() from None
         image = None  # decoded here unless every technique of the map decodes in its worker processes
         try:
             if not all(self.pools.remote(name) for name in loaded.techniques):
@@ -148,9 +147,7 @@ class Localizer:
             wanted = list(session.method.wanted())
             outputs = await self._score_all(wanted, loaded, image, frame)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
-                drop_if_superseded()
-                frame.deadline = None  # nothing newer to answer instead: this one is answered, late
-                outputs = await self._score_all(wanted, loaded, image, frame)
+                raise stale()
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
             if rejected is not None:  # a worker process found the frame unusable: nothing is stepped
                 self.metrics.frames.labels(map_label, "rejected").inc()

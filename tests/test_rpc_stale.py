@@ -1,18 +1,15 @@
-"""Frames past their deadline (``max_frame_age_ms``): a technique worker never starts on one; a stream
-drops it only when a newer frame of the robot waits, and reports it like a frame the newest one
-replaced; a frame with nothing newer behind it is always answered."""
+"""Frames past their deadline (``max_frame_age_ms``): a technique worker (thread or process) never
+starts on one, and the stream answers it with a STALE error instead of a late match."""
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
 import httpx
 import pytest
 
-from service.client import LocalizationClient, encode_frame
+from service.client import LocalizationClient
 from service.config import Settings
-from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
 from service.workers import FrameStale, TechniquePool
 from tests.serving import RunningServer, build_map, encode_all
 
@@ -57,42 +54,47 @@ def test_a_bad_max_frame_age_is_refused(tmp_path):
 def stale_server(tmp_path_factory):
     data_dir = tmp_path_factory.mktemp("data")
     _, queries = build_map(data_dir, "route", places=30)
-    # every frame is past its deadline by the time a technique could start on it
     settings = Settings(data_dir=data_dir, max_frame_bytes=200_000, max_frame_pixels=2_000_000,
-                        max_frame_age_ms=0.001)
+                        technique_workers=1, max_frame_age_ms=150)
     with RunningServer(settings) as srv:
         srv.key = srv.create_key("robot")
         srv.frames = encode_all(queries, ".jpg")
         yield srv
 
 
-def test_a_flood_of_stale_frames_keeps_only_frames_with_nothing_newer(stale_server):
+def test_a_frame_that_waited_too_long_gets_a_stale_answer_and_is_not_stepped(stale_server):
+    """HOG's one worker thread is busy for 0.6 s (other work on the server's own pool): the robot's
+    frame waits past the 150 ms limit, gets a STALE error answer, and the stream goes on."""
     srv = stale_server
     with LocalizationClient(srv.grpc_target, srv.key) as client:
-        with client.session("robot-stale", "route", techniques=["hog", "sad"], reset=True) as s:
-            for i in range(60):
-                s.send(srv.frames[i % len(srv.frames)])
-            s._requests.put(pb.LocalizeRequest(frame=encode_frame(srv.frames[0], 61)))
-            answers = []
-            while not answers or answers[-1]["seq"] != 61:
-                answers.append(s.receive())
+        with client.session("robot-stale", "route", techniques=["hog"], reset=True) as s:
+            first = s.localize(srv.frames[0])
+            pool = srv.ctx.pools.pool("hog")
+            blocker = asyncio.run_coroutine_threadsafe(pool.run(lambda: time.sleep(0.6)), srv.loop)
+            time.sleep(0.05)
+            late = s.localize(srv.frames[1])
+            blocker.result(10)
+            after = s.localize(srv.frames[2])
         info = client.get_session("robot-stale", "route")
-    dropped = sum(a["dropped_before"] for a in answers)
-    assert len(answers) + dropped == 61  # every frame answered or reported as dropped
-    assert dropped > 0
-    assert info.dropped_frames == dropped and info.frames == len(answers)
-    seqs = [a["seq"] for a in answers]
-    assert seqs == sorted(seqs) and seqs[-1] == 61  # the last frame had nothing newer: answered
+    assert "place_index" in first and "place_index" in after
+    assert late["seq"] == 2 and late["error"] == "STALE" and "waited" in late["message"], late
+    assert info.frames == 2 and info.dropped_frames == 0  # not stepped; answered, so not a dropped frame
     operator = srv.create_key("operator")
     text = httpx.get(f"{srv.http_url}/metrics", headers={"authorization": f"Bearer {operator}"}).text
-    stale = [line for line in text.splitlines() if line.startswith('vprloc_frames_total{map="route",outcome="stale"}')]
-    assert stale and float(stale[0].split()[-1]) > 0, [ln for ln in text.splitlines() if "frames_total" in ln]  # dropped for their age, not only replaced
+    assert 'vprloc_frames_total{map="route",outcome="stale"} 1.0' in text
 
 
-def test_a_robot_waiting_for_each_answer_always_gets_it(stale_server):
+def test_the_same_wait_without_a_limit_is_answered_late(stale_server, tmp_path):
     srv = stale_server
-    with LocalizationClient(srv.grpc_target, srv.key) as client:
-        with client.session("robot-patient", "route", techniques=["hog"], reset=True) as s:
-            answers = [s.localize(f) for f in srv.frames[:8]]
-    assert [a["seq"] for a in answers] == list(range(1, 9))
-    assert all("place_index" in a and a["dropped_before"] == 0 for a in answers)
+    settings = srv.settings.model_copy(update={"max_frame_age_ms": 0.0})
+    with RunningServer(settings) as other:
+        key = other.create_key("robot")
+        with LocalizationClient(other.grpc_target, key) as client:
+            with client.session("robot-late", "route", techniques=["hog"], reset=True) as s:
+                s.localize(srv.frames[0])
+                pool = other.ctx.pools.pool("hog")
+                blocker = asyncio.run_coroutine_threadsafe(pool.run(lambda: time.sleep(0.6)), other.loop)
+                time.sleep(0.05)
+                late = s.localize(srv.frames[1])
+                blocker.result(10)
+    assert "place_index" in late and late["latency_ms"] >= 400, late

@@ -7,8 +7,8 @@
   mailbox of ``mailbox_depth`` frames. When a newer frame arrives and the mailbox is full, the oldest
   waiting frame is dropped (the newest frame wins), counted, and reported in the next answer: server
   memory per stream is bounded whatever the client's rate. A frame that waited longer than
-  ``max_frame_age_ms`` for the technique workers is dropped the same way when a newer frame of the
-  stream waits (fresh answers under overload rather than a queue of late ones).
+  ``max_frame_age_ms`` for the technique workers gets a ``STALE`` error answer instead of a late match
+  (under overload the answered frames stay fresh rather than all frames queueing).
 - **Errors**: a frame that cannot be used gets a ``FrameError`` answer and the stream goes on; an
   unknown map or version is NOT_FOUND, a map still training FAILED_PRECONDITION, bad options
   INVALID_ARGUMENT, too many sessions RESOURCE_EXHAUSTED.
@@ -33,7 +33,6 @@ from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
 from ..localizer import FrameInput, FrameRejected, Localizer
-from ..workers import FrameStale
 from ..sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
@@ -240,25 +239,18 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                 mailbox.close()
 
         task = asyncio.create_task(reader())
-        stale = 0  # frames dropped for their age since the last answer (already counted in session.dropped)
         try:
             while True:
                 frame = await mailbox.get()
                 if frame is None:
                     break
-                replaced = mailbox.take_dropped()
-                if replaced:
-                    session.dropped += replaced
-                    metrics.dropped.labels(session.map_id).inc(replaced)
-                dropped, stale = replaced + stale, 0
+                dropped = mailbox.take_dropped()
+                if dropped:
+                    session.dropped += dropped
+                    metrics.dropped.labels(session.map_id).inc(dropped)
                 try:
-                    answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped,
-                                                          superseded=lambda: bool(mailbox.frames))
+                    answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
                     yield pb.LocalizeResponse(match=_match(answer))
-                except FrameStale:
-                    stale = dropped + 1  # reported with the next answer
-                    session.dropped += 1
-                    metrics.dropped.labels(session.map_id).inc()
                 except FrameRejected as exc:
                     log.info("frame rejected: %s", exc.message, extra=ids)
                     yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message,
