@@ -139,6 +139,7 @@ class ProcessTechniquePool(_Admission):
         self._workers: list[_WorkerProcess] = []
         self._next_id = 0
         self._closed = False
+        self._starting: asyncio.Lock | None = None
         self.restarts = 0
 
     # -- workers ---------------------------------------------------------------------------------
@@ -205,9 +206,9 @@ class ProcessTechniquePool(_Admission):
 
         if self._closed:
             raise RuntimeError(f"{self.name}: the worker pool is shut down")
-        if not self._workers:
-            await self.start()
         if worker is None:
+            if not self._workers:
+                await self.start()
             live = [w for w in self._workers if w.alive]
             if not live:
                 raise WorkerDied(f"{self.name}: no live worker process (being replaced)")
@@ -240,11 +241,15 @@ class ProcessTechniquePool(_Admission):
             self._release(ms)
 
     async def start(self) -> None:
-        """Spawn every worker now and wait until each has imported the engine."""
-        if self._workers:
-            return
-        self._workers = [await self._spawn() for _ in range(self._n_workers)]
-        await asyncio.gather(*(self._request(w, "ready") for w in self._workers))
+        """Spawn every worker now and wait until each has imported the engine (once)."""
+        if self._starting is None:
+            self._starting = asyncio.Lock()
+        async with self._starting:
+            if self._workers:
+                return
+            workers = [await self._spawn() for _ in range(self._n_workers)]
+            await asyncio.gather(*(self._request(w, "ready") for w in workers))
+            self._workers = workers
 
     async def warm(self, map_id: str, version: int) -> None:
         """Load the version in every worker and seed the cost."""
