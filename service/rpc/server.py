@@ -180,7 +180,7 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
     def __init__(self, localizer: Localizer, mailbox_depth: int = 1, max_frame_age_ms: float = 0.0):
         self.localizer = localizer
         self.mailbox_depth = mailbox_depth
-        self.max_frame_age_s = max_frame_age_ms / 1e3  # streams only: a unary call has no newer frame
+        self.max_frame_age_s = max_frame_age_ms / 1e3  # streams only: a unary call's frame is answered however late
         self.draining = asyncio.Event()
         self._streams: set[Mailbox] = set()
 
@@ -252,7 +252,9 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
                     yield pb.LocalizeResponse(match=_match(answer))
                 except FrameRejected as exc:
-                    log.info("frame rejected: %s", exc.message, extra=ids)
+                    # STALE comes in bursts under overload: not a line per frame at the default level
+                    log.log(logging.DEBUG if exc.code == "STALE" else logging.INFO, "frame rejected: %s",
+                            exc.message, extra=ids)
                     yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message,
                                                                   dropped_before=dropped))
             if protocol_error:
