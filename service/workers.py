@@ -260,19 +260,30 @@ class ProcessTechniquePool(_Admission):
         if self.cost_ms is None and costs:
             self.cost_ms = float(np.median(costs))
 
-    def shutdown(self) -> None:
-        """Close every worker's socket (a worker exits at EOF) and reap the processes."""
+    def shutdown(self) -> list[int | None]:
+        """Shut every worker's socket (a worker exits at EOF) and reap the processes; returns their
+        exit codes (0: exited by itself; negative: killed after 5 s)."""
+        import socket
+
         self._closed = True
         for w in self._workers:
-            w.writer.close()
             if w.read_task is not None:
                 w.read_task.cancel()
+            sock = w.writer.get_extra_info("socket")
+            try:  # now: closing the transport would only take effect on the event loop's next turn
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass  # already closed (the worker died)
+            w.writer.close()
+        codes = []
         for w in self._workers:
             w.proc.join(timeout=5)
             if w.proc.is_alive():
                 w.proc.kill()
                 w.proc.join(timeout=5)
+            codes.append(w.proc.exitcode)
         self._workers = []
+        return codes
 
 
 class WorkerPools:

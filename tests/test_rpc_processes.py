@@ -111,11 +111,12 @@ def test_a_worker_process_scores_as_in_process_and_refuses_a_stale_frame(trained
             scores = [await pool.run_frame("route", 1, FrameInput(i, encoded=f)) for i, f in enumerate(frames)]
             with pytest.raises(FrameStale, match="past its deadline"):
                 await pool.run_frame("route", 1, FrameInput(9, encoded=frames[0], deadline=time.perf_counter() - 1e-3))
-            return scores, pool.runs
+            return scores, pool.runs, pool.shutdown()
         finally:
             pool.shutdown()
 
-    scores, runs = asyncio.run(scenario())
+    scores, runs, exit_codes = asyncio.run(scenario())
+    assert exit_codes == [0]  # the worker left by itself when its socket closed, not killed
     import cv2
 
     for f, s in zip(frames, scores):
