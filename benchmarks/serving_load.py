@@ -531,8 +531,12 @@ def summarise(name: str, rate: float, outs: list[dict], server_cpu_s: float, act
     reconnects = [c for r in robots for c in r["connects"][1:]]
     breaks = [b for r in robots for b in r["breaks"]]
     codes: dict[str, int] = {}
+    details: dict[str, int] = {}  # "CODE: details" of breaks other than the expected UNAVAILABLE
     for b in breaks:
         codes[b["code"]] = codes.get(b["code"], 0) + 1
+        if b["code"] != "UNAVAILABLE":
+            key = f"{b['code']}: {b['details']}"[:300]
+            details[key] = details.get(key, 0) + 1
     open_failures: dict[str, int] = {}
     for r in robots:
         for k, v in r["open_failures"].items():
@@ -551,7 +555,8 @@ def summarise(name: str, rate: float, outs: list[dict], server_cpu_s: float, act
         "rtt_ms": {"p50": pct(rtt, 50), "p90": pct(rtt, 90), "p99": pct(rtt, 99), "max": max(rtt) if rtt else None},
         "checks": {"duplicates": total("duplicates"), "out_of_order": total("out_of_order"),
                    "unknown_seq": total("unknown_seq"), "gap_mismatches": total("gap_mismatches"),
-                   "stream_breaks": len(breaks), "break_codes": codes, "open_failures": open_failures,
+                   "stream_breaks": len(breaks), "break_codes": codes, "unexpected_break_details": details,
+                   "open_failures": open_failures,
                    "robot_failures": [f for o in outs for f in o["failures"]]},
         "connects": len(connects), "reconnects": len(reconnects),
         "skipped_while_disconnected": total("skipped_disconnected"),
@@ -786,6 +791,8 @@ def print_phase(s: dict) -> None:
           f"{c['gap_mismatches']}, unknown seq {c['unknown_seq']}, stream breaks {c['stream_breaks']} "
           f"{c['break_codes'] or ''}, open failures {c['open_failures'] or 0}"
           f"{', robot failures ' + str(c['robot_failures']) if c['robot_failures'] else ''}")
+    for detail, n in c["unexpected_break_details"].items():
+        print(f"  break       {n} x {detail}")
     print(f"  sessions    connects {s['connects']}, reconnects {s['reconnects']}, map versions {s['map_versions']}")
     if "resume" in s:
         r = s["resume"]
