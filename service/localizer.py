@@ -1,7 +1,8 @@
 """The per-frame localization pipeline, independent of the transport (gRPC today).
 
-One frame: decode once (size- and pixel-checked before decoding), ask the robot's A-MuSIC session which
-techniques it wants, score the decoded image with exactly those techniques on their worker pools, feed
+One frame: ask the robot's A-MuSIC session which techniques it wants, decode the frame once (size- and
+pixel-checked before decoding; shared by the wanted techniques of this process, or inside the job of
+the only one, or in each worker process), score it with exactly those techniques on their pools, feed
 the vectors to the session (thesis ch. 5.1.3), answer with the match. Only the wanted techniques run,
 so A-MuSIC's saving is real here, not only in evaluation. Measured technique costs feed the sessions'
 latency budgets. A streamed frame carries a deadline (``max_frame_age_ms`` after it arrived): a
@@ -135,21 +136,27 @@ class Localizer:
             check_deadline("frame", frame.deadline)
         except FrameStale:
             raise stale() from None
-        image = None  # decoded here unless every technique of the map decodes in its worker processes
-        try:
-            if not all(self.pools.remote(name) for name in loaded.techniques):
-                image = await loop.run_in_executor(self.pools.decode, decode_frame, frame, self.max_frame_bytes,
-                                                   self.max_frame_pixels)
-        except FrameRejected:
-            self.metrics.frames.labels(map_label, "rejected").inc()
-            raise
         async with session.busy:  # a session's frames go through its sequence state one at a time
             wanted = list(session.method.wanted())
+            # Two or more techniques in this process share one decode; a single one decodes in its
+            # own job (one hop, and a frame that went stale in its queue is never decoded); worker
+            # processes decode for themselves.
+            image = None
+            if sum(not self.pools.remote(name) for name in wanted) >= 2:
+                try:
+                    check_deadline("frame", frame.deadline)
+                    image = await loop.run_in_executor(self.pools.decode, decode_frame, frame,
+                                                       self.max_frame_bytes, self.max_frame_pixels)
+                except FrameStale:
+                    raise stale() from None
+                except FrameRejected:
+                    self.metrics.frames.labels(map_label, "rejected").inc()
+                    raise
             outputs = await self._score_all(wanted, loaded, image, frame)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
                 raise stale()
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
-            if rejected is not None:  # a worker process found the frame unusable: nothing is stepped
+            if rejected is not None:  # the technique's own decode found the frame unusable: nothing is stepped
                 self.metrics.frames.labels(map_label, "rejected").inc()
                 raise rejected
             vectors = dict(zip(wanted, outputs))
@@ -187,9 +194,12 @@ class Localizer:
             if self.pools.remote(name):
                 return await pool.run_frame(loaded.map, loaded.version, frame)
             technique = loaded.techniques[name]
+            if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
+                return await pool.run(technique.score, deadline=frame.deadline, prepare=lambda: decode_frame(
+                    frame, self.max_frame_bytes, self.max_frame_pixels))
             return await pool.run(lambda: technique.score(image), deadline=frame.deadline)
         except (FrameRejected, FrameStale):
-            raise  # the frame's fault (found by a worker process) or its age, not the technique's
+            raise  # the frame's fault (found when decoding it) or its age, not the technique's
         except Exception:
             self.metrics.technique_failures.labels(name).inc()
             raise

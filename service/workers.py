@@ -77,17 +77,19 @@ class TechniquePool(_Admission):
         super().__init__(name, queue_limit, initial_cost_ms)
         self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
 
-    async def run(self, fn: Callable[[], np.ndarray], deadline: float | None = None) -> np.ndarray:
-        """``fn()`` on a worker thread; :class:`FrameStale` without running it if the thread only
-        gets to it after ``deadline``."""
+    async def run(self, fn: Callable, deadline: float | None = None, prepare: Callable | None = None) -> np.ndarray:
+        """``fn()`` on a worker thread, or ``fn(prepare())`` with ``prepare`` (a decode) run first and
+        not counted in the measured cost; :class:`FrameStale` without running either if the thread
+        only gets to it after ``deadline``."""
         self._admit()
         loop = asyncio.get_running_loop()
         ms: float | None = None
 
         def timed():
             check_deadline(self.name, deadline)
+            args = (prepare(),) if prepare is not None else ()
             t0 = time.perf_counter()
-            out = fn()
+            out = fn(*args)
             return out, (time.perf_counter() - t0) * 1e3
 
         try:
