@@ -53,8 +53,8 @@ def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> No
             reply = (req_id, False, exc)
         try:
             data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception as exc:  # an exception that does not pickle goes back as its text
-            data = pickle.dumps((req_id, False, RuntimeError(f"{type(exc).__name__}: {reply[2]!r}")))
+        except Exception:  # a value or exception that does not pickle goes back as its text
+            data = pickle.dumps((req_id, False, RuntimeError(f"{type(reply[2]).__name__}: {reply[2]}")))
         try:
             conn.send_bytes(data)
         except OSError:

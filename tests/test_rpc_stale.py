@@ -98,3 +98,13 @@ def test_the_same_wait_without_a_limit_is_answered_late(stale_server, tmp_path):
                 late = s.localize(srv.frames[1])
                 blocker.result(10)
     assert "place_index" in late and late["latency_ms"] >= 400, late
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "soon"])
+def test_a_bad_max_frame_age_flag_is_refused(value, capsys):
+    from service.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["serve", "--max-frame-age-ms", value])
+    assert exit_info.value.code == 2
+    assert "--max-frame-age-ms" in capsys.readouterr().err
