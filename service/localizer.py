@@ -152,7 +152,8 @@ class Localizer:
                 except FrameRejected:
                     self.metrics.frames.labels(map_label, "rejected").inc()
                     raise
-            outputs = await self._score_all(wanted, loaded, image, frame)
+            outputs = await asyncio.gather(*(self._score(name, loaded, image, frame) for name in wanted),
+                                           return_exceptions=True)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
                 raise stale()
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
@@ -181,11 +182,6 @@ class Localizer:
         self.metrics.frames.labels(map_label, "answered").inc()
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer
-
-    async def _score_all(self, wanted: list[str], loaded, image, frame: FrameInput) -> list:
-        """Each wanted technique's vector, or the exception it raised, in ``wanted`` order."""
-        return await asyncio.gather(*(self._score(name, loaded, image, frame) for name in wanted),
-                                    return_exceptions=True)
 
     async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
         t0 = time.perf_counter()

@@ -13,7 +13,11 @@ sessions' latency budgets use (thesis ch. 5.4: cost-aware technique selection).
 from __future__ import annotations
 
 import asyncio
+import multiprocessing
 import os
+import pickle
+import socket
+import struct
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -141,14 +145,11 @@ class ProcessTechniquePool(_Admission):
         self._workers: list[_WorkerProcess] = []
         self._next_id = 0
         self._closed = False
-        self._starting: asyncio.Lock | None = None
+        self._starting = asyncio.Lock()  # start() runs once however many callers race it
         self.restarts = 0
 
     # -- workers ---------------------------------------------------------------------------------
     async def _spawn(self) -> _WorkerProcess:
-        import multiprocessing
-        import socket
-
         from . import score_worker
 
         ctx = multiprocessing.get_context("spawn")
@@ -166,9 +167,6 @@ class ProcessTechniquePool(_Admission):
         return worker
 
     async def _read_answers(self, worker: _WorkerProcess) -> None:
-        import pickle
-        import struct
-
         try:
             while True:
                 (size,) = struct.unpack("!i", await worker.reader.readexactly(4))
@@ -203,9 +201,6 @@ class ProcessTechniquePool(_Admission):
         return [w.proc.pid for w in self._workers if w.alive]
 
     async def _request(self, worker: _WorkerProcess | None, op: str, *args):
-        import pickle
-        import struct
-
         if self._closed:
             raise RuntimeError(f"{self.name}: the worker pool is shut down")
         if worker is None:
@@ -244,8 +239,6 @@ class ProcessTechniquePool(_Admission):
 
     async def start(self) -> None:
         """Spawn every worker now and wait until each has imported the engine (once)."""
-        if self._starting is None:
-            self._starting = asyncio.Lock()
         async with self._starting:
             if self._workers:
                 return
@@ -265,8 +258,6 @@ class ProcessTechniquePool(_Admission):
     def shutdown(self) -> list[int | None]:
         """Shut every worker's socket (a worker exits at EOF) and reap the processes; returns their
         exit codes (0: exited by itself; negative: killed after 5 s)."""
-        import socket
-
         self._closed = True
         for w in self._workers:
             if w.read_task is not None:

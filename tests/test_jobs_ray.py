@@ -164,6 +164,14 @@ def wait_epochs(queue: JobQueue, job_id: int, timeout: float = 90):
     raise AssertionError(f"job {job_id} never trained an epoch on Ray: {job.message}")
 
 
+def start_training_on_ray(queue: JobQueue, params: dict) -> int:
+    """Submit a training of version 1 and wait until both of its Ray tasks run; returns the job id."""
+    job_id = submit_train(queue, 1, params)
+    wait_epochs(queue, job_id)
+    wait_until(lambda: len(slice_task_pids()) == 2, 10, "the two training tasks are not running")
+    return job_id
+
+
 def slice_task_pids() -> set[int]:
     """Processes of this host running a Ray training task (their title is ``ray::train_slice``)."""
     pids = set()
@@ -249,9 +257,7 @@ def test_ray_cancel_stops_the_tasks_between_epochs(ray_cluster, jobs_db):
     executor = ray_executor(data, url, ray_cluster)
     executor.start()
     try:
-        job_id = submit_train(queue, 1, ENDLESS)
-        wait_epochs(queue, job_id)
-        wait_until(lambda: len(slice_task_pids()) == 2, 10, "the two training tasks are not running")
+        job_id = start_training_on_ray(queue, ENDLESS)
         t0 = time.monotonic()
         queue.cancel(job_id)
         job = wait_status(queue, job_id)
@@ -276,9 +282,7 @@ def test_ray_recovery_dead_task_is_rerun_dead_driver_is_requeued(ray_cluster, jo
     executor = ray_executor(data, url, ray_cluster)
     executor.start()
     try:
-        job_id = submit_train(queue, 1, params)
-        wait_epochs(queue, job_id)
-        wait_until(lambda: len(slice_task_pids()) == 2, 10, "the two training tasks are not running")
+        job_id = start_training_on_ray(queue, params)
         first = slice_task_pids()
         os.kill(min(first), signal.SIGKILL)
         wait_until(lambda: slice_task_pids() - first, 30, "Ray did not rerun the killed task")
