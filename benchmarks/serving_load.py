@@ -720,8 +720,8 @@ def frame_costs(data_dir: Path, version: int, jpegs: list[bytes], repeats: int, 
     import torch
 
     from service.config import Settings
-    from service.localizer import FrameInput, decode_frame
-    from service.sessions import SessionOptions, new_method
+    from service.serving.frames import FrameInput, decode_frame
+    from service.serving.sessions import SessionOptions, new_method
     from service.store import ModelsStore
     from service.vpr import _kernels
 

@@ -7,10 +7,10 @@ the same run, on the same map and frames:
 
 - ``ProcessPoolExecutor`` (the standard library: a feeder thread pickles each call into a pipe, a
   manager thread reads results and wakes the event loop; what the server used before);
-- :class:`service.workers.ProcessTechniquePool` (the event loop writes and reads each worker's
+- :class:`service.serving.pools.ProcessTechniquePool` (the event loop writes and reads each worker's
   socket itself).
 
-Both run the same function in the worker (``score_worker.score``: decode a 640x480 colour JPEG and
+Both run the same function in the worker (``technique_process.score``: decode a 640x480 colour JPEG and
 score it with RegionDrosoNet on a map of ``--places`` places), ``--concurrency`` frames in flight on 2
 workers. Reported: the server process's CPU per frame (``getrusage(RUSAGE_SELF)``: the event loop and
 its threads, not the workers), frames per second, and the ratio. Results go to
@@ -85,14 +85,14 @@ async def drive(submit, jpegs: list[bytes], n: int, concurrency: int) -> dict:
 
 
 async def run_ppe(data_dir: str, jpegs, n, concurrency, workers) -> dict:
-    from service import score_worker
+    from service.serving import technique_process
 
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=score_worker.init, initargs=(data_dir, 10 << 20, 40_000_000))
+                             initializer=technique_process.init, initargs=(data_dir, 10 << 20, 40_000_000))
     loop = asyncio.get_running_loop()
 
     async def submit(i, data):
-        await loop.run_in_executor(ex, score_worker.score, "ipc", 1, TECH, i, data, None)
+        await loop.run_in_executor(ex, technique_process.score, "ipc", 1, TECH, i, data, None)
 
     try:
         return await drive(submit, jpegs, n, concurrency)
@@ -101,8 +101,8 @@ async def run_ppe(data_dir: str, jpegs, n, concurrency, workers) -> dict:
 
 
 async def run_pool(data_dir: str, jpegs, n, concurrency, workers) -> dict:
-    from service.localizer import FrameInput
-    from service.workers import ProcessTechniquePool
+    from service.serving.frames import FrameInput
+    from service.serving.pools import ProcessTechniquePool
 
     pool = ProcessTechniquePool(TECH, workers, 10 * concurrency, data_dir, 10 << 20, 40_000_000)
     await pool.start()

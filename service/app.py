@@ -12,10 +12,10 @@ import signal
 from pathlib import Path
 
 from .config import Settings
-from .localizer import Localizer
 from .metrics import Metrics
-from .sessions import SessionRegistry
-from .workers import WorkerPools
+from .serving.localizer import Localizer
+from .serving.pools import WorkerPools
+from .serving.sessions import SessionRegistry
 
 log = logging.getLogger("vprloc")
 
@@ -87,6 +87,7 @@ class ServiceContext:
         import uvicorn
 
         from .api import create_app
+        from .web import mount_dashboard
         from .rpc.server import GrpcServer
 
         s = self.settings
@@ -94,7 +95,9 @@ class ServiceContext:
         self.grpc = GrpcServer(s, self.localizer, verify=self.verify_key, scope_allows=self.scope_allows,
                                maps=self.store.list_maps)
         self.grpc_port = await self.grpc.start(s.host, s.grpc_port if grpc_port is None else grpc_port)
-        config = uvicorn.Config(create_app(self), host=s.host, port=s.http_port if http_port is None else http_port,
+        app = create_app(self)
+        mount_dashboard(app, self)
+        config = uvicorn.Config(app, host=s.host, port=s.http_port if http_port is None else http_port,
                                 log_level="warning", lifespan="off")
         self.http = uvicorn.Server(config)
         self._http_task = asyncio.create_task(self.http.serve())

@@ -39,6 +39,7 @@ from sqlalchemy.orm import Session
 from service.db.models import ApiKey, Scope, utcnow
 
 __all__ = [
+    "AUTH_DISABLED",
     "KEY_PREFIX",
     "KeyStore",
     "Principal",
@@ -130,6 +131,10 @@ class Principal:
     def allows(self, required: Scope | str) -> bool:
         """Whether this principal's scope covers ``required``."""
         return scope_allows(self.scope, required)
+
+
+#: The principal of every request when auth is off (``--no-auth``, local experiments only).
+AUTH_DISABLED = Principal(key_id=0, prefix="", scope=Scope.ADMIN, name="auth disabled")
 
 
 class KeyStore:

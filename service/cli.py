@@ -21,32 +21,6 @@ class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def split_methods(text: str) -> list[str]:
-    """Split ``a,music(b,c),d`` at top-level commas only."""
-    out, depth, cur = [], 0, []
-    for ch in text:
-        if ch == "(":
-            depth += 1
-        elif ch == ")":
-            depth -= 1
-            if depth < 0:
-                raise CLIError(f"unbalanced ')' in --methods '{text}'")
-        if ch == "," and depth == 0:
-            out.append("".join(cur).strip())
-            cur = []
-        else:
-            cur.append(ch)
-    if depth != 0:
-        raise CLIError(f"unbalanced '(' in --methods '{text}'")
-    out.append("".join(cur).strip())
-    methods = [m for m in out if m]
-    if not methods:
-        raise CLIError("--methods is empty")
-    if len(set(methods)) != len(methods):
-        raise CLIError(f"--methods lists a method twice: '{text}'")
-    return methods
-
-
 class Reporter:
     """Progress lines on stderr, at most a few per second per source."""
 
@@ -120,13 +94,14 @@ def _print_table(results: dict, out=sys.stdout) -> None:
 def cmd_eval(args) -> int:
     from .vpr import evaluation
     from .vpr.sequence.spec import parse as parse_method
+    from .vpr.sequence.spec import split_methods
 
-    methods = split_methods(args.methods)
-    for m in methods:
-        try:
+    try:
+        methods = split_methods(args.methods)
+        for m in methods:
             parse_method(m)
-        except ValueError as exc:
-            raise CLIError(str(exc)) from exc
+    except ValueError as exc:
+        raise CLIError(f"--methods: {exc}") from exc
     say = Reporter(args.quiet)
     if args.http or args.map:
         return _eval_over_http(args, methods, say)

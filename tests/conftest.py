@@ -5,18 +5,9 @@ from pathlib import Path
 
 import pytest
 
-pytest_plugins = ["tests.db_fixtures"]
+from tests.support import shared_data
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(__import__("os").environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data"))
-
-
-def shared_data(*parts: str) -> Path:
-    """Path under ../shared/data, or skip the test with a clear reason when it is absent."""
-    path = SHARED_DATA.joinpath(*parts)
-    if not path.exists():
-        pytest.skip(f"real data not available: {path} is missing (tests read ../shared/data in place)")
-    return path
+pytest_plugins = ["tests.support.db"]
 
 
 @pytest.fixture

@@ -24,7 +24,7 @@ from service.auth import (
 from service.db import ApiKey, make_engine, migrate, session_factory
 
 # The database fixtures (sqlite_url, postgres_url, database_url, ...); harmless if conftest loads them too.
-pytest_plugins = ["tests.db_fixtures"]
+pytest_plugins = ["tests.support.db"]
 
 
 class FakeClock:

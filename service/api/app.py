@@ -32,7 +32,8 @@ STORE_ERROR_STATUS: dict[type[StoreError], int] = {
 
 
 def create_app(ctx) -> FastAPI:
-    """The HTTP API over ``ctx`` (upload limits from ``ctx.upload_limits`` or ``VPRLOC_UPLOAD_*``)."""
+    """The HTTP API over ``ctx`` (upload limits from ``ctx.upload_limits`` or ``VPRLOC_UPLOAD_*``).
+    The server adds the web dashboard to it (:func:`service.web.mount_dashboard`)."""
     app = FastAPI(title="vprloc", version="0.1.0",
                   description="Visual place recognition localization service: maps, training and evaluation "
                               "jobs, robot sessions. Every route but the health probes needs "
@@ -54,7 +55,4 @@ def create_app(ctx) -> FastAPI:
     app.include_router(health.router)
     for router in (maps.router, jobs.router, evaluations.router, sessions.router):
         app.include_router(router, prefix=API_PREFIX)
-    from ..web import mount_dashboard
-
-    mount_dashboard(app, ctx)
     return app

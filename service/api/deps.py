@@ -14,16 +14,13 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
-from ..auth import Principal
+from ..auth import AUTH_DISABLED, Principal
 from ..db.models import Scope
 
 if TYPE_CHECKING:
     from ..app import ServiceContext
 
 bearer = HTTPBearer(auto_error=False, description="an API key: `authorization: Bearer vprloc_...`")
-
-#: The principal of every request when auth is off.
-AUTH_DISABLED = Principal(key_id=0, prefix="", scope=Scope.ADMIN, name="auth disabled")
 
 
 def get_ctx(request: Request) -> ServiceContext:

@@ -11,8 +11,28 @@
 * :mod:`service.jobs.tasks` — what a training and an evaluation do;
 * :mod:`service.jobs.catalog` — the ``maps``/``map_versions`` rows kept in step with the store.
 """
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+from ..db.models import Job
 from .config import ExecutorSettings
-from .executor import LocalExecutor, make_executor
+from .executor import LocalExecutor
 from .queue import JobQueue
+
+
+def make_executor(database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
+                  on_finished: Callable[[Job], None] | None = None) -> LocalExecutor:
+    """The executor the settings ask for: :class:`LocalExecutor`, or the Ray executor when
+    ``settings.resolved_executor`` is ``ray`` (``--executor ray``, ``VPRLOC_JOBS_EXECUTOR=ray`` or
+    ``RAY_ADDRESS`` set without ``VPRLOC_JOBS_EXECUTOR=local``)."""
+    settings = settings or ExecutorSettings()
+    if settings.resolved_executor == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(database_url, data_dir, settings, on_finished)
+    return LocalExecutor(database_url, data_dir, settings, on_finished)
+
 
 __all__ = ["ExecutorSettings", "JobQueue", "LocalExecutor", "make_executor"]

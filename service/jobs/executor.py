@@ -246,19 +246,6 @@ class LocalExecutor:
                 self._mirror(dict(job.params))
 
 
-def make_executor(database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
-                  on_finished: Callable[[Job], None] | None = None) -> LocalExecutor:
-    """The executor the settings ask for: :class:`LocalExecutor`, or the Ray executor when
-    ``settings.resolved_executor`` is ``ray`` (``--executor ray``, ``VPRLOC_JOBS_EXECUTOR=ray`` or
-    ``RAY_ADDRESS`` set without ``VPRLOC_JOBS_EXECUTOR=local``)."""
-    settings = settings or ExecutorSettings()
-    if settings.resolved_executor == "ray":
-        from .ray_executor import RayExecutor
-
-        return RayExecutor(database_url, data_dir, settings, on_finished)
-    return LocalExecutor(database_url, data_dir, settings, on_finished)
-
-
 def queue_depth(sessions: sessionmaker[Session]) -> int:
     """Jobs waiting to be claimed (for metrics and the readiness report)."""
     from sqlalchemy import func, select

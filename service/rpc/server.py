@@ -1,4 +1,4 @@
-"""The gRPC server: a thin ``vprloc.v1.Localization`` servicer over :class:`service.localizer.Localizer`.
+"""The gRPC server: a thin ``vprloc.v1.Localization`` servicer over :class:`service.serving.localizer.Localizer`.
 
 - **Auth** (:class:`AuthInterceptor`): ``authorization: Bearer <key>`` metadata is checked before a
   handler runs (so a stream reads nothing without a valid key); robot scope or higher. Health checks
@@ -32,8 +32,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
-from ..localizer import FrameInput, FrameRejected, Localizer
-from ..sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
+from ..serving.frames import FrameInput, FrameRejected
+from ..serving.localizer import Localizer
+from ..serving.sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 

@@ -21,7 +21,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from ..auth import Principal
+from ..auth import AUTH_DISABLED, Principal
 from ..db.models import Scope
 from .auth import COOKIE, CookieBearer, WebSessions
 
@@ -209,8 +209,6 @@ def mount_dashboard(app: FastAPI, ctx) -> None:
 
     def viewer_of(request: Request) -> Viewer:
         if not auth_on:
-            from ..api.deps import AUTH_DISABLED
-
             viewer = Viewer(AUTH_DISABLED, None, client)
         else:
             key = sessions.key_of(request.cookies.get(COOKIE))

@@ -18,13 +18,14 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from ...cli import CLIError, split_methods
 from ...db.models import Evaluation, Job, JobKind, Scope, utcnow
 from ...jobs import catalog, tasks
 from ...jobs.queue import JobQueue
 from ...vpr.datasets import list_images
 from ...vpr.evaluation import techniques_of
 from ...vpr.metrics import GroundTruth
+from ...vpr.sequence.spec import parse as parse_method
+from ...vpr.sequence.spec import split_methods
 from ...vpr.techniques import TECHNIQUE_NAMES
 from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
@@ -42,14 +43,12 @@ PLOTS = {"pr": tasks.PR_PLOT, "selection": tasks.SELECTION_PLOT}
 
 def parse_methods(text: str) -> list[str]:
     """``vprloc eval``'s --methods, checked: known syntax and live techniques only."""
-    from ...vpr.sequence.spec import parse as parse_method
-
     try:
         methods = split_methods(text)
         for method in methods:
             parse_method(method)
         needed = techniques_of(methods)
-    except (CLIError, ValueError) as err:
+    except ValueError as err:
         raise UploadRejected(400, f"methods: {err}") from err
     unknown = [t for t in needed if t not in TECHNIQUE_NAMES or t == "cnn"]
     if unknown:

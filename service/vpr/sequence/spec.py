@@ -93,6 +93,34 @@ class MethodSpec:
         return f"{self.kind}({','.join(self.techniques)}{';' + opts if opts else ''})"
 
 
+def split_methods(text: str) -> list[str]:
+    """A comma-separated list of method strings, split at top-level commas only: ``a,music(b,c),d``
+    gives ``["a", "music(b,c)", "d"]``; ``ValueError`` for unbalanced parentheses, an empty list or
+    a method listed twice."""
+    out, depth, cur = [], 0, []
+    for ch in text:
+        if ch == "(":
+            depth += 1
+        elif ch == ")":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"unbalanced ')' in '{text}'")
+        if ch == "," and depth == 0:
+            out.append("".join(cur).strip())
+            cur = []
+        else:
+            cur.append(ch)
+    if depth != 0:
+        raise ValueError(f"unbalanced '(' in '{text}'")
+    out.append("".join(cur).strip())
+    methods = [m for m in out if m]
+    if not methods:
+        raise ValueError("no method given")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"a method is listed twice: '{text}'")
+    return methods
+
+
 def parse(text: str) -> MethodSpec:
     """Parse a method string (see the module docstring); ``ValueError`` on any problem."""
     if not isinstance(text, str):

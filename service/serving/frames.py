@@ -1,0 +1,87 @@
+"""The frame contract, at the bottom of the serving path: what a robot's frame is, how it is decoded
+and checked, and the errors and deadline that travel with it.
+
+A frame arrives either *encoded* (JPEG, PNG, ... bytes) or *raw* (8-bit grayscale pixels with their
+width and height). :func:`decode_frame` turns it into a grayscale ``uint8`` image or raises
+:class:`FrameRejected` with a machine-readable code (``EMPTY``, ``TOO_LARGE``, ``INVALID_SHAPE``,
+``INVALID_IMAGE``); the stream answers that frame with an error and goes on.
+
+A streamed frame carries a *deadline* (a ``time.perf_counter()`` instant, ``max_frame_age_ms`` after
+it arrived): a technique that only gets to it later does not start on it (:func:`check_deadline`
+raises :class:`FrameStale`), so under overload the frames that are answered stay fresh.
+
+Everything above this module (technique pools, worker processes, sessions, the localizer, gRPC)
+imports it; it imports only the algorithm library.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..vpr.images import ImageError, check_image, decode_image, to_gray
+
+
+class FrameRejected(Exception):
+    """A frame that cannot be used; the stream goes on. ``code`` is machine-readable."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+    def __reduce__(self):  # crosses the boundary of a technique worker process intact
+        return (FrameRejected, (self.code, self.message))
+
+
+class FrameStale(RuntimeError):
+    """The frame waited past its deadline before a technique could start on it: not scored."""
+
+
+def check_deadline(name: str, deadline: float | None) -> None:
+    """Raise :class:`FrameStale` if ``deadline`` (a ``time.perf_counter()`` instant; on Linux the
+    same monotonic clock in every process) has passed."""
+    if deadline is not None:
+        late = time.perf_counter() - deadline
+        if late > 0:
+            raise FrameStale(f"{name}: frame started {late * 1e3:.1f} ms past its deadline")
+
+
+@dataclass
+class FrameInput:
+    """One frame as it arrived: encoded bytes or raw pixels, with its arrival time and deadline."""
+
+    seq: int
+    encoded: bytes | None = None
+    raw: tuple[int, int, bytes] | None = None  # (width, height, data)
+    received: float = 0.0  # time.perf_counter() when the frame arrived
+    deadline: float | None = None  # time.perf_counter() after which no technique starts on it
+
+
+def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int) -> np.ndarray:
+    """The frame as a grayscale uint8 image, or :class:`FrameRejected`."""
+    if frame.raw is not None:
+        width, height, data = frame.raw
+        if width <= 0 or height <= 0:
+            raise FrameRejected("INVALID_SHAPE", f"raw frame has shape {width}x{height}")
+        if width * height > max_pixels:
+            raise FrameRejected("TOO_LARGE", f"{width}x{height} exceeds the limit of {max_pixels} pixels")
+        if len(data) != width * height:
+            raise FrameRejected("INVALID_SHAPE",
+                                f"raw frame {width}x{height} needs {width * height} bytes, got {len(data)}")
+        image = np.frombuffer(data, dtype=np.uint8).reshape(height, width)
+        try:
+            return check_image(image, f"frame {frame.seq}")
+        except ImageError as exc:
+            raise FrameRejected("INVALID_IMAGE", str(exc)) from None
+    data = frame.encoded or b""
+    if not data:
+        raise FrameRejected("EMPTY", f"frame {frame.seq} has no image data")
+    if len(data) > max_bytes:
+        raise FrameRejected("TOO_LARGE", f"frame {frame.seq} is {len(data)} bytes (limit {max_bytes})")
+    try:
+        return to_gray(decode_image(data, what=f"frame {frame.seq}", max_pixels=max_pixels))
+    except ImageError as exc:
+        code = "TOO_LARGE" if "exceeds the limit" in str(exc) else "INVALID_IMAGE"
+        raise FrameRejected(code, str(exc)) from None

@@ -1,0 +1,153 @@
+"""The per-frame localization pipeline, independent of the transport (gRPC today).
+
+One frame: ask the robot's A-MuSIC session which techniques it wants, decode the frame once (size- and
+pixel-checked before decoding; shared by the wanted techniques of this process, or inside the job of
+the only one, or in each worker process), score it with exactly those techniques on their pools, feed
+the vectors to the session (thesis ch. 5.1.3), answer with the match. Only the wanted techniques run,
+so A-MuSIC's saving is real here, not only in evaluation. Measured technique costs feed the sessions'
+latency budgets. A streamed frame carries a deadline (``max_frame_age_ms`` after it arrived): a
+technique that only gets to it later does not score it (:class:`FrameStale`), and a frame that no
+technique scored in time gets a ``STALE`` error answer and is not stepped: under overload the frames
+that are answered stay fresh instead of every frame queueing behind the others (measured:
+``benchmarks/serving_load.py``).
+"""
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from ..metrics import Metrics
+from .frames import FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame
+from .pools import WorkerPools
+from .sessions import Session, SessionOptions, SessionRegistry
+
+
+class Localizer:
+    def __init__(self, registry, sessions: SessionRegistry, pools: WorkerPools, metrics: Metrics,
+                 max_frame_bytes: int, max_frame_pixels: int):
+        self.registry = registry
+        self.sessions = sessions
+        self.pools = pools
+        self.metrics = metrics
+        self.max_frame_bytes = max_frame_bytes
+        self.max_frame_pixels = max_frame_pixels
+        self._warmed: set[int] = set()
+
+    # -- sessions ------------------------------------------------------------------------------
+    async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
+                   reset: bool = False):
+        """Load the map version (lazily, off the event loop) and open or resume the robot's session."""
+        loop = asyncio.get_running_loop()
+        loaded = await loop.run_in_executor(None, self.registry.get, map_id, version or None)
+        if id(loaded) not in self._warmed:
+            await loop.run_in_executor(None, self._warm_up, loaded)
+            for name in loaded.techniques:
+                if self.pools.remote(name):  # its worker processes load the version and warm up
+                    await self.pools.pool(name).warm(loaded.map, loaded.version)
+        costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
+        session, resumed = self.sessions.open(
+            robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
+            reset=reset, costs=costs,
+        )
+        self.metrics.active_sessions.set(len(self.sessions))
+        return session, loaded, resumed
+
+    def _warm_up(self, loaded) -> None:
+        """Score one blank VGA frame with each technique of a newly loaded map version: compiled
+        kernels and caches are ready before the first robot frame, and the pools get a first cost
+        for the latency budgets. (The very first call in a process costs ~0.6 s.)"""
+        blank = np.full((480, 640), 128, dtype=np.uint8)
+        for name, technique in loaded.techniques.items():
+            if self.pools.remote(name):
+                continue  # warmed in its worker processes (open)
+            technique.score(blank)
+            t0 = time.perf_counter()
+            technique.score(blank)
+            self.pools.seed_cost(name, (time.perf_counter() - t0) * 1e3)
+        self._warmed.add(id(loaded))
+
+    # -- frames --------------------------------------------------------------------------------
+    async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
+        """Localize one frame; raises FrameRejected for a frame that cannot be used or (code ``STALE``)
+        that no technique could start on before its deadline."""
+        loop = asyncio.get_running_loop()
+        received = frame.received or time.perf_counter()
+        map_label = session.map_id
+
+        def stale() -> FrameRejected:
+            self.metrics.frames.labels(map_label, "stale").inc()
+            waited = (time.perf_counter() - received) * 1e3
+            return FrameRejected("STALE", f"frame {frame.seq} waited {waited:.0f} ms for the technique workers "
+                                          "(server overloaded); not localized")
+
+        try:
+            check_deadline("frame", frame.deadline)
+        except FrameStale:
+            raise stale() from None
+        async with session.busy:  # a session's frames go through its sequence state one at a time
+            wanted = list(session.method.wanted())
+            # Two or more techniques in this process share one decode; a single one decodes in its
+            # own job (one hop, and a frame that went stale in its queue is never decoded); worker
+            # processes decode for themselves.
+            image = None
+            if sum(not self.pools.remote(name) for name in wanted) >= 2:
+                try:
+                    check_deadline("frame", frame.deadline)
+                    image = await loop.run_in_executor(self.pools.decode, decode_frame, frame,
+                                                       self.max_frame_bytes, self.max_frame_pixels)
+                except FrameStale:
+                    raise stale() from None
+                except FrameRejected:
+                    self.metrics.frames.labels(map_label, "rejected").inc()
+                    raise
+            outputs = await asyncio.gather(*(self._score(name, loaded, image, frame) for name in wanted),
+                                           return_exceptions=True)
+            if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
+                raise stale()
+            rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
+            if rejected is not None:  # the technique's own decode found the frame unusable: nothing is stepped
+                self.metrics.frames.labels(map_label, "rejected").inc()
+                raise rejected
+            vectors = dict(zip(wanted, outputs))
+            if hasattr(session.method, "update_cost") and getattr(session.method, "budget_ms", None):
+                for name in wanted:
+                    cost = self.pools.pool(name).cost_ms
+                    if cost is not None:
+                        session.method.update_cost(name, cost)
+            with session.lock:
+                result = session.method.step(vectors)
+            latency_ms = (time.perf_counter() - received) * 1e3
+            names = loaded.place_names
+            answer = {
+                "seq": frame.seq, "place_index": int(result.match),
+                "place_name": names[result.match] if 0 <= result.match < len(names) else "",
+                "confidence": float(result.confidence) if np.isfinite(result.confidence) else float("-inf"),
+                "technique": result.technique, "active": list(result.active), "reselected": bool(result.reselected),
+                "reliable": bool(result.reliable), "latency_ms": latency_ms, "failed": list(result.failed),
+                "dropped_before": int(dropped_before),
+            }
+            session.record(answer)
+        self.metrics.frames.labels(map_label, "answered").inc()
+        self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
+        return answer
+
+    async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
+        t0 = time.perf_counter()
+        pool = self.pools.pool(name)
+        try:
+            if self.pools.remote(name):
+                return await pool.run_frame(loaded.map, loaded.version, frame)
+            technique = loaded.techniques[name]
+            if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
+                return await pool.run(technique.score, deadline=frame.deadline, prepare=lambda: decode_frame(
+                    frame, self.max_frame_bytes, self.max_frame_pixels))
+            return await pool.run(lambda: technique.score(image), deadline=frame.deadline)
+        except (FrameRejected, FrameStale):
+            raise  # the frame's fault (found when decoding it) or its age, not the technique's
+        except Exception:
+            self.metrics.technique_failures.labels(name).inc()
+            raise
+        finally:
+            self.metrics.technique_seconds.labels(name).observe(time.perf_counter() - t0)

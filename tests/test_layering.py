@@ -1,0 +1,54 @@
+"""The package's layers point one way: cli -> app -> api / rpc / web -> serving, jobs -> store, db -> vpr.
+
+Read from the import graph of ``service/`` (:mod:`scripts.import_graph`, lazy imports included), so a
+lower module importing a higher one fails here, however deep in a function the import sits.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+from tests.support import REPO
+
+_spec = importlib.util.spec_from_file_location("import_graph", REPO / "scripts" / "import_graph.py")
+import_graph = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(import_graph)
+
+#: Rank of each top-level part of the package: a module may import only parts of a lower rank (or its own).
+RANK = {
+    "vpr": 0,
+    "db": 1, "store": 1, "metrics": 1, "logs": 1, "plots": 1,
+    "config": 2, "auth": 2,
+    "jobs": 3, "serving": 3,
+    "rpc": 4, "api": 4, "web": 4,
+    "client": 5, "http_client": 5, "app": 5,
+    "demo": 6,
+    "cli": 7,
+}
+
+
+def _part(module: str) -> str:
+    return module.split(".")[1]
+
+
+def test_every_part_of_the_package_has_a_rank():
+    parts = {_part(m) for m in import_graph.graph()}
+    assert parts <= set(RANK), f"add {sorted(parts - set(RANK))} to RANK"
+
+
+def test_the_algorithm_library_imports_nothing_from_the_service():
+    edges = import_graph.graph(type_checking=True)
+    bad = [(m, t) for m, targets in edges.items() if _part(m) == "vpr" for t in targets if _part(t) != "vpr"]
+    assert bad == []
+
+
+def test_imports_point_down_the_layers():
+    edges = import_graph.graph()
+    upward = sorted((m, t) for m, targets in edges.items() for t in targets
+                    if _part(t) != _part(m) and RANK[_part(t)] >= RANK[_part(m)])
+    assert upward == [], "a module imports one of its own rank or higher: " + ", ".join(f"{m} -> {t}" for m, t in upward)
+
+
+def test_no_import_circle_outside_the_sequence_layer():
+    found = [c for c in import_graph.circles(import_graph.graph())
+             if not all(m.startswith("service.vpr.sequence.") for m in c)]
+    assert found == []

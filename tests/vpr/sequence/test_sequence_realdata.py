@@ -1,0 +1,95 @@
+"""The sequence layer on real technique outputs: corridor (VPR-Bench's precomputed HOG, CoHOG, CALC
+and NetVLAD similarity matrices, read in place from ../shared/data; skipped when absent).
+
+The same figures, and more configurations, are printed by ``benchmarks/sequence_corridor.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.vpr.metrics import GroundTruth, evaluate_similarity
+from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, build, from_matrices, replay
+from service.vpr.sequence.a_music import PRESETS as A_PRESETS
+
+pytestmark = pytest.mark.realdata
+
+TECHNIQUES = ("HOG", "CoHOG", "CALC", "NetVLAD")
+METRICS = ("recall_at_1", "auc_vprbench", "auc")
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    from tests.support import shared_data
+
+    root = shared_data("corridor")
+    mats = {t: np.load(root / "precomputed" / f"{t}.npy") for t in TECHNIQUES}
+    gt = GroundTruth.from_json(root / "ground_truth.json")
+    return mats, gt
+
+
+def _eval(method, mats, gt):
+    r = replay(method, from_matrices(mats), gt.n_queries)
+    return r, r.evaluate(gt)
+
+
+def test_sic_raises_every_technique_above_single_frame(corridor):
+    mats, gt = corridor
+    n = gt.n_references
+    for t in TECHNIQUES:
+        single = evaluate_similarity(mats[t], gt)
+        for kw in (dict(k=200, f=20, w=1), dict(k=200, f=25, w=1)):   # thesis, tuned
+            _, seq = _eval(SIC(t, n, **kw), mats, gt)
+            for key in METRICS:
+                assert seq[key] > single[key], (t, kw, key, seq[key], single[key])
+
+
+def test_music_at_least_as_good_as_the_best_sic(corridor):
+    mats, gt = corridor
+    n = gt.n_references
+    for kw in (dict(k=200, f=20, w=1), dict(k=200, f=25, w=1)):
+        best = {key: max(_eval(SIC(t, n, **kw), mats, gt)[1][key] for t in TECHNIQUES) for key in METRICS}
+        for rule in ("theta", "zmargin"):
+            _, m = _eval(MuSIC(TECHNIQUES, n, rule=rule, **kw), mats, gt)
+            for key in METRICS:
+                assert m[key] >= best[key] - 1e-12, (kw, rule, key)
+
+
+def test_a_music_saves_technique_runs(corridor):
+    mats, gt = corridor
+    n = gt.n_references
+    music_r, music = _eval(MuSIC(TECHNIQUES, n, k=200, f=25, w=1), mats, gt)
+    assert music_r.technique_runs == 4 * gt.n_queries
+    tuned_r, tuned = _eval(AMuSIC(TECHNIQUES, n, **A_PRESETS["tuned"]), mats, gt)
+    assert tuned_r.technique_runs <= 0.6 * music_r.technique_runs
+    for key in METRICS:
+        assert tuned[key] >= music[key] - 0.02
+    # the thesis's own configuration (Table 5.2) runs more on this short route: 111 frames against a
+    # 25-frame selection window with all four techniques
+    thesis_r, _ = _eval(build("a_music(HOG,CoHOG,CALC,NetVLAD;preset=thesis)", n), mats, gt)
+    assert thesis_r.technique_runs < music_r.technique_runs
+
+
+def test_baselines_beside_them(corridor):
+    mats, gt = corridor
+    n = gt.n_references
+    _, music = _eval(MuSIC(TECHNIQUES, n, k=200, f=25, w=1), mats, gt)
+    _, mpf = _eval(MPF(TECHNIQUES, n), mats, gt)
+    best_single = max(evaluate_similarity(mats[t], gt)["recall_at_1"] for t in TECHNIQUES)
+    assert mpf["recall_at_1"] > best_single
+    assert music["recall_at_1"] >= mpf["recall_at_1"]
+    for t in TECHNIQUES:
+        _, seq = _eval(SeqSLAM(t, n), mats, gt)
+        _, sic = _eval(SIC(t, n, k=200, f=20, w=1), mats, gt)
+        assert 0.0 <= seq["recall_at_1"] <= 1.0
+        assert sic["recall_at_1"] >= seq["recall_at_1"], t   # thesis Table 5.3's finding, here too
+
+
+def test_budget_on_real_costs(corridor):
+    mats, gt = corridor
+    costs = {"HOG": 13.5, "CoHOG": 133.8, "CALC": 53.5, "NetVLAD": 3069.7}  # VPR-Bench timings.json
+    a = AMuSIC(TECHNIQUES, gt.n_references, costs=costs, budget_ms=200.0, **A_PRESETS["tuned"])
+    r, m = _eval(a, mats, gt)
+    assert "NetVLAD" not in r.runs_per_technique or r.runs_per_technique["NetVLAD"] == 0
+    assert sum(costs[t] for t in a.active) <= 200.0
+    assert m["recall_at_1"] > 0.95

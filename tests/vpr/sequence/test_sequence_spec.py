@@ -1,0 +1,92 @@
+"""Method strings: parsing, building, and clear errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.vpr.sequence import (MPF, SIC, AMuSIC, MethodSpec, MuSIC, SeqSLAM, SingleFrame, build,
+                                  from_matrices, parse, replay)
+from tests.vpr.sequence.helpers import noisy_diagonal
+
+
+@pytest.mark.parametrize("text,kind,techniques,params", [
+    ("hog", "single", ("hog",), {}),
+    ("ap-gem-r101", "single", ("ap-gem-r101",), {}),
+    ("sic(hog)", "sic", ("hog",), {}),
+    ("sic(hog;K=50;F=10;W=0)", "sic", ("hog",), {"k": 50, "f": 10, "w": 0}),
+    ("sic(hog; k=50, refine=true, directions=both)", "sic", ("hog",),
+     {"k": 50, "refine": True, "directions": "both"}),
+    ("seqslam(sad)", "seqslam", ("sad",), {}),
+    ("seqslam(sad;ds=20;vmin=0.9)", "seqslam", ("sad",), {"ds": 20, "vmin": 0.9}),
+    ("music(hog,cohog,calc,netvlad)", "music", ("hog", "cohog", "calc", "netvlad"), {}),
+    ("music(hog, sad; rule=theta)", "music", ("hog", "sad"), {"rule": "theta"}),
+    ("a_music(hog,sad;budget_ms=12.5)", "a_music", ("hog", "sad"), {"budget_ms": 12.5}),
+    ("A_MUSIC(hog,sad;E=0.5;P=0.05;error=current)", "a_music", ("hog", "sad"),
+     {"e": 0.5, "p": 0.05, "error": "current"}),
+    ("a_music(hog,sad;preset=tuned;f=10)", "a_music", ("hog", "sad"), {"preset": "tuned", "f": 10}),
+    ("mpf(hog,sad;seq_len=10)", "mpf", ("hog", "sad"), {"seq_len": 10}),
+])
+def test_parse(text, kind, techniques, params):
+    spec = parse(text)
+    assert spec == MethodSpec(kind, techniques, params)
+    assert parse(str(spec)) == spec  # canonical form parses back
+
+
+@pytest.mark.parametrize("text,match", [
+    ("", "empty"),
+    ("foo(hog)", "unknown method 'foo'"),
+    ("sic(hog;q=1)", "unknown parameter 'q' for sic"),
+    ("seqslam(sad;K=5)", "unknown parameter 'k' for seqslam"),
+    ("mpf(a,b;rule=theta)", "unknown parameter 'rule' for mpf"),
+    ("sic(hog,sad)", "exactly one technique"),
+    ("seqslam()", "needs technique names"),
+    ("music(hog,,sad)", "needs technique names"),
+    ("music(hog,hog)", "duplicate"),
+    ("music(hog;rule=vote)", "bad value for rule"),
+    ("sic(hog;k=-3)", "bad value for k"),
+    ("sic(hog;k=abc)", "bad value for k"),
+    ("sic(hog;refine=maybe)", "bad value for refine"),
+    ("sic(hog;k)", "expected key=value"),
+    ("sic(hog;k=1;k=2)", "given twice"),
+    ("music", "is a method"),
+    ("sic(hog", "cannot parse"),
+    ("hog sad!", "bad technique name"),
+])
+def test_parse_errors(text, match):
+    with pytest.raises(ValueError, match=match):
+        parse(text)
+
+
+def test_build_every_kind():
+    assert isinstance(build("hog", 10), SingleFrame)
+    assert isinstance(build("sic(hog)", 10), SIC)
+    assert isinstance(build("music(a,b)", 10), MuSIC)
+    assert isinstance(build("a_music(a,b)", 10), AMuSIC)
+    assert isinstance(build("seqslam(sad)", 10), SeqSLAM)
+    assert isinstance(build("mpf(a,b)", 10), MPF)
+    m = build("sic(hog;f=7;w=2)", 50)
+    assert m.params["f"] == 7 and m.params["w"] == 2
+    a = build("a_music(a,b;preset=tuned;e=0.9)", 50)
+    assert (a.params["w"], a.E, a.params["rule"], a.error) == (1, 0.9, "zmargin", "current")
+    t = build("a_music(a,b;preset=thesis)", 50)
+    assert (t.params["w"], t.E, t.params["rule"], t.error) == (3, 0.7, "theta", "theta")
+    assert build("music(a,b;preset=thesis)", 50).params["f"] == 20
+    assert build("sic(a;preset=tuned)", 50).params["f"] == 25
+
+
+def test_build_budget_needs_costs():
+    with pytest.raises(ValueError, match="cost"):
+        build("a_music(a,b;budget_ms=5)", 10)
+    a = build("a_music(a,b;budget_ms=5)", 10, costs={"a": 1.0, "b": 9.0, "other": 3.0})
+    assert a.budget_ms == 5.0 and a.costs == {"a": 1.0, "b": 9.0}
+    with pytest.raises(ValueError, match="E must be"):
+        build("a_music(a,b;e=2)", 10)
+
+
+def test_built_methods_are_interchangeable():
+    mats = {"a": noisy_diagonal(60, 80, 0.5, seed=1), "b": noisy_diagonal(60, 80, 0.5, seed=2)}
+    for text in ("a", "sic(a)", "music(a,b)", "a_music(a,b;f=10)", "seqslam(a)", "mpf(a,b)"):
+        r = replay(build(text, 80), from_matrices(mats), 60)
+        assert r.matches.shape == (60,) and r.ranked.shape == (60, 10)
+        assert np.isfinite(r.confidences).all()
+        assert r.overhead_ms_per_query >= 0
