@@ -74,10 +74,11 @@ class ServiceContext:
         return self.keys.verify(token)
 
     def _job_finished(self, job) -> None:
-        """Executor hook: a map whose training succeeded swaps its new version in for new sessions."""
-        from .db.models import JobKind, JobStatus
+        """Executor hook: a map whose new version was trained swaps it in for new sessions."""
+        from .db.models import JobStatus
+        from .jobs.worker import KINDS
 
-        if job.kind == JobKind.TRAIN and job.status == JobStatus.SUCCEEDED:
+        if job.kind in KINDS and KINDS[job.kind].writes_version and job.status == JobStatus.SUCCEEDED:
             try:
                 self.registry.refresh(job.params["map"])
             except Exception:  # the registry records why; serving keeps the old version

@@ -12,6 +12,8 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from .vpr.techniques import DEFAULT_TECHNIQUES, TECHNIQUE_NAMES
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VPRLOC_", extra="ignore")
@@ -45,7 +47,8 @@ class Settings(BaseSettings):
     technique_processes: int = Field(2, ge=1, description="worker processes per technique in process_techniques")
     registry_capacity: int = Field(4, ge=1, description="map versions kept loaded (LRU)")
     version_watch_s: float = Field(5.0, gt=0, description="how often loaded maps are checked for a newer version")
-    default_techniques: Annotated[tuple[str, ...], NoDecode] = ("region_drosonet", "hog", "sad")  # env: a,b,c
+    default_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
+        DEFAULT_TECHNIQUES, description="what `map train` fits unless told otherwise (env: a,b,c)")
 
     # client side
     grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
@@ -59,11 +62,9 @@ class Settings(BaseSettings):
             return tuple(v.strip() for v in value.split(",") if v.strip())
         return value
 
-    @field_validator("process_techniques")
+    @field_validator("process_techniques", "default_techniques")
     @classmethod
     def _known_techniques(cls, value):
-        from .vpr.techniques import TECHNIQUE_NAMES
-
         unknown = [v for v in value if v not in TECHNIQUE_NAMES]
         if unknown:
             raise ValueError(f"unknown technique(s) {unknown}; known: {', '.join(TECHNIQUE_NAMES)}")

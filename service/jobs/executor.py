@@ -43,7 +43,7 @@ from ..store.models_store import ModelsStore, StoreError
 from . import catalog
 from .config import ExecutorSettings
 from .queue import JobQueue, executor_id, worker_id_of
-from .worker import EXIT_BACKEND_UNAVAILABLE, Backend, run_job
+from .worker import EXIT_BACKEND_UNAVAILABLE, KINDS, Backend, run_job
 
 log = logging.getLogger("vprloc.jobs")
 
@@ -213,7 +213,7 @@ class LocalExecutor:
 
     def _clean_store(self, run: _Running) -> None:
         """After a training worker stopped (killed or finished): recover its version, mirror it."""
-        if run.kind == JobKind.TRAIN:
+        if run.kind in KINDS and KINDS[run.kind].writes_version:
             self.store.recover()
             self._mirror(run.params)
 
@@ -242,7 +242,7 @@ class LocalExecutor:
         for item in recovered:
             log.warning("job %s: %s", item.job_id, item.reason)
             job = self.queue.get(item.job_id)
-            if job is not None and job.kind == JobKind.TRAIN:
+            if job is not None and job.kind in KINDS and KINDS[job.kind].writes_version:
                 self._mirror(dict(job.params))
 
 

@@ -226,15 +226,13 @@ class RayBackend(Backend):
         poll = min(0.5, max(0.05, settings.progress_interval_s))
         threads = settings.ray_task_threads or os.cpu_count() or 1  # as the local executor's training here
         self.trainer = RayNetTrainer(settings.ray_slices, settings.ray_task_retries, poll, threads)
+        self.fit = fit_with(self.trainer)
 
     def describe(self) -> str:
         import ray
 
         cpus = ray.cluster_resources().get("CPU", 0)
         return f"as a Ray driver of {self.address} ({cpus:g} CPUs)"
-
-    def train(self, store: ModelsStore, params: dict[str, Any], progress: tasks.Progress) -> dict[str, Any]:
-        return tasks.train(store, params, progress, fit=fit_with(self.trainer))
 
     def close(self) -> None:
         import ray

@@ -29,13 +29,14 @@ import threading
 import time
 import traceback
 from collections import deque
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ..db.engine import make_engine, session_factory
 from ..db.models import Evaluation, JobKind, JobStatus
-from ..store.models_store import ModelsStore, StoreError
+from ..store.models_store import FitFunction, ModelsStore, StoreError
 from . import catalog, tasks
 from .config import ExecutorSettings
 from .queue import JobQueue, worker_id_of
@@ -75,17 +76,61 @@ class Backend:
     def __init__(self, settings: ExecutorSettings) -> None:
         self.settings = settings
 
+    #: how a fitting task fits each technique (None: in this process); see ModelsStore.train_version
+    fit: FitFunction | None = None
+
     def describe(self) -> str:
         return "in this process"
 
-    def train(self, store: ModelsStore, params: dict[str, Any], progress: tasks.Progress) -> dict[str, Any]:
-        return tasks.train(store, params, progress)
-
-    def evaluate(self, store: ModelsStore, params: dict[str, Any], progress: tasks.Progress) -> dict[str, Any]:
-        return tasks.evaluate(store, params, progress)
-
     def close(self) -> None:
         pass
+
+
+@dataclass(frozen=True)
+class JobKindSpec:
+    """How a worker runs one kind of job (the single place a new kind is added, with its enum value)."""
+
+    #: the work, a function of :mod:`service.jobs.tasks`: ``task(store, params, progress[, fit=])``
+    task: Callable[..., dict[str, Any]]
+    #: it trains a map version: the version's row is mirrored while it runs and after, the executor
+    #: recovers the store after a crash, and the server swaps the version in once it succeeds
+    writes_version: bool = False
+    #: it fits techniques, so it takes the backend's ``fit`` (Ray trains an ensemble's nets there)
+    fits: bool = False
+    #: turns the task's output into the job's stored result (may write rows): ``record(sessions,
+    #: job_id, params, output)``; without one the output is the result
+    record: Callable[..., dict[str, Any]] | None = None
+
+
+def _record_evaluation(sessions, job_id: int, params: dict[str, Any], doc: dict[str, Any]) -> dict[str, Any]:
+    """Store an evaluation's document as an ``evaluations`` row; the job keeps a summary."""
+    version_id = catalog.version_row_id(sessions, params["map"], int(params["version"]))
+    evaluation_id = None
+    if version_id is not None:
+        with sessions() as session, session.begin():
+            row = Evaluation(job_id=job_id, map_version_id=version_id, methods=list(params["methods"]),
+                             results=doc)
+            session.add(row)
+            session.flush()
+            evaluation_id = row.id
+    summary = {name: {k: v for k, v in res.items() if k != "per_query"} for name, res in doc["methods"].items()}
+    return {"evaluation_id": evaluation_id, "plots": doc["plots"], "metrics": summary}
+
+
+#: Every kind of job, and how it runs.
+KINDS: dict[JobKind, JobKindSpec] = {
+    JobKind.TRAIN: JobKindSpec(tasks.train, writes_version=True, fits=True),
+    JobKind.EVALUATE: JobKindSpec(tasks.evaluate, record=_record_evaluation),
+}
+
+
+def kind_spec(kind: JobKind | str) -> JobKindSpec:
+    """The spec of a kind of job; ValueError for a kind this build does not know."""
+    try:
+        return KINDS[JobKind(kind)]
+    except (KeyError, ValueError):
+        raise ValueError(f"unknown job kind {getattr(kind, 'value', kind)!r} (known: "
+                         f"{', '.join(k.value for k in KINDS)})") from None
 
 
 def _die_with_parent() -> None:
@@ -193,7 +238,7 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
         except Exception as exc:  # the job's own failure: recorded, not retried
             status, error = JobStatus.FAILED, _describe(exc)
             reporter.log(traceback.format_exc(limit=8))
-        if job.kind == JobKind.TRAIN:
+        if job.kind in KINDS and KINDS[job.kind].writes_version:
             _mirror(store, sessions, job.params)
         reporter.log(f"{status.value}" + (f": {error}" if error else ""))
         queue.finish(job_id, worker, status, result=result, error=error,
@@ -207,21 +252,12 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
 
 def _dispatch(kind: JobKind, params: dict[str, Any], store: ModelsStore, sessions, job_id: int,
               reporter: _Reporter, backend: Backend) -> dict[str, Any]:
-    if kind == JobKind.TRAIN:
+    spec = kind_spec(kind)
+    if spec.writes_version:
         _mirror(store, sessions, params, training=True)
-        return backend.train(store, params, reporter)
-    doc = backend.evaluate(store, params, reporter)
-    version_id = catalog.version_row_id(sessions, params["map"], int(params["version"]))
-    evaluation_id = None
-    if version_id is not None:
-        with sessions() as session, session.begin():
-            row = Evaluation(job_id=job_id, map_version_id=version_id, methods=list(params["methods"]),
-                             results=doc)
-            session.add(row)
-            session.flush()
-            evaluation_id = row.id
-    summary = {name: {k: v for k, v in res.items() if k != "per_query"} for name, res in doc["methods"].items()}
-    return {"evaluation_id": evaluation_id, "plots": doc["plots"], "metrics": summary}
+    extra = {"fit": backend.fit} if spec.fits and backend.fit is not None else {}
+    output = spec.task(store, params, reporter, **extra)
+    return spec.record(sessions, job_id, params, output) if spec.record is not None else output
 
 
 def _mirror(store: ModelsStore, sessions, params: dict[str, Any], training: bool = False) -> None:

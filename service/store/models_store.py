@@ -41,7 +41,6 @@ from __future__ import annotations
 import errno
 import fcntl
 import hashlib
-import inspect
 import json
 import os
 import re
@@ -61,15 +60,11 @@ import numpy as np
 from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
 from ..vpr.images import ImageError, decode_image
-from ..vpr.techniques import TECHNIQUE_NAMES, Technique, make_technique, technique_class
+from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique, check_trainable, make_technique, technique_class
 
 MAP_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
 """Valid map names: lower-case letters, digits, ``_ . -``; 1 to 64 characters, not starting with a
 punctuation mark (so a name is never ``.``, ``..`` or a hidden file)."""
-
-DEFAULT_TECHNIQUES: tuple[str, ...] = ("region_drosonet", "hog", "sad", "cohog")
-"""What ``train_version`` fits unless told otherwise: the thesis's ensemble and the baselines
-A-MuSIC chooses among."""
 
 MIN_PLACES = 2
 MAX_PLACE_NAME = 256
@@ -87,8 +82,6 @@ FitFunction = Callable[[Technique, Sequence[np.ndarray], Callable[[float, str], 
 progress=progress)`` does (the default). A caller may train elsewhere, e.g. :mod:`service.jobs.ray_executor`
 fans a DrosoNet ensemble's nets out to a cluster; the store saves the result the same way."""
 
-# Rough relative fitting costs, used only to spread the progress fraction over the techniques.
-_FIT_WEIGHTS: dict[str, float] = {"region_drosonet": 20.0, "voting": 10.0, "drosonet": 2.0, "flynet": 2.0, "cnn": 5.0}
 _REFERENCES_SHARE = 0.02  # of the progress bar: decoding the references
 _COMMIT_SHARE = 0.02  # of the progress bar: writing the manifest
 
@@ -384,7 +377,7 @@ class ModelsStore:
         if len(references) != info.n_places:
             raise StoreError(f"{info.path}: {len(references)} reference files, the manifest records {info.n_places}")
         staging.mkdir()
-        weights = [_FIT_WEIGHTS.get(name, 1.0) for name in unfitted]
+        weights = [tech.fit_weight for tech in unfitted.values()]
         span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
         start = _REFERENCES_SHARE
         records: dict[str, TechniqueRecord] = {}
@@ -747,41 +740,24 @@ def _build_techniques(
     names = list(names)
     if not names:
         raise InvalidParameters("no technique to train")
-    if len(set(names)) != len(names):
-        raise InvalidParameters(f"techniques listed twice: {names}")
-    unknown = [n for n in names if n not in TECHNIQUE_NAMES]
-    if unknown:
-        raise InvalidParameters(f"unknown technique(s) {', '.join(unknown)} (known: {', '.join(TECHNIQUE_NAMES)})")
     params = dict(params or {})
-    stray = [n for n in params if n not in names]
-    if stray:
-        raise InvalidParameters(f"parameters given for technique(s) not being trained: {', '.join(stray)}")
-    out: dict[str, Technique] = {}
-    for name in names:
-        p = params.get(name) or {}
+    for name, p in params.items():
         if not isinstance(p, Mapping):
             raise InvalidParameters(f"{name}: parameters must be a mapping, got {type(p).__name__}")
-        kwargs = dict(p)
-        if "seed" not in kwargs and _accepts_seed(technique_class(name)):
+    try:
+        check_trainable(names, {k: dict(v) for k, v in params.items()}, user_files=True)
+    except ValueError as err:
+        raise InvalidParameters(str(err)) from err
+    out: dict[str, Technique] = {}
+    for name in names:
+        kwargs = dict(params.get(name) or {})
+        if "seed" not in kwargs and technique_class(name).seeded:
             kwargs["seed"] = seed
         try:
             out[name] = make_technique(name, **kwargs)
         except (TypeError, ValueError) as err:
-            raise InvalidParameters(f"{name}: invalid parameters {dict(p)}: {err}") from err
+            raise InvalidParameters(f"{name}: invalid parameters {kwargs}: {err}") from err
     return out
-
-
-def _accepts_seed(cls: type) -> bool:
-    """Whether ``cls(seed=...)`` is accepted, following ``**kwargs`` up the class hierarchy."""
-    for klass in cls.__mro__:
-        if "__init__" not in vars(klass):
-            continue
-        parameters = inspect.signature(vars(klass)["__init__"]).parameters
-        if "seed" in parameters:
-            return True
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-            return False
-    return False
 
 
 def _check_map_name(name: object, error: type[StoreError]) -> None:

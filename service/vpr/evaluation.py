@@ -20,7 +20,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .metrics import GroundTruth, evaluate
-from .techniques import TECHNIQUE_NAMES, Technique, make_technique, technique_class
+from .techniques import Technique, make_technique, technique_class, trainable_names
 
 Progress = Callable[[str], None]
 TIMING_SAMPLE = 25  # queries timed one by one for ms_per_query
@@ -72,7 +72,7 @@ def fit_and_score(
     """Fit technique ``name`` on the references and score every query."""
     say = progress or (lambda _msg: None)
     kwargs = dict(params or {})
-    if _takes_seed(name):
+    if technique_class(name).seeded:
         kwargs.setdefault("seed", seed)
     technique = make_technique(name, **kwargs)
     say(f"{name}: fitting on {len(references)} references")
@@ -100,11 +100,6 @@ def score_fitted(
         name=name, similarity=similarity, ms_per_query=float(np.median(times) * 1e3), fit_seconds=fit_seconds,
         model_bytes=technique.nbytes(), technique=technique,
     )
-
-
-def _takes_seed(name: str) -> bool:
-    """Whether the technique is trained from a seed (``Technique.seeded``)."""
-    return technique_class(name).seeded
 
 
 def techniques_of(methods: Sequence[str]) -> list[str]:
@@ -195,12 +190,10 @@ def run_live(
     """Fit and score every technique the methods need, then evaluate the methods."""
     gt.validate(len(queries), len(references))
     needed = techniques_of(methods)
-    unknown = [t for t in needed if t not in TECHNIQUE_NAMES or t == "cnn"]
+    live = trainable_names()
+    unknown = [t for t in needed if t not in live]
     if unknown:
-        raise ValueError(
-            f"unknown technique(s) {', '.join(unknown)}; live techniques are "
-            f"{', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')}"
-        )
+        raise ValueError(f"unknown technique(s) {', '.join(unknown)}; live techniques are {', '.join(live)}")
     params = technique_params or {}
     runs = {t: fit_and_score(t, references, queries, seed, params.get(t), progress) for t in needed}
     return evaluate_methods(methods, runs, gt, progress), runs

@@ -40,6 +40,22 @@ class ImageError(ValueError):
     """An image (file, bytes or array) that cannot be used; the message says why."""
 
 
+@dataclass(frozen=True)
+class ImageInput:
+    """What a technique reads from an image, declared on the technique (``Technique.input_spec``).
+
+    ``color``: it needs the colour channels (else it sees grayscale). ``size``: its working size
+    (width, height), the resolution its pre-processing reduces every image to; a decoder may hand
+    it any image at least that large in both sides without changing what it computes more than
+    the measured tolerance of a reduced decode. ``exact``: it must see the image as decoded at full
+    resolution (e.g. to reproduce published figures), so no reduced decode is used for it.
+    """
+
+    color: bool = False
+    size: tuple[int, int] | None = None
+    exact: bool = False
+
+
 def check_image(image: np.ndarray, what: str = "image") -> np.ndarray:
     """Validate an image array and return it unchanged; raise :class:`ImageError` if unusable."""
     if not isinstance(image, np.ndarray):

@@ -23,13 +23,12 @@ from fastapi.templating import Jinja2Templates
 
 from ..auth import AUTH_DISABLED, Principal
 from ..db.models import Scope
+from ..vpr.techniques import trainable_names
 from .auth import COOKIE, CookieBearer, WebSessions
 
 log = logging.getLogger("vprloc.web")
 HERE = Path(__file__).parent
 API = "/api/v1"
-#: Techniques offered by the train form, the server's defaults first.
-TECHNIQUES = ("region_drosonet", "hog", "sad", "cohog", "voting", "drosonet", "flynet")
 #: Methods offered by the evaluation form (more can be typed in).
 METHOD_CHOICES = ("region_drosonet", "hog", "sad", "cohog", "sic(hog)", "seqslam(hog)",
                   "music(region_drosonet,hog,sad)", "a_music(region_drosonet,hog,sad)", "mpf(region_drosonet,hog,sad)")
@@ -284,7 +283,7 @@ def mount_dashboard(app: FastAPI, ctx) -> None:
             n = v["n_places"]
             k = min(n, 6)
             v["thumbs"] = sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(k)}) if n else []
-        return render(request, "map.html", map=doc, jobs=jobs, techniques=TECHNIQUES,
+        return render(request, "map.html", map=doc, jobs=jobs, techniques=trainable_names(),
                       default_techniques=list(ctx.settings.default_techniques))
 
     @router.get("/ui/maps/{name}/versions/{version}/thumbs/{index}")

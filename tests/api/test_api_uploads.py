@@ -158,7 +158,10 @@ def test_training_bad_inputs(server, http, refs):
         ({"map": "m", "techniques": ["nope"]}, 400, "unknown technique"),
         ({"map": "m", "techniques": ["hog", "hog"]}, 400, "twice"),
         ({"map": "m", "techniques": ["hog"], "params": {"sad": {}}}, 400, "not being trained"),
-        ({"map": "m", "techniques": ["region_drosonet"], "params": {"region_drosonet": {"epochs": "many"}}}, 400, "invalid"),
+        ({"map": "m", "techniques": ["region_drosonet"], "params": {"region_drosonet": {"epochs": "many"}}}, 400,
+         "epochs must be int"),
+        ({"map": "m", "techniques": ["drosonet"], "params": {"drosonet": {"n_nets": 3000}}}, 400, "n_nets must be <= 256"),
+        ({"map": "m", "techniques": ["hog"], "params": {"hog": {"cells": 8}}}, 400, "unknown parameter(s) cells"),
         ({"map": "absent", "techniques": ["hog"]}, 404, "absent"),
         ({"map": "m", "version": 9, "techniques": ["hog"]}, 404, "version 9"),
     ]

@@ -234,7 +234,7 @@ def test_training_refusals(store, upload):
         store.train_version("street", 1, techniques=("sad", "nope"))
     with pytest.raises(InvalidParameters, match="not being trained"):
         store.train_version("street", 1, techniques=("sad",), params={"hog": {}})
-    with pytest.raises(InvalidParameters, match="sad: invalid parameters"):
+    with pytest.raises(InvalidParameters, match=r"sad: unknown parameter\(s\) no_such_option"):
         store.train_version("street", 1, techniques=("sad",), params={"sad": {"no_such_option": 1}})
     assert store.version_info("street", 1).status == "created"  # refused before anything changed
     with pytest.raises(VersionNotFound):

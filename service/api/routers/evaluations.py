@@ -26,7 +26,7 @@ from ...vpr.evaluation import techniques_of
 from ...vpr.metrics import GroundTruth
 from ...vpr.sequence.spec import parse as parse_method
 from ...vpr.sequence.spec import split_methods
-from ...vpr.techniques import TECHNIQUE_NAMES
+from ...vpr.techniques import trainable_names
 from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
 from ..uploads import UploadRejected, collect_images
@@ -50,10 +50,11 @@ def parse_methods(text: str) -> list[str]:
         needed = techniques_of(methods)
     except ValueError as err:
         raise UploadRejected(400, f"methods: {err}") from err
-    unknown = [t for t in needed if t not in TECHNIQUE_NAMES or t == "cnn"]
+    live = trainable_names()
+    unknown = [t for t in needed if t not in live]
     if unknown:
         raise UploadRejected(400, f"methods: unknown technique(s) {', '.join(unknown)}; live techniques are "
-                                  f"{', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')}")
+                                  f"{', '.join(live)}")
     return methods
 
 

@@ -15,7 +15,7 @@ from ...db.models import Job, JobKind, JobStatus, utcnow
 from ...jobs import catalog
 from ...jobs.queue import JobQueue
 from ...store.models_store import InvalidParameters
-from ...vpr.techniques import TECHNIQUE_NAMES, make_technique
+from ...vpr.techniques import check_trainable
 from ..deps import DB, Ctx, Operator
 from ..schemas import JobList, JobOut, Problem, TrainRequest
 
@@ -26,21 +26,11 @@ ACTIVE = (JobStatus.QUEUED, JobStatus.RUNNING)
 
 
 def check_techniques(techniques: list[str], params: dict[str, dict]) -> None:
-    """Refuse unknown techniques and parameters their constructors reject, before queueing."""
-    if len(set(techniques)) != len(techniques):
-        raise InvalidParameters(f"techniques listed twice: {techniques}")
-    unknown = [t for t in techniques if t not in TECHNIQUE_NAMES or t == "cnn"]
-    if unknown:
-        raise InvalidParameters(f"unknown technique(s) {', '.join(unknown)} "
-                                f"(known: {', '.join(t for t in TECHNIQUE_NAMES if t != 'cnn')})")
-    stray = [t for t in params if t not in techniques]
-    if stray:
-        raise InvalidParameters(f"parameters given for technique(s) not being trained: {', '.join(stray)}")
-    for name, kwargs in params.items():
-        try:
-            make_technique(name, **kwargs)
-        except (TypeError, ValueError) as err:
-            raise InvalidParameters(f"{name}: invalid parameters {kwargs}: {err}") from err
+    """Refuse unknown techniques and parameters out of their bounds, before queueing (nothing is built)."""
+    try:
+        check_trainable(techniques, params)
+    except ValueError as err:
+        raise InvalidParameters(str(err)) from err
 
 
 def get_job(db, job_id: int, kind: JobKind | None = None) -> Job:

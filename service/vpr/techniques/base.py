@@ -9,6 +9,13 @@ Two halves make timing honest (thesis ch. 4.3.2 counts pre-processing in the inf
 ``encode`` turns an image into the technique's query representation (pre-processing included) and
 ``match`` turns that representation into the similarity vector. ``score = match(encode(image))``.
 
+Facts about a technique live on its class, and everything else (store, jobs, API, dashboard) reads
+them from there: ``params_spec`` (each constructor parameter's default and accepted values, checked
+by :meth:`Technique.check_params` without building anything), ``seeded``, ``fit_weight`` (relative
+fitting cost), ``needs_user_file`` (a technique that needs a file the user supplies, such as a CNN's
+weights, cannot be trained from a map upload alone) and ``input_spec()`` (the image it reads:
+grayscale or colour, its working size, whether it must see the full-resolution decode).
+
 Persistence: ``state()`` returns the arrays and JSON-able parameters that rebuild a fitted technique
 with ``from_state``; :mod:`service.vpr.artifacts` writes them as safetensors plus a JSON manifest
 (never pickle).
@@ -16,15 +23,70 @@ with ``from_state``; :mod:`service.vpr.artifacts` writes them as safetensors plu
 from __future__ import annotations
 
 import abc
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
-from ..images import check_image
+from ..images import ImageInput, check_image
 
 
 class NotFittedError(RuntimeError):
     """A technique was asked to score before it was fitted or loaded."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One constructor parameter of a technique: its default and the values it accepts.
+
+    ``kind`` is ``int``, ``float``, ``bool``, ``str`` or ``list``; ``low``/``high`` bound numbers
+    (inclusive) and list lengths; ``choices`` lists the accepted strings; ``optional`` lets ``None``
+    through; ``check`` validates what the type test cannot (e.g. the shape of a list) and raises
+    ``ValueError``. A ``default`` of ``REQUIRED`` makes the parameter mandatory.
+    """
+
+    default: Any
+    kind: type
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+    optional: bool = False
+    check: Callable[[Any], None] | None = None
+
+    def validate(self, name: str, value: Any) -> Any:
+        """``value`` if acceptable (an int for a float parameter becomes a float), else ValueError."""
+        if value is None:
+            if self.optional:
+                return None
+            raise ValueError(f"{name} may not be null")
+        ok = isinstance(value, self.kind) and not (self.kind is not bool and isinstance(value, bool))
+        if self.kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value, ok = float(value), True
+        if self.kind is list and isinstance(value, tuple):
+            value, ok = list(value), True
+        if not ok:
+            raise ValueError(f"{name} must be {self.kind.__name__}, got {type(value).__name__} {value!r}")
+        if self.kind is float and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value!r}")
+        size = len(value) if self.kind in (list, str) else value
+        if self.kind is not bool and self.low is not None and size < self.low:
+            raise ValueError(f"{name} {'length ' if self.kind in (list, str) else ''}must be >= {self.low:g}, got {size!r}")
+        if self.kind is not bool and self.high is not None and size > self.high:
+            raise ValueError(f"{name} {'length ' if self.kind in (list, str) else ''}must be <= {self.high:g}, got {size!r}")
+        if self.choices is not None and value not in self.choices:
+            raise ValueError(f"{name} must be one of {list(self.choices)}, got {value!r}")
+        if self.check is not None:
+            self.check(value)
+        return value
+
+
+#: The default of a parameter that has none (the caller must give it).
+REQUIRED: Any = Ellipsis
+
+#: A seed parameter, the same on every seeded technique.
+SEED = Param(0, int, 0, 2**31 - 1)
 
 
 class Technique(abc.ABC):
@@ -35,6 +97,39 @@ class Technique(abc.ABC):
     format_version: ClassVar[int] = 1
     #: True for techniques whose constructor takes a ``seed`` (random initialisation, training)
     seeded: ClassVar[bool] = False
+    #: every constructor parameter with its default and bounds (the constructor's signature agrees)
+    params_spec: ClassVar[Mapping[str, Param]] = {}
+    #: relative cost of fitting, used to spread a training's progress over its techniques
+    fit_weight: ClassVar[float] = 1.0
+    #: needs a file the user supplies (a CNN's weights): cannot be trained from a map upload alone
+    needs_user_file: ClassVar[bool] = False
+    #: the image the technique reads (instances whose parameters change it override input_spec)
+    input: ClassVar[ImageInput] = ImageInput()
+
+    @classmethod
+    def check_params(cls, params: Mapping[str, Any] | None) -> dict[str, Any]:
+        """The complete constructor parameters: the defaults with ``params`` on top, every value
+        checked against :attr:`params_spec`, without building the technique. ValueError naming an
+        unknown parameter or a value out of range."""
+        params = dict(params or {})
+        unknown = sorted(set(params) - set(cls.params_spec))
+        if unknown:
+            raise ValueError(f"{cls.name}: unknown parameter(s) {', '.join(unknown)} "
+                             f"(known: {', '.join(cls.params_spec) or 'none'})")
+        out = {}
+        for key, spec in cls.params_spec.items():
+            if key not in params and spec.default is REQUIRED:
+                raise ValueError(f"{cls.name}: parameter {key} is required")
+            try:
+                out[key] = spec.validate(key, params[key]) if key in params else spec.default
+            except ValueError as exc:
+                raise ValueError(f"{cls.name}: {exc}") from None
+        return out
+
+    def input_spec(self) -> ImageInput:
+        """What this technique reads from an image (its class's :attr:`input` unless its parameters
+        change it)."""
+        return type(self).input
 
     def __init__(self) -> None:
         self._n_places: int | None = None

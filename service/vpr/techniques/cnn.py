@@ -43,8 +43,8 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from ..images import check_image, resize_gray
-from .base import Technique, as_similarity, require
+from ..images import ImageInput, check_image, resize_gray
+from .base import REQUIRED, Param, Technique, as_similarity, require
 
 FORMATS = ("torchscript", "onnx")
 
@@ -151,10 +151,41 @@ def _open_model(blob: bytes, path: str) -> tuple[str, Any]:
         ) from exc
 
 
+def _check_input_size(value: list) -> None:
+    if any(isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 4096 for v in value):
+        raise ValueError(f"input_size must be [width, height], each 1..4096, got {value!r}")
+
+
+def _check_channels(value: int) -> None:
+    if value not in (1, 3):
+        raise ValueError(f"channels must be 1 or 3, got {value!r}")
+
+
+def _check_channel_stat(value: Any, name: str) -> None:
+    values = value if isinstance(value, (list, tuple)) else [value]
+    if not 1 <= len(values) <= 3 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
+        raise ValueError(f"{name} must be a number or a list of 1 to 3 numbers, got {value!r}")
+
+
 class CNNDescriptor(Technique):
     """Global descriptors from a user-supplied ONNX/TorchScript network; cosine similarity."""
 
     name = "cnn"
+    needs_user_file = True
+    fit_weight = 5.0
+    params_spec = {
+        "model_path": Param(REQUIRED, str, 1, 4096),
+        "input_size": Param([224, 224], list, 2, 2, check=lambda v: _check_input_size(v)),
+        "channels": Param(3, int, 1, 3, check=lambda v: _check_channels(v)),
+        "mean": Param(0.0, object, check=lambda v: _check_channel_stat(v, "mean")),
+        "std": Param(1.0, object, check=lambda v: _check_channel_stat(v, "std")),
+        "sha256": Param(None, str, 64, 64, optional=True),
+    }
+    input = ImageInput(color=True, size=(224, 224), exact=True)
+
+    def input_spec(self) -> ImageInput:
+        # exact: a user's network was trained on full decodes; nothing is known about its tolerance
+        return ImageInput(color=self.channels == 3, size=self.input_size, exact=True)
 
     def __init__(
         self,

@@ -69,8 +69,8 @@ import cv2
 import numpy as np
 import torch
 
-from ..images import check_image, resize_gray
-from .base import Technique, as_similarity, require
+from ..images import ImageInput, check_image, resize_gray
+from .base import Param, Technique, as_similarity, require
 
 SIZE = 512
 CELL = 16
@@ -185,6 +185,12 @@ class CoHOG(Technique):
     """Zaffar et al.'s CoHOG as VPR-Bench: 961 regional HOGs, entropy-selected query regions."""
 
     name = "cohog"
+    params_spec = {
+        "entropy_threshold": Param(ENTROPY_THRESHOLD, float, 0.0, 1.0),
+        "magnitude": Param("vprbench", str, choices=MAGNITUDES),
+        "max_rows": Param(DEFAULT_MAX_ROWS, int, 1, 1 << 20),
+    }
+    input = ImageInput(size=(SIZE, SIZE), exact=True)  # exact: VPR-Bench parity
 
     def __init__(
         self,

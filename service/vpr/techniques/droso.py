@@ -21,8 +21,8 @@ import torch
 
 from .. import _kernels
 from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
-from ..images import REGION_GRIDS, RegionLayout, check_image, droso_input
-from .base import Technique
+from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout, check_image, droso_input
+from .base import SEED, Param, Technique
 
 
 def _chunks(items, size: int) -> list:
@@ -52,13 +52,41 @@ def softmax(logits: np.ndarray) -> np.ndarray:
     return torch.softmax(torch.from_numpy(logits), dim=-1).numpy()
 
 
+def _family_params(hidden: int, n_nets: int | None, quantize: bool) -> dict[str, Param]:
+    """The constructor parameters every DrosoNet-family technique shares, with its own defaults."""
+    spec = {
+        "seed": SEED,
+        "hidden": Param(hidden, int, 8, 4096),
+        "n_nets": Param(n_nets, int, 1, 256),
+        "centering": Param(False, bool),
+        "epochs": Param(DEFAULT_SCHEDULE.epochs, int, 1, 1_000_000),  # CPU time only; jobs have a timeout
+        "lr": Param(DEFAULT_SCHEDULE.lr, float, 1e-7, 10.0),
+        "batch_size": Param(None, int, 1, 10_000_000, optional=True),
+        "quantize": Param(quantize, bool),
+        "indices_sha": Param(None, str, 64, 64, optional=True),  # written into model files; checked on load
+    }
+    if n_nets is None:
+        del spec["n_nets"]
+    return spec
+
+
+def _check_grids(grids: list) -> None:
+    for grid in grids:
+        if (not isinstance(grid, (list, tuple)) or len(grid) != 2
+                or any(isinstance(v, bool) or v not in (1, 2, 4) for v in grid)):
+            raise ValueError(f"grids: each grid is [rows, cols] with rows and cols 1, 2 or 4, got {grid!r}")
+
+
 class _DrosoFamily(Technique):
     """Shared plumbing: build the ensemble, train it, persist it; subclasses define the vote."""
 
     seeded = True
+    fit_weight = 2.0
+    input = ImageInput(size=DROSO_SIZE)  # a 64x32 grayscale image (ch. 3.1.1)
     n_nets_default: int = 1
     hidden_default: int = 192
     quantize_default: bool = True
+    params_spec = _family_params(hidden=192, n_nets=1, quantize=True)
 
     def __init__(
         self,
@@ -162,13 +190,16 @@ class FlyNet(_DrosoFamily):
     name = "flynet"
     hidden_default = 64
     quantize_default = False
+    params_spec = _family_params(hidden=64, n_nets=1, quantize=False)
 
 
 class Voting(_DrosoFamily):
     """n DrosoNets on the whole image with window voting (ch. 3.1.2, Eq. 3.1-3.6)."""
 
     name = "voting"
+    fit_weight = 10.0
     n_nets_default = 32
+    params_spec = {"window_fraction": Param(0.5, float, 0.0, 1.0), **_family_params(192, 32, True)}
 
     def __init__(self, window_fraction: float = 0.5, **kwargs) -> None:
         if not 0 <= window_fraction <= 1:
@@ -194,6 +225,15 @@ class RegionDrosoNet(_DrosoFamily):
     """Z DrosoNets per image region, top-K voting (ch. 4, Eq. 4.1-4.5): 41 regions x 2 = 82 nets."""
 
     name = "region_drosonet"
+    fit_weight = 20.0
+    # the 256x128 mosaic whose 4x4 cells are the finest regions (see service.vpr.images.mosaic)
+    input = ImageInput(size=(4 * DROSO_SIZE[0], 4 * DROSO_SIZE[1]))
+    params_spec = {
+        "grids": Param([list(g) for g in REGION_GRIDS], list, 1, 16, check=_check_grids),
+        "nets_per_region": Param(2, int, 1, 16),
+        "top_k": Param(20, int, 1, 100_000),
+        **_family_params(192, None, True),
+    }
 
     def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20, **kwargs) -> None:
         self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))

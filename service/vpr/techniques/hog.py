@@ -37,8 +37,8 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from ..images import check_image, resize_gray
-from .base import Technique, as_similarity, require
+from ..images import ImageInput, check_image, resize_gray
+from .base import Param, Technique, as_similarity, require
 
 WIN_SIZE = (512, 512)
 BLOCK_SIZE = (16, 16)
@@ -77,6 +77,12 @@ class HOG(Technique):
     """VPR-Bench's HOG: 512x512, cell 16, block 16 stride 8, 9 bins; cosine similarity."""
 
     name = "hog"
+    params_spec = {"grayscale": Param(True, bool)}
+    # exact: VPR-Bench parity (its published AUC/EP are reproduced from full-resolution decodes)
+    input = ImageInput(size=WIN_SIZE, exact=True)
+
+    def input_spec(self) -> ImageInput:
+        return ImageInput(color=not self.grayscale, size=WIN_SIZE, exact=True)
 
     def __init__(self, grayscale: bool = True) -> None:
         super().__init__()

@@ -38,8 +38,8 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from ..images import check_image, resize_gray
-from .base import Technique, as_similarity, require
+from ..images import ImageInput, check_image, resize_gray
+from .base import Param, Technique, as_similarity, require
 
 SIZE = (64, 32)  # (width, height)
 PATCH = 8
@@ -80,6 +80,8 @@ class SAD(Technique):
     """SeqSLAM's front end: 64x32 grayscale, 8x8 patch normalisation, minus the mean absolute difference."""
 
     name = "sad"
+    params_spec = {"mode": Param("zscore", str, choices=MODES), "chunk": Param(DEFAULT_CHUNK, int, 1, 1 << 20)}
+    input = ImageInput(size=SIZE)
 
     def __init__(self, mode: str = "zscore", chunk: int = DEFAULT_CHUNK) -> None:
         super().__init__()
