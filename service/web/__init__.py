@@ -11,6 +11,24 @@ the API does not offer lives here: reference thumbnails, the training-loss plot,
 """
 from __future__ import annotations
 
-from .pages import mount_dashboard
+import httpx
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from .auth import CookieBearer, WebSessions
+from .pages import router
+from .render import HERE
+
+
+def mount_dashboard(app: FastAPI, ctx) -> None:
+    """Add the dashboard to the API's app (``ctx`` is the running ServiceContext, on ``app.state``)."""
+    app.state.ctx = ctx
+    app.state.web_sessions = WebSessions()
+    app.add_middleware(CookieBearer, sessions=app.state.web_sessions)
+    app.state.web_client = httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://vprloc.internal",
+                                             timeout=60)
+    app.include_router(router)
+    app.mount("/ui/static", StaticFiles(directory=str(HERE / "static")), name="dashboard-static")
+
 
 __all__ = ["mount_dashboard"]

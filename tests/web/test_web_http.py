@@ -10,7 +10,8 @@ import pytest
 from service.auth import key_prefix
 from service.config import Settings
 from service.web.auth import COOKIE, WebSessions
-from service.web.pages import detail_text, loss_curves, results_csv, svg_plot
+from service.web.figures import loss_curves, results_csv, svg_plot
+from service.web.render import detail_text
 from tests.support.server import RunningServer
 from tests.support.web import WEB_TEST_ENV
 
