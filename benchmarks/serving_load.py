@@ -1,6 +1,6 @@
 """Serving under load: concurrent robot streams against a real ``vprloc serve`` process over loopback.
 
-Issue 4, "Must show" 2 and 3. The server runs in a process of its own (``python -m service.cli serve``)
+The server runs in a process of its own (``python -m service.cli serve``)
 so the load generator never competes with it for a GIL; the generator is ``grpc.aio`` (one asyncio
 loop per generator process, ``--procs``), and it measures itself (send lateness against the frame
 schedule, event-loop lag, its CPU use) so a generator-bound figure is flagged, not reported as the

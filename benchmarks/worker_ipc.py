@@ -1,12 +1,12 @@
 """Technique worker processes: the server-side CPU that handing a frame to a worker costs.
 
-Issue 4 (serving load). With ``VPRLOC_PROCESS_TECHNIQUES`` a frame's JPEG bytes go to a worker
+With ``VPRLOC_PROCESS_TECHNIQUES`` a frame's JPEG bytes go to a worker
 process, which decodes and scores it; what the server's own process spends per frame on that hand-off
 competes with gRPC and the sessions for its one GIL. This benchmark measures it for two transports in
 the same run, on the same map and frames:
 
 - ``ProcessPoolExecutor`` (the standard library: a feeder thread pickles each call into a pipe, a
-  manager thread reads results and wakes the event loop; what the server used before);
+  manager thread reads results and wakes the event loop; the baseline);
 - :class:`service.serving.pools.ProcessTechniquePool` (the event loop writes and reads each worker's
   socket itself).
 

@@ -1,4 +1,4 @@
-"""The one protocol every VPR technique follows (ALGORITHMS.md, "Conventions").
+"""The one protocol every VPR technique follows (thesis ch. 2.1: a technique maps a query to its similarity to every place).
 
 A technique is *fitted* on a map's reference traversal (N images, one per place, index = place id)
 and then *scores* a query image as a similarity vector of length N, higher = more similar. The

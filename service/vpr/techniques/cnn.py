@@ -1,6 +1,6 @@
 """CNN descriptors: a user-supplied ONNX or TorchScript network maps an image to a global descriptor.
 
-Source: ALGORITHMS.md, "Baseline techniques, training-free" (CNN descriptors such as NetVLAD, CALC,
+Thesis ch. 2.1.2 and 5.3 (learnt global descriptors as A-MuSIC's techniques: NetVLAD, CALC,
 HybridNet, AMOSNet need weights that cannot be downloaded here, so the service takes them as a model
 file); thesis ch. 2.1.1 (learned global descriptors); the cosine-similarity matching of VPR-Bench's
 CNN techniques (Zaffar et al., IJCV 2021).

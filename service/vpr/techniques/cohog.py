@@ -3,7 +3,7 @@
 Source: Zaffar, Ehsan, Milford & McDonald-Maier, "CoHOG: A Light-Weight, Compute-Efficient, and
 Training-Free Visual Place Recognition Technique for Changing Environments", IEEE RA-L 5(2), 2020;
 implemented as in VPR-Bench (Zaffar et al., IJCV 2021), ``VPR_Techniques/CoHOG_Python/CoHOG.py`` and
-its ``Hog_feature/hog.pyx``; thesis ch. 2.1.1; ALGORITHMS.md, "Baseline techniques, training-free".
+its ``Hog_feature/hog.pyx``; thesis ch. 2.1.1.
 
 Descriptor (every image, reference or query):
 

@@ -2,7 +2,7 @@
 
 Source: VPR-Bench (Zaffar et al., "VPR-Bench: An Open-Source Visual Place Recognition Evaluation
 Framework with Quantifiable Viewpoint and Appearance Change", IJCV 2021), ``VPR_Techniques/HOG_VPR.py``;
-thesis ch. 2.1.1 (handcrafted global descriptors); ALGORITHMS.md, "Baseline techniques, training-free".
+thesis ch. 2.1.1 (handcrafted global descriptors).
 
 Pipeline (as VPR-Bench): the image is resized to 512x512 and described by
 ``cv2.HOGDescriptor(winSize=(512, 512), blockSize=(16, 16), blockStride=(8, 8), cellSize=(16, 16),
@@ -17,7 +17,7 @@ Decisions recorded here:
   ``grayscale=False`` reproduces that. Measured against VPR-Bench's precomputed corridor matrix
   (111 x 111): colour correlation 0.996, largest difference 0.009, R@1 0.486 (VPR-Bench 0.477);
   grayscale correlation 0.949, R@1 0.505. Nordland dev block (places 1000..1999, winter vs summer,
-  tolerance 1): R@1 0.500 either way (ALGORITHMS.md: 0.50).
+  tolerance 1): R@1 0.500 either way.
 - Resizing uses :func:`service.vpr.images.resize_gray` (area interpolation when shrinking, bilinear
   when enlarging); VPR-Bench always uses ``cv2.resize``'s default bilinear. For frames smaller than
   512x512 (Nordland's 64x32, the corridor's 160x120) the two are identical.
@@ -59,7 +59,7 @@ def _descriptor() -> cv2.HOGDescriptor:
     """This thread's HOGDescriptor (``compute`` is not documented as thread-safe)."""
     hog = getattr(_local, "hog", None)
     if hog is None:
-        if not hasattr(cv2, "HOGDescriptor"):  # opencv-python-headless 5.x dropped it (ALGORITHMS.md)
+        if not hasattr(cv2, "HOGDescriptor"):  # opencv-python-headless 5.x dropped it
             raise RuntimeError("this OpenCV build has no cv2.HOGDescriptor: install opencv-python-headless 4.x")
         hog = cv2.HOGDescriptor(WIN_SIZE, BLOCK_SIZE, BLOCK_STRIDE, CELL_SIZE, N_BINS)
         _local.hog = hog

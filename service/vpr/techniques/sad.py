@@ -2,8 +2,7 @@
 
 Source: Milford & Wyeth, "SeqSLAM: Visual Route-Based Navigation for Sunny Summer Days and Stormy
 Winter Nights", ICRA 2012 (sec. III.A: down-sampled, patch-normalised images compared by the sum of
-absolute differences); OpenSeqSLAM2 defaults (64x32, patch side 8); thesis ch. 2.1.1; ALGORITHMS.md,
-"Baseline techniques, training-free".
+absolute differences); OpenSeqSLAM2 defaults (64x32, patch side 8); thesis ch. 2.1.1.
 
 Pipeline: grayscale, resized to 64x32 (width x height; area interpolation when shrinking), cut into
 the 8 x 4 = 32 non-overlapping 8x8 patches; every patch is shifted to zero mean and scaled to unit
@@ -22,11 +21,10 @@ Decisions recorded here:
 - Measured on the Nordland dev block (places 1000..1999, winter queries against the summer map,
   tolerance 1, single-frame R@1): z-score 8x8 (the default) 0.118; the same rounded as OpenSeqSLAM does
   0.086; min-max 8x8 0.314; z-score 16x16 0.202; raw grey levels without normalisation 0.045.
-  ALGORITHMS.md quotes 0.22: that is the figure with the roles swapped -- summer queries against a
-  winter map, i.e. the argmax taken along the other axis of the same matrix -- which gives 0.222 here
-  (for HOG the swap gives 0.395, and ALGORITHMS.md's 0.50 is the right orientation, so only the SAD
-  figure looks transposed). The default stays the specified z-score; the better ``minmax`` mode is
-  available (a decision for the sequence layer's owners, who consume these vectors).
+  A figure of 0.22 sometimes quoted for SAD there is the one with the roles swapped (summer queries
+  against a winter map: the argmax along the other axis of the same matrix gives 0.222; for HOG the
+  swap gives 0.395 against the 0.50 of the right orientation). The default stays the specified z-score; the better ``minmax`` mode is
+  available.
 - Matching is vectorised over queries and references with ``torch.cdist(p=1)`` (no
   queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
   2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
