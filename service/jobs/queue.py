@@ -202,11 +202,15 @@ class JobQueue:
     # -- recovery ------------------------------------------------------------------------------
     def recover(self, stale_s: float, dead_workers: Sequence[str] = (), ours: Collection[int] | None = None,
                 now: datetime | None = None) -> list[Recovered]:
-        """Take back running jobs whose heartbeat is older than ``stale_s`` or whose worker is dead.
+        """Take back running jobs whose worker is dead or, on another host, whose heartbeat is older
+        than ``stale_s``.
 
         ``dead_workers`` are worker ids known dead (their process is gone); a job of an executor on
         this host whose process is gone is found here too, so a restarted server does not wait for
-        the heartbeat to age. Each job is requeued while attempts remain, else failed; a job with
+        the heartbeat to age. On this host the processes are the truth: a job whose executor and
+        worker processes are alive is left to that executor (it sees its worker exit and enforces the
+        job's timeout), however late its heartbeat, so a busy machine never requeues a live job. The
+        heartbeat's age decides only for jobs of other hosts, whose processes cannot be seen. Each job is requeued while attempts remain, else failed; a job with
         a cancel request is cancelled. ``ours`` (given by an executor) are the jobs the calling
         process runs: any other job that names this process as its executor is left over from an
         earlier process that had the same pid.
@@ -229,6 +233,8 @@ class JobQueue:
             elif job_host == host and child_pid is not None and executor_pid != os.getpid() \
                     and not pid_alive(child_pid):
                 reason = "its worker process died"
+            elif job_host == host and executor_pid is not None:
+                continue  # alive on this host: its executor supervises it
             elif job.heartbeat_at is None or job.heartbeat_at < cutoff:
                 reason = f"no heartbeat for {stale_s:g} s"
             if reason is None:

@@ -38,7 +38,7 @@ from service.vpr.datasets import synthetic_route  # noqa: E402
 from tests.support.server import encode_all  # noqa: E402
 from tests.support import REPO
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]  # a safety net: a busy 2-core machine runs this 3x slower
 
 PLACES = 40
 #: Trainings of the 82 nets on 40 places (full batch, ~2 ms per epoch on one core). The slow ones use a
