@@ -3,16 +3,22 @@
 :class:`ServiceContext` builds every long-lived part once — models store, map registry, database and
 API keys, session registry, technique worker pools, metrics, the localizer — and both transports use
 it. ``vprloc serve`` runs :func:`serve`; tests start a context on free ports with :meth:`start`.
+
+Start-up is all or nothing: the exposure policy and the TLS files are checked and both ports bound
+(exclusively) before anything is announced or a worker process spawned; a failure stops what was
+started and raises :class:`StartupError`, one line naming the port or the file.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
 import signal
+import socket
 from pathlib import Path
 
 from .config import Settings
 from .metrics import Metrics
+from .startup import StartupError, bind_port, check_exposure, preflight  # noqa: F401 (StartupError: the API)
 from .serving.localizer import Localizer
 from .serving.pools import WorkerPools
 from .serving.sessions import SessionRegistry
@@ -61,6 +67,7 @@ class ServiceContext:
                                    settings.max_frame_bytes, settings.max_frame_pixels)
         self.grpc = None
         self.http = None
+        self.tls = None  # service.tls.ServerTLS once started over TLS
         self.started = False
         self.draining = False
         self.grpc_port: int | None = None
@@ -84,6 +91,11 @@ class ServiceContext:
                 log.exception("loading map %s after training failed", job.params.get("map"))
 
     async def start(self, grpc_port: int | None = None, http_port: int | None = None) -> None:
+        """Bind both ports, then start the worker processes, gRPC, HTTP and the job executor. On any
+        failure what was started is stopped (sessions are not saved: nothing was served) and the
+        error raised; a port in use or a bad TLS file is a :class:`StartupError`."""
+        import ssl
+
         import uvicorn
 
         from .api import create_app
@@ -91,34 +103,78 @@ class ServiceContext:
         from .rpc.server import GrpcServer
 
         s = self.settings
-        await self.pools.start_processes()  # technique worker processes up before the first robot
-        self.grpc = GrpcServer(s, self.localizer, verify=self.verify_key, scope_allows=self.scope_allows,
-                               maps=self.store.list_maps)
-        self.grpc_port = await self.grpc.start(s.host, s.grpc_port if grpc_port is None else grpc_port)
-        app = create_app(self)
-        mount_dashboard(app, self)
-        config = uvicorn.Config(app, host=s.host, port=s.http_port if http_port is None else http_port,
-                                log_level="warning", lifespan="off")
-        self.http = uvicorn.Server(config)
-        self._http_task = asyncio.create_task(self.http.serve())
-        while not self.http.started:
-            if self._http_task.done():
-                self._http_task.result()  # raises the bind error
-                raise RuntimeError("HTTP server exited at start")
-            await asyncio.sleep(0.02)
-        self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
-        if self.executor_settings.embedded:
-            from .jobs import make_executor
+        grpc_port = s.grpc_port if grpc_port is None else grpc_port
+        http_port = s.http_port if http_port is None else http_port
+        http_sockets: list[socket.socket] = []
+        try:
+            tls = self.tls = check_exposure(s)
+            if grpc_port and grpc_port == http_port:
+                raise StartupError(f"--grpc-port and --http-port are both {grpc_port}: give them different ports")
+            http_sockets = bind_port(s.host, http_port, "HTTP", "--http-port", keep=True)
+            self.grpc = GrpcServer(s, self.localizer, verify=self.verify_key, scope_allows=self.scope_allows,
+                                   maps=self.store.list_maps, tls=tls)
+            try:
+                self.grpc_port = self.grpc.bind(s.host, grpc_port)
+            except OSError:
+                bind_port(s.host, grpc_port, "gRPC", "--grpc-port")  # raises naming the port when it is taken
+                raise StartupError(f"cannot bind gRPC to {s.host}:{grpc_port}") from None
+            await self.pools.start_processes()  # technique worker processes up before the first robot
+            await self.grpc.start(s.host, self.grpc_port)
+            app = create_app(self)
+            mount_dashboard(app, self)
+            ssl_options = {}
+            if tls is not None:
+                ssl_options = {"ssl_certfile": str(tls.cert_file), "ssl_keyfile": str(tls.key_file),
+                               "ssl_ca_certs": str(tls.client_ca_file) if tls.mutual else None,
+                               "ssl_cert_reqs": ssl.CERT_REQUIRED if tls.mutual else ssl.CERT_NONE}
+            config = uvicorn.Config(app, host=s.host, port=http_port, log_level="warning", lifespan="off",
+                                    **ssl_options)
+            self.http = uvicorn.Server(config)
+            self._http_task = asyncio.create_task(self.http.serve(sockets=http_sockets))
+            while not self.http.started:
+                if self._http_task.done():
+                    self._http_task.result()  # raises the start error
+                    raise StartupError("the HTTP server exited at start")
+                await asyncio.sleep(0.02)
+            self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
+            if self.executor_settings.embedded:
+                from .jobs import make_executor
 
-            # started once gRPC is up; workers are spawned (never forked) so serving latency holds;
-            # with the Ray executor each worker is a Ray driver (this process never connects to Ray)
-            self.executor = make_executor(self.database_url, self.data_dir, self.executor_settings,
-                                          on_finished=self._job_finished)
-            self.executor.start()
+                # started once gRPC is up; workers are spawned (never forked) so serving latency holds;
+                # with the Ray executor each worker is a Ray driver (this process never connects to Ray)
+                self.executor = make_executor(self.database_url, self.data_dir, self.executor_settings,
+                                              on_finished=self._job_finished)
+                self.executor.start()
+        except BaseException:
+            await self._abort_start(http_sockets)
+            raise
         self._failed_versions: dict[str, int] = {}
         self._watch_task = asyncio.create_task(self._watch_versions())
         self.started = True
-        log.info("HTTP listening on %s:%s", s.host, self.http_port)
+        log.info("HTTP listening on %s://%s:%s", self.http_scheme, s.host, self.http_port)
+
+    @property
+    def http_scheme(self) -> str:
+        return "http" if getattr(self, "tls", None) is None else "https"
+
+    async def _abort_start(self, http_sockets: list[socket.socket]) -> None:
+        """Undo a start that failed part-way: nothing stays bound, running or spawned."""
+        if self.executor is not None:
+            await asyncio.to_thread(self.executor.stop)
+            self.executor = None
+        task = getattr(self, "_http_task", None)
+        if self.http is not None and task is not None and not task.done():
+            self.http.should_exit = True
+            try:
+                await asyncio.wait_for(task, 10)
+            except BaseException:  # already failing: the original error is the one to report
+                pass
+        if self.grpc is not None:
+            await self.grpc.server.stop(None)
+        for sock in http_sockets:
+            sock.close()
+        self.pools.shutdown()
+        self.engine.dispose()
 
     async def _watch_versions(self) -> None:
         """Swap in newer ready versions of loaded maps, however they were trained (a job of this
@@ -165,11 +221,13 @@ class ServiceContext:
 
 
 async def serve(settings: Settings, ready_message: bool = True, executor_settings=None) -> None:
+    preflight(settings)  # ServiceContext.start binds for real (and checks again)
     ctx = ServiceContext(settings, executor_settings)
     await ctx.start()
     if ready_message:
-        print(f"vprloc serving: gRPC {settings.host}:{ctx.grpc_port}, HTTP http://{settings.host}:{ctx.http_port} "
-              f"(data in {ctx.data_dir})", flush=True)
+        tls = "" if ctx.tls is None else " (mutual TLS)" if ctx.tls.mutual else " (TLS)"
+        print(f"vprloc serving: gRPC {settings.host}:{ctx.grpc_port}{tls}, HTTP {ctx.http_scheme}://{settings.host}:"
+              f"{ctx.http_port} (data in {ctx.data_dir})", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -143,8 +143,6 @@ def cmd_eval(args) -> int:
 
 def _eval_over_http(args, methods: list[str], say) -> int:
     """``vprloc eval --http URL --map NAME --query DIR``: an evaluation job on the server."""
-    from .http_client import ApiClient
-
     settings = _settings(args)
     if not (settings.http and args.map and args.query):
         raise CLIError("evaluating through the API needs --http URL (or VPRLOC_HTTP), --map NAME and --query DIR")
@@ -156,7 +154,7 @@ def _eval_over_http(args, methods: list[str], say) -> int:
         if not path.is_file():
             raise CLIError(f"{path}: ground-truth file not found")
         ground_truth = json.loads(path.read_text())
-    with ApiClient(settings.http, settings.api_key) as api:
+    with _api_client(settings) as api:
         if args.query_on_server:
             submitted = api.evaluate(args.map, methods, query_path=str(Path(args.query).resolve()),
                                      version=args.map_version, tolerance=args.tolerance, ground_truth=ground_truth,
@@ -221,7 +219,29 @@ def _settings(args):
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
         max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
+        tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
+        tls_client_ca=getattr(args, "tls_client_ca", None), insecure=getattr(args, "insecure", None),
+        tls_ca=getattr(args, "tls_ca", None), tls_client_cert=getattr(args, "tls_client_cert", None),
+        tls_client_key=getattr(args, "tls_client_key", None),
     )
+
+
+def _grpc_client(settings):
+    """A :class:`service.client.LocalizationClient` for ``--grpc``: over TLS when ``--tls-ca`` (or a
+    client certificate) is given (a bad TLS file is a one-line error: TLSConfigError is a ValueError)."""
+    from .client import LocalizationClient
+
+    return LocalizationClient(settings.grpc, settings.api_key, tls_ca=settings.tls_ca,
+                              tls_client_cert=settings.tls_client_cert, tls_client_key=settings.tls_client_key)
+
+
+def _api_client(settings):
+    """A :class:`service.http_client.ApiClient` for ``--http``: an https:// URL is verified against
+    ``--tls-ca`` (default: the system's roots); TLS flags with an http:// URL are refused."""
+    from .http_client import ApiClient
+
+    return ApiClient(settings.http, settings.api_key, tls_ca=settings.tls_ca,
+                     tls_client_cert=settings.tls_client_cert, tls_client_key=settings.tls_client_key)
 
 
 def _executor_settings(args, **overrides):
@@ -240,13 +260,19 @@ def cmd_serve(args) -> int:
     import asyncio
 
     from . import logs
-    from .app import serve
+    from .startup import StartupError, preflight
 
-    logs.configure()
     settings = _settings(args)
     if args.no_auth:
         settings.auth = False
-    asyncio.run(serve(settings, executor_settings=_executor_settings(args)))
+    try:
+        preflight(settings)  # a taken port or a bad TLS file: one line, in a moment, before any log line
+        logs.configure()
+        from .app import serve
+
+        asyncio.run(serve(settings, executor_settings=_executor_settings(args)))
+    except StartupError as exc:
+        raise CLIError(str(exc)) from None
     return 0
 
 
@@ -290,9 +316,8 @@ def _read_upload(folder: str):
 def cmd_map_create(args) -> int:
     settings = _settings(args)
     if settings.http:
-        from .http_client import ApiClient
-
-        info = ApiClient(settings.http, settings.api_key).create_map(args.name, _read_upload(args.reference))
+        with _api_client(settings) as api:
+            info = api.create_map(args.name, _read_upload(args.reference))
         print(json.dumps(info))
         return 0
     from .store import ModelsStore
@@ -315,15 +340,13 @@ def cmd_map_train(args) -> int:
     settings = _settings(args)
     techniques = _technique_list(args.techniques, settings)
     if settings.http:
-        from .http_client import ApiClient
-
-        api = ApiClient(settings.http, settings.api_key)
-        job = api.train_map(args.name, args.version, techniques)
-        print(f"training job {job['id']} queued")
-        if args.wait:
-            job = api.wait_job(job["id"], progress=Reporter(args.quiet))
-            print(f"training job {job['id']}: {job['status']}")
-            return 0 if job["status"] == "succeeded" else 1
+        with _api_client(settings) as api:
+            job = api.train_map(args.name, args.version, techniques)
+            print(f"training job {job['id']} queued")
+            if args.wait:
+                job = api.wait_job(job["id"], progress=Reporter(args.quiet))
+                print(f"training job {job['id']}: {job['status']}")
+                return 0 if job["status"] == "succeeded" else 1
         return 0
     from .store import ModelsStore
 
@@ -362,7 +385,6 @@ def cmd_worker(args) -> int:
 
 
 def cmd_localize(args) -> int:
-    from .client import LocalizationClient
     from .vpr.datasets import list_images
 
     settings = _settings(args)
@@ -376,7 +398,7 @@ def cmd_localize(args) -> int:
         options["latency_budget_ms"] = args.budget_ms
     if args.method:
         options["method"] = args.method
-    with LocalizationClient(settings.grpc, settings.api_key) as client:
+    with _grpc_client(settings) as client:
         with client.session(args.robot_id, args.map, reset=not args.resume, **options) as session:
             say(f"session {session.info['session_id']} on {args.map} v{session.info['map_version']} "
                 f"({session.info['n_places']} places, techniques {', '.join(session.info['techniques'])})")
@@ -441,6 +463,16 @@ def _slice(text: str) -> tuple[int, int]:
     return start, end
 
 
+def client_tls_flags(p) -> None:
+    """TLS flags of every verb that talks to a server (``--grpc`` / ``--http``)."""
+    p.add_argument("--tls-ca", metavar="FILE",
+                   help="CA bundle, PEM, the server's certificate must chain to (VPRLOC_TLS_CA): gRPC uses TLS, "
+                        "--http must be https://")
+    p.add_argument("--tls-client-cert", metavar="FILE",
+                   help="this client's certificate, PEM, for a server with a client CA (VPRLOC_TLS_CLIENT_CERT)")
+    p.add_argument("--tls-client-key", metavar="FILE", help="its private key, PEM (VPRLOC_TLS_CLIENT_KEY)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vprloc", description="Visual place recognition localization service")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -473,6 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     api.add_argument("--map-version", type=_positive_int, help="default: the newest version")
     api.add_argument("--query-on-server", action="store_true",
                      help="--query names a folder on the server instead of one to upload (admin key)")
+    client_tls_flags(api)
     ev.set_defaults(func=cmd_eval)
 
     def server_flags(p, ports=True):
@@ -495,10 +528,21 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's API")
         p.add_argument("--key", help="API key (VPRLOC_API_KEY)")
         p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+        client_tls_flags(p)
 
     sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
     server_flags(sv)
     sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
+    tls = sv.add_argument_group("TLS (gRPC, HTTP API and dashboard)")
+    tls.add_argument("--tls-cert", metavar="FILE", help="server certificate chain, PEM (VPRLOC_TLS_CERT); "
+                                                        "with --tls-key both ports serve TLS only")
+    tls.add_argument("--tls-key", metavar="FILE", help="its private key, PEM, unencrypted (VPRLOC_TLS_KEY)")
+    tls.add_argument("--tls-client-ca", metavar="FILE",
+                     help="CA bundle, PEM (VPRLOC_TLS_CLIENT_CA): mutual TLS, every client needs a certificate "
+                          "signed by it")
+    tls.add_argument("--insecure", action="store_true", default=None,
+                     help="allow plaintext on a --host other than loopback (VPRLOC_INSECURE=1); "
+                          "without TLS that is refused")
     sv.add_argument("--process-techniques", help="techniques to score in worker processes, decode included, "
                                                   "outside the server's GIL, e.g. region_drosonet "
                                                   "(VPRLOC_PROCESS_TECHNIQUES; default: none, threads)")
@@ -581,11 +625,24 @@ def _known_error(exc: Exception) -> str | None:
 
     if isinstance(exc, ApiError):
         return str(exc)
+    import httpx
+
+    if isinstance(exc, httpx.TransportError):  # unreachable, refused, or a TLS handshake that failed
+        where = f" {exc.request.url.scheme}://{exc.request.url.netloc.decode()}" if _has_request(exc) else ""
+        return f"cannot talk to the HTTP API{where}: {exc or type(exc).__name__}"
     try:
         from .store import StoreError
     except ImportError:
         return None
     return str(exc) if isinstance(exc, StoreError) else None
+
+
+def _has_request(exc) -> bool:
+    try:
+        exc.request
+    except RuntimeError:  # httpx raises when the error carries no request
+        return False
+    return True
 
 
 def main(argv: Sequence[str] | None = None) -> int:

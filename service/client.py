@@ -119,11 +119,32 @@ class StreamSession:
 
 
 class LocalizationClient:
-    def __init__(self, target: str = "127.0.0.1:50051", api_key: str | None = None, max_message_mb: int = 16):
-        self.channel = grpc.insecure_channel(target, options=[
+    """A channel to the server, plaintext or TLS.
+
+    TLS is used when ``tls_ca`` (the CA bundle the server's certificate must chain to), a client
+    certificate, or ``tls=True`` (the system's roots) is given; ``tls_client_cert`` / ``tls_client_key``
+    identify the robot to a server that requires client certificates (mutual TLS). Each is a PEM file
+    path or PEM bytes. The server's name is checked against the host in ``target``.
+    """
+
+    def __init__(self, target: str = "127.0.0.1:50051", api_key: str | None = None, max_message_mb: int = 16,
+                 *, tls_ca=None, tls_client_cert=None, tls_client_key=None, tls: bool = False):
+        from .tls import ClientTLS, load_client_tls
+
+        options = [
             ("grpc.max_send_message_length", max_message_mb << 20),
             ("grpc.max_receive_message_length", max_message_mb << 20),
-        ])
+        ]
+        material = load_client_tls(tls_ca, tls_client_cert, tls_client_key)
+        self.tls = material is not None or tls
+        if not self.tls:
+            self.channel = grpc.insecure_channel(target, options=options)
+        else:
+            material = material or ClientTLS()
+            credentials = grpc.ssl_channel_credentials(root_certificates=material.ca_pem,
+                                                       private_key=material.key_pem,
+                                                       certificate_chain=material.cert_pem)
+            self.channel = grpc.secure_channel(target, credentials, options=options)
         self.stub = pb_grpc.LocalizationStub(self.channel)
         self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
 

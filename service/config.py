@@ -22,6 +22,13 @@ class Settings(BaseSettings):
     http_port: int = Field(8000, ge=0, le=65535)
     grpc_port: int = Field(50051, ge=0, le=65535)
     auth: bool = Field(True, description="require API keys (off only for local experiments)")
+    # TLS (server side): both gRPC and HTTP (and so the dashboard) over TLS when a certificate is given
+    tls_cert: Path | None = Field(None, description="server certificate chain (PEM); with tls_key: TLS on")
+    tls_key: Path | None = Field(None, description="the server certificate's private key (PEM, unencrypted)")
+    tls_client_ca: Path | None = Field(
+        None, description="CA bundle (PEM) client certificates must be signed by: mutual TLS, every client "
+        "needs a certificate")
+    insecure: bool = Field(False, description="allow serving a non-loopback host without TLS (plaintext)")
 
     # sessions
     session_ttl_s: float = Field(300.0, gt=0, description="a robot reconnecting within this resumes its sequence")
@@ -51,6 +58,11 @@ class Settings(BaseSettings):
     grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
     http: str | None = Field(None, description="client verbs: HTTP API base URL")
     api_key: str | None = Field(None, description="client verbs: API key")
+    tls_ca: Path | None = Field(None, description="client verbs: CA bundle (PEM) the server's certificate must "
+                                "chain to; gRPC then uses TLS (HTTP: an https:// URL)")
+    tls_client_cert: Path | None = Field(None, description="client verbs: this client's certificate (PEM), "
+                                         "for a server with a client CA (mutual TLS)")
+    tls_client_key: Path | None = Field(None, description="client verbs: the client certificate's key (PEM)")
 
     @field_validator("default_techniques", "process_techniques", mode="before")
     @classmethod

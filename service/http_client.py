@@ -34,11 +34,25 @@ def zip_images(images: Sequence[tuple[str, bytes]]) -> bytes:
 
 
 class ApiClient:
-    """``ApiClient("http://host:8000", key)``; every method raises :class:`ApiError` on a 4xx/5xx."""
+    """``ApiClient("http://host:8000", key)``; every method raises :class:`ApiError` on a 4xx/5xx.
 
-    def __init__(self, base_url: str, key: str | None, timeout: float = 600.0) -> None:
+    An ``https://`` URL is verified (certificate chain and host name) against ``tls_ca`` when given,
+    else against httpx's default roots; ``tls_client_cert`` / ``tls_client_key`` present a client
+    certificate to a server that requires one (mutual TLS). Each is a PEM file path or PEM bytes.
+    TLS settings with an ``http://`` URL are refused: they would silently not apply.
+    """
+
+    def __init__(self, base_url: str, key: str | None, timeout: float = 600.0, *, tls_ca=None,
+                 tls_client_cert=None, tls_client_key=None) -> None:
+        from .tls import TLSConfigError, load_client_tls
+
+        material = load_client_tls(tls_ca, tls_client_cert, tls_client_key)
+        https = base_url.lower().startswith("https://")
+        if material is not None and not https:
+            raise TLSConfigError(f"TLS settings (--tls-ca, --tls-client-cert) need an https:// URL, got {base_url}")
+        verify = material.ssl_context() if material is not None else True  # True: httpx's default roots
         headers = {"authorization": f"Bearer {key}"} if key else {}
-        self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
+        self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout, verify=verify)
 
     def close(self) -> None:
         self.http.close()

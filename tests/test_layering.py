@@ -16,8 +16,8 @@ _spec.loader.exec_module(import_graph)
 #: Rank of each top-level part of the package: a module may import only parts of a lower rank (or its own).
 RANK = {
     "vpr": 0,
-    "db": 1, "store": 1, "metrics": 1, "logs": 1, "plots": 1,
-    "config": 2, "auth": 2,
+    "db": 1, "store": 1, "metrics": 1, "logs": 1, "plots": 1, "tls": 1,
+    "config": 2, "auth": 2, "startup": 3,
     "jobs": 3, "serving": 3,
     "rpc": 4, "api": 4, "web": 4,
     "client": 5, "http_client": 5, "app": 5,

@@ -312,9 +312,13 @@ def _store_status(exc: Exception):
 class GrpcServer:
     """Owns the grpc.aio server, the health service and the servicer."""
 
-    def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None):
+    def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None,
+                 tls=None):
+        """``tls``: a :class:`service.tls.ServerTLS` (checked PEM material) to serve over TLS, mutual TLS
+        when it carries a client CA; None: plaintext."""
         self.settings = settings
         self.localizer = localizer
+        self.tls = tls
         interceptors = []
         if settings.auth:
             if verify is None:
@@ -334,6 +338,9 @@ class GrpcServer:
                 ("grpc.keepalive_permit_without_calls", 1),
                 ("grpc.http2.min_ping_interval_without_data_ms", 5000),
                 ("grpc.http2.max_pings_without_data", 0),
+                # the port is this server's alone: with grpc's default SO_REUSEPORT a second server on
+                # the same port would bind too and robots would reach either at random
+                ("grpc.so_reuseport", 0),
             ],
         )
         self.servicer = LocalizationServicer(localizer, max_frame_age_ms=settings.max_frame_age_ms)
@@ -348,16 +355,35 @@ class GrpcServer:
         self._health_task: asyncio.Task | None = None
         self.port: int | None = None
 
+    def bind(self, host: str, port: int) -> int:
+        """Bind the port (exclusively; over TLS when configured) without serving yet; returns the port.
+        Raises ``OSError`` when it cannot be bound."""
+        address = f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
+        try:
+            if self.tls is None:
+                bound = self.server.add_insecure_port(address)
+            else:
+                credentials = grpc.ssl_server_credentials(
+                    [(self.tls.key_pem, self.tls.cert_pem)], root_certificates=self.tls.client_ca_pem,
+                    require_client_auth=self.tls.mutual)
+                bound = self.server.add_secure_port(address, credentials)
+        except RuntimeError as exc:  # grpc: "Failed to bind to address ..."
+            raise OSError(f"cannot bind gRPC to {address}") from exc
+        if not bound:
+            raise OSError(f"cannot bind gRPC to {address}")
+        self.port = bound
+        return bound
+
     async def start(self, host: str, port: int) -> int:
-        self.port = self.server.add_insecure_port(f"{host}:{port}")
-        if self.port == 0:
-            raise RuntimeError(f"cannot bind gRPC to {host}:{port}")
+        if self.port is None:
+            self.bind(host, port)
         await self.server.start()
         await self.health.set("", health_pb2.HealthCheckResponse.SERVING)
         await self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
         await self.refresh_map_health()
         self._health_task = asyncio.create_task(self._health_loop())
-        log.info("gRPC listening on %s:%s", host, self.port)
+        log.info("gRPC listening on %s:%s%s", host, self.port,
+                 "" if self.tls is None else " (mutual TLS)" if self.tls.mutual else " (TLS)")
         return self.port
 
     async def refresh_map_health(self) -> None:
