@@ -629,7 +629,11 @@ def _known_error(exc: Exception) -> str | None:
 
     if isinstance(exc, httpx.TransportError):  # unreachable, refused, or a TLS handshake that failed
         where = f" {exc.request.url.scheme}://{exc.request.url.netloc.decode()}" if _has_request(exc) else ""
-        return f"cannot talk to the HTTP API{where}: {exc or type(exc).__name__}"
+        return f"cannot talk to the HTTP API{where}: {str(exc) or type(exc).__name__}"
+    from .startup import StartupError
+
+    if isinstance(exc, StartupError):  # a server started by another verb (demo): a taken port, a bad TLS file
+        return str(exc)
     try:
         from .store import StoreError
     except ImportError:
