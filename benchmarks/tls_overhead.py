@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import platform
-import ssl
 import statistics
 import sys
 import tempfile
@@ -141,7 +140,8 @@ def main() -> int:
     for label, key in rows:
         cells = "".join(f"{summary[m][key]['median']:>12.2f} ({summary[m][key]['p90']:7.2f})" for m in MODES)
         base = summary["plaintext"][key]["median"]
-        print(f"{label:28s}{cells}{summary['tls'][key]['median'] / base:>11.2f}{summary['mtls'][key]['median'] / base:>11.2f}")
+        ratios = "".join(f"{summary[m][key]['median'] / base:>11.2f}" for m in ("tls", "mtls"))
+        print(f"{label:28s}{cells}{ratios}")
     doc = {"args": vars(args), "frame_bytes_median": frame_bytes, "load_before": load_before,
            "load_after": os.getloadavg(), "machine": platform.platform(), "cpus": os.cpu_count(), "results": summary}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
