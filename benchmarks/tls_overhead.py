@@ -7,7 +7,8 @@ Per mode, medians (and p90) over all rounds of:
   the server's own ``latency_ms`` (which TLS does not touch: the difference is transport);
 - **new gRPC channel**: a fresh channel until ready (TCP + HTTP/2 + TLS handshakes);
 - **HTTP keep-alive GET** ``/api/v1/health/live`` on an open connection, and **HTTP new connection**
-  (a fresh client per GET: TCP + TLS handshakes).
+  (a fresh client per GET: TCP + TLS handshakes; every mode's SSL context is built once, outside the
+  timing).
 
 Certificates are made by trustme (the test extra); the map is a synthetic route scored by hog and sad
 (no training). Ratios are against plaintext in the same run. Usage::
@@ -23,6 +24,7 @@ import argparse
 import json
 import os
 import platform
+import ssl
 import statistics
 import sys
 import tempfile
@@ -87,9 +89,11 @@ def main() -> int:
                 kw.update(tls_client_cert=certs.client_cert, tls_client_key=certs.client_key)
             return kw
 
+        unused = ssl.create_default_context()  # built once: httpx would load its CA bundle per client
+
         def http_verify(mode):
             if mode == "plaintext":
-                return True
+                return unused
             kw = client_kwargs(mode)
             return load_client_tls(kw["tls_ca"], kw.get("tls_client_cert"), kw.get("tls_client_key")).ssl_context()
 
