@@ -15,6 +15,7 @@ from .config import Settings
 from .metrics import Metrics
 from .serving.localizer import Localizer
 from .serving.pools import WorkerPools
+from .serving.session_store import FileSessionStore
 from .serving.sessions import SessionRegistry
 
 log = logging.getLogger("vprloc")
@@ -43,8 +44,9 @@ class ServiceContext:
         self.keys = KeyStore(self.db)
         self.scope_allows = scope_allows
         self.metrics = Metrics()
-        self.sessions = SessionRegistry(settings.session_ttl_s, settings.max_sessions)
-        restored = self.sessions.restore(self.sessions_dir)
+        self.sessions = SessionRegistry(settings.session_ttl_s, settings.max_sessions,
+                                        store=FileSessionStore(self.sessions_dir))
+        restored = self.sessions.restore()
         if restored:
             log.info("restored %d saved sessions", restored)
         self.pools = WorkerPools(settings.technique_workers, settings.technique_queue,
@@ -117,6 +119,7 @@ class ServiceContext:
             self.executor.start()
         self._failed_versions: dict[str, int] = {}
         self._watch_task = asyncio.create_task(self._watch_versions())
+        self._checkpoint_task = asyncio.create_task(self._checkpoint_sessions())
         self.started = True
         log.info("HTTP listening on %s:%s", s.host, self.http_port)
 
@@ -144,17 +147,30 @@ class ServiceContext:
                 except Exception:
                     log.exception("checking map %s for a new version failed", name)
 
+    async def _checkpoint_sessions(self) -> None:
+        """Every ``session_checkpoint_s``, write the sessions that changed (in a thread: the loop
+        never waits on the disk; each tick's writes stop starting after one interval, the rest
+        follow on the next tick), so a crash costs a robot at most a few seconds of sequence state."""
+        interval = self.settings.session_checkpoint_s
+        while True:
+            await asyncio.sleep(interval)
+            try:
+                await asyncio.to_thread(self.sessions.checkpoint, interval)
+            except Exception:
+                log.exception("checkpointing sessions failed; retrying in %.0f s", interval)
+
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
-        if getattr(self, "_watch_task", None) is not None:
-            self._watch_task.cancel()
+        for task in (getattr(self, "_watch_task", None), getattr(self, "_checkpoint_task", None)):
+            if task is not None:
+                task.cancel()
         if self.executor is not None:
             await asyncio.to_thread(self.executor.stop)  # running jobs are requeued for the next start
             self.executor = None
         if self.grpc is not None:
             await self.grpc.stop()
-        saved = self.sessions.save(self.sessions_dir)
+        saved = await asyncio.to_thread(self.sessions.checkpoint)  # waits for a tick's checkpoint in flight
         log.info("saved %d sessions", saved)
         if self.http is not None:
             self.http.should_exit = True

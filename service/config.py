@@ -26,6 +26,16 @@ class Settings(BaseSettings):
     # sessions
     session_ttl_s: float = Field(300.0, gt=0, description="a robot reconnecting within this resumes its sequence")
     max_sessions: int = Field(256, ge=1)
+    session_checkpoint_s: float = Field(
+        5.0, gt=0, description="live sessions that changed are written to <data_dir>/sessions this often "
+        "(atomically), so after a crash a robot resumes from a state at most this old")
+    # per-key bounds and revocation
+    max_streams_per_key: int = Field(16, ge=1, description="concurrent Localize streams (and LocalizeOnce "
+                                     "calls) one API key may hold; more get RESOURCE_EXHAUSTED")
+    stream_idle_s: float = Field(30.0, ge=0, description="a stream that sends no message for this long is "
+                                 "closed with DEADLINE_EXCEEDED; 0: never")
+    key_cache_s: float = Field(5.0, gt=0, description="a verified API key is trusted this long before it is "
+                               "checked again: a revoked key's calls and open streams end within it")
     # frames
     max_frame_bytes: int = Field(8 << 20, ge=1024)
     max_frame_pixels: int = Field(4096 * 4096, ge=64)

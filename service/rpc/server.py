@@ -2,7 +2,17 @@
 
 - **Auth** (:class:`AuthInterceptor`): ``authorization: Bearer <key>`` metadata is checked before a
   handler runs (so a stream reads nothing without a valid key); robot scope or higher. Health checks
-  and reflection are open.
+  and reflection are open. The verified key travels to the handler as a :class:`Caller` in a context
+  variable set around the handler (:func:`current_caller`); with auth off every caller is the local
+  admin (:data:`service.auth.AUTH_DISABLED`). A verified key is cached for ``key_cache_s``; an open
+  stream re-checks its key every half of that, so a revoked key's streams end with UNAUTHENTICATED
+  within ``key_cache_s`` of the revocation (new calls too).
+- **Ownership**: a session belongs to the key that opened it; another non-admin key gets
+  PERMISSION_DENIED for opening, resuming, resetting or reading it (see service.serving.sessions).
+- **Bounds per key**: at most ``max_streams_per_key`` concurrent Localize streams and LocalizeOnce
+  calls per key (RESOURCE_EXHAUSTED beyond), counted before anything is read; a stream that sends
+  no message for ``stream_idle_s`` (OpenSession included) ends with DEADLINE_EXCEEDED. A stream
+  holds its session from the moment it opens it, so an open stream's session is never evicted.
 - **Streams**: the first message opens the session; frames are read by a separate task into a small
   mailbox of ``mailbox_depth`` frames. When a newer frame arrives and the mailbox is full, the oldest
   waiting frame is dropped (the newest frame wins), counted, and reported in the next answer: server
@@ -23,9 +33,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextvars
+import inspect
 import logging
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Awaitable, Callable
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -34,39 +47,121 @@ from grpc_reflection.v1alpha import reflection
 
 from ..serving.frames import FrameInput, FrameRejected
 from ..serving.localizer import Localizer
-from ..serving.sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
+from ..auth import AUTH_DISABLED, Principal
+from ..serving.sessions import SessionError, SessionNotFound, SessionNotYours, SessionOptions, TooManySessions
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 
 log = logging.getLogger("vprloc.rpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Localization"].full_name
 OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
-KEY_CACHE_S = 5.0  # a verified key is re-checked after this long (a revoked key stops within it)
+KEY_CACHE_S = 5.0  # default of Settings.key_cache_s: a revoked key stops working within this long
 
 
 def map_health_name(map_id: str) -> str:
     return f"vprloc.map.{map_id}"
 
 
+async def _always_valid() -> bool:
+    return True
+
+
+@dataclass(frozen=True)
+class Caller:
+    """The verified key of one call: who it is, and how to ask whether it is still valid."""
+
+    principal: Principal
+    #: re-checks the key (a cached answer no older than half the key cache's TTL); False once revoked
+    still_valid: Callable[[], Awaitable[bool]] = _always_valid
+
+
+#: The caller of the call being handled, set by the auth interceptor around the handler.
+_CALLER: contextvars.ContextVar[Caller | None] = contextvars.ContextVar("vprloc_rpc_caller", default=None)
+LOCAL_ADMIN = Caller(AUTH_DISABLED)
+
+
+def current_caller() -> Caller | None:
+    """The :class:`Caller` of the call being handled (None outside an authenticated call)."""
+    return _CALLER.get()
+
+
+def _with_caller(handler, caller: Caller):
+    """``handler`` with ``caller`` set in the context variable around its behaviour. Each call runs
+    in a task of its own, so the value is seen by this call (and tasks it starts) only."""
+
+    def unary_response(behavior):
+        async def wrapped(request, context):
+            _CALLER.set(caller)
+            return await behavior(request, context)
+        return wrapped
+
+    def stream_response(behavior):
+        async def wrapped(request, context):
+            _CALLER.set(caller)
+            result = behavior(request, context)
+            if inspect.isasyncgen(result):
+                async for response in result:
+                    yield response
+            else:  # a handler writing with context.write
+                await result
+        return wrapped
+
+    kw = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(stream_response(handler.stream_stream), **kw)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(stream_response(handler.unary_stream), **kw)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(unary_response(handler.stream_unary), **kw)
+    return grpc.unary_unary_rpc_method_handler(unary_response(handler.unary_unary), **kw)
+
+
 class AuthInterceptor(grpc.aio.ServerInterceptor):
     """Rejects calls without a valid ``authorization: Bearer <key>`` of a sufficient scope."""
 
     def __init__(self, verify: Callable[[str], object | None], required_scope: str = "robot",
-                 scope_allows: Callable[[str, str], bool] | None = None):
+                 scope_allows: Callable[[str, str], bool] | None = None, cache_s: float = KEY_CACHE_S):
         self.verify = verify
         self.required_scope = required_scope
         self.scope_allows = scope_allows or (lambda granted, required: True)
+        self.cache_s = float(cache_s)
         self._cache: dict[str, tuple[float, object]] = {}
+        self._checking: dict[str, asyncio.Future] = {}
 
     def _principal(self, token: str):
         now = time.monotonic()
         hit = self._cache.get(token)
-        if hit and now - hit[0] < KEY_CACHE_S:
+        if hit and now - hit[0] < self.cache_s:
             return hit[1]
         principal = self.verify(token)
         if principal is not None:
             self._cache[token] = (now, principal)
+        else:
+            self._cache.pop(token, None)
         return principal
+
+    async def still_valid(self, token: str) -> bool:
+        """Whether ``token`` still verifies: the cached answer if at most half the TTL old, else the
+        key store, off the event loop and once for all the streams of that key. A failing key
+        store (database down) keeps open streams going: it is not a revocation."""
+        hit = self._cache.get(token)
+        if hit and time.monotonic() - hit[0] < self.cache_s / 2:
+            return True
+        pending = self._checking.get(token)
+        if pending is None:
+            pending = asyncio.ensure_future(asyncio.to_thread(self.verify, token))
+            self._checking[token] = pending
+            pending.add_done_callback(lambda _: self._checking.pop(token, None))
+        try:
+            principal = await asyncio.shield(pending)
+        except Exception:
+            log.warning("re-checking an API key failed; its open streams go on", exc_info=True)
+            return True
+        if principal is None:
+            self._cache.pop(token, None)
+            return False
+        self._cache[token] = (time.monotonic(), principal)
+        return True
 
     async def intercept_service(self, continuation, details):
         if details.method.startswith(OPEN_METHODS):
@@ -79,14 +174,17 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         elif not header.startswith("Bearer ") or not header[7:].strip():
             code, message = grpc.StatusCode.UNAUTHENTICATED, "authorization metadata must be 'Bearer <key>'"
         else:
-            principal = self._principal(header[7:].strip())
+            token = header[7:].strip()
+            principal = self._principal(token)
             if principal is None:
                 code, message = grpc.StatusCode.UNAUTHENTICATED, "invalid or revoked API key"
             elif not self.scope_allows(getattr(principal, "scope", ""), self.required_scope):
                 code, message = grpc.StatusCode.PERMISSION_DENIED, f"key scope lacks '{self.required_scope}'"
         handler = await continuation(details)
-        if code is None or handler is None:
+        if handler is None:
             return handler
+        if code is None:
+            return _with_caller(handler, Caller(principal, lambda: self.still_valid(token)))
         return _aborting_handler(handler, code, message)
 
 
@@ -153,14 +251,19 @@ class Mailbox:
         self._event = asyncio.Event()
 
     def put(self, item) -> None:
+        if self.closed:  # after a drain, a revocation or an idle close nothing more is accepted
+            return
         if len(self.frames) >= self.depth:
             self.frames.popleft()
             self.dropped += 1
         self.frames.append(item)
         self._event.set()
 
-    def close(self) -> None:
+    def close(self, discard: bool = False) -> None:
+        """No more frames; with ``discard`` the waiting ones are dropped unanswered too."""
         self.closed = True
+        if discard:
+            self.frames.clear()
         self._event.set()
 
     async def get(self):
@@ -178,23 +281,58 @@ class Mailbox:
 
 
 class LocalizationServicer(pb_grpc.LocalizationServicer):
-    def __init__(self, localizer: Localizer, mailbox_depth: int = 1, max_frame_age_ms: float = 0.0):
+    def __init__(self, localizer: Localizer, mailbox_depth: int = 1, max_frame_age_ms: float = 0.0, *,
+                 auth: bool = True, max_streams_per_key: int = 16, stream_idle_s: float = 30.0,
+                 key_cache_s: float = KEY_CACHE_S):
         self.localizer = localizer
         self.mailbox_depth = mailbox_depth
         self.max_frame_age_s = max_frame_age_ms / 1e3  # streams only: a unary call's frame is answered however late
+        self.auth = auth
+        self.max_streams_per_key = int(max_streams_per_key)
+        self.stream_idle_s = float(stream_idle_s)  # 0: never
+        self.key_check_s = float(key_cache_s) / 2
         self.draining = asyncio.Event()
         self._streams: set[Mailbox] = set()
+        self._calls_per_key: collections.Counter = collections.Counter()
 
-    async def _open(self, open_msg: pb.OpenSession, context):
+    async def _caller(self, context) -> Caller:
+        caller = current_caller()
+        if caller is not None:
+            return caller
+        if not self.auth:
+            return LOCAL_ADMIN
+        # auth is on but the interceptor did not hand a verified key over: refuse, never guess
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, "no verified API key for this call")
+
+    async def _take_slot(self, caller: Caller, context) -> int:
+        """Count one more localization call of the caller's key (no await between check and count)."""
+        key_id = caller.principal.key_id
+        if self._calls_per_key[key_id] >= self.max_streams_per_key:
+            log.info("key %s refused a stream: %d open", caller.principal.prefix or "-", self._calls_per_key[key_id])
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                f"API key {caller.principal.prefix or '-'} has its maximum of "
+                                f"{self.max_streams_per_key} open streams; close one before opening another")
+        self._calls_per_key[key_id] += 1
+        return key_id
+
+    def _free_slot(self, key_id: int) -> None:
+        self._calls_per_key[key_id] -= 1
+        if self._calls_per_key[key_id] <= 0:
+            del self._calls_per_key[key_id]
+
+    async def _open(self, open_msg: pb.OpenSession, context, caller: Caller, hold: bool = False):
         if not open_msg.map_id:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.map_id is required")
         if not open_msg.robot_id:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.robot_id is required")
         try:
             return await self.localizer.open(open_msg.robot_id, open_msg.map_id, open_msg.map_version,
-                                             _options(open_msg), reset=open_msg.reset)
+                                             _options(open_msg), reset=open_msg.reset, caller=caller.principal,
+                                             hold=hold)
         except TooManySessions as exc:
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
+        except SessionNotYours as exc:
+            await context.abort(grpc.StatusCode.PERMISSION_DENIED, str(exc))
         except SessionError as exc:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         except Exception as exc:  # store errors carry their own status
@@ -207,23 +345,40 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
     async def Localize(self, request_iterator, context):
         if self.draining.is_set():
             await context.abort(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to resume")
+        caller = await self._caller(context)
+        key_id = await self._take_slot(caller, context)
         try:
-            first = await request_iterator.__anext__()
+            async for response in self._localize(request_iterator, context, caller):
+                yield response
+        finally:
+            self._free_slot(key_id)
+
+    def _idle_message(self, what: str) -> str:
+        return f"no {what} for {self.stream_idle_s:g} s: stream closed; reconnect to resume the session"
+
+    async def _localize(self, request_iterator, context, caller: Caller):
+        try:
+            async with asyncio.timeout(self.stream_idle_s or None):
+                first = await request_iterator.__anext__()
         except StopAsyncIteration:
             return
+        except TimeoutError:
+            first = None
+        if first is None:
+            await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, self._idle_message("OpenSession"))
         if first.WhichOneof("msg") != "open":
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message must be OpenSession")
-        session, loaded, resumed = await self._open(first.open, context)
+        session, loaded, resumed = await self._open(first.open, context, caller, hold=True)
         metrics = self.localizer.metrics
         ids = {"robot_id": session.robot_id, "session_id": session.session_id, "map_id": session.map_id,
                "map_version": session.map_version}
-        log.info("stream opened%s", " (resumed)" if resumed else "", extra=ids)
-        yield pb.LocalizeResponse(session=_session_info(session, resumed))
         mailbox = Mailbox(self.mailbox_depth)
         self._streams.add(mailbox)
-        session.streams += 1
         metrics.open_streams.inc()
+        loop = asyncio.get_running_loop()
         protocol_error: list[str] = []
+        ended: list[tuple[grpc.StatusCode, str]] = []  # why the guard closed the stream
+        activity = {"last": loop.time(), "busy": False}
 
         async def reader():
             try:
@@ -233,64 +388,113 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     if req.WhichOneof("msg") != "frame":
                         protocol_error.append("OpenSession may only be the first message")
                         break
+                    activity["last"] = loop.time()
                     mailbox.put(_frame_input(req.frame, time.perf_counter(), self.max_frame_age_s))
             except (asyncio.CancelledError, grpc.aio.AioRpcError):
                 pass
             finally:
                 mailbox.close()
 
-        task = asyncio.create_task(reader())
+        async def guard():
+            """Closes the stream when it idles for stream_idle_s or its key is revoked."""
+            next_check = loop.time() + self.key_check_s
+            while not mailbox.closed:
+                now = loop.time()
+                wake = next_check
+                if self.stream_idle_s:
+                    idle_at = now + self.stream_idle_s if activity["busy"] else activity["last"] + self.stream_idle_s
+                    if idle_at <= now:
+                        ended.append((grpc.StatusCode.DEADLINE_EXCEEDED, self._idle_message("frame")))
+                        mailbox.close()
+                        return
+                    wake = min(wake, idle_at)
+                await asyncio.sleep(max(0.0, wake - now))
+                if loop.time() >= next_check and not mailbox.closed:
+                    next_check = loop.time() + self.key_check_s
+                    if not await caller.still_valid():
+                        ended.append((grpc.StatusCode.UNAUTHENTICATED,
+                                      f"API key {caller.principal.prefix or '-'} was revoked: stream closed"))
+                        mailbox.close(discard=True)
+                        return
+
+        tasks = []
         try:
+            log.info("stream opened%s", " (resumed)" if resumed else "", extra=ids)
+            yield pb.LocalizeResponse(session=_session_info(session, resumed))
+            tasks = [asyncio.create_task(reader()), asyncio.create_task(guard())]
             while True:
                 frame = await mailbox.get()
-                if frame is None:
+                if frame is None or ended:
                     break
                 dropped = mailbox.take_dropped()
                 if dropped:
                     session.dropped += dropped
                     metrics.dropped.labels(session.map_id).inc(dropped)
+                activity["busy"] = True
                 try:
                     answer = await self.localizer.process(session, loaded, frame, dropped_before=dropped)
-                    yield pb.LocalizeResponse(match=_match(answer))
+                    response = pb.LocalizeResponse(match=_match(answer))
                 except FrameRejected as exc:
                     # STALE comes in bursts under overload: not a line per frame at the default level
                     log.log(logging.DEBUG if exc.code == "STALE" else logging.INFO, "frame rejected: %s",
                             exc.message, extra=ids)
-                    yield pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code, message=exc.message,
-                                                                  dropped_before=dropped))
+                    response = pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code,
+                                                                       message=exc.message, dropped_before=dropped))
+                finally:
+                    activity["busy"], activity["last"] = False, loop.time()
+                if ended and ended[0][0] == grpc.StatusCode.UNAUTHENTICATED:
+                    break  # revoked while this frame was scored: its answer is not sent
+                yield response
+            if ended:
+                log.info("stream ended: %s", ended[0][1], extra=ids)
+                await context.abort(*ended[0])
             if protocol_error:
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, protocol_error[0])
             if self.draining.is_set():
                 await context.abort(grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to resume")
         finally:
-            task.cancel()
+            for task in tasks:
+                task.cancel()
+            mailbox.close()
             self._streams.discard(mailbox)
-            session.streams -= 1
+            self.localizer.sessions.release(session)
             metrics.open_streams.dec()
             log.info("stream closed", extra={**ids, "frames": session.frames, "dropped": session.dropped})
 
     async def LocalizeOnce(self, request, context):
-        session, loaded, _ = await self._open(request.open, context)
-        session.streams += 1
+        caller = await self._caller(context)
+        key_id = await self._take_slot(caller, context)
         try:
-            answer = await self.localizer.process(session, loaded, _frame_input(request.frame, time.perf_counter()))
-            return pb.LocalizeResponse(match=_match(answer))
-        except FrameRejected as exc:
-            return pb.LocalizeResponse(error=pb.FrameError(seq=request.frame.seq, code=exc.code, message=exc.message))
+            session, loaded, _ = await self._open(request.open, context, caller, hold=True)
+            try:
+                answer = await self.localizer.process(session, loaded,
+                                                      _frame_input(request.frame, time.perf_counter()))
+                return pb.LocalizeResponse(match=_match(answer))
+            except FrameRejected as exc:
+                return pb.LocalizeResponse(error=pb.FrameError(seq=request.frame.seq, code=exc.code,
+                                                               message=exc.message))
+            finally:
+                self.localizer.sessions.release(session)
         finally:
-            session.streams -= 1
+            self._free_slot(key_id)
+
+    async def _session(self, request, context, reset: bool):
+        caller = await self._caller(context)
+        sessions = self.localizer.sessions
+        try:
+            if reset:
+                return _session_info(sessions.reset(request.robot_id, request.map_id, caller=caller.principal))
+            return _session_info(sessions.get(request.robot_id, request.map_id, caller=caller.principal))
+        except SessionNotFound as exc:
+            await context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        except SessionNotYours as exc:
+            await context.abort(grpc.StatusCode.PERMISSION_DENIED, str(exc))
 
     async def GetSession(self, request, context):
-        try:
-            return _session_info(self.localizer.sessions.get(request.robot_id, request.map_id))
-        except SessionNotFound as exc:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        return await self._session(request, context, reset=False)
 
     async def ResetSession(self, request, context):
-        try:
-            return _session_info(self.localizer.sessions.reset(request.robot_id, request.map_id))
-        except SessionNotFound as exc:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        return await self._session(request, context, reset=True)
 
     def begin_drain(self) -> None:
         """Stop reading new frames on every stream; accepted frames are still answered."""
@@ -319,7 +523,7 @@ class GrpcServer:
         if settings.auth:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")
-            interceptors.append(AuthInterceptor(verify, "robot", scope_allows))
+            interceptors.append(AuthInterceptor(verify, "robot", scope_allows, cache_s=settings.key_cache_s))
         # The transport limit sits well above the frame limit, so an oversized frame gets a per-frame
         # TOO_LARGE answer and the stream goes on; only a message past twice the limit ends the stream.
         limit = 2 * settings.max_frame_bytes + 64 * 1024
@@ -336,7 +540,10 @@ class GrpcServer:
                 ("grpc.http2.max_pings_without_data", 0),
             ],
         )
-        self.servicer = LocalizationServicer(localizer, max_frame_age_ms=settings.max_frame_age_ms)
+        self.servicer = LocalizationServicer(
+            localizer, max_frame_age_ms=settings.max_frame_age_ms, auth=settings.auth,
+            max_streams_per_key=settings.max_streams_per_key, stream_idle_s=settings.stream_idle_s,
+            key_cache_s=settings.key_cache_s)
         pb_grpc.add_LocalizationServicer_to_server(self.servicer, self.server)
         self.health = health_aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)

@@ -37,8 +37,9 @@ class Localizer:
 
     # -- sessions ------------------------------------------------------------------------------
     async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
-                   reset: bool = False):
-        """Load the map version (lazily, off the event loop) and open or resume the robot's session."""
+                   reset: bool = False, *, caller, hold: bool = False):
+        """Load the map version (lazily, off the event loop) and open or resume the robot's session
+        for ``caller`` (the verified key; see :meth:`SessionRegistry.open` for ``hold``)."""
         loop = asyncio.get_running_loop()
         loaded = await loop.run_in_executor(None, self.registry.get, map_id, version or None)
         if id(loaded) not in self._warmed:
@@ -49,7 +50,7 @@ class Localizer:
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
         session, resumed = self.sessions.open(
             robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
-            reset=reset, costs=costs,
+            reset=reset, costs=costs, caller=caller, hold=hold,
         )
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed

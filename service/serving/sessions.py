@@ -7,28 +7,44 @@ newer version being swapped in never changes an open session under its feet.
 - **Resume.** A robot that reconnects within ``ttl_s`` of its last frame gets the same session back
   (``resumed=True``) and its sequence carries on. If the map's latest version changed meanwhile and the
   robot asked for the latest, the session restarts on the new version (place indices may differ).
-- **Expiry and cap.** Idle sessions older than the TTL are dropped; at most ``max_sessions`` exist:
-  opening one more first evicts expired ones, then the longest-idle session with no open stream, and
-  fails with :class:`TooManySessions` when every session is streaming.
-- **Persistence.** ``save(dir)`` / ``restore(dir)`` write and read every live session's state (JSON +
-  ``.npz``, no pickle), so a restarted server resumes sessions of robots that reconnect within the TTL.
+- **Ownership.** A session belongs to the API key that opened it (kept across restarts). Any other
+  key gets :class:`SessionNotYours` (PERMISSION_DENIED) for opening, resuming, resetting or reading
+  it, whatever ``reset`` says; admin keys may open, read and reset any session (the owner stays).
+  When the session is gone (TTL, eviction) the robot id is free again.
+- **Expiry and cap.** Idle sessions older than the TTL are dropped; at most ``max_sessions`` exist.
+  Opening one more first expires old ones, then evicts one idle session (no open stream) of the key
+  holding the most sessions, its longest-idle one, so a key opening sessions by the hundred
+  evicts its own before anyone else's; it fails with :class:`TooManySessions` when every session
+  is streaming. A stream *holds* its session from inside :meth:`SessionRegistry.open` (``hold=True``,
+  under the registry's lock) until :meth:`SessionRegistry.release`: the cap is checked and the
+  session counted in one step, and a session just opened is never evicted before its stream counts.
+- **Persistence.** :meth:`SessionRegistry.checkpoint` writes the sessions that changed since their
+  last checkpoint to a :class:`service.serving.session_store.SessionStore` (atomically, one
+  session at a time, within a time budget) and removes those that are gone;
+  :meth:`SessionRegistry.restore` reads them back at start, so a robot that reconnects within the
+  TTL resumes from its last checkpoint, after a clean stop or a crash.
 """
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 import time
 import uuid
-from collections import deque
+import logging
+from collections import Counter, deque
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from ..vpr.sequence.spec import build as build_method
 from ..vpr.sequence.spec import parse as parse_method
+from .session_store import SessionSnapshot, SessionStore, copy_state
+
+if TYPE_CHECKING:
+    from ..auth import Principal
+
+log = logging.getLogger("vprloc.sessions")
 
 METHODS = ("a_music", "music", "single")
 #: parameter set of the sequence layer for live sessions (measured best; see service/vpr/sequence)
@@ -45,6 +61,10 @@ class TooManySessions(SessionError):
 
 class SessionNotFound(SessionError):
     pass
+
+
+class SessionNotYours(SessionError):
+    """The session belongs to another API key (and the caller is not an admin)."""
 
 
 @dataclass
@@ -100,6 +120,11 @@ class Session:
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # guards the sequence state
     busy: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)  # one frame at a time
     last_latency_ms: float = 0.0
+    owner_key_id: int = 0  # the API key that opened the session (service.auth.Principal.key_id)
+    owner_prefix: str = ""
+    changes: int = 1  # bumped whenever resumable state changes; compared with saved_changes
+    saved_changes: int = 0  # the value of changes the last checkpoint wrote
+    saved_at: float = 0.0
 
     @property
     def key(self) -> tuple[str, str]:
@@ -113,6 +138,7 @@ class Session:
         self.last_seen = time.time()
         self.last_latency_ms = answer.get("latency_ms", 0.0)
         self.recent.append(answer)
+        self.changes += 1
 
     def info(self) -> dict:
         return {
@@ -121,24 +147,53 @@ class Session:
             "active": list(self.active()), "frames": self.frames, "dropped_frames": self.dropped,
             "method": self.options.method, "latency_budget_ms": self.options.latency_budget_ms,
             "last_seen": self.last_seen, "streams": self.streams, "last_latency_ms": self.last_latency_ms,
-            "recent": list(self.recent)[-5:],
+            "recent": list(self.recent)[-5:], "owner": self.owner_prefix,
         }
+
+    def snapshot(self) -> tuple[SessionSnapshot, int]:
+        """The resumable state, copied under the session's lock (the live state moves on meanwhile),
+        and the change count it reflects."""
+        options = _plain_options(self.options)
+        with self.lock:
+            changes = self.changes
+            return SessionSnapshot(
+                robot_id=self.robot_id, map_id=self.map_id, map_version=self.map_version,
+                session_id=self.session_id, owner_key_id=self.owner_key_id, owner_prefix=self.owner_prefix,
+                options=options, frames=self.frames, dropped=self.dropped, last_seen=self.last_seen,
+                state=copy_state(self.method.state_dict())), changes
 
 
 def new_method(options: SessionOptions, n_places: int, costs: dict[str, float] | None = None):
     return build_method(parse_method(options.method_spec()), n_places=n_places, costs=costs or None)
 
 
-class SessionRegistry:
-    """Thread-safe map (robot_id, map_id) -> Session with TTL expiry and a cap."""
 
-    def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time):
+
+def _is_admin(caller: "Principal") -> bool:
+    return caller.allows("admin")
+
+
+class SessionRegistry:
+    """Thread-safe map (robot_id, map_id) -> Session with owners, TTL expiry, a cap and checkpoints.
+
+    Args:
+        ttl_s: an idle session (no open stream) lives this long after its last frame.
+        max_sessions: live sessions at most.
+        clock: wall-clock seconds (tests pass a fake one).
+        store: where :meth:`checkpoint` writes and :meth:`restore` reads (None: nowhere).
+    """
+
+    def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time,
+                 store: SessionStore | None = None):
         self.ttl_s = float(ttl_s)
         self.max_sessions = int(max_sessions)
+        self.store = store
         self._clock = clock
         self._lock = threading.Lock()
         self._sessions: dict[tuple[str, str], Session] = {}
-        self._restored: dict[tuple[str, str], dict] = {}
+        self._restored: dict[tuple[str, str], SessionSnapshot] = {}
+        self._gone: set[tuple[str, str]] = set()  # sessions whose stored snapshot is to be deleted
+        self._checkpoint_lock = threading.Lock()  # one checkpoint at a time
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -151,10 +206,18 @@ class SessionRegistry:
         n_places: int,
         available: tuple[str, ...],
         options: SessionOptions,
+        *,
+        caller: "Principal",
         reset: bool = False,
         costs: dict[str, float] | None = None,
+        hold: bool = False,
     ) -> tuple[Session, bool]:
-        """The robot's session on this map version, resumed when possible; returns (session, resumed)."""
+        """The robot's session on this map version, resumed when possible; returns (session, resumed).
+
+        ``caller`` is the verified key: a session (live or restored) of another key raises
+        :class:`SessionNotYours` unless the caller is an admin. With ``hold`` the session counts one
+        more open stream before the lock is released (undo with :meth:`release`).
+        """
         if not robot_id or len(robot_id) > 128:
             raise SessionError("robot_id must be 1..128 characters")
         options = options.validate(available)
@@ -163,42 +226,69 @@ class SessionRegistry:
         with self._lock:
             self._expire(now)
             current = self._sessions.get(key)
+            saved = self._restored.get(key)
+            holder = current or saved
+            if holder is not None and holder.owner_key_id != caller.key_id and not _is_admin(caller):
+                raise SessionNotYours(
+                    f"robot '{robot_id}' on map '{map_id}' has a session of another API key; key "
+                    f"{caller.prefix or '-'} may not open, resume or reset it")
+            owner = (holder.owner_key_id, holder.owner_prefix) if holder is not None else (caller.key_id, caller.prefix)
             if current and not reset and current.map_version == map_version and current.options == options:
                 current.last_seen = now
+                if hold:
+                    current.streams += 1
                 return current, True
-            saved = self._restored.pop(key, None)
+            method = new_method(options, n_places, costs)
             if current is None and len(self._sessions) >= self.max_sessions:
                 self._evict_one()
-            method = new_method(options, n_places, costs)
+            self._restored.pop(key, None)
             resumed = False
-            if (saved and not reset and saved["map_version"] == map_version and saved["options"] == options.__dict__
-                    and now - saved["last_seen"] <= self.ttl_s):
-                method.load_state_dict(saved["state"])
-                resumed = True
+            if (saved and not reset and saved.map_version == map_version
+                    and saved.options == _plain_options(options)):
+                try:
+                    method.load_state_dict(saved.state)
+                    resumed = True
+                except (ValueError, KeyError, TypeError) as exc:  # e.g. the sequence layer's parameters changed
+                    log.warning("saved session of robot %s on %s does not load (%s); starting afresh",
+                                robot_id, map_id, exc)
+                    method = new_method(options, n_places, costs)
             session = Session(
-                session_id=saved["session_id"] if resumed else uuid.uuid4().hex[:16], robot_id=robot_id,
+                session_id=saved.session_id if resumed else uuid.uuid4().hex[:16], robot_id=robot_id,
                 map_id=map_id, map_version=map_version, n_places=n_places, options=options, method=method,
-                frames=saved["frames"] if resumed else 0, dropped=saved["dropped"] if resumed else 0,
+                frames=saved.frames if resumed else 0, dropped=saved.dropped if resumed else 0,
+                owner_key_id=owner[0], owner_prefix=owner[1],
             )
             session.last_seen = now
+            if hold:
+                session.streams = 1
             self._sessions[key] = session
             return session, resumed
 
-    def get(self, robot_id: str, map_id: str) -> Session:
+    def release(self, session: Session) -> None:
+        """One stream of ``session`` ended (the other half of ``open(..., hold=True)``)."""
+        with self._lock:
+            session.streams = max(0, session.streams - 1)
+
+    def get(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
+        """The live session; SessionNotFound, or SessionNotYours for another key's session."""
         with self._lock:
             self._expire(self._clock())
             session = self._sessions.get((robot_id, map_id))
         if session is None:
             raise SessionNotFound(f"no live session for robot '{robot_id}' on map '{map_id}'")
+        if session.owner_key_id != caller.key_id and not _is_admin(caller):
+            raise SessionNotYours(f"robot '{robot_id}' on map '{map_id}' has a session of another API key; "
+                                  f"key {caller.prefix or '-'} may not read or reset it")
         return session
 
-    def reset(self, robot_id: str, map_id: str) -> Session:
-        session = self.get(robot_id, map_id)
+    def reset(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
+        session = self.get(robot_id, map_id, caller=caller)
         with session.lock:
             session.method.reset()
             session.frames = 0
             session.dropped = 0
             session.recent.clear()
+            session.changes += 1
         return session
 
     def list(self) -> list[Session]:
@@ -210,80 +300,72 @@ class SessionRegistry:
         dead = [k for k, s in self._sessions.items() if s.streams == 0 and now - s.last_seen > self.ttl_s]
         for k in dead:
             del self._sessions[k]
+        old = [k for k, snap in self._restored.items() if now - snap.last_seen > self.ttl_s]
+        for k in old:
+            del self._restored[k]
+        self._gone.update(dead, old)
 
     def _evict_one(self) -> None:
         idle = [s for s in self._sessions.values() if s.streams == 0]
         if not idle:
             raise TooManySessions(f"the server holds its maximum of {self.max_sessions} streaming sessions")
-        victim = min(idle, key=lambda s: s.last_seen)
+        per_owner = Counter(s.owner_key_id for s in self._sessions.values())
+        victim = min(idle, key=lambda s: (-per_owner[s.owner_key_id], s.last_seen))
         del self._sessions[victim.key]
+        self._gone.add(victim.key)
+        log.info("evicted the idle session of robot %s on %s (key %s holds %d sessions)", victim.robot_id,
+                 victim.map_id, victim.owner_prefix or "-", per_owner[victim.owner_key_id])
 
     # -- persistence across restarts -------------------------------------------------------------
-    def save(self, folder: Path) -> int:
-        """Write every session's sequence state to ``folder`` (one JSON + one .npz each)."""
-        folder.mkdir(parents=True, exist_ok=True)
-        for old in folder.glob("*"):
-            old.unlink()
+    def checkpoint(self, budget_s: float | None = None) -> int:
+        """Write every session changed since its last checkpoint to the store (longest-unsaved
+        first) and delete the snapshots of sessions that are gone; returns how many were written.
+
+        Runs in a thread of its own (the server's checkpoint task): it holds the registry's lock
+        only to pick the sessions and each session's lock only to copy its state. With
+        ``budget_s`` no new write starts after that many seconds; the rest wait for the next call.
+        """
+        if self.store is None:
+            return 0
+        with self._checkpoint_lock:
+            t0 = time.monotonic()
+            with self._lock:
+                self._expire(self._clock())
+                gone = [k for k in self._gone if k not in self._sessions and k not in self._restored]
+                self._gone.clear()
+                dirty = sorted((s for s in self._sessions.values() if s.changes != s.saved_changes),
+                               key=lambda s: s.saved_at)
+            for robot_id, map_id in gone:
+                self.store.delete(robot_id, map_id)
+            written = 0
+            for session in dirty:
+                if written and budget_s is not None and time.monotonic() - t0 > budget_s:
+                    break  # at least one per call, so every session is written eventually
+                snapshot, changes = session.snapshot()
+                self.store.save(snapshot)
+                session.saved_changes, session.saved_at = changes, time.monotonic()
+                written += 1
+            if gone or written:
+                self.store.sync()
+            return written
+
+    def restore(self) -> int:
+        """Read the store's snapshots (those within the TTL; older ones are deleted); each resumes
+        when its robot reconnects under its owner's key (or an admin's) with the same options."""
+        if self.store is None:
+            return 0
+        now = self._clock()
         count = 0
-        for session in self.list():
-            with session.lock:
-                state = session.method.state_dict()
-            arrays, plain = _split_arrays(state)
-            stem = uuid.uuid4().hex
-            np.savez(folder / f"{stem}.npz", **arrays)
-            meta = {"robot_id": session.robot_id, "map_id": session.map_id, "map_version": session.map_version,
-                    "session_id": session.session_id, "options": session.options.__dict__ | {
-                        "techniques": list(session.options.techniques)},
-                    "frames": session.frames, "dropped": session.dropped, "last_seen": session.last_seen,
-                    "state": plain}
-            (folder / f"{stem}.json").write_text(json.dumps(meta))
-            count += 1
+        with self._lock:
+            for snapshot in self.store.load():
+                if now - snapshot.last_seen > self.ttl_s:
+                    self._gone.add(snapshot.key)
+                    continue
+                self._restored[snapshot.key] = snapshot
+                count += 1
         return count
 
-    def restore(self, folder: Path) -> int:
-        """Read sessions saved by :meth:`save`; each resumes when its robot reconnects within the TTL."""
-        count = 0
-        for meta_path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
-            try:
-                meta = json.loads(meta_path.read_text())
-                with np.load(meta_path.with_suffix(".npz"), allow_pickle=False) as npz:
-                    arrays = {k: npz[k] for k in npz.files}
-            except (OSError, ValueError):
-                continue  # a damaged file only costs that robot its sequence history
-            meta["state"] = _join_arrays(meta["state"], arrays)
-            meta["options"]["techniques"] = tuple(meta["options"]["techniques"])
-            self._restored[(meta["robot_id"], meta["map_id"])] = meta
-            count += 1
-        return count
 
-
-_ARRAY = "__array__"
-
-
-def _split_arrays(obj, arrays=None, prefix="a"):
-    """Replace numpy arrays in a nested state by references, collecting them for np.savez."""
-    arrays = {} if arrays is None else arrays
-    if isinstance(obj, np.ndarray):
-        name = f"{prefix}{len(arrays)}"
-        arrays[name] = obj
-        return arrays, {_ARRAY: name}
-    if isinstance(obj, dict):
-        out = {}
-        for k, v in obj.items():
-            _, out[k] = _split_arrays(v, arrays, prefix)
-        return arrays, out
-    if isinstance(obj, (list, tuple)):
-        return arrays, [_split_arrays(v, arrays, prefix)[1] for v in obj]
-    if isinstance(obj, np.generic):
-        return arrays, obj.item()
-    return arrays, obj
-
-
-def _join_arrays(obj, arrays):
-    if isinstance(obj, dict):
-        if set(obj) == {_ARRAY}:
-            return arrays[obj[_ARRAY]]
-        return {k: _join_arrays(v, arrays) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_join_arrays(v, arrays) for v in obj]
-    return obj
+def _plain_options(options: SessionOptions) -> dict:
+    return {"techniques": list(options.techniques), "latency_budget_ms": options.latency_budget_ms,
+            "method": options.method}

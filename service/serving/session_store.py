@@ -1,0 +1,210 @@
+"""Where sessions' sequence state is kept between server runs: a small interface and the file store.
+
+A :class:`SessionSnapshot` is everything a robot needs to resume: who owns the session (the API key
+that opened it), which map version it runs on, its options, counters and the sequence object's
+``state_dict`` (thesis ch. 5.1.3: A-MuSIC's history, active subset and trigger statistics).
+:func:`encode` / :func:`decode` turn it into one self-contained byte string (an ``.npz`` archive:
+the plain fields as JSON text, the arrays as arrays; never pickle, so a tampered file cannot run
+code), so any store that can keep bytes under a key can hold sessions.
+
+:class:`SessionStore` is the interface the session registry checkpoints through: ``save`` /
+``delete`` of one session, ``load`` of all. :class:`FileSessionStore` (the default) keeps one file
+per session in a folder; a store shared by several replicas (Redis: ``SET`` / ``DEL`` /
+``SCAN`` of the same bytes) fits the same interface.
+
+The file store's writes are atomic: the bytes go to a temporary file in the same folder, which is
+flushed and fsynced, then renamed over the session's file (``os.replace``), and the folder is
+fsynced after a batch (:meth:`FileSessionStore.sync`) so the renames themselves survive a power
+cut. A crash at any moment leaves either the previous checkpoint or the new one, never a torn or
+missing file; a session's file is only removed when the session itself is gone.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import uuid
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("vprloc.sessions")
+
+#: Format of an encoded snapshot; a file of another format is skipped (and logged) on load.
+FORMAT = 1
+_ARRAY = "__array__"
+_META = "meta"
+
+
+@dataclass
+class SessionSnapshot:
+    """One session's resumable state, detached from the live objects (arrays are copies)."""
+
+    robot_id: str
+    map_id: str
+    map_version: int
+    session_id: str
+    owner_key_id: int
+    owner_prefix: str
+    options: dict[str, Any]  # SessionOptions as plain fields (techniques a list)
+    frames: int
+    dropped: int
+    last_seen: float
+    state: dict[str, Any] = field(default_factory=dict)  # the sequence object's state_dict
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.robot_id, self.map_id)
+
+
+def encode(snapshot: SessionSnapshot) -> bytes:
+    """The snapshot as one ``.npz`` archive in memory (JSON metadata + arrays, no pickle)."""
+    arrays: dict[str, np.ndarray] = {}
+    plain = _split_arrays(snapshot.state, arrays)
+    meta = {"format": FORMAT, "robot_id": snapshot.robot_id, "map_id": snapshot.map_id,
+            "map_version": snapshot.map_version, "session_id": snapshot.session_id,
+            "owner_key_id": snapshot.owner_key_id, "owner_prefix": snapshot.owner_prefix,
+            "options": snapshot.options, "frames": snapshot.frames, "dropped": snapshot.dropped,
+            "last_seen": snapshot.last_seen, "state": plain}
+    buffer = io.BytesIO()
+    np.savez(buffer, **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, **arrays)
+    return buffer.getvalue()
+
+
+def decode(data: bytes) -> SessionSnapshot:
+    """The snapshot in ``data``; ValueError for anything that is not one (damaged, other format)."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        meta = json.loads(arrays.pop(_META).tobytes().decode())
+    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"not a session snapshot ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"session snapshot of an unknown format {meta.get('format') if isinstance(meta, dict) else '?'}")
+    try:
+        return SessionSnapshot(
+            robot_id=str(meta["robot_id"]), map_id=str(meta["map_id"]), map_version=int(meta["map_version"]),
+            session_id=str(meta["session_id"]), owner_key_id=int(meta["owner_key_id"]),
+            owner_prefix=str(meta["owner_prefix"]), options=dict(meta["options"]), frames=int(meta["frames"]),
+            dropped=int(meta["dropped"]), last_seen=float(meta["last_seen"]),
+            state=_join_arrays(meta["state"], arrays))
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"session snapshot lacks a field ({exc})") from None
+
+
+class SessionStore(ABC):
+    """Keeps one snapshot per (robot_id, map_id). Implementations must make each ``save`` atomic:
+    a reader (or a restart after a crash) sees the previous snapshot or the new one, never a mix."""
+
+    @abstractmethod
+    def save(self, snapshot: SessionSnapshot) -> None:
+        """Store ``snapshot``, replacing the one of the same robot and map."""
+
+    @abstractmethod
+    def delete(self, robot_id: str, map_id: str) -> None:
+        """Forget the robot's snapshot on this map (nothing if there is none)."""
+
+    @abstractmethod
+    def load(self) -> Iterator[SessionSnapshot]:
+        """Every stored snapshot; unreadable ones are skipped (and logged), never raised."""
+
+    def sync(self) -> None:
+        """Make the saves and deletes so far durable (called after each batch)."""
+
+
+class FileSessionStore(SessionStore):
+    """One ``<hash>.session`` file per robot and map in ``folder`` (created on first save).
+
+    The file name is a hash of (robot_id, map_id): robot ids may hold any character, and the name
+    must not be chosen by the client.
+    """
+
+    SUFFIX = ".session"
+
+    def __init__(self, folder: Path | str):
+        self.folder = Path(folder)
+
+    def path(self, robot_id: str, map_id: str) -> Path:
+        digest = hashlib.sha256(json.dumps([robot_id, map_id]).encode()).hexdigest()[:32]
+        return self.folder / f"{digest}{self.SUFFIX}"
+
+    def save(self, snapshot: SessionSnapshot) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        final = self.path(snapshot.robot_id, snapshot.map_id)
+        tmp = final.with_name(f".{final.stem}.{uuid.uuid4().hex[:8]}.tmp")
+        data = encode(snapshot)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def delete(self, robot_id: str, map_id: str) -> None:
+        self.path(robot_id, map_id).unlink(missing_ok=True)
+
+    def load(self) -> Iterator[SessionSnapshot]:
+        if not self.folder.is_dir():
+            return
+        for leftover in self.folder.glob(".*.tmp"):  # a write cut short: the previous file is intact
+            leftover.unlink(missing_ok=True)
+        for path in sorted(self.folder.glob(f"*{self.SUFFIX}")):
+            try:
+                yield decode(path.read_bytes())
+            except (OSError, ValueError) as exc:  # costs that robot its sequence history, nothing more
+                log.warning("skipping saved session %s: %s", path.name, exc)
+
+    def sync(self) -> None:
+        if not self.folder.is_dir():
+            return
+        fd = os.open(self.folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def copy_state(obj):
+    """A deep copy of a nested state (dicts, lists, numpy arrays): a snapshot taken under the
+    session's lock stays what it was while the live state moves on."""
+    if isinstance(obj, np.ndarray):
+        return obj.copy()
+    if isinstance(obj, dict):
+        return {k: copy_state(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [copy_state(v) for v in obj]
+    return obj
+
+
+def _split_arrays(obj, arrays: dict[str, np.ndarray]):
+    """``obj`` with numpy arrays replaced by references to entries of ``arrays``."""
+    if isinstance(obj, np.ndarray):
+        name = f"a{len(arrays)}"
+        arrays[name] = obj
+        return {_ARRAY: name}
+    if isinstance(obj, dict):
+        return {k: _split_arrays(v, arrays) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_split_arrays(v, arrays) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _join_arrays(obj, arrays: dict[str, np.ndarray]):
+    if isinstance(obj, dict):
+        if set(obj) == {_ARRAY}:
+            return arrays[obj[_ARRAY]]
+        return {k: _join_arrays(v, arrays) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_join_arrays(v, arrays) for v in obj]
+    return obj
