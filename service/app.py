@@ -157,7 +157,7 @@ class ServiceContext:
             try:
                 await asyncio.to_thread(self.sessions.checkpoint, interval)
             except Exception:
-                log.exception("checkpointing sessions failed; retrying in %.0f s", interval)
+                log.exception("checkpointing sessions failed; retrying in %g s", interval)
 
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""

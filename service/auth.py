@@ -30,7 +30,7 @@ import re
 import secrets
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime, timedelta, timezone
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -41,6 +41,7 @@ from service.db.models import ApiKey, Scope, utcnow
 __all__ = [
     "AUTH_DISABLED",
     "KEY_PREFIX",
+    "KeyInfo",
     "KeyStore",
     "Principal",
     "Scope",
@@ -131,6 +132,41 @@ class Principal:
     def allows(self, required: Scope | str) -> bool:
         """Whether this principal's scope covers ``required``."""
         return scope_allows(self.scope, required)
+
+
+@dataclass(frozen=True)
+class KeyInfo:
+    """What a listing shows of a key: never the key itself nor its hash."""
+
+    prefix: str
+    scope: Scope
+    name: str
+    created_at: datetime
+    last_used_at: datetime | None
+    revoked_at: datetime | None
+
+    @classmethod
+    def of(cls, row: ApiKey) -> KeyInfo:
+        return cls(prefix=row.prefix, scope=Scope(row.scope), name=row.name, created_at=row.created_at,
+                   last_used_at=row.last_used_at, revoked_at=row.revoked_at)
+
+    @property
+    def revoked(self) -> bool:
+        return self.revoked_at is not None
+
+    def to_dict(self) -> dict:
+        """JSON-ready: times as ISO 8601 (UTC), absent ones as None."""
+        def iso(t: datetime | None) -> str | None:
+            return None if t is None else _as_utc(t).isoformat()
+
+        return {"prefix": self.prefix, "scope": self.scope.value, "name": self.name,
+                "created_at": iso(self.created_at), "last_used_at": iso(self.last_used_at),
+                "revoked_at": iso(self.revoked_at), "revoked": self.revoked}
+
+
+def _as_utc(t: datetime) -> datetime:
+    """SQLite hands datetimes back naive; they were written in UTC."""
+    return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
 
 
 #: The principal of every request when auth is off (``--no-auth``, local experiments only).
@@ -255,3 +291,16 @@ class KeyStore:
         """Every key, revoked ones included, oldest first. Rows hold the hash, never the key."""
         with self._sessions() as session:
             return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
+
+    def describe(self) -> list[KeyInfo]:
+        """Every key as a listing shows it (:class:`KeyInfo`: no secret, no hash), oldest first."""
+        return [KeyInfo.of(row) for row in self.list()]
+
+    def info(self, prefix: str) -> KeyInfo:
+        """The listing of one key by prefix (or whole key); ValueError / LookupError as :meth:`revoke`."""
+        lookup = self._lookup_prefix(prefix)
+        with self._sessions() as session:
+            row = session.scalars(select(ApiKey).where(ApiKey.prefix == lookup)).one_or_none()
+            if row is None:
+                raise LookupError(f"no API key with prefix {lookup!r}")
+            return KeyInfo.of(row)

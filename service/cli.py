@@ -221,6 +221,9 @@ def _settings(args):
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
         max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
+        max_streams_per_key=getattr(args, "max_streams_per_key", None),
+        stream_idle_s=getattr(args, "stream_idle_s", None), key_cache_s=getattr(args, "key_cache_s", None),
+        session_checkpoint_s=getattr(args, "session_checkpoint_s", None),
     )
 
 
@@ -262,22 +265,112 @@ def cmd_migrate(args) -> int:
     return 0
 
 
-def cmd_keys_create(args) -> int:
+def _keys_over_http(args, settings) -> bool:
+    """Whether a ``keys`` verb goes through the HTTP API: ``--http`` (or VPRLOC_HTTP without
+    ``--data-dir`` / ``--database-url`` on the command line, which name the database directly)."""
+    direct = bool(getattr(args, "data_dir", None) or getattr(args, "database_url", None))
+    if getattr(args, "http", None) and direct:
+        raise CLIError("give either --http URL (through the server's API) or --data-dir/--database-url "
+                       "(the database directly), not both")
+    if not settings.http or direct:
+        return False
+    if not settings.api_key:
+        raise CLIError("managing keys through the API needs an admin key: --key KEY (or VPRLOC_API_KEY)")
+    return True
+
+
+def _key_store(settings):
+    """A KeyStore on the settings' database (the embedded SQLite default migrates itself) and its engine."""
     from .auth import KeyStore
     from .db.engine import make_engine, migrate, session_factory
 
-    settings = _settings(args)
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
     url = settings.resolved_database_url
     if settings.database_url is None:
         migrate(url)
     engine = make_engine(url)
-    try:
-        plaintext, key = KeyStore(session_factory(engine)).create(args.scope, args.name or f"{args.scope} key")
-    finally:
-        engine.dispose()
-    print(f"created {args.scope} key {key.prefix}... (shown once; store it now)", file=sys.stderr)
+    return KeyStore(session_factory(engine)), engine
+
+
+def cmd_keys_create(args) -> int:
+    settings = _settings(args)
+    name = args.name or f"{args.scope} key"
+    if _keys_over_http(args, settings):
+        from .http_client import ApiClient
+
+        with ApiClient(settings.http, settings.api_key) as api:
+            created = api.create_key(args.scope, name)
+        plaintext, prefix = created["key"], created["prefix"]
+    else:
+        store, engine = _key_store(settings)
+        try:
+            plaintext, key = store.create(args.scope, name)
+        finally:
+            engine.dispose()
+        prefix = key.prefix
+    print(f"created {args.scope} key {prefix}... (shown once; store it now)", file=sys.stderr)
     print(plaintext)
+    return 0
+
+
+def _when(text: str | None) -> str:
+    """An ISO time as ``YYYY-MM-DD HH:MM:SSZ`` (UTC), or ``-``."""
+    if not text:
+        return "-"
+    from datetime import datetime, timezone
+
+    return datetime.fromisoformat(text).astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M:%SZ")
+
+
+def cmd_keys_list(args) -> int:
+    settings = _settings(args)
+    if _keys_over_http(args, settings):
+        from .http_client import ApiClient
+
+        with ApiClient(settings.http, settings.api_key) as api:
+            keys = api.list_keys()
+    else:
+        store, engine = _key_store(settings)
+        try:
+            keys = [info.to_dict() for info in store.describe()]
+        finally:
+            engine.dispose()
+    if args.json:
+        print(json.dumps(keys, indent=1))
+        return 0
+    header = ("PREFIX", "SCOPE", "NAME", "CREATED", "LAST USED", "REVOKED")
+    rows = [(k["prefix"], k["scope"], k["name"], _when(k["created_at"]), _when(k["last_used_at"]),
+             _when(k["revoked_at"])) for k in keys]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    for row in (header, *rows):
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip())
+    if not rows:
+        print("(no keys)", file=sys.stderr)
+    return 0
+
+
+def cmd_keys_revoke(args) -> int:
+    settings = _settings(args)
+    if _keys_over_http(args, settings):
+        from .http_client import ApiClient
+
+        with ApiClient(settings.http, settings.api_key) as api:
+            info = api.revoke_key(args.prefix)
+    else:
+        store, engine = _key_store(settings)
+        try:
+            now = store.revoke(args.prefix)
+            info = {**store.info(args.prefix).to_dict(), "revoked_now": now}
+        except LookupError as exc:
+            raise CLIError(str(exc)) from None
+        finally:
+            engine.dispose()
+    if info["revoked_now"]:
+        print(f"revoked {info['scope']} key {info['prefix']} ({info['name']}): its calls and open streams "
+              f"end within the servers' key cache (VPRLOC_KEY_CACHE_S)")
+    else:
+        print(f"{info['scope']} key {info['prefix']} ({info['name']}) was already revoked at "
+              f"{_when(info['revoked_at'])}")
     return 0
 
 
@@ -431,6 +524,20 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    value = _positive_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = _non_negative_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
 def _slice(text: str) -> tuple[int, int]:
     try:
         start, end = (int(v) for v in text.split(":"))
@@ -507,6 +614,18 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
+    sv.add_argument("--max-streams-per-key", type=_count,
+                    help="concurrent streams (and LocalizeOnce calls) per API key; more get RESOURCE_EXHAUSTED "
+                         "(VPRLOC_MAX_STREAMS_PER_KEY; default 16)")
+    sv.add_argument("--stream-idle-s", type=_non_negative_float,
+                    help="a stream that sends nothing for this long is closed with DEADLINE_EXCEEDED; 0: never "
+                         "(VPRLOC_STREAM_IDLE_S; default 30)")
+    sv.add_argument("--key-cache-s", type=_positive_float,
+                    help="a verified API key is trusted this long: a revoked key's calls and open streams end "
+                         "within it (VPRLOC_KEY_CACHE_S; default 5)")
+    sv.add_argument("--session-checkpoint-s", type=_positive_float,
+                    help="changed sessions are written to the data dir this often, so a crash costs at most "
+                         "this much sequence state (VPRLOC_SESSION_CHECKPOINT_S; default 5)")
     executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 
@@ -515,11 +634,25 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(func=cmd_migrate)
 
     keys = sub.add_parser("keys", help="API keys").add_subparsers(dest="keys_command", required=True)
+    def keys_flags(p):
+        server_flags(p, ports=False)
+        p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's admin routes "
+                                      "instead of the database")
+        p.add_argument("--key", help="with --http: an admin API key (VPRLOC_API_KEY)")
+
     kc = keys.add_parser("create", help="create a key; prints it once, on the last line")
     kc.add_argument("--scope", required=True, choices=["robot", "operator", "admin"])
     kc.add_argument("--name", help="a label for the key")
-    server_flags(kc, ports=False)
+    keys_flags(kc)
     kc.set_defaults(func=cmd_keys_create)
+    kl = keys.add_parser("list", help="list keys: prefix, scope, name, created, last used, revoked (never the key)")
+    kl.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    keys_flags(kl)
+    kl.set_defaults(func=cmd_keys_list)
+    kr = keys.add_parser("revoke", help="revoke a key: its calls and open streams end within seconds")
+    kr.add_argument("prefix", metavar="PREFIX", help="the key's prefix as `vprloc keys list` shows it (or the key)")
+    keys_flags(kr)
+    kr.set_defaults(func=cmd_keys_revoke)
 
     maps = sub.add_parser("map", help="maps: create from a reference traversal, train").add_subparsers(
         dest="map_command", required=True)

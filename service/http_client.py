@@ -1,4 +1,5 @@
-"""A small client of the HTTP API (httpx), used by ``vprloc map create/train --http`` and ``vprloc eval --http``."""
+"""A small client of the HTTP API (httpx), used by ``vprloc map create/train --http``, ``vprloc eval --http``
+and ``vprloc keys ... --http``."""
 from __future__ import annotations
 
 import io
@@ -138,3 +139,16 @@ class ApiClient:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(self._check(self.http.get(url)).content)
         return path
+
+    # -- API keys (admin) ----------------------------------------------------------------------
+    def list_keys(self) -> list[dict[str, Any]]:
+        """Every key's prefix, scope, name and times (never the key)."""
+        return self._check(self.http.get("/api/v1/keys")).json()["keys"]
+
+    def create_key(self, scope: str, name: str) -> dict[str, Any]:
+        """A new key; the answer's ``key`` is the key itself, shown this once."""
+        return self._check(self.http.post("/api/v1/keys", json={"scope": scope, "name": name})).json()
+
+    def revoke_key(self, prefix: str) -> dict[str, Any]:
+        """Revoke the key with this prefix; ``revoked_now`` is False if it already was."""
+        return self._check(self.http.post(f"/api/v1/keys/{prefix}/revoke")).json()

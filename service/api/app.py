@@ -19,7 +19,7 @@ from ..store.models_store import (
     VersionNotFound,
     VersionNotReady,
 )
-from .routers import evaluations, health, jobs, maps, sessions
+from .routers import evaluations, health, jobs, keys, maps, sessions
 from .uploads import BodySizeLimit, UploadLimits, UploadRejected
 
 API_PREFIX = "/api/v1"
@@ -53,6 +53,6 @@ def create_app(ctx) -> FastAPI:
         return JSONResponse({"detail": str(exc)}, status_code=code)
 
     app.include_router(health.router)
-    for router in (maps.router, jobs.router, evaluations.router, sessions.router):
+    for router in (maps.router, jobs.router, evaluations.router, sessions.router, keys.router):
         app.include_router(router, prefix=API_PREFIX)
     return app

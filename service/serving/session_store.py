@@ -117,6 +117,9 @@ class SessionStore(ABC):
     def sync(self) -> None:
         """Make the saves and deletes so far durable (called after each batch)."""
 
+    def recover(self) -> None:
+        """Clear what a crash mid-write left behind (called once at start, before :meth:`load`)."""
+
 
 class FileSessionStore(SessionStore):
     """One ``<hash>.session`` file per robot and map in ``folder`` (created on first save).
@@ -152,11 +155,13 @@ class FileSessionStore(SessionStore):
     def delete(self, robot_id: str, map_id: str) -> None:
         self.path(robot_id, map_id).unlink(missing_ok=True)
 
+    def recover(self) -> None:
+        for leftover in self.folder.glob(".*.tmp") if self.folder.is_dir() else ():
+            leftover.unlink(missing_ok=True)  # a write cut short: the previous file is intact
+
     def load(self) -> Iterator[SessionSnapshot]:
         if not self.folder.is_dir():
             return
-        for leftover in self.folder.glob(".*.tmp"):  # a write cut short: the previous file is intact
-            leftover.unlink(missing_ok=True)
         for path in sorted(self.folder.glob(f"*{self.SUFFIX}")):
             try:
                 yield decode(path.read_bytes())

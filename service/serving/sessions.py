@@ -356,6 +356,7 @@ class SessionRegistry:
             return 0
         now = self._clock()
         count = 0
+        self.store.recover()
         with self._lock:
             for snapshot in self.store.load():
                 if now - snapshot.last_seen > self.ttl_s:

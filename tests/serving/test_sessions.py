@@ -194,6 +194,8 @@ def test_snapshot_round_trip_and_damaged_files_are_skipped(tmp_path):
     (tmp_path / "junk.session").write_bytes(b"garbage")
     (tmp_path / ".cut.1234.tmp").write_bytes(b"half a write")
     assert [s.robot_id for s in store.load()] == ["r"]
+    assert list(tmp_path.glob(".*.tmp"))  # loading has no side effect (a server may be writing)
+    store.recover()  # at start, before loading
     assert not list(tmp_path.glob(".*.tmp"))
     with pytest.raises(ValueError):
         decode(b"garbage")
