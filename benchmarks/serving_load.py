@@ -160,6 +160,7 @@ class ServerProcess:
         """Start and wait for the ready line; returns seconds to ready."""
         t0 = time.perf_counter()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.setdefault("VPRLOC_MAX_STREAMS_PER_KEY", "4096")  # every simulated robot streams with one key
         with open(self.log, "a") as out:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(self.data_dir),

@@ -239,6 +239,31 @@ def test_list_returns_every_key_oldest_first(store: KeyStore, clock: FakeClock) 
     assert keys[0].revoked_at is not None and keys[1].revoked_at is None
 
 
+def test_describe_shows_listing_fields_never_the_key_or_hash(store: KeyStore, clock: FakeClock) -> None:
+    robot, _ = store.create("robot", "robot-17")
+    clock.advance(minutes=1)
+    admin, _ = store.create("admin", "alice")
+    store.verify(robot)
+    clock.advance(minutes=1)
+    store.revoke(admin)
+    infos = store.describe()
+    assert [(i.prefix, i.scope, i.name) for i in infos] == [
+        (key_prefix(robot), Scope.ROBOT, "robot-17"), (key_prefix(admin), Scope.ADMIN, "alice")]
+    doc = [i.to_dict() for i in infos]
+    assert set(doc[0]) == {"prefix", "scope", "name", "created_at", "last_used_at", "revoked_at", "revoked"}
+    assert doc[0]["last_used_at"] == "2025-06-01T12:01:00+00:00" and doc[0]["revoked_at"] is None
+    assert doc[1]["revoked"] and doc[1]["revoked_at"] == "2025-06-01T12:02:00+00:00"
+    assert doc[1]["created_at"] == "2025-06-01T12:01:00+00:00" and doc[1]["last_used_at"] is None
+    text = repr(infos) + repr(doc)
+    for key in (robot, admin):
+        assert key not in text and hash_key(key) not in text
+    assert store.info(key_prefix(robot)) == infos[0] and store.info(admin) == infos[1]
+    with pytest.raises(LookupError):
+        store.info("zzzzzzzz")
+    with pytest.raises(ValueError):
+        store.info("bad")
+
+
 def test_a_taken_prefix_draws_a_new_key(store: KeyStore, monkeypatch: pytest.MonkeyPatch) -> None:
     existing, _ = store.create("robot", "a")
     fresh = generate_key()

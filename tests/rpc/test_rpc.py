@@ -163,6 +163,19 @@ def test_revoked_key_is_refused(server):
     assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
 
 
+def test_without_auth_every_caller_is_the_local_admin(trained):
+    """--no-auth: calls without a key are served, and their sessions belong to the local admin."""
+    data_dir, _, queries = trained
+    from service.auth import AUTH_DISABLED
+
+    with RunningServer(Settings(data_dir=data_dir, auth=False)) as srv, LocalizationClient(srv.grpc_target) as c:
+        with c.session("robot-noauth", "route", reset=True, techniques=["hog"], method="single") as s:
+            assert "error" not in s.localize(encode_all(queries[:1], ".jpg")[0])
+        assert c.get_session("robot-noauth", "route").frames == 1
+        session = srv.ctx.sessions.get("robot-noauth", "route", caller=AUTH_DISABLED)
+        assert (session.owner_key_id, session.owner_prefix) == (AUTH_DISABLED.key_id, AUTH_DISABLED.prefix)
+
+
 def test_health_overall_and_per_map(server, client):
     with client.session("robot-h", "route") as _:
         pass

@@ -10,6 +10,7 @@ import time
 import grpc
 import pytest
 
+from service.auth import key_prefix
 from service.client import LocalizationClient
 from service.config import Settings
 from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
@@ -137,9 +138,11 @@ def test_concurrent_opens_never_overshoot_the_session_cap(trained):
                 [(e.code(), e.details()) for e in refused]
             assert len(held) == 8, f"{len(held)} streams held against a cap of 8"
             assert len(srv.ctx.sessions) <= 8
-            live = {s.robot_id for s in srv.ctx.sessions.list()}
+            live = {s.robot_id: s for s in srv.ctx.sessions.list()}
             for i, s in held.items():
                 assert f"race-{i}" in live, f"the session of held stream race-{i} was evicted"
+                # each concurrent call saw its own key: the session is owned by the key that opened it
+                assert live[f"race-{i}"].owner_prefix == key_prefix(keys[i % 2])
                 assert "error" not in s.localize(frames[1])
             _close_all(held.values())
         finally:
