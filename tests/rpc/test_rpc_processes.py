@@ -27,8 +27,11 @@ def serve(data_dir, **extra):
     return RunningServer(Settings(data_dir=data_dir, max_frame_bytes=200_000, max_frame_pixels=2_000_000, **extra))
 
 
+_KEYS: dict = {}  # one robot key per data dir: a robot's saved session belongs to the key that opened it
+
+
 def stream(srv, robot, frames, techniques):
-    key = srv.create_key("robot")
+    key = _KEYS.get(srv.settings.data_dir) or _KEYS.setdefault(srv.settings.data_dir, srv.create_key("robot"))
     with LocalizationClient(srv.grpc_target, key) as client:
         with client.session(robot, "route", techniques=techniques, reset=True) as session:
             return [session.localize(f) for f in frames]

@@ -119,9 +119,11 @@ def test_page_loads_with_50_maps_and_200_jobs(loaded, tmp_path):
 def test_grpc_latency_while_the_live_views_poll(loaded, tmp_path):
     from service.client import LocalizationClient
 
+    robot_key = loaded.create_key("robot")  # both runs stream as the same robot: one key owns its session
+
     def stream_latencies(n: int = 60) -> tuple[list[float], list[float]]:
         server, rtt = [], []
-        with LocalizationClient(loaded.grpc_target, loaded.create_key("robot")) as client:
+        with LocalizationClient(loaded.grpc_target, robot_key) as client:
             with client.session("robot-timing", "m00", techniques=["hog", "sad"]) as stream:
                 for i in range(n):
                     t0 = time.perf_counter()
