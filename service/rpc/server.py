@@ -45,9 +45,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
+from ..auth import AUTH_DISABLED, Principal
 from ..serving.frames import FrameInput, FrameRejected
 from ..serving.localizer import Localizer
-from ..auth import AUTH_DISABLED, Principal
 from ..serving.sessions import SessionError, SessionNotFound, SessionNotYours, SessionOptions, TooManySessions
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc

@@ -8,7 +8,7 @@ import httpx
 import pytest
 
 from service.auth import key_prefix
-from tests.support.api import api_server, client
+from tests.support.api import api_server
 
 FIELDS = {"prefix", "scope", "name", "created_at", "last_used_at", "revoked_at", "revoked"}
 

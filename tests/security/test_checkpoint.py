@@ -87,15 +87,6 @@ def _snapshots(data_dir: Path) -> dict[str, int]:
     return {s.robot_id: s.frames for s in FileSessionStore(data_dir / "sessions").load()}
 
 
-def _wait_for(condition, timeout=60.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def test_sessions_resume_after_kill_9(served):
     server, keys, frames = served
     server.start()

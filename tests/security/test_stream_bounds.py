@@ -13,7 +13,6 @@ import pytest
 from service.auth import key_prefix
 from service.client import LocalizationClient
 from service.config import Settings
-from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from tests.security import quick_map
 from tests.support.server import RunningServer
