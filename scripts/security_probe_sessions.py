@@ -67,7 +67,7 @@ def main() -> None:
         except grpc.RpcError as err:
             return err
 
-    print(f"probing {args.repo} (git {subprocess.run(['git', '-C', str(args.repo), 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True).stdout.strip() or '?'})")
+    print(f"probing {args.repo}", flush=True)
     print("| case | sent | answer |\n|---|---|---|")
     if "hijack" in only:
         with RunningServer(Settings(data_dir=data_dir)) as srv:
@@ -174,7 +174,8 @@ def main() -> None:
                         n += 1
                         time.sleep(0.2)
                     except grpc.RpcError as err:
-                        answer = f"ended {time.monotonic() - t0:.1f} s after revocation: {err.code().name}: {err.details()}"
+                        answer = (f"ended {time.monotonic() - t0:.1f} s after revocation: "
+                                  f"{err.code().name}: {err.details()}")
                         break
                 say("revoked key's open stream", "frames at 5 Hz after KeyStore.revoke", answer)
     if "kill9" in only:
@@ -226,7 +227,8 @@ def main() -> None:
                 + ["--data-dir", str(data_dir)]
             proc = subprocess.run(argv, capture_output=True, text=True, cwd=args.repo)
             last = (proc.stderr.strip().splitlines() or proc.stdout.strip().splitlines() or [""])[-1]
-            say(f"vprloc keys {verb}", " ".join(["vprloc", "keys", verb] + argv[5:-2]), f"exit {proc.returncode}: {last[:120]}")
+            say(f"vprloc keys {verb}", " ".join(["vprloc", "keys", verb] + argv[5:-2]),
+                f"exit {proc.returncode}: {last[:120]}")
 
 
 if __name__ == "__main__":

@@ -86,7 +86,8 @@ def decode(data: bytes) -> SessionSnapshot:
     except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError) as exc:
         raise ValueError(f"not a session snapshot ({type(exc).__name__}: {exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ValueError(f"session snapshot of an unknown format {meta.get('format') if isinstance(meta, dict) else '?'}")
+        found = meta.get("format") if isinstance(meta, dict) else "?"
+        raise ValueError(f"session snapshot of an unknown format {found} (this server reads {FORMAT})")
     try:
         return SessionSnapshot(
             robot_id=str(meta["robot_id"]), map_id=str(meta["map_id"]), map_version=int(meta["map_version"]),
