@@ -124,12 +124,15 @@ def main() -> None:
         with RunningServer(Settings(data_dir=data_dir, max_sessions=8, max_streams_per_key=64)) as srv:
             keys = [srv.create_key("robot"), srv.create_key("robot")]
             clients = [LocalizationClient(srv.grpc_target, k) for k in keys]
-            barrier = threading.Barrier(24)
+            for i in range(8):  # the registry full of parked (idle) sessions: every open must evict
+                with clients[i % 2].session(f"parked-{i}", "route") as s:
+                    s.localize(frames[0])
+            barrier = threading.Barrier(96)
             results = {}
             def race(i):
                 barrier.wait()
                 results[i] = open_(clients[i % 2], f"race-{i}")
-            threads = [threading.Thread(target=race, args=(i,)) for i in range(24)]
+            threads = [threading.Thread(target=race, args=(i,)) for i in range(96)]
             for t in threads:
                 t.start()
             for t in threads:
@@ -137,7 +140,7 @@ def main() -> None:
             held = {i: s for i, s in results.items() if not isinstance(s, grpc.RpcError)}
             live = {s.robot_id for s in srv.ctx.sessions.list()}
             orphans = [i for i in held if f"race-{i}" not in live]
-            say("race: 24 concurrent opens, cap 8", "24 OpenSession at once (2 keys)",
+            say("race: 96 concurrent opens, cap 8", "8 parked sessions, then 96 OpenSession at once (2 keys)",
                 f"{len(held)} streams held, {len(orphans)} of them on sessions evicted from the registry, "
                 f"registry holds {len(live)}")
             for s in held.values():

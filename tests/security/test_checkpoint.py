@@ -20,6 +20,8 @@ from service.client import LocalizationClient
 from service.serving.session_store import FileSessionStore
 from tests.security import quick_map
 
+pytestmark = pytest.mark.timeout(600)
+
 CHECKPOINT_S = 0.5
 
 

@@ -18,6 +18,8 @@ from service.config import Settings
 from tests.security import quick_map
 from tests.support.server import RunningServer
 
+pytestmark = pytest.mark.timeout(600)
+
 KEY_CACHE_S = 1.0
 VPRLOC = [sys.executable, "-m", "service.cli"]
 

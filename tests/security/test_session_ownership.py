@@ -15,6 +15,8 @@ from service.config import Settings
 from tests.security import quick_map
 from tests.support.server import RunningServer
 
+pytestmark = pytest.mark.timeout(600)
+
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):

@@ -3,6 +3,7 @@ and one key flooding while another key's robots are served.
 """
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -16,6 +17,8 @@ from service.config import Settings
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from tests.security import quick_map
 from tests.support.server import RunningServer
+
+pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
@@ -107,26 +110,31 @@ def test_idle_streams_are_closed_and_free_their_slot(trained):
                     assert "error" not in s2.localize(frames[1])
 
 
+RACERS = int(os.environ.get("VPRLOC_TEST_RACERS", "96"))
+
+
 def test_concurrent_opens_never_overshoot_the_session_cap(trained):
-    """24 robots of two keys open at once against a cap of 8: exactly 8 streams are held, each on a
-    live session; the rest are refused; no held session was evicted."""
+    """The registry is full of 8 parked (idle) sessions; RACERS robots of two keys then open at once
+    against the cap of 8: the parked ones are evicted, exactly 8 streams are held, each on a live
+    session; the rest are refused; no held session was evicted (not even one just opened)."""
     data_dir, frames = trained
     settings = Settings(data_dir=data_dir, max_sessions=8, max_streams_per_key=64, stream_idle_s=0)
     with RunningServer(settings) as srv:
         keys = [srv.create_key("robot"), srv.create_key("robot")]
         clients = [LocalizationClient(srv.grpc_target, k) for k in keys]
         try:
-            for i, c in enumerate(clients):  # the map is loaded and warm before the race
-                with c.session(f"warm-{i}", "route") as s:
+            for i in range(8):  # the map is loaded and warm, and the registry full of idle sessions
+                with clients[i % 2].session(f"parked-{i}", "route") as s:
                     s.localize(frames[0])
-            barrier = threading.Barrier(24)
+            assert len(srv.ctx.sessions) == 8
+            barrier = threading.Barrier(RACERS)
             results: dict[int, object] = {}
 
             def one(i):
                 barrier.wait()
                 results[i] = _open(clients[i % 2], f"race-{i}")
 
-            threads = [threading.Thread(target=one, args=(i,)) for i in range(24)]
+            threads = [threading.Thread(target=one, args=(i,)) for i in range(RACERS)]
             for t in threads:
                 t.start()
             for t in threads:
