@@ -26,14 +26,16 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import re
 import secrets
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from service.db.models import ApiKey, Scope, utcnow
@@ -63,6 +65,8 @@ _KEY_PATTERN = re.compile(rf"{KEY_PREFIX}[A-Za-z0-9_-]{{{_RANDOM_PART_LENGTH}}}"
 _LOOKUP_PREFIX_PATTERN = re.compile(rf"[A-Za-z0-9_-]{{{LOOKUP_PREFIX_LENGTH}}}")
 _SCOPE_RANK: dict[Scope, int] = {Scope.ROBOT: 0, Scope.OPERATOR: 1, Scope.ADMIN: 2}
 _MAX_NAME_LENGTH = 200  # ApiKey.name is VARCHAR(200)
+
+log = logging.getLogger("vprloc.auth")
 
 
 def generate_key() -> str:
@@ -140,8 +144,9 @@ AUTH_DISABLED = Principal(key_id=0, prefix="", scope=Scope.ADMIN, name="auth dis
 class KeyStore:
     """API keys in the database: create, verify, revoke, list.
 
-    Thread-safe (it holds nothing but the session factory); every call runs in a session of its
-    own. Rows returned are detached copies, safe to read after the call.
+    Thread-safe (it holds the session factory and, under a lock, when it last tried to record each
+    key's use); every call runs in a session of its own. Rows returned are detached copies, safe to
+    read after the call.
 
     Args:
         session_factory: makes sessions, e.g. :func:`service.db.session_factory`.
@@ -159,6 +164,8 @@ class KeyStore:
     ) -> None:
         self._sessions = session_factory
         self._clock = clock
+        self._attempts_lock = threading.Lock()
+        self._use_attempts: dict[int, datetime] = {}  # key id -> last attempt to write last_used_at
 
     def create(self, scope: Scope | str, name: str) -> tuple[str, ApiKey]:
         """Make and store a key; returns ``(plaintext, row)``.
@@ -200,15 +207,19 @@ class KeyStore:
         None for anything that is not such a key: malformed (see :func:`key_prefix` for the
         reason, e.g. to tell a client), unknown, wrong secret or revoked. A request handler can
         then treat every failure alike (401 / UNAUTHENTICATED) and cannot be made to crash by
-        what a client sends. Updates ``last_used_at`` at most once per
-        :attr:`LAST_USED_RESOLUTION`.
+        what a client sends.
+
+        The check only reads (no write transaction), so it answers on a database that is full or
+        read-only. Recording ``last_used_at`` is bookkeeping and best-effort: it is written at most
+        once per :attr:`LAST_USED_RESOLUTION` per key, in a transaction of its own after the check,
+        and a write that fails is logged and does not fail the check (:meth:`_record_use`).
         """
         try:
             prefix = key_prefix(plaintext)
         except ValueError:
             return None
         presented_hash = hash_key(plaintext)
-        with self._sessions() as session, session.begin():
+        with self._sessions() as session:
             row = session.scalars(select(ApiKey).where(ApiKey.prefix == prefix)).one_or_none()
             if row is None:
                 return None
@@ -216,10 +227,29 @@ class KeyStore:
                 return None
             if row.revoked_at is not None:
                 return None
-            now = self._clock()
-            if row.last_used_at is None or now - row.last_used_at >= self.LAST_USED_RESOLUTION:
-                row.last_used_at = now
-            return Principal(key_id=row.id, prefix=row.prefix, scope=row.scope, name=row.name)
+            principal = Principal(key_id=row.id, prefix=row.prefix, scope=row.scope, name=row.name)
+            last_used = row.last_used_at
+        self._record_use(principal, last_used)
+        return principal
+
+    def _record_use(self, principal: Principal, last_used: datetime | None) -> None:
+        """Write ``last_used_at = now`` unless it (or an attempt at it) is younger than the resolution.
+
+        Attempts are remembered in memory, so a database that refuses writes costs one failed
+        write per key per resolution, not one per request."""
+        now = self._clock()
+        with self._attempts_lock:
+            attempted = self._use_attempts.get(principal.key_id)
+            recent = [t for t in (last_used, attempted) if t is not None and now - t < self.LAST_USED_RESOLUTION]
+            if recent:
+                return
+            self._use_attempts[principal.key_id] = now
+        try:
+            with self._sessions() as session, session.begin():
+                session.execute(update(ApiKey).where(ApiKey.id == principal.key_id).values(last_used_at=now))
+        except SQLAlchemyError as err:
+            reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
+            log.warning("could not record the use of API key %s (the request goes on): %s", principal.prefix, reason)
 
     def revoke(self, prefix: str) -> bool:
         """Revoke the key with this prefix (or pass the whole key); it fails verification from now on.

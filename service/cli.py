@@ -221,6 +221,7 @@ def _settings(args):
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
         max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
+        dataset_roots=tuple(getattr(args, "dataset_root", None) or ()) or None,
     )
 
 
@@ -499,6 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
     server_flags(sv)
     sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
+    sv.add_argument("--dataset-root", action="append", metavar="DIR",
+                    help="a folder under which admins' evaluations may read server-side queries (query_path); "
+                         "repeatable (VPRLOC_DATASET_ROOTS, ':'-separated; default: none, query_path refused)")
     sv.add_argument("--process-techniques", help="techniques to score in worker processes, decode included, "
                                                   "outside the server's GIL, e.g. region_drosonet "
                                                   "(VPRLOC_PROCESS_TECHNIQUES; default: none, threads)")

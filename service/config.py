@@ -6,6 +6,7 @@ gRPC on 50051, auth on.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -49,6 +50,10 @@ class Settings(BaseSettings):
     version_watch_s: float = Field(5.0, gt=0, description="how often loaded maps are checked for a newer version")
     default_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
         DEFAULT_TECHNIQUES, description="what `map train` fits unless told otherwise (env: a,b,c)")
+    # server-side datasets
+    dataset_roots: Annotated[tuple[Path, ...], NoDecode] = Field(
+        (), description="folders under which an admin's evaluation may name a server-side query folder "
+        "(query_path); env: paths separated by ':'; none (the default): query_path is refused")
 
     # client side
     grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
@@ -60,6 +65,21 @@ class Settings(BaseSettings):
     def _split(cls, value):
         if isinstance(value, str):
             return tuple(v.strip() for v in value.split(",") if v.strip())
+        return value
+
+    @field_validator("dataset_roots", mode="before")
+    @classmethod
+    def _split_paths(cls, value):
+        if isinstance(value, (str, Path)):
+            return tuple(Path(v.strip()) for v in str(value).split(os.pathsep) if v.strip())
+        return value
+
+    @field_validator("dataset_roots")
+    @classmethod
+    def _absolute_roots(cls, value):
+        relative = [str(v) for v in value if not v.is_absolute()]
+        if relative:
+            raise ValueError(f"dataset roots must be absolute paths, got {', '.join(relative)}")
         return value
 
     @field_validator("process_techniques", "default_techniques")

@@ -19,6 +19,7 @@ RANK = {
     "db": 1, "store": 1, "metrics": 1, "logs": 1, "plots": 1,
     "config": 2, "auth": 2,
     "jobs": 3, "serving": 3,
+    "errors": 3.5,  # the one error table: above the store and serving (their exceptions), below the front doors
     "rpc": 4, "api": 4, "web": 4,
     "client": 5, "http_client": 5, "app": 5,
     "demo": 6,

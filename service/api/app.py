@@ -1,34 +1,66 @@
 """FastAPI application: the control plane under ``/api/v1``, one router per domain.
 
 ``create_app(ctx)`` takes the running :class:`service.app.ServiceContext`, so HTTP and gRPC share one
-models store, one map registry, one session registry and one metrics registry. Errors are answered
-as ``{"detail": "..."}`` with a 4xx status: the store's errors map to 400/404/409, upload
-rejections to 400/413, validation to 422.
+models store, one map registry, one session registry and one metrics registry.
+
+Errors are answered as ``{"detail": "..."}``, from the one table :data:`service.errors.ERRORS`
+that the gRPC server uses too: the store's errors are 400/404/409, upload rejections 400/413,
+validation 422. A server fault (a damaged model file, the database unavailable, anything the table
+does not list) is 500 or 503 with ``"error_id"`` in the body and the ``x-vprloc-error-id`` header;
+its details are in the server's log under that id, never in the answer.
+
+Before a route runs, two ASGI middlewares check the request from its headers alone:
+:class:`~service.api.uploads.AuthBeforeBody` (the API key, 401/403) and
+:class:`~service.api.uploads.BodySizeLimit` (413).
 """
 from __future__ import annotations
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from ..store.models_store import (
-    InvalidParameters,
-    InvalidUpload,
-    MapNotFound,
-    StoreError,
-    VersionConflict,
-    VersionNotFound,
-    VersionNotReady,
-)
+from .. import errors
 from .routers import evaluations, health, jobs, maps, sessions
-from .uploads import BodySizeLimit, UploadLimits, UploadRejected
+from .uploads import AuthBeforeBody, BodySizeLimit, UploadLimits
 
 API_PREFIX = "/api/v1"
 
-#: HTTP status of each models-store error (anything else from the store is a server fault: 500).
-STORE_ERROR_STATUS: dict[type[StoreError], int] = {
-    MapNotFound: 404, VersionNotFound: 404, VersionNotReady: 409, VersionConflict: 409,
-    InvalidUpload: 400, InvalidParameters: 400,
-}
+
+def error_response(answer: errors.Answer) -> JSONResponse:
+    """The JSON answer to a failure: ``{"detail": ...}`` (and ``"error_id"`` for a server fault)."""
+    if answer.error_id is None:
+        return JSONResponse({"detail": answer.message}, status_code=answer.http)
+    return JSONResponse({"detail": answer.message, "error_id": answer.error_id}, status_code=answer.http,
+                        headers={errors.ERROR_ID_KEY: answer.error_id})
+
+
+class UnexpectedErrors:
+    """ASGI middleware: an exception no handler answered becomes the table's 500 with an error id.
+
+    (Starlette's own last resort answers a bare "Internal Server Error" and logs without an id.)
+    An exception after the answer started can only be logged; the connection is then cut."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:  # noqa: BLE001 - the last resort: every exception gets an answer
+            answer = errors.answer(exc, f"{scope.get('method')} {scope.get('path')}")
+            if not started:
+                await error_response(answer)(scope, receive, send)
 
 
 def create_app(ctx) -> FastAPI:
@@ -37,20 +69,21 @@ def create_app(ctx) -> FastAPI:
     app = FastAPI(title="vprloc", version="0.1.0",
                   description="Visual place recognition localization service: maps, training and evaluation "
                               "jobs, robot sessions. Every route but the health probes needs "
-                              "`authorization: Bearer <API key>`.")
+                              "`authorization: Bearer <API key>`. A server fault is answered with an "
+                              "`error_id` that finds its details in the server's log.")
     app.state.ctx = ctx
     if getattr(ctx, "upload_limits", None) is None:
         ctx.upload_limits = UploadLimits()
+    # A middleware added later runs first: the catch-all, then the key, then the body size.
     app.add_middleware(BodySizeLimit, max_bytes=ctx.upload_limits.max_body_bytes)
+    app.add_middleware(AuthBeforeBody, verify=ctx.keys.verify, enabled=bool(ctx.settings.auth))
+    app.add_middleware(UnexpectedErrors)
 
-    @app.exception_handler(UploadRejected)
-    async def upload_rejected(_: Request, exc: UploadRejected) -> JSONResponse:
-        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+    async def mapped_error(request: Request, exc: Exception) -> JSONResponse:
+        return error_response(errors.answer(exc, f"{request.method} {request.url.path}"))
 
-    @app.exception_handler(StoreError)
-    async def store_error(_: Request, exc: StoreError) -> JSONResponse:
-        code = next((c for cls, c in STORE_ERROR_STATUS.items() if isinstance(exc, cls)), 500)
-        return JSONResponse({"detail": str(exc)}, status_code=code)
+    for exc_type in errors.ERRORS:
+        app.add_exception_handler(exc_type, mapped_error)
 
     app.include_router(health.router)
     for router in (maps.router, jobs.router, evaluations.router, sessions.router):

@@ -1,7 +1,8 @@
 """Dependencies injected into the routers: the service context, a DB session, the caller.
 
 Auth is the gRPC side's: an API key sent as ``authorization: Bearer <key>``, verified by
-:class:`service.auth.KeyStore`, with ordered scopes robot < operator < admin. Every route except
+:class:`service.auth.KeyStore` (once per request, from the headers, by
+:class:`service.api.uploads.AuthBeforeBody`), with ordered scopes robot < operator < admin. Every route except
 the liveness/readiness probes needs a key; :func:`require_scope` adds the scope a route needs.
 With auth switched off (``--no-auth``, local experiments only) every caller is a local admin.
 """
@@ -16,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from ..auth import AUTH_DISABLED, Principal
 from ..db.models import Scope
+from .uploads import PRINCIPAL_STATE
 
 if TYPE_CHECKING:
     from ..app import ServiceContext
@@ -38,10 +40,17 @@ def get_db(ctx: Ctx) -> Iterator[Session]:
         yield session
 
 
-def current_principal(ctx: Ctx, credentials: _Credentials) -> Principal:
-    """The verified caller; 401 without a valid, unrevoked key."""
+def current_principal(request: Request, ctx: Ctx, credentials: _Credentials) -> Principal:
+    """The verified caller; 401 without a valid, unrevoked key.
+
+    :class:`~service.api.uploads.AuthBeforeBody` has already verified the key from the headers,
+    before the body was read, and left the principal in the request's state; the check here is for
+    an app mounted without that middleware."""
     if not ctx.settings.auth:
         return AUTH_DISABLED
+    verified = getattr(request.state, PRINCIPAL_STATE, None)
+    if verified is not None:
+        return verified
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing 'authorization: Bearer <key>' header",
                             headers={"WWW-Authenticate": "Bearer"})

@@ -13,9 +13,11 @@ MAP_NAME = r"^[a-z0-9][a-z0-9_.-]{0,63}$"
 
 
 class Problem(BaseModel):
-    """Every error answer: ``{"detail": "what went wrong"}``."""
+    """Every error answer: ``{"detail": "what went wrong"}``; a server fault adds ``error_id`` (also in the
+    ``x-vprloc-error-id`` header), which finds the details in the server's log."""
 
     detail: str | list[Any]
+    error_id: str | None = None
 
 
 class VersionOut(BaseModel):

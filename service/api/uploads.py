@@ -3,6 +3,9 @@
 An upload is a zip archive or a list of image files (multipart). :func:`collect_images` turns
 either into ``(filename, bytes)`` pairs in route order (sorted by name) after checking, in order:
 
+0. the API key (:class:`AuthBeforeBody`, an ASGI middleware): checked from the headers before a
+   byte of the body is received, so a caller without a valid key (or, for a request that changes
+   something, without operator scope) is refused having sent nothing the server reads;
 1. the request body size (:class:`BodySizeLimit`, an ASGI middleware: ``Content-Length`` first,
    then the bytes actually received, so a chunked body cannot slip past);
 2. the number of images;
@@ -20,17 +23,23 @@ too large) and a message naming the file and the limit.
 from __future__ import annotations
 
 import io
+import json
 import stat
 import zipfile
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import PurePosixPath
 
 from fastapi import HTTPException
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from .. import errors
+from ..auth import Principal
+from ..db.models import Scope as KeyScope
+from ..errors import RequestRejected
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
 from ..vpr.images import ImageError, decode_image
 
@@ -50,13 +59,8 @@ class UploadLimits(BaseSettings):
     max_name_length: int = Field(255, ge=8, description="characters of a file or zip entry name")
 
 
-class UploadRejected(Exception):
+class UploadRejected(RequestRejected):
     """An upload refused before anything was stored; ``status`` is the HTTP status to answer."""
-
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
 
 
 def check_name(name: str, limits: UploadLimits, what: str = "entry") -> str:
@@ -210,16 +214,89 @@ class BodySizeLimit:
 
 
 class _BodyTooLarge(HTTPException):
-    """Raised from ``receive``: an HTTPException, so FastAPI's body parsing passes it on as a 413."""
+    """Raised from ``receive``: an HTTPException, so FastAPI's body parsing passes it on as a 413.
+    The answer closes the connection, so the server stops reading the rest of the body."""
 
     def __init__(self, message: str) -> None:
-        super().__init__(413, message)
+        super().__init__(413, message, headers={"connection": "close"})
 
 
-async def _json_error(send: Send, status: int, message: str) -> None:
-    import json
-
+async def _json_error(send: Send, status: int, message: str, headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
+    """Answer before the body was read, and close the connection: the server (uvicorn) then reads no
+    more of a body the client may still be sending, instead of draining it."""
     body = json.dumps({"detail": message}).encode()
     await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close"), *headers]})
     await send({"type": "http.response.body", "body": body})
+
+
+#: Routes that need no API key (load balancers probe them). Everything else under the prefixes of
+#: :class:`AuthBeforeBody` needs one.
+OPEN_PATHS = frozenset({"/api/v1/health/live", "/api/v1/health/ready"})
+#: Methods that change nothing; every other method needs a key of at least :data:`WRITE_SCOPE`.
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+#: Least scope of a request that changes something (every such route needs operator or more).
+WRITE_SCOPE = KeyScope.OPERATOR
+#: Body limit of a request no key vouches for (the dashboard's sign-in form, the open probes).
+OPEN_BODY_BYTES = 64 * 1024
+#: Where :class:`AuthBeforeBody` leaves the verified caller (``request.state.vprloc_principal``).
+PRINCIPAL_STATE = "vprloc_principal"
+
+
+class AuthBeforeBody:
+    """ASGI middleware: the caller's API key is verified from the headers before the body is received.
+
+    For the API (``/api/v1/`` and ``/metrics`` but the :data:`OPEN_PATHS`): no or a malformed
+    ``authorization: Bearer`` header, or a key that is unknown or revoked, is 401; a request that
+    changes something (not GET/HEAD/OPTIONS) with a key below :data:`WRITE_SCOPE` is 403. Either is
+    answered without reading the body and closes the connection. The dashboard's cookie sign-in
+    reaches the API as that header (:class:`service.web.auth.CookieBearer` sits in front of this)
+    and is checked the same way. The verified :class:`~service.auth.Principal` goes to the route in
+    ``scope["state"]`` (:func:`service.api.deps.current_principal` takes it from there), so a key is
+    checked once per request. Any other request no key vouches for (the open probes, the dashboard's
+    pages and sign-in form) may send at most :data:`OPEN_BODY_BYTES`.
+
+    With auth off (``--no-auth``) every request passes.
+    """
+
+    def __init__(self, app: ASGIApp, verify: Callable[[str], Principal | None], enabled: bool = True,
+                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics"), open_body_bytes: int = OPEN_BODY_BYTES) -> None:
+        self.app = app
+        self.verify = verify
+        self.enabled = enabled
+        self.prefixes = prefixes
+        self.open_app = BodySizeLimit(app, open_body_bytes)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not self.enabled:
+            await self.app(scope, receive, send)
+            return
+        path = scope["path"]
+        if path in OPEN_PATHS or not path.startswith(self.prefixes):
+            await self.open_app(scope, receive, send)
+            return
+        challenge = [(b"www-authenticate", b"Bearer")]
+        header = next((v for k, v in scope.get("headers") or [] if k == b"authorization"), None)
+        scheme, _, token = (header or b"").decode("latin-1").partition(" ")
+        if header is None or scheme.lower() != "bearer" or not token.strip():
+            await _json_error(send, 401, "missing 'authorization: Bearer <key>' header", challenge)
+            return
+        try:
+            principal = await run_in_threadpool(self.verify, token.strip())
+        except Exception as exc:  # noqa: BLE001 - e.g. the database is down: the table's answer
+            answer = errors.answer(exc, f"{scope.get('method')} {path} (checking the key)")
+            extra = [(errors.ERROR_ID_KEY.encode(), answer.error_id.encode())] if answer.error_id else []
+            await _json_error(send, answer.http, answer.message, extra)
+            return
+        if principal is None:
+            await _json_error(send, 401, "invalid or revoked API key", challenge)
+            return
+        if scope.get("method", "GET") not in SAFE_METHODS and not principal.allows(WRITE_SCOPE):
+            await _json_error(send, 403, f"a request that changes something needs a key of scope "
+                                         f"'{WRITE_SCOPE.value}' or higher; key {principal.prefix} has "
+                                         f"'{KeyScope(principal.scope).value}'")
+            return
+        scope = dict(scope)
+        scope["state"] = {**(scope.get("state") or {}), PRINCIPAL_STATE: principal}
+        await self.app(scope, receive, send)

@@ -9,9 +9,13 @@
   memory per stream is bounded whatever the client's rate. A frame that waited longer than
   ``max_frame_age_ms`` for the technique workers gets a ``STALE`` error answer instead of a late match
   (under overload the answered frames stay fresh rather than all frames queueing).
-- **Errors**: a frame that cannot be used gets a ``FrameError`` answer and the stream goes on; an
-  unknown map or version is NOT_FOUND, a map still training FAILED_PRECONDITION, bad options
-  INVALID_ARGUMENT, too many sessions RESOURCE_EXHAUSTED.
+- **Errors**: a frame that cannot be used gets a ``FrameError`` answer and the stream goes on. A
+  call that fails is answered by :class:`~service.rpc.errors.ErrorInterceptor` from the one table
+  :data:`service.errors.ERRORS` (the HTTP API uses the same): an unknown map or version is NOT_FOUND,
+  a map still training FAILED_PRECONDITION, bad options INVALID_ARGUMENT, too many sessions
+  RESOURCE_EXHAUSTED, a server fault INTERNAL with an error id (details in the log). Names in an
+  OpenSession are checked for length before anything is looked up, and no status detail is longer
+  than one bounded line.
 - **Health**: the standard ``grpc.health.v1`` service, overall and per map (service name
   ``vprloc.map.<map>``), plus reflection; keepalive, message-size limits and
   ``maximum_concurrent_rpcs`` from the settings.
@@ -34,7 +38,9 @@ from grpc_reflection.v1alpha import reflection
 
 from ..serving.frames import FrameInput, FrameRejected
 from ..serving.localizer import Localizer
-from ..serving.sessions import SessionError, SessionNotFound, SessionOptions, TooManySessions
+from ..serving.sessions import SessionNotFound, SessionOptions
+from ..store.models_store import MAP_NAME_PATTERN
+from .errors import ErrorInterceptor
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 
@@ -186,23 +192,13 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
         self._streams: set[Mailbox] = set()
 
     async def _open(self, open_msg: pb.OpenSession, context):
-        if not open_msg.map_id:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.map_id is required")
-        if not open_msg.robot_id:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "OpenSession.robot_id is required")
-        try:
-            return await self.localizer.open(open_msg.robot_id, open_msg.map_id, open_msg.map_version,
-                                             _options(open_msg), reset=open_msg.reset)
-        except TooManySessions as exc:
-            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
-        except SessionError as exc:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
-        except Exception as exc:  # store errors carry their own status
-            code = _store_status(exc)
-            if code is None:
-                log.exception("opening a session failed")
-                await context.abort(grpc.StatusCode.INTERNAL, f"cannot open the session: {exc}")
-            await context.abort(code, str(exc))
+        """Open or resume the session; the store's and the sessions' errors are answered by the
+        :class:`~service.rpc.errors.ErrorInterceptor` from :data:`service.errors.ERRORS`."""
+        problem = _open_problem(open_msg)
+        if problem:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, problem)
+        return await self.localizer.open(open_msg.robot_id, open_msg.map_id, open_msg.map_version,
+                                         _options(open_msg), reset=open_msg.reset)
 
     async def Localize(self, request_iterator, context):
         if self.draining.is_set():
@@ -299,13 +295,28 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
             mailbox.close()
 
 
-def _store_status(exc: Exception):
-    """gRPC status for the models store's errors (matched by class name to keep rpc/ thin)."""
-    names = {type(exc).__name__} | {c.__name__ for c in type(exc).__mro__}
-    if "VersionNotReady" in names:
-        return grpc.StatusCode.FAILED_PRECONDITION
-    if names & {"MapNotFound", "VersionNotFound"}:
-        return grpc.StatusCode.NOT_FOUND
+#: Longest robot id (the session registry's limit) and most techniques an OpenSession may name.
+MAX_ROBOT_ID = 128
+MAX_TECHNIQUES = 16
+
+
+def _open_problem(open_msg: pb.OpenSession) -> str | None:
+    """Why an OpenSession cannot be used as sent, checked before anything is looked up; None if it can.
+    The client's strings are described (their length), never echoed."""
+    map_id, robot_id, options = open_msg.map_id, open_msg.robot_id, open_msg.options
+    if not map_id:
+        return "OpenSession.map_id is required"
+    if not MAP_NAME_PATTERN.match(map_id):
+        return (f"OpenSession.map_id is not a map name ({len(map_id)} characters): map names are 1 to 64 "
+                "lower-case letters, digits, '_', '.' or '-', starting with a letter or digit")
+    if not robot_id:
+        return "OpenSession.robot_id is required"
+    if len(robot_id) > MAX_ROBOT_ID:
+        return f"OpenSession.robot_id is {len(robot_id)} characters long; at most {MAX_ROBOT_ID}"
+    if len(options.techniques) > MAX_TECHNIQUES or any(len(t) > 64 for t in options.techniques):
+        return f"OpenSession.options.techniques: at most {MAX_TECHNIQUES} technique names of at most 64 characters"
+    if len(options.method) > 64:
+        return f"OpenSession.options.method is {len(options.method)} characters long; at most 64"
     return None
 
 
@@ -315,7 +326,7 @@ class GrpcServer:
     def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None):
         self.settings = settings
         self.localizer = localizer
-        interceptors = []
+        interceptors = [ErrorInterceptor()]  # every handler's exceptions answered from service.errors.ERRORS
         if settings.auth:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")

@@ -375,7 +375,8 @@ class ModelsStore:
         report(0.0, "references", f"decoding {info.n_places} reference images")
         references = self.load_references(info.map, info.version)
         if len(references) != info.n_places:
-            raise StoreError(f"{info.path}: {len(references)} reference files, the manifest records {info.n_places}")
+            raise StoreError(f"map '{info.map}' v{info.version}: {len(references)} reference files, "
+                             f"the manifest records {info.n_places}")
         staging.mkdir()
         weights = [tech.fit_weight for tech in unfitted.values()]
         span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
@@ -442,7 +443,7 @@ class ModelsStore:
 
     def load_references(self, map_name: str, version: int) -> list[np.ndarray]:
         """The decoded reference images of a version (grayscale or BGR uint8), in route order."""
-        return [decode_image(p.read_bytes(), what=str(p)) for p in self.reference_paths(map_name, version)]
+        return [decode_image(p.read_bytes(), what=self._shown(p)) for p in self.reference_paths(map_name, version)]
 
     def place_names(self, map_name: str, version: int) -> list[str]:
         """One name per place, in route order."""
@@ -450,7 +451,7 @@ class ModelsStore:
         try:
             names = json.loads(path.read_text())["names"]
         except (OSError, ValueError, KeyError, TypeError) as err:
-            raise StoreError(f"{path}: unreadable place names ({err})") from err
+            raise StoreError(self._shown(f"{path}: unreadable place names ({err})")) from err
         return [str(n) for n in names]
 
     def artifact_path(self, map_name: str, version: int, technique: str) -> Path:
@@ -478,10 +479,13 @@ class ModelsStore:
         path = self.artifact_path(map_name, version, technique)
         file_manifest = read_manifest(path)
         if file_manifest["sha256"] != record.sha256 or file_manifest["bytes"] != record.bytes:
-            raise ModelFileError(
+            raise ModelFileError(self._shown(
                 f"{path}.safetensors: does not match the checksum recorded in {info.path / 'manifest.json'}"
-            )
-        return load_technique(path, expect_technique=technique, expect_n_places=info.n_places)
+            ))
+        try:
+            return load_technique(path, expect_technique=technique, expect_n_places=info.n_places)
+        except ModelFileError as err:
+            raise ModelFileError(self._shown(err)) from err
 
     def verify(self, map_name: str, version: int) -> list[str]:
         """Check a version's files against its manifest; returns the problems found (empty = intact).
@@ -516,7 +520,7 @@ class ModelsStore:
                 if read_manifest(path)["sha256"] != record.sha256:
                     problems.append(f"{name}: {name}.json records another checksum than the version manifest")
             except ModelFileError as err:
-                problems.append(f"{name}: {err}")
+                problems.append(self._shown(f"{name}: {err}"))
         if info.ready and not info.techniques:
             problems.append("ready but no technique recorded")
         return problems
@@ -636,10 +640,18 @@ class ModelsStore:
             return VersionInfo.from_manifest(json.loads(path.read_text()), vdir)
         except FileNotFoundError as err:
             if not vdir.is_dir():
-                raise VersionNotFound(f"{vdir}: no such version (deleted?)") from err
-            raise StoreError(f"{path}: manifest is missing") from err
+                raise VersionNotFound(self._shown(f"{vdir}: no such version (deleted?)")) from err
+            raise StoreError(self._shown(f"{path}: manifest is missing")) from err
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-            raise StoreError(f"{path}: unreadable manifest ({err})") from err
+            raise StoreError(self._shown(f"{path}: unreadable manifest ({err})")) from err
+
+    def _shown(self, text: object) -> str:
+        """``text`` with the store's own location cut from the paths in it (``maps/m/v1/manifest.json``):
+        error messages reach clients, and the server's folders are none of their business."""
+        text = str(text)
+        for prefix in sorted({f"{self.root.resolve()}{os.sep}", f"{self.root}{os.sep}"}, key=len, reverse=True):
+            text = text.replace(prefix, "")
+        return text
 
     def _write_info(self, info: VersionInfo) -> None:
         _atomic_write(info.path / "manifest.json", _manifest_bytes(info))
@@ -762,8 +774,9 @@ def _build_techniques(
 
 def _check_map_name(name: object, error: type[StoreError]) -> None:
     if not isinstance(name, str) or not MAP_NAME_PATTERN.match(name):
+        shown = repr(name[:64] + "..." if isinstance(name, str) and len(name) > 64 else name)
         raise error(
-            f"invalid map name {name!r}: use 1 to 64 lower-case letters, digits, '_', '.' or '-', "
+            f"invalid map name {shown}: use 1 to 64 lower-case letters, digits, '_', '.' or '-', "
             "starting with a letter or digit"
         )
 

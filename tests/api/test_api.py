@@ -24,6 +24,7 @@ METHODS = ["region_drosonet", "hog", "music(region_drosonet,hog,sad)"]
 
 @pytest.fixture
 def server(tmp_path, database_url, monkeypatch):
+    monkeypatch.setenv("VPRLOC_DATASET_ROOTS", str(tmp_path / "datasets"))  # admins' query_path folders
     with api_server(tmp_path / "data", database_url, monkeypatch) as srv:
         yield srv
 
@@ -180,13 +181,19 @@ def test_auth_missing_wrong_key_and_scopes(server, tmp_path):
         response = robot.request(method, path)
         assert response.status_code == 403 and "operator" in response.json()["detail"], (method, path)
     upload(operator, "m", ref_files)
-    folder = tmp_path / "queries"
-    folder.mkdir()
+    folder = tmp_path / "datasets" / "queries"
+    folder.mkdir(parents=True)
     for name, data in query_files:
         (folder / name).write_bytes(data)
     form = {"map": "m", "methods": "hog", "query_path": str(folder)}
     response = operator.post("/api/v1/evaluations", data=form)
     assert response.status_code == 403 and "admin" in response.json()["detail"]
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "q.png").write_bytes(query_files[0][1])
+    for path in (str(outside), str(folder / ".." / ".." / "elsewhere"), "/etc"):
+        response = admin.post("/api/v1/evaluations", data={**form, "query_path": path})
+        assert response.status_code == 400 and "dataset roots" in response.json()["detail"], (path, response.text)
     response = admin.post("/api/v1/evaluations", data=form)
     assert response.status_code == 202, response.text
     done, _ = wait_job(admin, response.json()["job"]["id"])

@@ -1,7 +1,11 @@
 """Evaluation jobs: a query traversal plus ground truth against a map version, every method side by side.
 
 The queries are uploaded (image parts or a zip, validated like a map upload) or, for admins only,
-named by a server-side folder (``query_path``). The ground truth is a tolerance (aligned
+named by a server-side folder (``query_path``) under one of the allowed dataset roots
+(``VPRLOC_DATASET_ROOTS``; none by default, so ``query_path`` is refused unless an operator allows
+folders). Everything is checked when the evaluation is submitted, before anything is stored or
+built: the methods' syntax and their parameters against the map's size, the technique parameters
+against their bounds, the queries, the ground truth. The ground truth is a tolerance (aligned
 traversals, query q matches references q-K..q+K) or a JSON file ``{"query_to_reference": [...]}``.
 Methods are everything ``vprloc eval`` accepts. The results are ``vprloc eval``'s JSON document,
 plus the PR-curve and selection-pattern PNGs.
@@ -10,6 +14,7 @@ from __future__ import annotations
 
 import json
 import secrets
+from collections.abc import Collection, Sequence
 from pathlib import Path as FilePath
 from typing import Annotated, Literal
 
@@ -24,9 +29,10 @@ from ...jobs.queue import JobQueue
 from ...vpr.datasets import list_images
 from ...vpr.evaluation import techniques_of
 from ...vpr.metrics import GroundTruth
+from ...vpr.sequence.spec import check as check_method
 from ...vpr.sequence.spec import parse as parse_method
 from ...vpr.sequence.spec import split_methods
-from ...vpr.techniques import trainable_names
+from ...vpr.techniques import technique_class, trainable_names
 from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
 from ..uploads import UploadRejected, collect_images
@@ -41,12 +47,15 @@ MAX_GROUND_TRUTH_BYTES = 64 << 20
 PLOTS = {"pr": tasks.PR_PLOT, "selection": tasks.SELECTION_PLOT}
 
 
-def parse_methods(text: str) -> list[str]:
-    """``vprloc eval``'s --methods, checked: known syntax and live techniques only."""
+def parse_methods(text: str, n_places: int | None = None) -> list[str]:
+    """``vprloc eval``'s --methods, checked: known syntax, live techniques only and, given the map's
+    size, parameters in range for it (:func:`service.vpr.sequence.spec.check`; nothing is built)."""
     try:
         methods = split_methods(text)
         for method in methods:
-            parse_method(method)
+            spec = parse_method(method)
+            if n_places is not None:
+                check_method(spec, n_places)
         needed = techniques_of(methods)
     except ValueError as err:
         raise UploadRejected(400, f"methods: {err}") from err
@@ -56,6 +65,59 @@ def parse_methods(text: str) -> list[str]:
         raise UploadRejected(400, f"methods: unknown technique(s) {', '.join(unknown)}; live techniques are "
                                   f"{', '.join(live)}")
     return methods
+
+
+def parse_technique_params(text: str | None, methods: list[str], trained: Collection[str], version: int) -> dict:
+    """``technique_params`` as ``{technique: {parameter: value}}``, checked without building anything:
+    each technique must be one the methods use and not trained in the version (a trained technique is
+    evaluated from its model file, as robots use it), and its parameters known and in their bounds
+    (:meth:`service.vpr.techniques.Technique.check_params`)."""
+    if not text:
+        return {}
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise UploadRejected(400, f"technique_params: not valid JSON ({err})") from err
+    if not isinstance(doc, dict) or not all(isinstance(v, dict) for v in doc.values()):
+        raise UploadRejected(400, "technique_params: expected {technique: {parameter: value}}")
+    needed = techniques_of(methods)
+    for name, params in doc.items():
+        if name not in needed:
+            raise UploadRejected(400, f"technique_params: {str(name)[:64]!r} is not used by the methods "
+                                      f"({', '.join(needed)})")
+        if name in trained:
+            raise UploadRejected(400, f"technique_params: {name} is trained in v{version} and evaluated from its "
+                                      "model file; parameters apply only to techniques fitted for the evaluation")
+        try:
+            technique_class(name).check_params(params)
+        except ValueError as err:
+            raise UploadRejected(400, f"technique_params: {err}") from err
+    return doc
+
+
+def dataset_folder(query_path: str, roots: Sequence[FilePath]) -> tuple[FilePath, int]:
+    """The server-side query folder an admin named, and its number of images; 400 unless it is an
+    existing folder of images under one of the allowed dataset roots (``VPRLOC_DATASET_ROOTS``),
+    symbolic links resolved first (a link cannot lead out of the roots)."""
+    if not roots:
+        raise UploadRejected(400, "query_path is disabled on this server: no dataset roots are configured "
+                                  "(VPRLOC_DATASET_ROOTS / vprloc serve --dataset-root); upload the queries instead")
+    folder = FilePath(query_path)
+    if not folder.is_absolute():
+        raise UploadRejected(400, f"query_path {query_path!r} is not an absolute path")
+    try:
+        real = folder.resolve(strict=True)
+    except (OSError, RuntimeError):
+        real = None
+    allowed = [root.resolve() for root in roots]
+    if real is None or not any(real == root or root in real.parents for root in allowed):
+        raise UploadRejected(400, f"query_path {query_path!r} is not a folder under the server's dataset roots")
+    try:
+        n_queries = len(list_images(real))
+    except (OSError, ValueError) as err:
+        raise UploadRejected(400, f"query_path {query_path!r} is not a folder of images "
+                                  f"({type(err).__name__})") from err
+    return real, n_queries
 
 
 def parse_ground_truth(data: bytes | None, tolerance: int | None, n_queries: int, n_references: int) -> dict | None:
@@ -114,17 +176,12 @@ async def start_evaluation(
     seed: Annotated[int, Form(ge=0, le=2**31 - 1)] = 0,
     technique_params: Annotated[str | None, Form(max_length=20_000, description="JSON {technique: {...}}")] = None,
 ) -> EvaluationOut:
-    method_list = parse_methods(methods)
+    parse_methods(methods)  # the syntax first: a bad method is 400 whatever the map
     versions = ctx.store.versions(map)
     info = versions[-1] if version is None else ctx.store.version_info(map, version)
-    params_doc = {}
-    if technique_params:
-        try:
-            params_doc = json.loads(technique_params)
-        except json.JSONDecodeError as err:
-            raise UploadRejected(400, f"technique_params: not valid JSON ({err})") from err
-        if not isinstance(params_doc, dict) or not all(isinstance(v, dict) for v in params_doc.values()):
-            raise UploadRejected(400, "technique_params: expected {technique: {parameter: value}}")
+    method_list = parse_methods(methods, info.n_places)
+    trained = info.techniques if info.ready else {}
+    params_doc = parse_technique_params(technique_params, method_list, trained, info.version)
     parts = await read_parts(files)
     archive_bytes = await archive.read() if archive is not None else None
     gt_bytes = await ground_truth.read() if ground_truth is not None else None
@@ -134,12 +191,7 @@ async def start_evaluation(
             raise HTTPException(status.HTTP_403_FORBIDDEN, "query_path (a server-side folder) needs an admin key")
         if parts or archive_bytes is not None:
             raise UploadRejected(400, "give either uploaded queries or query_path, not both")
-        folder = FilePath(query_path)
-        if not folder.is_absolute() or not folder.is_dir():
-            raise UploadRejected(400, f"query_path {query_path!r} is not an absolute path to a folder")
-        n_queries = len(list_images(folder))
-        if n_queries == 0:
-            raise UploadRejected(400, f"query_path {query_path!r} holds no images")
+        folder, n_queries = dataset_folder(query_path, ctx.settings.dataset_roots)
         images = None
     else:
         images = await run_in_threadpool(collect_images, parts, archive_bytes, ctx.upload_limits, "query upload")

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import Gauge
 
+from ... import errors
 from ...jobs.executor import queue_depth
 from ..deps import Ctx, Reader
 
@@ -31,8 +32,9 @@ def ready(ctx: Ctx) -> Response:
 def maps_ready(_: Reader, ctx: Ctx) -> dict:
     maps = {}
     for name in ctx.store.list_maps():
+        last_error = ctx.registry.last_error(name)
         maps[name] = {"ready": bool(ctx.registry.ready(name)), "version": ctx.registry.current_version(name),
-                      "last_error": ctx.registry.last_error(name)}
+                      "last_error": None if last_error is None else errors.public_text(last_error)}
     return {"maps": maps}
 
 

@@ -12,12 +12,14 @@ Examples: ``hog`` (single frame, no sequence layer), ``sic(hog)``, ``sic(hog;K=2
 ``mpf(hog,sad)``. ``preset=thesis|tuned`` (sic, music, a_music) selects a parameter set of
 ``music.PRESETS`` / ``a_music.PRESETS``; keys given explicitly override the preset.
 
-:func:`parse` returns a :class:`MethodSpec` (kind, techniques, params); :func:`build` turns it into
+:func:`parse` returns a :class:`MethodSpec` (kind, techniques, params); :func:`check` refuses
+parameters out of range for a map's size without building anything; :func:`build` turns it into
 the online object. Unknown kinds, unknown or ill-typed parameters, and wrong technique counts raise
 ``ValueError`` with a message naming the problem and what is allowed.
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -28,7 +30,7 @@ from .base import SingleFrame
 from .mpf import MPF
 from .music import CONFIDENCES, RELIABILITY_RULES, RULES, MuSIC
 from .music import PRESETS as MUSIC_PRESETS
-from .seqslam import SeqSLAM
+from .seqslam import DEFAULT_VMAX, DEFAULT_VMIN, DEFAULT_VSTEP, SeqSLAM
 from .sic import DIRECTIONS, SIC
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -172,6 +174,69 @@ def parse(text: str) -> MethodSpec:
         except ValueError as exc:
             raise ValueError(f"bad value for {key} in {text!r}: {exc}") from None
     return MethodSpec(kind, techniques, params)
+
+
+#: Longest window of query frames a method may keep (SIC's F, SeqSLAM's ds, MPF's seq_len, ...): a
+#: method's state grows with window x map size (SeqSLAM keeps ds x N doubles per robot).
+MAX_WINDOW = 1000
+#: Most velocities SeqSLAM may search ((vmax - vmin) / vstep + 1).
+MAX_VELOCITIES = 1000
+_PLACES = "places"  # an upper bound that is the map's number of places (K, W and other counts of places)
+# key -> (low, high, low included, high included)
+_SIC_RANGES: dict[str, tuple] = {
+    "k": (1, _PLACES, True, True), "f": (0, MAX_WINDOW, True, True), "w": (0, _PLACES, True, True),
+    "reliable_tol": (0, _PLACES, True, True), "reliable_frames": (1, MAX_WINDOW, True, True),
+    "reliable_threshold": (-math.inf, math.inf, False, False),
+}
+_RANGES: dict[str, dict[str, tuple]] = {
+    "single": {},
+    "sic": _SIC_RANGES,
+    "music": _SIC_RANGES,
+    "a_music": {**_SIC_RANGES, "f": (1, MAX_WINDOW, True, True), "e": (0.0, 1.0, False, True),
+                "p": (0.0, 1.0, False, False), "budget_ms": (0.0, 60_000.0, False, True)},
+    "seqslam": {"ds": (1, MAX_WINDOW, True, True), "vmin": (0.0, 100.0, False, True),
+                "vmax": (0.0, 100.0, False, True), "vstep": (0.0, 100.0, False, True),
+                "enhance_window": (1, _PLACES, True, True), "match_window": (0, _PLACES, True, True)},
+    "mpf": {"seq_len": (1, MAX_WINDOW, True, True), "max_jump": (0, _PLACES, True, True),
+            "match_window": (0, _PLACES, True, True)},
+}
+
+
+def _show(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def check(spec: MethodSpec | str, n_places: int) -> MethodSpec:
+    """Refuse a method whose parameters are out of range for a map of ``n_places`` places, without
+    building it: K (or another count of places) above the map's size, a window of frames above
+    :data:`MAX_WINDOW`, a budget <= 0, E outside (0, 1], P outside (0, 1), a number that is not
+    finite, a SeqSLAM velocity range that is empty or too finely stepped. Only the parameters the
+    spec gives are checked (a preset's values suit any map: K is clamped to the map). Returns the
+    parsed spec; ``ValueError`` naming the parameter, its value and the allowed range."""
+    if isinstance(spec, str):
+        spec = parse(spec)
+    ranges = _RANGES[spec.kind]
+    for key, value in spec.params.items():
+        if key not in ranges:
+            continue  # a choice (rule, preset, ...), checked by parse
+        low, high, low_in, high_in = ranges[key]
+        per_map = high == _PLACES
+        high = n_places if per_map else high
+        ok = (math.isfinite(value) and (value >= low if low_in else value > low)
+              and (value <= high if high_in else value < high))
+        if not ok:
+            span = f"{'[' if low_in else '('}{_show(low)}, {_show(high)}{']' if high_in else ')'}"
+            where = f" for a map of {n_places} places" if per_map else ""
+            raise ValueError(f"{spec}: {key}={_show(value)} is out of range {span}{where}")
+    if spec.kind == "seqslam":
+        vmin = spec.params.get("vmin", DEFAULT_VMIN)
+        vmax = spec.params.get("vmax", DEFAULT_VMAX)
+        vstep = spec.params.get("vstep", DEFAULT_VSTEP)
+        if vmin > vmax:
+            raise ValueError(f"{spec}: vmin={_show(vmin)} is above vmax={_show(vmax)}")
+        if (vmax - vmin) / vstep + 1 > MAX_VELOCITIES:
+            raise ValueError(f"{spec}: (vmax - vmin) / vstep + 1 is above {MAX_VELOCITIES} velocities")
+    return spec
 
 
 def build(spec: MethodSpec | str, n_places: int, costs: Mapping[str, float] | None = None):
