@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import select
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +34,7 @@ from service.config import Settings  # noqa: E402
 from service.db.engine import migrate  # noqa: E402
 from service.store import ModelsStore  # noqa: E402
 from service.vpr.datasets import synthetic_route  # noqa: E402
+from tests.security.http_support import big_upload  # noqa: E402
 from tests.support.server import RunningServer, encode_all  # noqa: E402
 
 PG_ADMIN = os.environ.get("VPRLOC_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
@@ -87,67 +86,6 @@ def grpc_localize(target: str, key: str, frame: bytes, **open_kw) -> str:
                 return f"OK place {answer.get('place_index')}" if "error" not in answer else f"frame error {answer}"
         except grpc.RpcError as err:
             return f"{err.code().name} {short(err.details() or '')}"
-
-
-def big_upload(http_url: str, total: int, key: str | None = None, chunked: bool = False) -> tuple[str, int, float]:
-    """POST ``total`` bytes to a map upload on a raw socket, reading the answer while sending.
-
-    Returns (status line or what happened, bytes the server accepted from us, seconds). The send
-    buffer is kept small, so what we managed to send bounds what the server read (plus the server's
-    kernel receive buffer)."""
-    host, port = http_url.removeprefix("http://").split(":")
-    sock = socket.create_connection((host, int(port)))
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 64 * 1024)
-    boundary = "xyz"
-    head = ["POST /api/v1/maps/big/versions HTTP/1.1", f"Host: {host}",
-            f"Content-Type: multipart/form-data; boundary={boundary}"]
-    if key:
-        head.append(f"Authorization: Bearer {key}")
-    head.append("Transfer-Encoding: chunked" if chunked else f"Content-Length: {total}")
-    sock.sendall(("\r\n".join(head) + "\r\n\r\n").encode())
-    part = (f'--{boundary}\r\nContent-Disposition: form-data; name="files"; filename="a.png"\r\n'
-            "Content-Type: image/png\r\n\r\n").encode()
-    chunk = b"\0" * (1 << 20)
-    sent, answer, t0 = 0, "", time.perf_counter()
-    sock.setblocking(False)
-    pending = (f"{len(part):x}\r\n".encode() + part + b"\r\n") if chunked else part
-    try:
-        while sent < total:
-            readable, writable, _ = select.select([sock], [sock], [], 30)
-            if readable:
-                data = sock.recv(65536)
-                answer = data.decode("latin-1").split("\r\n")[0] if data else "connection closed"
-                break
-            if writable:
-                if not pending:
-                    piece = chunk[: min(len(chunk), total - sent)]
-                    pending = (f"{len(piece):x}\r\n".encode() + piece + b"\r\n") if chunked else piece
-                n = sock.send(pending)
-                pending = pending[n:]
-                sent += n
-            if not readable and not writable:
-                answer = "stalled 30 s"
-                break
-        else:
-            sock.setblocking(True)
-            sock.settimeout(120)
-            if chunked:
-                sock.sendall(b"0\r\n\r\n")
-            data = sock.recv(65536)
-            answer = data.decode("latin-1").split("\r\n")[0] if data else "connection closed"
-    except (ConnectionResetError, BrokenPipeError) as err:
-        answer = f"{type(err).__name__}"
-        try:
-            sock.setblocking(True)
-            sock.settimeout(2)
-            data = sock.recv(65536)
-            if data:
-                answer += " after " + data.decode("latin-1").split("\r\n")[0]
-        except OSError:
-            pass
-    finally:
-        sock.close()
-    return answer, sent, time.perf_counter() - t0
 
 
 def wait_job(http: httpx.Client, job_id: int, timeout: float = 300) -> dict:
@@ -297,13 +235,19 @@ def main() -> None:
                                 "sic(hog;f=100000000)", "seqslam(hog;ds=100000)", "mpf(hog,sad;seq_len=10000000)",
                                 "sic(hog;reliable_threshold=nan)"):
                     evaluation_case(http, "sequence parameters", methods, query_bytes, wait=not args.skip_jobs)
-                for size, chunked in ((args.big_mb << 20, False), (args.big_mb << 20, True)):
-                    answer, sent, took = big_upload(server.http_url, size, chunked=chunked)
-                    record("unauthenticated big upload", f"{size >> 20} MB {'chunked' if chunked else 'Content-Length'}"
-                           " no key", answer, sent_mb=round(sent / 2**20, 1), seconds=round(took, 2))
-                answer, sent, took = big_upload(server.http_url, args.big_mb << 20, key=robot)
-                record("robot-key big upload", f"{args.big_mb} MB Content-Length robot key", answer,
-                       sent_mb=round(sent / 2**20, 1), seconds=round(took, 2))
+                size = args.big_mb << 20
+                for chunked, reads, headers, who in (
+                        (False, True, {}, "no key"), (True, True, {}, "no key"),
+                        (False, False, {}, "no key, client never reads"),
+                        (True, False, {}, "no key, client never reads"),
+                        (False, True, {"Authorization": "Bearer vprloc_" + "A" * 43}, "wrong key"),
+                        (False, True, {"Authorization": f"Bearer {robot}"}, "robot key")):
+                    t0 = time.perf_counter()
+                    result = big_upload(server.http_url, size, headers=headers, chunked=chunked,
+                                        read_while_sending=reads)
+                    record("big upload", f"{size >> 20} MB {'chunked' if chunked else 'Content-Length'}, {who}",
+                           short(result.head.splitlines()[0], 40), sent_mb=round(result.sent / 2**20, 1),
+                           seconds=round(time.perf_counter() - t0, 2))
                 signin = anon.post("/ui/signin", content=b"key=" + b"A" * (64 << 20),
                                    headers={"content-type": "application/x-www-form-urlencoded"})
                 record("dashboard sign-in, 64 MB form", "POST /ui/signin 64 MB body", http_answer(signin))

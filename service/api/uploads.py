@@ -221,10 +221,11 @@ class _BodyTooLarge(HTTPException):
         super().__init__(413, message, headers={"connection": "close"})
 
 
-async def _json_error(send: Send, status: int, message: str, headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
+async def _json_error(send: Send, status: int, message: str, headers: Sequence[tuple[bytes, bytes]] = (),
+                      error_id: str | None = None) -> None:
     """Answer before the body was read, and close the connection: the server (uvicorn) then reads no
     more of a body the client may still be sending, instead of draining it."""
-    body = json.dumps({"detail": message}).encode()
+    body = json.dumps({"detail": message} if error_id is None else {"detail": message, "error_id": error_id}).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                             (b"connection", b"close"), *headers]})
@@ -287,7 +288,7 @@ class AuthBeforeBody:
         except Exception as exc:  # noqa: BLE001 - e.g. the database is down: the table's answer
             answer = errors.answer(exc, f"{scope.get('method')} {path} (checking the key)")
             extra = [(errors.ERROR_ID_KEY.encode(), answer.error_id.encode())] if answer.error_id else []
-            await _json_error(send, answer.http, answer.message, extra)
+            await _json_error(send, answer.http, answer.message, extra, answer.error_id)
             return
         if principal is None:
             await _json_error(send, 401, "invalid or revoked API key", challenge)

@@ -4,7 +4,8 @@
 (before or during a stream) becomes ``context.abort`` with the table's code and one-line message; a
 server fault also carries its error id in the ``x-vprloc-error-id`` trailer, and its details go to the
 log. Handlers therefore raise the store's and the sessions' exceptions as they are and never build
-statuses from them.
+statuses from them. Registered first, it answers the key check's failure too (the database cannot
+be read: UNAVAILABLE with an error id, not a raw exception).
 
 The context a handler gets bounds every status detail it sets itself (``context.abort``,
 ``set_details``) to one line of :data:`service.errors.MAX_MESSAGE` characters: a message echoing a
@@ -13,6 +14,7 @@ client string can never outgrow the 8 KB trailer limit and reach the client as R
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping
 
 import grpc
 
@@ -20,13 +22,25 @@ from .. import errors
 
 
 class ErrorInterceptor(grpc.aio.ServerInterceptor):
-    """Maps exceptions escaping a handler to a status through :func:`service.errors.answer`."""
+    """Maps exceptions escaping a handler to a status through :func:`service.errors.answer`.
+
+    Registered first, it also answers an exception raised by the interceptors after it (e.g. the
+    key check when the database cannot be read) for the methods of ``kinds`` (method path ->
+    (request streaming, response streaming), see :func:`method_kinds`)."""
+
+    def __init__(self, kinds: Mapping[str, tuple[bool, bool]] | None = None) -> None:
+        self.kinds = dict(kinds or {})
 
     async def intercept_service(self, continuation, details):
-        handler = await continuation(details)
+        method = details.method
+        try:
+            handler = await continuation(details)
+        except Exception as exc:  # noqa: BLE001
+            if method not in self.kinds:
+                raise
+            return _answering_handler(self.kinds[method], exc, method)
         if handler is None:
             return None
-        method = details.method
         if handler.unary_unary is not None:
             return handler._replace(unary_unary=_unary(handler.unary_unary, method))
         if handler.stream_unary is not None:
@@ -59,6 +73,31 @@ async def abort_with(context, exc: Exception, method: str) -> None:
     answer = errors.answer(exc, method)
     trailer = ((errors.ERROR_ID_KEY, answer.error_id),) if answer.error_id else ()
     await context.abort(answer.grpc, answer.message, trailer)
+
+
+def method_kinds(*services) -> dict[str, tuple[bool, bool]]:
+    """``{"/package.Service/Method": (request streaming, response streaming)}`` of service descriptors."""
+    return {f"/{service.full_name}/{m.name}": (m.client_streaming, m.server_streaming)
+            for service in services for m in service.methods}
+
+
+def _answering_handler(kind: tuple[bool, bool], exc: Exception, method: str):
+    """A handler of the method's kind that only ends the call with the table's answer to ``exc``."""
+    async def unary(request, context):
+        await abort_with(context, exc, method)
+
+    async def streaming(request, context):
+        await abort_with(context, exc, method)
+        yield  # pragma: no cover - makes this an async generator
+
+    request_streaming, response_streaming = kind
+    if request_streaming and response_streaming:
+        return grpc.stream_stream_rpc_method_handler(streaming)
+    if response_streaming:
+        return grpc.unary_stream_rpc_method_handler(streaming)
+    if request_streaming:
+        return grpc.stream_unary_rpc_method_handler(unary)
+    return grpc.unary_unary_rpc_method_handler(unary)
 
 
 def _unary(behavior, method: str):

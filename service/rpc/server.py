@@ -40,7 +40,7 @@ from ..serving.frames import FrameInput, FrameRejected
 from ..serving.localizer import Localizer
 from ..serving.sessions import SessionNotFound, SessionOptions
 from ..store.models_store import MAP_NAME_PATTERN
-from .errors import ErrorInterceptor
+from .errors import ErrorInterceptor, method_kinds
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 
@@ -326,7 +326,8 @@ class GrpcServer:
     def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None):
         self.settings = settings
         self.localizer = localizer
-        interceptors = [ErrorInterceptor()]  # every handler's exceptions answered from service.errors.ERRORS
+        # first, so that it answers every handler's exceptions and the key check's from service.errors.ERRORS
+        interceptors = [ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"]))]
         if settings.auth:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")
