@@ -215,13 +215,13 @@ def _settings(args):
     from .config import load_settings
 
     return load_settings(
+        dataset_roots=tuple(getattr(args, "dataset_root", None) or ()) or None,
         data_dir=getattr(args, "data_dir", None), database_url=getattr(args, "database_url", None),
         http_port=getattr(args, "http_port", None), grpc_port=getattr(args, "grpc_port", None),
         host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
         max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
-        dataset_roots=tuple(getattr(args, "dataset_root", None) or ()) or None,
     )
 
 
@@ -500,12 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve", help="run the server: gRPC localization and the HTTP API in one process")
     server_flags(sv)
     sv.add_argument("--no-auth", action="store_true", help="accept calls without API keys (local experiments only)")
-    sv.add_argument("--dataset-root", action="append", metavar="DIR",
-                    help="a folder under which admins' evaluations may read server-side queries (query_path); "
-                         "repeatable (VPRLOC_DATASET_ROOTS, ':'-separated; default: none, query_path refused)")
     sv.add_argument("--process-techniques", help="techniques to score in worker processes, decode included, "
                                                   "outside the server's GIL, e.g. region_drosonet "
                                                   "(VPRLOC_PROCESS_TECHNIQUES; default: none, threads)")
+    sv.add_argument("--dataset-root", action="append", metavar="DIR",
+                    help="a folder under which admins' evaluations may read server-side queries (query_path); "
+                         "repeatable (VPRLOC_DATASET_ROOTS, ':'-separated; default: none, query_path refused)")
     sv.add_argument("--technique-processes", type=_positive_int,
                     help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,

@@ -326,8 +326,7 @@ class GrpcServer:
     def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None):
         self.settings = settings
         self.localizer = localizer
-        # first, so that it answers every handler's exceptions and the key check's from service.errors.ERRORS
-        interceptors = [ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"]))]
+        interceptors = []
         if settings.auth:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")
@@ -336,7 +335,8 @@ class GrpcServer:
         # TOO_LARGE answer and the stream goes on; only a message past twice the limit ends the stream.
         limit = 2 * settings.max_frame_bytes + 64 * 1024
         self.server = grpc.aio.server(
-            interceptors=interceptors,
+            # errors first: it answers the handlers' and the key check's exceptions from service.errors.ERRORS
+            interceptors=[ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"])), *interceptors],
             maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
             options=[
                 ("grpc.max_receive_message_length", limit),

@@ -39,7 +39,8 @@ def server(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         for name, value in WEB_TEST_ENV.items():
             mp.setenv(name, value)
-        with RunningServer(Settings(data_dir=tmp_path_factory.mktemp("web-data"))) as srv:
+        roots = (tmp_path_factory.mktemp("web-datasets"),)  # where admins may name server-side folders
+        with RunningServer(Settings(data_dir=tmp_path_factory.mktemp("web-data"), dataset_roots=roots)) as srv:
             yield srv
 
 
@@ -355,10 +356,10 @@ def test_a_failed_job_shows_its_reason(page, server):
     assert page.request.post(f"/api/v1/jobs/{job_id}/cancel").status == 401
 
 
-def test_admin_evaluates_a_server_side_folder(browser, server, tmp_path):
+def test_admin_evaluates_a_server_side_folder(browser, server):
     if "train_job" not in STATE:
         pytest.skip("needs the map trained by test_upload_train_and_evaluate_a_synthetic_route")
-    folder = tmp_path / "queries"
+    folder = server.settings.dataset_roots[0] / "queries"
     folder.mkdir()
     for i, data in enumerate(encode_all(STATE["queries"], ".png")):
         (folder / f"q{i:03d}.png").write_bytes(data)

@@ -30,7 +30,8 @@ from .base import SingleFrame
 from .mpf import MPF
 from .music import CONFIDENCES, RELIABILITY_RULES, RULES, MuSIC
 from .music import PRESETS as MUSIC_PRESETS
-from .seqslam import DEFAULT_VMAX, DEFAULT_VMIN, DEFAULT_VSTEP, SeqSLAM
+from .seqslam import DEFAULT_VMAX, DEFAULT_VMIN, DEFAULT_VSTEP
+from .seqslam import SeqSLAM
 from .sic import DIRECTIONS, SIC
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
