@@ -336,7 +336,8 @@ class GrpcServer:
         limit = 2 * settings.max_frame_bytes + 64 * 1024
         self.server = grpc.aio.server(
             # errors first: it answers the handlers' and the key check's exceptions from service.errors.ERRORS
-            interceptors=[ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"])), *interceptors],
+            interceptors=[ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"])),
+                          *interceptors],
             maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
             options=[
                 ("grpc.max_receive_message_length", limit),

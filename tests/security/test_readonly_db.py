@@ -83,7 +83,8 @@ def assert_the_read_path_answers(server: RunningServer, robot: str, operator: st
     assert write.status_code == 503, write.text  # a write is refused cleanly, with an id for the log
     body = write.json()
     assert body["detail"].startswith("the database is unavailable, full or read-only")
-    assert body["error_id"] == write.headers[ERROR_ID_KEY] and "sqlite3" not in write.text and "psycopg" not in write.text
+    assert body["error_id"] == write.headers[ERROR_ID_KEY]
+    assert "sqlite3" not in write.text and "psycopg" not in write.text
 
 
 def test_a_read_only_sqlite_file(data_dir, tmp_path, caplog):
