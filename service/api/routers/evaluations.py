@@ -111,12 +111,11 @@ def dataset_folder(query_path: str, roots: Sequence[FilePath]) -> tuple[FilePath
         real = None
     allowed = [root.resolve() for root in roots]
     if real is None or not any(real == root or root in real.parents for root in allowed):
-        raise UploadRejected(400, f"query_path {query_path!r} is not a folder under the server's dataset roots")
+        raise UploadRejected(400, "query_path is not a folder under the server's dataset roots")
     try:
         n_queries = len(list_images(real))
     except (OSError, ValueError) as err:
-        raise UploadRejected(400, f"query_path {query_path!r} is not a folder of images "
-                                  f"({type(err).__name__})") from err
+        raise UploadRejected(400, f"query_path is not a folder of images ({type(err).__name__})") from err
     return real, n_queries
 
 
