@@ -180,7 +180,7 @@ def test_mtls_a_client_without_a_certificate_of_the_client_ca_is_refused(mtls_se
             api.get_map(MAP)
     with LocalizationClient(mtls_server.grpc_target, key, tls_ca=certs.ca, tls_client_cert=certs.client_cert,
                             tls_client_key=certs.client_key) as client:  # the server goes on serving
-        assert "error" not in client.localize_once("mtls-after", MAP, mtls_server.queries[0])
+        assert "error" not in client.localize_once(f"mtls-after-{identity}", MAP, mtls_server.queries[0])  # a robot per key
 
 
 # ------------------------------------------------------------------------------------ files and policy
