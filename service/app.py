@@ -23,6 +23,7 @@ from .serving.localizer import Localizer
 from .serving.pools import WorkerPools
 from .serving.session_store import FileSessionStore
 from .serving.sessions import SessionRegistry
+from .vpr.images import set_decode_concurrency
 
 log = logging.getLogger("vprloc")
 
@@ -55,6 +56,7 @@ class ServiceContext:
         restored = self.sessions.restore()
         if restored:
             log.info("restored %d saved sessions", restored)
+        set_decode_concurrency(settings.max_decodes)
         self.pools = WorkerPools(settings.technique_workers, settings.technique_queue,
                                  process_techniques=settings.process_techniques,
                                  processes=settings.technique_processes, data_dir=str(self.data_dir),

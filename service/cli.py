@@ -183,7 +183,7 @@ def _eval_over_http(args, methods: list[str], say) -> int:
 
 
 def _load_traversals(args, say):
-    from .vpr.datasets import load_traversal, synthetic_route
+    from .vpr.datasets import read_traversal, synthetic_route
 
     if args.synthetic:
         if args.reference or args.query:
@@ -194,8 +194,8 @@ def _load_traversals(args, say):
     if not (args.reference and args.query):
         raise CLIError("give --reference DIR and --query DIR (or --precomputed DIR, or --synthetic N)")
     say(f"reading {args.reference} and {args.query}")
-    _, references = load_traversal(args.reference)
-    _, queries = load_traversal(args.query)
+    _, references = read_traversal(args.reference)  # decoded per technique, as serving decodes frames
+    _, queries = read_traversal(args.query)
     dataset = {"reference": str(args.reference), "query": str(args.query)}
     if args.slice:
         start, end = args.slice
@@ -219,7 +219,7 @@ def _settings(args):
         host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
-        max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
+        max_frame_age_ms=getattr(args, "max_frame_age_ms", None), max_decodes=getattr(args, "max_decodes", None),
         tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
         tls_client_ca=getattr(args, "tls_client_ca", None), insecure=getattr(args, "insecure", None),
         tls_ca=getattr(args, "tls_ca", None), tls_client_cert=getattr(args, "tls_client_cert", None),
@@ -656,6 +656,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
+    sv.add_argument("--max-decodes", type=_positive_int,
+                    help="frame and upload decodes running at once; more wait (VPRLOC_MAX_DECODES; default: "
+                         "the number of cores)")
     sv.add_argument("--max-streams-per-key", type=_count,
                     help="concurrent streams (and LocalizeOnce calls) per API key; more get RESOURCE_EXHAUSTED "
                          "(VPRLOC_MAX_STREAMS_PER_KEY; default 16)")

@@ -48,7 +48,10 @@ class Settings(BaseSettings):
                                "checked again: a revoked key's calls and open streams end within it")
     # frames
     max_frame_bytes: int = Field(8 << 20, ge=1024)
-    max_frame_pixels: int = Field(4096 * 4096, ge=64)
+    max_frame_pixels: int = Field(4096 * 4096, ge=64, description="width x height a frame's header may declare")
+    max_decodes: int = Field(
+        default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
+        description="pixel decodes (frames and uploads) running at once in the server process; default: cores")
     # gRPC server
     max_concurrent_rpcs: int = Field(512, ge=1)
     keepalive_time_ms: int = Field(30_000, ge=1000)

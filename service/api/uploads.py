@@ -13,8 +13,10 @@ either into ``(filename, bytes)`` pairs in route order (sorted by name) after ch
    NUL), its type (regular files only: no symlinks or other special entries), its compression
    ratio, the declared total uncompressed size; then each entry is read in bounded chunks, so an
    archive that lies about its sizes is stopped at the limit, not after inflating it;
-4. every image: decoded with the pixel limit checked against the header first (a 30000x30000 PNG
-   is refused before its pixels are allocated), non-images refused by name;
+4. every image: recognised by its content (an accepted format whatever its name), its declared
+   size read from the header and checked against the pixel limit before a pixel is allocated (a
+   16383x16383 WebP renamed .png is a 413 having decoded nothing), then decoded; names without an
+   image extension refused;
 5. an empty upload, and duplicate names (the order would be ambiguous).
 
 Each rejection is an :class:`UploadRejected` carrying the HTTP status (400 for malformed, 413 for
@@ -41,7 +43,7 @@ from ..auth import Principal
 from ..db.models import Scope as KeyScope
 from ..errors import RequestRejected
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
-from ..vpr.images import ImageError, decode_image
+from ..vpr.images import ImageError, ImageTooLarge, decode_image
 
 _READ_CHUNK = 1 << 16
 
@@ -158,11 +160,12 @@ def collect_images(
     for name, data in items:
         if PurePosixPath(name).suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise UploadRejected(400, f"{name!r} is not an image file (accepted: {', '.join(SUPPORTED_EXTENSIONS)})")
-        try:
+        try:  # by content, whatever the name says: the header's size is checked before any pixel exists
             decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
+        except ImageTooLarge as err:
+            raise UploadRejected(413, str(err)) from err
         except ImageError as err:
-            status = 413 if "exceeds the limit" in str(err) else 400
-            raise UploadRejected(status, str(err)) from err
+            raise UploadRejected(400, str(err)) from err
     return items
 
 

@@ -73,7 +73,7 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
     seed and parameters, as ``vprloc eval`` fits it.
     """
     from ..plots import plot_pr_curves, plot_selection
-    from ..vpr.datasets import load_traversal
+    from ..vpr.datasets import read_traversal
 
     map_name, version = params["map"], int(params["version"])
     methods = list(params["methods"])
@@ -82,9 +82,9 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
     info = store.version_info(map_name, version)
     trained = dict(info.techniques) if info.ready else {}
     progress(0.01, "references", f"decoding {info.n_places} reference images")
-    references = store.load_references(map_name, version)
-    progress(0.03, "queries", f"decoding the queries in {params['queries_dir']}")
-    _, queries = load_traversal(params["queries_dir"])
+    references = store.encoded_references(map_name, version)  # decoded per technique, as in serving
+    progress(0.03, "queries", f"reading the queries in {params['queries_dir']}")
+    _, queries = read_traversal(params["queries_dir"])
     gt = ground_truth_of(params, len(queries), len(references))
     needed = techniques_of(methods)
     runs: dict[str, TechniqueRun] = {}

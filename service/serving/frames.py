@@ -16,11 +16,12 @@ imports it; it imports only the algorithm library.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..vpr.images import ImageError, check_image, decode_image, to_gray
+from ..vpr.images import ImageError, ImageInput, ImageTooLarge, check_image, decode_for
 
 
 class FrameRejected(Exception):
@@ -59,8 +60,24 @@ class FrameInput:
     deadline: float | None = None  # time.perf_counter() after which no technique starts on it
 
 
-def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int) -> np.ndarray:
-    """The frame as a grayscale uint8 image, or :class:`FrameRejected`."""
+def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int, need: ImageInput | None = None) -> np.ndarray:
+    """The frame as one technique reads it (``need``: its ``input_spec()``; None: full resolution,
+    grayscale), or :class:`FrameRejected`. See :func:`decode_frame_for`."""
+    return decode_frame_for(frame, max_bytes, max_pixels, {0: need})[0]
+
+
+def decode_frame_for(frame: FrameInput, max_bytes: int, max_pixels: int,
+                     needs: Mapping[str, ImageInput | None] | Mapping[int, ImageInput | None]) -> dict:
+    """The frame as each of its techniques reads it (``needs``: name -> ``input_spec()``), or
+    :class:`FrameRejected`.
+
+    An encoded frame goes through :func:`service.vpr.images.decode_for`, the one decoder of
+    serving, training and evaluation: accepted formats recognised by content, the declared size
+    checked against ``max_pixels`` before a pixel is allocated (``TOO_LARGE``), one decode per
+    libjpeg scale the techniques need (the coarsest that covers each one's working size). Grayscale
+    unless a need asks for colour (None: grayscale, full resolution); a raw frame is grayscale as
+    sent, for every technique.
+    """
     if frame.raw is not None:
         width, height, data = frame.raw
         if width <= 0 or height <= 0:
@@ -72,16 +89,23 @@ def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int) -> np.ndarr
                                 f"raw frame {width}x{height} needs {width * height} bytes, got {len(data)}")
         image = np.frombuffer(data, dtype=np.uint8).reshape(height, width)
         try:
-            return check_image(image, f"frame {frame.seq}")
+            image = check_image(image, f"frame {frame.seq}")
         except ImageError as exc:
             raise FrameRejected("INVALID_IMAGE", str(exc)) from None
+        return dict.fromkeys(needs, image)
     data = frame.encoded or b""
     if not data:
         raise FrameRejected("EMPTY", f"frame {frame.seq} has no image data")
     if len(data) > max_bytes:
         raise FrameRejected("TOO_LARGE", f"frame {frame.seq} is {len(data)} bytes (limit {max_bytes})")
     try:
-        return to_gray(decode_image(data, what=f"frame {frame.seq}", max_pixels=max_pixels))
+        return decode_for(data, {k: GRAY if n is None else n for k, n in needs.items()},
+                          what=f"frame {frame.seq}", max_pixels=max_pixels)
+    except ImageTooLarge as exc:
+        raise FrameRejected("TOO_LARGE", str(exc)) from None
     except ImageError as exc:
-        code = "TOO_LARGE" if "exceeds the limit" in str(exc) else "INVALID_IMAGE"
-        raise FrameRejected(code, str(exc)) from None
+        raise FrameRejected("INVALID_IMAGE", str(exc)) from None
+
+
+#: A frame read by no declared technique: full resolution, grayscale.
+GRAY = ImageInput(color=False, size=None, exact=True)

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from ..metrics import Metrics
-from .frames import FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame
+from .frames import FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
 from .pools import WorkerPools
 from .sessions import Session, SessionOptions, SessionRegistry
 
@@ -89,21 +89,24 @@ class Localizer:
             raise stale() from None
         async with session.busy:  # a session's frames go through its sequence state one at a time
             wanted = list(session.method.wanted())
-            # Two or more techniques in this process share one decode; a single one decodes in its
-            # own job (one hop, and a frame that went stale in its queue is never decoded); worker
-            # processes decode for themselves.
-            image = None
-            if sum(not self.pools.remote(name) for name in wanted) >= 2:
+            # Two or more techniques in this process share one header check and one decode per
+            # libjpeg scale they need; a single one decodes in its own job (one hop, and a frame that
+            # went stale in its queue is never decoded); worker processes decode for themselves.
+            # Each technique gets the frame at its own declared input (Technique.input_spec).
+            images: dict[str, np.ndarray] = {}
+            local = [name for name in wanted if not self.pools.remote(name)]
+            if len(local) >= 2:
+                needs = {name: loaded.techniques[name].input_spec() for name in local}
                 try:
                     check_deadline("frame", frame.deadline)
-                    image = await loop.run_in_executor(self.pools.decode, decode_frame, frame,
-                                                       self.max_frame_bytes, self.max_frame_pixels)
+                    images = await loop.run_in_executor(self.pools.decode, decode_frame_for, frame,
+                                                        self.max_frame_bytes, self.max_frame_pixels, needs)
                 except FrameStale:
                     raise stale() from None
                 except FrameRejected:
                     self.metrics.frames.labels(map_label, "rejected").inc()
                     raise
-            outputs = await asyncio.gather(*(self._score(name, loaded, image, frame) for name in wanted),
+            outputs = await asyncio.gather(*(self._score(name, loaded, images.get(name), frame) for name in wanted),
                                            return_exceptions=True)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
                 raise stale()
@@ -143,7 +146,7 @@ class Localizer:
             technique = loaded.techniques[name]
             if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
                 return await pool.run(technique.score, deadline=frame.deadline, prepare=lambda: decode_frame(
-                    frame, self.max_frame_bytes, self.max_frame_pixels))
+                    frame, self.max_frame_bytes, self.max_frame_pixels, technique.input_spec()))
             return await pool.run(lambda: technique.score(image), deadline=frame.deadline)
         except (FrameRejected, FrameStale):
             raise  # the frame's fault (found when decoding it) or its age, not the technique's

@@ -88,9 +88,9 @@ def score(map_id: str, version: int, name: str, seq: int, encoded: bytes | None,
     FrameStale, before any work, when the worker reaches the frame after its deadline."""
     check_deadline(name, deadline)
 
-    image = decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
-                         _STATE["max_frame_pixels"])
     tech = _technique(map_id, version, name)
+    image = decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
+                         _STATE["max_frame_pixels"], tech.input_spec())
     t0 = time.perf_counter()
     out = tech.score(image)
     return out, (time.perf_counter() - t0) * 1e3

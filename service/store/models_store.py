@@ -59,7 +59,7 @@ import numpy as np
 
 from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
-from ..vpr.images import ImageError, decode_image
+from ..vpr.images import EncodedImages, ImageError, ImageInput, decode_image, sniff_format
 from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique, check_trainable, make_technique, technique_class
 
 MAP_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
@@ -85,16 +85,8 @@ fans a DrosoNet ensemble's nets out to a cluster; the store saves the result the
 _REFERENCES_SHARE = 0.02  # of the progress bar: decoding the references
 _COMMIT_SHARE = 0.02  # of the progress bar: writing the manifest
 
-# First bytes of the formats OpenCV decodes, to name stored files by their content.
-_MAGIC: tuple[tuple[bytes, str], ...] = (
-    (b"\x89PNG\r\n\x1a\n", ".png"),
-    (b"\xff\xd8\xff", ".jpg"),
-    (b"II*\x00", ".tif"),
-    (b"MM\x00*", ".tif"),
-    (b"BM", ".bmp"),
-    (b"P5", ".pgm"),
-    (b"P6", ".ppm"),
-)
+# Stored files are named by their content (service.vpr.images.sniff_format), never by the upload's name.
+_EXTENSIONS = {"JPEG": ".jpg", "PNG": ".png", "WEBP": ".webp", "TIFF": ".tif", "BMP": ".bmp"}
 
 
 # ------------------------------------------------------------------------------------ errors
@@ -373,10 +365,16 @@ class ModelsStore:
         fit: FitFunction,
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
-        references = self.load_references(info.map, info.version)
-        if len(references) != info.n_places:
-            raise StoreError(f"map '{info.map}' v{info.version}: {len(references)} reference files, "
-                             f"the manifest records {info.n_places}")
+        # Each technique is fitted on the references decoded as it reads frames in serving (its own
+        # input_spec); techniques with the same declaration share one decoded list.
+        decoded: dict[ImageInput, list[np.ndarray]] = {}
+        for tech in unfitted.values():
+            need = tech.input_spec()
+            if need not in decoded:
+                decoded[need] = self.load_references(info.map, info.version, need)
+                if len(decoded[need]) != info.n_places:
+                    raise StoreError(f"map '{info.map}' v{info.version}: {len(decoded[need])} reference files, "
+                                     f"the manifest records {info.n_places}")
         staging.mkdir()
         weights = [tech.fit_weight for tech in unfitted.values()]
         span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
@@ -388,7 +386,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            fit(tech, references, _technique_progress(report, stage, start, share))
+            fit(tech, decoded[tech.input_spec()], _technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
@@ -441,9 +439,17 @@ class ModelsStore:
         refs = self._version_dir(map_name, version) / "references"
         return sorted((p for p in refs.iterdir() if p.is_file()), key=lambda p: p.name)
 
-    def load_references(self, map_name: str, version: int) -> list[np.ndarray]:
-        """The decoded reference images of a version (grayscale or BGR uint8), in route order."""
-        return [decode_image(p.read_bytes(), what=self._shown(p)) for p in self.reference_paths(map_name, version)]
+    def load_references(self, map_name: str, version: int, need: ImageInput | None = None) -> list[np.ndarray]:
+        """The decoded reference images of a version, in route order: as stored (grayscale or BGR
+        uint8) or, with a technique's ``need`` (its ``input_spec()``), as that technique reads them
+        in serving (:func:`service.vpr.images.decode_image`)."""
+        return [decode_image(p.read_bytes(), what=self._shown(p), need=need)
+                for p in self.reference_paths(map_name, version)]
+
+    def encoded_references(self, map_name: str, version: int) -> EncodedImages:
+        """The reference files of a version, kept encoded, each technique decoding them with its own
+        need (:class:`service.vpr.images.EncodedImages`), as training and serving do."""
+        return EncodedImages([(self._shown(p), p.read_bytes()) for p in self.reference_paths(map_name, version)])
 
     def place_names(self, map_name: str, version: int) -> list[str]:
         """One name per place, in route order."""
@@ -812,12 +818,11 @@ def _check_place_names(names: Sequence[str], n: int) -> list[str]:
 
 
 def _extension(filename: str, data: bytes) -> str:
-    """The stored file's extension: from the content where recognised, else the upload's own."""
-    for magic, ext in _MAGIC:
-        if data.startswith(magic):
-            return ext
-    suffix = Path(filename).suffix.lower()
-    return suffix if suffix in SUPPORTED_EXTENSIONS else ".img"
+    """The stored file's extension, from its content (every stored file was decoded first)."""
+    fmt = sniff_format(data)
+    if fmt == "PNM":
+        return ".pgm" if data[1:2] in (b"1", b"2", b"4", b"5") else ".ppm"
+    return _EXTENSIONS.get(fmt or "", ".img")
 
 
 def _digest_of_digests(digests: Sequence[str]) -> str:

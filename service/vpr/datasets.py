@@ -30,9 +30,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .images import ImageError, check_image, decode_image
+from .images import EncodedImages, ImageError, ImageInput, check_image, declared_size, decode_image
 
-SUPPORTED_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+SUPPORTED_EXTENSIONS = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 """Image file extensions a traversal folder may hold (case-insensitive); other files are ignored."""
 
 NAME_DIGITS = 5
@@ -61,8 +61,10 @@ def list_images(folder: str | PathLike[str]) -> list[Path]:
     return files
 
 
-def load_traversal(folder: str | PathLike[str]) -> tuple[list[str], list[np.ndarray]]:
-    """File names and decoded images (grayscale or BGR uint8) of a traversal, in filename order.
+def load_traversal(folder: str | PathLike[str], need: ImageInput | None = None) -> tuple[list[str], list[np.ndarray]]:
+    """File names and decoded images of a traversal, in filename order: as stored (grayscale or BGR
+    uint8) or, with a technique's ``need`` (its ``input_spec()``), as that technique reads them in
+    serving and training (the one decoder, :func:`service.vpr.images.decode_image`).
 
     Raises ValueError naming the file when a file is empty, truncated, corrupt or not an image.
     """
@@ -73,9 +75,26 @@ def load_traversal(folder: str | PathLike[str]) -> tuple[list[str], list[np.ndar
             data = file.read_bytes()
         except OSError as err:
             raise ValueError(f"{file}: cannot read ({err.strerror})") from err
-        images.append(decode_image(data, what=str(file)))
+        images.append(decode_image(data, what=str(file), need=need))
         names.append(file.name)
     return names, images
+
+
+def read_traversal(folder: str | PathLike[str]) -> tuple[list[str], EncodedImages]:
+    """File names and the encoded images of a traversal, in filename order, every header checked
+    (:func:`service.vpr.images.declared_size`); each technique decodes them with its own need
+    (:meth:`EncodedImages.decoded`). Raises ValueError naming an unreadable file."""
+    items: list[tuple[str, bytes]] = []
+    for file in list_images(folder):
+        try:
+            data = file.read_bytes()
+        except OSError as err:
+            raise ValueError(f"{file}: cannot read ({err.strerror})") from err
+        if not data:
+            raise ImageError(f"{file}: empty file")
+        declared_size(data, what=str(file))
+        items.append((str(file), data))
+    return [Path(name).name for name, _ in items], EncodedImages(items)
 
 
 def write_traversal(

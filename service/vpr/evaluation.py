@@ -19,6 +19,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from .images import images_for
 from .metrics import GroundTruth, evaluate
 from .techniques import Technique, make_technique, technique_class, trainable_names
 
@@ -77,7 +78,7 @@ def fit_and_score(
     technique = make_technique(name, **kwargs)
     say(f"{name}: fitting on {len(references)} references")
     t0 = time.perf_counter()
-    technique.fit(references, progress=lambda frac, msg: say(f"{name}: {msg}"))
+    technique.fit(images_for(references, technique.input_spec()), progress=lambda frac, msg: say(f"{name}: {msg}"))
     fit_seconds = time.perf_counter() - t0
     say(f"{name}: scoring {len(queries)} queries")
     return score_fitted(name, technique, queries, fit_seconds)
@@ -88,6 +89,7 @@ def score_fitted(
 ) -> TechniqueRun:
     """Score every query with a fitted (or loaded) technique: batched for the similarity matrix, and
     ``ms_per_query`` = median single-query time over a sample, after a warm-up (ch. 4.3.2)."""
+    queries = images_for(queries, technique.input_spec())  # as serving decodes a frame for it
     similarity = np.concatenate([technique.score_batch(queries[i:i + 256]) for i in range(0, len(queries), 256)])
     sample = queries[: min(TIMING_SAMPLE, len(queries))]
     technique.score(sample[0])  # warm-up (compiled kernels, caches)

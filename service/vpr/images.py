@@ -20,18 +20,27 @@ upscaled to 256x128 with bilinear interpolation first, as a per-cell resize woul
 from __future__ import annotations
 
 import functools
+import io
+import math
+import os
+import threading
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Sequence
+from struct import error as struct_error
+from typing import TypeVar
 
 import cv2
 import numpy as np
+from PIL import BmpImagePlugin, JpegImagePlugin, PngImagePlugin, PpmImagePlugin, TiffImagePlugin
 
 from . import _kernels
 
 DROSO_SIZE = (64, 32)  # (width, height), thesis ch. 3.1.1
 REGION_GRIDS: tuple[tuple[int, int], ...] = ((1, 1), (1, 4), (4, 1), (2, 4), (4, 2), (4, 4))  # Eq. 4.5
-MAX_PIXELS = 40_000_000  # a frame larger than this is rejected before any work is done
+MAX_PIXELS = 40_000_000  # a frame larger than this is rejected before any work is done (and OpenCV's guard)
 MIN_SIDE = 8
+K = TypeVar("K")
 
 cv2.setNumThreads(1)  # frames are small: OpenCV's own thread pool only adds contention here
 
@@ -74,21 +83,200 @@ def check_image(image: np.ndarray, what: str = "image") -> np.ndarray:
     return image
 
 
-def decode_image(data: bytes, what: str = "image", max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode PNG/JPEG/... bytes to a grayscale or BGR uint8 array.
+class ImageTooLarge(ImageError):
+    """An image whose declared (header) size exceeds the pixel limit: refused before any pixel exists."""
 
-    The header is read first, so an image whose declared size exceeds ``max_pixels`` is rejected
-    before its pixels are decoded (a decompression bomb never allocates).
+
+#: The encoded formats we decode, by the first bytes that identify them (the same signatures OpenCV's
+#: decoders match, so the decoder OpenCV picks is the one whose header we read). Anything else
+#: (GIF, JPEG 2000, HDR, EXR, PAM, PFM, BigTIFF, Sun raster, ...) is refused before it reaches OpenCV.
+FORMATS: tuple[str, ...] = ("JPEG", "PNG", "WEBP", "TIFF", "BMP", "PNM")
+_PILLOW_READERS = {"JPEG": JpegImagePlugin.JpegImageFile, "PNG": PngImagePlugin.PngImageFile,
+                   "TIFF": TiffImagePlugin.TiffImageFile, "BMP": BmpImagePlugin.BmpImageFile,
+                   "PNM": PpmImagePlugin.PpmImageFile}
+
+
+def sniff_format(data: bytes) -> str | None:
+    """The format of encoded image bytes, by content (never by file name); None if not accepted."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "JPEG"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "PNG"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WEBP"
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return "TIFF"
+    if data[:2] == b"BM":
+        return "BMP"
+    if data[:1] == b"P" and data[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6") and data[2:3].isspace():
+        return "PNM"
+    return None
+
+
+def declared_size(data: bytes, what: str = "image") -> tuple[str, int, int]:
+    """(format, width, height) read from the header alone, no pixel decoded; :class:`ImageError` for
+    bytes that are not an accepted format or whose header cannot be read.
+
+    The header is read by Pillow's parser of that format, as its lazy ``Image.open`` does (JPEG
+    markers with fill bytes and every SOF type, PNG's IHDR, the first TIFF IFD, BMP and PNM headers;
+    no pixel is touched), called directly: the format is the one :func:`sniff_format` found (the
+    decoder OpenCV will pick), and Pillow's own bomb check, which would hide the size, is not in the way.
+    WebP is the exception: Pillow's WebP reader creates libwebp's animation decoder, which reserves
+    the whole canvas (2 GB of address space for a 16383x16383 file), so the size is read from the
+    RIFF chunk header as libwebp's ``WebPGetFeatures`` does (VP8X canvas, else VP8/VP8L frame).
+    """
+    fmt = sniff_format(data)
+    if fmt is None:
+        raise ImageError(f"{what}: not a readable image: not one of the accepted formats "
+                         f"({', '.join(FORMATS)}; recognised by content, not by name)")
+    if fmt == "WEBP":
+        size = _webp_size(data)
+    else:
+        try:  # the format's own Pillow parser, straight (no guessing, no bomb check of its own)
+            with _PILLOW_READERS[fmt](io.BytesIO(data)) as im:
+                size = im.size
+        except (OSError, SyntaxError, ValueError, EOFError, IndexError, KeyError, struct_error):
+            size = None
+    if size is None or size[0] <= 0 or size[1] <= 0:
+        raise ImageError(f"{what}: unreadable {fmt} header (corrupt, truncated or an unsupported variant)")
+    return fmt, int(size[0]), int(size[1])
+
+
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    """Canvas size of a WebP file from its first chunk (RFC 9649, sections 2.5-2.7)."""
+    if len(data) < 30:
+        return None
+    chunk = data[12:16]
+    if chunk == b"VP8X":  # extended format: 24-bit canvas width-1, height-1
+        return 1 + int.from_bytes(data[24:27], "little"), 1 + int.from_bytes(data[27:30], "little")
+    if chunk == b"VP8 ":  # lossy key frame: 3-byte tag, start code, 14-bit width and height
+        if data[23:26] != b"\x9d\x01\x2a":
+            return None
+        return int.from_bytes(data[26:28], "little") & 0x3FFF, int.from_bytes(data[28:30], "little") & 0x3FFF
+    if chunk == b"VP8L":  # lossless: signature 0x2f, then 14-bit width-1 and height-1
+        if data[20] != 0x2F:
+            return None
+        bits = int.from_bytes(data[21:25], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    return None
+
+
+# ----------------------------------------------------------------------------- bounded decoding
+
+_decode_slots = threading.BoundedSemaphore(max(1, os.cpu_count() or 1))
+_decode_limit = max(1, os.cpu_count() or 1)
+
+
+def set_decode_concurrency(n: int) -> None:
+    """At most ``n`` pixel decodes run at once in this process (default: the core count). Header
+    checks are not bounded: they allocate nothing."""
+    global _decode_slots, _decode_limit
+    if n < 1:
+        raise ValueError(f"decode concurrency must be at least 1, got {n}")
+    _decode_slots, _decode_limit = threading.BoundedSemaphore(n), n
+
+
+def decode_concurrency() -> int:
+    return _decode_limit
+
+
+@contextmanager
+def _decode_slot() -> Iterator[None]:
+    slots = _decode_slots
+    with slots:
+        yield
+
+
+# ----------------------------------------------------------------------------- reduced decoding
+
+_REDUCED = {
+    (False, 2): cv2.IMREAD_REDUCED_GRAYSCALE_2, (False, 4): cv2.IMREAD_REDUCED_GRAYSCALE_4,
+    (False, 8): cv2.IMREAD_REDUCED_GRAYSCALE_8, (True, 2): cv2.IMREAD_REDUCED_COLOR_2,
+    (True, 4): cv2.IMREAD_REDUCED_COLOR_4, (True, 8): cv2.IMREAD_REDUCED_COLOR_8,
+}
+
+
+def reduction(fmt: str, width: int, height: int, need: ImageInput | None) -> int:
+    """The coarsest libjpeg DCT scale 1/f (f in 8, 4, 2) whose output, ceil(W/f) x ceil(H/f), is still
+    at least ``need.size`` in both sides; 1 (full decode) for a non-JPEG, an exact need or no size."""
+    if need is None or need.exact or need.size is None or fmt != "JPEG":
+        return 1
+    for f in (8, 4, 2):
+        if math.ceil(width / f) >= need.size[0] and math.ceil(height / f) >= need.size[1]:
+            return f
+    return 1
+
+
+def decode_image(data: bytes, what: str = "image", max_pixels: int = MAX_PIXELS,
+                 need: ImageInput | None = None) -> np.ndarray:
+    """Decode accepted image bytes (:data:`FORMATS`, recognised by content) to a uint8 array.
+
+    The declared size is read from the header first (:func:`declared_size`), so an image above
+    ``max_pixels`` raises :class:`ImageTooLarge` before a pixel is allocated (OpenCV's
+    ``OPENCV_IO_MAX_IMAGE_PIXELS`` guard stands behind it); at most :func:`decode_concurrency`
+    decodes run at once; a decoder whose output disagrees with the header is refused.
+
+    ``need=None``: the full image, grayscale or BGR as stored (alpha dropped, 16 bit -> high byte).
+    With a technique's ``need`` (``Technique.input_spec()``) a JPEG is decoded at the coarsest
+    libjpeg scale that still covers ``need.size`` (:func:`reduction`), grayscale unless
+    ``need.color``; other formats and exact needs get the full decode, converted to grayscale unless
+    ``need.color``. Serving, training and evaluation all decode here, each technique with its own
+    need, so the same file gives a technique the same array everywhere.
+    """
+    return decode_for(data, {0: need}, what, max_pixels)[0]
+
+
+def decode_for(data: bytes, needs: Mapping[K, ImageInput | None], what: str = "image",
+               max_pixels: int = MAX_PIXELS) -> dict[K, np.ndarray]:
+    """The image each of several techniques reads (``needs``: key -> its ``input_spec()``), from one
+    header check and one decode per distinct scale: techniques whose needs fall on the same libjpeg
+    scale share one array, and one full decode serves every exact, non-JPEG or size-less need.
+
+    A technique's array depends only on the file and its own need, never on which other techniques
+    share the frame (under A-MuSIC the set changes from frame to frame), so a frame scored in serving
+    and the same file in ``vprloc eval`` or a training give it identical inputs (see
+    :func:`decode_image` for the rest).
     """
     if not data:
         raise ImageError(f"{what}: empty file")
-    width, height = _declared_size(data)
-    if width is not None and height is not None and width * height > max_pixels:
-        raise ImageError(f"{what}: {width}x{height} exceeds the limit of {max_pixels} pixels")
+    fmt, width, height = declared_size(data, what)
+    if width * height > max_pixels:
+        raise ImageTooLarge(f"{what}: {width}x{height} exceeds the limit of {max_pixels} pixels")
+    decoded: dict[tuple[int, bool], np.ndarray] = {}
+    out: dict[K, np.ndarray] = {}
+    for key, need in needs.items():
+        f = reduction(fmt, width, height, need)
+        color = need is None or need.color
+        scale = (f, color if f > 1 else True)
+        if scale not in decoded:
+            decoded[scale] = _decode(data, what, fmt, width, height, f, color)
+        image = decoded[scale]
+        if need is not None and not need.color and image.ndim == 3:
+            gray = (f, False)
+            if gray not in decoded:
+                decoded[gray] = check_image(to_gray(image), what)
+            image = decoded[gray]
+        out[key] = image
+    return out
+
+
+def _decode(data: bytes, what: str, fmt: str, width: int, height: int, f: int, color: bool) -> np.ndarray:
+    """One OpenCV decode at scale 1/f (1: as stored, IMREAD_UNCHANGED), checked against the header."""
     buf = np.frombuffer(data, dtype=np.uint8)
-    image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    # IMREAD_UNCHANGED ignores EXIF orientation; the reduced decode must too, or the two would differ.
+    flags = cv2.IMREAD_UNCHANGED if f == 1 else _REDUCED[(color, f)] | cv2.IMREAD_IGNORE_ORIENTATION
+    try:
+        with _decode_slot():
+            image = cv2.imdecode(buf, flags)
+    except cv2.error as exc:  # OpenCV's own size guard, or a decoder that gave up
+        if "CV_IO_MAX_IMAGE" in str(exc):
+            raise ImageTooLarge(f"{what}: above OpenCV's image size limit") from None
+        image = None
     if image is None:
-        raise ImageError(f"{what}: not a readable image (corrupt, truncated or unsupported format)")
+        raise ImageError(f"{what}: not a readable image (corrupt, truncated or unsupported {fmt} variant)")
+    if image.shape[1] != math.ceil(width / f) or image.shape[0] != math.ceil(height / f):
+        raise ImageError(f"{what}: the decoded {fmt} image ({image.shape[1]}x{image.shape[0]}) does not match "
+                         f"its header ({width}x{height})")
     if image.dtype != np.uint8:  # 16-bit PNG/TIFF: keep the high byte
         image = (image >> 8).astype(np.uint8) if image.dtype == np.uint16 else image.astype(np.uint8)
     if image.ndim == 3 and image.shape[2] == 4:
@@ -96,30 +284,44 @@ def decode_image(data: bytes, what: str = "image", max_pixels: int = MAX_PIXELS)
     return check_image(image, what)
 
 
-def _declared_size(data: bytes) -> tuple[int | None, int | None]:
-    """(width, height) from a PNG or JPEG header without decoding; (None, None) if unknown."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
-        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                return None, None
-            marker = data[i + 1]
-            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
-            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
-    return None, None
+class EncodedImages(Sequence[bytes]):
+    """A traversal kept encoded (``(name, bytes)`` per image, route order), decoded per technique:
+    :meth:`decoded` gives the list a technique with that ``need`` reads (:func:`decode_image`),
+    cached per need, so an evaluation fits and scores each technique on exactly the arrays serving
+    and training give it, and techniques with the same declaration share one decode."""
+
+    def __init__(self, items: Sequence[tuple[str, bytes]]):
+        self.items = list(items)
+        self._decoded: dict[ImageInput | None, list[np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index):  # an int: the bytes; a slice: an EncodedImages
+        if isinstance(index, slice):
+            return EncodedImages(self.items[index])
+        return self.items[index][1]
+
+    def decoded(self, need: ImageInput | None = None) -> list[np.ndarray]:
+        if need not in self._decoded:
+            self._decoded[need] = [decode_image(data, what=name, need=need) for name, data in self.items]
+        return self._decoded[need]
 
 
-def read_image(path: str) -> np.ndarray:
-    """Read and decode an image file; errors name the file."""
+def images_for(images: Sequence, need: ImageInput | None) -> Sequence[np.ndarray]:
+    """What a technique with ``need`` reads of a traversal: an :class:`EncodedImages` decoded for it,
+    or already decoded arrays as they are."""
+    return images.decoded(need) if isinstance(images, EncodedImages) else images
+
+
+def read_image(path: str, need: ImageInput | None = None) -> np.ndarray:
+    """Read and decode an image file (see :func:`decode_image` for ``need``); errors name the file."""
     try:
         with open(path, "rb") as fh:
             data = fh.read()
     except OSError as exc:
         raise ImageError(f"{path}: cannot read ({exc.strerror})") from exc
-    return decode_image(data, what=str(path))
+    return decode_image(data, what=str(path), need=need)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+import zlib
 
 import cv2
 import grpc
@@ -103,7 +104,10 @@ def test_bad_frames_get_errors_and_the_stream_goes_on(client, trained):
         # a PNG whose header declares 30000 x 30000 pixels is refused before decoding
         huge = bytearray(cv2.imencode(".png", np.zeros((8, 8), np.uint8))[1].tobytes())
         huge[16:24] = (30000).to_bytes(4, "big") + (30000).to_bytes(4, "big")
+        huge[29:33] = zlib.crc32(bytes(huge[12:29])).to_bytes(4, "big")  # a valid header: the size is the lie
         assert session.localize(bytes(huge))["error"] == "TOO_LARGE"
+        huge[29] ^= 0xFF  # a broken header checksum: unreadable, never decoded either
+        assert session.localize(bytes(huge))["error"] == "INVALID_IMAGE"
         # raw frames with the wrong shape
         session._requests.put(pb.LocalizeRequest(frame=pb.Frame(seq=99, raw=pb.RawImage(width=10, height=10, data=b"x" * 7))))
         assert session.receive()["error"] == "INVALID_SHAPE"
