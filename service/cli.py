@@ -656,7 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
-    sv.add_argument("--max-decodes", type=_positive_int,
+    sv.add_argument("--max-decodes", type=_count,
                     help="frame and upload decodes running at once; more wait (VPRLOC_MAX_DECODES; default: "
                          "the number of cores)")
     sv.add_argument("--max-streams-per-key", type=_count,

@@ -165,26 +165,38 @@ def _webp_size(data: bytes) -> tuple[int, int] | None:
 
 _decode_slots = threading.BoundedSemaphore(max(1, os.cpu_count() or 1))
 _decode_limit = max(1, os.cpu_count() or 1)
+_decode_count = threading.Lock()
+_decoding = 0  # decodes running now
+_decoding_peak = 0  # the most that ran at once since the last set_decode_concurrency
 
 
 def set_decode_concurrency(n: int) -> None:
-    """At most ``n`` pixel decodes run at once in this process (default: the core count). Header
-    checks are not bounded: they allocate nothing."""
-    global _decode_slots, _decode_limit
+    """At most ``n`` pixel decodes run at once in this process (default: the core count), so a burst
+    of large legal frames or uploads holds at most ``n`` decoded images (plus the decoder's own
+    buffers) at a time; more wait. Header checks are not bounded: they allocate nothing."""
+    global _decode_slots, _decode_limit, _decoding_peak
     if n < 1:
         raise ValueError(f"decode concurrency must be at least 1, got {n}")
-    _decode_slots, _decode_limit = threading.BoundedSemaphore(n), n
+    _decode_slots, _decode_limit, _decoding_peak = threading.BoundedSemaphore(n), n, 0
 
 
-def decode_concurrency() -> int:
-    return _decode_limit
+def decode_concurrency() -> tuple[int, int]:
+    """(the bound, the most decodes that ran at once since it was set)."""
+    return _decode_limit, _decoding_peak
 
 
 @contextmanager
 def _decode_slot() -> Iterator[None]:
-    slots = _decode_slots
-    with slots:
-        yield
+    global _decoding, _decoding_peak
+    with _decode_slots:
+        with _decode_count:
+            _decoding += 1
+            _decoding_peak = max(_decoding_peak, _decoding)
+        try:
+            yield
+        finally:
+            with _decode_count:
+                _decoding -= 1
 
 
 # ----------------------------------------------------------------------------- reduced decoding
@@ -213,7 +225,7 @@ def decode_image(data: bytes, what: str = "image", max_pixels: int = MAX_PIXELS,
 
     The declared size is read from the header first (:func:`declared_size`), so an image above
     ``max_pixels`` raises :class:`ImageTooLarge` before a pixel is allocated (OpenCV's
-    ``OPENCV_IO_MAX_IMAGE_PIXELS`` guard stands behind it); at most :func:`decode_concurrency`
+    ``OPENCV_IO_MAX_IMAGE_PIXELS`` guard stands behind it); at most :func:`set_decode_concurrency`
     decodes run at once; a decoder whose output disagrees with the header is refused.
 
     ``need=None``: the full image, grayscale or BGR as stored (alpha dropped, 16 bit -> high byte).

@@ -28,7 +28,7 @@ import pytest
 from PIL import Image, WebPImagePlugin
 
 from service.client import LocalizationClient
-from tests.security.support import MAP, Served, free_port, make_key, make_map
+from tests.security.support import MAP, Served, free_port, make_key, make_map, run_cli
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -302,3 +302,19 @@ def test_opencvs_own_pixel_limit_applies_to_imdecode():
     out = subprocess.run([sys.executable, "-c", script], input=png(8000, 6000), capture_output=True,
                          env=env, timeout=120)
     assert out.stdout.decode().strip() == "refused", out
+
+
+def test_the_server_bounds_its_decodes(tmp_path):
+    """``--max-decodes`` / ``VPRLOC_MAX_DECODES`` sets the bound of the server process; 0 is refused."""
+    from service.config import Settings
+    from service.vpr import images
+    from tests.support.server import RunningServer
+
+    before = images.decode_concurrency()[0]
+    try:
+        with RunningServer(Settings(data_dir=tmp_path / "d", max_decodes=3)):
+            assert images.decode_concurrency()[0] == 3
+    finally:
+        images.set_decode_concurrency(before)
+    refused = run_cli("serve", "--data-dir", tmp_path / "e", "--max-decodes", "0", timeout=120)
+    assert refused.returncode == 2 and "--max-decodes" in refused.stderr, refused.stderr
