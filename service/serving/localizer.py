@@ -114,7 +114,7 @@ class Localizer:
             if rejected is not None:  # the technique's own decode found the frame unusable: nothing is stepped
                 self.metrics.frames.labels(map_label, "rejected").inc()
                 raise rejected
-            vectors = dict(zip(wanted, outputs))
+            vectors = dict(zip(wanted, outputs, strict=True))
             if hasattr(session.method, "update_cost") and getattr(session.method, "budget_ms", None):
                 for name in wanted:
                     cost = self.pools.pool(name).cost_ms
