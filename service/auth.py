@@ -24,6 +24,8 @@ Scopes are ordered, each allowing what the ones below it allow: ``robot < operat
 """
 from __future__ import annotations
 
+import builtins
+
 import hashlib
 import hmac
 import logging
@@ -322,7 +324,7 @@ class KeyStore:
         with self._sessions() as session:
             return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
 
-    def describe(self) -> list[KeyInfo]:
+    def describe(self) -> "builtins.list[KeyInfo]":
         """Every key as a listing shows it (:class:`KeyInfo`: no secret, no hash), oldest first."""
         return [KeyInfo.of(row) for row in self.list()]
 

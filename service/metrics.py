@@ -10,10 +10,13 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
-        self.frames = Counter("vprloc_frames_total", "Frames by map and outcome: answered, rejected, stale (waited past max_frame_age_ms)", ["map", "outcome"], registry=r)
+        self.frames = Counter("vprloc_frames_total",
+                              "Frames by map and outcome: answered, rejected, stale (waited past max_frame_age_ms)",
+                              ["map", "outcome"], registry=r)
         self.latency = Histogram("vprloc_frame_latency_seconds", "Server-side latency per answered frame",
                                  ["map"], buckets=LATENCY_BUCKETS, registry=r)
-        self.dropped = Counter("vprloc_dropped_frames_total", "Frames dropped under overload (a newer one replaced them; newest wins)",
+        self.dropped = Counter("vprloc_dropped_frames_total",
+                               "Frames dropped under overload (a newer one replaced them; newest wins)",
                                ["map"], registry=r)
         self.technique_seconds = Histogram("vprloc_technique_seconds", "Technique scoring time per frame",
                                            ["technique"], buckets=LATENCY_BUCKETS, registry=r)

@@ -135,6 +135,7 @@ class ClientTLS:
         ctx = ssl.create_default_context(cadata=self.ca_pem.decode("ascii")) if self.ca_pem \
             else ssl.create_default_context()
         if self.cert_pem is not None:
+            assert self.key_pem is not None  # load_client_tls never gives a certificate without its key
             _load_chain(ctx, self.cert_pem, self.key_pem, self.cert_file, self.key_file)
         return ctx
 
@@ -152,7 +153,7 @@ def load_client_tls(ca: PemSource | None = None, cert: PemSource | None = None,
         ca_pem = read_pem(ca, "TLS CA", "--tls-ca")
         _check_certificates(ca_pem, "TLS CA" if isinstance(ca, bytes) else _where(Path(ca), "TLS CA", "--tls-ca"))
     cert_pem = key_pem = cert_file = key_file = None
-    if cert is not None:
+    if cert is not None and key is not None:
         cert_pem = read_pem(cert, "client certificate", "--tls-client-cert")
         key_pem = read_pem(key, "client key", "--tls-client-key")
         if not isinstance(cert, (bytes, bytearray)) and not isinstance(key, (bytes, bytearray)):

@@ -79,7 +79,8 @@ def fit_with(train_nets: NetTrainer) -> FitFunction:
         finally:
             del ensemble.train_weights
         if len(trained) != 1:
-            raise RuntimeError(f"{technique.name}: its fit trained {len(trained)} times through the ensemble, expected once")
+            raise RuntimeError(
+                f"{technique.name}: its fit trained {len(trained)} times through the ensemble, expected once")
         if ensemble.centering:
             if trained[0].mu is None:
                 raise RuntimeError("the net trainer returned no input means for a centring ensemble")

@@ -210,10 +210,10 @@ class JobQueue:
         the heartbeat to age. On this host the processes are the truth: a job whose executor and
         worker processes are alive is left to that executor (it sees its worker exit and enforces the
         job's timeout), however late its heartbeat, so a busy machine never requeues a live job. The
-        heartbeat's age decides only for jobs of other hosts, whose processes cannot be seen. Each job is requeued while attempts remain, else failed; a job with
-        a cancel request is cancelled. ``ours`` (given by an executor) are the jobs the calling
-        process runs: any other job that names this process as its executor is left over from an
-        earlier process that had the same pid.
+        heartbeat's age decides only for jobs of other hosts, whose processes cannot be seen. Each job
+        is requeued while attempts remain, else failed; a job with a cancel request is cancelled.
+        ``ours`` (given by an executor) are the jobs the calling process runs: any other job that
+        names this process as its executor is left over from an earlier process that had the same pid.
         """
         now = now or utcnow()
         cutoff = now - timedelta(seconds=stale_s)

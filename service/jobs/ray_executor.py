@@ -45,9 +45,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..store.models_store import ModelsStore
 from ..vpr.drosonet import DrosoEnsemble, TrainSchedule
-from . import tasks
 from .config import ExecutorSettings
 from .executor import LocalExecutor
 from .net_training import NetProgress, TrainedNets, fit_with

@@ -241,12 +241,12 @@ _LN2_LO = np.float32(-2.12194440e-4)
 
 
 @njit(**_OPTS)
-def exp_below(l, m, out):
-    """out[n] = exp(l[n] - m) for l[n] <= m, float32: Cephes' expf polynomial (relative error
+def exp_below(logits, m, out):
+    """out[n] = exp(logits[n] - m) for logits[n] <= m, float32: Cephes' expf polynomial (relative error
     < 2e-7; arguments below -87 are clamped there), written so the compiler vectorises it."""
     bits = out.view(np.int32)
-    for i in range(l.shape[0]):
-        x = l[i] - m
+    for i in range(logits.shape[0]):
+        x = logits[i] - m
         x = x if x > np.float32(-87.0) else np.float32(-87.0)
         k = np.floor(x * _LOG2E + np.float32(0.5))
         r = x - k * _LN2_HI - k * _LN2_LO

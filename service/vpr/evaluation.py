@@ -142,15 +142,15 @@ def evaluate_methods(
             results[method] = MethodResult(method, evaluate(matches, confidences, gt, ranked), matches,
                                            confidences, extra)
             continue
-        costs = {t: runs[t].ms_per_query for t in spec.techniques if runs[t].ms_per_query is not None}
+        costs = {t: ms for t in spec.techniques if (ms := runs[t].ms_per_query) is not None}
         obj = build_method(spec, n_places=n_places, costs=costs or None)
         say(f"{method}: replaying {n_queries} frames")
         rep = replay(obj, from_matrices({t: runs[t].similarity for t in spec.techniques}), n_queries)
         tech_ms = sum(
             (runs[t].ms_per_query or 0.0) * count for t, count in rep.runs_per_technique.items()
         ) / n_queries
-        fit = [runs[t].fit_seconds for t in spec.techniques if runs[t].fit_seconds is not None]
-        size = [runs[t].model_bytes for t in spec.techniques if runs[t].model_bytes is not None]
+        fit = [f for t in spec.techniques if (f := runs[t].fit_seconds) is not None]
+        size = [b for t in spec.techniques if (b := runs[t].model_bytes) is not None]
         extra = {
             "ms_per_query": tech_ms + rep.overhead_ms_per_query if costs else None,
             "fit_seconds": float(sum(fit)) if fit else None,

@@ -397,7 +397,7 @@ def recall_at_k(ranked: ArrayLike, gt: GroundTruth, k: int) -> float:
         raise ValueError(f"ranked must have shape ({gt.n_queries}, >= {k}), got {r.shape}")
     if r.shape[1] < k:
         raise ValueError(f"recall@{k} needs at least {k} ranked candidates, got {r.shape[1]}")
-    hit = gt.correct_mask(r[:, :k]).any(axis=1)
+    hit = np.asarray(gt.correct_mask(r[:, :k]).any(axis=1))
     has_match = gt.has_match
     n_positive = int(has_match.sum())
     return float(hit[has_match].sum() / n_positive) if n_positive else 0.0

@@ -1,4 +1,6 @@
-"""The one protocol every VPR technique follows (thesis ch. 2.1: a technique maps a query to its similarity to every place).
+"""The one protocol every VPR technique follows.
+
+Thesis ch. 2.1: a technique maps a query to its similarity to every place.
 
 A technique is *fitted* on a map's reference traversal (N images, one per place, index = place id)
 and then *scores* a query image as a similarity vector of length N, higher = more similar. The
@@ -72,9 +74,11 @@ class Param:
             raise ValueError(f"{name} must be a finite number, got {value!r}")
         size = len(value) if self.kind in (list, str) else value
         if self.kind is not bool and self.low is not None and size < self.low:
-            raise ValueError(f"{name} {'length ' if self.kind in (list, str) else ''}must be >= {self.low:g}, got {size!r}")
+            what = "length " if self.kind in (list, str) else ""
+            raise ValueError(f"{name} {what}must be >= {self.low:g}, got {size!r}")
         if self.kind is not bool and self.high is not None and size > self.high:
-            raise ValueError(f"{name} {'length ' if self.kind in (list, str) else ''}must be <= {self.high:g}, got {size!r}")
+            what = "length " if self.kind in (list, str) else ""
+            raise ValueError(f"{name} {what}must be <= {self.high:g}, got {size!r}")
         if self.choices is not None and value not in self.choices:
             raise ValueError(f"{name} must be one of {list(self.choices)}, got {value!r}")
         if self.check is not None:

@@ -315,6 +315,7 @@ class CNNDescriptor(Technique):
         q = np.asarray(encoded)
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise ValueError(f"cnn: encoded queries must have shape (Q, {self.dim}), got {q.shape}")
+        assert self._refs is not None
         return as_similarity(q.astype(np.float32, copy=False) @ self._refs.T)
 
     # -- persistence ---------------------------------------------------------------------------
@@ -331,7 +332,8 @@ class CNNDescriptor(Technique):
     def arrays(self) -> dict[str, np.ndarray]:
         """``descriptors`` (N, D) float32; ``model_sha256`` (32,) uint8, the digest of the model file."""
         if self._refs is None:
-            self.n_places
+            self.n_places  # raises NotFittedError
+        assert self._refs is not None
         return {"descriptors": self._refs, "model_sha256": np.frombuffer(bytes.fromhex(self.sha256), dtype=np.uint8)}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:

@@ -245,6 +245,7 @@ class CoHOG(Technique):
         q = np.asarray(encoded)
         if q.ndim != 3 or q.shape[1:] != (N_REGIONS, DEPTH + 1):
             raise ValueError(f"cohog: encoded queries must have shape (Q, {N_REGIONS}, {DEPTH + 1}), got {q.shape}")
+        assert self._refs_t is not None
         n_q, n = q.shape[0], self._refs_t.shape[0]
         if n_q == 0:
             return np.empty((0, n), dtype=np.float32)
@@ -282,7 +283,8 @@ class CoHOG(Technique):
     def arrays(self) -> dict[str, np.ndarray]:
         """``regions``: (N, 961, 32) float32 region descriptors (a transposed view of the match layout)."""
         if self._refs_t is None:
-            self.n_places
+            self.n_places  # raises NotFittedError
+        assert self._refs_t is not None
         return {"regions": self._refs_t.transpose(0, 2, 1)}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:

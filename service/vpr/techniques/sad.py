@@ -23,8 +23,8 @@ Decisions recorded here:
   0.086; min-max 8x8 0.314; z-score 16x16 0.202; raw grey levels without normalisation 0.045.
   A figure of 0.22 sometimes quoted for SAD there is the one with the roles swapped (summer queries
   against a winter map: the argmax along the other axis of the same matrix gives 0.222; for HOG the
-  swap gives 0.395 against the 0.50 of the right orientation). The default stays the specified z-score; the better ``minmax`` mode is
-  available.
+  swap gives 0.395 against the 0.50 of the right orientation). The default stays the specified z-score;
+  the better ``minmax`` mode is available.
 - Matching is vectorised over queries and references with ``torch.cdist(p=1)`` (no
   queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
   2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
