@@ -2,7 +2,9 @@
 
 - :mod:`service.store.models_store`: :class:`ModelsStore` — create a map version from uploaded
   images, train its techniques, read, verify, delete and recover versions; layout and guarantees
-  are in that module's docstring.
+  are in that module's docstring. Its parts, one job each: ``manifest`` (a version's manifest),
+  ``checks`` (upload checks), ``training`` (building and fitting techniques, progress), ``files``
+  (durable writes, digests, locks), ``errors``.
 - :mod:`service.store.registry`: :class:`MapRegistry` — lazy, thread-safe LRU loading of ready
   versions for serving, with atomic swaps to newer versions.
 """

@@ -35,10 +35,13 @@ Guarantees (POSIX filesystem with rename and flock; Linux local disks and NFSv4 
   staging leftovers, without touching work a live process still holds.
 
 Readers take no lock: every file they read is either immutable or replaced atomically.
+
+The parts: :mod:`.manifest` (the manifest), :mod:`.checks` (upload checks), :mod:`.training`
+(building and fitting techniques, progress), :mod:`.files` (durable writes, digests, locks) and
+:mod:`.errors`; this module is the store itself.
 """
 from __future__ import annotations
 
-import errno
 import fcntl
 import hashlib
 import json
@@ -48,172 +51,74 @@ import secrets
 import shutil
 import socket
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
-from datetime import datetime, timezone
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
-from ..vpr.datasets import SUPPORTED_EXTENSIONS
 from ..vpr.images import ImageError, decode_image
-from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique, check_trainable, make_technique, technique_class
-
-MAP_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
-"""Valid map names: lower-case letters, digits, ``_ . -``; 1 to 64 characters, not starting with a
-punctuation mark (so a name is never ``.``, ``..`` or a hidden file)."""
-
-MIN_PLACES = 2
-MAX_PLACE_NAME = 256
-MAX_DESCRIPTION = 2000
-MANIFEST_FORMAT = "vprloc-map-version"
-MANIFEST_VERSION = 1
-
-Status = Literal["created", "training", "ready", "failed"]
-ProgressCallback = Callable[[float, str, str], None]
-"""``progress(fraction, stage, message)``: fraction of the whole training in [0, 1]; stage is
-``"references"``, ``"fit:<technique>"``, ``"commit"`` or ``"ready"``. An exception raised by the
-callback cancels the training."""
-FitFunction = Callable[[Technique, Sequence[np.ndarray], Callable[[float, str], None]], None]
-"""``fit(technique, references, progress)``: fits the technique in place, as ``technique.fit(references,
-progress=progress)`` does (the default). A caller may train elsewhere, e.g. :mod:`service.jobs.ray_executor`
-fans a DrosoNet ensemble's nets out to a cluster; the store saves the result the same way."""
-
-_REFERENCES_SHARE = 0.02  # of the progress bar: decoding the references
-_COMMIT_SHARE = 0.02  # of the progress bar: writing the manifest
-
-# First bytes of the formats OpenCV decodes, to name stored files by their content.
-_MAGIC: tuple[tuple[bytes, str], ...] = (
-    (b"\x89PNG\r\n\x1a\n", ".png"),
-    (b"\xff\xd8\xff", ".jpg"),
-    (b"II*\x00", ".tif"),
-    (b"MM\x00*", ".tif"),
-    (b"BM", ".bmp"),
-    (b"P5", ".pgm"),
-    (b"P6", ".ppm"),
+from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique
+from .checks import (
+    MAP_NAME_PATTERN,
+    MAX_DESCRIPTION,
+    MIN_PLACES,
+    check_map_name,
+    check_place_names,
+    check_upload_item,
+    extension,
+)
+from .errors import (
+    InvalidParameters,
+    InvalidUpload,
+    MapNotFound,
+    StoreError,
+    VersionConflict,
+    VersionNotFound,
+    VersionNotReady,
+)
+from .files import (
+    atomic_write,
+    digest_of_digests,
+    fsync_dir,
+    fsync_tree,
+    now,
+    remove_empty_dir,
+    sha256_file,
+    try_flock,
+    write_file,
+)
+from .manifest import (
+    MANIFEST_FORMAT,
+    MANIFEST_VERSION,
+    RecoveryReport,
+    Status,
+    TechniqueRecord,
+    VersionInfo,
+    manifest_bytes,
+)
+from .training import (
+    COMMIT_SHARE,
+    REFERENCES_SHARE,
+    FitFunction,
+    ProgressCallback,
+    ProgressReporter,
+    build_techniques,
+    describe,
+    fit_here,
+    technique_progress,
 )
 
+__all__ = [
+    "DEFAULT_TECHNIQUES", "MAP_NAME_PATTERN", "MANIFEST_FORMAT", "MANIFEST_VERSION", "FitFunction",
+    "InvalidParameters", "InvalidUpload", "MapNotFound", "ModelsStore", "ProgressCallback", "RecoveryReport",
+    "Status", "StoreError", "TechniqueRecord", "VersionConflict", "VersionInfo", "VersionNotFound",
+    "VersionNotReady",
+]
 
-# ------------------------------------------------------------------------------------ errors
-
-class StoreError(Exception):
-    """Base class of the models store's errors; the message is meant for the operator."""
-
-
-class MapNotFound(StoreError):
-    """No map of that name (or the name is not a valid map name)."""
-
-
-class VersionNotFound(StoreError):
-    """The map exists but has no such version."""
-
-
-class VersionNotReady(StoreError):
-    """The version (or, for "latest", any version of the map) has not finished training."""
-
-
-class InvalidUpload(StoreError):
-    """A map upload was refused (bad name, bad image, too few images, bad place names); nothing was stored."""
-
-
-class InvalidParameters(StoreError):
-    """A training request names an unknown technique or parameters its constructor rejects."""
-
-
-class VersionConflict(StoreError):
-    """The operation conflicts with the version's state: it is ready (immutable) or being trained."""
-
-
-# ------------------------------------------------------------------------------------ records
-
-@dataclass(frozen=True)
-class TechniqueRecord:
-    """One trained technique of a version, as the manifest records it."""
-
-    params: Mapping[str, Any]  # the fitted technique's own (complete) constructor parameters
-    sha256: str  # of artifacts/<technique>.safetensors
-    bytes: int  # size of that file
-    fit_seconds: float
-
-
-@dataclass(frozen=True)
-class VersionInfo:
-    """The manifest of one map version, plus where it lives."""
-
-    map: str
-    version: int
-    status: Status
-    n_places: int
-    techniques: Mapping[str, TechniqueRecord]
-    references_sha256: str
-    created_at: str  # ISO 8601, UTC
-    ready_at: str | None
-    error: str | None
-    path: Path
-    trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
-    description: str = ""  # free text given at creation
-
-    @property
-    def ready(self) -> bool:
-        return self.status == "ready"
-
-    def to_manifest(self) -> dict[str, Any]:
-        return {
-            "format": MANIFEST_FORMAT,
-            "format_version": MANIFEST_VERSION,
-            "map": self.map,
-            "version": self.version,
-            "status": self.status,
-            "n_places": self.n_places,
-            "techniques": {
-                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds}
-                for name, r in self.techniques.items()
-            },
-            "references_sha256": self.references_sha256,
-            "created_at": self.created_at,
-            "ready_at": self.ready_at,
-            "error": self.error,
-            "trainer": dict(self.trainer) if self.trainer is not None else None,
-            "description": self.description,
-        }
-
-    @classmethod
-    def from_manifest(cls, data: Mapping[str, Any], path: Path) -> VersionInfo:
-        """Parse a manifest; ValueError/KeyError/TypeError when it is malformed."""
-        if data.get("format", MANIFEST_FORMAT) != MANIFEST_FORMAT:
-            raise ValueError(f"not a map version manifest (format {data.get('format')!r})")
-        if data.get("format_version", MANIFEST_VERSION) != MANIFEST_VERSION:
-            raise ValueError(f"manifest format version {data.get('format_version')} is not supported")
-        status = data["status"]
-        if status not in ("created", "training", "ready", "failed"):
-            raise ValueError(f"unknown status {status!r}")
-        techniques = {
-            str(name): TechniqueRecord(
-                params=dict(r["params"]), sha256=str(r["sha256"]), bytes=int(r["bytes"]),
-                fit_seconds=float(r["fit_seconds"]),
-            )
-            for name, r in dict(data.get("techniques") or {}).items()
-        }
-        return cls(
-            map=str(data["map"]), version=int(data["version"]), status=status, n_places=int(data["n_places"]),
-            techniques=techniques, references_sha256=str(data["references_sha256"]),
-            created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
-            path=path, trainer=data.get("trainer"), description=str(data.get("description") or ""),
-        )
-
-
-@dataclass
-class RecoveryReport:
-    """What :meth:`ModelsStore.recover` did."""
-
-    failed: list[tuple[str, int]] = field(default_factory=list)  # versions marked failed
-    removed: list[Path] = field(default_factory=list)  # leftover staging folders and files removed
-
-
-# ------------------------------------------------------------------------------------ the store
 
 class ModelsStore:
     """Versioned maps on disk under ``root`` (see the module docstring for layout and guarantees)."""
@@ -240,7 +145,7 @@ class ModelsStore:
         the file, and nothing is stored. ``place_names`` defaults to the file names; ``description``
         is free text kept in the manifest. Returns the new version, status ``created``.
         """
-        _check_map_name(map_name, InvalidUpload)
+        check_map_name(map_name, InvalidUpload)
         if not isinstance(description, str) or len(description) > MAX_DESCRIPTION:
             raise InvalidUpload(f"description must be a string of at most {MAX_DESCRIPTION} characters")
         if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
@@ -250,14 +155,14 @@ class ModelsStore:
         files: list[tuple[str, bytes]] = []
         digests: list[str] = []
         for i, item in enumerate(images):
-            filename, data = _check_upload_item(i, item)
+            filename, data = check_upload_item(i, item)
             try:
                 decode_image(data, what=f"image {i} ({filename!r})")
             except ImageError as err:
                 raise InvalidUpload(str(err)) from err
             files.append((filename, data))
             digests.append(hashlib.sha256(data).hexdigest())
-        names = _check_place_names([f for f, _ in files] if place_names is None else place_names, len(files))
+        names = check_place_names([f for f, _ in files] if place_names is None else place_names, len(files))
 
         staging, lock_fd = self._new_staging(map_name)
         try:
@@ -265,23 +170,23 @@ class ModelsStore:
             refs.mkdir()
             digits = max(6, len(str(len(files) - 1)))
             for i, (filename, data) in enumerate(files):
-                _write_file(refs / f"{i:0{digits}d}{_extension(filename, data)}", data)
-            _fsync_dir(refs)
-            _write_file(staging / "places.json", json.dumps({"names": names}, indent=1).encode())
+                write_file(refs / f"{i:0{digits}d}{extension(filename, data)}", data)
+            fsync_dir(refs)
+            write_file(staging / "places.json", json.dumps({"names": names}, indent=1).encode())
             with self._map_lock(map_name):
                 version = self._next_version(map_name)
                 final = self._maps / map_name / f"v{version}"
                 info = VersionInfo(
                     map=map_name, version=version, status="created", n_places=len(files), techniques={},
-                    references_sha256=_digest_of_digests(digests), created_at=_now(), ready_at=None,
+                    references_sha256=digest_of_digests(digests), created_at=now(), ready_at=None,
                     error=None, path=final, description=description,
                 )
-                _write_file(staging / "manifest.json", _manifest_bytes(info))
-                _fsync_dir(staging)
+                write_file(staging / "manifest.json", manifest_bytes(info))
+                fsync_dir(staging)
                 final.parent.mkdir(exist_ok=True)
                 self._record_last_version(map_name, version)  # first: a failed rename only skips a number
                 os.rename(staging, final)  # the target cannot exist: numbers are allocated under the lock
-                _fsync_dir(final.parent)
+                fsync_dir(final.parent)
             return info
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
@@ -296,7 +201,7 @@ class ModelsStore:
         name = f"create-{map_name}-{os.getpid()}-{secrets.token_hex(4)}"
         hidden = self._tmp / f".{name}"
         hidden.mkdir()
-        lock_fd = _try_flock(hidden / ".lock")
+        lock_fd = try_flock(hidden / ".lock")
         assert lock_fd is not None  # a folder we have just made is ours alone
         os.rename(hidden, self._tmp / name)
         return self._tmp / name, lock_fd
@@ -323,9 +228,9 @@ class ModelsStore:
         :class:`VersionConflict`; a failed one may be trained again. ``fit`` replaces how each
         technique is fitted (see :data:`FitFunction`); everything else, saving included, is unchanged.
         """
-        unfitted = _build_techniques(techniques, params, seed)
+        unfitted = build_techniques(techniques, params, seed)
         vdir = self._version_dir(map_name, version)
-        lock_fd = _try_flock(vdir / ".lock")
+        lock_fd = try_flock(vdir / ".lock")
         if lock_fd is None:
             raise VersionConflict(f"map '{map_name}' v{version} is being trained by another process")
         try:
@@ -335,25 +240,25 @@ class ModelsStore:
             self._clear_artifacts(vdir)  # leftovers of a training that died (we hold the lock)
             info = replace(
                 info, status="training", techniques={}, ready_at=None, error=None,
-                trainer={"pid": os.getpid(), "host": socket.gethostname(), "started_at": _now()},
+                trainer={"pid": os.getpid(), "host": socket.gethostname(), "started_at": now()},
             )
             self._write_info(info)
-            report = _ProgressReporter(progress)
+            report = ProgressReporter(progress)
             staging = vdir / f"artifacts.tmp-{os.getpid()}-{secrets.token_hex(4)}"
             try:
-                records = self._fit_all(info, unfitted, staging, report, fit or _fit_here)
-                report(1.0 - _COMMIT_SHARE, "commit", "publishing the model files")
-                _fsync_tree(staging)
+                records = self._fit_all(info, unfitted, staging, report, fit or fit_here)
+                report(1.0 - COMMIT_SHARE, "commit", "publishing the model files")
+                fsync_tree(staging)
                 os.rename(staging, vdir / "artifacts")
-                _fsync_dir(vdir)
-                info = replace(info, status="ready", techniques=records, ready_at=_now(), error=None)
+                fsync_dir(vdir)
+                info = replace(info, status="ready", techniques=records, ready_at=now(), error=None)
                 self._write_info(info)
             except BaseException as exc:
                 shutil.rmtree(staging, ignore_errors=True)
                 if report.raised(exc):
                     error = f"cancelled: {exc}" if str(exc) else "cancelled"
                 else:
-                    error = _describe(exc)
+                    error = describe(exc)
                 try:
                     self._clear_artifacts(vdir)
                     self._write_info(replace(info, status="failed", techniques={}, ready_at=None, error=error))
@@ -369,7 +274,7 @@ class ModelsStore:
             os.close(lock_fd)
 
     def _fit_all(
-        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: _ProgressReporter,
+        self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: ProgressReporter,
         fit: FitFunction,
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
@@ -379,8 +284,8 @@ class ModelsStore:
                              f"the manifest records {info.n_places}")
         staging.mkdir()
         weights = [tech.fit_weight for tech in unfitted.values()]
-        span = 1.0 - _REFERENCES_SHARE - _COMMIT_SHARE
-        start = _REFERENCES_SHARE
+        span = 1.0 - REFERENCES_SHARE - COMMIT_SHARE
+        start = REFERENCES_SHARE
         records: dict[str, TechniqueRecord] = {}
         for name, weight in zip(list(unfitted), weights, strict=True):
             tech = unfitted.pop(name)  # dropped once saved: only one fitted technique in memory at a time
@@ -388,7 +293,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            fit(tech, references, _technique_progress(report, stage, start, share))
+            fit(tech, references, technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
@@ -499,7 +404,7 @@ class ModelsStore:
         paths = self.reference_paths(map_name, version)
         if len(paths) != info.n_places:
             problems.append(f"{len(paths)} reference files, the manifest records {info.n_places}")
-        if _digest_of_digests([_sha256_file(p) for p in paths]) != info.references_sha256:
+        if digest_of_digests([sha256_file(p) for p in paths]) != info.references_sha256:
             problems.append("the reference images do not match references_sha256")
         try:
             if len(self.place_names(map_name, version)) != info.n_places:
@@ -514,7 +419,7 @@ class ModelsStore:
                 continue
             if tensors.stat().st_size != record.bytes:
                 problems.append(f"{name}: {tensors.stat().st_size} bytes, the manifest records {record.bytes}")
-            elif _sha256_file(tensors) != record.sha256:
+            elif sha256_file(tensors) != record.sha256:
                 problems.append(f"{name}: checksum mismatch (the model file is corrupt)")
             try:
                 if read_manifest(path)["sha256"] != record.sha256:
@@ -530,7 +435,7 @@ class ModelsStore:
         """Remove one version (VersionConflict while it is being trained). Its number is not reused."""
         with self._map_lock(map_name):
             vdir = self._version_dir(map_name, version)
-            lock_fd = _try_flock(vdir / ".lock")
+            lock_fd = try_flock(vdir / ".lock")
             if lock_fd is None:
                 raise VersionConflict(f"map '{map_name}' v{version} is being trained; cancel the training first")
             try:
@@ -538,7 +443,7 @@ class ModelsStore:
                 os.rename(vdir, doomed)  # disappears atomically for readers
             finally:
                 os.close(lock_fd)
-            _remove_empty_dir(self._maps / map_name)
+            remove_empty_dir(self._maps / map_name)
         shutil.rmtree(doomed, ignore_errors=True)
 
     def delete_map(self, map_name: str) -> None:
@@ -551,7 +456,7 @@ class ModelsStore:
             fds: list[int] = []
             try:
                 for version, vdir in dirs:
-                    fd = _try_flock(vdir / ".lock")
+                    fd = try_flock(vdir / ".lock")
                     if fd is None:
                         raise VersionConflict(
                             f"map '{map_name}' v{version} is being trained; cancel the training first"
@@ -575,7 +480,7 @@ class ModelsStore:
         report = RecoveryReport()
         for entry in sorted(self._tmp.iterdir()):
             if entry.name.startswith("create-"):
-                fd = _try_flock(entry / ".lock")
+                fd = try_flock(entry / ".lock")
                 if fd is None:
                     continue  # its creator is still writing
                 shutil.rmtree(entry, ignore_errors=True)
@@ -586,7 +491,7 @@ class ModelsStore:
                 report.removed.append(entry)
         for map_dir in sorted(p for p in self._maps.iterdir() if p.is_dir() and MAP_NAME_PATTERN.match(p.name)):
             for version, vdir in sorted(self._version_dirs(map_dir.name)):
-                fd = _try_flock(vdir / ".lock")
+                fd = try_flock(vdir / ".lock")
                 if fd is None:
                     continue  # being trained right now
                 try:
@@ -607,13 +512,13 @@ class ModelsStore:
                 finally:
                     os.close(fd)
             with self._map_lock(map_dir.name):
-                _remove_empty_dir(map_dir)
+                remove_empty_dir(map_dir)
         return report
 
     # -- internals -----------------------------------------------------------------------------
     def _version_dirs(self, map_name: str) -> Iterator[tuple[int, Path]]:
         """(version, folder) of every version of a map, in no particular order."""
-        _check_map_name(map_name, MapNotFound)
+        check_map_name(map_name, MapNotFound)
         map_dir = self._maps / map_name
         if not map_dir.is_dir():
             return
@@ -624,7 +529,7 @@ class ModelsStore:
 
     def _version_dir(self, map_name: str, version: int) -> Path:
         """The folder of an existing version; MapNotFound / VersionNotFound otherwise."""
-        _check_map_name(map_name, MapNotFound)
+        check_map_name(map_name, MapNotFound)
         if not (self._maps / map_name).is_dir():
             raise MapNotFound(f"no map named '{map_name}'")
         if isinstance(version, bool) or not isinstance(version, int) or version < 1:
@@ -654,7 +559,7 @@ class ModelsStore:
         return text
 
     def _write_info(self, info: VersionInfo) -> None:
-        _atomic_write(info.path / "manifest.json", _manifest_bytes(info))
+        atomic_write(info.path / "manifest.json", manifest_bytes(info))
 
     def _clear_artifacts(self, vdir: Path, keep_published: bool = False) -> list[Path]:
         """Remove artifact staging folders and manifest temporaries (and, unless
@@ -697,214 +602,4 @@ class ModelsStore:
         return max(last, existing) + 1
 
     def _record_last_version(self, map_name: str, version: int) -> None:
-        _atomic_write(self._locks / f"{map_name}.last", f"{version}\n".encode())
-
-
-# ------------------------------------------------------------------------------------ helpers
-
-class _ProgressReporter:
-    """Calls the user's progress callback and remembers an exception it raised (= cancellation)."""
-
-    def __init__(self, callback: ProgressCallback | None) -> None:
-        self._callback = callback
-        self._raised: BaseException | None = None
-
-    def __call__(self, fraction: float, stage: str, message: str) -> None:
-        if self._callback is None:
-            return
-        try:
-            self._callback(min(max(float(fraction), 0.0), 1.0), stage, message)
-        except BaseException as exc:
-            self._raised = exc
-            raise
-
-    def raised(self, exc: BaseException) -> bool:
-        """Whether ``exc`` is (or was caused by) an exception the callback raised."""
-        seen: BaseException | None = exc
-        while seen is not None:
-            if seen is self._raised:
-                return True
-            seen = seen.__cause__ or seen.__context__
-        return False
-
-
-def _fit_here(technique: Technique, references: Sequence[np.ndarray], progress: Callable[[float, str], None]) -> None:
-    """The default :data:`FitFunction`: fit in this process."""
-    technique.fit(references, progress=progress)
-
-
-def _technique_progress(
-    report: _ProgressReporter, stage: str, start: float, share: float
-) -> Callable[[float, str], None]:
-    """Adapt a technique's ``progress(fraction, message)`` calls to the store's overall fraction."""
-    def adapter(fraction: float, message: str) -> None:
-        report(start + share * min(max(float(fraction), 0.0), 1.0), stage, message)
-
-    return adapter
-
-
-def _build_techniques(
-    names: Sequence[str], params: Mapping[str, Mapping[str, Any]] | None, seed: int
-) -> dict[str, Technique]:
-    """Unfitted techniques, validated before any state changes; InvalidParameters otherwise."""
-    if isinstance(names, str):
-        names = [names]
-    names = list(names)
-    if not names:
-        raise InvalidParameters("no technique to train")
-    params = dict(params or {})
-    for name, p in params.items():
-        if not isinstance(p, Mapping):
-            raise InvalidParameters(f"{name}: parameters must be a mapping, got {type(p).__name__}")
-    try:
-        check_trainable(names, {k: dict(v) for k, v in params.items()}, user_files=True)
-    except ValueError as err:
-        raise InvalidParameters(str(err)) from err
-    out: dict[str, Technique] = {}
-    for name in names:
-        kwargs = dict(params.get(name) or {})
-        if "seed" not in kwargs and technique_class(name).seeded:
-            kwargs["seed"] = seed
-        try:
-            out[name] = make_technique(name, **kwargs)
-        except (TypeError, ValueError) as err:
-            raise InvalidParameters(f"{name}: invalid parameters {kwargs}: {err}") from err
-    return out
-
-
-def _check_map_name(name: object, error: type[StoreError]) -> None:
-    if not isinstance(name, str) or not MAP_NAME_PATTERN.match(name):
-        shown = repr(name[:64] + "..." if isinstance(name, str) and len(name) > 64 else name)
-        raise error(
-            f"invalid map name {shown}: use 1 to 64 lower-case letters, digits, '_', '.' or '-', "
-            "starting with a letter or digit"
-        )
-
-
-def _check_upload_item(i: int, item: object) -> tuple[str, bytes]:
-    if not isinstance(item, (tuple, list)) or len(item) != 2:
-        raise InvalidUpload(f"image {i}: expected a (filename, bytes) pair")
-    filename, data = item
-    if not isinstance(filename, str) or not filename:
-        raise InvalidUpload(f"image {i}: the file name must be a non-empty string")
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise InvalidUpload(f"image {i} ({filename!r}): expected bytes, got {type(data).__name__}")
-    return filename, bytes(data)
-
-
-def _check_place_names(names: Sequence[str], n: int) -> list[str]:
-    if isinstance(names, str):
-        raise InvalidUpload("place_names must be a list of names, not a string")
-    names = list(names)
-    if len(names) != n:
-        raise InvalidUpload(f"{len(names)} place names for {n} images: give exactly one name per image")
-    for i, name in enumerate(names):
-        if not isinstance(name, str) or not name.strip():
-            raise InvalidUpload(f"place name {i}: must be a non-empty string, got {name!r}")
-        if len(name) > MAX_PLACE_NAME or any(ord(c) < 32 for c in name):
-            raise InvalidUpload(f"place name {i}: at most {MAX_PLACE_NAME} printable characters, got {name[:40]!r}...")
-    seen: dict[str, int] = {}
-    for i, name in enumerate(names):
-        if name in seen:
-            raise InvalidUpload(f"place names must be unique: {name!r} names places {seen[name]} and {i}")
-        seen[name] = i
-    return names
-
-
-def _extension(filename: str, data: bytes) -> str:
-    """The stored file's extension: from the content where recognised, else the upload's own."""
-    for magic, ext in _MAGIC:
-        if data.startswith(magic):
-            return ext
-    suffix = Path(filename).suffix.lower()
-    return suffix if suffix in SUPPORTED_EXTENSIONS else ".img"
-
-
-def _digest_of_digests(digests: Sequence[str]) -> str:
-    """SHA-256 of the files' SHA-256 hex digests, one per line, in route order: the same as
-    ``sha256sum references/* | cut -c1-64 | sha256sum``."""
-    return hashlib.sha256("".join(d + "\n" for d in digests).encode()).hexdigest()
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _manifest_bytes(info: VersionInfo) -> bytes:
-    return (json.dumps(info.to_manifest(), indent=2, sort_keys=True) + "\n").encode()
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _describe(exc: BaseException) -> str:
-    text = str(exc)
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    with open(path, "xb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data``: temporary file, fsync, rename, fsync of the folder."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        _write_file(tmp, data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    """fsync every file and folder under ``root`` (and ``root`` itself)."""
-    for folder, _dirs, files in os.walk(root):
-        for name in files:
-            fd = os.open(os.path.join(folder, name), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        _fsync_dir(Path(folder))
-
-
-def _try_flock(path: Path) -> int | None:
-    """Open ``path`` (created if needed) and take an exclusive flock without waiting.
-
-    Returns the descriptor (close it to release) or None when someone else holds the lock. flock
-    locks belong to the open file, so two opens conflict even within one process.
-    """
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError as err:
-        os.close(fd)
-        if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-            return None
-        raise
-    return fd
-
-
-def _remove_empty_dir(path: Path) -> None:
-    try:
-        path.rmdir()
-    except OSError:
-        pass  # not empty, or already gone
+        atomic_write(self._locks / f"{map_name}.last", f"{version}\n".encode())
