@@ -24,7 +24,7 @@ import io
 import math
 import os
 import threading
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from struct import error as struct_error
@@ -32,7 +32,7 @@ from typing import TypeVar
 
 import cv2
 import numpy as np
-from PIL import BmpImagePlugin, JpegImagePlugin, PngImagePlugin, PpmImagePlugin, TiffImagePlugin
+from PIL import BmpImagePlugin, ImageFile, JpegImagePlugin, PngImagePlugin, PpmImagePlugin, TiffImagePlugin
 
 from . import _kernels
 
@@ -91,9 +91,10 @@ class ImageTooLarge(ImageError):
 #: decoders match, so the decoder OpenCV picks is the one whose header we read). Anything else
 #: (GIF, JPEG 2000, HDR, EXR, PAM, PFM, BigTIFF, Sun raster, ...) is refused before it reaches OpenCV.
 FORMATS: tuple[str, ...] = ("JPEG", "PNG", "WEBP", "TIFF", "BMP", "PNM")
-_PILLOW_READERS = {"JPEG": JpegImagePlugin.JpegImageFile, "PNG": PngImagePlugin.PngImageFile,
-                   "TIFF": TiffImagePlugin.TiffImageFile, "BMP": BmpImagePlugin.BmpImageFile,
-                   "PNM": PpmImagePlugin.PpmImageFile}
+_PILLOW_READERS: dict[str, Callable[[io.BytesIO], ImageFile.ImageFile]] = {
+    "JPEG": JpegImagePlugin.JpegImageFile, "PNG": PngImagePlugin.PngImageFile,
+    "TIFF": TiffImagePlugin.TiffImageFile, "BMP": BmpImagePlugin.BmpImageFile, "PNM": PpmImagePlugin.PpmImageFile,
+}
 
 
 def sniff_format(data: bytes) -> str | None:
@@ -290,7 +291,7 @@ def _decode(data: bytes, what: str, fmt: str, width: int, height: int, f: int, c
         raise ImageError(f"{what}: the decoded {fmt} image ({image.shape[1]}x{image.shape[0]}) does not match "
                          f"its header ({width}x{height})")
     if image.dtype != np.uint8:  # 16-bit PNG/TIFF: keep the high byte
-        image = (image >> 8).astype(np.uint8) if image.dtype == np.uint16 else image.astype(np.uint8)
+        image = np.right_shift(image, 8).astype(np.uint8) if image.dtype == np.uint16 else image.astype(np.uint8)
     if image.ndim == 3 and image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
     return check_image(image, what)
