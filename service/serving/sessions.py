@@ -47,8 +47,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("vprloc.sessions")
 
 METHODS = ("a_music", "music", "single")
-#: parameter set of the sequence layer for live sessions (measured best; see service/vpr/sequence)
-SEQUENCE_PRESET = "tuned"
 
 
 class SessionError(Exception):
@@ -88,16 +86,18 @@ class SessionOptions:
         return SessionOptions(techniques, float(self.latency_budget_ms), method)
 
     def method_spec(self) -> str:
-        """The sequence method string (``service.vpr.sequence.spec``); sessions use the tuned preset."""
+        """The sequence method string (``service.vpr.sequence.spec``). Sessions use the sequence
+        layer's defaults, the one parameter set every entry point shares (chosen on the tuning
+        block, see ``service/vpr/sequence/sic.py`` and ``a_music.py``)."""
         t = ",".join(self.techniques)
         if self.method == "single":
             return self.techniques[0]
         if len(self.techniques) == 1:
-            return f"sic({t};preset={SEQUENCE_PRESET})"
+            return f"sic({t})"
         if self.method == "music":
-            return f"music({t};preset={SEQUENCE_PRESET})"
+            return f"music({t})"
         budget = f";budget_ms={self.latency_budget_ms:g}" if self.latency_budget_ms > 0 else ""
-        return f"a_music({t};preset={SEQUENCE_PRESET}{budget})"
+        return f"a_music({t}{budget})"
 
 
 @dataclass

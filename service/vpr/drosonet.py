@@ -384,21 +384,28 @@ class DrosoEnsemble:
             _kernels.float_logits(codes[i], self.w, res[i])
         return res
 
-    def topk_votes(self, x: np.ndarray, k: int) -> np.ndarray:
+    def topk_votes(self, x: np.ndarray, k: int, temperature: float = 1.0) -> np.ndarray:
         """(N,) float64 top-K softmax vote of every net (Eq. 4.3-4.4) for one input (P, 2048) uint8,
-        int8 ensembles only: the whole chain fused per net (:func:`service.vpr._kernels.region_votes`)."""
+        int8 ensembles only: the whole chain fused per net (:func:`service.vpr._kernels.region_votes`).
+        ``temperature`` divides the logits before the softmax (1 = the thesis)."""
         if not self.quantize:
             raise RuntimeError("the fused vote needs an int8 (quantised) ensemble")
         x = self._check_inputs(x, batched=False)
         out = np.empty(self.n_places, np.float64)
         return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self.n_active, self.wq,
-                                     self.scale, int(k), out)
+                                     self._vote_scale(temperature), int(k), out)
 
-    def topk_votes_batch(self, x: np.ndarray, k: int) -> np.ndarray:
+    def _vote_scale(self, temperature: float) -> np.ndarray:
+        """The int8 logits' per-net factors divided by the vote temperature (float32, as the kernels read)."""
+        if temperature == 1.0:
+            return self.scale
+        return (self.scale / np.float32(temperature)).astype(np.float32)
+
+    def topk_votes_batch(self, x: np.ndarray, k: int, temperature: float = 1.0) -> np.ndarray:
         """(Q, N) float64: :meth:`topk_votes` of each input of a batch, bit-identical per query."""
         a = self.int_logits_batch(x).numpy()
         out = np.empty((a.shape[0], self.n_places), np.float64)
-        return _kernels.int_topk_vote_batch(a, self.scale, int(k), out)
+        return _kernels.int_topk_vote_batch(a, self._vote_scale(temperature), int(k), out)
 
     # -- persistence -----------------------------------------------------------------------------
     def config(self) -> dict:

@@ -74,7 +74,7 @@ def test_corridor_through_the_cli(corridor_dir, served, tmp_path):
                                                       "active", "reselected", "reliable", "latency_ms"}
     # the same method through `vprloc eval`
     ev = tmp_path / "eval.json"
-    method = "a_music(region_drosonet,hog,sad;preset=tuned)"
+    method = "a_music(region_drosonet,hog,sad)"  # what a session runs: the defaults
     run("eval", "--reference", corridor_dir / "reference", "--query", corridor_dir / "query",
         "--ground-truth", corridor_dir / "ground_truth.json", "--methods", method, "--json", ev, "--quiet")
     evaluated = json.loads(ev.read_text())["methods"][method]["per_query"]["match"]

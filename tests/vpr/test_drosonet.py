@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from service.vpr import _kernels
 from service.vpr.artifacts import ModelFileError, load_technique, save_technique
@@ -332,11 +333,36 @@ def test_technique_fits_scores_and_round_trips(name, tmp_path):
     np.testing.assert_array_equal(loaded.score_batch(queries), scores)
 
 
-def test_region_drosonet_defaults_follow_the_thesis():
-    tech = make_technique("region_drosonet")
-    assert tech.n_nets == 82 and tech.layout.n_regions == 41 and tech.top_k == 20
+def test_region_drosonet_thesis_parameters_build_the_thesis_network():
+    from service.vpr.techniques.droso import RegionDrosoNet
+
+    tech = make_technique("region_drosonet", **RegionDrosoNet.THESIS_PARAMS)
+    assert tech.n_nets == 82 and tech.layout.n_regions == 41 and tech.top_k == 20  # Eq. 4.5, Z = 2
     assert tech.ensemble.hidden == 192 and tech.ensemble.fan_in == 205 and tech.ensemble.n_active == 96
-    assert tech.schedule == TrainSchedule.thesis() or tech.schedule.epochs > 0
+    assert tech.schedule == TrainSchedule.thesis() and tech.vote_temperature == 1.0
+
+
+def test_region_drosonet_vote_temperature_divides_the_logits():
+    """T < 1 sharpens each net's softmax: the float path and the fused int8 path both apply it, and
+    at T = 1 the vote is the thesis's plain softmax."""
+    refs = blob_images(12)
+    queries = noisy(refs)
+    for quantize in (True, False):
+        a = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=1.0, **FAST).fit(refs)
+        b = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=0.5, **FAST).fit(refs)
+        sa, sb = a.score_batch(queries), b.score_batch(queries)
+        assert not np.allclose(sa, sb)
+        np.testing.assert_allclose(b.score(queries[2]), sb[2], rtol=1e-6)
+        # by hand: the same nets' logits, divided by T, then the top-K vote
+        logits = b.ensemble.logits(b.encode_batch(queries[:1])[0])
+        probs = torch.softmax(torch.from_numpy(logits / 0.5), dim=-1).numpy()
+        expect = np.zeros(12)
+        for row in probs:
+            keep = row >= np.sort(row)[-min(b.top_k, 12)]
+            expect += np.where(keep, row, 0.0)
+        np.testing.assert_allclose(sb[0], expect, rtol=2e-4, atol=1e-6)
+    with pytest.raises(ValueError):
+        make_technique("region_drosonet", vote_temperature=0.0)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,7 @@
 """The DrosoNet family on real data (a 200-place Nordland block, winter against summer, tolerance 1):
-RegionDrosoNet beats Voting, which beats a single DrosoNet, in R@1 and both AUCs. The full 1000-place
-comparison with the baselines is benchmarks/nordland_quality.py."""
+RegionDrosoNet beats Voting, which beats a single DrosoNet, in R@1 and both AUCs. RegionDrosoNet
+against HOG is tests/vpr/test_quality_realdata.py; the full comparison is
+benchmarks/quality_protocol.py."""
 from __future__ import annotations
 
 import numpy as np
@@ -34,7 +35,6 @@ def test_region_drosonet_beats_voting_beats_drosonet(nordland_block):
     for key in ("recall_at_1", "auc_vprbench", "auc"):
         r, v, d = (scores[n][key] for n in ("region_drosonet", "voting", "drosonet"))
         assert r > v > d, (key, scores)
-    assert scores["region_drosonet"]["recall_at_1"] > 0.3
 
 
 def test_int8_model_keeps_the_float_ranking_on_real_data(nordland_block):

@@ -37,12 +37,12 @@ Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the fir
    if *every* active technique fails on a frame, a re-selection with all techniques starts on the
    next frame. Failed frames during a selection do not count in M.
 
-7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the default). It is a moving sum
+7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the thesis preset). It is a moving sum
    over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
    are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
    frames at P = 0.01; Nordland dev: 11 against 4). ``error="current"`` uses only the current
    frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
-   without the overlap -- and is part of the ``"tuned"`` preset.
+   without the overlap -- and is the default.
 
 Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
 
@@ -74,24 +74,30 @@ from scipy import stats
 from .base import FrameResult, check_state
 from .music import DEFAULT_RELIABILITY, DEFAULT_RULE, MuSIC
 
-#: Table 5.2, "best ratio" configuration
-DEFAULT_K = 200
-DEFAULT_F = 25
-DEFAULT_E = 0.7
-DEFAULT_W = 3
-DEFAULT_P = 0.01
 ERRORS = ("theta", "current")
-#: parameter sets: Table 5.2 with the thesis's choice rule and ALGORITHMS.md's error, and ours,
-#: chosen by measurement (``benchmarks/sequence_corridor.py``, ``benchmarks/sequence_nordland.py``):
-#: W=1 because W=3 lets the match wander (Nordland dev R@1 0.56 -> 0.94), E=0.5 because on both
-#: data sets one or two techniques carry the route, error="current" because the thesis error
-#: triggers spurious re-selections (see ``ERRORS`` and ``test_sequence_a_music.py``).
-PRESETS = {
-    "thesis": {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
-               "error": "theta"},
-    "tuned": {"k": 200, "f": 25, "w": 1, "e": 0.5, "p": 0.01, "rule": "zmargin", "confidence": "score",
-              "error": "current"},
-}
+#: Table 5.2's "best ratio" configuration (K = 200, F = 25, E = 0.7, W = 3, P = 0.01) with the
+#: thesis's choice rule and confidence (ch. 5.1.2, Eq. 5.2) and ALGORITHMS.md's error
+#: (-theta_m / (F+1)): ``;preset=thesis``.
+THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
+          "error": "theta"}
+#: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
+#: RegionDrosoNet, HOG, SAD; grid F in 20..100, W in {1, 3}, E in {0.3, 0.5, 0.7}, both errors,
+#: rules theta and zmargin, P in {0.01, 0.05}; ``benchmarks/sequence_tuning.py``) by R@1 among
+#: the settings that run at most half of MuSIC's technique evaluations. W = 1 (W = 3: R@1 <= 0.52
+#: at every F). F = 80: R@1 0.895 at F=40, 0.896 at 60, 0.913 at 80 (44% of MuSIC's runs, one
+#: re-selection), 0.915 at 100 (53%). error="current" re-selects less than "theta" (1 against 3
+#: at F=80: 44% against 55% of the runs, same R@1). E and P changed nothing at F=80 (one technique,
+#: RegionDrosoNet, carries 80 of 80 selection frames), so Table 5.2's E = 0.7 and P = 0.01 stay.
+#: The rule: zmargin (0.911) and theta (0.913) differ by two frames; zmargin is MuSIC's default.
+DEFAULT_K = 200
+DEFAULT_F = 80
+DEFAULT_W = 1
+DEFAULT_E = 0.7
+DEFAULT_P = 0.01
+DEFAULT_ERROR = "current"
+#: ``thesis`` is the thesis exactly; ``tuned`` is a deprecated alias of the defaults (see
+#: ``music.PRESETS``).
+PRESETS = {"thesis": dict(THESIS), "tuned": {}}
 
 
 class AMuSIC:
@@ -105,7 +111,8 @@ class AMuSIC:
     belongs to a selection stage, and ``next_wanted`` repeats ``wanted()`` for the next frame.
     Keywords: ``k, f, w, e, p`` (Table 5.2), ``rule``, ``confidence``, ``refine``, ``directions``
     (``music.py``, ``sic.py``), ``error`` (see decision 7), ``costs`` / ``budget_ms``, and the
-    reliability options of ``music.py``. ``PRESETS["tuned"]`` holds our measured choice.
+    reliability options of ``music.py``. The defaults are the tuning block's choice (above);
+    ``PRESETS["thesis"]`` is Table 5.2.
     """
 
     kind = "a_music"
@@ -114,7 +121,7 @@ class AMuSIC:
                  f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
                  rule: str = DEFAULT_RULE, confidence: str | None = None, refine: bool = False,
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
-                 budget_ms: float | None = None, error: str = "theta", **reliability: Any) -> None:
+                 budget_ms: float | None = None, error: str = DEFAULT_ERROR, **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:

@@ -45,22 +45,34 @@ Gap-filling decisions (not in the thesis; each is an option or a documented defa
 - The ranked list (top 10 by theta) is padded with the best remaining places by current similarity
   when K < 10, so Recall@10 is defined for any K.
 
-The online, one-frame-at-a-time object with the common interface is :class:`SIC`, which is MuSIC
-over a single technique (so the two are interchangeable and share all edge-case handling).
+The online, one-frame-at-a-time object with the common interface is :class:`SIC`: the engine
+:class:`SICCore` (the theta search of :class:`SICBank`, the choice rules, the confidence and the
+reliability flag) over a single technique. ``music.py``'s MuSIC is the same engine over several
+techniques, so the two are interchangeable and share all edge-case handling; this module imports
+nothing from ``music.py``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from . import _kernels as _k
-from .base import N_RANKED
+from .base import FrameResult, N_RANKED, check_state, clean_vector, pad_ranked
 
-#: thesis defaults for SIC / MuSIC (ch. 5.2.3); A-MuSIC's Table 5.2 uses F = 25, W = 3
+#: The thesis's SIC / MuSIC parameters (ch. 5.2.3: K = 200, F = 20 "for fair comparison with
+#: SeqSLAM", W = 1), its choice rule (the largest theta_m, ch. 5.1.2) and its confidence (theta_m,
+#: Eq. 5.2): ``;preset=thesis``.
+THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta"}
+#: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
+#: RegionDrosoNet, HOG, SAD; ``benchmarks/sequence_tuning.py``), objective MuSIC R@1 + mean SIC
+#: R@1, the smallest F within 0.01 of the best. W: 1 beats 2 and 3 at every F (W = 3 lets the
+#: argmax wander: MuSIC F=25 0.50 against 0.88 at W = 1). F, MuSIC / mean SIC R@1 (zmargin):
+#: 20 0.853 / 0.635, 25 0.881 / 0.738, 40 0.933 / 0.843, 60 0.949 / 0.850, 80 0.964 / 0.858,
+#: 100 0.964 / 0.866 (100 is the largest F of the thesis's own grid, Table 5.1). K stays 200.
 DEFAULT_K = 200
-DEFAULT_F = 20
+DEFAULT_F = 80
 DEFAULT_W = 1
 DIRECTIONS = ("forward", "both")
 
@@ -196,46 +208,228 @@ class SICBank:
         return out
 
 
-class SIC:
-    """Online SIC over one technique: MuSIC with a single technique (same interface and results).
+RULES = ("theta", "standing", "margin", "zmargin")
+CONFIDENCES = ("theta", "score")
+RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 
-    ``SIC("hog", n_places, k=200, f=20, w=1)``; see :class:`~service.vpr.sequence.music.MuSIC` for
-    every keyword (``refine``, ``directions``, ``confidence``, reliability options). With one
-    technique there is nothing to choose: ``rule`` only defines the score that
-    ``confidence="score"`` reports.
+#: The default choice rule (MuSIC; for SIC it only names the ``confidence="score"`` value), chosen
+#: on the tuning block with F and W (``benchmarks/sequence_tuning.py``): MuSIC(region_drosonet, hog,
+#: sad) R@1 at W = 1, theta / zmargin / margin: F=40 0.894 / 0.933 / 0.933, F=80 0.939 / 0.964 /
+#: 0.963, F=100 0.955 / 0.964 / 0.965 (standing is level with theta). zmargin and margin tie; zmargin
+#: is scale-free. The thesis rule loses because theta sums z-scores and a heavy-tailed technique
+#: (SAD) gets larger theta whatever its accuracy (ALGORITHMS.md).
+DEFAULT_RULE = "zmargin"
+#: The default confidence (the choice score), chosen with the rule: at F=80 W=1 zmargin, MuSIC
+#: standard AUC 0.964 with "score", 0.961 with "theta" on the tuning block (VPR-Bench AUC 0.9997
+#: either way). With the thesis rule "theta" is the thesis's own confidence (the preset).
+DEFAULT_CONFIDENCE = "score"
+#: The default reliability flag: the match agrees (within 2 places) with the sequence-predicted
+#: place on 5 frames in a row. Measured precision of the flagged matches (coverage in brackets),
+#: K=200 F=25 W=1, zmargin: Nordland dev MuSIC(hog,sad) 0.997 (0.92) against 0.973 for all matches,
+#: HOG+SIC 0.996 (0.85) against 0.957; corridor HOG+SIC 1.000 (0.87) against 0.910. Standing >= 2
+#: was less precise (0.977 / 0.981 / 0.934), margin-based flags covered far fewer frames.
+DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": 2,
+                       "reliable_frames": 5}
+@dataclass
+class Evaluation:
+    """MuSIC's evaluation of one frame before it is wrapped in a FrameResult (used by A-MuSIC)."""
+
+    frame: int
+    technique: str
+    match: int
+    confidence: float
+    ranked: tuple[int, ...]
+    failed: tuple[str, ...]
+    notes: tuple[str, ...]
+    scores: dict[str, float] = field(default_factory=dict)
+    theta_m: dict[str, float] = field(default_factory=dict)
+    current: dict[str, float] = field(default_factory=dict)
+    standing: float = 0.0
+    margin: float = 0.0
+
+
+class SICCore:
+    """SIC over one or more techniques with a choice among them: the engine of :class:`SIC` (one
+    technique) and :class:`~service.vpr.sequence.music.MuSIC` (several), for a map of ``n_places``
+    places; the rules are described in ``music.py``.
+
+    Keywords: ``k``, ``f``, ``w`` (SIC), ``rule`` (see module doc), ``confidence``, ``refine``,
+    ``directions`` (``sic.py``), and the reliability options ``reliable_rule``,
+    ``reliable_threshold``, ``reliable_tol``, ``reliable_frames``.
     """
+
+    kind = "sic_core"
+
+    def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
+                 f: int = DEFAULT_F, w: int = DEFAULT_W, rule: str = DEFAULT_RULE,
+                 confidence: str | None = None, refine: bool = False, directions: str = "forward",
+                 reliable_rule: str = DEFAULT_RELIABILITY["reliable_rule"],
+                 reliable_threshold: float = DEFAULT_RELIABILITY["reliable_threshold"],
+                 reliable_tol: int = DEFAULT_RELIABILITY["reliable_tol"],
+                 reliable_frames: int = DEFAULT_RELIABILITY["reliable_frames"]) -> None:
+        techniques = tuple(str(t) for t in techniques)
+        if not techniques:
+            raise ValueError("MuSIC needs at least one technique")
+        if len(set(techniques)) != len(techniques):
+            raise ValueError(f"duplicate technique names in {list(techniques)}")
+        if rule not in RULES:
+            raise ValueError(f"unknown MuSIC rule {rule!r}; choose one of {RULES}")
+        if confidence is None:
+            confidence = DEFAULT_CONFIDENCE
+        if confidence not in CONFIDENCES:
+            raise ValueError(f"unknown confidence {confidence!r}; choose one of {CONFIDENCES}")
+        if reliable_rule not in RELIABILITY_RULES:
+            raise ValueError(f"unknown reliable_rule {reliable_rule!r}; choose one of {RELIABILITY_RULES}")
+        if int(reliable_frames) < 1 or int(reliable_tol) < 0:
+            raise ValueError("reliable_frames must be >= 1 and reliable_tol >= 0")
+        self.techniques = techniques
+        self.n_places = int(n_places)
+        self.rule = rule
+        self.confidence = confidence
+        self.reliable_rule = reliable_rule
+        self.reliable_threshold = float(reliable_threshold)
+        self.reliable_tol = int(reliable_tol)
+        self.reliable_frames = int(reliable_frames)
+        self._index = {t: i for i, t in enumerate(techniques)}
+        self._bank = SICBank(n_places, len(techniques), k, f, w, refine, directions)
+        self.reset()
+
+    # -- configuration -----------------------------------------------------------------------
+    @property
+    def params(self) -> dict[str, Any]:
+        b = self._bank
+        return {"k": b.k_requested, "f": b.F, "w": b.W, "rule": self.rule,
+                "confidence": self.confidence, "refine": b.refine, "directions": b.directions,
+                "reliable_rule": self.reliable_rule, "reliable_threshold": self.reliable_threshold,
+                "reliable_tol": self.reliable_tol, "reliable_frames": self.reliable_frames}
+
+    @property
+    def F(self) -> int:
+        return self._bank.F
+
+    @property
+    def W(self) -> int:
+        return self._bank.W
+
+    def reset(self) -> None:
+        self._bank.reset()
+        self._frame = 0
+        self._prev_match = -1
+        self._agree_run = 0
+
+    # -- online interface --------------------------------------------------------------------
+    def wanted(self) -> list[str]:
+        return list(self.techniques)
+
+    def step(self, vectors: Mapping[str, Any]) -> FrameResult:
+        ev = self.evaluate(vectors, self.techniques)
+        return FrameResult(ev.match, ev.confidence, ev.technique, self.techniques, False,
+                           self.techniques, self.judge(ev), ev.ranked, ev.failed, ev.frame,
+                           ev.scores, ev.notes)
+
+    # -- the algorithm -----------------------------------------------------------------------
+    def evaluate(self, vectors: Mapping[str, Any], allowed: Sequence[str]) -> Evaluation:
+        """Run SIC on the ``allowed`` techniques' vectors of this frame and choose one."""
+        unknown = [name for name in vectors if name not in self._index]
+        if unknown:
+            raise ValueError(f"unknown technique(s) {unknown}; this method runs {list(self.techniques)}")
+        t = self._frame
+        self._frame += 1
+        failed: list[str] = []
+        notes: list[str] = []
+        present: list[int] = []
+        rows: list[np.ndarray] = []
+        for name in allowed:
+            if name not in vectors:
+                failed.append(name)
+                notes.append(f"{name} failed: no vector provided")
+                continue
+            v, note = clean_vector(name, vectors[name], self.n_places)
+            if note:
+                notes.append(note)
+            if v is None:
+                failed.append(name)
+            else:
+                present.append(self._index[name])
+                rows.append(v)
+        if not present:
+            match = min(self._prev_match + 1, self.n_places - 1) if self._prev_match >= 0 else 0
+            return Evaluation(t, "", int(match), float("-inf"), pad_ranked([match]), tuple(failed),
+                              tuple(notes))
+        out = self._bank.observe(t, present, rows)
+        n = np.maximum(out.n_frames, 1)
+        if self.rule == "theta":
+            score = out.theta_m / n
+        elif self.rule == "standing":
+            score = out.standing.astype(np.float64)
+        elif self.rule == "margin":
+            score = out.margin / n
+        else:
+            sd = out.theta_sd
+            score = np.where(sd > 0, out.margin / np.where(sd > 0, sd, 1.0), 0.0)
+        # prefer techniques with information this frame; ties go to the first listed
+        tier = np.where(out.informative & ~out.degenerate, 2, np.where(out.informative, 1, 0))
+        for i in np.flatnonzero(out.degenerate):
+            notes.append(f"{self.techniques[present[i]]}: constant vector (no information this frame)")
+        key = np.where(tier == tier.max(), score, -np.inf)
+        c = int(np.argmax(key)) if np.isfinite(key).any() else int(np.argmax(tier))
+        name = self.techniques[present[c]]
+        names = [self.techniques[p] for p in present]
+        conf = float(out.theta_m[c]) if self.confidence == "theta" else float(score[c])
+        return Evaluation(t, name, int(out.match[c]), conf, pad_ranked(out.ranked[c]), tuple(failed),
+                          tuple(notes), {nm: float(s) for nm, s in zip(names, score)},
+                          {nm: float(s) for nm, s in zip(names, out.theta_m)},
+                          {nm: float(s) for nm, s in zip(names, out.current)},
+                          standing=float(out.standing[c]), margin=float(out.margin[c] / n[c]))
+
+    def judge(self, ev: Evaluation) -> bool:
+        """The reliability flag of one evaluated frame (updates the agreement run)."""
+        predicted = self._prev_match + 1 if self._prev_match >= 0 else None
+        agrees = (predicted is not None and ev.technique != ""
+                  and abs(ev.match - min(predicted, self.n_places - 1)) <= self.reliable_tol)
+        self._agree_run = self._agree_run + 1 if agrees else 0
+        self._prev_match = ev.match
+        if ev.technique == "":
+            return False
+        if self.reliable_rule == "none":
+            return False
+        agree_ok = self._agree_run >= self.reliable_frames
+        if self.reliable_rule == "agree":
+            return agree_ok
+        if self.reliable_rule == "margin":
+            return ev.margin >= self.reliable_threshold
+        standing_ok = ev.standing >= self.reliable_threshold
+        if self.reliable_rule == "standing":
+            return standing_ok
+        return agree_ok and standing_ok
+
+    # -- persistence -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        state = {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
+                 "params": self.params, "frame": self._frame, "prev_match": self._prev_match,
+                 "agree_run": self._agree_run}
+        state.update({f"sic_{k}": v for k, v in self._bank.state_arrays().items()})
+        return state
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        check_state(state, self.kind, self.techniques, self.n_places)
+        if dict(state.get("params", {})) != self.params:
+            raise ValueError(f"state dict params {state.get('params')} != {self.params}")
+        self._bank.load_state_arrays({k[4:]: v for k, v in state.items() if k.startswith("sic_")})
+        self._frame = int(state["frame"])
+        self._prev_match = int(state["prev_match"])
+        self._agree_run = int(state["agree_run"])
+
+
+
+
+class SIC(SICCore):
+    """Online SIC over one technique: the engine of MuSIC with a single technique (same interface
+    and results). ``SIC("hog", n_places)``; every keyword of :class:`SICCore` applies. With one
+    technique there is nothing to choose: ``rule`` only defines the score that
+    ``confidence="score"`` reports."""
 
     kind = "sic"
 
     def __init__(self, technique: str, n_places: int, **kwargs: Any) -> None:
-        from .music import MuSIC  # music.py builds on this module
-
-        self._m = MuSIC([technique], n_places, **kwargs)
-        self._m.kind = self.kind
-
-    @property
-    def techniques(self) -> tuple[str, ...]:
-        return self._m.techniques
-
-    @property
-    def n_places(self) -> int:
-        return self._m.n_places
-
-    @property
-    def params(self) -> dict[str, Any]:
-        return self._m.params
-
-    def wanted(self) -> list[str]:
-        return self._m.wanted()
-
-    def step(self, vectors: Mapping[str, Any]):
-        return self._m.step(vectors)
-
-    def reset(self) -> None:
-        self._m.reset()
-
-    def state_dict(self) -> dict[str, Any]:
-        return self._m.state_dict()
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self._m.load_state_dict(state)
+        super().__init__([technique], n_places, **kwargs)

@@ -8,9 +8,11 @@ Grammar (whitespace is ignored, keys are case-insensitive)::
 
 Examples: ``hog`` (single frame, no sequence layer), ``sic(hog)``, ``sic(hog;K=200;F=20;W=1)``,
 ``seqslam(sad)``, ``music(hog,cohog,calc,netvlad;rule=theta)``,
-``a_music(hog,cohog,calc,netvlad;budget_ms=50)``, ``a_music(hog,sad;preset=tuned)``,
-``mpf(hog,sad)``. ``preset=thesis|tuned`` (sic, music, a_music) selects a parameter set of
-``music.PRESETS`` / ``a_music.PRESETS``; keys given explicitly override the preset.
+``a_music(hog,cohog,calc,netvlad;budget_ms=50)``, ``a_music(hog,sad;preset=thesis)``,
+``mpf(hog,sad)``. Without a preset a method has its constructor's defaults, the one parameter set
+chosen on the tuning block; ``preset=thesis`` (sic, music, a_music) is the thesis's parameters,
+rules, error and confidence (``music.PRESETS`` / ``a_music.PRESETS``); keys given explicitly
+override the preset. ``preset=tuned`` is a deprecated alias of the defaults.
 
 :func:`parse` returns a :class:`MethodSpec` (kind, techniques, params); :func:`check` refuses
 parameters out of range for a map's size without building anything; :func:`build` turns it into

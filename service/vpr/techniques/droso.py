@@ -221,6 +221,16 @@ class Voting(_DrosoFamily):
         return {**super().params(), "window_fraction": self.window_fraction}
 
 
+#: RegionDrosoNet's vote temperature: each net's logits are divided by it before the softmax of the
+#: top-K vote (Eq. 4.3-4.4; the thesis's plain softmax is 1). Below 1 the vote trusts each net's own
+#: best places more. Chosen on the Nordland tuning block (places 0..999, winter vs summer,
+#: tolerance 1; ``benchmarks/region_drosonet_tuning.py``), R@1 / VPR-Bench AUC / standard AUC at
+#: lr 1e-2 x 60 epochs, all grids: T=1 0.470 / 0.818 / 0.385, T=0.5 0.478 / 0.842 / 0.402,
+#: T=0.33 0.469 / 0.843 / 0.395, T=0.25 0.463 / 0.844 / 0.391; without the (1,4) grid T=1 0.455 /
+#: 0.840 / 0.382, T=0.5 0.462 / 0.862 / 0.398.
+VOTE_TEMPERATURE = 0.5
+
+
 class RegionDrosoNet(_DrosoFamily):
     """Z DrosoNets per image region, top-K voting (ch. 4, Eq. 4.1-4.5): 41 regions x 2 = 82 nets."""
 
@@ -232,17 +242,29 @@ class RegionDrosoNet(_DrosoFamily):
         "grids": Param([list(g) for g in REGION_GRIDS], list, 1, 16, check=_check_grids),
         "nets_per_region": Param(2, int, 1, 16),
         "top_k": Param(20, int, 1, 100_000),
+        "vote_temperature": Param(VOTE_TEMPERATURE, float, 0.01, 100.0),
         **_family_params(192, None, True),
     }
+    #: the thesis's RegionDrosoNet (ch. 4, Eq. 4.3-4.5; training ch. 3.2.1 / 4.3.4): every grid of
+    #: Eq. 4.5, Z = 2 nets per region, top-K = 20, the plain softmax vote (temperature 1), Adam lr 1e-3
+    #: x 200 full-batch epochs; ``make_technique("region_drosonet", **THESIS_PARAMS)``
+    THESIS_PARAMS: dict[str, Any] = {
+        "grids": [list(g) for g in REGION_GRIDS], "nets_per_region": 2, "top_k": 20, "vote_temperature": 1.0,
+        "epochs": 200, "lr": 1e-3, "batch_size": None, "hidden": 192, "centering": False, "quantize": True,
+    }
 
-    def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20, **kwargs) -> None:
+    def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20,
+                 vote_temperature: float = VOTE_TEMPERATURE, **kwargs) -> None:
         self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))
         if nets_per_region < 1:
             raise ValueError(f"nets_per_region must be >= 1, got {nets_per_region}")
         if top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {top_k}")
+        if not (0 < vote_temperature < float("inf")):
+            raise ValueError(f"vote_temperature must be a positive number, got {vote_temperature}")
         self.nets_per_region = int(nets_per_region)
         self.top_k = int(top_k)
+        self.vote_temperature = float(vote_temperature)
         kwargs["n_nets"] = self.layout.n_regions * self.nets_per_region
         super().__init__(**kwargs)
 
@@ -255,26 +277,31 @@ class RegionDrosoNet(_DrosoFamily):
     def _inputs(self, images):
         return self.layout.regions_batch(images)
 
+    def _tempered(self, logits: np.ndarray) -> np.ndarray:
+        t = self.vote_temperature
+        return logits if t == 1.0 else (logits / np.float32(t)).astype(np.float32)
+
     def _vote(self, logits):
-        return _kernels.topk_vote(softmax(logits), self.top_k, np.empty(logits.shape[1], np.float64))
+        return _kernels.topk_vote(softmax(self._tempered(logits)), self.top_k,
+                                  np.empty(logits.shape[1], np.float64))
 
     def _vote_batch(self, logits):
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
-        return _kernels.topk_vote_batch(softmax(logits), self.top_k, out)
+        return _kernels.topk_vote_batch(softmax(self._tempered(logits)), self.top_k, out)
 
     # int8 ensembles (the default) vote from the exact integer logits, every stage fused per net
     def match(self, encoded: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super().match(encoded)
-        return self.ensemble.topk_votes(encoded, self.top_k).astype(np.float32)
+        return self.ensemble.topk_votes(encoded, self.top_k, self.vote_temperature).astype(np.float32)
 
     def _match_block(self, block: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super()._match_block(block)
-        return self.ensemble.topk_votes_batch(block, self.top_k).astype(np.float32)
+        return self.ensemble.topk_votes_batch(block, self.top_k, self.vote_temperature).astype(np.float32)
 
     def params(self):
         p = super().params()
         p.pop("n_nets")
         return {**p, "grids": [list(g) for g in self.layout.grids], "nets_per_region": self.nets_per_region,
-                "top_k": self.top_k}
+                "top_k": self.top_k, "vote_temperature": self.vote_temperature}

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from service.vpr.sequence import AMuSIC, MuSIC, from_matrices, replay
+from service.vpr.sequence import AMuSIC, MuSIC, build, from_matrices, replay
 from service.vpr.sequence import a_music as am
 from tests.vpr.sequence.helpers import correct_rate, noisy_diagonal
 
@@ -27,10 +27,14 @@ def three_techniques(degrade_at: int | None = None) -> dict[str, np.ndarray]:
             "bad": np.random.default_rng(3).standard_normal((Q, N)).astype(np.float32)}
 
 
-def test_thesis_defaults():
-    a = AMuSIC(["x"], 10)
-    assert (a.params["k"], a.F, a.params["w"], a.E, a.P) == (200, 25, 3, 0.7, 0.01)
-    assert (am.DEFAULT_K, am.DEFAULT_F, am.DEFAULT_E, am.DEFAULT_W, am.DEFAULT_P) == (200, 25, 0.7, 3, 0.01)
+def test_thesis_preset_is_table_5_2_and_the_default_is_the_tuning_choice():
+    t = build("a_music(x,y;preset=thesis)", 10)
+    assert (t.params["k"], t.F, t.params["w"], t.E, t.P) == (200, 25, 3, 0.7, 0.01)  # Table 5.2, best ratio
+    assert (t.params["rule"], t.params["confidence"], t.error) == ("theta", "theta", "theta")
+    a = AMuSIC(["x", "y"], 10)
+    assert (a.params["k"], a.F, a.params["w"], a.E, a.P, a.error) == (
+        am.DEFAULT_K, am.DEFAULT_F, am.DEFAULT_W, am.DEFAULT_E, am.DEFAULT_P, am.DEFAULT_ERROR)
+    assert a.params != t.params
 
 
 def test_first_selection_runs_everything_then_only_the_useful():
@@ -64,11 +68,11 @@ def test_thesis_error_also_finds_the_degradation_but_triggers_spuriously():
     The ``current`` error (the f = 0 term only) does not have that problem."""
     steady = three_techniques()
     sf = from_matrices(steady)
-    thesis = replay(AMuSIC(list(steady), N, f=F, w=1), sf, Q)
+    thesis = replay(AMuSIC(list(steady), N, f=F, w=1, error="theta"), sf, Q)
     current = replay(AMuSIC(list(steady), N, f=F, w=1, error="current"), sf, Q)
     assert thesis.reselections > current.reselections == 0
     changed = three_techniques(degrade_at=150)
-    r = replay(AMuSIC(list(changed), N, f=F, w=1), from_matrices(changed), Q)
+    r = replay(AMuSIC(list(changed), N, f=F, w=1, error="theta"), from_matrices(changed), Q)
     assert any(150 <= q <= 150 + 2 * F for q in r.reselection_frames)
     assert "good" not in r.results[-1].active
 
@@ -89,7 +93,7 @@ def test_latency_budget_keeps_the_best_that_fits():
     # 'good' alone exceeds the budget: it is left out of selections too
     assert a.wanted() == ["ok", "bad"]
     r = replay(a, from_matrices(mats), 60)
-    assert a.active == ("ok",) or set(a.active) <= {"ok", "bad"}
+    assert a.active == ("ok",)  # MuSIC chose 'ok' on every selection frame: rho = 1 >= E alone
     assert all(sum(costs[t] for t in res.active) <= 10.0 for res in r.results)
     # a measured cost that breaks the budget re-fits the subset at once
     a2 = AMuSIC(list(mats), N, f=F, w=1, e=0.9, costs={"good": 5.0, "ok": 5.0, "bad": 1.0}, budget_ms=10.0)

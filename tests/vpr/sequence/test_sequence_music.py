@@ -6,7 +6,7 @@ import copy
 import numpy as np
 import pytest
 
-from service.vpr.sequence import SIC, MuSIC, from_matrices, replay
+from service.vpr.sequence import MuSIC, build, from_matrices, replay
 from tests.vpr.sequence.helpers import correct_rate, noisy_diagonal
 
 Q = N = 300
@@ -14,8 +14,7 @@ PATH = np.arange(Q)
 
 
 def heavy_tailed_pair() -> dict[str, np.ndarray]:
-    """'good': Gaussian noise around the route; 'spiky': a weak route plus rare large spikes, whose
-    z-scored vectors are heavy-tailed (what ALGORITHMS.md saw with SAD on Nordland)."""
+    """'good': Gaussian noise around the route; 'spiky': a weak route plus rare large spikes."""
     rng = np.random.default_rng(2)
     good = noisy_diagonal(Q, N, 0.6, seed=1)
     spiky = noisy_diagonal(Q, N, 0.3, seed=3) * 0.3
@@ -23,21 +22,11 @@ def heavy_tailed_pair() -> dict[str, np.ndarray]:
     return {"good": good, "spiky": spiky.astype(np.float32)}
 
 
-def test_calibrated_rules_fix_the_heavy_tail_bias():
-    mats = heavy_tailed_pair()
-    sf = from_matrices(mats)
-    best_sic = max(correct_rate(replay(SIC(t, N), sf, Q).matches, PATH) for t in mats)
-    acc = {}
-    for rule in ("theta", "standing", "margin", "zmargin"):
-        r = replay(MuSIC(list(mats), N, rule=rule), sf, Q)
-        acc[rule] = correct_rate(r.matches, PATH)
-    assert acc["theta"] < best_sic - 0.1          # the thesis rule falls for the heavy tail
-    assert acc["zmargin"] >= best_sic - 0.01      # the calibrated default does not
-    assert acc["margin"] > acc["theta"] and acc["standing"] > acc["theta"]
-
-
-def test_default_rule_is_the_measured_one():
+def test_default_rule_is_the_tuning_choice_and_the_preset_the_thesis():
+    """The rules' quality is measured on real data (tests/vpr/test_quality_realdata.py); here only
+    which rule each parameter set uses."""
     assert MuSIC(["a"], 10).rule == "zmargin"
+    assert build("music(a,b;preset=thesis)", 10).rule == "theta"
 
 
 def test_a_failing_technique_mid_sequence_is_skipped_and_reported():

@@ -10,7 +10,6 @@ import pytest
 
 from service.vpr.metrics import GroundTruth, evaluate_similarity
 from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, build, from_matrices, replay
-from service.vpr.sequence.a_music import PRESETS as A_PRESETS
 
 pytestmark = pytest.mark.realdata
 
@@ -56,14 +55,18 @@ def test_music_at_least_as_good_as_the_best_sic(corridor):
 
 
 def test_a_music_saves_technique_runs(corridor):
+    """The default's selection window (F = 80 frames, all four techniques) is most of this 111-frame
+    route, so it saves a fifth of MuSIC's runs here (351 of 444); with a window of 25 frames it saves
+    a third. Either way it keeps MuSIC's quality."""
     mats, gt = corridor
     n = gt.n_references
-    music_r, music = _eval(MuSIC(TECHNIQUES, n, k=200, f=25, w=1), mats, gt)
+    music_r, music = _eval(MuSIC(TECHNIQUES, n), mats, gt)
     assert music_r.technique_runs == 4 * gt.n_queries
-    tuned_r, tuned = _eval(AMuSIC(TECHNIQUES, n, **A_PRESETS["tuned"]), mats, gt)
-    assert tuned_r.technique_runs <= 0.6 * music_r.technique_runs
-    for key in METRICS:
-        assert tuned[key] >= music[key] - 0.02
+    for kw, share in ((dict(), 0.85), (dict(f=25), 0.7)):
+        a_r, a = _eval(AMuSIC(TECHNIQUES, n, **kw), mats, gt)
+        assert a_r.technique_runs <= share * music_r.technique_runs, (kw, a_r.technique_runs)
+        for key in METRICS:
+            assert a[key] >= music[key] - 0.02, (kw, key)
     # the thesis's own configuration (Table 5.2) runs more on this short route: 111 frames against a
     # 25-frame selection window with all four techniques
     thesis_r, _ = _eval(build("a_music(HOG,CoHOG,CALC,NetVLAD;preset=thesis)", n), mats, gt)
@@ -78,17 +81,21 @@ def test_baselines_beside_them(corridor):
     best_single = max(evaluate_similarity(mats[t], gt)["recall_at_1"] for t in TECHNIQUES)
     assert mpf["recall_at_1"] > best_single
     assert music["recall_at_1"] >= mpf["recall_at_1"]
+    seqslam, single = {}, {}
     for t in TECHNIQUES:
         _, seq = _eval(SeqSLAM(t, n), mats, gt)
         _, sic = _eval(SIC(t, n, k=200, f=20, w=1), mats, gt)
-        assert 0.0 <= seq["recall_at_1"] <= 1.0
+        seqslam[t], single[t] = seq["recall_at_1"], evaluate_similarity(mats[t], gt)["recall_at_1"]
         assert sic["recall_at_1"] >= seq["recall_at_1"], t   # thesis Table 5.3's finding, here too
+    # SeqSLAM's own gain (measured: mean R@1 0.613 against 0.525 single frame; NetVLAD 0.883)
+    assert np.mean(list(seqslam.values())) >= np.mean(list(single.values())) + 0.05, (seqslam, single)
+    assert seqslam["NetVLAD"] >= 0.85
 
 
 def test_budget_on_real_costs(corridor):
     mats, gt = corridor
     costs = {"HOG": 13.5, "CoHOG": 133.8, "CALC": 53.5, "NetVLAD": 3069.7}  # VPR-Bench timings.json
-    a = AMuSIC(TECHNIQUES, gt.n_references, costs=costs, budget_ms=200.0, **A_PRESETS["tuned"])
+    a = AMuSIC(TECHNIQUES, gt.n_references, costs=costs, budget_ms=200.0)
     r, m = _eval(a, mats, gt)
     assert "NetVLAD" not in r.runs_per_technique or r.runs_per_technique["NetVLAD"] == 0
     assert sum(costs[t] for t in a.active) <= 200.0

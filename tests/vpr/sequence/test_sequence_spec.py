@@ -66,12 +66,25 @@ def test_build_every_kind():
     assert isinstance(build("mpf(a,b)", 10), MPF)
     m = build("sic(hog;f=7;w=2)", 50)
     assert m.params["f"] == 7 and m.params["w"] == 2
-    a = build("a_music(a,b;preset=tuned;e=0.9)", 50)
-    assert (a.params["w"], a.E, a.params["rule"], a.error) == (1, 0.9, "zmargin", "current")
-    t = build("a_music(a,b;preset=thesis)", 50)
-    assert (t.params["w"], t.E, t.params["rule"], t.error) == (3, 0.7, "theta", "theta")
+    a = build("a_music(a,b;e=0.9)", 50)
+    assert a.E == 0.9 and a.params == {**AMuSIC(["a", "b"], 50).params, "e": 0.9}
+    t = build("a_music(a,b;preset=thesis;e=0.9)", 50)
+    assert (t.params["w"], t.E, t.params["rule"], t.error) == (3, 0.9, "theta", "theta")
     assert build("music(a,b;preset=thesis)", 50).params["f"] == 20
-    assert build("sic(a;preset=tuned)", 50).params["f"] == 25
+
+
+@pytest.mark.parametrize("kind, techniques", [("sic", "a"), ("music", "a,b"), ("a_music", "a,b")])
+def test_one_default_and_the_thesis_preset(kind, techniques):
+    """No preset, the deprecated ``preset=tuned`` and the Python constructor are one parameter set;
+    ``preset=thesis`` is another (ch. 5.2.3, Table 5.2), and there is no third."""
+    names = techniques.split(",")
+    ctor = {"sic": lambda: SIC(names[0], 50), "music": lambda: MuSIC(names, 50),
+            "a_music": lambda: AMuSIC(names, 50)}[kind]().params
+    assert build(f"{kind}({techniques})", 50).params == ctor
+    assert build(f"{kind}({techniques};preset=tuned)", 50).params == ctor
+    thesis = build(f"{kind}({techniques};preset=thesis)", 50).params
+    assert thesis != ctor and (thesis["rule"], thesis["confidence"]) == ("theta", "theta")
+    assert thesis["f"] == (25 if kind == "a_music" else 20) and thesis["w"] == (3 if kind == "a_music" else 1)
 
 
 def test_build_budget_needs_costs():

@@ -1,0 +1,86 @@
+"""Quality on real data the defaults were not chosen on: Nordland places 1000..1499 (a slice of the
+validation block; winter queries against the summer map, tolerance 1), RegionDrosoNet, HOG and SAD
+with their defaults, every sequence method as a user builds it (``spec.build``).
+
+Each threshold is the value measured on this slice (seed 0; in brackets) less a margin; the full
+validation-block figures are ``benchmarks/quality_protocol.py``'s. Skipped without ../shared/data.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.vpr.metrics import evaluate_similarity
+from service.vpr.sequence import build, from_matrices, replay
+from tests.support.nordland import SLICE, validation_slice
+
+pytestmark = pytest.mark.realdata
+TECHS = "region_drosonet,hog,sad"
+
+
+@pytest.fixture(scope="module")
+def scored():
+    return validation_slice()
+
+
+def _run(method: str, scored):
+    n = SLICE[1]
+    r = replay(build(method, n), from_matrices(scored.similarity), n)
+    m = r.evaluate(scored.gt)
+    ok = scored.gt.correct_mask(r.matches[:, None])[:, 0]
+    m["precision_flagged"] = float(ok[r.reliable].mean()) if r.reliable.any() else None
+    m["coverage"] = float(r.reliable.mean())
+    m["runs"] = r.technique_runs
+    return m
+
+
+def test_region_drosonet_against_hog(scored):
+    """RegionDrosoNet is still behind HOG in R@1 at 64x32 input (0.376 against 0.564), at well under
+    half of HOG's time per query (measured in the same run, interleaved: ratio 0.39)."""
+    rdn = evaluate_similarity(scored.similarity["region_drosonet"], scored.gt)
+    hog = evaluate_similarity(scored.similarity["hog"], scored.gt)
+    assert rdn["recall_at_1"] >= 0.55 * hog["recall_at_1"], (rdn, hog)
+    assert scored.ms_per_query["region_drosonet"] <= 0.5 * scored.ms_per_query["hog"], scored.ms_per_query
+
+
+def test_sic_of_region_drosonet_at_least_sic_of_hog(scored):
+    """With the sequence layer RegionDrosoNet overtakes HOG (SIC R@1 1.000 against 0.980)."""
+    rdn, hog = _run("sic(region_drosonet)", scored), _run("sic(hog)", scored)
+    assert rdn["recall_at_1"] >= hog["recall_at_1"] >= 0.95, (rdn, hog)
+    assert rdn["auc"] >= hog["auc"]
+
+
+def test_default_music_matches_the_best_sic_and_beats_the_thesis_preset(scored):
+    """Default MuSIC 0.996 against the best SIC's 1.000 and the thesis preset's 0.934."""
+    best_sic = max(_run(f"sic({t})", scored)["recall_at_1"] for t in TECHS.split(","))
+    default, thesis = _run(f"music({TECHS})", scored), _run(f"music({TECHS};preset=thesis)", scored)
+    assert default["recall_at_1"] >= best_sic - 0.01
+    assert default["recall_at_1"] >= thesis["recall_at_1"] + 0.03, (default, thesis)
+
+
+def test_default_a_music_keeps_music_quality_with_fewer_runs(scored):
+    """Default A-MuSIC: MuSIC's R@1 (0.996 both) at 65% of its runs on these 500 frames (its first
+    selection runs all three techniques for F = 80 frames; on the whole 1000-place block the
+    share is lower, see the protocol). Table 5.2's parameters (W = 3, the theta error) let the
+    match wander: 0.452."""
+    music = _run(f"music({TECHS})", scored)
+    a = _run(f"a_music({TECHS})", scored)
+    assert a["recall_at_1"] >= music["recall_at_1"] - 0.02, (a, music)
+    assert a["runs"] <= 0.70 * music["runs"], (a["runs"], music["runs"])
+    thesis = _run(f"a_music({TECHS};preset=thesis)", scored)
+    assert thesis["recall_at_1"] <= a["recall_at_1"] - 0.3
+
+
+def test_reliable_flag_precision(scored):
+    """The default flag's precision among flagged matches: MuSIC 1.000 (coverage 0.98), SIC(HOG)
+    0.992 (0.95), SIC(SAD) 1.000 (0.95)."""
+    for method, floor in ((f"music({TECHS})", 0.99), ("sic(hog)", 0.98), ("sic(sad)", 0.98)):
+        m = _run(method, scored)
+        assert m["precision_flagged"] is not None and m["precision_flagged"] >= floor, (method, m)
+        assert m["coverage"] >= 0.85, (method, m)
+        assert m["precision_flagged"] >= m["recall_at_1"] - 1e-9 or m["recall_at_1"] > 0.99
+
+
+def test_the_slice_is_the_validation_block():
+    start, count = SLICE
+    assert start >= 1000 and start + count <= 2000 and np.isfinite(count)
