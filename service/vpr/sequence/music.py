@@ -13,13 +13,10 @@ Choice rules (``rule=``):
   in the technique's own units, scale-free like ``standing`` but blind to the place's neighbours.
 
 Why calibrate: theta sums z-scores, and a technique whose z-scored vectors are heavier-tailed gets
-larger theta whatever its accuracy. ALGORITHMS.md measured on Nordland dev (HOG + SAD) that the
-thesis rule picks SAD on all 1000 frames (MuSIC R@1 0.83, below HOG+SIC's 0.93) while "standing"
-(0.945) and "margin" (0.944) beat the best single technique. We reproduce the failure (SAD on
-1000/1000 frames, R@1 0.842) but not the size of the fix at F = 20: standing 0.901, margin 0.918,
-both below HOG+SIC's 0.927; zmargin 0.941 is above it (at F = 25 all three are above HOG+SIC's
-0.957: 0.952 / 0.966 / 0.973). Our SAD (the service's, R@1 0.118 single frame) is weaker than the
-0.22 ALGORITHMS.md quotes. The default is recorded at ``DEFAULT_RULE`` below.
+larger theta whatever its accuracy. On the validation block (places 1000..1999, HOG + SAD, F = 20)
+the thesis rule picks SAD on all 1000 frames (R@1 0.842, below HOG+SIC's 0.927; zmargin 0.941), as
+ALGORITHMS.md describes. The default is the tuning block's choice (``DEFAULT_RULE``, ``sic.py``): on
+the tuning block with RegionDrosoNet, HOG and SAD at F = 80 zmargin 0.964 against theta 0.939.
 
 Gap-filling decisions:
 

@@ -226,8 +226,10 @@ class Voting(_DrosoFamily):
 #: best places more. Chosen on the Nordland tuning block (places 0..999, winter vs summer,
 #: tolerance 1; ``benchmarks/region_drosonet_tuning.py``), R@1 / VPR-Bench AUC / standard AUC at
 #: lr 1e-2 x 60 epochs, all grids: T=1 0.470 / 0.818 / 0.385, T=0.5 0.478 / 0.842 / 0.402,
-#: T=0.33 0.469 / 0.843 / 0.395, T=0.25 0.463 / 0.844 / 0.391; without the (1,4) grid T=1 0.455 /
-#: 0.840 / 0.382, T=0.5 0.462 / 0.862 / 0.398.
+#: T=0.33 0.469 / 0.843 / 0.395, T=0.25 0.463 / 0.844 / 0.391. The other candidates of the
+#: outside review (measured there on the validation block) were re-measured on the tuning block and
+#: not adopted: without the (1,4) grid T=0.5 0.462 / 0.862 / 0.398 (R@1 lower); 120 epochs instead
+#: of 60, T=0.5 0.481 / 0.841 / 0.404 (+0.003 R@1 for twice the training time).
 VOTE_TEMPERATURE = 0.5
 
 
