@@ -11,7 +11,8 @@ HOG and SAD, from the matrix cache of ``quality_cache.py``. Grids:
 Selection: SIC/MuSIC by the sum of MuSIC's R@1 and the mean R@1 of SIC over the three techniques,
 the smallest F within 0.01 of the best (a method keeps F+1 vectors per technique per robot);
 A-MuSIC by R@1 among the settings that run at most half of MuSIC's technique evaluations, and
-within 0.005 of the best: MuSIC's rule, the fewest runs, then Table 5.2's E and P. Prints the grid and the winners, writes
+within 0.005 of the best: MuSIC's rule, the fewest runs, then Table 5.2's E and P. Prints the grid and
+the winners, writes
 benchmarks/results/sequence_tuning.json.
 
     python benchmarks/sequence_tuning.py
@@ -63,7 +64,8 @@ def main() -> None:
     out = REPO / "benchmarks" / "results" / "sequence_tuning.json"
     if out.exists():
         old = json.loads(out.read_text())
-        res.update({k: v for k, v in old.items() if k in ("sic_music", "a_music", "reliable") and k.split("_")[0] in skip})
+        kept = ("sic_music", "a_music", "reliable")
+        res.update({k: v for k, v in old.items() if k in kept and k.split("_")[0] in skip})
     say = lambda s: print(f"[{time.strftime('%H:%M:%S')}] {s}", flush=True)  # noqa: E731
     if "sic" not in skip:
         res["sic_music"] = []
@@ -131,8 +133,9 @@ def main() -> None:
             row["min_precision"] = min(p if p is not None else 0.0 for p in precs)
             row["mean_coverage"] = sum(covs) / len(covs)
             res["reliable"].append(row)
+            mu = row["music"]
             say(f"reliable {row['params']}: min precision {row['min_precision']:.4f}, mean coverage "
-                f"{row['mean_coverage']:.3f}; MuSIC {row['music']['reliable_precision']}/{row['music']['reliable_coverage']}; "
+                f"{row['mean_coverage']:.3f}; MuSIC {mu['reliable_precision']}/{mu['reliable_coverage']}; "
                 + ", ".join(f"{t} {r['reliable_precision']}/{r['reliable_coverage']}" for t, r in row["sic"].items()))
         ok = [r for r in res["reliable"] if r["min_precision"] >= 0.99] or res["reliable"]
         best = max(ok, key=lambda r: (r["mean_coverage"], r["min_precision"]))

@@ -397,6 +397,8 @@ class DrosoEnsemble:
 
     def _vote_scale(self, temperature: float) -> np.ndarray:
         """The int8 logits' per-net factors divided by the vote temperature (float32, as the kernels read)."""
+        if self.scale is None:
+            raise RuntimeError("the vote needs a trained int8 ensemble")
         if temperature == 1.0:
             return self.scale
         return (self.scale / np.float32(temperature)).astype(np.float32)
