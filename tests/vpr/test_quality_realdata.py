@@ -72,13 +72,14 @@ def test_default_a_music_keeps_music_quality_with_fewer_runs(scored):
 
 
 def test_reliable_flag_precision(scored):
-    """The default flag's precision among flagged matches: MuSIC 1.000 (coverage 0.98), SIC(HOG)
-    0.992 (0.95), SIC(SAD) 1.000 (0.95)."""
-    for method, floor in ((f"music({TECHS})", 0.99), ("sic(hog)", 0.98), ("sic(sad)", 0.98)):
+    """The default flag (20 agreeing frames, +-1; chosen on the tuning block for a precision >= 0.99)
+    here: precision among flagged matches MuSIC 1.000 (coverage 0.78), SIC(HOG) 0.996 (0.52),
+    SIC(SAD) 1.000 (0.86); the flagged matches are more often right than all matches."""
+    for method, floor, cover in ((f"music({TECHS})", 0.99, 0.65), ("sic(hog)", 0.98, 0.4), ("sic(sad)", 0.98, 0.7)):
         m = _run(method, scored)
         assert m["precision_flagged"] is not None and m["precision_flagged"] >= floor, (method, m)
-        assert m["coverage"] >= 0.85, (method, m)
-        assert m["precision_flagged"] >= m["recall_at_1"] - 1e-9 or m["recall_at_1"] > 0.99
+        assert m["coverage"] >= cover, (method, m)
+        assert m["precision_flagged"] >= m["recall_at_1"], (method, m)
 
 
 def test_the_slice_is_the_validation_block():

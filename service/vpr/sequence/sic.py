@@ -59,7 +59,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from . import _kernels as _k
-from .base import FrameResult, N_RANKED, check_state, clean_vector, pad_ranked
+from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, clean_vector, pad_ranked
 
 #: The thesis's SIC / MuSIC parameters (ch. 5.2.3: K = 200, F = 20 "for fair comparison with
 #: SeqSLAM", W = 1), its choice rule (the largest theta_m, ch. 5.1.2) and its confidence (theta_m,
@@ -223,13 +223,10 @@ DEFAULT_RULE = "zmargin"
 #: standard AUC 0.964 with "score", 0.961 with "theta" on the tuning block (VPR-Bench AUC 0.9997
 #: either way). With the thesis rule "theta" is the thesis's own confidence (the preset).
 DEFAULT_CONFIDENCE = "score"
-#: The default reliability flag: the match agrees (within 2 places) with the sequence-predicted
-#: place on 5 frames in a row. Measured precision of the flagged matches (coverage in brackets),
-#: K=200 F=25 W=1, zmargin: Nordland dev MuSIC(hog,sad) 0.997 (0.92) against 0.973 for all matches,
-#: HOG+SIC 0.996 (0.85) against 0.957; corridor HOG+SIC 1.000 (0.87) against 0.910. Standing >= 2
-#: was less precise (0.977 / 0.981 / 0.934), margin-based flags covered far fewer frames.
-DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": 2,
-                       "reliable_frames": 5}
+#: The default reliability flag: ``"agree"`` with ``base.AGREE_TOL`` / ``base.AGREE_FRAMES`` (the
+#: measurements are there); the other rules are options.
+DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": AGREE_TOL,
+                       "reliable_frames": AGREE_FRAMES}
 @dataclass
 class Evaluation:
     """MuSIC's evaluation of one frame before it is wrapped in a FrameResult (used by A-MuSIC)."""
