@@ -49,7 +49,5 @@ def test_imports_point_down_the_layers():
     assert upward == [], "a module imports one of its own rank or higher: " + ", ".join(f"{m} -> {t}" for m, t in upward)
 
 
-def test_no_import_circle_outside_the_sequence_layer():
-    found = [c for c in import_graph.circles(import_graph.graph())
-             if not all(m.startswith("service.vpr.sequence.") for m in c)]
-    assert found == []
+def test_no_import_circle_anywhere():
+    assert import_graph.circles(import_graph.graph()) == []
