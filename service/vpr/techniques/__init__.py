@@ -16,6 +16,7 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "voting": ("service.vpr.techniques.droso", "Voting"),
     "region_drosonet": ("service.vpr.techniques.droso", "RegionDrosoNet"),
     "flynet": ("service.vpr.techniques.droso", "FlyNet"),
+    "droso_tags": ("service.vpr.techniques.droso_tags", "DrosoTags"),
     "hog": ("service.vpr.techniques.hog", "HOG"),
     "cohog": ("service.vpr.techniques.cohog", "CoHOG"),
     "sad": ("service.vpr.techniques.sad", "SAD"),

@@ -212,6 +212,11 @@ class Technique(abc.ABC):
         """Size of the fitted state (what a model file stores)."""
         return int(sum(a.nbytes for a in self.arrays().values()))
 
+    def resident_bytes(self) -> int:
+        """Bytes the fitted technique holds in memory to score (its state, plus any index or cache a
+        technique keeps beside it, which such techniques add)."""
+        return self.nbytes()
+
 
 def require(arrays: dict[str, np.ndarray], name: str, shape: tuple[int | None, ...], dtype) -> np.ndarray:
     """Fetch ``arrays[name]`` checking its shape (None = any) and dtype; ValueError otherwise."""

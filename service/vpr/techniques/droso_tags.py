@@ -1,0 +1,239 @@
+"""DrosoNet tags as a general image descriptor: binary codes O matched by Hamming distance (thesis ch. 6.2.1).
+
+The thesis proposes (ch. 6.2.1, "DrosoNet as a general image encoder") to use the binary tag of a
+DrosoNet (ch. 3.1.1, Fig. 3.1) as a compact image code: ``O = 1[x H >= the top-50% threshold]``,
+with ``H`` the fixed random binary projection, needs no place-specific training, so a map is just
+its references' codes and a new place is one more code.
+
+Descriptor: the tags of RegionDrosoNet's layout (ch. 4, Eq. 4.1-4.5): ``nets_per_region`` (Z) random
+projections on each of the P = 41 regions, h = 192 hidden units each, the top 50% set: Z x 41 x 192
+bits (15 744 at Z = 2), packed 8 to a byte and padded to whole 64-bit words
+(:func:`service.vpr.search.pack_bits`): 1 968 bytes per place at Z = 2. The projections, the regions
+and the binarisation are :class:`service.vpr.drosonet.DrosoEnsemble`'s and
+:class:`service.vpr.images.RegionLayout`'s, so the tags equal the codes O a RegionDrosoNet with the
+same seed computes before its output layer.
+
+Similarity: the number of agreeing bits, ``n_bits - Hamming(q, r)`` (higher = more similar).
+
+Search (:mod:`service.vpr.search`): exact popcount over every place by default; ``search="hnsw"``, or
+``"auto"`` on a map of at least ``index_threshold`` places, builds faiss's ``IndexBinaryHNSW``. With
+the index, a query's similarity vector holds the true agreement of the ``candidates`` places the
+index returns and, for every other place, the smallest of those (a place outside the candidates is,
+were the index exact, no closer than any candidate). The index is rebuilt from the codes when a map
+is loaded (its build time is in ``benchmarks/map_scale.py``) and takes over the codes' storage, so
+they are held once.
+
+Centring (optional, as the family's ``centering``): ``F = (x - mu) H`` with ``mu`` the mean reference
+input per region, a statistic of the map rather than training; stored as ``mu`` float16.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from .. import _kernels
+from .. import search as _search
+from ..drosonet import DrosoEnsemble, indices_digest
+from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout
+from .base import SEED, Param, Technique, as_similarity, require
+from .droso import _check_grids
+
+SEARCH_MODES = ("auto", "exact", "hnsw")
+#: below this many images, encode one by one with the compiled kernels (1.5 ms against 7 ms for one
+#: image through the batched int8 GEMMs, measured at Z = 2)
+SMALL_BATCH = 8
+FAN_IN = round(0.1 * 2048)  # 10% of the 2048 inputs per column of H (ch. 3.1.1), as the family
+
+
+class DrosoTags(Technique):
+    """Untrained DrosoNet tags of 41 regions x Z projections, packed bits, Hamming similarity."""
+
+    name = "droso_tags"
+    seeded = True
+    fit_weight = 0.5  # one GEMM per region per place, no training
+    input = ImageInput(size=(4 * DROSO_SIZE[0], 4 * DROSO_SIZE[1]))  # RegionDrosoNet's mosaic
+    params_spec = {
+        "seed": SEED,
+        "grids": Param([list(g) for g in REGION_GRIDS], list, 1, 16, check=_check_grids),
+        "nets_per_region": Param(2, int, 1, 16),
+        "hidden": Param(192, int, 8, 4096),
+        "centering": Param(False, bool),
+        "search": Param("auto", str, choices=SEARCH_MODES),
+        "index_threshold": Param(50_000, int, 2, 1 << 40),
+        "candidates": Param(200, int, 1, 100_000),
+        "hnsw_m": Param(16, int, 4, 128),
+        "ef_search": Param(128, int, 1, 100_000),
+        "indices_sha": Param(None, str, 16, 64, optional=True),
+    }
+
+    def __init__(
+        self,
+        seed: int = 0,
+        grids=REGION_GRIDS,
+        nets_per_region: int = 2,
+        hidden: int = 192,
+        centering: bool = False,
+        search: str = "auto",
+        index_threshold: int = 50_000,
+        candidates: int = 200,
+        hnsw_m: int = 16,
+        ef_search: int = 128,
+        indices_sha: str | None = None,
+    ) -> None:
+        super().__init__()
+        if search not in SEARCH_MODES:
+            raise ValueError(f"droso_tags: search must be one of {SEARCH_MODES}, got {search!r}")
+        for key, value, low in (("nets_per_region", nets_per_region, 1), ("hidden", hidden, 8),
+                                ("index_threshold", index_threshold, 2), ("candidates", candidates, 1),
+                                ("hnsw_m", hnsw_m, 4), ("ef_search", ef_search, 1)):
+            if int(value) < low:
+                raise ValueError(f"droso_tags: {key} must be >= {low}, got {value}")
+        self.seed = int(seed)
+        self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))
+        self.nets_per_region = int(nets_per_region)
+        self.hidden = int(hidden)
+        self.centering = bool(centering)
+        self.search_mode = search
+        self.index_threshold = int(index_threshold)
+        self.candidates = int(candidates)
+        self.hnsw_m = int(hnsw_m)
+        self.ef_search = int(ef_search)
+        self.ensemble = DrosoEnsemble(
+            np.repeat(np.arange(self.layout.n_regions), self.nets_per_region), self.layout.n_regions,
+            hidden=self.hidden, fan_in=FAN_IN, seed=self.seed, quantize=False, centering=self.centering,
+        )
+        digest = indices_digest(self.ensemble.idx)
+        if indices_sha is not None and indices_sha != digest:
+            raise ValueError(
+                f"the projection matrices regenerated from seed {self.seed} do not match the model's "
+                f"checksum ({digest} != {indices_sha}): the model was made by an incompatible build"
+            )
+        self.indices_sha = digest
+        self.n_bits = self.ensemble.n_nets * self.hidden
+        self._codes: np.ndarray | None = None  # (N, packed_width(n_bits)) uint8
+        self._search: _search.BinarySearch | None = None
+
+    # -- encoding ------------------------------------------------------------------------------
+    def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """(Q, packed_width(n_bits)) uint8 packed tags."""
+        if len(images) == 0:
+            return np.empty((0, _search.packed_width(self.n_bits)), np.uint8)
+        if len(images) < SMALL_BATCH:
+            return _search.pack_bits(np.stack([self._tags(x) for x in self.layout.regions_batch(images)]))
+        out = []
+        for i in range(0, len(images), 256):  # bounds the (chunk, T, h) int8 codes
+            codes = self.ensemble.codes_batch(self.layout.regions_batch(images[i:i + 256])).numpy()
+            out.append(_search.pack_bits(codes.reshape(len(codes), self.n_bits)))
+        return np.concatenate(out)
+
+    def _tags(self, x: np.ndarray) -> np.ndarray:
+        """(n_bits,) uint8 tags of one (P, 2048) input by the compiled single-query kernels (the same
+        codes as the batched GEMM path, without building its dense H)."""
+        e = self.ensemble
+        f = _kernels.project(x, e.region_of_net, e.idx, e.center, np.empty((e.n_nets, e.hidden), np.float32))
+        return _kernels.binarize(f, e.n_active, np.empty((e.n_nets, e.hidden), np.uint8)).reshape(-1)
+
+    # -- fitting -------------------------------------------------------------------------------
+    def _fit(self, references: list[np.ndarray], progress) -> None:
+        if self.centering:
+            self.ensemble.mu = self._mean_input(references)
+            self.ensemble._set_center()
+        chunks = []
+        for i in range(0, len(references), 256):
+            chunks.append(self.encode_batch(references[i:i + 256]))
+            if progress is not None:
+                done = min(i + 256, len(references))
+                progress(done / len(references), f"{done}/{len(references)} references")
+        self._install(np.concatenate(chunks))
+
+    def _mean_input(self, references: list[np.ndarray]) -> np.ndarray:
+        total = np.zeros((self.layout.n_regions, 2048), np.float64)
+        for i in range(0, len(references), 256):
+            total += self.layout.regions_batch(references[i:i + 256]).sum(axis=0, dtype=np.float64)
+        return (total / len(references)).astype(np.float16)
+
+    def uses_index(self, n_places: int) -> bool:
+        """Whether a map of ``n_places`` is searched through the HNSW index."""
+        return self.search_mode == "hnsw" or (self.search_mode == "auto" and n_places >= self.index_threshold)
+
+    def _install(self, codes: np.ndarray) -> None:
+        if self.uses_index(len(codes)):
+            index = _search.FaissHNSW(codes, m=self.hnsw_m, ef_search=self.ef_search)
+            self._search = index
+            self._codes = index.codes_view()  # the index's own storage: the codes are held once
+        else:
+            self._codes = np.ascontiguousarray(codes)
+            self._search = _search.ExactSearch(self._codes)
+
+    # -- matching ------------------------------------------------------------------------------
+    def _check(self, encoded: Any) -> np.ndarray:
+        if self._codes is None:
+            self.n_places  # raises NotFittedError
+        q = np.asarray(encoded)
+        width = self._codes.shape[1]
+        if q.ndim != 2 or q.shape[1] != width or q.dtype != np.uint8:
+            raise ValueError(f"droso_tags: encoded queries must be (Q, {width}) uint8, got {q.shape} {q.dtype}")
+        return q
+
+    def distances(self, encoded: Any) -> np.ndarray:
+        """(Q, N) int32 Hamming distances to every place, exact (whatever the search mode)."""
+        return _search.hamming(self._check(encoded), self._codes)
+
+    def search(self, encoded: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k most similar places per query: ((Q, k) float32 agreeing bits, (Q, k) int64 places),
+        best first, through the map's search (exact, or the index)."""
+        dist, idx = self._search.search(self._check(encoded), k)
+        return (self.n_bits - dist).astype(np.float32), idx
+
+    def match_batch(self, encoded: Any) -> np.ndarray:
+        """(Q, N) agreeing bits; with the index, exact on its candidates and their minimum elsewhere."""
+        q = self._check(encoded)
+        if isinstance(self._search, _search.ExactSearch):
+            return as_similarity(self.n_bits - _search.hamming(q, self._codes))
+        sims, idx = self.search(q, self.candidates)
+        valid = idx >= 0  # faiss pads with -1 when it finds fewer than k
+        out = np.empty((len(q), self.n_places), np.float32)
+        for i in range(len(q)):
+            out[i] = sims[i][valid[i]].min()
+            out[i, idx[i][valid[i]]] = sims[i][valid[i]]
+        return out
+
+    # -- persistence ---------------------------------------------------------------------------
+    def params(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed, "grids": [list(g) for g in self.layout.grids],
+            "nets_per_region": self.nets_per_region, "hidden": self.hidden, "centering": self.centering,
+            "search": self.search_mode, "index_threshold": self.index_threshold,
+            "candidates": self.candidates, "hnsw_m": self.hnsw_m, "ef_search": self.ef_search,
+            "indices_sha": self.indices_sha,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self._codes is None:
+            self.n_places
+        out = {"codes": self._codes}
+        if self.centering:
+            out["mu"] = self.ensemble.mu
+        return out
+
+    def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
+        width = _search.packed_width(self.n_bits)
+        codes = require(arrays, "codes", (n_places, width), np.uint8)
+        if self.centering:
+            self.ensemble.mu = np.ascontiguousarray(
+                require(arrays, "mu", (self.layout.n_regions, 2048), np.float16))
+            self.ensemble._set_center()
+        self._install(np.array(codes))  # a writable copy (safetensors hands out read-only buffers)
+
+    def resident_bytes(self) -> int:
+        """The codes, the index's graph when there is one, the projection indices and the dense int8
+        H the batched encoder builds on first use (41 x 2048 x Z*h bytes: 32 MB at Z = 2)."""
+        if self._codes is None:
+            self.n_places
+        extra = self._search.resident_bytes() if self._search is not None else 0
+        if not isinstance(self._search, _search.ExactSearch):
+            extra -= self._codes.nbytes  # the index's storage is the codes (counted once)
+        mu = self.ensemble.mu.nbytes if self.centering else 0
+        dense = sum(d.numel() for _, d in (self.ensemble._dense_h or {}).values())  # encoding GEMMs' H
+        return int(self._codes.nbytes + extra + mu + self.ensemble.idx.nbytes + dense)
