@@ -25,6 +25,7 @@ from service.vpr.datasets import load_traversal
 from service.vpr.evaluation import evaluate_methods, fit_and_score
 from service.vpr.metrics import GroundTruth
 from service.vpr.search import packed_width
+from service.vpr.techniques import droso, droso_tags, hog, sad  # noqa: F401  (loaded up front)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))

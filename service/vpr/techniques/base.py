@@ -85,6 +85,9 @@ class Param:
 #: The default of a parameter that has none (the caller must give it).
 REQUIRED: Any = Ellipsis
 
+#: How a descriptor technique may store its reference descriptors (float16: half the memory).
+REFERENCE_DTYPES = ("float32", "float16")
+
 #: A seed parameter, the same on every seeded technique.
 SEED = Param(0, int, 0, 2**31 - 1)
 

@@ -27,7 +27,9 @@ Decisions recorded here:
   one 512x512 frame takes about 3 ms on one core (OpenCV 4.x; measured in
   ``benchmarks/baselines_nordland.py``), nearly all of it in ``HOGDescriptor.compute``.
 
-Memory: 35721 float32 values = 143 kB per place (143 MB for a 1000-place map).
+Memory: 35721 float32 values = 143 kB per place (143 MB for a 1000-place map); ``dtype="float16"``
+stores them in half the space (71 kB per place), measured on the Nordland validation block in
+``benchmarks/map_scale.py`` (``reference_dtype``).
 """
 from __future__ import annotations
 
@@ -36,9 +38,10 @@ from typing import Any, Sequence
 
 import cv2
 import numpy as np
+import torch
 
 from ..images import ImageInput, check_image, resize_gray
-from .base import Param, Technique, as_similarity, require
+from .base import REFERENCE_DTYPES, Param, Technique, as_similarity, require
 
 WIN_SIZE = (512, 512)
 BLOCK_SIZE = (16, 16)
@@ -77,17 +80,20 @@ class HOG(Technique):
     """VPR-Bench's HOG: 512x512, cell 16, block 16 stride 8, 9 bins; cosine similarity."""
 
     name = "hog"
-    params_spec = {"grayscale": Param(True, bool)}
+    params_spec = {"grayscale": Param(True, bool), "dtype": Param("float32", str, choices=REFERENCE_DTYPES)}
     # exact: VPR-Bench parity (its published AUC/EP are reproduced from full-resolution decodes)
     input = ImageInput(size=WIN_SIZE, exact=True)
 
     def input_spec(self) -> ImageInput:
         return ImageInput(color=not self.grayscale, size=WIN_SIZE, exact=True)
 
-    def __init__(self, grayscale: bool = True) -> None:
+    def __init__(self, grayscale: bool = True, dtype: str = "float32") -> None:
         super().__init__()
+        if dtype not in REFERENCE_DTYPES:
+            raise ValueError(f"hog: dtype must be one of {REFERENCE_DTYPES}, got {dtype!r}")
         self.grayscale = bool(grayscale)
-        self._refs: np.ndarray | None = None  # (N, D) float32, rows L2-normalised
+        self.dtype = dtype
+        self._refs: np.ndarray | None = None  # (N, D) float32 or float16, rows L2-normalised
 
     # -- encoding ------------------------------------------------------------------------------
     def _prepare(self, image: np.ndarray) -> np.ndarray:
@@ -120,18 +126,23 @@ class HOG(Technique):
             refs[i] = self.describe(image)
             if progress is not None:
                 progress((i + 1) / len(references), f"{i + 1}/{len(references)} references")
-        self._refs = l2_normalise(refs)
+        self._refs = l2_normalise(refs).astype(self.dtype)
 
     def match_batch(self, encoded: Any) -> np.ndarray:
-        """(Q, N) cosine similarities: one matrix product of normalised descriptors."""
+        """(Q, N) cosine similarities: one matrix product of normalised descriptors (with float16
+        references, torch's float16 product: float32 accumulation, the result rounded to float16)."""
         if self._refs is None:
             self.n_places  # raises NotFittedError
         q = _check_encoded(encoded, DESCRIPTOR_SIZE, self.name)
+        if self._refs.dtype == np.float16:
+            with torch.inference_mode():
+                prod = torch.from_numpy(np.ascontiguousarray(q, np.float16)) @ torch.from_numpy(self._refs).T
+            return as_similarity(prod.numpy())
         return as_similarity(q @ self._refs.T)
 
     # -- persistence ---------------------------------------------------------------------------
     def params(self) -> dict[str, Any]:
-        return {"grayscale": self.grayscale}
+        return {"grayscale": self.grayscale, "dtype": self.dtype}
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._refs is None:
@@ -139,7 +150,8 @@ class HOG(Technique):
         return {"descriptors": self._refs}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
-        self._refs = require(arrays, "descriptors", (n_places, DESCRIPTOR_SIZE), np.float32)
+        refs = require(arrays, "descriptors", (n_places, DESCRIPTOR_SIZE), self.dtype)
+        self._refs = refs if refs.dtype == np.float32 else np.array(refs)  # torch wants a writable buffer
 
 
 def _check_encoded(encoded: Any, dim: int, name: str) -> np.ndarray:

@@ -28,6 +28,8 @@ Decisions recorded here:
 - Matching is vectorised over queries and references with ``torch.cdist(p=1)`` (no
   queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
   2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
+- ``dtype="float16"`` stores the thumbnails in half the space (4 kB per place); each chunk is widened
+  to float32 for ``cdist`` (measured in ``benchmarks/map_scale.py``, ``reference_dtype``).
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ import numpy as np
 import torch
 
 from ..images import ImageInput, check_image, resize_gray
-from .base import Param, Technique, as_similarity, require
+from .base import REFERENCE_DTYPES, Param, Technique, as_similarity, require
 
 SIZE = (64, 32)  # (width, height)
 PATCH = 8
@@ -78,18 +80,22 @@ class SAD(Technique):
     """SeqSLAM's front end: 64x32 grayscale, 8x8 patch normalisation, minus the mean absolute difference."""
 
     name = "sad"
-    params_spec = {"mode": Param("zscore", str, choices=MODES), "chunk": Param(DEFAULT_CHUNK, int, 1, 1 << 20)}
+    params_spec = {"mode": Param("zscore", str, choices=MODES), "chunk": Param(DEFAULT_CHUNK, int, 1, 1 << 20),
+                   "dtype": Param("float32", str, choices=REFERENCE_DTYPES)}
     input = ImageInput(size=SIZE)
 
-    def __init__(self, mode: str = "zscore", chunk: int = DEFAULT_CHUNK) -> None:
+    def __init__(self, mode: str = "zscore", chunk: int = DEFAULT_CHUNK, dtype: str = "float32") -> None:
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"sad: mode must be one of {MODES}, got {mode!r}")
+        if dtype not in REFERENCE_DTYPES:
+            raise ValueError(f"sad: dtype must be one of {REFERENCE_DTYPES}, got {dtype!r}")
+        self.dtype = dtype
         if int(chunk) < 1:
             raise ValueError("sad: chunk must be >= 1")
         self.mode = mode
         self.chunk = int(chunk)
-        self._refs: np.ndarray | None = None  # (N, 2048) float32
+        self._refs: np.ndarray | None = None  # (N, 2048) float32 or float16
 
     def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(Q, 2048) float32 patch-normalised 64x32 thumbnails."""
@@ -99,7 +105,7 @@ class SAD(Technique):
         return patch_normalise(thumbs, PATCH, self.mode).reshape(len(images), DIM)
 
     def _fit(self, references: list[np.ndarray], progress) -> None:
-        self._refs = self.encode_batch(references)
+        self._refs = self.encode_batch(references).astype(self.dtype)
         if progress is not None:
             progress(1.0, f"{len(references)}/{len(references)} references")
 
@@ -113,7 +119,7 @@ class SAD(Technique):
         out = np.empty((q.shape[0], refs.shape[0]), dtype=np.float32)
         with torch.inference_mode():
             for r0 in range(0, refs.shape[0], self.chunk):
-                block = torch.from_numpy(refs[r0:r0 + self.chunk])
+                block = torch.from_numpy(refs[r0:r0 + self.chunk]).to(torch.float32)  # float16: widened per chunk
                 out[:, r0:r0 + self.chunk] = torch.cdist(q, block, p=1).numpy()
         out *= np.float32(-1.0 / DIM)
         return as_similarity(out)
@@ -124,11 +130,11 @@ class SAD(Technique):
         return self._refs
 
     def params(self) -> dict[str, Any]:
-        return {"mode": self.mode, "chunk": self.chunk}
+        return {"mode": self.mode, "chunk": self.chunk, "dtype": self.dtype}
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"thumbnails": self._fitted_refs()}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
         # a writable copy: safetensors hands out read-only buffers, which torch.from_numpy warns about
-        self._refs = np.array(require(arrays, "thumbnails", (n_places, DIM), np.float32))
+        self._refs = np.array(require(arrays, "thumbnails", (n_places, DIM), self.dtype))
