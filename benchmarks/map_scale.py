@@ -2,13 +2,14 @@
 
     nice -n 10 python benchmarks/map_scale.py [--sizes 1000 10000 100000] [--hog-max 10000]
 
-Large maps from the real frames: the 2 000 Nordland summer frames (64x32) are places 0..1999; place
-i >= 2000 is an augmented copy of summer frame ``i % 2000`` (copy ``i // 2000``), drawn from a
-generator seeded by i: a horizontal flip with probability 1/2, a random crop keeping 80..95% of each
+Large maps from the real frames: the 2 000 Nordland summer frames (64x32) are places 0..1999 of the
+map, the validation block first (map place i < 1000 is summer frame 1000 + i, map places 1000..1999
+are frames 0..999); map place i >= 2000 is an augmented copy of the frame of map place ``i % 2000``
+(copy ``i // 2000``), drawn from a generator seeded by i: a horizontal flip with probability 1/2, a random crop keeping 80..95% of each
 side resized back to 64x32, a brightness gain in [0.8, 1.2] and Gaussian noise (sigma 6 grey levels).
 Frames are grayscale (every technique here reads grayscale). Queries are the real winter frames of
-places 1000..1999; a query of place p counts as correct when its match is a copy of summer frame
-p - 1, p or p + 1 (the copies are a map's hardest distractors: other views of neighbouring places).
+frames 1000..1999; a query of frame p counts as correct when its match is summer frame p - 1, p or
+p + 1 or a copy of one (the copies are a map's hardest distractors: other views of neighbouring places).
 
 Per technique and N: ``resident_bytes`` (the technique's own count) and the process's resident-set
 growth while it is built; match time per query (median over queries, one thread, the encoding
@@ -83,14 +84,20 @@ def augment(frame: np.ndarray, i: int) -> np.ndarray:
     return np.clip(im, 0, 255).astype(np.uint8)
 
 
+def frame_of(place: np.ndarray) -> np.ndarray:
+    """The summer frame map place ``place`` shows (itself or a copy of it)."""
+    return (np.asarray(place) % 2000 + 1000) % 2000
+
+
 def build_references(summer: list[np.ndarray], n: int) -> list[np.ndarray]:
-    return [summer[i] if i < len(summer) else augment(summer[i % len(summer)], i) for i in range(n)]
+    frames = frame_of(np.arange(n))
+    return [summer[f] if i < 2000 else augment(summer[f], i) for i, f in enumerate(frames)]
 
 
 def correct(matches: np.ndarray) -> np.ndarray:
-    """Query j is place 1000 + j; a match is right when it is a copy of a summer frame within 1."""
-    place = np.arange(QUERIES.start, QUERIES.stop)[: len(matches)]
-    return np.abs(matches % 2000 - place) <= 1
+    """Query j is winter frame 1000 + j; a match is right when it shows a summer frame within 1."""
+    frame = np.arange(QUERIES.start, QUERIES.stop)[: len(matches)]
+    return np.abs(frame_of(matches) - frame) <= 1
 
 
 def time_match(tech, encoded: np.ndarray) -> float:

@@ -27,7 +27,9 @@ class VersionOut(BaseModel):
     version: int
     status: str = Field(description="created | training | ready | failed")
     n_places: int
-    techniques: dict[str, dict[str, Any]] = Field(description="technique -> {fit_seconds, bytes, params}")
+    techniques: dict[str, dict[str, Any]] = Field(
+        description="technique -> {fit_seconds, bytes, resident_bytes, params}; resident_bytes: what the "
+                    "loaded technique holds in memory (null for versions trained before it was recorded)")
     created_at: str
     ready_at: str | None
     error: str | None
@@ -37,7 +39,8 @@ class VersionOut(BaseModel):
     def of(cls, info: VersionInfo) -> VersionOut:
         return cls(
             map=info.map, version=info.version, status=info.status, n_places=info.n_places,
-            techniques={name: {"fit_seconds": r.fit_seconds, "bytes": r.bytes, "params": dict(r.params)}
+            techniques={name: {"fit_seconds": r.fit_seconds, "bytes": r.bytes, "resident_bytes": r.resident_bytes,
+                               "params": dict(r.params)}
                         for name, r in info.techniques.items()},
             created_at=info.created_at, ready_at=info.ready_at, error=info.error, description=info.description,
         )

@@ -137,6 +137,7 @@ class TechniqueRecord:
     sha256: str  # of artifacts/<technique>.safetensors
     bytes: int  # size of that file
     fit_seconds: float
+    resident_bytes: int | None = None  # what the loaded technique holds in memory (Technique.resident_bytes)
 
 
 @dataclass(frozen=True)
@@ -169,7 +170,8 @@ class VersionInfo:
             "status": self.status,
             "n_places": self.n_places,
             "techniques": {
-                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds}
+                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds,
+                       **({"resident_bytes": r.resident_bytes} if r.resident_bytes is not None else {})}
                 for name, r in self.techniques.items()
             },
             "references_sha256": self.references_sha256,
@@ -194,6 +196,7 @@ class VersionInfo:
             str(name): TechniqueRecord(
                 params=dict(r["params"]), sha256=str(r["sha256"]), bytes=int(r["bytes"]),
                 fit_seconds=float(r["fit_seconds"]),
+                resident_bytes=int(r["resident_bytes"]) if r.get("resident_bytes") is not None else None,
             )
             for name, r in dict(data.get("techniques") or {}).items()
         }
@@ -392,7 +395,8 @@ class ModelsStore:
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
-                params=tech.params(), sha256=saved["sha256"], bytes=saved["bytes"], fit_seconds=round(fit_seconds, 3)
+                params=tech.params(), sha256=saved["sha256"], bytes=saved["bytes"], fit_seconds=round(fit_seconds, 3),
+                resident_bytes=tech.resident_bytes(),
             )
             start += share
             report(start, stage, f"{name} fitted in {fit_seconds:.1f} s ({saved['bytes']} bytes)")

@@ -191,6 +191,10 @@ class FaissHNSW:
         d, i = self.index.search(np.ascontiguousarray(queries, dtype=np.uint8), k)
         return d.astype(np.int32), i.astype(np.int64)
 
+    def add(self, codes: np.ndarray) -> None:
+        """Append codes (places n, n + 1, ...) to the graph."""
+        self.index.add(np.ascontiguousarray(codes, dtype=np.uint8))
+
     def codes_view(self) -> np.ndarray:
         """(N, bytes) uint8 view of the codes inside the index's storage (no copy; lives as long as
         the index)."""

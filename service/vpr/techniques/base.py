@@ -106,6 +106,8 @@ class Technique(abc.ABC):
     fit_weight: ClassVar[float] = 1.0
     #: needs a file the user supplies (a CNN's weights): cannot be trained from a map upload alone
     needs_user_file: ClassVar[bool] = False
+    #: its map is one descriptor per place, so places can be appended without refitting (:meth:`extend`)
+    appendable: ClassVar[bool] = False
     #: the image the technique reads (instances whose parameters change it override input_spec)
     input: ClassVar[ImageInput] = ImageInput()
 
@@ -153,6 +155,24 @@ class Technique(abc.ABC):
 
     @abc.abstractmethod
     def _fit(self, references: list[np.ndarray], progress) -> None: ...
+
+    def extend(self, references: Sequence[np.ndarray], progress=None) -> "Technique":
+        """Append places to a fitted map, in place: the new references become places
+        ``n_places .. n_places + len(references) - 1``; returns self. Only techniques whose map is one
+        descriptor per place (:attr:`appendable`) can; the result equals fitting on all references
+        at once. Others raise :class:`NotImplementedError` (their map must be trained again)."""
+        self.n_places  # raises NotFittedError
+        if not self.appendable:
+            raise NotImplementedError(f"{self.name} cannot append places: its map must be trained again")
+        if len(references) < 1:
+            raise ValueError(f"{self.name}: nothing to append")
+        refs = [check_image(im, f"reference {self.n_places + i}") for i, im in enumerate(references)]
+        self._extend(refs, progress)
+        self._n_places = self.n_places + len(refs)
+        return self
+
+    def _extend(self, references: list[np.ndarray], progress) -> None:
+        raise NotImplementedError
 
     @property
     def n_places(self) -> int:

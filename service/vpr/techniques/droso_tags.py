@@ -50,6 +50,7 @@ class DrosoTags(Technique):
     """Untrained DrosoNet tags of 41 regions x Z projections, packed bits, Hamming similarity."""
 
     name = "droso_tags"
+    appendable = True
     seeded = True
     fit_weight = 0.5  # one GEMM per region per place, no training
     input = ImageInput(size=(4 * DROSO_SIZE[0], 4 * DROSO_SIZE[1]))  # RegionDrosoNet's mosaic
@@ -147,6 +148,19 @@ class DrosoTags(Technique):
                 progress(done / len(references), f"{done}/{len(references)} references")
         self._install(np.concatenate(chunks))
 
+    def _extend(self, references: list[np.ndarray], progress) -> None:
+        """New places' tags appended. Centring keeps the base map's mean (the tags of the old places
+        stay as they are; so does the equality with a fit on all references only without centring).
+        With the index, the new codes are added to its graph; crossing ``index_threshold`` builds it."""
+        new = np.concatenate([self.encode_batch(references[i:i + 256]) for i in range(0, len(references), 256)])
+        if isinstance(self._search, _search.FaissHNSW):
+            self._search.add(new)
+            self._codes = self._search.codes_view()  # the storage may have moved
+        else:
+            self._install(np.concatenate([self._codes, new]))
+        if progress is not None:
+            progress(1.0, f"{len(references)}/{len(references)} references appended")
+
     def _mean_input(self, references: list[np.ndarray]) -> np.ndarray:
         total = np.zeros((self.layout.n_regions, 2048), np.float64)
         for i in range(0, len(references), 256):
@@ -228,12 +242,13 @@ class DrosoTags(Technique):
 
     def resident_bytes(self) -> int:
         """The codes, the index's graph when there is one, the projection indices and the dense int8
-        H the batched encoder builds on first use (41 x 2048 x Z*h bytes: 32 MB at Z = 2)."""
+        H the batched encoder builds on its first batch (41 x 2048 x Z*h bytes: 32 MB at Z = 2; counted
+        from the start, so the figure does not change as the map is used)."""
         if self._codes is None:
             self.n_places
         extra = self._search.resident_bytes() if self._search is not None else 0
         if not isinstance(self._search, _search.ExactSearch):
             extra -= self._codes.nbytes  # the index's storage is the codes (counted once)
         mu = self.ensemble.mu.nbytes if self.centering else 0
-        dense = sum(d.numel() for _, d in (self.ensemble._dense_h or {}).values())  # encoding GEMMs' H
+        dense = self.ensemble.n_nets * self.hidden * 2048  # counted whether or not it is built yet
         return int(self._codes.nbytes + extra + mu + self.ensemble.idx.nbytes + dense)

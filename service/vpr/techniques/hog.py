@@ -80,6 +80,7 @@ class HOG(Technique):
     """VPR-Bench's HOG: 512x512, cell 16, block 16 stride 8, 9 bins; cosine similarity."""
 
     name = "hog"
+    appendable = True
     params_spec = {"grayscale": Param(True, bool), "dtype": Param("float32", str, choices=REFERENCE_DTYPES)}
     # exact: VPR-Bench parity (its published AUC/EP are reproduced from full-resolution decodes)
     input = ImageInput(size=WIN_SIZE, exact=True)
@@ -127,6 +128,11 @@ class HOG(Technique):
             if progress is not None:
                 progress((i + 1) / len(references), f"{i + 1}/{len(references)} references")
         self._refs = l2_normalise(refs).astype(self.dtype)
+
+    def _extend(self, references: list[np.ndarray], progress) -> None:
+        new = HOG(self.grayscale, self.dtype)
+        new._fit(references, progress)
+        self._refs = np.concatenate([self._refs, new._refs])
 
     def match_batch(self, encoded: Any) -> np.ndarray:
         """(Q, N) cosine similarities: one matrix product of normalised descriptors (with float16

@@ -80,6 +80,7 @@ class SAD(Technique):
     """SeqSLAM's front end: 64x32 grayscale, 8x8 patch normalisation, minus the mean absolute difference."""
 
     name = "sad"
+    appendable = True
     params_spec = {"mode": Param("zscore", str, choices=MODES), "chunk": Param(DEFAULT_CHUNK, int, 1, 1 << 20),
                    "dtype": Param("float32", str, choices=REFERENCE_DTYPES)}
     input = ImageInput(size=SIZE)
@@ -108,6 +109,11 @@ class SAD(Technique):
         self._refs = self.encode_batch(references).astype(self.dtype)
         if progress is not None:
             progress(1.0, f"{len(references)}/{len(references)} references")
+
+    def _extend(self, references: list[np.ndarray], progress) -> None:
+        self._refs = np.concatenate([self._fitted_refs(), self.encode_batch(references).astype(self.dtype)])
+        if progress is not None:
+            progress(1.0, f"{len(references)}/{len(references)} references appended")
 
     def match_batch(self, encoded: Any) -> np.ndarray:
         """(Q, N) similarities ``-mean|q - r|``: ``torch.cdist(p=1)`` over chunks of references."""
