@@ -1,6 +1,6 @@
 """Maps of 1 000, 10 000 and 100 000 places: memory, match time per query, build time, sequence overhead.
 
-    nice -n 10 python benchmarks/map_scale.py [--sizes 1000 10000 100000] [--hog-max 10000]
+    nice -n 10 python benchmarks/map_scale.py [--sizes 1000 10000 100000] [--hog-max 10000] [--no-dtype]
 
 Large maps from the real frames: the 2 000 Nordland summer frames (64x32) are places 0..1999 of the
 map, the validation block first (map place i < 1000 is summer frame 1000 + i, map places 1000..1999
@@ -132,8 +132,8 @@ def build(name: str, refs, **params):
 
 def batched_r1(tech, encoded: np.ndarray) -> float:
     """R@1 (copies counted as their place) of every validation query, scored in blocks."""
-    hits = [correct(tech.match_batch(encoded[i:i + 100]).argmax(axis=1)) for i in range(0, len(encoded), 100)]
-    return float(np.concatenate(hits).mean())
+    matches = [tech.match_batch(encoded[i:i + 100]).argmax(axis=1) for i in range(0, len(encoded), 100)]
+    return float(correct(np.concatenate(matches)).mean())
 
 
 def sequence_overhead(sim: np.ndarray) -> float:
@@ -235,6 +235,7 @@ def main() -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--hog-max", type=int, default=10000)
     ap.add_argument("--out", type=Path, default=RESULTS / "map_scale.json")
+    ap.add_argument("--no-dtype", action="store_true", help="skip the float32/float16 accuracy comparison")
     args = ap.parse_args()
     if not (DATA / "nordland").is_dir():
         print(f"skipped: {DATA / 'nordland'} not found", file=sys.stderr)
@@ -245,7 +246,7 @@ def main() -> int:
     _, winter = load_traversal(DATA / "nordland" / "winter")
     summer, winter = [to_gray(im) for im in summer], [to_gray(im) for im in winter]
     doc = {"load_avg_1m_start": os.getloadavg()[0], "threads": 1, "queries": "nordland winter 1000..1999",
-           "reference_dtype": reference_dtype(summer, winter), "sizes": {}}
+           "reference_dtype": None if args.no_dtype else reference_dtype(summer, winter), "sizes": {}}
     winter_q = winter[QUERIES]
     for n in args.sizes:
         t0 = time.perf_counter()
@@ -267,11 +268,12 @@ def main() -> int:
                 say(f"N={n} hog float16: {rows['hog_float16']}")
                 del half
             else:
-                base = doc["sizes"][str(args.hog_max)][f"hog_{dtype}"]
+                base = doc["sizes"].get(str(args.hog_max), {}).get(f"hog_{dtype}")
                 rows[f"hog_{dtype}"] = {
                     "resident_bytes": n * DESCRIPTOR_SIZE * np.dtype(dtype).itemsize,
-                    "match_ms": base["match_ms"] * n / args.hog_max,
-                    "note": f"not built: memory computed, match time extrapolated linearly from N={args.hog_max}"}
+                    "match_ms": base["match_ms"] * n / args.hog_max if base else None,
+                    "note": f"not built: memory computed" + (f", match time extrapolated linearly from "
+                                                             f"N={args.hog_max}" if base else "")}
         rows["region_drosonet"] = region_drosonet_row(winter_q, n)
         rows["load_avg_1m"] = os.getloadavg()[0]
         doc["sizes"][str(n)] = rows

@@ -447,6 +447,22 @@ def cmd_map_train(args) -> int:
     return 0
 
 
+def cmd_map_extend(args) -> int:
+    settings = _settings(args)
+    if settings.http:
+        raise CLIError("map extend runs on the models store directly (not yet over HTTP): drop --http")
+    from .store import ModelsStore
+
+    say = Reporter(args.quiet)
+    t0 = time.perf_counter()
+    info = ModelsStore(settings.data_dir).extend_version(
+        args.name, _read_upload(args.reference), base_version=args.base_version,
+        progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
+    print(f"map {info.map} version {info.version}: {info.status}, {info.n_places} places "
+          f"({info.description}) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_worker(args) -> int:
     """Run the job executor on its own (another machine sharing the database and models store)."""
     import logging
@@ -716,6 +732,14 @@ def build_parser() -> argparse.ArgumentParser:
     server_flags(mt, ports=False)
     client_flags(mt)
     mt.set_defaults(func=cmd_map_train)
+
+    me = maps.add_parser("extend", help="a new version: the newest ready version's places plus new ones")
+    me.add_argument("name")
+    me.add_argument("--reference", required=True, help="folder of the new places' images (route order = filename order)")
+    me.add_argument("--base-version", type=_positive_int, help="default: the newest ready version")
+    server_flags(me, ports=False)
+    client_flags(me)
+    me.set_defaults(func=cmd_map_extend)
 
     wk = sub.add_parser("worker", help="run training and evaluation jobs from the shared database (no serving)")
     server_flags(wk, ports=False)

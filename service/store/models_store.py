@@ -371,6 +371,54 @@ class ModelsStore:
         finally:
             os.close(lock_fd)
 
+    def extend_version(
+        self,
+        map_name: str,
+        images: Sequence[tuple[str, bytes]],
+        base_version: int | None = None,
+        place_names: Sequence[str] | None = None,
+        progress: ProgressCallback | None = None,
+    ) -> VersionInfo:
+        """A new, ready version of ``map_name``: the places of ``base_version`` (default: the newest
+        ready one) followed by ``images`` (``(filename, bytes)`` in route order; place names default
+        to the file names and continue the base's list). Every technique of the base is carried over
+        with the base's parameters: one whose map is a descriptor per place (``appendable``) loads
+        the base's model and appends the new places' descriptors, equal to fitting on all places;
+        any other (RegionDrosoNet's output layer has one row per place) is fitted again on all of
+        them. The base version is not touched; serving swaps to the new one as to any new version."""
+        if base_version is None:
+            ready = [v for v in self.versions(map_name) if v.ready]
+            if not ready:
+                raise VersionNotReady(f"map '{map_name}' has no ready version to extend")
+            base = ready[-1]
+        else:
+            base = self.version_info(map_name, base_version)
+            if not base.ready:
+                raise VersionNotReady(f"map '{map_name}' v{base.version} is {base.status}, not ready: cannot extend it")
+        if isinstance(images, (str, bytes)) or not isinstance(images, Sequence) or len(images) < 1:
+            raise InvalidUpload("extending a map needs at least one new reference image")
+        new_names = [_check_upload_item(i, item)[0] for i, item in enumerate(images)] if place_names is None \
+            else list(place_names)
+        old = [(p.name, p.read_bytes()) for p in self.reference_paths(map_name, base.version)]
+        created = self.create_version(
+            map_name, old + list(images), place_names=self.place_names(map_name, base.version) + new_names,
+            description=f"v{base.version} + {len(images)} places",
+        )
+        n_base = base.n_places
+
+        def fit(tech: Technique, references: Sequence[np.ndarray], prog: Callable[[float, str], None]) -> None:
+            if not tech.appendable:
+                tech.fit(references, progress=prog)
+                return
+            grown = self.load_artifact(map_name, base.version, tech.name).extend(references[n_base:], progress=prog)
+            tech._load_arrays(grown.arrays(), grown.n_places)
+            tech._n_places = grown.n_places
+
+        # indices_sha is re-derived from the seed (and checked when a model loads), so it is not passed
+        params = {name: {k: v for k, v in r.params.items() if k != "indices_sha"} for name, r in base.techniques.items()}
+        return self.train_version(map_name, created.version, techniques=tuple(base.techniques), params=params,
+                                  progress=progress, fit=fit)
+
     def _fit_all(
         self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: _ProgressReporter,
         fit: FitFunction,

@@ -1,0 +1,80 @@
+"""Growing a map: a new immutable version = a ready base version's places + new ones. Descriptor
+techniques append (the same model as training on everything at once), RegionDrosoNet trains again;
+the base version is untouched. Through the store and through `vprloc map extend`."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.store import InvalidUpload, MapRegistry, ModelsStore, VersionNotReady
+from service.vpr.datasets import synthetic_route, write_traversal
+from tests.cli.test_cli_e2e import run
+from tests.store.test_store import _encode
+
+FAST_DROSO = {"epochs": 3, "lr": 1e-2}
+
+
+@pytest.fixture(scope="module")
+def route():
+    return synthetic_route(14, seed=3)
+
+
+def test_extend_appends_places_and_equals_a_build_on_all(route, tmp_path):
+    refs, queries = route
+    upload = _encode(refs)
+    store = ModelsStore(tmp_path / "store")
+    techniques = ("droso_tags", "sad", "region_drosonet")
+    params = {"region_drosonet": FAST_DROSO, "sad": {"dtype": "float16"}}
+    base = store.create_version("street", upload[:8]).version
+    store.train_version("street", base, techniques=techniques, params=params)
+    before = {p.name: p.read_bytes() for p in (store.root / "maps" / "street" / f"v{base}" / "artifacts").iterdir()}
+
+    reports = []
+    info = store.extend_version("street", upload[8:], progress=lambda f, s, m: reports.append((f, s)))
+    assert info.status == "ready" and info.n_places == 14 and info.version == base + 1
+    assert store.place_names("street", info.version) == [name for name, _ in upload]
+    assert f"v{base} + 6 places" == info.description
+    assert {s for _, s in reports} >= {"fit:droso_tags", "fit:sad", "fit:region_drosonet", "ready"}
+    assert info.techniques["sad"].params["dtype"] == "float16"
+    # the base version is untouched and still loads
+    after = {p.name: p.read_bytes() for p in (store.root / "maps" / "street" / f"v{base}" / "artifacts").iterdir()}
+    assert after == before and MapRegistry(store).get("street", base).n_places == 8
+
+    full = store.create_version("street", upload).version
+    store.train_version("street", full, techniques=techniques, params=params)
+    grown, whole = MapRegistry(store).get("street", info.version), MapRegistry(store).get("street", full)
+    for name in ("droso_tags", "sad"):  # appended: identical to a build on all 14
+        for key, arr in whole.techniques[name].arrays().items():
+            assert np.array_equal(grown.techniques[name].arrays()[key], arr), (name, key)
+    assert grown.techniques["region_drosonet"].n_places == 14  # trained again on all places
+    s = grown.techniques["droso_tags"].score_batch(refs)
+    assert np.array_equal(s.argmax(axis=1), np.arange(14))
+
+
+def test_extend_refuses_a_map_without_a_ready_version_and_an_empty_upload(route, tmp_path):
+    refs, _ = route
+    store = ModelsStore(tmp_path / "store")
+    store.create_version("street", _encode(refs[:5]))
+    with pytest.raises(VersionNotReady, match="no ready version"):
+        store.extend_version("street", _encode(refs[5:]))
+    with pytest.raises(VersionNotReady, match="not ready"):
+        store.extend_version("street", _encode(refs[5:]), base_version=1)
+    store.train_version("street", 1, techniques=("sad",))
+    with pytest.raises(InvalidUpload, match="at least one new reference image"):
+        store.extend_version("street", [])
+    with pytest.raises(InvalidUpload):
+        store.extend_version("street", [("bad.png", b"not an image")])
+    assert [v.version for v in store.versions("street")] == [1]
+
+
+def test_vprloc_map_extend(route, tmp_path):
+    refs, _ = route
+    data = tmp_path / "data"
+    write_traversal(tmp_path / "base", refs[:8])
+    write_traversal(tmp_path / "more", refs[8:], prefix="more-")
+    run("map", "create", "street", "--reference", tmp_path / "base", "--data-dir", data)
+    run("map", "train", "street", "--techniques", "droso_tags,sad", "--data-dir", data, "--quiet")
+    out = run("map", "extend", "street", "--reference", tmp_path / "more", "--data-dir", data, "--quiet").stdout
+    assert "version 2: ready, 14 places (v1 + 6 places)" in out
+    bad = run("map", "extend", "nowhere", "--reference", tmp_path / "more", "--data-dir", data, check=False)
+    assert bad.returncode != 0 and "nowhere" in bad.stderr
