@@ -272,7 +272,7 @@ def main() -> int:
                 rows[f"hog_{dtype}"] = {
                     "resident_bytes": n * DESCRIPTOR_SIZE * np.dtype(dtype).itemsize,
                     "match_ms": base["match_ms"] * n / args.hog_max if base else None,
-                    "note": f"not built: memory computed" + (f", match time extrapolated linearly from "
+                    "note": "not built: memory computed" + (f", match time extrapolated linearly from "
                                                              f"N={args.hog_max}" if base else "")}
         rows["region_drosonet"] = region_drosonet_row(winter_q, n)
         rows["load_avg_1m"] = os.getloadavg()[0]
