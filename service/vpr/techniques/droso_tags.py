@@ -140,13 +140,13 @@ class DrosoTags(Technique):
         if self.centering:
             self.ensemble.mu = self._mean_input(references)
             self.ensemble._set_center()
-        chunks = []
+        codes = np.empty((len(references), _search.packed_width(self.n_bits)), np.uint8)  # filled in place
         for i in range(0, len(references), 256):
-            chunks.append(self.encode_batch(references[i:i + 256]))
+            codes[i:i + 256] = self.encode_batch(references[i:i + 256])
             if progress is not None:
                 done = min(i + 256, len(references))
                 progress(done / len(references), f"{done}/{len(references)} references")
-        self._install(np.concatenate(chunks))
+        self._install(codes)
 
     def _extend(self, references: list[np.ndarray], progress) -> None:
         """New places' tags appended. Centring keeps the base map's mean (the tags of the old places
