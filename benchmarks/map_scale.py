@@ -5,11 +5,12 @@
 Large maps from the real frames: the 2 000 Nordland summer frames (64x32) are places 0..1999 of the
 map, the validation block first (map place i < 1000 is summer frame 1000 + i, map places 1000..1999
 are frames 0..999); map place i >= 2000 is an augmented copy of the frame of map place ``i % 2000``
-(copy ``i // 2000``), drawn from a generator seeded by i: a horizontal flip with probability 1/2, a random crop keeping 80..95% of each
-side resized back to 64x32, a brightness gain in [0.8, 1.2] and Gaussian noise (sigma 6 grey levels).
-Frames are grayscale (every technique here reads grayscale). Queries are the real winter frames of
-frames 1000..1999; a query of frame p counts as correct when its match is summer frame p - 1, p or
-p + 1 or a copy of one (the copies are a map's hardest distractors: other views of neighbouring places).
+(copy ``i // 2000``), drawn from a generator seeded by i: a horizontal flip with probability 1/2, a
+random crop keeping 80..95% of each side resized back to 64x32, a brightness gain in [0.8, 1.2] and
+Gaussian noise (sigma 6 grey levels). Frames are grayscale (every technique here reads grayscale).
+Queries are the real winter frames 1000..1999; a query of frame p counts as correct when its match
+is summer frame p - 1, p or p + 1 or a copy of one (the copies are a map's hardest distractors:
+other views of neighbouring places).
 
 Per technique and N: ``resident_bytes`` (the technique's own count) and the process's resident-set
 growth while it is built; match time per query (median over queries, one thread, the encoding

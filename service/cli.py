@@ -735,7 +735,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     me = maps.add_parser("extend", help="a new version: the newest ready version's places plus new ones")
     me.add_argument("name")
-    me.add_argument("--reference", required=True, help="folder of the new places' images (route order = filename order)")
+    me.add_argument("--reference", required=True,
+                    help="folder of the new places' images (route order = filename order)")
     me.add_argument("--base-version", type=_positive_int, help="default: the newest ready version")
     server_flags(me, ports=False)
     client_flags(me)

@@ -206,7 +206,8 @@ class FaissHNSW:
     def resident_bytes(self) -> int:
         # its storage (a flat copy of the codes) plus the graph: one int32 neighbour id per link
         hnsw = self.index.hnsw
-        return self.n * self.index.code_size + 4 * hnsw.neighbors.size() + 8 * hnsw.offsets.size() + 4 * hnsw.levels.size()
+        graph = 4 * hnsw.neighbors.size() + 8 * hnsw.offsets.size() + 4 * hnsw.levels.size()
+        return self.n * self.index.code_size + graph
 
 
 def make_search(kind: str, codes: np.ndarray, **options) -> BinarySearch:

@@ -36,7 +36,7 @@ from .. import _kernels
 from .. import search as _search
 from ..drosonet import DrosoEnsemble, indices_digest
 from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout
-from .base import SEED, Param, Technique, as_similarity, require
+from .base import SEED, NotFittedError, Param, Technique, as_similarity, require
 from .droso import _check_grids
 
 SEARCH_MODES = ("auto", "exact", "hnsw")
@@ -91,7 +91,7 @@ class DrosoTags(Technique):
             if int(value) < low:
                 raise ValueError(f"droso_tags: {key} must be >= {low}, got {value}")
         self.seed = int(seed)
-        self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))
+        self.layout = RegionLayout(tuple((int(g[0]), int(g[1])) for g in grids))
         self.nets_per_region = int(nets_per_region)
         self.hidden = int(hidden)
         self.centering = bool(centering)
@@ -153,11 +153,12 @@ class DrosoTags(Technique):
         stay as they are; so does the equality with a fit on all references only without centring).
         With the index, the new codes are added to its graph; crossing ``index_threshold`` builds it."""
         new = np.concatenate([self.encode_batch(references[i:i + 256]) for i in range(0, len(references), 256)])
-        if isinstance(self._search, _search.FaissHNSW):
-            self._search.add(new)
-            self._codes = self._search.codes_view()  # the storage may have moved
+        codes, search = self._map()
+        if isinstance(search, _search.FaissHNSW):
+            search.add(new)
+            self._codes = search.codes_view()  # the storage may have moved
         else:
-            self._install(np.concatenate([self._codes, new]))
+            self._install(np.concatenate([codes, new]))
         if progress is not None:
             progress(1.0, f"{len(references)}/{len(references)} references appended")
 
@@ -181,30 +182,35 @@ class DrosoTags(Technique):
             self._search = _search.ExactSearch(self._codes)
 
     # -- matching ------------------------------------------------------------------------------
+    def _map(self) -> tuple[np.ndarray, _search.BinarySearch]:
+        """The fitted codes and their search; NotFittedError before fitting or loading."""
+        if self._codes is None or self._search is None:
+            raise NotFittedError(f"{self.name} is not fitted")
+        return self._codes, self._search
+
     def _check(self, encoded: Any) -> np.ndarray:
-        if self._codes is None:
-            self.n_places  # raises NotFittedError
         q = np.asarray(encoded)
-        width = self._codes.shape[1]
+        width = self._map()[0].shape[1]
         if q.ndim != 2 or q.shape[1] != width or q.dtype != np.uint8:
             raise ValueError(f"droso_tags: encoded queries must be (Q, {width}) uint8, got {q.shape} {q.dtype}")
         return q
 
     def distances(self, encoded: Any) -> np.ndarray:
         """(Q, N) int32 Hamming distances to every place, exact (whatever the search mode)."""
-        return _search.hamming(self._check(encoded), self._codes)
+        return _search.hamming(self._check(encoded), self._map()[0])
 
     def search(self, encoded: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k most similar places per query: ((Q, k) float32 agreeing bits, (Q, k) int64 places),
         best first, through the map's search (exact, or the index)."""
-        dist, idx = self._search.search(self._check(encoded), k)
+        dist, idx = self._map()[1].search(self._check(encoded), k)
         return (self.n_bits - dist).astype(np.float32), idx
 
     def match_batch(self, encoded: Any) -> np.ndarray:
         """(Q, N) agreeing bits; with the index, exact on its candidates and their minimum elsewhere."""
         q = self._check(encoded)
-        if isinstance(self._search, _search.ExactSearch):
-            return as_similarity(self.n_bits - _search.hamming(q, self._codes))
+        codes, search = self._map()
+        if isinstance(search, _search.ExactSearch):
+            return as_similarity(self.n_bits - _search.hamming(q, codes))
         sims, idx = self.search(q, self.candidates)
         valid = idx >= 0  # faiss pads with -1 when it finds fewer than k
         out = np.empty((len(q), self.n_places), np.float32)
@@ -224,9 +230,7 @@ class DrosoTags(Technique):
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        if self._codes is None:
-            self.n_places
-        out = {"codes": self._codes}
+        out = {"codes": self._map()[0]}
         if self.centering:
             out["mu"] = self.ensemble.mu
         return out
@@ -244,11 +248,10 @@ class DrosoTags(Technique):
         """The codes, the index's graph when there is one, the projection indices and the dense int8
         H the batched encoder builds on its first batch (41 x 2048 x Z*h bytes: 32 MB at Z = 2; counted
         from the start, so the figure does not change as the map is used)."""
-        if self._codes is None:
-            self.n_places
-        extra = self._search.resident_bytes() if self._search is not None else 0
-        if not isinstance(self._search, _search.ExactSearch):
-            extra -= self._codes.nbytes  # the index's storage is the codes (counted once)
+        codes, search = self._map()
+        extra = search.resident_bytes()
+        if not isinstance(search, _search.ExactSearch):
+            extra -= codes.nbytes  # the index's storage is the codes (counted once)
         mu = self.ensemble.mu.nbytes if self.centering else 0
         dense = self.ensemble.n_nets * self.hidden * 2048  # counted whether or not it is built yet
-        return int(self._codes.nbytes + extra + mu + self.ensemble.idx.nbytes + dense)
+        return int(codes.nbytes + extra + mu + self.ensemble.idx.nbytes + dense)
