@@ -174,12 +174,32 @@ class FaissHNSW:
 
     kind = "hnsw"
 
-    def __init__(self, codes: np.ndarray, m: int = 16, ef_construction: int = 40, ef_search: int = 64) -> None:
-        codes = np.ascontiguousarray(codes, dtype=np.uint8)
+    def __init__(self, codes: np.ndarray | None, m: int = 16, ef_construction: int = 40, ef_search: int = 64,
+                 index=None) -> None:
         self.m, self.ef_search = int(m), int(ef_search)
+        if index is not None:  # a deserialised index (see from_bytes)
+            self.index = index
+            return
+        codes = np.ascontiguousarray(codes, dtype=np.uint8)
         self.index = _faiss().IndexBinaryHNSW(codes.shape[1] * 8, self.m)
         self.index.hnsw.efConstruction = int(ef_construction)
         self.index.add(codes)
+
+    def to_bytes(self) -> np.ndarray:
+        """faiss's serialisation of the whole index (graph and codes) as a uint8 array."""
+        return _faiss().serialize_index_binary(self.index)
+
+    @classmethod
+    def from_bytes(cls, blob: np.ndarray, ef_search: int = 64) -> "FaissHNSW":
+        """The index :meth:`to_bytes` wrote; ValueError when the bytes are not a binary HNSW index."""
+        faiss = _faiss()
+        try:
+            index = faiss.deserialize_index_binary(np.ascontiguousarray(blob, dtype=np.uint8))
+        except RuntimeError as exc:
+            raise ValueError(f"not a faiss binary index ({str(exc).splitlines()[0]})") from None
+        if not isinstance(index, faiss.IndexBinaryHNSW):
+            raise ValueError(f"expected a faiss IndexBinaryHNSW, got {type(index).__name__}")
+        return cls(None, m=index.hnsw.nb_neighbors(1), ef_search=ef_search, index=index)
 
     @property
     def n(self) -> int:

@@ -134,3 +134,20 @@ def test_on_a_real_nordland_block_the_tags_beat_sad():
     tags = evaluate_similarity(make_technique("droso_tags").fit(refs).score_batch(queries), gt)
     sad = evaluate_similarity(make_technique("sad").fit(refs).score_batch(queries), gt)
     assert tags["recall_at_1"] > sad["recall_at_1"] + 0.05
+
+
+def test_the_index_is_stored_with_the_map_and_read_back_not_rebuilt(images, tmp_path):  # noqa: F811
+    tech = make_technique("droso_tags", search="hnsw").fit(images)
+    manifest = save_technique(tech, tmp_path / "model")
+    assert set(manifest["arrays"]) == {"codes", "hnsw"} and tech.nbytes() == sum(
+        a.nbytes for a in tech.arrays().values())
+    loaded = load_technique(tmp_path / "model")
+    assert loaded._search.kind == "hnsw" and loaded._search.n == len(images)
+    assert np.array_equal(loaded.score_batch(images), tech.score_batch(images))
+    # an index that does not hold the model's codes is refused
+    other = make_technique("droso_tags", search="hnsw").fit(perturbed(images))
+    arrays = {**tech.arrays(), "hnsw": other.arrays()["hnsw"]}
+    with pytest.raises(ValueError, match="does not index the model's codes"):
+        type(tech).from_state(tech.params(), arrays, len(images))
+    with pytest.raises(ValueError, match="not a faiss binary index"):
+        type(tech).from_state(tech.params(), {**tech.arrays(), "hnsw": np.zeros(64, np.uint8)}, len(images))

@@ -19,9 +19,8 @@ Search (:mod:`service.vpr.search`): exact popcount over every place by default; 
 ``"auto"`` on a map of at least ``index_threshold`` places, builds faiss's ``IndexBinaryHNSW``. With
 the index, a query's similarity vector holds the true agreement of the ``candidates`` places the
 index returns and, for every other place, the smallest of those (a place outside the candidates is,
-were the index exact, no closer than any candidate). The index is rebuilt from the codes when a map
-is loaded (its build time is in ``benchmarks/map_scale.py``) and takes over the codes' storage, so
-they are held once.
+were the index exact, no closer than any candidate). The index is stored with the map (faiss's serialisation, array ``hnsw``) and read back on load, or built when
+absent; it takes over the codes' storage, so they are held once in memory.
 
 Centring (optional, as the family's ``centering``): ``F = (x - mu) H`` with ``mu`` the mean reference
 input per region, a statistic of the map rather than training; stored as ``mu`` float16.
@@ -114,6 +113,7 @@ class DrosoTags(Technique):
         self.n_bits = self.ensemble.n_nets * self.hidden
         self._codes: np.ndarray | None = None  # (N, packed_width(n_bits)) uint8
         self._search: _search.BinarySearch | None = None
+        self._stored_bytes: int | None = None  # size of arrays(), cached (serialising an index is not free)
 
     # -- encoding ------------------------------------------------------------------------------
     def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
@@ -157,6 +157,7 @@ class DrosoTags(Technique):
         if isinstance(search, _search.FaissHNSW):
             search.add(new)
             self._codes = search.codes_view()  # the storage may have moved
+            self._stored_bytes = None
         else:
             self._install(np.concatenate([codes, new]))
         if progress is not None:
@@ -173,6 +174,7 @@ class DrosoTags(Technique):
         return self.search_mode == "hnsw" or (self.search_mode == "auto" and n_places >= self.index_threshold)
 
     def _install(self, codes: np.ndarray) -> None:
+        self._stored_bytes = None
         if self.uses_index(len(codes)):
             index = _search.FaissHNSW(codes, m=self.hnsw_m, ef_search=self.ef_search)
             self._search = index
@@ -230,7 +232,14 @@ class DrosoTags(Technique):
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {"codes": self._map()[0]}
+        """``codes`` (N, bytes) uint8; with the index, also ``hnsw``, faiss's serialisation of it
+        (it holds the codes again: the file is about twice the codes, the memory is not), so a load
+        does not rebuild the graph (187 s at 100 000 places on one core)."""
+        codes, search = self._map()
+        out = {"codes": codes}
+        if isinstance(search, _search.FaissHNSW):
+            out["hnsw"] = search.to_bytes()
+            self._stored_bytes = codes.nbytes + out["hnsw"].nbytes
         if self.centering:
             out["mu"] = self.ensemble.mu
         return out
@@ -242,7 +251,20 @@ class DrosoTags(Technique):
             self.ensemble.mu = np.ascontiguousarray(
                 require(arrays, "mu", (self.layout.n_regions, 2048), np.float16))
             self.ensemble._set_center()
-        self._install(np.array(codes))  # a writable copy (safetensors hands out read-only buffers)
+        blob = arrays.get("hnsw")
+        if blob is not None and self.uses_index(n_places):
+            index = _search.FaissHNSW.from_bytes(blob, ef_search=self.ef_search)
+            view = index.codes_view() if index.n == n_places and index.index.code_size == width else None
+            if view is None or not np.array_equal(view, codes):
+                raise ValueError("array 'hnsw' does not index the model's codes")
+            self._search, self._codes = index, view  # the index's storage: the codes are held once
+        else:
+            self._install(np.array(codes))  # a writable copy (safetensors hands out read-only buffers)
+
+    def nbytes(self) -> int:
+        if self._stored_bytes is None:
+            self._stored_bytes = int(sum(a.nbytes for a in self.arrays().values()))
+        return self._stored_bytes
 
     def resident_bytes(self) -> int:
         """The codes, the index's graph when there is one, the projection indices and the dense int8
