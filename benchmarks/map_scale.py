@@ -1,6 +1,8 @@
 """Maps of 1 000, 10 000 and 100 000 places: memory, match time per query, build time, sequence overhead.
 
     nice -n 10 python benchmarks/map_scale.py [--sizes 1000 10000 100000] [--hog-max 10000] [--no-dtype]
+    nice -n 10 python benchmarks/map_scale.py --sizes 100000 --tags-load-only \
+        --out benchmarks/results/map_scale_load.json
 
 Large maps from the real frames: the 2 000 Nordland summer frames (64x32) are places 0..1999 of the
 map, the validation block first (map place i < 1000 is summer frame 1000 + i, map places 1000..1999
@@ -231,12 +233,43 @@ def reference_dtype(summer, winter) -> dict:
     return out
 
 
+def tags_load_row(refs, n: int) -> dict:
+    """Build an indexed tags map, save it, load it back: the load reads the stored index."""
+    import tempfile
+
+    import faiss
+
+    from service.vpr.artifacts import load_technique, save_technique
+
+    faiss.omp_set_num_threads(1)
+    t0 = time.perf_counter()
+    tech = make_technique("droso_tags", search="hnsw").fit(refs)
+    build = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="vprloc-tags-") as tmp:
+        t0 = time.perf_counter()
+        manifest = save_technique(tech, Path(tmp) / "tags")
+        save = time.perf_counter() - t0
+        del tech
+        gc.collect()
+        before = rss()
+        t0 = time.perf_counter()
+        loaded = load_technique(Path(tmp) / "tags")
+        load = time.perf_counter() - t0
+        gc.collect()
+        row = {"build_seconds": build, "save_seconds": save, "load_seconds": load, "file_bytes": manifest["bytes"],
+               "resident_bytes": loaded.resident_bytes(), "rss_growth_on_load_bytes": rss() - before}
+    say(f"N={n} droso_tags hnsw save/load: {row}")
+    return row
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--hog-max", type=int, default=10000)
     ap.add_argument("--out", type=Path, default=RESULTS / "map_scale.json")
     ap.add_argument("--no-dtype", action="store_true", help="skip the float32/float16 accuracy comparison")
+    ap.add_argument("--tags-load-only", action="store_true",
+                    help="only build, save and load an indexed droso_tags map per size (load time)")
     args = ap.parse_args()
     if not (DATA / "nordland").is_dir():
         print(f"skipped: {DATA / 'nordland'} not found", file=sys.stderr)
@@ -247,8 +280,14 @@ def main() -> int:
     _, winter = load_traversal(DATA / "nordland" / "winter")
     summer, winter = [to_gray(im) for im in summer], [to_gray(im) for im in winter]
     doc = {"load_avg_1m_start": os.getloadavg()[0], "threads": 1, "queries": "nordland winter 1000..1999",
-           "reference_dtype": None if args.no_dtype else reference_dtype(summer, winter), "sizes": {}}
+           "reference_dtype": None if args.no_dtype or args.tags_load_only else reference_dtype(summer, winter),
+           "sizes": {}}
     winter_q = winter[QUERIES]
+    if args.tags_load_only:
+        doc = {"load_avg_1m_start": os.getloadavg()[0], "threads": 1,
+               "tags_hnsw_save_load": {str(n): tags_load_row(build_references(summer, n), n) for n in args.sizes}}
+        args.out.write_text(json.dumps(doc, indent=1))
+        return 0
     for n in args.sizes:
         t0 = time.perf_counter()
         refs = build_references(summer, n)
