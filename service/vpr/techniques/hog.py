@@ -28,8 +28,10 @@ Decisions recorded here:
   ``benchmarks/baselines_nordland.py``), nearly all of it in ``HOGDescriptor.compute``.
 
 Memory: 35721 float32 values = 143 kB per place (143 MB for a 1000-place map); ``dtype="float16"``
-stores them in half the space (71 kB per place), measured on the Nordland validation block in
-``benchmarks/map_scale.py`` (``reference_dtype``).
+stores them in half the space (71 kB per place). Nordland validation block (places 1000..1999,
+winter vs summer, tolerance 1; ``benchmarks/map_scale.py``, ``reference_dtype``): R@1 0.500 either
+way, standard AUC 0.3582 (float32) against 0.3575, VPR-Bench AUC 0.7164 against 0.7150. It is not
+faster: torch's float16 product on the CPU runs at about the float32 speed here.
 """
 from __future__ import annotations
 

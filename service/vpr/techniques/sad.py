@@ -29,7 +29,8 @@ Decisions recorded here:
   queries x references x 2048 intermediate; about 1.3 ms per query at N = 1000 on one core, against
   2 ms for numpy broadcasting), over chunks of ``chunk`` references so the output block stays bounded.
 - ``dtype="float16"`` stores the thumbnails in half the space (4 kB per place); each chunk is widened
-  to float32 for ``cdist`` (measured in ``benchmarks/map_scale.py``, ``reference_dtype``).
+  to float32 for ``cdist``. Nordland validation block (``benchmarks/map_scale.py``,
+  ``reference_dtype``): R@1 0.118 either way, standard AUC 0.03441 both.
 """
 from __future__ import annotations
 
