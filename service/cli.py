@@ -449,8 +449,26 @@ def cmd_map_train(args) -> int:
 
 def cmd_map_extend(args) -> int:
     settings = _settings(args)
-    if settings.http:
-        raise CLIError("map extend runs on the models store directly (not yet over HTTP): drop --http")
+    if settings.http:  # upload the new places as a version extending the base, then train it like the base
+        with _api_client(settings) as api:
+            versions = api.get_map(args.name)["versions"]
+            ready = [v for v in versions if v["status"] == "ready"]
+            base = next((v for v in versions if v["version"] == args.base_version), None) if args.base_version \
+                else (ready[-1] if ready else None)
+            if base is None or base["status"] != "ready":
+                which = f"v{args.base_version} is not a ready version" if args.base_version else "no ready version"
+                raise CLIError(f"map {args.name}: {which} to extend")
+            created = api.create_map(args.name, _read_upload(args.reference), extends=base["version"])
+            params = {n: {k: v for k, v in t["params"].items() if k != "indices_sha"}
+                      for n, t in base["techniques"].items()}
+            job = api.train_map(args.name, created["version"], list(base["techniques"]), params)
+            print(f"map {args.name} version {created['version']}: {created['n_places']} places "
+                  f"({created['description']}); training job {job['id']} queued")
+            if args.wait:
+                job = api.wait_job(job["id"], progress=Reporter(args.quiet))
+                print(f"training job {job['id']}: {job['status']}")
+                return 0 if job["status"] == "succeeded" else 1
+        return 0
     from .store import ModelsStore
 
     say = Reporter(args.quiet)
@@ -738,6 +756,7 @@ def build_parser() -> argparse.ArgumentParser:
     me.add_argument("--reference", required=True,
                     help="folder of the new places' images (route order = filename order)")
     me.add_argument("--base-version", type=_positive_int, help="default: the newest ready version")
+    me.add_argument("--wait", action="store_true", help="with --http: wait for the training job to finish")
     server_flags(me, ports=False)
     client_flags(me)
     me.set_defaults(func=cmd_map_extend)

@@ -75,9 +75,12 @@ class ApiClient:
 
     # -- maps ----------------------------------------------------------------------------------
     def create_map(self, name: str, images: Sequence[tuple[str, bytes]], place_names: Sequence[str] | None = None,
-                   description: str = "") -> dict[str, Any]:
-        """Upload a reference traversal as a new version of map ``name``; returns the version."""
+                   description: str = "", extends: int | None = None) -> dict[str, Any]:
+        """Upload a reference traversal as a new version of map ``name`` (with ``extends``: the places
+        of that ready version followed by these); returns the version."""
         data = {"description": description}
+        if extends is not None:
+            data["extends"] = str(int(extends))
         if place_names is not None:
             data["place_names"] = json.dumps(list(place_names))
         files = {"archive": ("references.zip", zip_images(images), "application/zip")}

@@ -34,6 +34,7 @@ class VersionOut(BaseModel):
     ready_at: str | None
     error: str | None
     description: str
+    extends: int | None = Field(None, description="the version whose places this one starts with")
 
     @classmethod
     def of(cls, info: VersionInfo) -> VersionOut:
@@ -43,6 +44,7 @@ class VersionOut(BaseModel):
                                "params": dict(r.params)}
                         for name, r in info.techniques.items()},
             created_at=info.created_at, ready_at=info.ready_at, error=info.error, description=info.description,
+            extends=info.extends,
         )
 
 

@@ -41,6 +41,7 @@ class VersionInfo:
     path: Path
     trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
     description: str = ""  # free text given at creation
+    extends: int | None = None  # the version whose places this one starts with (ModelsStore.create_version)
 
     @property
     def ready(self) -> bool:
@@ -65,6 +66,7 @@ class VersionInfo:
             "error": self.error,
             "trainer": dict(self.trainer) if self.trainer is not None else None,
             "description": self.description,
+            **({"extends": self.extends} if self.extends is not None else {}),
         }
 
     @classmethod
@@ -90,6 +92,7 @@ class VersionInfo:
             techniques=techniques, references_sha256=str(data["references_sha256"]),
             created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
             path=path, trainer=data.get("trainer"), description=str(data.get("description") or ""),
+            extends=int(data["extends"]) if data.get("extends") is not None else None,
         )
 
 

@@ -138,14 +138,30 @@ class ModelsStore:
         images: Sequence[tuple[str, bytes]],
         place_names: Sequence[str] | None = None,
         description: str = "",
+        extends: int | None = None,
     ) -> VersionInfo:
         """Store a new version of ``map_name`` from ``(filename, bytes)`` pairs in route order.
 
         Every image is decoded and checked first; any problem raises :class:`InvalidUpload` naming
         the file, and nothing is stored. ``place_names`` defaults to the file names; ``description``
         is free text kept in the manifest. Returns the new version, status ``created``.
+
+        ``extends``: a ready version of the same map whose places come first (its reference files
+        and names, then ``images`` as places ``n .. n + len(images) - 1``). Training such a version
+        appends the new places to the base's models where a technique can (see :meth:`train_version`).
         """
         check_map_name(map_name, InvalidUpload)
+        if extends is not None:
+            base = self.version_info(map_name, int(extends))
+            if not base.ready:
+                raise VersionNotReady(f"map '{map_name}' v{base.version} is {base.status}, not ready: cannot extend it")
+            if isinstance(images, (str, bytes)) or not isinstance(images, Sequence) or len(images) < 1:
+                raise InvalidUpload("extending a map needs at least one new reference image")
+            new_names = [check_upload_item(i, item)[0] for i, item in enumerate(images)] \
+                if place_names is None else list(place_names)
+            images = [(p.name, p.read_bytes()) for p in self.reference_paths(map_name, base.version)] + list(images)
+            place_names = self.place_names(map_name, base.version) + new_names
+            description = description or f"v{base.version} + {len(new_names)} places"
         if not isinstance(description, str) or len(description) > MAX_DESCRIPTION:
             raise InvalidUpload(f"description must be a string of at most {MAX_DESCRIPTION} characters")
         if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
@@ -180,6 +196,7 @@ class ModelsStore:
                     map=map_name, version=version, status="created", n_places=len(files), techniques={},
                     references_sha256=digest_of_digests(digests), created_at=now(), ready_at=None,
                     error=None, path=final, description=description,
+                    extends=None if extends is None else int(extends),
                 )
                 write_file(staging / "manifest.json", manifest_bytes(info))
                 fsync_dir(staging)
@@ -246,7 +263,10 @@ class ModelsStore:
             report = ProgressReporter(progress)
             staging = vdir / f"artifacts.tmp-{os.getpid()}-{secrets.token_hex(4)}"
             try:
-                records = self._fit_all(info, unfitted, staging, report, fit or fit_here)
+                fit = fit or fit_here
+                if info.extends is not None:
+                    fit = self._extension_fit(info, fit)
+                records = self._fit_all(info, unfitted, staging, report, fit)
                 report(1.0 - COMMIT_SHARE, "commit", "publishing the model files")
                 fsync_tree(staging)
                 os.rename(staging, vdir / "artifacts")
@@ -282,45 +302,43 @@ class ModelsStore:
         progress: ProgressCallback | None = None,
     ) -> VersionInfo:
         """A new, ready version of ``map_name``: the places of ``base_version`` (default: the newest
-        ready one) followed by ``images`` (``(filename, bytes)`` in route order; place names default
-        to the file names and continue the base's list). Every technique of the base is carried over
-        with the base's parameters: one whose map is a descriptor per place (``appendable``) loads
-        the base's model and appends the new places' descriptors, equal to fitting on all places;
-        any other (RegionDrosoNet's output layer has one row per place) is fitted again on all of
-        them. The base version is not touched; serving swaps to the new one as to any new version."""
+        ready one) followed by ``images`` (place names default to the file names and continue the
+        base's list), trained with the base's techniques and parameters (:meth:`create_version` with
+        ``extends``, then :meth:`train_version`). The base version is not touched; serving swaps to
+        the new one as to any new version."""
         if base_version is None:
             ready = [v for v in self.versions(map_name) if v.ready]
             if not ready:
                 raise VersionNotReady(f"map '{map_name}' has no ready version to extend")
-            base = ready[-1]
-        else:
-            base = self.version_info(map_name, base_version)
-            if not base.ready:
-                raise VersionNotReady(f"map '{map_name}' v{base.version} is {base.status}, not ready: cannot extend it")
-        if isinstance(images, (str, bytes)) or not isinstance(images, Sequence) or len(images) < 1:
-            raise InvalidUpload("extending a map needs at least one new reference image")
-        new_names = [check_upload_item(i, item)[0] for i, item in enumerate(images)] if place_names is None \
-            else list(place_names)
-        old = [(p.name, p.read_bytes()) for p in self.reference_paths(map_name, base.version)]
-        created = self.create_version(
-            map_name, old + list(images), place_names=self.place_names(map_name, base.version) + new_names,
-            description=f"v{base.version} + {len(images)} places",
-        )
-        n_base = base.n_places
-
-        def fit(tech: Technique, references: Sequence[np.ndarray], prog) -> None:
-            if not tech.appendable:
-                tech.fit(references, progress=prog)
-                return
-            grown = self.load_artifact(map_name, base.version, tech.name).extend(references[n_base:], progress=prog)
-            tech._load_arrays(grown.arrays(), grown.n_places)
-            tech._n_places = grown.n_places
-
+            base_version = ready[-1].version
+        base = self.version_info(map_name, base_version)
+        created = self.create_version(map_name, images, place_names=place_names, extends=base.version)
         # indices_sha is re-derived from the seed (and checked when a model loads), so it is not passed
         params = {name: {k: v for k, v in r.params.items() if k != "indices_sha"}
                   for name, r in base.techniques.items()}
         return self.train_version(map_name, created.version, techniques=tuple(base.techniques), params=params,
-                                  progress=progress, fit=fit)
+                                  progress=progress)
+
+    def _extension_fit(self, info: VersionInfo, fit: FitFunction) -> FitFunction:
+        """How a version that extends another fits each technique: one whose map is a descriptor per
+        place (``appendable``) and that the base trained with the same parameters loads the base's
+        model and appends the new places (equal to fitting on all of them, in the time of the new
+        ones); any other technique (RegionDrosoNet: one output row per place) is fitted by ``fit`` on
+        all places."""
+        assert info.extends is not None
+        base = self.version_info(info.map, info.extends)
+
+        def extension_fit(tech: Technique, references: Sequence[np.ndarray], progress) -> None:
+            record = base.techniques.get(tech.name)
+            if not (tech.appendable and base.ready and record is not None and dict(record.params) == tech.params()):
+                fit(tech, references, progress)
+                return
+            grown = self.load_artifact(info.map, base.version, tech.name)
+            grown.extend(references[base.n_places:], progress=progress)
+            tech._load_arrays(grown.arrays(), grown.n_places)
+            tech._n_places = grown.n_places
+
+        return extension_fit
 
     def _fit_all(
         self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: ProgressReporter,

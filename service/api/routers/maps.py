@@ -87,13 +87,16 @@ async def create_version(
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
     place_names: Annotated[str | None, Form(description="JSON list of names or one per line")] = None,
     description: Annotated[str, Form(max_length=2000)] = "",
+    extends: Annotated[int | None, Form(ge=1, description="a ready version whose places come first: the new "
+                                        "version is that one grown by the uploaded places, and training "
+                                        "it appends them where a technique can")] = None,
 ) -> VersionOut:
     limits = ctx.upload_limits
     parts = await read_parts(files)
     archive_bytes = await archive.read() if archive is not None else None
     names = parse_place_names(place_names)
     images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
-    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description)
+    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends)
     await run_in_threadpool(catalog.sync_version, ctx.db, info)
     return VersionOut.of(info)
 
