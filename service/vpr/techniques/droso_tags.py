@@ -19,8 +19,9 @@ Search (:mod:`service.vpr.search`): exact popcount over every place by default; 
 ``"auto"`` on a map of at least ``index_threshold`` places, builds faiss's ``IndexBinaryHNSW``. With
 the index, a query's similarity vector holds the true agreement of the ``candidates`` places the
 index returns and, for every other place, the smallest of those (a place outside the candidates is,
-were the index exact, no closer than any candidate). The index is stored with the map (faiss's serialisation, array ``hnsw``) and read back on load, or built when
-absent; it takes over the codes' storage, so they are held once in memory.
+were the index exact, no closer than any candidate). The index is stored with the map (faiss's
+serialisation, array ``hnsw``) and read back on load, or built when absent; it takes over the codes'
+storage, so they are held once in memory.
 
 Centring (optional, as the family's ``centering``): ``F = (x - mu) H`` with ``mu`` the mean reference
 input per region, a statistic of the map rather than training; stored as ``mu`` float16.
