@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
-from ..vpr.images import ImageError, decode_image
+from ..vpr.images import EncodedImages, ImageError, ImageInput, decode_image
 from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique
 from .checks import (
     MAP_NAME_PATTERN,
@@ -345,10 +345,16 @@ class ModelsStore:
         fit: FitFunction,
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
-        references = self.load_references(info.map, info.version)
-        if len(references) != info.n_places:
-            raise StoreError(f"map '{info.map}' v{info.version}: {len(references)} reference files, "
-                             f"the manifest records {info.n_places}")
+        # Each technique is fitted on the references decoded as it reads frames in serving (its own
+        # input_spec); techniques with the same declaration share one decoded list.
+        decoded: dict[ImageInput, list[np.ndarray]] = {}
+        for tech in unfitted.values():
+            need = tech.input_spec()
+            if need not in decoded:
+                decoded[need] = self.load_references(info.map, info.version, need)
+                if len(decoded[need]) != info.n_places:
+                    raise StoreError(f"map '{info.map}' v{info.version}: {len(decoded[need])} reference files, "
+                                     f"the manifest records {info.n_places}")
         staging.mkdir()
         weights = [tech.fit_weight for tech in unfitted.values()]
         span = 1.0 - REFERENCES_SHARE - COMMIT_SHARE
@@ -360,7 +366,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            fit(tech, references, technique_progress(report, stage, start, share))
+            fit(tech, decoded[tech.input_spec()], technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
@@ -414,9 +420,17 @@ class ModelsStore:
         refs = self._version_dir(map_name, version) / "references"
         return sorted((p for p in refs.iterdir() if p.is_file()), key=lambda p: p.name)
 
-    def load_references(self, map_name: str, version: int) -> list[np.ndarray]:
-        """The decoded reference images of a version (grayscale or BGR uint8), in route order."""
-        return [decode_image(p.read_bytes(), what=self._shown(p)) for p in self.reference_paths(map_name, version)]
+    def load_references(self, map_name: str, version: int, need: ImageInput | None = None) -> list[np.ndarray]:
+        """The decoded reference images of a version, in route order: as stored (grayscale or BGR
+        uint8) or, with a technique's ``need`` (its ``input_spec()``), as that technique reads them
+        in serving (:func:`service.vpr.images.decode_image`)."""
+        return [decode_image(p.read_bytes(), what=self._shown(p), need=need)
+                for p in self.reference_paths(map_name, version)]
+
+    def encoded_references(self, map_name: str, version: int) -> EncodedImages:
+        """The reference files of a version, kept encoded, each technique decoding them with its own
+        need (:class:`service.vpr.images.EncodedImages`), as training and serving do."""
+        return EncodedImages([(self._shown(p), p.read_bytes()) for p in self.reference_paths(map_name, version)])
 
     def place_names(self, map_name: str, version: int) -> list[str]:
         """One name per place, in route order."""
