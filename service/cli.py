@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,26 +19,15 @@ EXIT_USAGE = 2
 
 
 class CLIError(Exception):
-    """A user error: printed as one line, exit status 2."""
+    """A usage error (bad arguments, a missing input file): printed as one line, exit status 2."""
 
 
-class Reporter:
-    """Progress lines on stderr, at most a few per second per source."""
+def Reporter(quiet: bool = False):
+    """Progress on stderr: a tqdm bar per stage on a terminal, throttled lines elsewhere
+    (:class:`service.progress.ProgressPrinter`)."""
+    from .progress import ProgressPrinter
 
-    def __init__(self, quiet: bool = False) -> None:
-        self.quiet = quiet
-        self.t0 = time.monotonic()
-        self._last: dict[str, float] = {}
-
-    def __call__(self, message: str) -> None:
-        if self.quiet:
-            return
-        key = message.split(":", 1)[0]
-        now = time.monotonic()
-        if " epoch " in f" {message} " and now - self._last.get(key, 0.0) < 1.0:
-            return  # training epochs: at most one line a second per technique
-        self._last[key] = now
-        print(f"[{now - self.t0:7.1f}s] {message}", file=sys.stderr, flush=True)
+    return ProgressPrinter(quiet)
 
 
 # -- eval ------------------------------------------------------------------------------------------
@@ -163,9 +153,13 @@ def _eval_over_http(args, methods: list[str], say) -> int:
             say(f"uploading the queries in {args.query}")
             submitted = api.evaluate(args.map, methods, _read_upload(args.query), version=args.map_version,
                                      tolerance=args.tolerance, ground_truth=ground_truth, seed=args.seed)
-        job = api.wait_job(submitted["job"]["id"], progress=say)
+        job = submitted["job"]
+        print(f"evaluation job {job['id']} queued for map {job['map']} v{job['version']}: "
+              f"{_dashboard_url(settings, job)}", file=sys.stderr)
+        job = _follow_job(api, job["id"], say)
         if job["status"] != "succeeded":
-            raise CLIError(f"evaluation job {job['id']} {job['status']}: {job['error']}")
+            raise RuntimeFailure(f"evaluation job {job['id']} {job['status']}: {job['error']} "
+                                 f"(vprloc jobs logs {job['id']})")
         evaluation = api.evaluation(job["id"])
         doc = evaluation["results"]
         _print_table({name: {k: v for k, v in res.items() if k != "per_query"} for name, res in doc["methods"].items()})
@@ -383,7 +377,7 @@ def cmd_keys_revoke(args) -> int:
             now = store.revoke(args.prefix)
             info = {**store.info(args.prefix).to_dict(), "revoked_now": now}
         except LookupError as exc:
-            raise CLIError(str(exc)) from None
+            raise RuntimeFailure(str(exc)) from None
         finally:
             engine.dispose()
     if info["revoked_now"]:
@@ -406,7 +400,7 @@ def cmd_map_create(args) -> int:
     if settings.http:
         with _api_client(settings) as api:
             info = api.create_map(args.name, _read_upload(args.reference))
-        print(json.dumps(info))
+        print(f"map {info['map']} version {info['version']}: {info['n_places']} places, status {info['status']}")
         return 0
     from .store import ModelsStore
 
@@ -427,23 +421,428 @@ def _technique_list(text: str | None, settings) -> tuple[str, ...]:
 def cmd_map_train(args) -> int:
     settings = _settings(args)
     techniques = _technique_list(args.techniques, settings)
+    say = Reporter(args.quiet)
     if settings.http:
         with _api_client(settings) as api:
-            job = api.train_map(args.name, args.version, techniques)
-            print(f"training job {job['id']} queued")
-            if args.wait:
-                job = api.wait_job(job["id"], progress=Reporter(args.quiet))
-                print(f"training job {job['id']}: {job['status']}")
-                return 0 if job["status"] == "succeeded" else 1
-        return 0
-    from .store import ModelsStore
+            job = api.train_map(args.name, args.version, techniques, seed=args.seed)
+            print(f"training job {job['id']} queued for map {job['map']} v{job['version']}: "
+                  f"{_dashboard_url(settings, job)}")
+            if not args.wait:
+                print(f"follow it with: vprloc jobs logs {job['id']} --follow", file=sys.stderr)
+                return 0
+            job = _follow_job(api, job["id"], say)
+            print(f"training job {job['id']}: {job['status']}" + (f": {job['error']}" if job["error"] else ""))
+            return 0 if job["status"] == "succeeded" else 1
+    local = _Local(settings)
+    try:
+        return _train_here(local, args.name, args.version, techniques, args.seed, say)
+    finally:
+        local.close()
 
-    store = ModelsStore(settings.data_dir)
-    say = Reporter(args.quiet)
-    version = args.version or store.versions(args.name)[-1].version
-    info = store.train_version(args.name, version, techniques=techniques, seed=args.seed,
-                               progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
-    print(f"map {info.map} version {info.version}: {info.status} ({', '.join(techniques)})")
+
+def _train_here(local, name: str, version: int | None, techniques: tuple[str, ...], seed: int, say) -> int:
+    """A local training, recorded as a job of this process (``vprloc jobs list`` shows it like a
+    server's): the row is born running, heart-beats from a thread, keeps the throttled log tail,
+    and ``vprloc jobs cancel ID`` from another shell stops it between epochs."""
+    import threading
+
+    from .db.models import JobKind, JobStatus
+    from .jobs import catalog, manage
+    from .jobs.queue import JobQueue, executor_id
+    from .jobs.worker import JobCancelled, _Reporter
+
+    store, db = local.store, local.db
+    info = store.versions(name)[-1] if version is None else store.version_info(name, version)
+    if info.ready:
+        raise CLIError(f"map '{info.map}' v{info.version} is already trained (a ready version is immutable); "
+                       "create a new version to train again")
+    busy = [j for j in manage.active_jobs_on(db, info.map, info.version) if j.kind == JobKind.TRAIN]
+    if busy:
+        raise RuntimeFailure(f"map '{info.map}' v{info.version} already has training job {busy[0].id}")
+    version_id = catalog.sync_version(db, info).id
+    queue, worker = JobQueue(db), executor_id()
+    params = {"map": info.map, "version": info.version, "techniques": list(techniques), "params": {}, "seed": seed}
+    job = queue.start_here(JobKind.TRAIN, params, worker, map_version_id=version_id)
+    from .jobs import ExecutorSettings
+
+    config = ExecutorSettings()
+    reporter = _Reporter(queue, job.id, worker, config.progress_interval_s)
+    reporter.log(f"training map '{info.map}' v{info.version} here ({worker}): {', '.join(techniques)}")
+    say.line(f"training job {job.id}: map '{info.map}' v{info.version}, {', '.join(techniques)}")
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(config.heartbeat_s):
+            if queue.heartbeat(job.id, worker):
+                reporter.cancelled.set()
+
+    threading.Thread(target=beat, daemon=True).start()
+
+    def progress(fraction: float, stage: str, message: str) -> None:
+        say(f"{stage}: {message}", fraction)
+        reporter(fraction, stage, message)
+
+    status, error = JobStatus.SUCCEEDED, None
+    try:
+        result = store.train_version(info.map, info.version, techniques=techniques, seed=seed, progress=progress)
+    except JobCancelled:
+        status, error, result = JobStatus.CANCELLED, "cancelled on request", None
+    except BaseException as exc:
+        status, error, result = JobStatus.FAILED, str(exc) or type(exc).__name__, None
+        stop.set()
+        _finish_here(queue, store, db, job.id, worker, reporter, status, error, info, None)
+        raise
+    finally:
+        stop.set()
+        say.close()
+    summary = None if result is None else {"map": result.map, "version": result.version, "status": result.status}
+    _finish_here(queue, store, db, job.id, worker, reporter, status, error, info, summary)
+    if status == JobStatus.CANCELLED:
+        raise RuntimeFailure(f"training job {job.id} cancelled; map '{info.map}' v{info.version} is not trained")
+    print(f"map {result.map} version {result.version}: {result.status} ({', '.join(techniques)}); job {job.id}")
+    return 0
+
+
+def _finish_here(queue, store, db, job_id, worker, reporter, status, error, info, result) -> None:
+    from .jobs import catalog
+
+    reporter.log(status.value + (f": {error}" if error else ""))
+    queue.finish(job_id, worker, status, result=result, error=error, message=error or "done", log_tail=reporter.tail)
+    from .store import StoreError
+
+    try:
+        catalog.sync_version(db, store.version_info(info.map, info.version))
+    except StoreError:  # the version went away meanwhile: no row to bring in step
+        return
+
+
+def _dashboard_url(settings, job: dict) -> str:
+    kind = "evaluations" if job.get("kind") == "evaluate" else "jobs"
+    return f"{settings.http.rstrip('/')}/ui/{kind}/{job['id']}"
+
+
+def _follow_job(api, job_id: int, say, poll_s: float = 1.0) -> dict:
+    """Poll a job until it ends, showing its progress (a bar on a terminal, throttled lines otherwise)."""
+    def show(job: dict) -> None:
+        done = round(100 * job["progress"])
+        say(f"job {job_id} {job['stage'] or job['status']}: {done}/100 {job['message'] or ''}".rstrip(),
+            job["progress"])
+
+    try:
+        return api.wait_job(job_id, on_change=show, poll_s=poll_s)
+    finally:
+        say.close()
+
+
+# -- managing what was made: maps and jobs -----------------------------------------------------------
+class RuntimeFailure(Exception):
+    """An expected failure that is not a usage error (a refused delete, a failed job): one line, exit 1."""
+
+
+class _Local:
+    """The management verbs on the data directory and its database directly (no server).
+
+    The embedded SQLite default migrates itself; a ``--database-url`` must be migrated already
+    (``vprloc migrate``). A running server's live sessions are not visible from here: deleting a
+    version a robot streams against is refused only through ``--http``.
+    """
+
+    def __init__(self, settings) -> None:
+        from .store import ModelsStore
+
+        self.settings = settings
+        self.store = ModelsStore(settings.data_dir)
+        self._engine = None
+        self._db = None
+
+    @property
+    def db(self):
+        if self._db is None:
+            from .db.engine import make_engine, migrate, session_factory
+
+            Path(self.settings.data_dir).mkdir(parents=True, exist_ok=True)
+            url = self.settings.resolved_database_url
+            if self.settings.database_url is None:
+                migrate(url)
+            self._engine = make_engine(url)
+            self._db = session_factory(self._engine)
+        return self._db
+
+    def close(self) -> None:
+        if self._engine is not None:
+            self._engine.dispose()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def list_maps(self) -> list[dict]:
+        return [self.get_map(name) for name in self.store.list_maps()]
+
+    def get_map(self, name: str) -> dict:
+        from .api.schemas import VersionOut
+
+        versions = self.store.versions(name)
+        ready = [v.version for v in versions if v.ready]
+        return {"name": name, "versions": [VersionOut.of(v).model_dump(mode="json") for v in versions],
+                "ready_version": max(ready) if ready else None}
+
+    def delete_map(self, name: str) -> None:
+        from .jobs import manage
+
+        manage.delete_map(self.store, self.db, name)
+
+    def delete_version(self, name: str, version: int) -> None:
+        from .jobs import manage
+
+        manage.delete_version(self.store, self.db, name, version)
+
+    def list_jobs(self, kind=None, status=None, map_name=None, limit=50) -> list[dict]:
+        from sqlalchemy import select
+
+        from .db.models import Job, JobKind, JobStatus
+
+        query = select(Job).order_by(Job.created_at.desc(), Job.id.desc())
+        if kind:
+            query = query.where(Job.kind == JobKind(kind))
+        if status:
+            query = query.where(Job.status == JobStatus(status))
+        with self.db() as session:
+            jobs = [j for j in session.scalars(query) if map_name is None or (j.params or {}).get("map") == map_name]
+        return [self._out(j) for j in jobs[:limit]]
+
+    def job(self, job_id: int) -> dict:
+        from .db.models import Job
+        from .jobs.manage import JobNotFound
+
+        with self.db() as session:
+            job = session.get(Job, job_id)
+        if job is None:
+            raise JobNotFound(f"no job {job_id}")
+        return self._out(job)
+
+    def cancel_job(self, job_id: int) -> dict:
+        from .jobs.queue import JobQueue
+
+        job = self.job(job_id)
+        if job["status"] not in ("queued", "running"):
+            raise RuntimeFailure(f"job {job_id} has already {job['status']}")
+        JobQueue(self.db).cancel(job_id)
+        return self.job(job_id)
+
+    def delete_job(self, job_id: int) -> None:
+        from .jobs import manage
+
+        manage.delete_job(self.db, job_id, Path(self.settings.data_dir))
+
+    @staticmethod
+    def _out(job) -> dict:
+        from .api.schemas import JobOut
+        from .db.models import utcnow
+
+        return JobOut.of(job, utcnow()).model_dump(mode="json")
+
+
+class _Remote:
+    """The same verbs through the HTTP API (``--http``)."""
+
+    def __init__(self, settings) -> None:
+        self.api = _api_client(settings)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.api.close()
+
+    def list_maps(self) -> list[dict]:
+        return self.api.list_maps()
+
+    def get_map(self, name: str) -> dict:
+        return self.api.get_map(name)
+
+    def delete_map(self, name: str) -> None:
+        self.api.delete_map(name)
+
+    def delete_version(self, name: str, version: int) -> None:
+        self.api.delete_version(name, version)
+
+    def list_jobs(self, kind=None, status=None, map_name=None, limit=50) -> list[dict]:
+        return self.api.list_jobs(kind=kind, status=status, map_name=map_name, limit=limit)
+
+    def job(self, job_id: int) -> dict:
+        return self.api.job(job_id)
+
+    def cancel_job(self, job_id: int) -> dict:
+        return self.api.cancel_job(job_id)
+
+    def delete_job(self, job_id: int) -> None:
+        self.api.delete_job(job_id)
+
+
+def _manager(args):
+    """Where a management verb acts: the server's API with ``--http`` (or VPRLOC_HTTP), else the data
+    directory and database directly."""
+    settings = _settings(args)
+    direct = bool(getattr(args, "data_dir", None) or getattr(args, "database_url", None))
+    if getattr(args, "http", None) and direct:
+        raise CLIError("give either --http URL (through the server's API) or --data-dir/--database-url "
+                       "(the files directly), not both")
+    if settings.http and not direct:
+        return _Remote(settings)
+    return _Local(settings)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], empty: str) -> None:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    if not rows:
+        print(empty)
+        return
+    for row in (header, *rows):
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip())
+
+
+def _size(n: int | None) -> str:
+    if not n:
+        return "-"
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return "-"
+
+
+def cmd_map_list(args) -> int:
+    with _manager(args) as where:
+        maps = where.list_maps()
+    if args.json:
+        print(json.dumps(maps, indent=1))
+        return 0
+    rows = []
+    for m in maps:
+        newest = m["versions"][-1] if m["versions"] else None
+        rows.append((m["name"], str(len(m["versions"])), f"v{m['ready_version']}" if m["ready_version"] else "-",
+                     f"v{newest['version']} {newest['status']}" if newest else "-",
+                     str(newest["n_places"]) if newest else "-",
+                     ",".join(newest["techniques"]) if newest and newest["techniques"] else "-"))
+    _table(("MAP", "VERSIONS", "SERVING", "NEWEST", "PLACES", "TECHNIQUES"), rows,
+           "no maps yet: vprloc map create NAME --reference DIR")
+    return 0
+
+
+def cmd_map_show(args) -> int:
+    with _manager(args) as where:
+        m = where.get_map(args.name)
+    if args.json:
+        print(json.dumps(m, indent=1))
+        return 0
+    serving = f"robots localize against v{m['ready_version']}" if m["ready_version"] else "no version is ready yet"
+    print(f"map {m['name']}: {len(m['versions'])} version(s), {serving}")
+    rows = []
+    for v in m["versions"]:
+        size = sum(t.get("bytes") or 0 for t in v["techniques"].values())
+        techniques = ", ".join(f"{name} {t['fit_seconds']:.1f}s" if t.get("fit_seconds") is not None else name
+                               for name, t in v["techniques"].items()) or "-"
+        rows.append((f"v{v['version']}", v["status"], str(v["n_places"]), _when(v["created_at"]), _size(size),
+                     techniques + (f" ({v['error']})" if v.get("error") else "")))
+    _table(("VERSION", "STATUS", "PLACES", "CREATED", "MODELS", "TECHNIQUES (fit time)"), rows, "(no versions)")
+    return 0
+
+
+def cmd_map_delete(args) -> int:
+    with _manager(args) as where:
+        if args.version is not None:
+            where.delete_version(args.name, args.version)
+            print(f"deleted map {args.name} v{args.version}")
+        else:
+            where.delete_map(args.name)
+            print(f"deleted map {args.name} and all its versions")
+    return 0
+
+
+def _job_row(j: dict) -> tuple[str, ...]:
+    target = f"{j['map']} v{j['version']}" if j.get("map") else "-"
+    took = f"{j['run_seconds']:.0f}s" if j.get("run_seconds") is not None else "-"
+    state = j["status"] + (" (cancel requested)" if j["cancel_requested"] and j["status"] == "running" else "")
+    return (str(j["id"]), j["kind"], state, target, f"{round(100 * j['progress'])}%", took,
+            _when(j["created_at"]), (j["error"] or j["stage"] or "")[:60])
+
+
+def cmd_jobs_list(args) -> int:
+    with _manager(args) as where:
+        jobs = where.list_jobs(kind=args.kind, status=args.status, map_name=args.map, limit=args.limit)
+    if args.json:
+        print(json.dumps(jobs, indent=1))
+        return 0
+    _table(("ID", "KIND", "STATUS", "MAP", "DONE", "RAN", "CREATED", "STAGE / ERROR"), [_job_row(j) for j in jobs],
+           "no jobs")
+    return 0
+
+
+def cmd_jobs_show(args) -> int:
+    with _manager(args) as where:
+        j = where.job(args.id)
+    if args.json:
+        print(json.dumps(j, indent=1))
+        return 0
+    target = f"map {j['map']} v{j['version']}" if j.get("map") else "no map"
+    print(f"job {j['id']}: {j['kind']} {target}, {j['status']}, {round(100 * j['progress'])}% "
+          f"(attempt {j['attempts']} of {j['max_attempts']})")
+    print(f"  stage:    {j['stage'] or '-'}: {j['message'] or ''}".rstrip())
+    print(f"  created:  {_when(j['created_at'])}   started: {_when(j['started_at'])}   "
+          f"finished: {_when(j['finished_at'])}")
+    if j.get("params", {}).get("techniques"):
+        print(f"  techniques: {', '.join(j['params']['techniques'])}")
+    if j.get("params", {}).get("methods"):
+        print(f"  methods:  {', '.join(j['params']['methods'])}")
+    if j["error"]:
+        print(f"  error:    {j['error']}")
+    print(f"  log:      vprloc jobs logs {j['id']}")
+    return 0
+
+
+def cmd_jobs_cancel(args) -> int:
+    with _manager(args) as where:
+        j = where.cancel_job(args.id)
+    if j["status"] == "cancelled":
+        print(f"job {j['id']} cancelled")
+    else:
+        print(f"job {j['id']}: cancel requested; it stops at its next progress report")
+    return 0
+
+
+def cmd_jobs_delete(args) -> int:
+    with _manager(args) as where:
+        where.delete_job(args.id)
+    print(f"deleted job {args.id}")
+    return 0
+
+
+def new_log_lines(seen: list[str], tail: list[str]) -> list[str]:
+    """The lines of a job's log ``tail`` (a rolling window) after the last one already printed (log
+    lines carry their elapsed time, so a line repeats only by accident)."""
+    if seen and seen[-1] in tail:
+        return tail[len(tail) - tail[::-1].index(seen[-1]):]
+    return tail
+
+
+def cmd_jobs_logs(args) -> int:
+    with _manager(args) as where:
+        printed: list[str] = []
+        while True:
+            j = where.job(args.id)
+            lines = (j["log_tail"] or "").splitlines()
+            for line in new_log_lines(printed, lines):
+                print(line, flush=True)
+            printed = lines
+            if not args.follow or j["status"] in ("succeeded", "failed", "cancelled"):
+                break
+            time.sleep(args.poll_s)
+    if args.follow:
+        print(f"job {j['id']} {j['status']}" + (f": {j['error']}" if j["error"] else ""), file=sys.stderr)
+        return 0 if j["status"] == "succeeded" else 1
     return 0
 
 
@@ -698,7 +1097,7 @@ def build_parser() -> argparse.ArgumentParser:
     keys_flags(kr)
     kr.set_defaults(func=cmd_keys_revoke)
 
-    maps = sub.add_parser("map", help="maps: create from a reference traversal, train").add_subparsers(
+    maps = sub.add_parser("map", help="maps: create, train, list, show, delete").add_subparsers(
         dest="map_command", required=True)
     mc = maps.add_parser("create", help="create a new map version from a folder of reference images")
     mc.add_argument("name")
@@ -712,10 +1111,53 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("--version", type=_positive_int, help="default: the newest version")
     mt.add_argument("--techniques", help="comma-separated (default: VPRLOC_DEFAULT_TECHNIQUES)")
     mt.add_argument("--seed", type=_positive_int, default=0)
-    mt.add_argument("--wait", action="store_true", help="with --http: wait for the job to finish")
+    mt.add_argument("--wait", action="store_true", help="with --http: follow the job's progress until it ends")
     server_flags(mt, ports=False)
     client_flags(mt)
     mt.set_defaults(func=cmd_map_train)
+
+    def manage_flags(p, json_flag=True):
+        server_flags(p, ports=False)
+        p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's API "
+                                      "instead of the data directory")
+        p.add_argument("--key", help="with --http: an operator API key (VPRLOC_API_KEY)")
+        if json_flag:
+            p.add_argument("--json", action="store_true", help="print JSON (for scripts) instead of text")
+        client_tls_flags(p)
+
+    ml = maps.add_parser("list", help="list maps: versions, the one robots use, the newest one's state")
+    manage_flags(ml)
+    ml.set_defaults(func=cmd_map_list)
+    ms = maps.add_parser("show", help="a map's versions: status, places, models, fit times")
+    ms.add_argument("name")
+    manage_flags(ms)
+    ms.set_defaults(func=cmd_map_show)
+    md = maps.add_parser("delete", help="delete a map (or one --version); refused while in use")
+    md.add_argument("name")
+    md.add_argument("--version", type=_count, help="delete only this version")
+    manage_flags(md, json_flag=False)
+    md.set_defaults(func=cmd_map_delete)
+
+    jobs = sub.add_parser("jobs", help="training and evaluation jobs: list, show, logs, cancel, delete"
+                          ).add_subparsers(dest="jobs_command", required=True)
+    jl = jobs.add_parser("list", help="jobs, newest first")
+    jl.add_argument("--kind", choices=["train", "evaluate"])
+    jl.add_argument("--status", choices=["queued", "running", "succeeded", "failed", "cancelled"])
+    jl.add_argument("--map", help="only jobs on this map")
+    jl.add_argument("--limit", type=_count, default=20, help="at most this many (default 20)")
+    manage_flags(jl)
+    jl.set_defaults(func=cmd_jobs_list)
+    for verb, func, text in (("show", cmd_jobs_show, "a job's state, stage, timings and error"),
+                             ("cancel", cmd_jobs_cancel, "cancel a queued or running job"),
+                             ("delete", cmd_jobs_delete, "delete a finished job (an evaluation with its results)"),
+                             ("logs", cmd_jobs_logs, "print a job's log (--follow: until it ends)")):
+        jp = jobs.add_parser(verb, help=text)
+        jp.add_argument("id", type=_count, metavar="ID")
+        manage_flags(jp, json_flag=verb == "show")
+        if verb == "logs":
+            jp.add_argument("--follow", "-f", action="store_true", help="keep printing new lines until the job ends")
+            jp.add_argument("--poll-s", type=_positive_float, default=1.0, help=argparse.SUPPRESS)
+        jp.set_defaults(func=func)
 
     wk = sub.add_parser("worker", help="run training and evaluation jobs from the shared database (no serving)")
     server_flags(wk, ports=False)
@@ -748,30 +1190,72 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _known_error(exc: Exception) -> str | None:
-    """One-line text for errors a user can cause (store and gRPC errors), None for bugs."""
+#: Exit status of an expected failure that is not a usage error (a refusal, an unreachable server, a failed job).
+EXIT_RUNTIME = 1
+_KEY_HINT = "give an API key with --key KEY or VPRLOC_API_KEY"
+_MIGRATE_HINT = "run `vprloc migrate` with the same --database-url (or --data-dir)"
+
+
+def _known_error(exc: Exception) -> tuple[str, int] | None:
+    """(one line, exit status) for a failure a user can meet, None for a bug."""
     import grpc
 
     if isinstance(exc, grpc.RpcError) and hasattr(exc, "code"):
-        return f"{exc.code().name}: {exc.details()}"
+        code = exc.code()
+        text = f"{code.name}: {exc.details()}"
+        if code == grpc.StatusCode.UNAUTHENTICATED:
+            text += f" ({_KEY_HINT})"
+        return text, EXIT_USAGE if code == grpc.StatusCode.INVALID_ARGUMENT else EXIT_RUNTIME
     from .http_client import ApiError
 
     if isinstance(exc, ApiError):
-        return str(exc)
+        text = str(exc) + (f" ({_KEY_HINT})" if exc.status == 401 else "")
+        return text, EXIT_USAGE if exc.status in (400, 422) else EXIT_RUNTIME
     import httpx
 
     if isinstance(exc, httpx.TransportError):  # unreachable, refused, or a TLS handshake that failed
         where = f" {exc.request.url.scheme}://{exc.request.url.netloc.decode()}" if _has_request(exc) else ""
-        return f"cannot talk to the HTTP API{where}: {str(exc) or type(exc).__name__}"
+        return f"cannot talk to the HTTP API{where}: {str(exc) or type(exc).__name__}", EXIT_RUNTIME
     from .startup import StartupError
 
     if isinstance(exc, StartupError):  # a server started by another verb (demo): a taken port, a bad TLS file
-        return str(exc)
-    try:
-        from .store import StoreError
-    except ImportError:
-        return None
-    return str(exc) if isinstance(exc, StoreError) else None
+        return str(exc), EXIT_RUNTIME
+    from sqlalchemy import exc as sa_exc
+
+    if isinstance(exc, sa_exc.DBAPIError):
+        return _database_error(exc), EXIT_RUNTIME
+    from .jobs.manage import JobActive, JobNotFound
+    from .store import InvalidParameters, InvalidUpload, StoreError
+
+    if isinstance(exc, (InvalidUpload, InvalidParameters)):
+        return str(exc), EXIT_USAGE
+    if isinstance(exc, (StoreError, JobActive, JobNotFound)):
+        return str(exc), EXIT_RUNTIME
+    return None
+
+
+def _database_error(exc) -> str:
+    """One line for a database failure: a schema missing or behind names ``vprloc migrate``."""
+    text = str(getattr(exc, "orig", None) or exc).strip().splitlines()[0]
+    lowered = text.lower()
+    if "no such table" in lowered or "does not exist" in lowered and ("relation" in lowered or "column" in lowered) \
+            or "no such column" in lowered or "undefined" in lowered:
+        return f"the database has no vprloc tables or an older schema ({text}): {_MIGRATE_HINT}"
+    if "connect" in lowered:
+        return f"cannot connect to the database ({text}); check --database-url / VPRLOC_DATABASE_URL"
+    return f"the database failed: {text}"
+
+
+def _crash_report(exc: BaseException) -> str:
+    """Write the traceback of an unexpected failure to a file; returns its path."""
+    import tempfile
+    import traceback
+
+    folder = Path(tempfile.gettempdir()) / "vprloc"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+    path.write_text("vprloc " + " ".join(sys.argv[1:]) + "\n" + "".join(traceback.format_exception(exc)))
+    return str(path)
 
 
 def _has_request(exc) -> bool:
@@ -782,12 +1266,16 @@ def _has_request(exc) -> bool:
     return True
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    import torch
+#: Verbs that run techniques in this process (the rest never import torch: ``--help`` answers at once).
+_COMPUTING = {"eval", "serve", "worker", "demo", ("map", "train")}
 
-    # Inference parallelises over queries and frames in our own threads; torch's intra-op pool only adds
-    # wake-up latency on small ops (training raises it for its large GEMMs). See techniques/droso.py.
-    torch.set_num_threads(1)
+
+def _computes(args) -> bool:
+    command = getattr(args, "command", None)
+    return command in _COMPUTING or (command, getattr(args, "map_command", None)) in _COMPUTING
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None:
@@ -796,23 +1284,36 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.tolerance = 1
         else:
             parser.error("eval needs --tolerance K or --ground-truth FILE")
+    if _computes(args):
+        import torch
+
+        # Inference parallelises over queries and frames in our own threads; torch's intra-op pool only adds
+        # wake-up latency on small ops (training raises it for its large GEMMs). See techniques/droso.py.
+        torch.set_num_threads(1)
     try:
         return args.func(args)
     except CLIError as exc:
         print(f"vprloc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except RuntimeFailure as exc:
+        print(f"vprloc: error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
     except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError) as exc:
         print(f"vprloc: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except Exception as exc:
-        message = _known_error(exc)
-        if message is None:
-            raise
-        print(f"vprloc: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("vprloc: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        known = _known_error(exc)
+        if known is None:
+            if os.environ.get("VPRLOC_TRACEBACK"):
+                raise
+            print(f"vprloc: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:200]} "
+                  f"(traceback in {_crash_report(exc)}; please report it)", file=sys.stderr)
+            return EXIT_RUNTIME
+        print(f"vprloc: error: {known[0]}", file=sys.stderr)
+        return known[1]
 
 
 if __name__ == "__main__":

@@ -42,11 +42,12 @@ def _ensure_map(store, places: int, seed: int, techniques, say) -> None:
     info = store.create_version(MAP, references, description=f"synthetic seed {seed}")
     say(f"map '{MAP}' v{info.version}: {info.n_places} reference places stored")
     store.train_version(MAP, info.version, techniques=techniques, seed=seed,
-                        progress=lambda frac, stage, msg: say(f"training {stage}: {msg} ({frac:.0%})"))
+                        progress=lambda frac, stage, msg: say(f"training {stage}: {msg}", frac))
     say(f"map '{MAP}' v{info.version} trained: {', '.join(techniques)}")
 
 
-def run_demo(settings: Settings, places: int = 200, once: bool = False, seed: int = 0, say=print) -> int:
+def run_demo(settings: Settings, places: int = 200, once: bool = False, seed: int = 0,
+             say=lambda message, fraction=None: print(message)) -> int:
     return asyncio.run(_demo(settings, places, once, seed, say))
 
 
@@ -65,6 +66,8 @@ async def _demo(settings: Settings, places: int, once: bool, seed: int, say) -> 
     target = f"{settings.host}:{ctx.grpc_port}"
     say(f"server up: gRPC {target}, HTTP http://{settings.host}:{ctx.http_port}")
     _, queries = _route_images(places, seed)
+
+    say(f"robot: streaming {len(queries)} frames over gRPC (the first answer waits for the techniques to load)")
 
     def robot() -> float:
         correct = 0

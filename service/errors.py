@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import grpc
 from sqlalchemy import exc as sa_exc
 
+from .jobs.manage import JobActive, JobNotFound
 from .serving.sessions import SessionError, SessionNotFound, SessionNotYours, TooManySessions
 from .store.models_store import (
     InvalidParameters,
@@ -99,6 +100,9 @@ ERRORS: dict[type[BaseException], Rule] = {
     SessionNotYours: Rule(403, Code.PERMISSION_DENIED),  # another API key's robot
     TooManySessions: Rule(503, Code.RESOURCE_EXHAUSTED),
     SessionError: Rule(400, Code.INVALID_ARGUMENT),
+    # jobs (deleting one that is queued or running, or one that does not exist)
+    JobNotFound: Rule(404, Code.NOT_FOUND),
+    JobActive: Rule(409, Code.FAILED_PRECONDITION),
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),
     # the database: down, full or read-only

@@ -86,6 +86,16 @@ class ApiClient:
     def get_map(self, name: str) -> dict[str, Any]:
         return self._check(self.http.get(f"/api/v1/maps/{name}")).json()
 
+    def list_maps(self) -> list[dict[str, Any]]:
+        return self._check(self.http.get("/api/v1/maps")).json()["maps"]
+
+    def delete_map(self, name: str) -> None:
+        """Delete a map and all its versions (409 with the reason while one is in use)."""
+        self._check(self.http.delete(f"/api/v1/maps/{name}"))
+
+    def delete_version(self, name: str, version: int) -> None:
+        self._check(self.http.delete(f"/api/v1/maps/{name}/versions/{version}"))
+
     # -- jobs ----------------------------------------------------------------------------------
     def train_map(self, name: str, version: int | None, techniques: Sequence[str],
                   params: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0) -> dict[str, Any]:
@@ -97,17 +107,30 @@ class ApiClient:
     def job(self, job_id: int) -> dict[str, Any]:
         return self._check(self.http.get(f"/api/v1/jobs/{job_id}")).json()
 
+    def list_jobs(self, kind: str | None = None, status: str | None = None, map_name: str | None = None,
+                  limit: int = 50) -> list[dict[str, Any]]:
+        query = {k: v for k, v in (("kind", kind), ("status", status), ("map", map_name), ("limit", limit)) if v}
+        return self._check(self.http.get("/api/v1/jobs", params=query)).json()["jobs"]
+
+    def delete_job(self, job_id: int) -> None:
+        """Delete a finished job (an evaluation with its results); 409 while it is queued or running."""
+        self._check(self.http.delete(f"/api/v1/jobs/{job_id}"))
+
     def cancel_job(self, job_id: int) -> dict[str, Any]:
         return self._check(self.http.post(f"/api/v1/jobs/{job_id}/cancel")).json()
 
     def wait_job(self, job_id: int, progress: Callable[[str], None] | None = None, poll_s: float = 1.0,
-                 timeout_s: float | None = None) -> dict[str, Any]:
-        """Poll until the job ends; ``progress`` gets a line whenever stage, message or progress change."""
+                 timeout_s: float | None = None, on_change: Callable[[dict[str, Any]], None] | None = None
+                 ) -> dict[str, Any]:
+        """Poll until the job ends; ``progress`` gets a line and ``on_change`` the job whenever stage,
+        message or progress change."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         last = None
         while True:
             job = self.job(job_id)
             seen = (job["status"], job["stage"], job["message"], round(job["progress"], 2))
+            if on_change is not None and seen != last:
+                on_change(job)
             if progress is not None and seen != last:
                 progress(f"job {job_id} {job['status']}: {job['stage'] or '-'}: {job['message'] or ''} "
                          f"({job['progress']:.0%})")

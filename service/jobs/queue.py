@@ -110,6 +110,18 @@ class JobQueue:
             session.add(job)
         return job
 
+    def start_here(self, kind: JobKind, params: dict[str, Any], worker: str, map_version_id: int | None = None) -> Job:
+        """Record a job the calling process runs itself (``vprloc map train`` without a server): the row is
+        born running, owned by ``worker`` (``host:pid``), with one attempt, so no executor claims it and a
+        dead caller's job is failed by recovery instead of being run again."""
+        now = utcnow()
+        job = Job(kind=kind, params=params, map_version_id=map_version_id, max_attempts=1, status=JobStatus.RUNNING,
+                  attempts=1, worker_id=worker, created_at=now, started_at=now, heartbeat_at=now, stage="started",
+                  message=f"run by {worker}")
+        with self._sessions() as session, session.begin():
+            session.add(job)
+        return job
+
     def get(self, job_id: int) -> Job | None:
         with self._sessions() as session:
             return session.get(Job, job_id)

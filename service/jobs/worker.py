@@ -9,7 +9,8 @@ Started by :class:`service.jobs.executor.LocalExecutor` with the multiprocessing
    training that would keep a version locked and a heartbeat fresh;
 3. heart-beats every ``heartbeat_s`` from a thread (a long epoch does not look like death), and
    exits at once when the row is no longer its own (it was presumed dead and recovered);
-4. reports progress at most every ``progress_interval_s``, and raises :class:`JobCancelled` from
+4. reports progress at most every ``progress_interval_s`` (the log tail keeps a stage's first and
+   last line and one per 10 %, see :class:`service.progress.Throttle`), and raises :class:`JobCancelled` from
    the progress callback once a cancel was requested, which stops a training between epochs;
 5. writes the outcome: ``succeeded`` with a result, ``cancelled``, or ``failed`` with the error.
    An error of the job itself (bad parameters, unreadable data) is not retried: only a lost
@@ -36,6 +37,7 @@ from typing import Any
 
 from ..db.engine import make_engine, session_factory
 from ..db.models import Evaluation, JobKind, JobStatus
+from ..progress import Throttle
 from ..store.models_store import FitFunction, ModelsStore, StoreError
 from . import catalog, tasks
 from .config import ExecutorSettings
@@ -145,9 +147,11 @@ def _die_with_parent() -> None:
 class _Reporter:
     """The progress callback of one job: throttled DB writes, a log tail, the cancel check."""
 
-    def __init__(self, queue: JobQueue, job_id: int, worker: str, interval_s: float) -> None:
+    def __init__(self, queue: JobQueue, job_id: int, worker: str, interval_s: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.queue, self.job_id, self.worker, self.interval_s = queue, job_id, worker, interval_s
         self.lines: deque[str] = deque(maxlen=LOG_LINES)
+        self.throttle = Throttle(clock=clock)  # the log's lines: a stage's first, last, per 10 %
         self.cancelled = threading.Event()
         self.t0 = time.monotonic()
         self._last_write = 0.0
@@ -165,9 +169,9 @@ class _Reporter:
             return "\n".join(self.lines)
 
     def __call__(self, fraction: float, stage: str, message: str) -> None:
-        if message != self._last_message:
+        if message != self._last_message and self.throttle(f"{stage}: {message}", fraction):
             self.log(f"{stage}: {message}")
-            self._last_message = message
+        self._last_message = message
         now = time.monotonic()
         if stage != self._last_stage or now - self._last_write >= self.interval_s:
             self._last_stage, self._last_write = stage, now

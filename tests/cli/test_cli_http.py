@@ -21,7 +21,7 @@ def test_cli_through_the_api_equals_local_eval(tmp_path, sqlite_url, monkeypatch
     with api_server(tmp_path / "data", sqlite_url, monkeypatch) as server:
         remote = ["--http", server.http_url, "--key", server.create_key("operator")]
         assert main(["map", "create", "m", "--reference", str(refs), *remote]) == 0
-        assert json.loads(capsys.readouterr().out)["n_places"] == 12
+        assert capsys.readouterr().out == "map m version 1: 12 places, status created\n"
         assert main(["map", "train", "m", "--techniques", "hog", "--wait", "--quiet", *remote]) == 0
         assert "succeeded" in capsys.readouterr().out
         methods = "hog,sic(hog)"
@@ -32,7 +32,7 @@ def test_cli_through_the_api_equals_local_eval(tmp_path, sqlite_url, monkeypatch
         assert plot.read_bytes().startswith(b"\x89PNG")
         assert main(["eval", "--map", "m", "--query", str(queries), "--methods", "nope", "--quiet", *remote]) == 2
         assert main(["eval", "--map", "m", "--query", str(queries), "--methods", "hog", "--query-on-server",
-                     "--quiet", *remote]) == 2  # an operator key may not name server-side folders
+                     "--quiet", *remote]) == 1  # an operator key may not name server-side folders (403: runtime)
         assert "admin" in capsys.readouterr().err
     out_local = tmp_path / "local.json"
     assert main(["eval", "--reference", str(refs), "--query", str(queries), "--methods", methods, "--tolerance", "1",

@@ -39,7 +39,7 @@ def test_keys_on_the_database(tmp_path, capsys, monkeypatch):
     assert entry["prefix"] == key_prefix(robot) and entry["revoked"] and entry["revoked_at"]
     assert "hash" not in entry and "key" not in entry
     code, _, err = _run(capsys, "keys", "revoke", "nosuchpf", *data)
-    assert code == 2 and err.strip() == "vprloc: error: no API key with prefix 'nosuchpf'"
+    assert code == 1 and err.strip() == "vprloc: error: no API key with prefix 'nosuchpf'"
 
 
 def test_keys_through_the_api(tmp_path, sqlite_url, monkeypatch, capsys):
@@ -61,7 +61,7 @@ def test_keys_through_the_api(tmp_path, sqlite_url, monkeypatch, capsys):
         assert server.ctx.keys.verify(alice) is None
         # an operator key may not manage keys: one line, exit 2
         code, _, err = _run(capsys, "keys", "list", "--http", server.http_url, "--key", server.create_key("operator"))
-        assert code == 2 and err.strip().startswith("vprloc: error: HTTP 403:") and "\n" not in err.strip()
+        assert code == 1 and err.strip().startswith("vprloc: error: HTTP 403:") and "\n" not in err.strip()
         code, _, err = _run(capsys, "keys", "list", "--http", server.http_url)
         assert code == 2 and "needs an admin key" in err
         code, _, err = _run(capsys, "keys", "list", *remote, "--data-dir", tmp_path / "data")

@@ -95,7 +95,7 @@ def test_revoking_twice_and_unknown_prefixes(server):
     for args in (["zzzzzzzz", "--data-dir", server.settings.data_dir],
                  ["zzzzzzzz", "--http", server.http_url, "--key", server.admin]):
         proc = vprloc("keys", "revoke", *args)
-        assert proc.returncode == 2
+        assert proc.returncode == 1  # a runtime failure (no such key), not a usage error
         assert proc.stderr.strip().splitlines()[-1].startswith("vprloc: error:") and "zzzzzzzz" in proc.stderr
     bad = vprloc("keys", "revoke", "short", "--data-dir", server.settings.data_dir)
     assert bad.returncode == 2 and "8 URL-safe base64 characters" in bad.stderr

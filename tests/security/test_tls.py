@@ -341,14 +341,14 @@ def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs):
                  "--tls-ca", certs.ca, "--quiet")
     assert ok.returncode == 0 and ok.stdout.strip().endswith("6/6 frames answered"), ok.stderr
     plain = run_cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot, "--quiet")
-    assert plain.returncode == 2 and plain.stderr.startswith("vprloc: error: UNAVAILABLE: ")
+    assert plain.returncode == 1 and plain.stderr.startswith("vprloc: error: UNAVAILABLE: ")
     assert len(plain.stderr.strip().splitlines()) == 1
     created = run_cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
                       "--key", srv.operator, env={"VPRLOC_TLS_CA": str(certs.ca)})
-    assert created.returncode == 0 and '"n_places": 6' in created.stdout, created.stderr
+    assert created.returncode == 0 and ": 6 places" in created.stdout, created.stderr
     untrusted = run_cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
                         "--key", srv.operator)
-    assert untrusted.returncode == 2 and len(untrusted.stderr.strip().splitlines()) == 1
+    assert untrusted.returncode == 1 and len(untrusted.stderr.strip().splitlines()) == 1
     assert untrusted.stderr.startswith(f"vprloc: error: cannot talk to the HTTP API {srv.https}: ")
     assert "CERTIFICATE_VERIFY_FAILED" in untrusted.stderr
     over_plain = run_cli("map", "train", MAP, "--http", srv.https.replace("https", "http"), "--key", srv.operator,
@@ -357,7 +357,7 @@ def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs):
     evaluated = run_cli("eval", "--http", srv.https, "--key", srv.operator, "--map", "no-such-map", "--query",
                         srv.queries, "--methods", "hog", "--tls-ca", certs.ca, "--quiet")
     # the TLS handshake worked: the API itself answered (the map does not exist)
-    assert evaluated.returncode == 2 and evaluated.stderr.startswith("vprloc: error: HTTP 404"), evaluated.stderr
+    assert evaluated.returncode == 1 and evaluated.stderr.startswith("vprloc: error: HTTP 404"), evaluated.stderr
 
 
 @pytest.mark.slow
@@ -372,4 +372,4 @@ def test_cli_localize_with_a_client_certificate_against_mutual_tls(served_tls, c
                                  "VPRLOC_TLS_CLIENT_KEY": str(certs.client_key)})
     assert by_env.returncode == 0, by_env.stderr
     refused = run_cli(*base)
-    assert refused.returncode == 2 and refused.stderr.startswith("vprloc: error: UNAVAILABLE: ")
+    assert refused.returncode == 1 and refused.stderr.startswith("vprloc: error: UNAVAILABLE: ")

@@ -18,13 +18,23 @@ from collections.abc import Collection, Sequence
 from pathlib import Path as FilePath
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, HTTPException, Query, Request, UploadFile, status
+from fastapi import (
+    APIRouter,
+    File,
+    Form,
+    HTTPException,
+    Query,
+    Request,
+    Response,
+    UploadFile,
+    status,
+)
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
 from ...db.models import Evaluation, Job, JobKind, Scope, utcnow
-from ...jobs import catalog, tasks
+from ...jobs import catalog, manage, tasks
 from ...jobs.queue import JobQueue
 from ...vpr.datasets import list_images
 from ...vpr.evaluation import techniques_of
@@ -240,3 +250,11 @@ def evaluation_plot(job_id: JobId, plot: Literal["pr", "selection"], _: Operator
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"evaluation {job_id} has no {plot} plot "
                                                        f"(status {job.status.value})")
     return FileResponse(FilePath(job.params["output_dir"]) / filename, media_type="image/png")
+
+
+@router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
+               responses={404: {"model": Problem}, 409: {"model": Problem}},
+               summary="Delete a finished evaluation: its job, results, uploaded queries and plots; 409 while it runs")
+def delete_evaluation(job_id: JobId, _: Operator, ctx: Ctx) -> Response:
+    manage.delete_job(ctx.db, job_id, ctx.data_dir, kind=JobKind.EVALUATE)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,4 +1,4 @@
-"""Training jobs (and every job's status): start, list, read, cancel.
+"""Training jobs (and every job's status): start, list, read, cancel, delete.
 
 A job is a row in the ``jobs`` table; an executor claims it and runs it in a worker process
 (:mod:`service.jobs`). Reading a job shows its status, stage, progress (0..1), message, timings,
@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from sqlalchemy import select
 
 from ...db.models import Job, JobKind, JobStatus, utcnow
-from ...jobs import catalog
+from ...jobs import catalog, manage
 from ...jobs.queue import JobQueue
 from ...store.models_store import InvalidParameters
 from ...vpr.techniques import check_trainable
@@ -106,3 +106,11 @@ def cancel_job(job_id: JobId, _: Operator, db: DB, ctx: Ctx) -> JobOut:
     updated = JobQueue(ctx.db).cancel(job_id)
     assert updated is not None
     return JobOut.of(updated, utcnow())
+
+
+@router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
+               responses={404: {"model": Problem}, 409: {"model": Problem}},
+               summary="Delete a finished job (an evaluation with its results and files); 409 while it is active")
+def delete_job(job_id: JobId, _: Operator, ctx: Ctx) -> Response:
+    manage.delete_job(ctx.db, job_id, ctx.data_dir)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

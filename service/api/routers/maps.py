@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 
-from ...jobs import catalog
+from ...jobs import catalog, manage
 from ..deps import Ctx, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
 from ..uploads import UploadRejected, collect_images
@@ -66,10 +66,16 @@ def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
                responses={404: {"model": Problem}, 409: {"model": Problem}},
                summary="Delete a map and all its versions")
 def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
-    ctx.store.delete_map(name)
+    """409 with the reason while a version serves a live session, has a queued or running job, or is
+    being trained."""
+    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v))
     ctx.registry.evict(name)
-    catalog.delete_map(ctx.db, name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+def sessions_on(ctx, map_name: str, version: int) -> list[str]:
+    """The robots whose live session is on this map version."""
+    return [s.robot_id for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
 
 
 @router.post(
@@ -107,8 +113,8 @@ def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> 
 @router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
 def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
-    ctx.store.delete_version(name, version)
+    """409 with the reason while it serves a live session, has a queued or running job, or is being trained."""
+    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v))
     if ctx.registry.current_version(name) == version:
         ctx.registry.evict(name)
-    catalog.delete_version(ctx.db, name, version)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
