@@ -64,7 +64,8 @@ def _ground_truth(args, n_queries: int, n_references: int):
     return gt
 
 
-def _print_table(results: dict, out=sys.stdout) -> None:
+def _print_table(results: dict, out=None) -> None:
+    out = out or sys.stdout
     cols = [("method", None), ("R@1", "recall_at_1"), ("R@5", "recall_at_5"), ("R@10", "recall_at_10"),
             ("AUC(VPR-Bench)", "auc_vprbench"), ("AUC(std)", "auc"), ("EP", "ep"), ("R@100P", "r_at_100p"),
             ("ms/query", "ms_per_query"), ("fit s", "fit_seconds"), ("runs", "technique_runs")]
