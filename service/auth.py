@@ -64,7 +64,7 @@ LOOKUP_PREFIX_LENGTH = 8
 _RANDOM_PART_LENGTH = 43  # len(base64url(32 bytes)) without "=" padding
 _KEY_PATTERN = re.compile(rf"{KEY_PREFIX}[A-Za-z0-9_-]{{{_RANDOM_PART_LENGTH}}}")
 _LOOKUP_PREFIX_PATTERN = re.compile(rf"[A-Za-z0-9_-]{{{LOOKUP_PREFIX_LENGTH}}}")
-_SCOPE_RANK: dict[Scope, int] = {Scope.ROBOT: 0, Scope.OPERATOR: 1, Scope.ADMIN: 2}
+_SCOPE_RANK: dict[Scope, int] = {Scope.METRICS: -1, Scope.ROBOT: 0, Scope.OPERATOR: 1, Scope.ADMIN: 2}
 _MAX_NAME_LENGTH = 200  # ApiKey.name is VARCHAR(200)
 
 log = logging.getLogger("vprloc.auth")

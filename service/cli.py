@@ -1085,7 +1085,9 @@ def build_parser() -> argparse.ArgumentParser:
         client_tls_flags(p)
 
     kc = keys.add_parser("create", help="create a key; prints it once, on the last line")
-    kc.add_argument("--scope", required=True, choices=["robot", "operator", "admin"])
+    kc.add_argument("--scope", required=True, choices=["metrics", "robot", "operator", "admin"],
+                    help="metrics: read /metrics only (a Prometheus scrape key); robot: localize; operator: also "
+                         "maps and jobs; admin: also keys and server-side dataset folders")
     kc.add_argument("--name", help="a label for the key")
     keys_flags(kc)
     kc.set_defaults(func=cmd_keys_create)

@@ -116,13 +116,15 @@ class JobStatus(str, enum.Enum):
 
 
 class Scope(str, enum.Enum):
-    """API key scopes, each allowing everything the ones before it allow: robot < operator < admin.
+    """API key scopes, each allowing everything the ones before it allow: metrics < robot < operator < admin.
 
+    * ``metrics``: read ``/metrics`` only (a Prometheus scrape key: it cannot localize or read maps).
     * ``robot``: localize (open streams, query sessions).
     * ``operator``: also upload maps, run and cancel jobs and evaluations.
     * ``admin``: also manage API keys and read server-side dataset paths.
     """
 
+    METRICS = "metrics"
     ROBOT = "robot"
     OPERATOR = "operator"
     ADMIN = "admin"

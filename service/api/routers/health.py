@@ -1,18 +1,23 @@
 """Health probes and Prometheus metrics.
 
 ``/health/live`` and ``/health/ready`` answer without a key (load balancers and orchestrators
-probe them) and say nothing about the maps; per-map readiness and ``/metrics`` need a key like every
-other read (Prometheus sends one with ``authorization: {credentials: ...}`` in its scrape config).
+probe them) and say nothing about the maps; per-map readiness needs a key like every other read.
+``/metrics`` takes any key, the least being a ``metrics`` key, which reads nothing else (Prometheus
+sends it with ``authorization: {credentials_file: ...}`` in its scrape config).
 """
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import Gauge
 
 from ... import errors
+from ...auth import Principal
 from ...jobs.executor import queue_depth
-from ..deps import Ctx, Reader
+from ...db.models import Scope
+from ..deps import Ctx, Reader, require_scope
 
 router = APIRouter(tags=["health"])
 
@@ -39,7 +44,7 @@ def maps_ready(_: Reader, ctx: Ctx) -> dict:
 
 
 @router.get("/metrics", include_in_schema=False)
-def metrics(_: Reader, ctx: Ctx) -> Response:
+def metrics(_: Annotated[Principal, Depends(require_scope(Scope.METRICS))], ctx: Ctx) -> Response:
     ctx.metrics.models_loaded.set(len(ctx.registry.loaded()))
     ctx.metrics.active_sessions.set(len(ctx.sessions))
     _jobs_queued(ctx).set(queue_depth(ctx.db))

@@ -23,7 +23,7 @@ Prefix = Annotated[str, Path(min_length=1, max_length=64, description="the key's
 
 class KeyOut(BaseModel):
     prefix: str
-    scope: Literal["robot", "operator", "admin"]
+    scope: Literal["metrics", "robot", "operator", "admin"]
     name: str
     created_at: datetime
     last_used_at: datetime | None
@@ -40,7 +40,7 @@ class KeyList(BaseModel):
 
 
 class KeyCreate(BaseModel):
-    scope: Literal["robot", "operator", "admin"]
+    scope: Literal["metrics", "robot", "operator", "admin"]
     name: str = Field(min_length=1, max_length=200, description="who or what holds the key, e.g. 'robot-17'")
 
 
