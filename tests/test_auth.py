@@ -117,7 +117,7 @@ def test_scopes_are_ordered_robot_operator_admin() -> None:
 
 
 def test_unknown_scope_is_a_value_error() -> None:
-    with pytest.raises(ValueError, match="unknown scope 'root': expected one of robot, operator, admin"):
+    with pytest.raises(ValueError, match="unknown scope 'root': expected one of metrics, robot, operator, admin"):
         parse_scope("root")
     with pytest.raises(ValueError, match="unknown scope"):
         scope_allows("admin", "superuser")
