@@ -14,7 +14,16 @@ from .vpr.metrics import GroundTruth, pr_curve_standard, pr_curve_vprbench  # no
 
 def plot_pr_curves(results: Mapping, gt: GroundTruth, path: str) -> None:
     """Two panels: VPR-Bench PR curves (the thesis's convention) and standard single-match ones."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
+    fig = pr_figure(results, gt)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pr_figure(results: Mapping, gt: GroundTruth):
+    """The PR figure; each panel's legend sits below its axes, never over the curves (which crowd the
+    upper left and lower right corners a legend would otherwise take)."""
+    rows = -(-len(results) // 2)  # legend rows at two entries a row
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5 + 0.22 * rows), constrained_layout=True)
     for ax, curve_fn, title, key in (
         (axes[0], pr_curve_vprbench, "VPR-Bench convention (recall among correct matches)", "auc_vprbench"),
         (axes[1], pr_curve_standard, "Standard single-match convention", "auc"),
@@ -24,9 +33,8 @@ def plot_pr_curves(results: Mapping, gt: GroundTruth, path: str) -> None:
             ax.plot(recall, precision, label=f"{name} (AUC {res.metrics[key]:.3f})", lw=1.5)
         ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02), title=title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower left")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
+    return fig
 
 
 def plot_selection(results: Mapping, path: str) -> bool:

@@ -13,14 +13,14 @@ from urllib.parse import quote, urlsplit
 
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import RedirectResponse, Response
+from fastapi.responses import FileResponse, RedirectResponse, Response
 
 from ..auth import AUTH_DISABLED
 from ..db.models import Scope
 from ..vpr.techniques import trainable_names
 from .auth import COOKIE, WebSessions
 from .figures import loss_curves, make_thumbnail, results_csv, svg_plot
-from .render import ApiError, DashboardRoute, NeedSignIn, Viewer, error_page, relative, render
+from .render import HERE, ApiError, DashboardRoute, NeedSignIn, Viewer, error_page, relative, render
 
 #: Methods offered by the evaluation form (more can be typed in).
 METHOD_CHOICES = ("region_drosonet", "hog", "sad", "cohog", "sic(hog)", "seqslam(hog)",
@@ -64,6 +64,15 @@ ViewerDep = Annotated[Viewer, Depends(get_viewer)]
 def safe_next(target: str | None) -> str:
     """Where to go after signing in: a dashboard path only (never another site)."""
     return target if target and target.startswith("/ui/") and not target.startswith("//") else "/ui/maps"
+
+
+# ------------------------------------------------------------------------------------ favicon
+
+@router.get("/favicon.ico")
+async def favicon() -> Response:
+    """The tab icon (SVG; browsers ask for /favicon.ico whatever the page links)."""
+    return FileResponse(HERE / "static" / "favicon.svg", media_type="image/svg+xml",
+                        headers={"cache-control": "public, max-age=86400"})
 
 
 # ------------------------------------------------------------------------------------ sign-in

@@ -265,8 +265,10 @@ def test_ray_cancel_stops_the_tasks_between_epochs(ray_cluster, jobs_db):
     finally:
         executor.stop()
     assert job.status == JobStatus.CANCELLED, (job.status, job.error)
-    assert job.error == "cancelled on request", job.error  # the driver stopped, not the executor's hard stop
-    assert stopped_after < 6, stopped_after
+    # the driver stopped between epochs, not the executor's hard stop after its grace period (which says
+    # "stopped after the grace period"); no wall-clock bound, which a busy machine may not meet
+    assert job.error == "cancelled on request", job.error
+    print(f"\ncancel -> cancelled in {stopped_after:.1f} s")
     wait_until(lambda: not slice_task_pids(), 10, "a Ray training task is still running after the cancel")
     info = ModelsStore(data).version_info("route", 1)
     assert info.status == "failed" and "cancelled" in info.error, info

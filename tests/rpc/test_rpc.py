@@ -344,9 +344,11 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
             store.train_version("route", v3, techniques=("sad",))
             artifact = next((local / "maps" / "route" / f"v{v3}" / "artifacts").glob("*.safetensors"))
             artifact.write_bytes(artifact.read_bytes()[:100])
-            time.sleep(1.5)
-            assert srv.ctx.registry.current_version("route") == v2
+            deadline = time.time() + 60  # the event: the registry tried v3 and recorded why it failed
+            while not srv.ctx.registry.last_error("route") and time.time() < deadline:
+                time.sleep(0.1)
             assert srv.ctx.registry.last_error("route")
+            assert srv.ctx.registry.current_version("route") == v2
             with c.session("robot-after", "route") as s3:
                 assert s3.info["map_version"] == v2
                 assert "error" not in s3.localize(frames[0])

@@ -7,7 +7,6 @@ import multiprocessing
 import os
 import re
 import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -443,9 +442,9 @@ def test_registry_loading_one_map_does_not_block_others(store, upload, monkeypat
     for t in slow_threads:
         t.start()
     assert started.wait(10)
-    t0 = time.perf_counter()
-    assert registry.get("fast").map == "fast"  # while "slow" is still loading
-    assert time.perf_counter() - t0 < 5
+    assert registry.get("fast").map == "fast"
+    # while "slow" is still loading: its loads wait for `release`, so they are alive only if "fast" did not wait for them
+    assert all(t.is_alive() for t in slow_threads) and not release.is_set()
     assert not registry.ready("slow")
     release.set()
     for t in slow_threads:

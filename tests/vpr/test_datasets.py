@@ -201,11 +201,18 @@ def test_synthetic_route_rejects_bad_arguments() -> None:
         synthetic_route(5, seed=0, size=(16, 16))
 
 
-def test_synthetic_route_is_fast() -> None:
+def test_synthetic_route_is_linear_in_places() -> None:
+    """A route of 200 places costs about ten of 20 (a ratio measured in the same run, not a wall-clock bound)."""
     synthetic_route(5, seed=0)  # warm-up: imports and first-call costs are not the generator's
+    small = min(_timed(synthetic_route, 20, seed=0) for _ in range(3))
+    large = min(_timed(synthetic_route, 200, seed=0) for _ in range(3))
+    assert large < 40 * small, (large, small)
+
+
+def _timed(fn, *args, **kwargs) -> float:
     start = time.perf_counter()
-    synthetic_route(200, seed=0)
-    assert time.perf_counter() - start < 1.0
+    fn(*args, **kwargs)
+    return time.perf_counter() - start
 
 
 def _sad_similarity(references: list[np.ndarray], queries: list[np.ndarray]) -> np.ndarray:

@@ -184,6 +184,47 @@
     return h + " h " + (m < 10 ? "0" : "") + m + " min";
   }
 
+  /* A remaining-time estimate that does not jump: the whole run's average rate (progress per second
+     of run time) gives the raw estimate; the shown one counts down with the clock and moves toward
+     the raw one by at most a tenth of itself (plus 2 s) per update. */
+  function makeEta() {
+    var shown = null, at = null;
+    return function (job) {
+      var p = job.progress, t = job.run_seconds;
+      if (!(p > 0.02) || !t) return shown;
+      var raw = t * (1 - p) / p;
+      if (shown === null) shown = raw;
+      else {
+        var expected = Math.max(0, shown - Math.max(0, t - at)), bound = 0.1 * expected + 2;
+        shown = expected + Math.max(-bound, Math.min(bound, raw - expected));
+      }
+      at = t;
+      return shown;
+    };
+  }
+  window.vprlocMakeEta = makeEta;  /* for the dashboard's tests */
+  var etaOf = makeEta();
+
+  /* Delete buttons: ask, confirm in the page, DELETE through the API; a refusal (409: in use) shows its reason. */
+  document.querySelectorAll("[data-delete]").forEach(function (box) {
+    var ask = box.querySelector("[data-delete-ask]"), confirm = box.querySelector("[data-delete-confirm]");
+    var yes = box.querySelector("[data-delete-yes]"), no = box.querySelector("[data-delete-no]");
+    var error = box.querySelector("[data-delete-error]");
+    function asking(on) { confirm.hidden = !on; ask.hidden = on; ask.setAttribute("aria-expanded", String(on)); }
+    ask.addEventListener("click", function () { error.hidden = true; asking(true); no.focus(); });
+    no.addEventListener("click", function () { asking(false); ask.focus(); });
+    yes.addEventListener("click", async function () {
+      yes.disabled = true;
+      var r = await api("DELETE", box.dataset.delete);
+      yes.disabled = false;
+      if (r.ok) { window.location.assign(box.dataset.next); return; }
+      asking(false);
+      error.textContent = "Not deleted: " + r.error;
+      error.hidden = false;
+      ask.focus();
+    });
+  });
+
   /* A job's live status. */
   var live = document.getElementById("job-live");
   if (live) (function () {
@@ -204,7 +245,8 @@
       field("stage").textContent = job.stage || "–";
       field("elapsed").textContent = seconds(job.run_seconds);
       var eta = "–";
-      if (job.status === "running" && job.progress > 0.02 && job.run_seconds) eta = seconds(job.run_seconds * (1 - job.progress) / job.progress);
+      if (job.status === "running") { var left = etaOf(job); if (left !== null) eta = "about " + seconds(left); }
+      else etaOf = makeEta();
       if (job.status === "succeeded") eta = "done";
       field("eta").textContent = eta;
       field("attempts").textContent = job.attempts + " of " + job.max_attempts;
