@@ -30,7 +30,7 @@ log = logging.getLogger("vprloc")
 class ServiceContext:
     def __init__(self, settings: Settings, executor_settings=None):
         from .auth import KeyStore, scope_allows
-        from .db.engine import make_engine, migrate, session_factory
+        from .db.engine import ensure_schema, make_engine, session_factory
         from .store import MapRegistry, ModelsStore
 
         import torch
@@ -43,8 +43,9 @@ class ServiceContext:
         self.store.recover()
         self.registry = MapRegistry(self.store, capacity=settings.registry_capacity)
         self.database_url = settings.resolved_database_url
-        if settings.database_url is None:
-            migrate(self.database_url)  # the embedded default migrates itself; production runs `vprloc migrate`
+        migrated = ensure_schema(self.database_url)  # an empty or older schema: to head, under the migration lock
+        if migrated:
+            log.info("%s", migrated)
         self.engine = make_engine(self.database_url)
         self.db = session_factory(self.engine)
         self.keys = KeyStore(self.db)

@@ -266,6 +266,12 @@ def cmd_serve(args) -> int:
         settings.auth = False
     try:
         preflight(settings)  # a taken port or a bad TLS file: one line, in a moment, before any log line
+        from .db.engine import ensure_schema
+
+        Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
+        migrated = ensure_schema(settings.resolved_database_url)  # empty or older: to head; newer: one line
+        if migrated:
+            print(f"vprloc serve: {migrated}", file=sys.stderr, flush=True)
         logs.configure()
         from .app import serve
 
@@ -852,14 +858,15 @@ def cmd_worker(args) -> int:
     import logging
     import signal
 
-    from .db.engine import migrate
+    from .db.engine import ensure_schema
     from .jobs import make_executor
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = _settings(args)
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
-    if settings.database_url is None:
-        migrate(settings.resolved_database_url)
+    migrated = ensure_schema(settings.resolved_database_url)  # an empty or older schema: to head, under the lock
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    if migrated:
+        print(f"vprloc worker: {migrated}", file=sys.stderr, flush=True)
     overrides = {"concurrency": args.concurrency} if args.concurrency else {}
     executor = make_executor(settings.resolved_database_url, settings.data_dir, _executor_settings(args, **overrides))
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -1227,6 +1234,10 @@ def _known_error(exc: Exception) -> tuple[str, int] | None:
 
     if isinstance(exc, sa_exc.DBAPIError):
         return _database_error(exc), EXIT_RUNTIME
+    from .db.engine import SchemaTooNew
+
+    if isinstance(exc, SchemaTooNew):
+        return str(exc), EXIT_RUNTIME
     from .jobs.manage import JobActive, JobNotFound
     from .store import InvalidParameters, InvalidUpload, StoreError
 

@@ -140,3 +140,36 @@ def migrate(url: str | URL, revision: str = "head") -> None:
     the schema current and does nothing.
     """
     command.upgrade(alembic_config(url), revision)
+
+
+class SchemaTooNew(Exception):
+    """The database was migrated by a newer vprloc (its revision is unknown here): refuse to touch it."""
+
+
+def ensure_schema(url: str | URL) -> str | None:
+    """Bring an empty or older database to head under the migration lock (see :func:`migrate`);
+    returns what was done (None: already at head). A revision this code does not know (a newer
+    vprloc migrated it) raises :class:`SchemaTooNew` instead of serving on a schema it cannot read."""
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+    from alembic.util.exc import CommandError
+
+    config = alembic_config(url)
+    script = ScriptDirectory.from_config(config)
+    head = script.get_current_head()
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            current = MigrationContext.configure(connection).get_current_revision()
+    finally:
+        engine.dispose()
+    if current == head:
+        return None
+    if current is not None:
+        try:
+            script.get_revision(current)
+        except CommandError:
+            raise SchemaTooNew(f"the database's schema is at revision {current}, which this vprloc does not know "
+                               f"(its newest is {head}): run the vprloc that migrated it, or a newer one") from None
+    migrate(url)
+    return f"database schema migrated from {current or 'empty'} to {head}"
