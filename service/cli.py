@@ -138,7 +138,8 @@ def _eval_over_http(args, methods: list[str], say) -> int:
     if not (settings.http and args.map and args.query):
         raise CLIError("evaluating through the API needs --http URL (or VPRLOC_HTTP), --map NAME and --query DIR")
     if args.reference or args.precomputed or args.synthetic or args.slice:
-        raise CLIError("with --http the map is the reference: --reference, --precomputed, --synthetic and --slice do not apply")
+        raise CLIError("with --http the map is the reference: --reference, --precomputed, --synthetic and --slice "
+                       "do not apply")
     ground_truth = None
     if args.ground_truth:
         path = Path(args.ground_truth)
@@ -714,11 +715,12 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], empty: str) -> 
 def _size(n: int | None) -> str:
     if not n:
         return "-"
-    for unit in ("B", "KB", "MB", "GB"):
-        if n < 1024 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return "-"
+    size = float(n)
+    for unit in ("B", "KB", "MB"):
+        if size < 1024:
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{size:.1f} GB"
 
 
 def cmd_map_list(args) -> int:
@@ -999,7 +1001,8 @@ def build_parser() -> argparse.ArgumentParser:
     gt.add_argument("--ground-truth", metavar="FILE", help='JSON {"query_to_reference": [[...], ...]}')
     ev.add_argument("--methods", required=True,
                     help="comma-separated: drosonet, voting, region_drosonet, flynet, hog, cohog, sad, "
-                         "precomputed names, sic(t), seqslam(t), music(t1,t2), a_music(t1,t2[;budget_ms=X]), mpf(t1,t2)")
+                         "precomputed names, sic(t), seqslam(t), music(t1,t2), a_music(t1,t2[;budget_ms=X]), "
+                         "mpf(t1,t2)")
     ev.add_argument("--slice", type=_slice, metavar="START:END",
                     help="use places START..END-1 of both traversals (e.g. Nordland's dev block 1000:2000)")
     ev.add_argument("--seed", type=_positive_int, default=0, help="seed of the trained techniques (default 0)")

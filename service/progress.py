@@ -136,23 +136,24 @@ class ProgressPrinter:
             print(text, file=self.stream, flush=True)
 
     def _on_terminal(self, message: str) -> None:
-        count = count_of(message)
-        key = stage_key(message)
-        if count is None:
+        count, match = count_of(message), _COUNT.search(message)
+        if count is None or match is None:
             self.close()
             self.line(message)
             return
-        if key != self._bar_key:
+        key = stage_key(message)
+        bar = self._bar
+        if bar is None or key != self._bar_key:
             self.close()
             from tqdm import tqdm
 
-            head = message[:_COUNT.search(message).start()].rstrip(" :")
-            self._bar = tqdm(total=count[1], desc=head or "progress", file=self.stream, leave=True,
-                             dynamic_ncols=True)
+            head = message[:match.start()].rstrip(" :")
+            bar = self._bar = tqdm(total=count[1], desc=head or "progress", file=self.stream, leave=True,
+                                   dynamic_ncols=True)
             self._bar_key = key
-        self._bar.n = min(count[0], count[1])
-        self._bar.set_postfix_str(message[_COUNT.search(message).end():].strip(), refresh=False)
-        self._bar.refresh()
+        bar.n = min(count[0], count[1])
+        bar.set_postfix_str(message[match.end():].strip(), refresh=False)
+        bar.refresh()
         if count[0] >= count[1]:
             self.close()
 

@@ -443,7 +443,7 @@ def test_registry_loading_one_map_does_not_block_others(store, upload, monkeypat
         t.start()
     assert started.wait(10)
     assert registry.get("fast").map == "fast"
-    # while "slow" is still loading: its loads wait for `release`, so they are alive only if "fast" did not wait for them
+    # while "slow" is still loading: its loads wait for `release`, alive only if "fast" did not wait for them
     assert all(t.is_alive() for t in slow_threads) and not release.is_set()
     assert not registry.ready("slow")
     release.set()

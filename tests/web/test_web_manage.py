@@ -140,7 +140,8 @@ def test_delete_jobs_and_evaluations_and_a_job_in_progress(page, operator, shots
     assert http.get(f"/api/v1/jobs/{job['id']}").status_code == 404
     # an evaluation, with its results, at phone width, then deleted
     upload(http, "lane", ref_files)
-    assert wait_job(http, train(http, "lane", 2, techniques=["hog", "sad"], params={})["id"])[0]["status"] == "succeeded"
+    trained = train(http, "lane", 2, techniques=["hog", "sad"], params={})
+    assert wait_job(http, trained["id"])[0]["status"] == "succeeded"
     response = http.post("/api/v1/evaluations", data={"map": "lane", "methods": "hog,sad,sic(hog),music(hog,sad)",
                                                         "tolerance": "1"},
                          files=[("files", (name, data, "image/png")) for name, data in query_files])
