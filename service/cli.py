@@ -533,7 +533,7 @@ def _follow_job(api, job_id: int, say, poll_s: float = 1.0) -> dict:
     """Poll a job until it ends, showing its progress (a bar on a terminal, throttled lines otherwise)."""
     def show(job: dict) -> None:
         done = round(100 * job["progress"])
-        say(f"job {job_id} {job['stage'] or job['status']}: {done}/100 {job['message'] or ''}".rstrip(),
+        say(f"job {job_id} {done}% {job['stage'] or job['status']}: {job['message'] or ''}".rstrip(" :"),
             job["progress"])
 
     try:

@@ -17,7 +17,7 @@ from service.client import LocalizationClient
 from service.config import Settings
 from tests.support.api import route, train, upload, wait_job
 from tests.support.server import RunningServer
-from tests.support.web import WEB_TEST_ENV, chromium, require_browser, sign_in
+from tests.support.web import AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, sign_in
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -109,6 +109,8 @@ def test_delete_map_versions_refused_while_a_robot_streams(page, server, operato
         expect(error).to_be_visible()
         expect(error).to_contain_text("serves 1 live session(s) (robot r7)")
         page.screenshot(path=str(shots / "delete-2-refused.png"), full_page=True)
+        if AXE_JS.exists():  # the refusal and the buttons keep the page accessible (axe-core where installed)
+            assert axe_violations(page) == []
         _confirm_delete(page, "main > .delete")  # the whole map: refused for the same reason
         expect(page.locator("main > .delete [data-delete-error]")).to_contain_text("live session")
         # v2 serves nobody: deleted, the page reloads without it
