@@ -1,9 +1,15 @@
 """The ``vprloc`` command line.
 
 ``vprloc eval`` trains or builds each method on a reference traversal, scores a query traversal and
-prints the field's metrics side by side (see :mod:`service.vpr.evaluation`). Every error a user can
-cause (a missing folder, an unreadable image, an unknown method, a ground truth of the wrong length)
-ends with one line ``vprloc: error: ...`` and exit status 2.
+prints the field's metrics side by side (see :mod:`service.vpr.evaluation`); ``vprloc map`` and
+``vprloc jobs`` manage what was made, on the data directory or through a server's API (``--http``),
+with the same text either way and ``--json`` for scripts.
+
+Every failure a user can meet ends with one line ``vprloc: error: ...`` naming what to do: exit
+status 2 for a usage error (bad arguments, a missing folder, an unreadable image, an unknown method),
+1 for a runtime one (a refusal, an unreachable server or database, a failed job). An unexpected
+exception is one line too, naming the file its traceback went to. Heavy imports (torch) wait for the
+verbs that compute, so ``vprloc --help`` answers at once.
 """
 from __future__ import annotations
 
@@ -1318,6 +1324,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError, FileExistsError) as exc:
         print(f"vprloc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # the machine's side: a full disk, a broken pipe, a device error
+        print(f"vprloc: error: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
     except KeyboardInterrupt:
         print("vprloc: interrupted", file=sys.stderr)
         return 130

@@ -165,6 +165,24 @@ def test_a_local_training_is_cancelled_from_another_shell(tmp_path, refs, capsys
     assert json.loads(_run(capsys, "map", "show", "street", "--json", *data)[1])["versions"][0]["status"] != "ready"
 
 
+def test_a_full_disk_is_one_line_with_exit_1(capsys):
+    code, _, err = _run(capsys, "eval", "--synthetic", "30", "--methods", "sad", "--json", "/dev/full", "--quiet")
+    assert code == 1
+    _one_error_line(err, "No space left on device")
+
+
+def test_an_unexpected_failure_leaves_its_traceback_in_a_file():
+    from service.cli import _crash_report
+
+    try:
+        {}["missing"]
+    except KeyError as exc:
+        path = Path(_crash_report(exc))
+    text = path.read_text()
+    assert "Traceback (most recent call last)" in text and "KeyError: 'missing'" in text
+    path.unlink()
+
+
 def test_new_log_lines_follows_a_rolling_tail():
     assert new_log_lines([], ["a", "b"]) == ["a", "b"]
     assert new_log_lines(["a", "b"], ["a", "b", "c"]) == ["c"]
