@@ -19,7 +19,7 @@ def test_map_extend_over_http(tmp_path, sqlite_url, monkeypatch, capsys):
             (folder / name).write_bytes(data)
     with api_server(tmp_path / "data", sqlite_url, monkeypatch) as server:
         remote = ["--http", server.http_url, "--key", server.create_key("operator")]
-        assert main(["map", "extend", "m", "--reference", str(second), *remote]) == 2  # no map yet
+        assert main(["map", "extend", "m", "--reference", str(second), *remote]) == 1  # no map yet: a runtime failure
         assert "m" in capsys.readouterr().err
         assert main(["map", "create", "m", "--reference", str(first), *remote]) == 0
         assert main(["map", "extend", "m", "--reference", str(second), *remote]) == 2  # nothing ready yet
