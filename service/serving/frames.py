@@ -1,10 +1,14 @@
 """The frame contract, at the bottom of the serving path: what a robot's frame is, how it is decoded
 and checked, and the errors and deadline that travel with it.
 
-A frame arrives either *encoded* (JPEG, PNG, ... bytes) or *raw* (8-bit grayscale pixels with their
-width and height). :func:`decode_frame` turns it into a grayscale ``uint8`` image or raises
-:class:`FrameRejected` with a machine-readable code (``EMPTY``, ``TOO_LARGE``, ``INVALID_SHAPE``,
-``INVALID_IMAGE``); the stream answers that frame with an error and goes on.
+A frame arrives either *encoded* (JPEG, PNG, WebP, TIFF, BMP or PNM bytes, recognised by content) or
+*raw* (8-bit grayscale pixels with their width and height). :func:`decode_frame` turns it into the
+``uint8`` image one technique reads (its ``input_spec()``: the coarsest libjpeg scale that covers its
+working size, grayscale unless it needs colour; :func:`decode_frame_for` for several techniques at
+once) or raises :class:`FrameRejected` with a machine-readable code (``EMPTY``, ``TOO_LARGE``,
+``INVALID_SHAPE``, ``INVALID_IMAGE``); the stream answers that frame with an error and goes on. The
+declared size is checked against the pixel limit before any pixel is allocated
+(:func:`service.vpr.images.decode_for`).
 
 A streamed frame carries a *deadline* (a ``time.perf_counter()`` instant, ``max_frame_age_ms`` after
 it arrived): a technique that only gets to it later does not start on it (:func:`check_deadline`
