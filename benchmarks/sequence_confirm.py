@@ -2,7 +2,7 @@
 
 ``sequence_tuning.py`` chose the sequence layer's defaults with RegionDrosoNet at vote temperature 1;
 its default is now 0.5 (``service/vpr/techniques/droso.py``). This re-runs the neighbourhood of the
-choice (F, rule) on the tuning block only, with the matrices of ``quality_cache.py``.
+choice (F, rule; A-MuSIC's selection length) on the tuning block only, with the matrices of ``quality_cache.py``.
 
     python benchmarks/sequence_confirm.py
 
@@ -43,7 +43,8 @@ def main() -> None:
                "sic": {t: {k: v for k, v in run(SIC(t, 1000, **kw), mats, gt).items() if k in keys} for t in TECHS}}
         res["music"].append(row)
         print(kw, "MuSIC", row["music"], "SIC R@1", {t: r["recall_at_1"] for t, r in row["sic"].items()}, flush=True)
-    for kw in (dict(), dict(f=100), dict(f=60), dict(rule="theta", confidence="theta")):
+    for kw in (dict(), dict(f=100), dict(f=60), dict(rule="theta", confidence="theta"),
+               dict(select_frames=10), dict(select_frames=20), dict(select_frames=40)):
         m = {k: v for k, v in run(AMuSIC(TECHS, 1000, **kw), mats, gt).items() if k in keys}
         m["runs_vs_music"] = m["technique_runs"] / 3000
         res["a_music"].append({"params": kw, **m})

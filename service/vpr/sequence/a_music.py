@@ -23,7 +23,9 @@ Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the fir
    re-selection uses "the same F' frames that triggered" it, but during those frames only the active
    techniques ran, so they alone could never bring an inactive technique back; Fig. 5.7 shows
    re-selection stages with all techniques running, which is what we do.)
-3. The selection window is F frames, and M in Eq. 5.5 is the number of those frames on which some
+3. The selection window is F frames in the thesis preset (``select_frames``; the default is shorter,
+   see ``DEFAULT_SELECT_FRAMES``; ``ch`` then starts empty and the first test is 2F frames after
+   the selection), and M in Eq. 5.5 is the number of those frames on which some
    technique produced a match (Eq. 5.4 lists F+1 entries; the window actually counted has F).
 4. Pairing: ``ch`` and ``ch'`` are (F x |active|) arrays, element (frame offset, technique) paired
    with the same element of the other; pairs where either value is missing (a failed technique) are
@@ -79,7 +81,7 @@ ERRORS = ("theta", "current")
 #: thesis's choice rule and confidence (ch. 5.1.2, Eq. 5.2) and ALGORITHMS.md's error
 #: (-theta_m / (F+1)): ``;preset=thesis``.
 THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
-          "error": "theta"}
+          "error": "theta", "select_frames": None}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
 #: RegionDrosoNet, HOG, SAD; grid F in 20..100, W in {1, 3}, E in {0.3, 0.5, 0.7}, both errors,
 #: rules theta and zmargin, P in {0.01, 0.05}; ``benchmarks/sequence_tuning.py``) by R@1 among
@@ -95,6 +97,12 @@ DEFAULT_W = 1
 DEFAULT_E = 0.7
 DEFAULT_P = 0.01
 DEFAULT_ERROR = "current"
+#: How many frames a selection stage runs every technique (the thesis: F, decision 3). On the tuning
+#: block with the other defaults (``benchmarks/sequence_confirm.py``), R@1 / runs against MuSIC's:
+#: 10 frames 0.920 / 35%, 20 frames 0.954 / 44%, 40 frames 0.954 / 49%, F = 80 frames 0.927 / 44%
+#: (MuSIC 0.963). Shorter selections cost less, so the t-test's re-selections are affordable and
+#: the subset follows the route; 20 frames still give rho from 20 MuSIC choices.
+DEFAULT_SELECT_FRAMES: int | None = 20
 #: ``thesis`` is the thesis exactly; ``tuned`` is a deprecated alias of the defaults (see
 #: ``music.PRESETS``).
 PRESETS = {"thesis": dict(THESIS), "tuned": {}}
@@ -121,7 +129,8 @@ class AMuSIC:
                  f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
                  rule: str = DEFAULT_RULE, confidence: str | None = None, refine: bool = False,
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
-                 budget_ms: float | None = None, error: str = DEFAULT_ERROR, **reliability: Any) -> None:
+                 budget_ms: float | None = None, error: str = DEFAULT_ERROR,
+                 select_frames: int | None = DEFAULT_SELECT_FRAMES, **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:
@@ -136,7 +145,10 @@ class AMuSIC:
             raise ValueError(f"P must be in (0, 1), got {p}")
         if error not in ERRORS:
             raise ValueError(f"unknown error {error!r}; choose one of {ERRORS}")
+        if select_frames is not None and int(select_frames) < 1:
+            raise ValueError(f"select_frames must be >= 1, got {select_frames}")
         self.error = error
+        self.select_frames = int(f) if select_frames is None else int(select_frames)
         self.techniques = self._music.techniques
         self.n_places = self._music.n_places
         self.E = float(e)
@@ -163,7 +175,7 @@ class AMuSIC:
     @property
     def params(self) -> dict[str, Any]:
         return {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms,
-                "error": self.error}
+                "error": self.error, "select_frames": self.select_frames}
 
     def _check_cost(self, name: str, ms: float) -> None:
         if name not in self.techniques:
@@ -232,7 +244,7 @@ class AMuSIC:
                 self._sel_counts[ev.technique] += 1
                 self._sel_n += 1
             self._sel_errors.append(np.array([errors.get(t, np.nan) for t in self.techniques]))
-            if self._sel_seen >= F:
+            if self._sel_seen >= self.select_frames:
                 self._finish_selection()
                 notes.append(f"selection done: rho={self._rho}, active={list(self._active)}")
         else:
