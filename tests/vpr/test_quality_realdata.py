@@ -59,14 +59,12 @@ def test_default_music_matches_the_best_sic_and_beats_the_thesis_preset(scored):
 
 
 def test_default_a_music_keeps_music_quality_with_fewer_runs(scored):
-    """Default A-MuSIC: MuSIC's R@1 (0.996 both) at 65% of its runs on these 500 frames (its first
-    selection runs all three techniques for F = 80 frames; on the whole 1000-place block the
-    share is lower, see the protocol). Table 5.2's parameters (W = 3, the theta error) let the
-    match wander: 0.452."""
+    """Default A-MuSIC: MuSIC's R@1 (0.996 both) at 41% of its runs (620 of 1500). Table 5.2's
+    parameters (W = 3, the theta error) let the match wander: 0.452."""
     music = _run(f"music({TECHS})", scored)
     a = _run(f"a_music({TECHS})", scored)
     assert a["recall_at_1"] >= music["recall_at_1"] - 0.02, (a, music)
-    assert a["runs"] <= 0.70 * music["runs"], (a["runs"], music["runs"])
+    assert a["runs"] <= 0.50 * music["runs"], (a["runs"], music["runs"])
     thesis = _run(f"a_music({TECHS};preset=thesis)", scored)
     assert thesis["recall_at_1"] <= a["recall_at_1"] - 0.3
 
