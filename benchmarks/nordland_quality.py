@@ -4,7 +4,7 @@
 
 One run, every method side by side: the DrosoNet family (RegionDrosoNet with our default schedule and
 with the thesis's, Voting-32, DrosoNet), the baselines (HOG, CoHOG, SAD), and the sequence layer over
-them (SIC per technique, MuSIC, A-MuSIC with the thesis's and the tuned parameters, A-MuSIC under two
+them (SIC per technique, MuSIC, A-MuSIC with the defaults and the thesis preset, A-MuSIC under two
 latency budgets, MPF, SeqSLAM). Prints a table next to the thesis's published figures and writes
 benchmarks/results/nordland_quality.json. Reads ../shared/data/nordland in place.
 """
@@ -60,11 +60,11 @@ def main() -> int:
     ts = ",".join(live)
     budgets = (5.0, 20.0)
     methods = (["region_drosonet", "region_drosonet_thesis_schedule", "voting", "drosonet"] + live[1:]
-               + [f"sic({t};preset=tuned)" for t in live]
+               + [f"sic({t})" for t in live]
                + [f"sic({t};preset=thesis)" for t in ("region_drosonet", "hog")]
-               + [f"music({ts};preset=tuned)", f"music({ts};preset=thesis)",
-                  f"a_music({ts};preset=tuned)", f"a_music({ts};preset=thesis)"]
-               + [f"a_music({ts};preset=tuned;budget_ms={b:g})" for b in budgets]
+               + [f"music({ts})", f"music({ts};preset=thesis)",
+                  f"a_music({ts})", f"a_music({ts};preset=thesis)"]
+               + [f"a_music({ts};budget_ms={b:g})" for b in budgets]
                + [f"mpf({ts})", "seqslam(sad)"])
     results = evaluate_methods(methods, runs, gt, progress=say)
     table = {m: r.to_dict(per_query=False) for m, r in results.items()}

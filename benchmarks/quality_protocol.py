@@ -98,7 +98,7 @@ def timing(start: int, say, n_queries: int = 60) -> dict:
     """Median single-query time of RegionDrosoNet (default) and HOG, measured interleaved in one run
     on the same queries, with their ratio (ch. 4.3.2: pre-processing included)."""
     refs, queries = block(start, COUNT)
-    techs = {t: make_technique(t, seed=0) for t in ("region_drosonet", "hog")}
+    techs = {"region_drosonet": make_technique("region_drosonet", seed=0), "hog": make_technique("hog")}
     fit = {}
     for t, tech in techs.items():
         t0 = time.perf_counter()

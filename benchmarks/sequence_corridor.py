@@ -113,7 +113,7 @@ def main() -> None:
     res["a_music"] = {}
     cfgs = {"preset thesis (Table 5.2, rule theta, error theta)": A_PRESETS["thesis"],
             "constructor defaults (Table 5.2, rule zmargin, error theta)": {},
-            "preset tuned (F25 W1 E0.5 zmargin, error current)": A_PRESETS["tuned"]}
+            "preset tuned (deprecated alias of the defaults)": A_PRESETS["tuned"]}
     for name, kw in cfgs.items():
         m = run(AMuSIC(TECHNIQUES, n, **kw), mats, gt)
         m["runs_vs_music"] = round(m["technique_runs"] / music_runs, 4)

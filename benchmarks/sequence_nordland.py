@@ -94,7 +94,7 @@ def main() -> None:
     music_runs = 2 * n
     res["a_music"] = {}
     for name, kw in {"preset thesis": A_PRESETS["thesis"], "constructor defaults": {},
-                     "preset tuned": A_PRESETS["tuned"]}.items():
+                     "preset tuned (deprecated alias of the defaults)": A_PRESETS["tuned"]}.items():
         m = run(AMuSIC(techs, n, **kw), mats, gt)
         m["runs_vs_music"] = round(m["technique_runs"] / music_runs, 4)
         res["a_music"][name] = m
