@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from pathlib import Path
 
-from ..vpr.datasets import SUPPORTED_EXTENSIONS
+from ..vpr.images import sniff_format
 from .errors import InvalidUpload, StoreError
 
 MAP_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.-]{0,63}$")
@@ -17,16 +16,8 @@ MIN_PLACES = 2
 MAX_PLACE_NAME = 256
 MAX_DESCRIPTION = 2000
 
-# First bytes of the formats OpenCV decodes, to name stored files by their content.
-_MAGIC: tuple[tuple[bytes, str], ...] = (
-    (b"\x89PNG\r\n\x1a\n", ".png"),
-    (b"\xff\xd8\xff", ".jpg"),
-    (b"II*\x00", ".tif"),
-    (b"MM\x00*", ".tif"),
-    (b"BM", ".bmp"),
-    (b"P5", ".pgm"),
-    (b"P6", ".ppm"),
-)
+# Stored files are named by their content (service.vpr.images.sniff_format), never by the upload's name.
+_EXTENSIONS = {"JPEG": ".jpg", "PNG": ".png", "WEBP": ".webp", "TIFF": ".tif", "BMP": ".bmp"}
 
 
 def check_map_name(name: object, error: type[StoreError]) -> None:
@@ -69,9 +60,8 @@ def check_place_names(names: Sequence[str], n: int) -> list[str]:
 
 
 def extension(filename: str, data: bytes) -> str:
-    """The stored file's extension: from the content where recognised, else the upload's own."""
-    for magic, ext in _MAGIC:
-        if data.startswith(magic):
-            return ext
-    suffix = Path(filename).suffix.lower()
-    return suffix if suffix in SUPPORTED_EXTENSIONS else ".img"
+    """The stored file's extension, from its content (every stored file was decoded first)."""
+    fmt = sniff_format(data)
+    if fmt == "PNM":
+        return ".pgm" if data[1:2] in (b"1", b"2", b"4", b"5") else ".ppm"
+    return _EXTENSIONS.get(fmt or "", ".img")

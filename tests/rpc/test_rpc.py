@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+import zlib
 
 import cv2
 import grpc
@@ -103,7 +104,10 @@ def test_bad_frames_get_errors_and_the_stream_goes_on(client, trained):
         # a PNG whose header declares 30000 x 30000 pixels is refused before decoding
         huge = bytearray(cv2.imencode(".png", np.zeros((8, 8), np.uint8))[1].tobytes())
         huge[16:24] = (30000).to_bytes(4, "big") + (30000).to_bytes(4, "big")
+        huge[29:33] = zlib.crc32(bytes(huge[12:29])).to_bytes(4, "big")  # a valid header: the size is the lie
         assert session.localize(bytes(huge))["error"] == "TOO_LARGE"
+        huge[29] ^= 0xFF  # a broken header checksum: unreadable, never decoded either
+        assert session.localize(bytes(huge))["error"] == "INVALID_IMAGE"
         # raw frames with the wrong shape
         session._requests.put(pb.LocalizeRequest(frame=pb.Frame(seq=99, raw=pb.RawImage(width=10, height=10, data=b"x" * 7))))
         assert session.receive()["error"] == "INVALID_SHAPE"
@@ -344,9 +348,11 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
             store.train_version("route", v3, techniques=("sad",))
             artifact = next((local / "maps" / "route" / f"v{v3}" / "artifacts").glob("*.safetensors"))
             artifact.write_bytes(artifact.read_bytes()[:100])
-            time.sleep(1.5)
-            assert srv.ctx.registry.current_version("route") == v2
+            deadline = time.time() + 60  # the event: the registry tried v3 and recorded why it failed
+            while not srv.ctx.registry.last_error("route") and time.time() < deadline:
+                time.sleep(0.1)
             assert srv.ctx.registry.last_error("route")
+            assert srv.ctx.registry.current_version("route") == v2
             with c.session("robot-after", "route") as s3:
                 assert s3.info["map_version"] == v2
                 assert "error" not in s3.localize(frames[0])
