@@ -70,8 +70,7 @@ def main() -> None:
         tech = run.technique
         for t in temps:
             tech.vote_temperature = t
-            r = run if t == 1.0 and params.get("vote_temperature", 1.0) == 1.0 else score_fitted(
-                "region_drosonet", tech, queries, run.fit_seconds)
+            r = score_fitted("region_drosonet", tech, queries, run.fit_seconds)
             m = evaluate_similarity(r.similarity, gt)
             row = {"recall_at_1": m["recall_at_1"], "auc_vprbench": m["auc_vprbench"], "auc": m["auc"],
                    "ms_per_query": r.ms_per_query, "fit_seconds": run.fit_seconds, "load_avg_1m": load,
