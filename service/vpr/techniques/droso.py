@@ -229,7 +229,8 @@ class Voting(_DrosoFamily):
 #: T=0.33 0.469 / 0.843 / 0.395, T=0.25 0.463 / 0.844 / 0.391. The other candidates of the
 #: outside review (measured there on the validation block) were re-measured on the tuning block and
 #: not adopted: without the (1,4) grid T=0.5 0.462 / 0.862 / 0.398 (R@1 lower); 120 epochs instead
-#: of 60, T=0.5 0.481 / 0.841 / 0.404 (+0.003 R@1 for twice the training time).
+#: of 60, T=0.5 0.481 / 0.841 / 0.404 (+0.003 R@1 for twice the training time); Z = 4 nets per
+#: region, T=0.5 0.485 / 0.840 / 0.408 (+0.007 R@1 for twice the nets, inference and training).
 VOTE_TEMPERATURE = 0.5
 
 
