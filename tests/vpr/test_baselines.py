@@ -221,7 +221,7 @@ def test_hog_colour_option_uses_the_bgr_frame(images):
     tech = HOG(grayscale=False).fit(images)
     raw = hog.compute(cv2.resize(images[0], (512, 512)))
     assert np.allclose(tech.describe(images[0]), raw)
-    assert tech.params() == {"grayscale": False}
+    assert tech.params() == {"grayscale": False, "dtype": "float32"}
 
 
 # -- SAD against OpenSeqSLAM's patch normalisation -----------------------------------------------------
