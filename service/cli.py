@@ -438,7 +438,7 @@ def cmd_map_train(args) -> int:
     say = Reporter(args.quiet)
     if settings.http:
         with _api_client(settings) as api:
-            job = api.train_map(args.name, args.version, techniques, seed=args.seed)
+            job = api.train_map(args.name, args.version, techniques, params=args.params, seed=args.seed)
             print(f"training job {job['id']} queued for map {job['map']} v{job['version']}: "
                   f"{_dashboard_url(settings, job)}")
             if not args.wait:
@@ -449,12 +449,13 @@ def cmd_map_train(args) -> int:
             return 0 if job["status"] == "succeeded" else 1
     local = _Local(settings)
     try:
-        return _train_here(local, args.name, args.version, techniques, args.seed, say)
+        return _train_here(local, args.name, args.version, techniques, args.seed, say, args.params)
     finally:
         local.close()
 
 
-def _train_here(local, name: str, version: int | None, techniques: tuple[str, ...], seed: int, say) -> int:
+def _train_here(local, name: str, version: int | None, techniques: tuple[str, ...], seed: int, say,
+                params: dict | None = None) -> int:
     """A local training, recorded as a job of this process (``vprloc jobs list`` shows it like a
     server's): the row is born running, heart-beats from a thread, keeps the throttled log tail,
     and ``vprloc jobs cancel ID`` from another shell stops it between epochs."""
@@ -465,6 +466,9 @@ def _train_here(local, name: str, version: int | None, techniques: tuple[str, ..
     from .jobs.queue import JobQueue, executor_id
     from .jobs.worker import JobCancelled, _Reporter
 
+    from .vpr.techniques import check_trainable
+
+    check_trainable(list(techniques), params or {})  # ValueError: one line, exit 2, before anything is looked up
     store, db = local.store, local.db
     info = store.versions(name)[-1] if version is None else store.version_info(name, version)
     if info.ready:
@@ -475,8 +479,9 @@ def _train_here(local, name: str, version: int | None, techniques: tuple[str, ..
         raise RuntimeFailure(f"map '{info.map}' v{info.version} already has training job {busy[0].id}")
     version_id = catalog.sync_version(db, info).id
     queue, worker = JobQueue(db), executor_id()
-    params = {"map": info.map, "version": info.version, "techniques": list(techniques), "params": {}, "seed": seed}
-    job = queue.start_here(JobKind.TRAIN, params, worker, map_version_id=version_id)
+    record = {"map": info.map, "version": info.version, "techniques": list(techniques), "params": params or {},
+              "seed": seed}
+    job = queue.start_here(JobKind.TRAIN, record, worker, map_version_id=version_id)
     from .jobs import ExecutorSettings
 
     config = ExecutorSettings()
@@ -498,7 +503,8 @@ def _train_here(local, name: str, version: int | None, techniques: tuple[str, ..
 
     status, error = JobStatus.SUCCEEDED, None
     try:
-        result = store.train_version(info.map, info.version, techniques=techniques, seed=seed, progress=progress)
+        result = store.train_version(info.map, info.version, techniques=techniques, params=params or {}, seed=seed,
+                                     progress=progress)
     except JobCancelled:
         status, error, result = JobStatus.CANCELLED, "cancelled on request", None
     except BaseException as exc:
@@ -970,6 +976,17 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _technique_params(text: str) -> dict:
+    """``--params``: a JSON object {technique: {parameter: value}}."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc})") from None
+    if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
+        raise argparse.ArgumentTypeError('expected {"technique": {"parameter": value}}')
+    return value
+
+
 def _slice(text: str) -> tuple[int, int]:
     try:
         start, end = (int(v) for v in text.split(":"))
@@ -990,8 +1007,15 @@ def client_tls_flags(p) -> None:
     p.add_argument("--tls-client-key", metavar="FILE", help="its private key, PEM (VPRLOC_TLS_CLIENT_KEY)")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, pointing at the verb's ``--help`` (not argparse's usage block)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vprloc", description="Visual place recognition localization service")
+    parser = _Parser(prog="vprloc", description="Visual place recognition localization service")
     sub = parser.add_subparsers(dest="command", required=True)
 
     ev = sub.add_parser("eval", help="evaluate VPR methods side by side on a reference/query pair")
@@ -1130,6 +1154,9 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("--version", type=_positive_int, help="default: the newest version")
     mt.add_argument("--techniques", help="comma-separated (default: VPRLOC_DEFAULT_TECHNIQUES)")
     mt.add_argument("--seed", type=_positive_int, default=0)
+    mt.add_argument("--params", type=_technique_params, metavar="JSON",
+                    help='per-technique parameters, e.g. \'{"region_drosonet": {"epochs": 40}}\' '
+                         '(checked before training)')
     mt.add_argument("--wait", action="store_true", help="with --http: follow the job's progress until it ends")
     server_flags(mt, ports=False)
     client_flags(mt)

@@ -123,6 +123,14 @@ def test_refusals_are_one_line_with_exit_1(tmp_path, refs, capsys):
     assert _run(capsys, "jobs", "delete", queued.id, *data)[0] == 0
     assert _run(capsys, "map", "delete", "street", *data)[:2] == (0, "deleted map street and all its versions\n")
     # usage errors: exit 2
+    code, _, err = _run(capsys, "map", "train", "street", "--params", '{"hog": {"cell": -1}}', *data)
+    assert code == 2, err  # checked before a job is recorded
+    assert len(err.strip().splitlines()) == 1 and "hog" in err
+    with pytest.raises(SystemExit) as exited:
+        main(["map", "train", "street", "--params", "[1]"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.strip() == ('vprloc map train: error: argument --params: expected '
+                                               '{"technique": {"parameter": value}} (see vprloc map train --help)')
     code, _, err = _run(capsys, "map", "list", "--http", "http://127.0.0.1:9", *data)
     assert code == 2
     _one_error_line(err, "not both")
@@ -144,7 +152,9 @@ def test_a_local_training_is_cancelled_from_another_shell(tmp_path, refs, capsys
     data = ["--data-dir", str(tmp_path / "data")]
     assert _run(capsys, "map", "create", "street", "--reference", refs, *data)[0] == 0
     env = {**os.environ, "VPRLOC_JOBS_HEARTBEAT_S": "0.2", "VPRLOC_JOBS_PROGRESS_INTERVAL_S": "0"}
-    proc = subprocess.Popen([*VPRLOC, "map", "train", "street", "--techniques", "region_drosonet", *data],
+    endless = '{"region_drosonet": {"epochs": 100000, "batch_size": 16}}'  # only the cancel ends it
+    proc = subprocess.Popen([*VPRLOC, "map", "train", "street", "--techniques", "region_drosonet", "--params", endless,
+                             *data],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         for line in proc.stderr:  # wait for the event: the training's first epoch is reported
