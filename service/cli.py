@@ -185,7 +185,7 @@ def _eval_over_http(args, methods: list[str], say) -> int:
 
 
 def _load_traversals(args, say):
-    from .vpr.datasets import load_traversal, synthetic_route
+    from .vpr.datasets import read_traversal, synthetic_route
 
     if args.synthetic:
         if args.reference or args.query:
@@ -196,8 +196,8 @@ def _load_traversals(args, say):
     if not (args.reference and args.query):
         raise CLIError("give --reference DIR and --query DIR (or --precomputed DIR, or --synthetic N)")
     say(f"reading {args.reference} and {args.query}")
-    _, references = load_traversal(args.reference)
-    _, queries = load_traversal(args.query)
+    _, references = read_traversal(args.reference)  # decoded per technique, as serving decodes frames
+    _, queries = read_traversal(args.query)
     dataset = {"reference": str(args.reference), "query": str(args.query)}
     if args.slice:
         start, end = args.slice
@@ -221,7 +221,7 @@ def _settings(args):
         host=getattr(args, "host", None), grpc=getattr(args, "grpc", None), http=getattr(args, "http", None),
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
-        max_frame_age_ms=getattr(args, "max_frame_age_ms", None),
+        max_frame_age_ms=getattr(args, "max_frame_age_ms", None), max_decodes=getattr(args, "max_decodes", None),
         tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
         tls_client_ca=getattr(args, "tls_client_ca", None), insecure=getattr(args, "insecure", None),
         tls_ca=getattr(args, "tls_ca", None), tls_client_cert=getattr(args, "tls_client_cert", None),
@@ -867,6 +867,40 @@ def cmd_jobs_logs(args) -> int:
     return 0
 
 
+def cmd_map_extend(args) -> int:
+    settings = _settings(args)
+    if settings.http:  # upload the new places as a version extending the base, then train it like the base
+        with _api_client(settings) as api:
+            versions = api.get_map(args.name)["versions"]
+            ready = [v for v in versions if v["status"] == "ready"]
+            base = next((v for v in versions if v["version"] == args.base_version), None) if args.base_version \
+                else (ready[-1] if ready else None)
+            if base is None or base["status"] != "ready":
+                which = f"v{args.base_version} is not a ready version" if args.base_version else "no ready version"
+                raise CLIError(f"map {args.name}: {which} to extend")
+            created = api.create_map(args.name, _read_upload(args.reference), extends=base["version"])
+            params = {n: {k: v for k, v in t["params"].items() if k != "indices_sha"}
+                      for n, t in base["techniques"].items()}
+            job = api.train_map(args.name, created["version"], list(base["techniques"]), params)
+            print(f"map {args.name} version {created['version']}: {created['n_places']} places "
+                  f"({created['description']}); training job {job['id']} queued")
+            if args.wait:
+                job = api.wait_job(job["id"], progress=Reporter(args.quiet))
+                print(f"training job {job['id']}: {job['status']}")
+                return 0 if job["status"] == "succeeded" else 1
+        return 0
+    from .store import ModelsStore
+
+    say = Reporter(args.quiet)
+    t0 = time.perf_counter()
+    info = ModelsStore(settings.data_dir).extend_version(
+        args.name, _read_upload(args.reference), base_version=args.base_version,
+        progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
+    print(f"map {info.map} version {info.version}: {info.status}, {info.n_places} places "
+          f"({info.description}) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_worker(args) -> int:
     """Run the job executor on its own (another machine sharing the database and models store)."""
     import logging
@@ -1096,6 +1130,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
+    sv.add_argument("--max-decodes", type=_count,
+                    help="frame and upload decodes running at once; more wait (VPRLOC_MAX_DECODES; default: "
+                         "the number of cores)")
     sv.add_argument("--max-streams-per-key", type=_count,
                     help="concurrent streams (and LocalizeOnce calls) per API key; more get RESOURCE_EXHAUSTED "
                          "(VPRLOC_MAX_STREAMS_PER_KEY; default 16)")
@@ -1161,6 +1198,16 @@ def build_parser() -> argparse.ArgumentParser:
     server_flags(mt, ports=False)
     client_flags(mt)
     mt.set_defaults(func=cmd_map_train)
+
+    me = maps.add_parser("extend", help="a new version: the newest ready version's places plus new ones")
+    me.add_argument("name")
+    me.add_argument("--reference", required=True,
+                    help="folder of the new places' images (route order = filename order)")
+    me.add_argument("--base-version", type=_positive_int, help="default: the newest ready version")
+    me.add_argument("--wait", action="store_true", help="with --http: wait for the training job to finish")
+    server_flags(me, ports=False)
+    client_flags(me)
+    me.set_defaults(func=cmd_map_extend)
 
     def manage_flags(p, json_flag=True):
         server_flags(p, ports=False)

@@ -22,6 +22,7 @@ class TechniqueRecord:
     sha256: str  # of artifacts/<technique>.safetensors
     bytes: int  # size of that file
     fit_seconds: float
+    resident_bytes: int | None = None  # what the loaded technique holds in memory (Technique.resident_bytes)
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class VersionInfo:
     path: Path
     trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
     description: str = ""  # free text given at creation
+    extends: int | None = None  # the version whose places this one starts with (ModelsStore.create_version)
 
     @property
     def ready(self) -> bool:
@@ -54,7 +56,8 @@ class VersionInfo:
             "status": self.status,
             "n_places": self.n_places,
             "techniques": {
-                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds}
+                name: {"params": dict(r.params), "sha256": r.sha256, "bytes": r.bytes, "fit_seconds": r.fit_seconds,
+                       **({"resident_bytes": r.resident_bytes} if r.resident_bytes is not None else {})}
                 for name, r in self.techniques.items()
             },
             "references_sha256": self.references_sha256,
@@ -63,6 +66,7 @@ class VersionInfo:
             "error": self.error,
             "trainer": dict(self.trainer) if self.trainer is not None else None,
             "description": self.description,
+            **({"extends": self.extends} if self.extends is not None else {}),
         }
 
     @classmethod
@@ -79,6 +83,7 @@ class VersionInfo:
             str(name): TechniqueRecord(
                 params=dict(r["params"]), sha256=str(r["sha256"]), bytes=int(r["bytes"]),
                 fit_seconds=float(r["fit_seconds"]),
+                resident_bytes=int(r["resident_bytes"]) if r.get("resident_bytes") is not None else None,
             )
             for name, r in dict(data.get("techniques") or {}).items()
         }
@@ -87,6 +92,7 @@ class VersionInfo:
             techniques=techniques, references_sha256=str(data["references_sha256"]),
             created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
             path=path, trainer=data.get("trainer"), description=str(data.get("description") or ""),
+            extends=int(data["extends"]) if data.get("extends") is not None else None,
         )
 
 

@@ -89,6 +89,9 @@ class Param:
 #: The default of a parameter that has none (the caller must give it).
 REQUIRED: Any = Ellipsis
 
+#: How a descriptor technique may store its reference descriptors (float16: half the memory).
+REFERENCE_DTYPES = ("float32", "float16")
+
 #: A seed parameter, the same on every seeded technique.
 SEED = Param(0, int, 0, 2**31 - 1)
 
@@ -107,6 +110,8 @@ class Technique(abc.ABC):
     fit_weight: ClassVar[float] = 1.0
     #: needs a file the user supplies (a CNN's weights): cannot be trained from a map upload alone
     needs_user_file: ClassVar[bool] = False
+    #: its map is one descriptor per place, so places can be appended without refitting (:meth:`extend`)
+    appendable: ClassVar[bool] = False
     #: the image the technique reads (instances whose parameters change it override input_spec)
     input: ClassVar[ImageInput] = ImageInput()
 
@@ -154,6 +159,24 @@ class Technique(abc.ABC):
 
     @abc.abstractmethod
     def _fit(self, references: list[np.ndarray], progress) -> None: ...
+
+    def extend(self, references: Sequence[np.ndarray], progress=None) -> "Technique":
+        """Append places to a fitted map, in place: the new references become places
+        ``n_places .. n_places + len(references) - 1``; returns self. Only techniques whose map is one
+        descriptor per place (:attr:`appendable`) can; the result equals fitting on all references
+        at once. Others raise :class:`NotImplementedError` (their map must be trained again)."""
+        self.n_places  # raises NotFittedError
+        if not self.appendable:
+            raise NotImplementedError(f"{self.name} cannot append places: its map must be trained again")
+        if len(references) < 1:
+            raise ValueError(f"{self.name}: nothing to append")
+        refs = [check_image(im, f"reference {self.n_places + i}") for i, im in enumerate(references)]
+        self._extend(refs, progress)
+        self._n_places = self.n_places + len(refs)
+        return self
+
+    def _extend(self, references: list[np.ndarray], progress) -> None:
+        raise NotImplementedError
 
     @property
     def n_places(self) -> int:
@@ -215,6 +238,11 @@ class Technique(abc.ABC):
     def nbytes(self) -> int:
         """Size of the fitted state (what a model file stores)."""
         return int(sum(a.nbytes for a in self.arrays().values()))
+
+    def resident_bytes(self) -> int:
+        """Bytes the fitted technique holds in memory to score (its state, plus any index or cache a
+        technique keeps beside it, which such techniques add)."""
+        return self.nbytes()
 
 
 def require(arrays: dict[str, np.ndarray], name: str, shape: tuple[int | None, ...], dtype) -> np.ndarray:
