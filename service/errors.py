@@ -85,7 +85,7 @@ class Rule:
 
 #: The one table: exception type -> how it is answered. Subclasses follow their listed parent
 #: unless listed themselves.
-ERRORS: dict[type[BaseException], Rule] = {
+ERRORS: dict[type[Exception], Rule] = {
     # the models store
     MapNotFound: Rule(404, Code.NOT_FOUND),
     VersionNotFound: Rule(404, Code.NOT_FOUND),

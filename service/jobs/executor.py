@@ -174,8 +174,8 @@ class LocalExecutor:
             del self._running[run.job_id]
             self._clean_store(run)  # before the job row changes: whoever sees it end sees a clean store
             code = run.process.exitcode
-            lost = self.queue.take_back(run.job_id, run.worker,
-                                        _EXIT_REASONS.get(code, f"its worker process exited ({code})"))
+            reason = _EXIT_REASONS.get(code) if code is not None else None
+            lost = self.queue.take_back(run.job_id, run.worker, reason or f"its worker process exited ({code})")
             if lost is None:  # the worker may have died before taking the job over
                 lost = self.queue.take_back(run.job_id, executor_id(), "its worker process died at start")
             if lost is not None:

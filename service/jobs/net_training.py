@@ -73,7 +73,7 @@ def fit_with(train_nets: NetTrainer) -> FitFunction:
             trained.append(result)
             return result.weights
 
-        ensemble.train_weights = train_weights  # this instance, this fit only
+        setattr(ensemble, "train_weights", train_weights)  # this instance, this fit only
         try:
             technique.fit(references, progress=progress)
         finally:

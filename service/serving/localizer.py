@@ -46,7 +46,7 @@ class Localizer:
             await loop.run_in_executor(None, self._warm_up, loaded)
             for name in loaded.techniques:
                 if self.pools.remote(name):  # its worker processes load the version and warm up
-                    await self.pools.pool(name).warm(loaded.map, loaded.version)
+                    await self.pools.process_pool(name).warm(loaded.map, loaded.version)
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
         session, resumed = self.sessions.open(
             robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
@@ -139,10 +139,10 @@ class Localizer:
 
     async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
         t0 = time.perf_counter()
-        pool = self.pools.pool(name)
         try:
             if self.pools.remote(name):
-                return await pool.run_frame(loaded.map, loaded.version, frame)
+                return await self.pools.process_pool(name).run_frame(loaded.map, loaded.version, frame)
+            pool = self.pools.thread_pool(name)
             technique = loaded.techniques[name]
             if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
                 return await pool.run(technique.score, deadline=frame.deadline, prepare=lambda: decode_frame(

@@ -279,7 +279,7 @@ class WorkerPools:
         self.process_techniques = frozenset(process_techniques)
         if self.process_techniques and data_dir is None:
             raise ValueError("technique worker processes need the models store's data dir")
-        self._process_args = (processes, data_dir, max_frame_bytes, max_frame_pixels)
+        self._process_args = (processes, str(data_dir or ""), max_frame_bytes, max_frame_pixels)
         self._pools: dict[str, TechniquePool | ProcessTechniquePool] = {}
         self._lock = threading.Lock()
         self.decode = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="decode")
@@ -288,7 +288,7 @@ class WorkerPools:
         """Spawn every technique worker process now (each imports the engine, ~1-2 s), not at a
         robot's first frame."""
         for name in sorted(self.process_techniques):
-            await self.pool(name).start()
+            await self.process_pool(name).start()
 
     def remote(self, name: str) -> bool:
         """Does this technique run in worker processes (and decode the frame there)?"""
@@ -304,6 +304,20 @@ class WorkerPools:
                 else:
                     self._pools[name] = TechniquePool(name, self.workers, self.queue_limit)
             return self._pools[name]
+
+    def process_pool(self, name: str) -> ProcessTechniquePool:
+        """The worker-process pool of a technique in ``process_techniques``."""
+        pool = self.pool(name)
+        if not isinstance(pool, ProcessTechniquePool):
+            raise ValueError(f"{name} is not scored in worker processes")
+        return pool
+
+    def thread_pool(self, name: str) -> TechniquePool:
+        """The thread pool of a technique scored in this process."""
+        pool = self.pool(name)
+        if not isinstance(pool, TechniquePool):
+            raise ValueError(f"{name} is scored in worker processes")
+        return pool
 
     def costs(self) -> dict[str, float]:
         return {n: p.cost_ms for n, p in self._pools.items() if p.cost_ms is not None}

@@ -16,6 +16,8 @@ import pickle
 import signal
 import time
 from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +45,7 @@ def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> No
     an exception (a bad frame's :class:`FrameRejected` included) is the answer's value."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when its workers stop (Ctrl-C drains)
     init(data_dir, max_frame_bytes, max_frame_pixels)
-    ops = {"score": score, "warm": warm, "ready": ready}
+    ops: dict[str, Callable[..., Any]] = {"score": score, "warm": warm, "ready": ready}
     while True:
         try:
             req_id, op, args = pickle.loads(conn.recv_bytes())

@@ -312,7 +312,7 @@ def _query_view(
     h = panorama.shape[0]
     max_shift = (step * 3) // 20  # 15% of a place: at most 4 px of a 160-px frame
     dx = int(rng.integers(-max_shift, max_shift + 1))
-    view = panorama[:, x0 + dx : x0 + dx + width].astype(np.float32)
+    view: np.ndarray = panorama[:, x0 + dx : x0 + dx + width].astype(np.float32)
     dy = int(rng.integers(-2, 3))
     view = np.roll(view, dy, axis=0)
     if rng.random() < 0.15:  # a passing vehicle

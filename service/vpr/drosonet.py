@@ -418,11 +418,12 @@ class DrosoEnsemble:
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {"mu": self.mu} if self.centering else {}
-        if self.quantize:
-            out.update(wq=self.wq, scale=self.scale)
-        else:
-            out.update(w=self.w)
+        weights = {"wq": self.wq, "scale": self.scale} if self.quantize else {"w": self.w}
+        if any(v is None for v in weights.values()):
+            raise RuntimeError("the ensemble is not trained: nothing to save")
+        out: dict[str, np.ndarray] = {k: v for k, v in weights.items() if v is not None}
+        if self.centering:
+            out["mu"] = self.mu
         return out
 
     def load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:

@@ -19,9 +19,12 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .images import images_for
+from .images import EncodedImages, images_for
 from .metrics import GroundTruth, evaluate
 from .techniques import Technique, make_technique, technique_class, trainable_names
+
+Images = Sequence[np.ndarray] | EncodedImages
+"""Decoded images, or a traversal kept encoded and decoded per technique's declared input."""
 
 Progress = Callable[[str], None]
 TIMING_SAMPLE = 25  # queries timed one by one for ms_per_query
@@ -64,8 +67,8 @@ class MethodResult:
 
 def fit_and_score(
     name: str,
-    references: Sequence[np.ndarray],
-    queries: Sequence[np.ndarray],
+    references: Images,
+    queries: Images,
     seed: int = 0,
     params: Mapping | None = None,
     progress: Progress | None = None,
@@ -85,7 +88,7 @@ def fit_and_score(
 
 
 def score_fitted(
-    name: str, technique: Technique, queries: Sequence[np.ndarray], fit_seconds: float | None = None
+    name: str, technique: Technique, queries: Images, fit_seconds: float | None = None
 ) -> TechniqueRun:
     """Score every query with a fitted (or loaded) technique: batched for the similarity matrix, and
     ``ms_per_query`` = median single-query time over a sample, after a warm-up (ch. 4.3.2)."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Annotated
+from typing import Annotated, Any
 from urllib.parse import quote, urlsplit
 
 from fastapi import APIRouter, Depends, Form, Request
@@ -56,7 +56,7 @@ def get_viewer(request: Request) -> Viewer:
     return viewer
 
 
-CtxDep = Annotated[object, Depends(get_ctx)]
+CtxDep = Annotated[Any, Depends(get_ctx)]  # service.app.ServiceContext (a higher layer: not imported)
 SessionsDep = Annotated[WebSessions, Depends(get_web_sessions)]
 ViewerDep = Annotated[Viewer, Depends(get_viewer)]
 

@@ -124,6 +124,11 @@ class AMuSIC:
     """
 
     kind = "a_music"
+    # per-robot state, set by reset() and restore()
+    _active: tuple[str, ...]
+    _rho: dict[str, float] | None
+    _ch: np.ndarray | None
+    _chp: list[np.ndarray]
 
     def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
                  f: int = DEFAULT_F, w: int = DEFAULT_W, e: float = DEFAULT_E, p: float = DEFAULT_P,
@@ -202,10 +207,10 @@ class AMuSIC:
     def reset(self) -> None:
         self._music.reset()
         self._start_selection()
-        self._active: tuple[str, ...] = self._eligible()
-        self._rho: dict[str, float] | None = None
-        self._ch: np.ndarray | None = None
-        self._chp: list[np.ndarray] = []
+        self._active = self._eligible()
+        self._rho = None
+        self._ch = None
+        self._chp = []
         self._reselections = 0  # re-selections triggered by the t-test or by failures
         self._last_p = float("nan")
 

@@ -225,8 +225,11 @@ DEFAULT_RULE = "zmargin"
 DEFAULT_CONFIDENCE = "score"
 #: The default reliability flag: ``"agree"`` with ``base.AGREE_TOL`` / ``base.AGREE_FRAMES`` (the
 #: measurements are there); the other rules are options.
-DEFAULT_RELIABILITY = {"reliable_rule": "agree", "reliable_threshold": 2.0, "reliable_tol": AGREE_TOL,
-                       "reliable_frames": AGREE_FRAMES}
+DEFAULT_RELIABILITY_RULE = "agree"
+DEFAULT_RELIABILITY_THRESHOLD = 2.0
+DEFAULT_RELIABILITY: dict[str, Any] = {
+    "reliable_rule": DEFAULT_RELIABILITY_RULE, "reliable_threshold": DEFAULT_RELIABILITY_THRESHOLD,
+    "reliable_tol": AGREE_TOL, "reliable_frames": AGREE_FRAMES}
 @dataclass
 class Evaluation:
     """MuSIC's evaluation of one frame before it is wrapped in a FrameResult (used by A-MuSIC)."""
@@ -260,10 +263,10 @@ class SICCore:
     def __init__(self, techniques: Sequence[str], n_places: int, k: int = DEFAULT_K,
                  f: int = DEFAULT_F, w: int = DEFAULT_W, rule: str = DEFAULT_RULE,
                  confidence: str | None = None, refine: bool = False, directions: str = "forward",
-                 reliable_rule: str = DEFAULT_RELIABILITY["reliable_rule"],
-                 reliable_threshold: float = DEFAULT_RELIABILITY["reliable_threshold"],
-                 reliable_tol: int = DEFAULT_RELIABILITY["reliable_tol"],
-                 reliable_frames: int = DEFAULT_RELIABILITY["reliable_frames"]) -> None:
+                 reliable_rule: str = DEFAULT_RELIABILITY_RULE,
+                 reliable_threshold: float = DEFAULT_RELIABILITY_THRESHOLD,
+                 reliable_tol: int = AGREE_TOL,
+                 reliable_frames: int = AGREE_FRAMES) -> None:
         techniques = tuple(str(t) for t in techniques)
         if not techniques:
             raise ValueError("MuSIC needs at least one technique")

@@ -102,7 +102,9 @@ def split_methods(text: str) -> list[str]:
     """A comma-separated list of method strings, split at top-level commas only: ``a,music(b,c),d``
     gives ``["a", "music(b,c)", "d"]``; ``ValueError`` for unbalanced parentheses, an empty list or
     a method listed twice."""
-    out, depth, cur = [], 0, []
+    out: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         if ch == "(":
             depth += 1

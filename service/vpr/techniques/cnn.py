@@ -312,6 +312,7 @@ class CNNDescriptor(Technique):
         """(Q, N) cosine similarities."""
         if self._refs is None:
             self.n_places  # raises NotFittedError
+        assert self._refs is not None
         q = np.asarray(encoded)
         if q.ndim != 2 or q.shape[1] != self.dim:
             raise ValueError(f"cnn: encoded queries must have shape (Q, {self.dim}), got {q.shape}")

@@ -242,6 +242,7 @@ class CoHOG(Technique):
         """(Q, N): mean over good query regions of the best dot product with any reference region."""
         if self._refs_t is None:
             self.n_places  # raises NotFittedError
+        assert self._refs_t is not None
         q = np.asarray(encoded)
         if q.ndim != 3 or q.shape[1:] != (N_REGIONS, DEPTH + 1):
             raise ValueError(f"cohog: encoded queries must have shape (Q, {N_REGIONS}, {DEPTH + 1}), got {q.shape}")

@@ -258,7 +258,10 @@ class RegionDrosoNet(_DrosoFamily):
 
     def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20,
                  vote_temperature: float = VOTE_TEMPERATURE, **kwargs) -> None:
-        self.layout = RegionLayout(tuple(tuple(int(v) for v in g) for g in grids))
+        pairs = [tuple(int(v) for v in g) for g in grids]
+        if any(len(g) != 2 for g in pairs):
+            raise ValueError(f"grids must be (rows, cols) pairs, got {list(grids)!r}")
+        self.layout = RegionLayout(tuple((g[0], g[1]) for g in pairs))
         if nets_per_region < 1:
             raise ValueError(f"nets_per_region must be >= 1, got {nets_per_region}")
         if top_k < 1:

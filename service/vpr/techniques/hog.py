@@ -113,7 +113,7 @@ class HOG(Technique):
     def describe(self, image: np.ndarray) -> np.ndarray:
         """The raw (not re-normalised) (D,) float32 HOG descriptor of one image."""
         image = check_image(image)
-        return _descriptor().compute(self._prepare(image)).reshape(-1)
+        return np.asarray(_descriptor().compute(self._prepare(image))).reshape(-1)
 
     def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(Q, D) float32 L2-normalised descriptors."""
@@ -141,6 +141,7 @@ class HOG(Technique):
         references, torch's float16 product: float32 accumulation, the result rounded to float16)."""
         if self._refs is None:
             self.n_places  # raises NotFittedError
+        assert self._refs is not None
         q = _check_encoded(encoded, DESCRIPTOR_SIZE, self.name)
         if self._refs.dtype == np.float16:
             with torch.inference_mode():
@@ -154,7 +155,8 @@ class HOG(Technique):
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._refs is None:
-            self.n_places
+            self.n_places  # raises NotFittedError
+        assert self._refs is not None
         return {"descriptors": self._refs}
 
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:

@@ -122,18 +122,19 @@ class SAD(Technique):
         q = np.asarray(encoded)
         if q.ndim != 2 or q.shape[1] != DIM:
             raise ValueError(f"sad: encoded queries must have shape (Q, {DIM}), got {q.shape}")
-        q = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))
-        out = np.empty((q.shape[0], refs.shape[0]), dtype=np.float32)
+        qt = torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))
+        out = np.empty((qt.shape[0], refs.shape[0]), dtype=np.float32)
         with torch.inference_mode():
             for r0 in range(0, refs.shape[0], self.chunk):
                 block = torch.from_numpy(refs[r0:r0 + self.chunk]).to(torch.float32)  # float16: widened per chunk
-                out[:, r0:r0 + self.chunk] = torch.cdist(q, block, p=1).numpy()
+                out[:, r0:r0 + self.chunk] = torch.cdist(qt, block, p=1).numpy()
         out *= np.float32(-1.0 / DIM)
         return as_similarity(out)
 
     def _fitted_refs(self) -> np.ndarray:
         if self._refs is None:
             self.n_places  # raises NotFittedError
+        assert self._refs is not None
         return self._refs
 
     def params(self) -> dict[str, Any]:
