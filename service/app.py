@@ -51,7 +51,8 @@ class ServiceContext:
         self.scope_allows = scope_allows
         self.metrics = Metrics()
         self.sessions = SessionRegistry(settings.session_ttl_s, settings.max_sessions,
-                                        store=FileSessionStore(self.sessions_dir))
+                                        store=self._session_store(settings),
+                                        write_every=settings.session_write_every)
         restored = self.sessions.restore()
         if restored:
             log.info("restored %d saved sessions", restored)
@@ -74,6 +75,19 @@ class ServiceContext:
         self.draining = False
         self.grpc_port: int | None = None
         self.http_port: int | None = None
+
+    def _session_store(self, settings: Settings):
+        """The file store in the data dir (one server), or the shared Redis store (replicas)."""
+        if not settings.session_store:
+            return FileSessionStore(self.sessions_dir)
+        from .serving.redis_store import open_store
+        from .serving.sessions import SessionStoreUnavailable
+
+        try:
+            return open_store(settings.session_store, lease_ms=settings.session_lease_ms,
+                              ttl_s=settings.session_ttl_s)
+        except (ValueError, SessionStoreUnavailable) as exc:
+            raise StartupError(f"--session-store: {exc}") from None
 
     @property
     def sessions_dir(self) -> Path:
@@ -209,6 +223,8 @@ class ServiceContext:
         never waits on the disk; each tick's writes stop starting after one interval, the rest
         follow on the next tick), so a crash costs a robot at most a few seconds of sequence state."""
         interval = self.settings.session_checkpoint_s
+        if self.sessions.shared:  # renews the leases of streaming sessions well before they lapse
+            interval = min(interval, self.settings.session_lease_ms / 3000)
         while True:
             await asyncio.sleep(interval)
             try:

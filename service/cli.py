@@ -227,6 +227,9 @@ def _settings(args):
         max_streams_per_key=getattr(args, "max_streams_per_key", None),
         stream_idle_s=getattr(args, "stream_idle_s", None), key_cache_s=getattr(args, "key_cache_s", None),
         session_checkpoint_s=getattr(args, "session_checkpoint_s", None),
+        session_store=getattr(args, "session_store", None),
+        session_lease_ms=getattr(args, "session_lease_ms", None),
+        session_write_every=getattr(args, "session_write_every", None),
     )
 
 
@@ -668,6 +671,17 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--session-checkpoint-s", type=_positive_float,
                     help="changed sessions are written to the data dir this often, so a crash costs at most "
                          "this much sequence state (VPRLOC_SESSION_CHECKPOINT_S; default 5)")
+    sv.add_argument("--session-store", metavar="URL",
+                    help="redis://HOST:PORT/DB: sessions shared by every replica on that Redis, so a robot "
+                         "resumes on any of them (VPRLOC_SESSION_STORE; default: in this process, checkpointed "
+                         "to the data dir)")
+    sv.add_argument("--session-lease-ms", type=_count,
+                    help="with --session-store: a replica's hold on a robot lapses this long after its last "
+                         "frame, so a killed replica's robots resume elsewhere within it (VPRLOC_SESSION_LEASE_MS; "
+                         "default 3000)")
+    sv.add_argument("--session-write-every", type=_count,
+                    help="with --session-store: write a session through every this many frames "
+                         "(VPRLOC_SESSION_WRITE_EVERY; default 1)")
     executor_flags(sv)
     sv.set_defaults(func=cmd_serve)
 

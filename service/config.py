@@ -39,6 +39,14 @@ class Settings(BaseSettings):
     session_checkpoint_s: float = Field(
         5.0, gt=0, description="live sessions that changed are written to <data_dir>/sessions this often "
         "(atomically), so after a crash a robot resumes from a state at most this old")
+    session_store: str | None = Field(
+        None, description="where sessions live: none (the default) keeps them in this process with file "
+        "checkpoints; redis://HOST:PORT/DB shares them between replicas (leased, written through)")
+    session_lease_ms: int = Field(
+        3000, ge=200, description="shared store: a replica's lease on a robot's session lapses this long after "
+        "its last frame or renewal, so the robot of a killed replica resumes on another within it")
+    session_write_every: int = Field(
+        1, ge=1, description="shared store: write a session through every this many frames (1: every frame)")
     # per-key bounds and revocation
     max_streams_per_key: int = Field(16, ge=1, description="concurrent Localize streams (and LocalizeOnce "
                                      "calls) one API key may hold; more get RESOURCE_EXHAUSTED")

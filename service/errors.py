@@ -31,7 +31,15 @@ from dataclasses import dataclass
 import grpc
 from sqlalchemy import exc as sa_exc
 
-from .serving.sessions import SessionError, SessionNotFound, SessionNotYours, TooManySessions
+from .serving.sessions import (
+    LeaseLost,
+    SessionBusy,
+    SessionError,
+    SessionNotFound,
+    SessionNotYours,
+    SessionStoreUnavailable,
+    TooManySessions,
+)
 from .store.models_store import (
     InvalidParameters,
     InvalidUpload,
@@ -98,6 +106,11 @@ ERRORS: dict[type[BaseException], Rule] = {
     SessionNotFound: Rule(404, Code.NOT_FOUND),
     SessionNotYours: Rule(403, Code.PERMISSION_DENIED),  # another API key's robot
     TooManySessions: Rule(503, Code.RESOURCE_EXHAUSTED),
+    # replicas: UNAVAILABLE, so a client moves on (or retries) and resumes from the shared store
+    SessionBusy: Rule(503, Code.UNAVAILABLE),  # another replica holds the robot's lease
+    LeaseLost: Rule(503, Code.UNAVAILABLE),  # another replica took the robot over
+    SessionStoreUnavailable: Rule(503, Code.UNAVAILABLE, fault=True,
+                                  message="the shared session store is unavailable; try again later"),
     SessionError: Rule(400, Code.INVALID_ARGUMENT),
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),

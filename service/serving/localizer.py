@@ -14,6 +14,7 @@ that are answered stay fresh instead of every frame queueing behind the others (
 from __future__ import annotations
 
 import asyncio
+import functools
 import time
 
 import numpy as np
@@ -48,10 +49,13 @@ class Localizer:
                 if self.pools.remote(name):  # its worker processes load the version and warm up
                     await self.pools.pool(name).warm(loaded.map, loaded.version)
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
-        session, resumed = self.sessions.open(
-            robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
-            reset=reset, costs=costs, caller=caller, hold=hold,
-        )
+        opening = functools.partial(
+            self.sessions.open, robot_id, map_id, loaded.version, len(loaded.place_names),
+            tuple(loaded.techniques), options, reset=reset, costs=costs, caller=caller, hold=hold)
+        if self.sessions.shared:  # a lease to take (maybe waiting out a dead replica's) and a read
+            session, resumed = await loop.run_in_executor(self.sessions.io, opening)
+        else:
+            session, resumed = opening()
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed
 
@@ -130,6 +134,8 @@ class Localizer:
                 "dropped_before": int(dropped_before),
             }
             session.record(answer)
+            if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
+                await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
         self.metrics.frames.labels(map_label, "answered").inc()
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer

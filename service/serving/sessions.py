@@ -32,6 +32,7 @@ import time
 import uuid
 import logging
 from collections import Counter, deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -65,6 +66,18 @@ class SessionNotFound(SessionError):
 
 class SessionNotYours(SessionError):
     """The session belongs to another API key (and the caller is not an admin)."""
+
+
+class SessionBusy(SessionError):
+    """Another server replica holds the robot's session (its lease is live); reconnect later or elsewhere."""
+
+
+class LeaseLost(SessionError):
+    """Another server replica took the session over: this replica's state of it is not written."""
+
+
+class SessionStoreUnavailable(SessionError):
+    """The shared session store cannot be reached."""
 
 
 @dataclass
@@ -125,6 +138,9 @@ class Session:
     changes: int = 1  # bumped whenever resumable state changes; compared with saved_changes
     saved_changes: int = 0  # the value of changes the last checkpoint wrote
     saved_at: float = 0.0
+    saved_frames: int = 0  # frames counted at the last write-through
+    write_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one write-through at a time
+    lease_token: int = 0  # with a shared store: the fencing token this replica holds the session under
 
     @property
     def key(self) -> tuple[str, str]:
@@ -184,10 +200,16 @@ class SessionRegistry:
     """
 
     def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time,
-                 store: SessionStore | None = None):
+                 store: SessionStore | None = None, write_every: int = 1):
         self.ttl_s = float(ttl_s)
         self.max_sessions = int(max_sessions)
         self.store = store
+        #: a store shared by replicas (service.serving.redis_store): sessions are leased, read on open
+        #: and written through every ``write_every`` frames
+        self.shared = bool(getattr(store, "shared", False))
+        self.write_every = max(1, int(write_every))
+        #: threads for the shared store's round trips (the event loop never waits on them)
+        self.io = ThreadPoolExecutor(8, thread_name_prefix="session-store") if self.shared else None
         self._clock = clock
         self._lock = threading.Lock()
         self._sessions: dict[tuple[str, str], Session] = {}
@@ -222,11 +244,36 @@ class SessionRegistry:
             raise SessionError("robot_id must be 1..128 characters")
         options = options.validate(available)
         key = (robot_id, map_id)
+        if not self.shared:
+            return self._open(key, map_version, n_places, options, caller, reset, costs, hold, None)
+        # Shared store: take the lease (waiting for a dead replica's to lapse), then read the stored
+        # state unless this replica's copy is the newest (it holds the token the store was written with).
+        token, fresh = self.store.acquire(robot_id, map_id)
+        try:
+            with self._lock:
+                current = self._sessions.get(key)
+            claim = {"token": token, "saved": None, "stale": False}
+            if current is None or current.lease_token != token:
+                got = self.store.fetch(robot_id, map_id)
+                if got is not None and (current is None or got[1] != current.lease_token):
+                    claim["saved"], claim["stale"] = got[0], current is not None
+            return self._open(key, map_version, n_places, options, caller, reset, costs, hold, claim)
+        except BaseException:
+            if fresh:
+                self.store.release(robot_id, map_id, token)
+            raise
+
+    def _open(self, key, map_version, n_places, options, caller, reset, costs, hold, claim):
+        robot_id, map_id = key
         now = self._clock()
         with self._lock:
             self._expire(now)
             current = self._sessions.get(key)
             saved = self._restored.get(key)
+            if claim is not None:
+                saved = claim["saved"]
+                if claim["stale"] and current is not None:  # another replica stepped it since: theirs wins
+                    current = None
             holder = current or saved
             if holder is not None and holder.owner_key_id != caller.key_id and not _is_admin(caller):
                 raise SessionNotYours(
@@ -235,11 +282,13 @@ class SessionRegistry:
             owner = (holder.owner_key_id, holder.owner_prefix) if holder is not None else (caller.key_id, caller.prefix)
             if current and not reset and current.map_version == map_version and current.options == options:
                 current.last_seen = now
+                if claim is not None:
+                    current.lease_token = claim["token"]
                 if hold:
                     current.streams += 1
                 return current, True
             method = new_method(options, n_places, costs)
-            if current is None and len(self._sessions) >= self.max_sessions:
+            if key not in self._sessions and len(self._sessions) >= self.max_sessions:
                 self._evict_one()
             self._restored.pop(key, None)
             resumed = False
@@ -259,15 +308,42 @@ class SessionRegistry:
                 owner_key_id=owner[0], owner_prefix=owner[1],
             )
             session.last_seen = now
+            if claim is not None:
+                session.lease_token = claim["token"]
+                session.saved_changes = session.changes if resumed else 0
+                session.saved_frames = session.frames
             if hold:
                 session.streams = 1
             self._sessions[key] = session
             return session, resumed
 
     def release(self, session: Session) -> None:
-        """One stream of ``session`` ended (the other half of ``open(..., hold=True)``)."""
+        """One stream of ``session`` ended (the other half of ``open(..., hold=True)``). With a shared
+        store the last stream's end writes what is not written yet and gives the lease up, so the
+        robot's next stream may open on any replica at once."""
         with self._lock:
             session.streams = max(0, session.streams - 1)
+            last = session.streams == 0
+        if self.shared and last and session.lease_token:
+            try:
+                if session.changes != session.saved_changes:
+                    self.write_through(session, force=True)
+                self.store.release(session.robot_id, session.map_id, session.lease_token)
+            except SessionError as exc:  # taken over, or the store is down: nothing more to give up
+                log.info("releasing robot %s on %s: %s", session.robot_id, session.map_id, exc)
+
+    def write_through(self, session: Session, force: bool = False) -> bool:
+        """With a shared store, write the session under its lease token when ``write_every`` frames
+        went unwritten (or ``force``); :class:`LeaseLost` when another replica took it over."""
+        if not self.shared or not session.lease_token:
+            return False
+        if not force and session.frames - session.saved_frames < self.write_every:
+            return False
+        with session.write_lock:  # snapshot and write in one step: writes reach the store in order
+            snapshot, changes = session.snapshot()
+            self.store.write(snapshot, session.lease_token)
+            session.saved_changes, session.saved_at, session.saved_frames = changes, time.monotonic(), snapshot.frames
+        return True
 
     def get(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
         """The live session; SessionNotFound, or SessionNotYours for another key's session."""
@@ -327,6 +403,8 @@ class SessionRegistry:
         """
         if self.store is None:
             return 0
+        if self.shared:
+            return self._renew_leases()
         with self._checkpoint_lock:
             t0 = time.monotonic()
             with self._lock:
@@ -348,6 +426,23 @@ class SessionRegistry:
             if gone or written:
                 self.store.sync()
             return written
+
+    def _renew_leases(self) -> int:
+        """Shared store: renew the lease of every streaming session (writing it when it changed), so
+        a robot that pauses keeps its session here; returns how many were written."""
+        with self._lock:
+            self._expire(self._clock())
+            held = [s for s in self._sessions.values() if s.streams > 0 and s.lease_token]
+        written = 0
+        for session in held:
+            try:
+                if session.changes != session.saved_changes:
+                    written += self.write_through(session, force=True)
+                elif not self.store.renew(session.robot_id, session.map_id, session.lease_token):
+                    log.info("robot %s on %s was taken over by another replica", session.robot_id, session.map_id)
+            except SessionError as exc:  # taken over (its next frame ends the stream), or the store is down
+                log.info("renewing robot %s on %s: %s", session.robot_id, session.map_id, exc)
+        return written
 
     def restore(self) -> int:
         """Read the store's snapshots (those within the TTL; older ones are deleted); each resumes

@@ -1,0 +1,232 @@
+"""Sessions shared by server replicas: a Redis store with leases and fencing tokens.
+
+Several replicas behind one load balancer serve one fleet; a robot whose replica dies reconnects to
+another and must carry on with its sequence state (thesis ch. 5.1.3: A-MuSIC's history, active
+subset and trigger statistics). Each session lives in Redis under three keys (``<h>`` a hash of
+robot and map, as in the file store, so a robot id never becomes part of a key):
+
+- ``<prefix>s:<h>`` a hash ``{data: <encoded snapshot>, fence: <token of its writer>}``, expiring
+  ``ttl_ms`` after its last write (the session TTL: an idle robot's session goes by itself);
+- ``<prefix>l:<h>`` the **lease**: ``"<holder> <token>"``, set with ``SET NX PX`` semantics, so one
+  replica at a time steps the session; it expires ``lease_ms`` after its last renewal, so a replica
+  killed with SIGKILL gives the session up by itself within that time;
+- ``<prefix>f:<h>`` the **fencing counter**: incremented on every new acquisition. A write carries
+  the writer's token and is refused unless the counter still equals it (checked and written in one
+  Lua script, atomically in Redis), so a replica that stalled past its lease and was replaced can
+  never overwrite the newer holder's state: its write fails with :class:`LeaseLost` and its stream
+  ends instead of answering from a stale sequence.
+
+The lease is re-entrant for its holder (a second stream of the same robot on the same replica keeps
+the token). A refused acquisition raises :class:`SessionBusy` after waiting up to ``wait_s`` for
+the lease to expire (the previous holder may be dead). Cost per frame: one ``EVALSHA`` round trip
+carrying the encoded snapshot (measured by ``benchmarks/session_store_cost.py``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+from urllib.parse import urlsplit
+
+from .session_store import SessionSnapshot, SessionStore, decode, encode
+from .sessions import LeaseLost, SessionBusy, SessionStoreUnavailable
+
+log = logging.getLogger("vprloc.sessions")
+__all__ = ["LeaseLost", "RedisSessionStore", "SessionBusy", "SessionStoreUnavailable", "open_store"]
+
+
+# KEYS: lease, fence. ARGV: holder, lease_ms. Returns {token, fresh}: fresh=1 on a new acquisition,
+# or {0, 0} when another holder's lease is live.
+_ACQUIRE = """
+local cur = redis.call('GET', KEYS[1])
+if cur then
+  local sp = string.find(cur, ' ', 1, true)
+  if string.sub(cur, 1, sp - 1) == ARGV[1] then
+    redis.call('PEXPIRE', KEYS[1], ARGV[2])
+    return {tonumber(string.sub(cur, sp + 1)), 0}
+  end
+  return {0, 0}
+end
+local token = redis.call('INCR', KEYS[2])
+redis.call('SET', KEYS[1], ARGV[1] .. ' ' .. token, 'PX', ARGV[2])
+return {token, 1}
+"""
+
+# KEYS: lease, fence, session. ARGV: holder, token, lease_ms, data, ttl_ms.
+# Written only while the fence still equals the writer's token (nobody acquired since); the lease
+# is renewed (re-set if it had lapsed without anyone taking it). Returns 1, or 0 when refused.
+_SAVE = """
+if tonumber(redis.call('GET', KEYS[2]) or '0') ~= tonumber(ARGV[2]) then return 0 end
+local cur = redis.call('GET', KEYS[1])
+local mine = ARGV[1] .. ' ' .. ARGV[2]
+if cur and cur ~= mine then return 0 end
+redis.call('SET', KEYS[1], mine, 'PX', ARGV[3])
+redis.call('HSET', KEYS[3], 'data', ARGV[4], 'fence', ARGV[2])
+redis.call('PEXPIRE', KEYS[3], ARGV[5])
+return 1
+"""
+
+# KEYS: lease, fence. ARGV: holder, token, lease_ms. Renews a lease still ours; 1 or 0.
+_RENEW = """
+if tonumber(redis.call('GET', KEYS[2]) or '0') ~= tonumber(ARGV[2]) then return 0 end
+local cur = redis.call('GET', KEYS[1])
+local mine = ARGV[1] .. ' ' .. ARGV[2]
+if cur and cur ~= mine then return 0 end
+redis.call('SET', KEYS[1], mine, 'PX', ARGV[3])
+return 1
+"""
+
+# KEYS: lease. ARGV: holder, token. Deletes the lease only when it is still ours.
+_RELEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] .. ' ' .. ARGV[2] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
+
+def holder_id() -> str:
+    """Who holds a lease: host, process and a random part (a restarted process is a new holder)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+class RedisSessionStore(SessionStore):
+    """The :class:`SessionStore` of replicas: snapshots, leases and fencing tokens in one Redis.
+
+    Args:
+        url: ``redis://host:port/db`` (``rediss://`` for TLS), as ``--session-store`` takes it.
+        prefix: key prefix (tests use a unique one each).
+        lease_ms: a lease not renewed for this long expires (a dead replica's robots move after it).
+        ttl_s: a snapshot not written for this long expires (the session TTL).
+        wait_s: how long :meth:`acquire` waits for another holder's lease to lapse.
+    """
+
+    shared = True
+
+    def __init__(self, url: str, *, prefix: str = "vprloc:", lease_ms: int = 3000, ttl_s: float = 300.0,
+                 wait_s: float | None = None, holder: str | None = None, timeout_s: float = 2.0):
+        import redis
+
+        parts = urlsplit(url)
+        if parts.scheme not in ("redis", "rediss", "unix"):
+            raise ValueError(f"session store URL must be redis://, rediss:// or unix://, got '{parts.scheme}://'")
+        self.url = url
+        self.prefix = prefix
+        self.lease_ms = int(lease_ms)
+        self.ttl_ms = int(ttl_s * 1000)
+        self.wait_s = self.lease_ms / 1000 + 0.5 if wait_s is None else float(wait_s)
+        self.holder = holder or holder_id()
+        self._errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+        self.redis = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
+                                          health_check_interval=30)
+        self._acquire = self.redis.register_script(_ACQUIRE)
+        self._save = self.redis.register_script(_SAVE)
+        self._renew = self.redis.register_script(_RENEW)
+        self._release = self.redis.register_script(_RELEASE)
+
+    # -- keys ------------------------------------------------------------------------------------
+    def _hash(self, robot_id: str, map_id: str) -> str:
+        return hashlib.sha256(json.dumps([robot_id, map_id]).encode()).hexdigest()[:32]
+
+    def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str]:
+        h = self._hash(robot_id, map_id)
+        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}"
+
+    def _call(self, fn, *args, **kw):
+        try:
+            return fn(*args, **kw)
+        except self._errors as exc:
+            raise SessionStoreUnavailable(f"the shared session store does not answer ({type(exc).__name__})") \
+                from None
+
+    def ping(self) -> bool:
+        try:
+            return bool(self.redis.ping())
+        except self._errors:
+            return False
+
+    # -- leases ----------------------------------------------------------------------------------
+    def try_acquire(self, robot_id: str, map_id: str) -> tuple[int, bool] | None:
+        """(token, fresh) when this holder now holds the lease, None when another one does."""
+        lease, fence, _ = self._keys(robot_id, map_id)
+        token, fresh = self._call(self._acquire, keys=[lease, fence], args=[self.holder, self.lease_ms])
+        return (int(token), bool(fresh)) if token else None
+
+    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]:
+        """Take the robot's lease, waiting up to ``wait_s`` for another holder's to lapse;
+        :class:`SessionBusy` if it does not."""
+        deadline = time.monotonic() + self.wait_s
+        delay = 0.02
+        while True:
+            got = self.try_acquire(robot_id, map_id)
+            if got is not None:
+                return got
+            if time.monotonic() >= deadline:
+                raise SessionBusy(f"robot '{robot_id}' on map '{map_id}' is streaming through another server "
+                                  "replica; reconnect once that stream has ended")
+            time.sleep(delay)
+            delay = min(delay * 2, 0.2)
+
+    def renew(self, robot_id: str, map_id: str, token: int) -> bool:
+        lease, fence, _ = self._keys(robot_id, map_id)
+        return bool(self._call(self._renew, keys=[lease, fence], args=[self.holder, token, self.lease_ms]))
+
+    def release(self, robot_id: str, map_id: str, token: int) -> None:
+        lease, _, _ = self._keys(robot_id, map_id)
+        self._call(self._release, keys=[lease], args=[self.holder, token])
+
+    # -- snapshots -------------------------------------------------------------------------------
+    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None:
+        """The stored snapshot and the token of its writer (None: none, or unreadable)."""
+        _, _, key = self._keys(robot_id, map_id)
+        data, fence = self._call(self.redis.hmget, key, ["data", "fence"])
+        if data is None:
+            return None
+        try:
+            return decode(data), int(fence or 0)
+        except ValueError as exc:  # costs that robot its sequence history, nothing more
+            log.warning("skipping the shared session of robot %s on %s: %s", robot_id, map_id, exc)
+            return None
+
+    def write(self, snapshot: SessionSnapshot, token: int) -> None:
+        """Store ``snapshot`` under the lease ``token`` (renewing it); :class:`LeaseLost` if another
+        holder acquired the session since."""
+        lease, fence, key = self._keys(snapshot.robot_id, snapshot.map_id)
+        ok = self._call(self._save, keys=[lease, fence, key],
+                        args=[self.holder, token, self.lease_ms, encode(snapshot), self.ttl_ms])
+        if not ok:
+            raise LeaseLost(f"robot '{snapshot.robot_id}' on map '{snapshot.map_id}' was taken over by another "
+                            "server replica; reconnect to resume")
+
+    # -- SessionStore ------------------------------------------------------------------------------
+    def save(self, snapshot: SessionSnapshot) -> None:
+        """Unfenced writes are refused: replicas write through :meth:`write` with their token."""
+        raise NotImplementedError("RedisSessionStore writes need a lease token: use write()")
+
+    def delete(self, robot_id: str, map_id: str) -> None:
+        """Nothing: a snapshot expires by its own TTL, and a replica never deletes another's session."""
+
+    def load(self) -> Iterator[SessionSnapshot]:
+        """Nothing at start: each session is read when its robot opens it (:meth:`fetch`)."""
+        return iter(())
+
+    def clear(self) -> int:
+        """Delete every key under the prefix (tests and benchmarks); returns how many."""
+        n = 0
+        for key in self.redis.scan_iter(match=f"{self.prefix}*", count=500):
+            n += self.redis.delete(key)
+        return n
+
+    def close(self) -> None:
+        self.redis.close()
+
+
+def open_store(url: str, **kw) -> RedisSessionStore:
+    """The shared store named by ``--session-store`` (checked: it must answer a PING)."""
+    store = RedisSessionStore(url, **kw)
+    if not store.ping():
+        raise SessionStoreUnavailable(f"no Redis answers at {urlsplit(url).hostname}:{urlsplit(url).port or 6379}")
+    return store
