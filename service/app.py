@@ -73,6 +73,8 @@ class ServiceContext:
         self.tls = None  # service.tls.ServerTLS once started over TLS
         self.started = False
         self.draining = False
+        self.maps_ready = False  # the served maps are loaded and warmed: readiness (service.api health)
+        self.maps_pending: list[str] = []
         self.grpc_port: int | None = None
         self.http_port: int | None = None
 
@@ -84,8 +86,8 @@ class ServiceContext:
         from .serving.sessions import SessionStoreUnavailable
 
         try:
-            return open_store(settings.session_store, lease_ms=settings.session_lease_ms,
-                              ttl_s=settings.session_ttl_s)
+            return open_store(settings.session_store, prefix=settings.session_store_prefix,
+                              lease_ms=settings.session_lease_ms, ttl_s=settings.session_ttl_s)
         except (ValueError, SessionStoreUnavailable) as exc:
             raise StartupError(f"--session-store: {exc}") from None
 
@@ -136,7 +138,7 @@ class ServiceContext:
                 bind_port(s.host, grpc_port, "gRPC", "--grpc-port")  # raises naming the port when it is taken
                 raise StartupError(f"cannot bind gRPC to {s.host}:{grpc_port}") from None
             await self.pools.start_processes()  # technique worker processes up before the first robot
-            await self.grpc.start(s.host, self.grpc_port)
+            await self.grpc.start(s.host, self.grpc_port, serving=False)
             app = create_app(self)
             mount_dashboard(app, self)
             ssl_options = {}
@@ -166,6 +168,7 @@ class ServiceContext:
             await self._abort_start(http_sockets)
             raise
         self._failed_versions: dict[str, int] = {}
+        self._preload_task = asyncio.create_task(self._preload_maps())
         self._watch_task = asyncio.create_task(self._watch_versions())
         self._checkpoint_task = asyncio.create_task(self._checkpoint_sessions())
         self.started = True
@@ -193,6 +196,47 @@ class ServiceContext:
             sock.close()
         self.pools.shutdown()
         self.engine.dispose()
+
+    async def _preload_maps(self) -> None:
+        """Load and warm the served maps (``serve_maps``; default every map with a ready version, at
+        most ``registry_capacity``), then report ready on gRPC health and ``/api/v1/health/ready``. A
+        named map that does not load is retried every ``version_watch_s`` (the server stays not
+        ready); in the default mode a map without a loadable version is skipped."""
+        named = list(self.settings.serve_maps)
+        names = named or sorted(await asyncio.to_thread(self.store.list_maps))
+        loaded = 0
+        self.maps_pending = list(names)
+        while self.maps_pending:
+            for name in list(self.maps_pending):
+                if not named and loaded >= self.settings.registry_capacity:
+                    self.maps_pending.remove(name)
+                    continue
+                try:
+                    await self.localizer.preload(name)
+                    loaded += 1
+                    self.maps_pending.remove(name)
+                except Exception as exc:
+                    if not named:
+                        self.maps_pending.remove(name)
+                        log.info("map %s not preloaded: %s", name, exc, extra={"map_id": name})
+                    else:
+                        log.warning("map %s does not load yet (%s); not ready", name, exc, extra={"map_id": name})
+            if self.maps_pending:
+                await asyncio.sleep(self.settings.version_watch_s)
+        self.maps_ready = True
+        if self.grpc is not None:
+            await self.grpc.set_serving()
+        self._ready_event().set()
+        log.info("ready: %d maps loaded", loaded)
+
+    def _ready_event(self) -> asyncio.Event:
+        if getattr(self, "_ready", None) is None:
+            self._ready = asyncio.Event()
+        return self._ready
+
+    async def wait_ready(self) -> None:
+        """Until the served maps are loaded (readiness)."""
+        await self._ready_event().wait()
 
     async def _watch_versions(self) -> None:
         """Swap in newer ready versions of loaded maps, however they were trained (a job of this
@@ -235,7 +279,8 @@ class ServiceContext:
     async def stop(self) -> None:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
-        for task in (getattr(self, "_watch_task", None), getattr(self, "_checkpoint_task", None)):
+        for task in (getattr(self, "_watch_task", None), getattr(self, "_checkpoint_task", None),
+                     getattr(self, "_preload_task", None)):
             if task is not None:
                 task.cancel()
         if self.executor is not None:

@@ -228,6 +228,7 @@ def _settings(args):
         stream_idle_s=getattr(args, "stream_idle_s", None), key_cache_s=getattr(args, "key_cache_s", None),
         session_checkpoint_s=getattr(args, "session_checkpoint_s", None),
         session_store=getattr(args, "session_store", None),
+        session_store_prefix=getattr(args, "session_store_prefix", None),
         session_lease_ms=getattr(args, "session_lease_ms", None),
         session_write_every=getattr(args, "session_write_every", None),
     )
@@ -501,6 +502,9 @@ def cmd_localize(args) -> int:
                 elif i % 25 == 0 or i == len(files) - 1:
                     say(f"frame {i + 1}/{len(files)}: place {answer['place_index']} ({answer['technique']}, "
                         f"{answer['latency_ms']:.1f} ms)")
+            for move in getattr(session, "failovers", ()):
+                say(f"frame {move['seq']}: {move['from']} failed; resumed on {move['to']} after "
+                    f"{move['seconds']:.1f} s ({move['frames']} frames kept)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"frames": frames}, indent=1))
@@ -629,7 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
                                              "a cluster started on this machine with `ray start`)")
 
     def client_flags(p):
-        p.add_argument("--grpc", help="gRPC target HOST:PORT (VPRLOC_GRPC; default 127.0.0.1:50051)")
+        p.add_argument("--grpc", help="gRPC target HOST:PORT, or several separated by commas: a stream fails "
+                       "over between them (VPRLOC_GRPC; default 127.0.0.1:50051)")
         p.add_argument("--http", help="HTTP API base URL (VPRLOC_HTTP): act through the server's API")
         p.add_argument("--key", help="API key (VPRLOC_API_KEY)")
         p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -675,6 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="redis://HOST:PORT/DB: sessions shared by every replica on that Redis, so a robot "
                          "resumes on any of them (VPRLOC_SESSION_STORE; default: in this process, checkpointed "
                          "to the data dir)")
+    sv.add_argument("--session-store-prefix", metavar="PREFIX",
+                    help="with --session-store: prefix of its keys (VPRLOC_SESSION_STORE_PREFIX; default vprloc:)")
     sv.add_argument("--session-lease-ms", type=_count,
                     help="with --session-store: a replica's hold on a robot lapses this long after its last "
                          "frame, so a killed replica's robots resume elsewhere within it (VPRLOC_SESSION_LEASE_MS; "

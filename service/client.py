@@ -11,6 +11,15 @@
 robot's control loop wants and never makes the server drop frames. ``session.send`` /
 ``session.receive`` decouple the two for clients that stream at a fixed rate. A frame the server
 cannot use comes back as ``{"error": code, "message": ...}`` and the session goes on.
+
+**Failover.** Given several addresses (a list, or ``"host1:50051,host2:50051"``) the client fails
+over by itself: when a stream ends with UNAVAILABLE (the replica died, is draining, or another
+replica holds the robot's session for a moment) ``session.localize`` reopens the robot's session on
+the next address in turn (round robin, with a short backoff, for up to ``failover_s``) and sends
+the frame whose answer was lost again. Replicas sharing a session store (``--session-store``)
+resume the sequence where it stopped. ``session.failovers`` records each move. A single address
+that is a DNS name with several records (``dns:///vprloc.internal:50051``) is balanced by gRPC's
+own resolver; the same reconnect then lands on another record.
 """
 from __future__ import annotations
 
@@ -71,7 +80,11 @@ class StreamSession:
         self._requests.put(pb.LocalizeRequest(open=open_msg))
         self._call = stub.Localize(self._iter_requests(), metadata=metadata, timeout=timeout)
         self._responses = iter(self._call)
-        first = next(self._responses)
+        try:
+            first = next(self._responses)
+        except BaseException:
+            self._requests.put(_END)  # the request iterator's thread ends too
+            raise
         s = first.session
         self.info = {"session_id": s.session_id, "map_version": s.map_version, "n_places": s.n_places,
                      "techniques": list(s.techniques), "active": list(s.active), "resumed": s.resumed,
@@ -111,6 +124,87 @@ class StreamSession:
         except grpc.RpcError:
             pass
 
+    def abandon(self) -> None:
+        """Give a failed stream up without waiting for it."""
+        self._requests.put(_END)
+        self._call.cancel()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+#: Status codes after which a stream is reopened elsewhere: the replica is gone, draining, or briefly
+#: holds no lease on the robot. Any other code is the caller's to see.
+FAILOVER_CODES = frozenset({grpc.StatusCode.UNAVAILABLE})
+
+
+class FailoverSession:
+    """A robot's session that survives losing its server: ``localize`` reopens it on the next
+    address when the stream fails with a :data:`FAILOVER_CODES` status, and re-sends the frame.
+
+    ``failovers``: one dict per move (``seq`` of the frame that was re-sent, ``from`` / ``to``
+    address, ``seconds`` without an answer, ``resumed`` as the new replica reported it).
+    """
+
+    def __init__(self, client: "LocalizationClient", robot_id: str, map_id: str, failover_s: float = 30.0,
+                 **options):
+        self.client = client
+        self.robot_id, self.map_id = robot_id, map_id
+        self.options = {k: v for k, v in options.items() if k != "reset"}
+        self.failover_s = float(failover_s)
+        self.failovers: list[dict] = []
+        self._seq = 0
+        self.stream = self._connect(reset=bool(options.get("reset", False)), first=True)
+        self.info = self.stream.info
+
+    @property
+    def target(self) -> str:
+        return self.client.targets[self.client.current]
+
+    def _connect(self, reset: bool = False, first: bool = False) -> StreamSession:
+        deadline = time.monotonic() + self.failover_s
+        delay, tried = 0.05, 0
+        while True:
+            index = self.client.current
+            try:
+                return StreamSession(self.client.stub_at(index), self.client.metadata, self.robot_id, self.map_id,
+                                     reset=reset, **self.options)
+            except grpc.RpcError as exc:
+                if exc.code() not in FAILOVER_CODES or time.monotonic() >= deadline:
+                    raise
+            tried += 1
+            self.client.current = (index + 1) % len(self.client.targets)
+            if tried % len(self.client.targets) == 0:  # every address refused: wait a moment, then again
+                time.sleep(delay)
+                delay = min(delay * 2, 1.0)
+
+    def localize(self, image) -> dict:
+        """Send one frame and wait for its answer, moving to another replica if the stream fails."""
+        self._seq += 1
+        seq = self._seq
+        t0 = time.monotonic()
+        while True:
+            try:
+                self.stream.send(image, seq=seq)
+                return self.stream.receive()
+            except (grpc.RpcError, StopIteration) as exc:
+                if isinstance(exc, grpc.RpcError) and exc.code() not in FAILOVER_CODES:
+                    raise
+                before = self.target
+                self.stream.abandon()
+                self.client.current = (self.client.current + 1) % len(self.client.targets)
+                self.stream = self._connect()
+                self.info = self.stream.info
+                self.failovers.append({"seq": seq, "from": before, "to": self.target,
+                                       "seconds": time.monotonic() - t0, "resumed": self.info["resumed"],
+                                       "frames": self.info["frames"]})
+
+    def close(self) -> None:
+        self.stream.close()
+
     def __enter__(self):
         return self
 
@@ -127,29 +221,47 @@ class LocalizationClient:
     path or PEM bytes. The server's name is checked against the host in ``target``.
     """
 
-    def __init__(self, target: str = "127.0.0.1:50051", api_key: str | None = None, max_message_mb: int = 16,
+    def __init__(self, target="127.0.0.1:50051", api_key: str | None = None, max_message_mb: int = 16,
                  *, tls_ca=None, tls_client_cert=None, tls_client_key=None, tls: bool = False):
+        """``target``: one address, several (a list, or comma-separated): sessions then fail over
+        (:class:`FailoverSession`)."""
         from .tls import ClientTLS, load_client_tls
 
-        options = [
+        self.targets = split_targets(target)
+        self._options = [
             ("grpc.max_send_message_length", max_message_mb << 20),
             ("grpc.max_receive_message_length", max_message_mb << 20),
         ]
         material = load_client_tls(tls_ca, tls_client_cert, tls_client_key)
         self.tls = material is not None or tls
-        if not self.tls:
-            self.channel = grpc.insecure_channel(target, options=options)
-        else:
+        self._credentials = None
+        if self.tls:
             material = material or ClientTLS()
-            credentials = grpc.ssl_channel_credentials(root_certificates=material.ca_pem,
-                                                       private_key=material.key_pem,
-                                                       certificate_chain=material.cert_pem)
-            self.channel = grpc.secure_channel(target, credentials, options=options)
+            self._credentials = grpc.ssl_channel_credentials(root_certificates=material.ca_pem,
+                                                             private_key=material.key_pem,
+                                                             certificate_chain=material.cert_pem)
+        self._channels: dict[int, grpc.Channel] = {}
+        self.current = 0
+        self.channel = self._channel(0)
         self.stub = pb_grpc.LocalizationStub(self.channel)
         self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
 
-    def session(self, robot_id: str, map_id: str, **options) -> StreamSession:
-        return StreamSession(self.stub, self.metadata, robot_id, map_id, **options)
+    def _channel(self, index: int) -> grpc.Channel:
+        if index not in self._channels:
+            target = self.targets[index]
+            self._channels[index] = (grpc.insecure_channel(target, options=self._options) if not self.tls else
+                                     grpc.secure_channel(target, self._credentials, options=self._options))
+        return self._channels[index]
+
+    def stub_at(self, index: int) -> pb_grpc.LocalizationStub:
+        return pb_grpc.LocalizationStub(self._channel(index))
+
+    def session(self, robot_id: str, map_id: str, **options):
+        """The robot's stream: a :class:`StreamSession` on one address, a :class:`FailoverSession`
+        (same ``localize``; ``failover_s``) on several."""
+        if len(self.targets) == 1 and "failover_s" not in options:
+            return StreamSession(self.stub, self.metadata, robot_id, map_id, **options)
+        return FailoverSession(self, robot_id, map_id, **options)
 
     def localize_once(self, robot_id: str, map_id: str, image, seq: int = 1, **options) -> dict:
         req = pb.LocalizeOnceRequest(
@@ -167,10 +279,20 @@ class LocalizationClient:
         grpc.channel_ready_future(self.channel).result(timeout=timeout)
 
     def close(self) -> None:
-        self.channel.close()
+        for channel in self._channels.values():
+            channel.close()
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def split_targets(target) -> list[str]:
+    """``"a:1,b:2"`` or ``["a:1", "b:2"]`` -> the addresses; ValueError for none."""
+    items = target.split(",") if isinstance(target, str) else list(target)
+    targets = [t.strip() for t in items if t and t.strip()]
+    if not targets:
+        raise ValueError("no gRPC address given")
+    return targets

@@ -42,6 +42,9 @@ class Settings(BaseSettings):
     session_store: str | None = Field(
         None, description="where sessions live: none (the default) keeps them in this process with file "
         "checkpoints; redis://HOST:PORT/DB shares them between replicas (leased, written through)")
+    session_store_prefix: str = Field(
+        "vprloc:", min_length=1, max_length=64, description="shared store: prefix of every key it writes "
+        "(several deployments on one Redis each take their own)")
     session_lease_ms: int = Field(
         3000, ge=200, description="shared store: a replica's lease on a robot's session lapses this long after "
         "its last frame or renewal, so the robot of a killed replica resumes on another within it")
@@ -72,6 +75,9 @@ class Settings(BaseSettings):
         (), description="techniques scored in worker processes (decode included), outside the server's GIL")
     technique_processes: int = Field(2, ge=1, description="worker processes per technique in process_techniques")
     registry_capacity: int = Field(4, ge=1, description="map versions kept loaded (LRU)")
+    serve_maps: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="maps loaded (and warmed) before this server reports ready (env: a,b); none (the "
+        "default): every map that has a ready version, at most registry_capacity of them")
     version_watch_s: float = Field(5.0, gt=0, description="how often loaded maps are checked for a newer version")
     default_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
         DEFAULT_TECHNIQUES, description="what `map train` fits unless told otherwise (env: a,b,c)")
@@ -81,7 +87,8 @@ class Settings(BaseSettings):
         "(query_path); env: paths separated by ':'; none (the default): query_path is refused")
 
     # client side
-    grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT")
+    grpc: str = Field("127.0.0.1:50051", description="client verbs: gRPC target HOST:PORT, or several "
+                      "separated by commas (replicas: a robot's stream fails over between them)")
     http: str | None = Field(None, description="client verbs: HTTP API base URL")
     api_key: str | None = Field(None, description="client verbs: API key")
     tls_ca: Path | None = Field(None, description="client verbs: CA bundle (PEM) the server's certificate must "
@@ -90,7 +97,7 @@ class Settings(BaseSettings):
                                          "for a server with a client CA (mutual TLS)")
     tls_client_key: Path | None = Field(None, description="client verbs: the client certificate's key (PEM)")
 
-    @field_validator("default_techniques", "process_techniques", mode="before")
+    @field_validator("default_techniques", "process_techniques", "serve_maps", mode="before")
     @classmethod
     def _split(cls, value):
         if isinstance(value, str):

@@ -27,7 +27,8 @@
   OpenSession are checked for length before anything is looked up, and no status detail is longer
   than one bounded line.
 - **Health**: the standard ``grpc.health.v1`` service, overall and per map (service name
-  ``vprloc.map.<map>``), plus reflection; keepalive, message-size limits and
+  ``vprloc.map.<map>``), plus reflection; overall NOT_SERVING until the served maps are loaded
+  (:meth:`GrpcServer.set_serving`) and again from the start of a drain; keepalive, message-size limits and
   ``maximum_concurrent_rpcs`` from the settings.
 - **Graceful shutdown** (:meth:`GrpcServer.stop`): health goes NOT_SERVING, streams stop reading,
   answer the frames they already accepted and end with UNAVAILABLE ("reconnect to resume"), then the
@@ -587,17 +588,26 @@ class GrpcServer:
         self.port = bound
         return bound
 
-    async def start(self, host: str, port: int) -> int:
+    async def start(self, host: str, port: int, serving: bool = True) -> int:
+        """Serve; with ``serving=False`` the overall health stays NOT_SERVING until :meth:`set_serving`
+        (a load balancer sends no robot before the maps are loaded)."""
         if self.port is None:
             self.bind(host, port)
         await self.server.start()
-        await self.health.set("", health_pb2.HealthCheckResponse.SERVING)
-        await self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        await self.health.set("", status)
+        await self.health.set(SERVICE_NAME, status)
         await self.refresh_map_health()
         self._health_task = asyncio.create_task(self._health_loop())
         log.info("gRPC listening on %s:%s%s", host, self.port,
                  "" if self.tls is None else " (mutual TLS)" if self.tls.mutual else " (TLS)")
         return self.port
+
+    async def set_serving(self) -> None:
+        if not self.servicer.draining.is_set():
+            await self.health.set("", health_pb2.HealthCheckResponse.SERVING)
+            await self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+            await self.refresh_map_health()
 
     async def refresh_map_health(self) -> None:
         registry = self.localizer.registry

@@ -59,6 +59,16 @@ class Localizer:
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed
 
+    async def preload(self, map_id: str) -> None:
+        """Load the map's current version and warm it up as a first robot would (readiness)."""
+        loop = asyncio.get_running_loop()
+        loaded = await loop.run_in_executor(None, self.registry.get, map_id, None)
+        if id(loaded) not in self._warmed:
+            await loop.run_in_executor(None, self._warm_up, loaded)
+            for name in loaded.techniques:
+                if self.pools.remote(name):
+                    await self.pools.pool(name).warm(loaded.map, loaded.version)
+
     def _warm_up(self, loaded) -> None:
         """Score one blank VGA frame with each technique of a newly loaded map version: compiled
         kernels and caches are ready before the first robot frame, and the pools get a first cost

@@ -48,6 +48,7 @@ class RunningServer:
         async def start():
             self.ctx = ServiceContext(self.settings)
             await self.ctx.start(grpc_port=0, http_port=0)
+            await self.ctx.wait_ready()  # the maps in the store are loaded: health says SERVING
 
         self.call(start())
         self.grpc_target = f"127.0.0.1:{self.ctx.grpc_port}"

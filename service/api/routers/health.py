@@ -1,7 +1,8 @@
 """Health probes and Prometheus metrics.
 
 ``/health/live`` and ``/health/ready`` answer without a key (load balancers and orchestrators
-probe them) and say nothing about the maps; per-map readiness and ``/metrics`` need a key like every
+probe them) and name no map; ready means started, the served maps loaded and warmed
+(``serve_maps``) and not draining; per-map readiness and ``/metrics`` need a key like every
 other read (Prometheus sends one with ``authorization: {credentials: ...}`` in its scrape config).
 """
 from __future__ import annotations
@@ -22,10 +23,14 @@ def live() -> dict:
     return {"status": "live"}
 
 
-@router.get("/api/v1/health/ready", summary="Readiness: serving and not draining (503 otherwise)")
+@router.get("/api/v1/health/ready",
+            summary="Readiness: serving, the served maps loaded, not draining (503 otherwise)")
 def ready(ctx: Ctx) -> Response:
-    ok = ctx.started and not ctx.draining
-    return JSONResponse({"status": "ready" if ok else "not ready"}, status_code=200 if ok else 503)
+    maps_ready = getattr(ctx, "maps_ready", True)
+    ok = ctx.started and maps_ready and not ctx.draining
+    status = ("ready" if ok else "draining" if ctx.draining else "loading maps" if ctx.started and not maps_ready
+              else "not ready")
+    return JSONResponse({"status": status}, status_code=200 if ok else 503)
 
 
 @router.get("/api/v1/health/maps", summary="Per-map readiness: whether each map has a loaded version")

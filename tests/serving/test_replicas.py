@@ -1,0 +1,210 @@
+"""Two real `vprloc serve` processes on one PostgreSQL, one Redis and one models store.
+
+- A robot streams the corridor route (real data) through replica 1; replica 1 is killed with SIGKILL
+  mid-route; the client fails over to replica 2, which resumes the sequence from the shared session
+  store: R@1 over the route within 0.01 of a run without the kill, every frame answered.
+- Two replicas never step one robot's session at once: while one streams it, the other refuses it
+  (UNAVAILABLE), also when both are asked at the same moment; once the stream ends the other resumes it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import grpc
+import httpx
+import pytest
+
+from service.auth import KeyStore
+from service.client import LocalizationClient
+from service.db import make_engine, migrate, session_factory
+from service.serving.redis_store import RedisSessionStore
+from service.vpr.metrics import GroundTruth
+
+REPO = Path(__file__).resolve().parents[2]
+REDIS_URL = "redis://127.0.0.1:6379/0"
+LEASE_MS = 1000
+
+
+@pytest.fixture(scope="module")
+def corridor_map(tmp_path_factory):
+    """A models store holding the corridor's reference traversal, trained with the default techniques."""
+    from tests.support import shared_data
+
+    corridor = shared_data("corridor")
+    from service.store import ModelsStore
+
+    data_dir = tmp_path_factory.mktemp("replicas") / "models"
+    store = ModelsStore(data_dir)
+    refs = sorted((corridor / "reference").iterdir())
+    info = store.create_version("corridor", [(p.name, p.read_bytes()) for p in refs])
+    store.train_version("corridor", info.version, seed=0)
+    queries = [p.read_bytes() for p in sorted((corridor / "query").iterdir())]
+    return data_dir, queries, GroundTruth.from_json(corridor / "ground_truth.json")
+
+
+@pytest.fixture
+def prefix():
+    """A Redis key prefix of this test's own, deleted afterwards."""
+    store = RedisSessionStore(REDIS_URL, prefix=f"vprloc-test:{uuid.uuid4().hex[:12]}:")
+    if not store.ping():
+        pytest.skip("no Redis at 127.0.0.1:6379")
+    yield store.prefix
+    store.clear()
+    store.close()
+
+
+class Replica:
+    """`vprloc serve --session-store redis://...` as a child process on free ports."""
+
+    def __init__(self, data_dir: Path, database_url: str, prefix: str, log: Path):
+        env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0",
+               "VPRLOC_SESSION_STORE_PREFIX": prefix, "VPRLOC_SESSION_LEASE_MS": str(LEASE_MS)}
+        self.log = open(log, "w")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data_dir), "--database-url",
+             database_url, "--grpc-port", "0", "--http-port", "0", "--session-store", REDIS_URL],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
+        line = self.process.stdout.readline()
+        assert "vprloc serving" in line, f"vprloc serve exited ({self.process.poll()}): see {log}"
+        self.target = re.search(r"gRPC (\S+:\d+)", line).group(1)
+        self.http_url = re.search(r"HTTP (http://\S+:\d+)", line).group(1)
+
+    def wait_ready(self, timeout: float = 120) -> None:
+        """Until /api/v1/health/ready answers 200 (the corridor map loaded and warmed)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.process.poll() is None, "replica exited"
+            if httpx.get(f"{self.http_url}/api/v1/health/ready", timeout=10).status_code == 200:
+                return
+            time.sleep(0.1)
+        raise AssertionError("replica never became ready")
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(10)
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(30)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.log.close()
+
+
+@pytest.fixture
+def replicas(corridor_map, postgres_url, prefix, tmp_path):
+    data_dir = corridor_map[0]
+    migrate(postgres_url)
+    engine = make_engine(postgres_url)
+    try:
+        key = KeyStore(session_factory(engine)).create("robot", "replica test")[0]
+    finally:
+        engine.dispose()
+    started = []
+    try:
+        for i in (1, 2):
+            started.append(Replica(data_dir, postgres_url, prefix, tmp_path / f"replica{i}.log"))
+        for replica in started:
+            replica.wait_ready()
+        yield started, key
+    finally:
+        for replica in started:
+            replica.stop()
+
+
+def stream(client: LocalizationClient, robot: str, queries, kill_after: int | None = None, replica=None):
+    """Every query through one session; with ``kill_after`` the replica dies after that many answers."""
+    answers = []
+    with client.session(robot, "corridor", reset=True) as session:
+        for i, frame in enumerate(queries):
+            if kill_after is not None and i == kill_after:
+                replica.kill()
+            answers.append(session.localize(frame))
+        return answers, getattr(session, "failovers", [])
+
+
+def recall(answers, gt: GroundTruth) -> float:
+    return sum(gt.is_correct(q, a.get("place_index", -1)) for q, a in enumerate(answers)) / len(answers)
+
+
+@pytest.mark.realdata
+def test_a_robot_survives_losing_its_replica(replicas, corridor_map, tmp_path):
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    with LocalizationClient([one.target, two.target], key) as client:
+        reference, moves = stream(client, "robot-nokill", queries)
+        assert moves == [] and client.current == 0
+        kill_after = len(queries) // 2
+        t0 = time.monotonic()
+        answers, moves = stream(client, "robot-killed", queries, kill_after=kill_after, replica=one)
+        elapsed = time.monotonic() - t0
+    assert one.process.returncode == -signal.SIGKILL
+    assert all("error" not in a for a in reference + answers), [a for a in answers if "error" in a]
+    lost = len(queries) - len(answers)
+    r1_ref, r1_kill = recall(reference, gt), recall(answers, gt)
+    agree = sum(a["place_index"] == b["place_index"] for a, b in zip(reference, answers))
+    move = moves[0]
+    result = {"frames": len(queries), "killed_after": kill_after, "frames_lost": lost, "r1_no_kill": r1_ref,
+              "r1_killed": r1_kill, "same_answer": agree, "failover_seconds": round(move["seconds"], 3),
+              "resumed": move["resumed"], "frames_kept": move["frames"], "route_seconds": round(elapsed, 2)}
+    print("\nreplica failover on the corridor route:", json.dumps(result))
+    assert len(moves) == 1 and move["to"] == two.target and move["seq"] == kill_after + 1
+    assert move["resumed"] and move["frames"] == kill_after  # the sequence state came along, every frame of it
+    assert lost == 0
+    assert abs(r1_kill - r1_ref) <= 0.01
+    assert agree == len(queries)  # replica 1 wrote every answered frame: the sequence continues exactly
+
+
+@pytest.mark.realdata
+def test_two_replicas_never_step_one_session_at_once(replicas, corridor_map):
+    (one, two), key = replicas
+    _, queries, _ = corridor_map
+    with LocalizationClient(one.target, key) as c1, LocalizationClient(two.target, key) as c2:
+        holding = c1.session("robot-x", "corridor", reset=True)
+        for frame in queries[:3]:
+            assert "error" not in holding.localize(frame)
+        with pytest.raises(grpc.RpcError) as refused:  # replica 1 keeps renewing its lease meanwhile
+            c2.session("robot-x", "corridor")
+        assert refused.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert "another server replica" in refused.value.details()
+        assert "error" not in holding.localize(queries[3])  # the holder's stream went on undisturbed
+
+        # both replicas asked for one new robot at the same moment: one streams it, the other refuses
+        barrier, outcomes = threading.Barrier(2), {}
+
+        def race(name, client):
+            barrier.wait()
+            try:
+                with client.session("robot-y", "corridor", reset=True) as s:
+                    outcomes[name] = [s.localize(f) for f in queries[:5]]
+                    barrier_done.wait(60)
+            except grpc.RpcError as exc:
+                outcomes[name] = exc.code()
+                barrier_done.set()
+
+        barrier_done = threading.Event()
+        threads = [threading.Thread(target=race, args=(n, c)) for n, c in (("one", c1), ("two", c2))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        streamed = [n for n, o in outcomes.items() if isinstance(o, list)]
+        assert len(streamed) == 1 and len(outcomes) == 2, outcomes
+        other = "two" if streamed[0] == "one" else "one"
+        assert outcomes[other] == grpc.StatusCode.UNAVAILABLE
+
+        holding.close()  # the stream's end writes the session and gives the lease up
+        moved = c2.session("robot-x", "corridor")
+        assert moved.info["resumed"] and moved.info["frames"] == 4
+        moved.close()
