@@ -1,4 +1,4 @@
-"""ORM models: maps and their versions, jobs, evaluations and API keys.
+"""ORM models: maps and their versions, jobs, evaluations, API keys and dashboard sign-ins.
 
 The schema is owned by the Alembic migrations in ``migrations/versions``; these classes describe
 the same tables for the ORM, and ``tests/test_db.py`` checks with Alembic's autogenerate compare
@@ -316,3 +316,27 @@ class ApiKey(Base):
 
     def __repr__(self) -> str:
         return f"ApiKey(id={self.id!r}, prefix={self.prefix!r}, scope={self.scope!r}, name={self.name!r})"
+
+
+class WebSignIn(Base):
+    """A dashboard sign-in: the browser's session cookie, stored so that any replica serves it and a
+    restart signs no one out (see :mod:`service.web.auth`).
+
+    Only ``sha256(token)`` is stored, and the API key the browser signed in with is kept *sealed
+    with the token* (a one-time pad drawn from HMAC-SHA256 keyed by the token): the database alone
+    yields neither a cookie nor a key. The row goes with its key (``ON DELETE CASCADE``).
+    """
+
+    __tablename__ = "web_signins"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    #: sha256 of the cookie's token, lowercase hex.
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True, index=True)
+    api_key_id: Mapped[int] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), index=True)
+    #: the API key XOR the token's pad, hex.
+    sealed_key: Mapped[str] = mapped_column(String(256))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+    expires_at: Mapped[datetime] = mapped_column(index=True)
+
+    def __repr__(self) -> str:
+        return f"WebSignIn(id={self.id!r}, api_key_id={self.api_key_id!r}, expires_at={self.expires_at!r})"

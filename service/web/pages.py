@@ -18,7 +18,7 @@ from fastapi.responses import RedirectResponse, Response
 from ..auth import AUTH_DISABLED
 from ..db.models import Scope
 from ..vpr.techniques import trainable_names
-from .auth import COOKIE, WebSessions
+from .auth import COOKIE, DbWebSessions, WebSessions
 from .figures import loss_curves, make_thumbnail, results_csv, svg_plot
 from .render import ApiError, DashboardRoute, NeedSignIn, Viewer, error_page, relative, render
 
@@ -36,7 +36,7 @@ def get_ctx(request: Request):
     return request.app.state.ctx
 
 
-def get_web_sessions(request: Request) -> WebSessions:
+def get_web_sessions(request: Request) -> WebSessions | DbWebSessions:
     return request.app.state.web_sessions
 
 
@@ -57,7 +57,7 @@ def get_viewer(request: Request) -> Viewer:
 
 
 CtxDep = Annotated[object, Depends(get_ctx)]
-SessionsDep = Annotated[WebSessions, Depends(get_web_sessions)]
+SessionsDep = Annotated[WebSessions | DbWebSessions, Depends(get_web_sessions)]
 ViewerDep = Annotated[Viewer, Depends(get_viewer)]
 
 
@@ -102,7 +102,7 @@ async def signin(request: Request, ctx: CtxDep, sessions: SessionsDep, key: str 
                  "operator or admin key.")
     if error:
         return render(request, "signin.html", status=401, next=safe_next(next), error=error)
-    token = sessions.create(key)
+    token = await run_in_threadpool(sessions.create, key)
     response = RedirectResponse(safe_next(next), status_code=303)
     response.set_cookie(COOKIE, token, max_age=int(sessions.ttl_s), path="/", secure=True, httponly=True,
                         samesite="strict")
@@ -111,7 +111,7 @@ async def signin(request: Request, ctx: CtxDep, sessions: SessionsDep, key: str 
 
 @router.post("/ui/signout")
 async def signout(request: Request, sessions: SessionsDep) -> Response:
-    sessions.drop(request.cookies.get(COOKIE))
+    await run_in_threadpool(sessions.drop, request.cookies.get(COOKIE))
     response = RedirectResponse("/ui/signin", status_code=303)
     response.delete_cookie(COOKIE, path="/", secure=True, httponly=True, samesite="strict")
     return response
