@@ -5,8 +5,14 @@ another and must carry on with its sequence state (thesis ch. 5.1.3: A-MuSIC's h
 subset and trigger statistics). Each session lives in Redis under three keys (``<h>`` a hash of
 robot and map, as in the file store, so a robot id never becomes part of a key):
 
-- ``<prefix>s:<h>`` a hash ``{data: <encoded snapshot>, fence: <token of its writer>}``, expiring
-  ``ttl_ms`` after its last write (the session TTL: an idle robot's session goes by itself);
+- ``<prefix>s:<h>`` a hash ``{data: <encoded snapshot>, fence: <token of its writer>}`` and
+  ``<prefix>d:<h>`` a list of **deltas** written since, both expiring ``ttl_ms`` after the last
+  write (the session TTL: an idle robot's session goes by itself). A-MuSIC's state is mostly ring
+  buffers of the last F frames' similarity vectors (``3 x 26 x N`` floats twice: 75 KB at 111
+  places, 0.7 MB at 1000), of which one frame changes one slot; so a write is a delta against the
+  previous write (the rows of each array whose bytes changed: about one slot's bytes) and every
+  ``full_every``-th write (or the first under a new token) the whole snapshot, which clears the list.
+  A reader applies the deltas to the snapshot in order, read in one transaction;
 - ``<prefix>l:<h>`` the **lease**: ``"<holder> <token>"``, set with ``SET NX PX`` semantics, so one
   replica at a time steps the session; it expires ``lease_ms`` after its last renewal, so a replica
   killed with SIGKILL gives the session up by itself within that time;
@@ -19,7 +25,7 @@ robot and map, as in the file store, so a robot id never becomes part of a key):
 The lease is re-entrant for its holder (a second stream of the same robot on the same replica keeps
 the token). A refused acquisition raises :class:`SessionBusy` after waiting up to ``wait_s`` for
 the lease to expire (the previous holder may be dead). Cost per frame: one ``EVALSHA`` round trip
-carrying the encoded snapshot (measured by ``benchmarks/session_store_cost.py``).
+carrying a delta (measured by ``benchmarks/session_store_cost.py``).
 """
 from __future__ import annotations
 
@@ -28,12 +34,16 @@ import json
 import logging
 import os
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Iterator
+from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from .session_store import SessionSnapshot, SessionStore, decode, encode
+import numpy as np
+
+from .session_store import SessionSnapshot, SessionStore, join, pack, split, unpack
 from .sessions import LeaseLost, SessionBusy, SessionStoreUnavailable
 
 log = logging.getLogger("vprloc.sessions")
@@ -57,17 +67,28 @@ redis.call('SET', KEYS[1], ARGV[1] .. ' ' .. token, 'PX', ARGV[2])
 return {token, 1}
 """
 
-# KEYS: lease, fence, session. ARGV: holder, token, lease_ms, data, ttl_ms.
+# KEYS: lease, fence, session, deltas. ARGV: holder, token, lease_ms, bytes, ttl_ms, mode, deltas_expected.
 # Written only while the fence still equals the writer's token (nobody acquired since); the lease
-# is renewed (re-set if it had lapsed without anyone taking it). Returns 1, or 0 when refused.
+# is renewed (re-set if it had lapsed without anyone taking it). mode 'full' replaces the snapshot
+# and clears the deltas; mode 'delta' appends one, only onto this token's own snapshot with the
+# expected number of deltas (else -1: write a full one). Returns 1, 0 when fenced off, or -1.
 _SAVE = """
 if tonumber(redis.call('GET', KEYS[2]) or '0') ~= tonumber(ARGV[2]) then return 0 end
 local cur = redis.call('GET', KEYS[1])
 local mine = ARGV[1] .. ' ' .. ARGV[2]
 if cur and cur ~= mine then return 0 end
+if ARGV[6] == 'delta' then
+  if redis.call('HGET', KEYS[3], 'fence') ~= ARGV[2] or redis.call('LLEN', KEYS[4]) ~= tonumber(ARGV[7]) then
+    return -1
+  end
+  redis.call('RPUSH', KEYS[4], ARGV[4])
+else
+  redis.call('HSET', KEYS[3], 'data', ARGV[4], 'fence', ARGV[2])
+  redis.call('DEL', KEYS[4])
+end
 redis.call('SET', KEYS[1], mine, 'PX', ARGV[3])
-redis.call('HSET', KEYS[3], 'data', ARGV[4], 'fence', ARGV[2])
 redis.call('PEXPIRE', KEYS[3], ARGV[5])
+redis.call('PEXPIRE', KEYS[4], ARGV[5])
 return 1
 """
 
@@ -86,6 +107,63 @@ _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] .. ' ' .. ARGV[2] then return redis.call('DEL', KEYS[1]) end
 return 0
 """
+
+
+@dataclass
+class _Chain:
+    token: int
+    arrays: dict  # the arrays of the last write (copies: the snapshot owns them)
+    deltas: int  # deltas written since the last whole snapshot
+
+
+_UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """``a`` as a 2-D array of rows along its last axis."""
+    return np.ascontiguousarray(a).reshape(-1, a.shape[-1])
+
+
+def make_delta(meta: dict, arrays: dict[str, np.ndarray], previous: dict[str, np.ndarray]) -> bytes | None:
+    """``arrays`` as a delta against ``previous``: an array of two or more axes with the shape and type
+    of its previous self goes as the rows (along the last axis) whose bytes changed and their
+    indices, so a ring buffer's new slot costs its own bytes; any other array goes whole. None when
+    the arrays' names differ (then a whole snapshot is written)."""
+    if arrays.keys() != previous.keys():
+        return None
+    parts = {}
+    for name, new in arrays.items():
+        old = previous[name]
+        if new.ndim < 2 or new.shape != old.shape or new.dtype != old.dtype or new.size == 0:
+            parts[f"f{name}"] = new
+            continue
+        a, b = _rows(new), _rows(old)
+        same_size = _UINT.get(a.dtype.itemsize, np.uint8)  # compared as bits: NaN == NaN, -0.0 != 0.0
+        changed = np.flatnonzero(np.any(a.view(same_size) != b.view(same_size), axis=1))
+        parts[f"i{name}"] = changed.astype(np.int32)
+        parts[f"v{name}"] = a[changed]
+    return pack({"delta": 1, "meta": meta}, parts)
+
+
+def apply_delta(arrays: dict[str, np.ndarray], delta: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """The (metadata, arrays) after one :func:`make_delta`; ValueError when it does not fit."""
+    head, parts = unpack(delta)
+    names = {k[1:] for k in parts if k[0] in "fi"}
+    if head.get("delta") != 1 or names != arrays.keys():
+        raise ValueError("a session delta that does not fit its snapshot")
+    out = {}
+    for name in names:
+        if f"f{name}" in parts:
+            out[name] = parts[f"f{name}"]
+            continue
+        old, index, rows = arrays[name], parts[f"i{name}"], parts.get(f"v{name}")
+        table = _rows(old).copy()
+        if (rows is None or rows.dtype != old.dtype or rows.shape != (len(index), table.shape[1])
+                or (len(index) and (index.min() < 0 or index.max() >= len(table)))):
+            raise ValueError("a session delta that does not fit its snapshot")
+        table[index] = rows
+        out[name] = table.reshape(old.shape)
+    return head["meta"], out
 
 
 def holder_id() -> str:
@@ -107,7 +185,8 @@ class RedisSessionStore(SessionStore):
     shared = True
 
     def __init__(self, url: str, *, prefix: str = "vprloc:", lease_ms: int = 3000, ttl_s: float = 300.0,
-                 wait_s: float | None = None, holder: str | None = None, timeout_s: float = 2.0):
+                 wait_s: float | None = None, holder: str | None = None, timeout_s: float = 2.0,
+                 full_every: int = 32):
         import redis
 
         parts = urlsplit(url)
@@ -119,6 +198,9 @@ class RedisSessionStore(SessionStore):
         self.ttl_ms = int(ttl_s * 1000)
         self.wait_s = self.lease_ms / 1000 + 0.5 if wait_s is None else float(wait_s)
         self.holder = holder or holder_id()
+        self.full_every = max(1, int(full_every))  # 1: every write a whole snapshot
+        self._chains: dict[tuple[str, str], _Chain] = {}  # what this holder last wrote, per session
+        self._chains_lock = threading.Lock()
         self._errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
         self.redis = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
                                           health_check_interval=30)
@@ -131,9 +213,9 @@ class RedisSessionStore(SessionStore):
     def _hash(self, robot_id: str, map_id: str) -> str:
         return hashlib.sha256(json.dumps([robot_id, map_id]).encode()).hexdigest()[:32]
 
-    def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str]:
+    def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str, str]:
         h = self._hash(robot_id, map_id)
-        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}"
+        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}", f"{self.prefix}d:{h}"
 
     def _call(self, fn, *args, **kw):
         try:
@@ -151,7 +233,7 @@ class RedisSessionStore(SessionStore):
     # -- leases ----------------------------------------------------------------------------------
     def try_acquire(self, robot_id: str, map_id: str) -> tuple[int, bool] | None:
         """(token, fresh) when this holder now holds the lease, None when another one does."""
-        lease, fence, _ = self._keys(robot_id, map_id)
+        lease, fence, _, _ = self._keys(robot_id, map_id)
         token, fresh = self._call(self._acquire, keys=[lease, fence], args=[self.holder, self.lease_ms])
         return (int(token), bool(fresh)) if token else None
 
@@ -171,35 +253,64 @@ class RedisSessionStore(SessionStore):
             delay = min(delay * 2, 0.2)
 
     def renew(self, robot_id: str, map_id: str, token: int) -> bool:
-        lease, fence, _ = self._keys(robot_id, map_id)
+        lease, fence, _, _ = self._keys(robot_id, map_id)
         return bool(self._call(self._renew, keys=[lease, fence], args=[self.holder, token, self.lease_ms]))
 
     def release(self, robot_id: str, map_id: str, token: int) -> None:
-        lease, _, _ = self._keys(robot_id, map_id)
+        lease = self._keys(robot_id, map_id)[0]
+        with self._chains_lock:
+            self._chains.pop((robot_id, map_id), None)
         self._call(self._release, keys=[lease], args=[self.holder, token])
 
     # -- snapshots -------------------------------------------------------------------------------
     def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None:
-        """The stored snapshot and the token of its writer (None: none, or unreadable)."""
-        _, _, key = self._keys(robot_id, map_id)
-        data, fence = self._call(self.redis.hmget, key, ["data", "fence"])
+        """The stored snapshot (its deltas applied) and the token of its writer (None: none, or
+        unreadable). Snapshot and deltas are read in one transaction."""
+        _, _, key, deltas_key = self._keys(robot_id, map_id)
+
+        def read():
+            pipe = self.redis.pipeline(transaction=True)
+            pipe.hmget(key, ["data", "fence"])
+            pipe.lrange(deltas_key, 0, -1)
+            return pipe.execute()
+
+        (data, fence), deltas = self._call(read)
         if data is None:
             return None
         try:
-            return decode(data), int(fence or 0)
+            meta, arrays = unpack(data)
+            for delta in deltas:
+                meta, arrays = apply_delta(arrays, delta)
+            return join(meta, arrays), int(fence or 0)
         except ValueError as exc:  # costs that robot its sequence history, nothing more
             log.warning("skipping the shared session of robot %s on %s: %s", robot_id, map_id, exc)
             return None
 
     def write(self, snapshot: SessionSnapshot, token: int) -> None:
-        """Store ``snapshot`` under the lease ``token`` (renewing it); :class:`LeaseLost` if another
-        holder acquired the session since."""
-        lease, fence, key = self._keys(snapshot.robot_id, snapshot.map_id)
-        ok = self._call(self._save, keys=[lease, fence, key],
-                        args=[self.holder, token, self.lease_ms, encode(snapshot), self.ttl_ms])
-        if not ok:
+        """Store ``snapshot`` under the lease ``token`` (renewing it): a delta against this holder's
+        previous write, or every ``full_every``-th time the whole snapshot; :class:`LeaseLost` if
+        another holder acquired the session since."""
+        key = (snapshot.robot_id, snapshot.map_id)
+        keys = list(self._keys(*key))
+        meta, arrays = split(snapshot)
+        with self._chains_lock:
+            chain = self._chains.pop(key, None)
+        result = -1
+        if chain is not None and chain.token == token and chain.deltas + 1 < self.full_every:
+            delta = make_delta(meta, arrays, chain.arrays)
+            if delta is not None:
+                result = self._call(self._save, keys=keys, args=[self.holder, token, self.lease_ms, delta,
+                                                                 self.ttl_ms, "delta", chain.deltas])
+                deltas = chain.deltas + 1
+        if result == -1:  # no chain to extend (first write, new token, full_every reached, shapes changed)
+            result = self._call(self._save, keys=keys, args=[self.holder, token, self.lease_ms, pack(meta, arrays),
+                                                             self.ttl_ms, "full", 0])
+            deltas = 0
+        if result != 1:
             raise LeaseLost(f"robot '{snapshot.robot_id}' on map '{snapshot.map_id}' was taken over by another "
                             "server replica; reconnect to resume")
+        with self._chains_lock:
+            self._chains[key] = _Chain(token, arrays, deltas)
 
     # -- SessionStore ------------------------------------------------------------------------------
     def save(self, snapshot: SessionSnapshot) -> None:

@@ -63,8 +63,9 @@ class SessionSnapshot:
         return (self.robot_id, self.map_id)
 
 
-def encode(snapshot: SessionSnapshot) -> bytes:
-    """The snapshot as one ``.npz`` archive in memory (JSON metadata + arrays, no pickle)."""
+def split(snapshot: SessionSnapshot) -> tuple[dict, dict[str, np.ndarray]]:
+    """The snapshot as (JSON-able metadata, arrays by name); :func:`join` reverses it. Array names
+    follow the state's structure, so two snapshots of one session name the same arrays alike."""
     arrays: dict[str, np.ndarray] = {}
     plain = _split_arrays(snapshot.state, arrays)
     meta = {"format": FORMAT, "robot_id": snapshot.robot_id, "map_id": snapshot.map_id,
@@ -72,19 +73,41 @@ def encode(snapshot: SessionSnapshot) -> bytes:
             "owner_key_id": snapshot.owner_key_id, "owner_prefix": snapshot.owner_prefix,
             "options": snapshot.options, "frames": snapshot.frames, "dropped": snapshot.dropped,
             "last_seen": snapshot.last_seen, "state": plain}
+    return meta, arrays
+
+
+def pack(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    """JSON metadata and arrays as one ``.npz`` archive in memory (no pickle)."""
     buffer = io.BytesIO()
     np.savez(buffer, **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, **arrays)
     return buffer.getvalue()
 
 
-def decode(data: bytes) -> SessionSnapshot:
-    """The snapshot in ``data``; ValueError for anything that is not one (damaged, other format)."""
+def unpack(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """(metadata, arrays) of a :func:`pack` archive; ValueError for anything else."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             arrays = {k: npz[k] for k in npz.files}
         meta = json.loads(arrays.pop(_META).tobytes().decode())
-    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError) as exc:
+    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError, AttributeError) as exc:
         raise ValueError(f"not a session snapshot ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError("not a session snapshot (its metadata is not an object)")
+    return meta, arrays
+
+
+def encode(snapshot: SessionSnapshot) -> bytes:
+    """The snapshot as one ``.npz`` archive in memory (JSON metadata + arrays, no pickle)."""
+    return pack(*split(snapshot))
+
+
+def decode(data: bytes) -> SessionSnapshot:
+    """The snapshot in ``data``; ValueError for anything that is not one (damaged, other format)."""
+    return join(*unpack(data))
+
+
+def join(meta: dict, arrays: dict[str, np.ndarray]) -> SessionSnapshot:
+    """The snapshot of :func:`split`'s parts; ValueError when they do not make one."""
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         found = meta.get("format") if isinstance(meta, dict) else "?"
         raise ValueError(f"session snapshot of an unknown format {found} (this server reads {FORMAT})")
@@ -95,7 +118,7 @@ def decode(data: bytes) -> SessionSnapshot:
             owner_prefix=str(meta["owner_prefix"]), options=dict(meta["options"]), frames=int(meta["frames"]),
             dropped=int(meta["dropped"]), last_seen=float(meta["last_seen"]),
             state=_join_arrays(meta["state"], arrays))
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"session snapshot lacks a field ({exc})") from None
 
 

@@ -67,6 +67,32 @@ def test_round_trip_under_a_lease(make_store):
     assert store.acquire("r1", "map") == (token, False)
 
 
+def test_writes_are_deltas_between_whole_snapshots_and_read_back_exactly(make_store):
+    """A ring buffer with one slot changing per write, as A-MuSIC's: each write is a delta of about
+    one slot's bytes, every ``full_every``-th a whole snapshot; any reader sees the latest state."""
+    writer, reader = make_store(full_every=4), make_store()
+    token, _ = writer.acquire("r1", "map")
+    ring = np.zeros((3, 26, 1000), np.float32)
+    rng = np.random.default_rng(0)
+    sent = []
+    for frame in range(11):
+        ring[:, frame % 26] = rng.standard_normal((3, 1000))
+        snap = snapshot(frames=frame)
+        snap.state = {"raw": ring.copy(), "frame_of": np.arange(26) + frame, "active": ["a"]}
+        writer.write(snap, token)
+        _, _, key, deltas = writer._keys("r1", "map")
+        sent.append(sum(len(d) for d in writer.redis.lrange(deltas, -1, -1)) if frame % 4 else
+                    len(writer.redis.hget(key, "data")))
+        assert writer.redis.llen(deltas) == frame % 4
+        got, _ = reader.fetch("r1", "map")
+        assert got.frames == frame and got.state["active"] == ["a"]
+        np.testing.assert_array_equal(got.state["raw"], ring)
+        np.testing.assert_array_equal(got.state["frame_of"], np.arange(26) + frame)
+    whole, delta = sent[0], max(sent[1:4])
+    print(f"\nwhole snapshot {whole} bytes, delta {delta} bytes")
+    assert delta < whole / 10  # one slot of 26 changed, plus the small arrays and the metadata
+
+
 def test_a_second_holder_is_refused_the_lease(make_store):
     first, second = make_store(), make_store(wait_s=0)
     token, _ = first.acquire("r1", "map")
