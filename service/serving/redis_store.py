@@ -117,6 +117,46 @@ class _Chain:
 
 
 _UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+_DELTA_MAGIC = b"VPRD1"
+
+
+def frame_arrays(head: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    """A delta's bytes: magic, a length-prefixed JSON header (the metadata and each array's name,
+    type, shape), then the arrays' raw bytes. Lighter than an ``.npz`` (a zip member per array),
+    which matters at one write per frame; numeric types only, so it can hold no code either."""
+    index = []
+    for name, a in arrays.items():
+        if a.dtype.kind not in "biuf":
+            raise ValueError(f"session state array {name} is of type {a.dtype}, not numeric")
+        index.append([name, a.dtype.str, list(a.shape)])
+    header = json.dumps({"head": head, "arrays": index}).encode()
+    body = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    return _DELTA_MAGIC + len(header).to_bytes(4, "big") + header + body
+
+
+def unframe_arrays(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """The (head, arrays) of :func:`frame_arrays`; ValueError for anything else."""
+    try:
+        if not data.startswith(_DELTA_MAGIC):
+            raise ValueError("no delta header")
+        n = int.from_bytes(data[5:9], "big")
+        header = json.loads(data[9:9 + n].decode())
+        offset, arrays = 9 + n, {}
+        for name, dtype, shape in header["arrays"]:
+            dt = np.dtype(dtype)
+            if dt.kind not in "biuf":
+                raise ValueError(f"array type {dtype}")
+            count = int(np.prod(shape, dtype=np.int64))
+            size = count * dt.itemsize
+            if offset + size > len(data):
+                raise ValueError("truncated")
+            arrays[str(name)] = np.frombuffer(data, dtype=dt, count=count, offset=offset).reshape(shape)
+            offset += size
+        if offset != len(data):
+            raise ValueError("trailing bytes")
+        return header["head"], arrays
+    except (KeyError, TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"not a session delta ({type(exc).__name__})") from None
 
 
 def _rows(a: np.ndarray) -> np.ndarray:
@@ -142,12 +182,12 @@ def make_delta(meta: dict, arrays: dict[str, np.ndarray], previous: dict[str, np
         changed = np.flatnonzero(np.any(a.view(same_size) != b.view(same_size), axis=1))
         parts[f"i{name}"] = changed.astype(np.int32)
         parts[f"v{name}"] = a[changed]
-    return pack({"delta": 1, "meta": meta}, parts)
+    return frame_arrays({"delta": 1, "meta": meta}, parts)
 
 
 def apply_delta(arrays: dict[str, np.ndarray], delta: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     """The (metadata, arrays) after one :func:`make_delta`; ValueError when it does not fit."""
-    head, parts = unpack(delta)
+    head, parts = unframe_arrays(delta)
     names = {k[1:] for k in parts if k[0] in "fi"}
     if head.get("delta") != 1 or names != arrays.keys():
         raise ValueError("a session delta that does not fit its snapshot")

@@ -23,6 +23,14 @@ newer version being swapped in never changes an open session under its feet.
   session at a time, within a time budget) and removes those that are gone;
   :meth:`SessionRegistry.restore` reads them back at start, so a robot that reconnects within the
   TTL resumes from its last checkpoint, after a clean stop or a crash.
+- **Replicas.** With a store shared by several servers (``shared``: :mod:`service.serving.redis_store`)
+  a session is not restored at start but read when its robot opens it, under a **lease** (one
+  replica at a time; it lapses ``lease_ms`` after the last frame, so a killed replica's robots move
+  after that) and a **fencing token**; each frame's new state is written through before the frame is
+  answered (:meth:`SessionRegistry.write_through`, every ``write_every`` frames), so another
+  replica resumes from the last answered frame. A replica's local copy is used again only while
+  the store says it wrote last; a write under a stale token is refused (:class:`LeaseLost`) and ends
+  the stream. The last stream's end writes and gives the lease up at once.
 """
 from __future__ import annotations
 
@@ -196,7 +204,9 @@ class SessionRegistry:
         ttl_s: an idle session (no open stream) lives this long after its last frame.
         max_sessions: live sessions at most.
         clock: wall-clock seconds (tests pass a fake one).
-        store: where :meth:`checkpoint` writes and :meth:`restore` reads (None: nowhere).
+        store: where :meth:`checkpoint` writes and :meth:`restore` reads (None: nowhere); a shared
+            store (``store.shared``) leases sessions and is written through instead.
+        write_every: with a shared store, frames between two write-throughs (1: every frame).
     """
 
     def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time,

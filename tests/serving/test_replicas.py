@@ -208,3 +208,26 @@ def test_two_replicas_never_step_one_session_at_once(replicas, corridor_map):
         moved = c2.session("robot-x", "corridor")
         assert moved.info["resumed"] and moved.info["frames"] == 4
         moved.close()
+
+
+@pytest.mark.realdata
+def test_a_draining_replica_hands_its_robots_over_at_once(replicas, corridor_map):
+    """SIGTERM: the replica stops reading, answers what it took, ends the stream UNAVAILABLE and gives
+    the lease up, so the robot resumes on the other replica with nothing lost or repeated."""
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    with LocalizationClient([one.target, two.target], key) as client:
+        reference, _ = stream(client, "robot-ref", queries)
+        answers = []
+        with client.session("robot-drained", "corridor", reset=True) as session:
+            for i, frame in enumerate(queries):
+                if i == 30:
+                    one.process.send_signal(signal.SIGTERM)
+                answers.append(session.localize(frame))
+            moves = session.failovers
+    assert one.process.wait(60) == 0  # a clean, drained exit
+    assert len(moves) == 1 and moves[0]["to"] == two.target and moves[0]["resumed"]
+    assert moves[0]["frames"] == moves[0]["seq"] - 1  # every answered frame came along, none twice
+    assert [a["place_index"] for a in answers] == [a["place_index"] for a in reference]
+    print(f"\ndrain: moved at frame {moves[0]['seq']} after {moves[0]['seconds']:.2f} s; "
+          f"R@1 {recall(answers, gt):.3f} (no drain {recall(reference, gt):.3f})")
