@@ -28,6 +28,7 @@ from service.client import LocalizationClient
 from service.db import make_engine, migrate, session_factory
 from service.serving.redis_store import RedisSessionStore
 from service.vpr.metrics import GroundTruth
+from tests.support import shared_data
 
 REPO = Path(__file__).resolve().parents[2]
 REDIS_URL = "redis://127.0.0.1:6379/0"
@@ -37,8 +38,6 @@ LEASE_MS = 1000
 @pytest.fixture(scope="module")
 def corridor_map(tmp_path_factory):
     """A models store holding the corridor's reference traversal, trained with the default techniques."""
-    from tests.support import shared_data
-
     corridor = shared_data("corridor")
     from service.store import ModelsStore
 
@@ -67,7 +66,8 @@ class Replica:
 
     def __init__(self, data_dir: Path, database_url: str, prefix: str, log: Path):
         env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0",
-               "VPRLOC_SESSION_STORE_PREFIX": prefix, "VPRLOC_SESSION_LEASE_MS": str(LEASE_MS)}
+               "VPRLOC_SESSION_STORE_PREFIX": prefix, "VPRLOC_SESSION_LEASE_MS": str(LEASE_MS),
+               "VPRLOC_VERSION_WATCH_S": "1"}
         self.log = open(log, "w")
         self.process = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data_dir), "--database-url",
@@ -231,3 +231,44 @@ def test_a_draining_replica_hands_its_robots_over_at_once(replicas, corridor_map
     assert [a["place_index"] for a in answers] == [a["place_index"] for a in reference]
     print(f"\ndrain: moved at frame {moves[0]['seq']} after {moves[0]['seconds']:.2f} s; "
           f"R@1 {recall(answers, gt):.3f} (no drain {recall(reference, gt):.3f})")
+
+
+@pytest.mark.realdata
+def test_a_version_trained_into_the_shared_store_is_served_by_every_replica(replicas, corridor_map):
+    """A new version written to the models store both replicas mount: each replica's version watcher
+    swaps it in for new sessions, while a stream opened on the old version goes on with it."""
+    (one, two), key = replicas
+    data_dir, queries, _ = corridor_map
+    from service.store import ModelsStore
+
+    with LocalizationClient(one.target, key) as c1, LocalizationClient(two.target, key) as c2:
+        old = c1.session("robot-old", "corridor", reset=True)
+        assert old.info["map_version"] == 1 and "error" not in old.localize(queries[0])
+        store = ModelsStore(data_dir)
+        refs = sorted((shared_data("corridor") / "reference").iterdir())
+        info = store.create_version("corridor", [(p.name, p.read_bytes()) for p in refs])
+        try:
+            store.train_version("corridor", info.version, techniques=("hog", "sad"), seed=0)
+            _served_by_both(one, two, c1, c2, old, key, info.version, queries)
+        finally:
+            old.close()
+            store.delete_version("corridor", info.version)  # the module's other tests serve v1
+
+
+def _served_by_both(one, two, c1, c2, old, key, version, queries):
+    """Both replicas report ``version`` and open new sessions on it; ``old`` streams on."""
+    headers = {"authorization": f"Bearer {key}"}
+    for replica in (one, two):  # each watcher picks it up (VPRLOC_VERSION_WATCH_S, 1 s here)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers=headers, timeout=10).json()
+            if maps["maps"]["corridor"]["version"] == version:
+                break
+            time.sleep(0.2)
+        assert maps["maps"]["corridor"]["version"] == version, maps
+    for frame in queries[1:4]:
+        assert "error" not in old.localize(frame)  # the open stream kept its version
+    for client in (c1, c2):
+        with client.session("robot-new", "corridor", reset=True) as new:
+            assert new.info["map_version"] == version and new.info["techniques"] == ["hog", "sad"]
+            assert "error" not in new.localize(queries[0])
