@@ -149,7 +149,7 @@ class FailoverSession:
     address, ``seconds`` without an answer, ``resumed`` as the new replica reported it).
     """
 
-    def __init__(self, client: "LocalizationClient", robot_id: str, map_id: str, failover_s: float = 30.0,
+    def __init__(self, client: LocalizationClient, robot_id: str, map_id: str, failover_s: float = 30.0,
                  **options):
         self.client = client
         self.robot_id, self.map_id = robot_id, map_id

@@ -23,9 +23,9 @@ import hmac
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
-from typing import Callable
 
 from sqlalchemy import delete, func, select
 from starlette.concurrency import run_in_threadpool
@@ -169,7 +169,7 @@ def cookie_of(scope: Scope, name: str = COOKIE) -> str | None:
 class CookieBearer:
     """ASGI middleware: the dashboard's session cookie becomes ``authorization: Bearer <key>`` on the API."""
 
-    def __init__(self, app: ASGIApp, sessions: "WebSessions | DbWebSessions", prefixes: tuple[str, ...] = ("/api/v1/", "/metrics")):
+    def __init__(self, app: ASGIApp, sessions: WebSessions | DbWebSessions, prefixes: tuple[str, ...] = ("/api/v1/", "/metrics")):
         self.app = app
         self.sessions = sessions
         self.prefixes = prefixes
