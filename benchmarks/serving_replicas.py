@@ -2,13 +2,14 @@
 
 Real `vprloc serve` processes on free loopback ports, one models store holding the corridor map
 (real data, ``../shared/data/corridor``; trained with ``--techniques``, default hog and sad, so the
-frames are cheap and what the shared store adds stays visible), the jobs executor off. Three setups,
+frames are cheap and what the shared store adds stays visible), the jobs executor off. Four setups,
 each for ``--seconds`` after a warm-up, in this order:
 
 1. ``single``: one server, sessions in the process (the default);
 2. ``single+redis``: one server, ``--session-store redis://...`` (every frame written through);
-3. ``two+redis``: two servers on the same Redis and models store, robots split between them
-   (each robot's client is given both addresses, its own first).
+3. ``two+redis``: two servers on the same Redis and models store, robots split between them;
+4. ``two+redis every 5``: the same, sessions written through every 5th frame
+   (``VPRLOC_SESSION_WRITE_EVERY=5``: a killed replica's robots then lose up to 4 frames of history).
 
 Robots run on one ``grpc.aio`` loop in this process, each streaming the corridor's query frames
 (160x120 JPEG) in a loop at ``--rate`` Hz with one frame in flight (a frame is skipped, and
@@ -41,6 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import grpc  # noqa: E402
+import httpx  # noqa: E402
 
 from service.rpc.gen.vprloc.v1 import localization_pb2 as pb  # noqa: E402
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc  # noqa: E402
@@ -48,8 +50,11 @@ from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc  # noqa: 
 CORRIDOR = REPO.parent / "shared" / "data" / "corridor"
 
 
-def start_server(data_dir: Path, store: str | None, prefix: str, log: Path) -> tuple[subprocess.Popen, str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0", "VPRLOC_SESSION_STORE_PREFIX": prefix}
+def start_server(data_dir: Path, store: str | None, prefix: str, log: Path,
+                 write_every: int = 1) -> tuple[subprocess.Popen, str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0", "VPRLOC_SESSION_STORE_PREFIX": prefix,
+           "VPRLOC_SESSION_WRITE_EVERY": str(write_every),
+           "VPRLOC_MAX_STREAMS_PER_KEY": "1024"}  # --no-auth: every robot is the one local key
     args = [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data_dir), "--grpc-port", "0",
             "--http-port", "0", "--no-auth"]
     if store:
@@ -58,6 +63,12 @@ def start_server(data_dir: Path, store: str | None, prefix: str, log: Path) -> t
     line = proc.stdout.readline()
     if "vprloc serving" not in line:
         raise SystemExit(f"vprloc serve did not start; see {log}")
+    http = re.search(r"HTTP (http://\S+:\d+)", line).group(1)
+    deadline = time.monotonic() + 120
+    while httpx.get(f"{http}/api/v1/health/ready", timeout=10).status_code != 200:  # the map loaded
+        if time.monotonic() > deadline:
+            raise SystemExit(f"vprloc serve never became ready; see {log}")
+        time.sleep(0.1)
     return proc, re.search(r"gRPC (\S+:\d+)", line).group(1)
 
 
@@ -146,14 +157,15 @@ def main() -> None:
         refs = sorted((CORRIDOR / "reference").iterdir())
         info = store.create_version("corridor", [(p.name, p.read_bytes()) for p in refs])
         store.train_version("corridor", info.version, techniques=tuple(techniques), seed=0)
-        for setup, servers, shared in (("single", 1, False), ("single+redis", 1, True), ("two+redis", 2, True)):
+        for setup, servers, shared, every in (("single", 1, False, 1), ("single+redis", 1, True, 1),
+                                              ("two+redis", 2, True, 1), ("two+redis every 5", 2, True, 5)):
             prefix = f"vprloc-bench:{uuid.uuid4().hex[:10]}:"
             procs = []
             try:
                 targets = []
                 for i in range(servers):
                     proc, target = start_server(data_dir, args.redis if shared else None, prefix,
-                                                Path(tmp) / f"{setup}-{i}.log")
+                                                Path(tmp) / f"{setup}-{i}.log".replace(" ", "_"), every)
                     procs.append(proc)
                     targets.append(target)
                 load_before = os.getloadavg()[0]
@@ -169,6 +181,7 @@ def main() -> None:
                 if shared:
                     RedisSessionStore(args.redis, prefix=prefix).clear()
     Path(args.out).write_text(json.dumps(results, indent=1))
+    results["note"] = "load average of the shared 2-core machine is in each row; compare setups of one run"
     print(f"wrote {args.out}")
 
 
