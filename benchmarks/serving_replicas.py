@@ -128,7 +128,8 @@ async def load(targets: list[str], robots: int, rate: float, seconds: float, fra
     rtt, server = np.array(out["rtt"]), np.array(out["server"])
     return {"sent": out["sent"], "answered": out["answered"], "skipped": out["skipped"],
             "fps": round(out["answered"] / seconds, 1),
-            "rtt_p50_ms": round(float(np.percentile(rtt, 50)), 2), "rtt_p99_ms": round(float(np.percentile(rtt, 99)), 2),
+            "rtt_p50_ms": round(float(np.percentile(rtt, 50)), 2),
+            "rtt_p99_ms": round(float(np.percentile(rtt, 99)), 2),
             "server_p50_ms": round(float(np.percentile(server, 50)), 2),
             "server_p99_ms": round(float(np.percentile(server, 99)), 2)}
 

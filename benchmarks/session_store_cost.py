@@ -141,7 +141,8 @@ def main() -> None:
                     reg.io.shutdown()
                 print(f"{places:5d} places  every {write_every}  {label:8s}  frames {len(added):6d}  late {late:4d}  "
                       f"p50 {pct(added, 50):7.3f} ms  p99 {pct(added, 99):7.3f} ms", flush=True)
-            print(f"{places:5d} places  every {write_every}  snapshot {row['snapshot_bytes']} bytes  added p50 {row['added_p50_ms']} ms  "
+            print(f"{places:5d} places  every {write_every}  snapshot {row['snapshot_bytes']} bytes  "
+                  f"added p50 {row['added_p50_ms']} ms  "
                   f"p99 {row['added_p99_ms']} ms", flush=True)
             results["runs"].append(row)
         finally:

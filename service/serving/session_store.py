@@ -30,7 +30,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -143,6 +143,23 @@ class SessionStore(ABC):
 
     def recover(self) -> None:
         """Clear what a crash mid-write left behind (called once at start, before :meth:`load`)."""
+
+
+class SharedSessionStore(Protocol):
+    """What a store shared by replicas adds to :class:`SessionStore` (``shared = True``): leases
+    with fencing tokens, a read of one session, fenced writes (``service.serving.redis_store``)."""
+
+    shared: bool
+
+    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]: ...
+
+    def renew(self, robot_id: str, map_id: str, token: int) -> bool: ...
+
+    def release(self, robot_id: str, map_id: str, token: int) -> None: ...
+
+    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None: ...
+
+    def write(self, snapshot: SessionSnapshot, token: int) -> None: ...
 
 
 class FileSessionStore(SessionStore):

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..vpr.sequence.spec import build as build_method
 from ..vpr.sequence.spec import parse as parse_method
-from .session_store import SessionSnapshot, SessionStore, copy_state
+from .session_store import SessionSnapshot, SessionStore, SharedSessionStore, copy_state
 
 if TYPE_CHECKING:
     from ..auth import Principal
@@ -217,6 +217,7 @@ class SessionRegistry:
         #: a store shared by replicas (service.serving.redis_store): sessions are leased, read on open
         #: and written through every ``write_every`` frames
         self.shared = bool(getattr(store, "shared", False))
+        self._shared: SharedSessionStore = store if self.shared else None  # type: ignore[assignment]
         self.write_every = max(1, int(write_every))
         #: threads for the shared store's round trips (the event loop never waits on them)
         self.io = ThreadPoolExecutor(8, thread_name_prefix="session-store") if self.shared else None
@@ -258,19 +259,19 @@ class SessionRegistry:
             return self._open(key, map_version, n_places, options, caller, reset, costs, hold, None)
         # Shared store: take the lease (waiting for a dead replica's to lapse), then read the stored
         # state unless this replica's copy is the newest (it holds the token the store was written with).
-        token, fresh = self.store.acquire(robot_id, map_id)
+        token, fresh = self._shared.acquire(robot_id, map_id)
         try:
             with self._lock:
                 current = self._sessions.get(key)
-            claim = {"token": token, "saved": None, "stale": False}
+            claim: dict[str, Any] = {"token": token, "saved": None, "stale": False}
             if current is None or current.lease_token != token:
-                got = self.store.fetch(robot_id, map_id)
+                got = self._shared.fetch(robot_id, map_id)
                 if got is not None and (current is None or got[1] != current.lease_token):
                     claim["saved"], claim["stale"] = got[0], current is not None
             return self._open(key, map_version, n_places, options, caller, reset, costs, hold, claim)
         except BaseException:
             if fresh:
-                self.store.release(robot_id, map_id, token)
+                self._shared.release(robot_id, map_id, token)
             raise
 
     def _open(self, key, map_version, n_places, options, caller, reset, costs, hold, claim):
@@ -338,7 +339,7 @@ class SessionRegistry:
             try:
                 if session.changes != session.saved_changes:
                     self.write_through(session, force=True)
-                self.store.release(session.robot_id, session.map_id, session.lease_token)
+                self._shared.release(session.robot_id, session.map_id, session.lease_token)
             except SessionError as exc:  # taken over, or the store is down: nothing more to give up
                 log.info("releasing robot %s on %s: %s", session.robot_id, session.map_id, exc)
 
@@ -351,7 +352,7 @@ class SessionRegistry:
             return False
         with session.write_lock:  # snapshot and write in one step: writes reach the store in order
             snapshot, changes = session.snapshot()
-            self.store.write(snapshot, session.lease_token)
+            self._shared.write(snapshot, session.lease_token)
             session.saved_changes, session.saved_at, session.saved_frames = changes, time.monotonic(), snapshot.frames
         return True
 
@@ -448,7 +449,7 @@ class SessionRegistry:
             try:
                 if session.changes != session.saved_changes:
                     written += self.write_through(session, force=True)
-                elif not self.store.renew(session.robot_id, session.map_id, session.lease_token):
+                elif not self._shared.renew(session.robot_id, session.map_id, session.lease_token):
                     log.info("robot %s on %s was taken over by another replica", session.robot_id, session.map_id)
             except SessionError as exc:  # taken over (its next frame ends the stream), or the store is down
                 log.info("renewing robot %s on %s: %s", session.robot_id, session.map_id, exc)

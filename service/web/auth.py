@@ -169,7 +169,8 @@ def cookie_of(scope: Scope, name: str = COOKIE) -> str | None:
 class CookieBearer:
     """ASGI middleware: the dashboard's session cookie becomes ``authorization: Bearer <key>`` on the API."""
 
-    def __init__(self, app: ASGIApp, sessions: WebSessions | DbWebSessions, prefixes: tuple[str, ...] = ("/api/v1/", "/metrics")):
+    def __init__(self, app: ASGIApp, sessions: WebSessions | DbWebSessions,
+                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics")):
         self.app = app
         self.sessions = sessions
         self.prefixes = prefixes
