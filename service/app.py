@@ -75,6 +75,7 @@ class ServiceContext:
         self.draining = False
         self.maps_ready = False  # the served maps are loaded and warmed: readiness (service.api health)
         self.maps_pending: list[str] = []
+        self.preload_passes = 0  # attempts to load the pending maps so far
         self.grpc_port: int | None = None
         self.http_port: int | None = None
 
@@ -221,6 +222,7 @@ class ServiceContext:
                         log.info("map %s not preloaded: %s", name, exc, extra={"map_id": name})
                     else:
                         log.warning("map %s does not load yet (%s); not ready", name, exc, extra={"map_id": name})
+            self.preload_passes += 1
             if self.maps_pending:
                 await asyncio.sleep(self.settings.version_watch_s)
         self.maps_ready = True

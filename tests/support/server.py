@@ -33,8 +33,9 @@ def build_map(data_dir: Path, name: str = "route", places: int = 40, seed: int =
 class RunningServer:
     """``with RunningServer(settings) as srv:`` -> srv.grpc_target, srv.http_url, srv.ctx."""
 
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, wait_ready: bool = True):
         self.settings = settings
+        self.wait_ready = wait_ready
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.ctx: ServiceContext | None = None
@@ -48,7 +49,8 @@ class RunningServer:
         async def start():
             self.ctx = ServiceContext(self.settings)
             await self.ctx.start(grpc_port=0, http_port=0)
-            await self.ctx.wait_ready()  # the maps in the store are loaded: health says SERVING
+            if self.wait_ready:
+                await self.ctx.wait_ready()  # the maps in the store are loaded: health says SERVING
 
         self.call(start())
         self.grpc_target = f"127.0.0.1:{self.ctx.grpc_port}"
