@@ -258,8 +258,9 @@ class LocalizationClient:
 
     def session(self, robot_id: str, map_id: str, **options):
         """The robot's stream: a :class:`StreamSession` on one address, a :class:`FailoverSession`
-        (same ``localize``; ``failover_s``) on several."""
-        if len(self.targets) == 1 and "failover_s" not in options:
+        (same ``localize``; ``failover_s``) on several, on a ``dns:///`` name (reconnecting through
+        gRPC's resolver, which may pick another record) or when ``failover_s`` is given."""
+        if len(self.targets) == 1 and "failover_s" not in options and not self.targets[0].startswith("dns:"):
             return StreamSession(self.stub, self.metadata, robot_id, map_id, **options)
         return FailoverSession(self, robot_id, map_id, **options)
 

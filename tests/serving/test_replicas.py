@@ -272,3 +272,36 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
         with client.session("robot-new", "corridor", reset=True) as new:
             assert new.info["map_version"] == version and new.info["techniques"] == ["hog", "sad"]
             assert "error" not in new.localize(queries[0])
+
+
+@pytest.mark.realdata
+def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, tmp_path):
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    corridor = shared_data("corridor")
+    with LocalizationClient(two.target, key) as client:
+        reference, _ = stream(client, "robot-ref", queries)
+    out = tmp_path / "answers.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "localize", "--map", "corridor", "--query", str(corridor / "query"),
+         "--grpc", f"{one.target},{two.target}", "--key", key, "--robot-id", "cli-robot", "--json", str(out),
+         "--ground-truth", str(corridor / "ground_truth.json")],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if "frame 26/111" in line:  # a quarter of the route answered, through replica 1
+            one.kill()
+            break
+    stdout, rest = proc.communicate(timeout=300)
+    assert proc.returncode == 0, "".join(seen) + rest
+    assert one.process.returncode == -signal.SIGKILL
+    moved = [line for line in rest.splitlines() if "failed; resumed on" in line]
+    assert len(moved) == 1 and two.target in moved[0], rest
+    assert "111/111 frames answered" in stdout
+    r1 = float(stdout.strip().splitlines()[-1].split()[-1])
+    frames = json.loads(out.read_text())["frames"]
+    assert [f["place_index"] for f in frames] == [a["place_index"] for a in reference]
+    assert abs(r1 - recall(reference, gt)) <= 0.01
+    print(f"\nvprloc localize across a SIGKILL: {moved[0].strip()}; R@1 {r1:.3f}")
