@@ -149,6 +149,7 @@ class Session:
     saved_frames: int = 0  # frames counted at the last write-through
     write_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one write-through at a time
     lease_token: int = 0  # with a shared store: the fencing token this replica holds the session under
+    detached: bool = False  # a copy read from the shared store, not one of this replica's sessions
 
     @property
     def key(self) -> tuple[str, str]:
@@ -361,6 +362,8 @@ class SessionRegistry:
         with self._lock:
             self._expire(self._clock())
             session = self._sessions.get((robot_id, map_id))
+        if self.shared and (session is None or session.streams == 0):
+            session = self._stored(robot_id, map_id, session)  # whichever replica stepped it last
         if session is None:
             raise SessionNotFound(f"no live session for robot '{robot_id}' on map '{map_id}'")
         if session.owner_key_id != caller.key_id and not _is_admin(caller):
@@ -368,14 +371,52 @@ class SessionRegistry:
                                   f"key {caller.prefix or '-'} may not read or reset it")
         return session
 
+    def _stored(self, robot_id: str, map_id: str, local: Session | None) -> Session | None:
+        """Shared store: ``local`` if this replica wrote the stored state last, else a detached copy of
+        the stored session (not registered here; ``detached``), or None when there is none."""
+        got = self._shared.fetch(robot_id, map_id)
+        if got is None:
+            return local
+        snapshot, fence = got
+        if local is not None and fence == local.lease_token:
+            return local
+        options = SessionOptions(tuple(snapshot.options["techniques"]), float(snapshot.options["latency_budget_ms"]),
+                                 str(snapshot.options["method"]))
+        n_places = int(snapshot.state.get("n_places", 0))
+        try:
+            method = new_method(options, n_places)
+            method.load_state_dict(snapshot.state)
+        except (ValueError, KeyError, TypeError) as exc:  # e.g. the sequence layer's parameters changed
+            log.warning("the stored session of robot %s on %s does not load (%s)", robot_id, map_id, exc)
+            return local
+        session = Session(session_id=snapshot.session_id, robot_id=robot_id, map_id=map_id,
+                          map_version=snapshot.map_version, n_places=n_places, options=options, method=method,
+                          frames=snapshot.frames, dropped=snapshot.dropped, owner_key_id=snapshot.owner_key_id,
+                          owner_prefix=snapshot.owner_prefix, last_seen=snapshot.last_seen)
+        session.detached = True
+        return session
+
     def reset(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
+        """Restart the robot's sequence. With a shared store a session this replica does not hold
+        is reset under a lease of its own (:class:`SessionBusy` while another replica streams it)."""
         session = self.get(robot_id, map_id, caller=caller)
-        with session.lock:
-            session.method.reset()
-            session.frames = 0
-            session.dropped = 0
-            session.recent.clear()
-            session.changes += 1
+        token, fresh = 0, False
+        if self.shared and session.streams == 0:
+            token, fresh = self._shared.acquire(robot_id, map_id)
+            session.lease_token = token
+        try:
+            with session.lock:
+                session.method.reset()
+                session.frames = 0
+                session.saved_frames = 0
+                session.dropped = 0
+                session.recent.clear()
+                session.changes += 1
+            if token:
+                self.write_through(session, force=True)
+        finally:
+            if fresh:
+                self._shared.release(robot_id, map_id, token)
         return session
 
     def list(self) -> list[Session]:

@@ -16,6 +16,7 @@ from service.serving.session_store import SessionSnapshot
 from service.serving.sessions import (
     LeaseLost,
     SessionBusy,
+    SessionNotFound,
     SessionNotYours,
     SessionRegistry,
     SessionStoreUnavailable,
@@ -162,6 +163,30 @@ def test_registries_on_one_store_resume_each_others_sessions(make_store):
     back, resumed = open_(one, hold=True)  # the first replica's local copy is stale: the store's wins
     assert resumed and back.frames == 8 and back is not session
     one.release(back)
+
+
+def test_any_replica_reads_and_resets_the_stored_session(make_store):
+    """GetSession / ResetSession on a replica that does not hold the robot: read from the store; the
+    reset is written under a lease of its own (refused while another replica streams the robot)."""
+    one, two = SessionRegistry(store=make_store()), SessionRegistry(store=make_store(wait_s=0))
+    session, _ = open_(one, hold=True)
+    feed(session, 5)
+    session.frames = 5
+    one.write_through(session)
+    seen = two.get("r1", "map", caller=KEY_A)
+    assert seen.detached and seen.frames == 5 and seen.session_id == session.session_id
+    assert seen.active() == session.active()
+    with pytest.raises(SessionNotYours):
+        two.get("r1", "map", caller=KEY_B)
+    with pytest.raises(SessionBusy):  # replica one is streaming it
+        two.reset("r1", "map", caller=KEY_A)
+    one.release(session)
+    two.reset("r1", "map", caller=KEY_A)
+    back, resumed = open_(one, hold=True)  # the reset written by replica two wins over one's copy
+    assert resumed and back.frames == 0
+    one.release(back)
+    with pytest.raises(SessionNotFound):
+        two.get("nobody", "map", caller=KEY_A)
 
 
 def test_ownership_holds_across_replicas_and_a_refusal_gives_the_lease_back(make_store):
