@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import grpc
 from sqlalchemy import exc as sa_exc
 
+from .jobs.manage import JobActive, JobNotFound
 from .serving.sessions import (
     LeaseLost,
     SessionBusy,
@@ -112,6 +113,9 @@ ERRORS: dict[type[BaseException], Rule] = {
     SessionStoreUnavailable: Rule(503, Code.UNAVAILABLE, fault=True,
                                   message="the shared session store is unavailable; try again later"),
     SessionError: Rule(400, Code.INVALID_ARGUMENT),
+    # jobs (deleting one that is queued or running, or one that does not exist)
+    JobNotFound: Rule(404, Code.NOT_FOUND),
+    JobActive: Rule(409, Code.FAILED_PRECONDITION),
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),
     # the database: down, full or read-only

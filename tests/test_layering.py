@@ -16,7 +16,7 @@ _spec.loader.exec_module(import_graph)
 #: Rank of each top-level part of the package: a module may import only parts of a lower rank (or its own).
 RANK = {
     "vpr": 0,
-    "db": 1, "store": 1, "metrics": 1, "logs": 1, "plots": 1, "tls": 1,
+    "db": 1, "store": 1, "metrics": 1, "progress": 1, "logs": 1, "plots": 1, "tls": 1,
     "config": 2, "auth": 2, "startup": 3,
     "jobs": 3, "serving": 3,
     "errors": 3.5,  # the one error table: above the store and serving (their exceptions), below the front doors
@@ -49,7 +49,5 @@ def test_imports_point_down_the_layers():
     assert upward == [], "a module imports one of its own rank or higher: " + ", ".join(f"{m} -> {t}" for m, t in upward)
 
 
-def test_no_import_circle_outside_the_sequence_layer():
-    found = [c for c in import_graph.circles(import_graph.graph())
-             if not all(m.startswith("service.vpr.sequence.") for m in c)]
-    assert found == []
+def test_no_import_circle_anywhere():
+    assert import_graph.circles(import_graph.graph()) == []

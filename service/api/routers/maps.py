@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 
-from ...jobs import catalog
+from ...jobs import catalog, manage
 from ..deps import Ctx, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
 from ..uploads import UploadRejected, collect_images
@@ -66,10 +66,16 @@ def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
                responses={404: {"model": Problem}, 409: {"model": Problem}},
                summary="Delete a map and all its versions")
 def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
-    ctx.store.delete_map(name)
+    """409 with the reason while a version serves a live session, has a queued or running job, or is
+    being trained."""
+    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v))
     ctx.registry.evict(name)
-    catalog.delete_map(ctx.db, name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+def sessions_on(ctx, map_name: str, version: int) -> list[str]:
+    """The robots whose live session is on this map version."""
+    return [s.robot_id for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
 
 
 @router.post(
@@ -87,13 +93,16 @@ async def create_version(
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
     place_names: Annotated[str | None, Form(description="JSON list of names or one per line")] = None,
     description: Annotated[str, Form(max_length=2000)] = "",
+    extends: Annotated[int | None, Form(ge=1, description="a ready version whose places come first: the new "
+                                        "version is that one grown by the uploaded places, and training "
+                                        "it appends them where a technique can")] = None,
 ) -> VersionOut:
     limits = ctx.upload_limits
     parts = await read_parts(files)
     archive_bytes = await archive.read() if archive is not None else None
     names = parse_place_names(place_names)
     images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
-    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description)
+    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends)
     await run_in_threadpool(catalog.sync_version, ctx.db, info)
     return VersionOut.of(info)
 
@@ -107,8 +116,8 @@ def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> 
 @router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
 def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
-    ctx.store.delete_version(name, version)
+    """409 with the reason while it serves a live session, has a queued or running job, or is being trained."""
+    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v))
     if ctx.registry.current_version(name) == version:
         ctx.registry.evict(name)
-    catalog.delete_version(ctx.db, name, version)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
