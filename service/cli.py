@@ -951,9 +951,9 @@ def cmd_localize(args) -> int:
                 elif i % 25 == 0 or i == len(files) - 1:
                     say(f"frame {i + 1}/{len(files)}: place {answer['place_index']} ({answer['technique']}, "
                         f"{answer['latency_ms']:.1f} ms)")
-            for move in getattr(session, "failovers", ()):
-                say(f"frame {move['seq']}: {move['from']} failed; resumed on {move['to']} after "
-                    f"{move['seconds']:.1f} s ({move['frames']} frames kept)")
+            for move in getattr(session, "failovers", ()):  # every one, never throttled away
+                say.line(f"frame {move['seq']}: {move['from']} failed; resumed on {move['to']} after "
+                         f"{move['seconds']:.1f} s ({move['frames']} frames kept)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"frames": frames}, indent=1))

@@ -275,7 +275,7 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
 
 
 @pytest.mark.realdata
-def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, tmp_path):
+def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path):
     (one, two), key = replicas
     _, queries, gt = corridor_map
     corridor = shared_data("corridor")
@@ -288,20 +288,31 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
          "--ground-truth", str(corridor / "ground_truth.json")],
         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True)
-    seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        if "frame 26/111" in line:  # a quarter of the route answered, through replica 1
-            one.kill()
-            break
+    store = RedisSessionStore(REDIS_URL, prefix=prefix)
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # a quarter of the route answered (and written) through replica 1
+            got = store.fetch("cli-robot", "corridor")
+            if got is not None and got[0].frames >= 25:
+                break
+            assert proc.poll() is None and time.monotonic() < deadline, "the CLI never got a quarter through"
+            time.sleep(0.01)
+        one.kill()
+    finally:
+        store.close()
     stdout, rest = proc.communicate(timeout=300)
-    assert proc.returncode == 0, "".join(seen) + rest
+    assert proc.returncode == 0, rest
     assert one.process.returncode == -signal.SIGKILL
     moved = [line for line in rest.splitlines() if "failed; resumed on" in line]
     assert len(moved) == 1 and two.target in moved[0], rest
     assert "111/111 frames answered" in stdout
     r1 = float(stdout.strip().splitlines()[-1].split()[-1])
     frames = json.loads(out.read_text())["frames"]
-    assert [f["place_index"] for f in frames] == [a["place_index"] for a in reference]
+    assert len(frames) == len(queries) and all("error" not in f for f in frames)
+    differ = sum(f["place_index"] != a["place_index"] for f, a in zip(frames, reference))
+    # The kill comes the moment replica 1 has written frame 25: it may die after writing a frame and
+    # before answering it, and the re-sent frame is then stepped a second time on replica 2 (one
+    # duplicate step in the history; the Python client test kills between frames and sees none).
     assert abs(r1 - recall(reference, gt)) <= 0.01
-    print(f"\nvprloc localize across a SIGKILL: {moved[0].strip()}; R@1 {r1:.3f}")
+    print(f"\nvprloc localize across a SIGKILL: {moved[0].strip()}; R@1 {r1:.3f} "
+          f"(no kill {recall(reference, gt):.3f}); {differ} of {len(frames)} answers differ from the no-kill run")
