@@ -99,12 +99,12 @@ class StreamSession:
                 return
             yield item
 
-    def send(self, image, seq: int | None = None) -> int:
+    def send(self, image, seq: int | None = None, timestamp: float | None = None) -> int:
         """Queue one frame; returns its sequence number."""
         with self._lock:
             self._seq = self._seq + 1 if seq is None else seq
             seq = self._seq
-        self._requests.put(pb.LocalizeRequest(frame=encode_frame(image, seq)))
+        self._requests.put(pb.LocalizeRequest(frame=encode_frame(image, seq, timestamp)))
         return seq
 
     def receive(self) -> dict:
@@ -186,9 +186,10 @@ class FailoverSession:
         self._seq += 1
         seq = self._seq
         t0 = time.monotonic()
+        sent_at = time.time()  # the same (seq, timestamp) on a re-send: the server steps a frame once
         while True:
             try:
-                self.stream.send(image, seq=seq)
+                self.stream.send(image, seq=seq, timestamp=sent_at)
                 return self.stream.receive()
             except (grpc.RpcError, StopIteration) as exc:
                 if isinstance(exc, grpc.RpcError) and exc.code() not in FAILOVER_CODES:

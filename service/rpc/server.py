@@ -221,9 +221,9 @@ def _frame_input(frame: pb.Frame, received: float, max_age_s: float = 0.0) -> Fr
     deadline = received + max_age_s if max_age_s > 0 else None
     if which == "raw":
         return FrameInput(frame.seq, raw=(frame.raw.width, frame.raw.height, frame.raw.data), received=received,
-                          deadline=deadline)
+                          deadline=deadline, sent_at=frame.timestamp)
     return FrameInput(frame.seq, encoded=frame.encoded if which == "encoded" else b"", received=received,
-                      deadline=deadline)
+                      deadline=deadline, sent_at=frame.timestamp)
 
 
 def _options(open_msg: pb.OpenSession) -> SessionOptions:

@@ -58,6 +58,7 @@ class FrameInput:
     raw: tuple[int, int, bytes] | None = None  # (width, height, data)
     received: float = 0.0  # time.perf_counter() when the frame arrived
     deadline: float | None = None  # time.perf_counter() after which no technique starts on it
+    sent_at: float = 0.0  # the client's timestamp: with seq, names the frame when a client re-sends it
 
 
 def decode_frame(frame: FrameInput, max_bytes: int, max_pixels: int, need: ImageInput | None = None) -> np.ndarray:

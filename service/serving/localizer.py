@@ -102,6 +102,10 @@ class Localizer:
         except FrameStale:
             raise stale() from None
         async with session.busy:  # a session's frames go through its sequence state one at a time
+            last = session.last
+            if frame.sent_at and last.get("seq") == frame.seq and last.get("sent_at") == frame.sent_at:
+                # the client re-sent the frame whose answer it lost (a replica died after stepping it)
+                return {**last["answer"], "dropped_before": int(dropped_before)}
             wanted = list(session.method.wanted())
             # Two or more techniques in this process share one header check and one decode per
             # libjpeg scale they need; a single one decodes in its own job (one hop, and a frame that
@@ -146,6 +150,7 @@ class Localizer:
                 "reliable": bool(result.reliable), "latency_ms": latency_ms, "failed": list(result.failed),
                 "dropped_before": int(dropped_before),
             }
+            session.last = {"seq": frame.seq, "sent_at": frame.sent_at, "answer": answer}
             session.record(answer)
             if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
                 await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)

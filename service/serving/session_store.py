@@ -57,6 +57,7 @@ class SessionSnapshot:
     dropped: int
     last_seen: float
     state: dict[str, Any] = field(default_factory=dict)  # the sequence object's state_dict
+    last: dict[str, Any] = field(default_factory=dict)  # the last stepped frame: seq, sent_at, answer
 
     @property
     def key(self) -> tuple[str, str]:
@@ -72,7 +73,7 @@ def split(snapshot: SessionSnapshot) -> tuple[dict, dict[str, np.ndarray]]:
             "map_version": snapshot.map_version, "session_id": snapshot.session_id,
             "owner_key_id": snapshot.owner_key_id, "owner_prefix": snapshot.owner_prefix,
             "options": snapshot.options, "frames": snapshot.frames, "dropped": snapshot.dropped,
-            "last_seen": snapshot.last_seen, "state": plain}
+            "last_seen": snapshot.last_seen, "state": plain, "last": snapshot.last}
     return meta, arrays
 
 
@@ -117,7 +118,7 @@ def join(meta: dict, arrays: dict[str, np.ndarray]) -> SessionSnapshot:
             session_id=str(meta["session_id"]), owner_key_id=int(meta["owner_key_id"]),
             owner_prefix=str(meta["owner_prefix"]), options=dict(meta["options"]), frames=int(meta["frames"]),
             dropped=int(meta["dropped"]), last_seen=float(meta["last_seen"]),
-            state=_join_arrays(meta["state"], arrays))
+            state=_join_arrays(meta["state"], arrays), last=dict(meta.get("last") or {}))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"session snapshot lacks a field ({exc})") from None
 

@@ -150,6 +150,7 @@ class Session:
     write_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # one write-through at a time
     lease_token: int = 0  # with a shared store: the fencing token this replica holds the session under
     detached: bool = False  # a copy read from the shared store, not one of this replica's sessions
+    last: dict = field(default_factory=dict)  # the last stepped frame {seq, sent_at, answer}: never stepped twice
 
     @property
     def key(self) -> tuple[str, str]:
@@ -185,7 +186,7 @@ class Session:
                 robot_id=self.robot_id, map_id=self.map_id, map_version=self.map_version,
                 session_id=self.session_id, owner_key_id=self.owner_key_id, owner_prefix=self.owner_prefix,
                 options=options, frames=self.frames, dropped=self.dropped, last_seen=self.last_seen,
-                state=copy_state(self.method.state_dict())), changes
+                state=copy_state(self.method.state_dict()), last=dict(self.last)), changes
 
 
 def new_method(options: SessionOptions, n_places: int, costs: dict[str, float] | None = None):
@@ -319,6 +320,8 @@ class SessionRegistry:
                 frames=saved.frames if resumed else 0, dropped=saved.dropped if resumed else 0,
                 owner_key_id=owner[0], owner_prefix=owner[1],
             )
+            if resumed:
+                session.last = dict(saved.last)
             session.last_seen = now
             if claim is not None:
                 session.lease_token = claim["token"]

@@ -310,9 +310,10 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
     frames = json.loads(out.read_text())["frames"]
     assert len(frames) == len(queries) and all("error" not in f for f in frames)
     differ = sum(f["place_index"] != a["place_index"] for f, a in zip(frames, reference))
-    # The kill comes the moment replica 1 has written frame 25: it may die after writing a frame and
-    # before answering it, and the re-sent frame is then stepped a second time on replica 2 (one
-    # duplicate step in the history; the Python client test kills between frames and sees none).
+    # The kill comes the moment replica 1 has written frame 25, so it may die after writing a frame and
+    # before answering it: the client re-sends that frame with its seq and timestamp, and replica 2
+    # answers it from the stored last answer instead of stepping it twice.
+    assert differ == 0
     assert abs(r1 - recall(reference, gt)) <= 0.01
     print(f"\nvprloc localize across a SIGKILL: {moved[0].strip()}; R@1 {r1:.3f} "
           f"(no kill {recall(reference, gt):.3f}); {differ} of {len(frames)} answers differ from the no-kill run")
