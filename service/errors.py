@@ -32,7 +32,15 @@ import grpc
 from sqlalchemy import exc as sa_exc
 
 from .jobs.manage import JobActive, JobNotFound
-from .serving.sessions import SessionError, SessionNotFound, SessionNotYours, TooManySessions
+from .serving.sessions import (
+    LeaseLost,
+    SessionBusy,
+    SessionError,
+    SessionNotFound,
+    SessionNotYours,
+    SessionStoreUnavailable,
+    TooManySessions,
+)
 from .store.models_store import (
     InvalidParameters,
     InvalidUpload,
@@ -99,6 +107,11 @@ ERRORS: dict[type[Exception], Rule] = {
     SessionNotFound: Rule(404, Code.NOT_FOUND),
     SessionNotYours: Rule(403, Code.PERMISSION_DENIED),  # another API key's robot
     TooManySessions: Rule(503, Code.RESOURCE_EXHAUSTED),
+    # replicas: UNAVAILABLE, so a client moves on (or retries) and resumes from the shared store
+    SessionBusy: Rule(503, Code.UNAVAILABLE),  # another replica holds the robot's lease
+    LeaseLost: Rule(503, Code.UNAVAILABLE),  # another replica took the robot over
+    SessionStoreUnavailable: Rule(503, Code.UNAVAILABLE, fault=True,
+                                  message="the shared session store is unavailable; try again later"),
     SessionError: Rule(400, Code.INVALID_ARGUMENT),
     # jobs (deleting one that is queued or running, or one that does not exist)
     JobNotFound: Rule(404, Code.NOT_FOUND),

@@ -14,6 +14,7 @@ that are answered stay fresh instead of every frame queueing behind the others (
 from __future__ import annotations
 
 import asyncio
+import functools
 import time
 
 import numpy as np
@@ -48,12 +49,25 @@ class Localizer:
                 if self.pools.remote(name):  # its worker processes load the version and warm up
                     await self.pools.process_pool(name).warm(loaded.map, loaded.version)
         costs = {t: c for t, c in self.pools.costs().items() if t in loaded.techniques}
-        session, resumed = self.sessions.open(
-            robot_id, map_id, loaded.version, len(loaded.place_names), tuple(loaded.techniques), options,
-            reset=reset, costs=costs, caller=caller, hold=hold,
-        )
+        opening = functools.partial(
+            self.sessions.open, robot_id, map_id, loaded.version, len(loaded.place_names),
+            tuple(loaded.techniques), options, reset=reset, costs=costs, caller=caller, hold=hold)
+        if self.sessions.shared:  # a lease to take (maybe waiting out a dead replica's) and a read
+            session, resumed = await loop.run_in_executor(self.sessions.io, opening)
+        else:
+            session, resumed = opening()
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed
+
+    async def preload(self, map_id: str) -> None:
+        """Load the map's current version and warm it up as a first robot would (readiness)."""
+        loop = asyncio.get_running_loop()
+        loaded = await loop.run_in_executor(None, self.registry.get, map_id, None)
+        if id(loaded) not in self._warmed:
+            await loop.run_in_executor(None, self._warm_up, loaded)
+            for name in loaded.techniques:
+                if self.pools.remote(name):
+                    await self.pools.pool(name).warm(loaded.map, loaded.version)
 
     def _warm_up(self, loaded) -> None:
         """Score one blank VGA frame with each technique of a newly loaded map version: compiled
@@ -88,6 +102,10 @@ class Localizer:
         except FrameStale:
             raise stale() from None
         async with session.busy:  # a session's frames go through its sequence state one at a time
+            last = session.last
+            if frame.sent_at and last.get("seq") == frame.seq and last.get("sent_at") == frame.sent_at:
+                # the client re-sent the frame whose answer it lost (a replica died after stepping it)
+                return {**last["answer"], "dropped_before": int(dropped_before)}
             wanted = list(session.method.wanted())
             # Two or more techniques in this process share one header check and one decode per
             # libjpeg scale they need; a single one decodes in its own job (one hop, and a frame that
@@ -132,7 +150,10 @@ class Localizer:
                 "reliable": bool(result.reliable), "latency_ms": latency_ms, "failed": list(result.failed),
                 "dropped_before": int(dropped_before),
             }
+            session.last = {"seq": frame.seq, "sent_at": frame.sent_at, "answer": answer}
             session.record(answer)
+            if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
+                await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
         self.metrics.frames.labels(map_label, "answered").inc()
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer

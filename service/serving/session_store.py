@@ -30,7 +30,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -57,34 +57,58 @@ class SessionSnapshot:
     dropped: int
     last_seen: float
     state: dict[str, Any] = field(default_factory=dict)  # the sequence object's state_dict
+    last: dict[str, Any] = field(default_factory=dict)  # the last stepped frame: seq, sent_at, answer
 
     @property
     def key(self) -> tuple[str, str]:
         return (self.robot_id, self.map_id)
 
 
-def encode(snapshot: SessionSnapshot) -> bytes:
-    """The snapshot as one ``.npz`` archive in memory (JSON metadata + arrays, no pickle)."""
+def split(snapshot: SessionSnapshot) -> tuple[dict, dict[str, np.ndarray]]:
+    """The snapshot as (JSON-able metadata, arrays by name); :func:`join` reverses it. Array names
+    follow the state's structure, so two snapshots of one session name the same arrays alike."""
     arrays: dict[str, np.ndarray] = {}
     plain = _split_arrays(snapshot.state, arrays)
     meta = {"format": FORMAT, "robot_id": snapshot.robot_id, "map_id": snapshot.map_id,
             "map_version": snapshot.map_version, "session_id": snapshot.session_id,
             "owner_key_id": snapshot.owner_key_id, "owner_prefix": snapshot.owner_prefix,
             "options": snapshot.options, "frames": snapshot.frames, "dropped": snapshot.dropped,
-            "last_seen": snapshot.last_seen, "state": plain}
+            "last_seen": snapshot.last_seen, "state": plain, "last": snapshot.last}
+    return meta, arrays
+
+
+def pack(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    """JSON metadata and arrays as one ``.npz`` archive in memory (no pickle)."""
     buffer = io.BytesIO()
     np.savez(buffer, **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, **arrays)
     return buffer.getvalue()
 
 
-def decode(data: bytes) -> SessionSnapshot:
-    """The snapshot in ``data``; ValueError for anything that is not one (damaged, other format)."""
+def unpack(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    """(metadata, arrays) of a :func:`pack` archive; ValueError for anything else."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             arrays = {k: npz[k] for k in npz.files}
         meta = json.loads(arrays.pop(_META).tobytes().decode())
-    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError) as exc:
+    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError, AttributeError) as exc:
         raise ValueError(f"not a session snapshot ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError("not a session snapshot (its metadata is not an object)")
+    return meta, arrays
+
+
+def encode(snapshot: SessionSnapshot) -> bytes:
+    """The snapshot as one ``.npz`` archive in memory (JSON metadata + arrays, no pickle)."""
+    return pack(*split(snapshot))
+
+
+def decode(data: bytes) -> SessionSnapshot:
+    """The snapshot in ``data``; ValueError for anything that is not one (damaged, other format)."""
+    return join(*unpack(data))
+
+
+def join(meta: dict, arrays: dict[str, np.ndarray]) -> SessionSnapshot:
+    """The snapshot of :func:`split`'s parts; ValueError when they do not make one."""
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         found = meta.get("format") if isinstance(meta, dict) else "?"
         raise ValueError(f"session snapshot of an unknown format {found} (this server reads {FORMAT})")
@@ -94,8 +118,8 @@ def decode(data: bytes) -> SessionSnapshot:
             session_id=str(meta["session_id"]), owner_key_id=int(meta["owner_key_id"]),
             owner_prefix=str(meta["owner_prefix"]), options=dict(meta["options"]), frames=int(meta["frames"]),
             dropped=int(meta["dropped"]), last_seen=float(meta["last_seen"]),
-            state=_join_arrays(meta["state"], arrays))
-    except (KeyError, TypeError) as exc:
+            state=_join_arrays(meta["state"], arrays), last=dict(meta.get("last") or {}))
+    except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"session snapshot lacks a field ({exc})") from None
 
 
@@ -120,6 +144,23 @@ class SessionStore(ABC):
 
     def recover(self) -> None:
         """Clear what a crash mid-write left behind (called once at start, before :meth:`load`)."""
+
+
+class SharedSessionStore(Protocol):
+    """What a store shared by replicas adds to :class:`SessionStore` (``shared = True``): leases
+    with fencing tokens, a read of one session, fenced writes (``service.serving.redis_store``)."""
+
+    shared: bool
+
+    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]: ...
+
+    def renew(self, robot_id: str, map_id: str, token: int) -> bool: ...
+
+    def release(self, robot_id: str, map_id: str, token: int) -> None: ...
+
+    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None: ...
+
+    def write(self, snapshot: SessionSnapshot, token: int) -> None: ...
 
 
 class FileSessionStore(SessionStore):

@@ -1,0 +1,319 @@
+"""Two real `vprloc serve` processes on one PostgreSQL, one Redis and one models store.
+
+- A robot streams the corridor route (real data) through replica 1; replica 1 is killed with SIGKILL
+  mid-route; the client fails over to replica 2, which resumes the sequence from the shared session
+  store: R@1 over the route within 0.01 of a run without the kill, every frame answered.
+- Two replicas never step one robot's session at once: while one streams it, the other refuses it
+  (UNAVAILABLE), also when both are asked at the same moment; once the stream ends the other resumes it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import grpc
+import httpx
+import pytest
+
+from service.auth import KeyStore
+from service.client import LocalizationClient
+from service.db import make_engine, migrate, session_factory
+from service.serving.redis_store import RedisSessionStore
+from service.vpr.metrics import GroundTruth
+from tests.support import shared_data
+
+REPO = Path(__file__).resolve().parents[2]
+REDIS_URL = "redis://127.0.0.1:6379/0"
+LEASE_MS = 1000
+
+
+@pytest.fixture(scope="module")
+def corridor_map(tmp_path_factory):
+    """A models store holding the corridor's reference traversal, trained with the default techniques."""
+    corridor = shared_data("corridor")
+    from service.store import ModelsStore
+
+    data_dir = tmp_path_factory.mktemp("replicas") / "models"
+    store = ModelsStore(data_dir)
+    refs = sorted((corridor / "reference").iterdir())
+    info = store.create_version("corridor", [(p.name, p.read_bytes()) for p in refs])
+    store.train_version("corridor", info.version, seed=0)
+    queries = [p.read_bytes() for p in sorted((corridor / "query").iterdir())]
+    return data_dir, queries, GroundTruth.from_json(corridor / "ground_truth.json")
+
+
+@pytest.fixture
+def prefix():
+    """A Redis key prefix of this test's own, deleted afterwards."""
+    store = RedisSessionStore(REDIS_URL, prefix=f"vprloc-test:{uuid.uuid4().hex[:12]}:")
+    if not store.ping():
+        pytest.skip("no Redis at 127.0.0.1:6379")
+    yield store.prefix
+    store.clear()
+    store.close()
+
+
+class Replica:
+    """`vprloc serve --session-store redis://...` as a child process on free ports."""
+
+    def __init__(self, data_dir: Path, database_url: str, prefix: str, log: Path):
+        env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0",
+               "VPRLOC_SESSION_STORE_PREFIX": prefix, "VPRLOC_SESSION_LEASE_MS": str(LEASE_MS),
+               "VPRLOC_VERSION_WATCH_S": "1"}
+        self.log = open(log, "w")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data_dir), "--database-url",
+             database_url, "--grpc-port", "0", "--http-port", "0", "--session-store", REDIS_URL],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
+        line = self.process.stdout.readline()
+        assert "vprloc serving" in line, f"vprloc serve exited ({self.process.poll()}): see {log}"
+        self.target = re.search(r"gRPC (\S+:\d+)", line).group(1)
+        self.http_url = re.search(r"HTTP (http://\S+:\d+)", line).group(1)
+
+    def wait_ready(self, timeout: float = 120) -> None:
+        """Until /api/v1/health/ready answers 200 (the corridor map loaded and warmed)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.process.poll() is None, "replica exited"
+            if httpx.get(f"{self.http_url}/api/v1/health/ready", timeout=10).status_code == 200:
+                return
+            time.sleep(0.1)
+        raise AssertionError("replica never became ready")
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(10)
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(30)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.log.close()
+
+
+@pytest.fixture
+def replicas(corridor_map, postgres_url, prefix, tmp_path):
+    data_dir = corridor_map[0]
+    migrate(postgres_url)
+    engine = make_engine(postgres_url)
+    try:
+        key = KeyStore(session_factory(engine)).create("robot", "replica test")[0]
+    finally:
+        engine.dispose()
+    started = []
+    try:
+        for i in (1, 2):
+            started.append(Replica(data_dir, postgres_url, prefix, tmp_path / f"replica{i}.log"))
+        for replica in started:
+            replica.wait_ready()
+        yield started, key
+    finally:
+        for replica in started:
+            replica.stop()
+
+
+def stream(client: LocalizationClient, robot: str, queries, kill_after: int | None = None, replica=None):
+    """Every query through one session; with ``kill_after`` the replica dies after that many answers."""
+    answers = []
+    with client.session(robot, "corridor", reset=True) as session:
+        for i, frame in enumerate(queries):
+            if kill_after is not None and i == kill_after:
+                replica.kill()
+            answers.append(session.localize(frame))
+        return answers, getattr(session, "failovers", [])
+
+
+def recall(answers, gt: GroundTruth) -> float:
+    return sum(gt.is_correct(q, a.get("place_index", -1)) for q, a in enumerate(answers)) / len(answers)
+
+
+@pytest.mark.realdata
+def test_a_robot_survives_losing_its_replica(replicas, corridor_map, tmp_path):
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    with LocalizationClient([one.target, two.target], key) as client:
+        reference, moves = stream(client, "robot-nokill", queries)
+        assert moves == [] and client.current == 0
+        kill_after = len(queries) // 2
+        t0 = time.monotonic()
+        answers, moves = stream(client, "robot-killed", queries, kill_after=kill_after, replica=one)
+        elapsed = time.monotonic() - t0
+    assert one.process.returncode == -signal.SIGKILL
+    assert all("error" not in a for a in reference + answers), [a for a in answers if "error" in a]
+    lost = len(queries) - len(answers)
+    r1_ref, r1_kill = recall(reference, gt), recall(answers, gt)
+    agree = sum(a["place_index"] == b["place_index"] for a, b in zip(reference, answers))
+    move = moves[0]
+    result = {"frames": len(queries), "killed_after": kill_after, "frames_lost": lost, "r1_no_kill": r1_ref,
+              "r1_killed": r1_kill, "same_answer": agree, "failover_seconds": round(move["seconds"], 3),
+              "resumed": move["resumed"], "frames_kept": move["frames"], "route_seconds": round(elapsed, 2)}
+    print("\nreplica failover on the corridor route:", json.dumps(result))
+    assert len(moves) == 1 and move["to"] == two.target and move["seq"] == kill_after + 1
+    assert move["resumed"] and move["frames"] == kill_after  # the sequence state came along, every frame of it
+    assert lost == 0
+    assert abs(r1_kill - r1_ref) <= 0.01
+    assert agree == len(queries)  # replica 1 wrote every answered frame: the sequence continues exactly
+
+
+@pytest.mark.realdata
+def test_two_replicas_never_step_one_session_at_once(replicas, corridor_map):
+    (one, two), key = replicas
+    _, queries, _ = corridor_map
+    with LocalizationClient(one.target, key) as c1, LocalizationClient(two.target, key) as c2:
+        holding = c1.session("robot-x", "corridor", reset=True)
+        for frame in queries[:3]:
+            assert "error" not in holding.localize(frame)
+        with pytest.raises(grpc.RpcError) as refused:  # replica 1 keeps renewing its lease meanwhile
+            c2.session("robot-x", "corridor")
+        assert refused.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert "another server replica" in refused.value.details()
+        assert "error" not in holding.localize(queries[3])  # the holder's stream went on undisturbed
+
+        # both replicas asked for one new robot at the same moment: one streams it, the other refuses
+        barrier, outcomes = threading.Barrier(2), {}
+
+        def race(name, client):
+            barrier.wait()
+            try:
+                with client.session("robot-y", "corridor", reset=True) as s:
+                    outcomes[name] = [s.localize(f) for f in queries[:5]]
+                    barrier_done.wait(60)
+            except grpc.RpcError as exc:
+                outcomes[name] = exc.code()
+                barrier_done.set()
+
+        barrier_done = threading.Event()
+        threads = [threading.Thread(target=race, args=(n, c)) for n, c in (("one", c1), ("two", c2))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        streamed = [n for n, o in outcomes.items() if isinstance(o, list)]
+        assert len(streamed) == 1 and len(outcomes) == 2, outcomes
+        other = "two" if streamed[0] == "one" else "one"
+        assert outcomes[other] == grpc.StatusCode.UNAVAILABLE
+
+        holding.close()  # the stream's end writes the session and gives the lease up
+        moved = c2.session("robot-x", "corridor")
+        assert moved.info["resumed"] and moved.info["frames"] == 4
+        moved.close()
+
+
+@pytest.mark.realdata
+def test_a_draining_replica_hands_its_robots_over_at_once(replicas, corridor_map):
+    """SIGTERM: the replica stops reading, answers what it took, ends the stream UNAVAILABLE and gives
+    the lease up, so the robot resumes on the other replica with nothing lost or repeated."""
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    with LocalizationClient([one.target, two.target], key) as client:
+        reference, _ = stream(client, "robot-ref", queries)
+        answers = []
+        with client.session("robot-drained", "corridor", reset=True) as session:
+            for i, frame in enumerate(queries):
+                if i == 30:
+                    one.process.send_signal(signal.SIGTERM)
+                answers.append(session.localize(frame))
+            moves = session.failovers
+    assert one.process.wait(60) == 0  # a clean, drained exit
+    assert len(moves) == 1 and moves[0]["to"] == two.target and moves[0]["resumed"]
+    assert moves[0]["frames"] == moves[0]["seq"] - 1  # every answered frame came along, none twice
+    assert [a["place_index"] for a in answers] == [a["place_index"] for a in reference]
+    print(f"\ndrain: moved at frame {moves[0]['seq']} after {moves[0]['seconds']:.2f} s; "
+          f"R@1 {recall(answers, gt):.3f} (no drain {recall(reference, gt):.3f})")
+
+
+@pytest.mark.realdata
+def test_a_version_trained_into_the_shared_store_is_served_by_every_replica(replicas, corridor_map):
+    """A new version written to the models store both replicas mount: each replica's version watcher
+    swaps it in for new sessions, while a stream opened on the old version goes on with it."""
+    (one, two), key = replicas
+    data_dir, queries, _ = corridor_map
+    from service.store import ModelsStore
+
+    with LocalizationClient(one.target, key) as c1, LocalizationClient(two.target, key) as c2:
+        old = c1.session("robot-old", "corridor", reset=True)
+        assert old.info["map_version"] == 1 and "error" not in old.localize(queries[0])
+        store = ModelsStore(data_dir)
+        refs = sorted((shared_data("corridor") / "reference").iterdir())
+        info = store.create_version("corridor", [(p.name, p.read_bytes()) for p in refs])
+        try:
+            store.train_version("corridor", info.version, techniques=("hog", "sad"), seed=0)
+            _served_by_both(one, two, c1, c2, old, key, info.version, queries)
+        finally:
+            old.close()
+            store.delete_version("corridor", info.version)  # the module's other tests serve v1
+
+
+def _served_by_both(one, two, c1, c2, old, key, version, queries):
+    """Both replicas report ``version`` and open new sessions on it; ``old`` streams on."""
+    headers = {"authorization": f"Bearer {key}"}
+    for replica in (one, two):  # each watcher picks it up (VPRLOC_VERSION_WATCH_S, 1 s here)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers=headers, timeout=10).json()
+            if maps["maps"]["corridor"]["version"] == version:
+                break
+            time.sleep(0.2)
+        assert maps["maps"]["corridor"]["version"] == version, maps
+    for frame in queries[1:4]:
+        assert "error" not in old.localize(frame)  # the open stream kept its version
+    for client in (c1, c2):
+        with client.session("robot-new", "corridor", reset=True) as new:
+            assert new.info["map_version"] == version and new.info["techniques"] == ["hog", "sad"]
+            assert "error" not in new.localize(queries[0])
+
+
+@pytest.mark.realdata
+def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path):
+    (one, two), key = replicas
+    _, queries, gt = corridor_map
+    corridor = shared_data("corridor")
+    with LocalizationClient(two.target, key) as client:
+        reference, _ = stream(client, "robot-ref", queries)
+    out = tmp_path / "answers.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "localize", "--map", "corridor", "--query", str(corridor / "query"),
+         "--grpc", f"{one.target},{two.target}", "--key", key, "--robot-id", "cli-robot", "--json", str(out),
+         "--ground-truth", str(corridor / "ground_truth.json")],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    store = RedisSessionStore(REDIS_URL, prefix=prefix)
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # a quarter of the route answered (and written) through replica 1
+            got = store.fetch("cli-robot", "corridor")
+            if got is not None and got[0].frames >= 25:
+                break
+            assert proc.poll() is None and time.monotonic() < deadline, "the CLI never got a quarter through"
+            time.sleep(0.01)
+        one.kill()
+    finally:
+        store.close()
+    stdout, rest = proc.communicate(timeout=300)
+    assert proc.returncode == 0, rest
+    assert one.process.returncode == -signal.SIGKILL
+    moved = [line for line in rest.splitlines() if "failed; resumed on" in line]
+    assert len(moved) == 1 and two.target in moved[0], rest
+    assert "111/111 frames answered" in stdout
+    r1 = float(stdout.strip().splitlines()[-1].split()[-1])
+    frames = json.loads(out.read_text())["frames"]
+    assert len(frames) == len(queries) and all("error" not in f for f in frames)
+    differ = sum(f["place_index"] != a["place_index"] for f, a in zip(frames, reference))
+    # The kill comes the moment replica 1 has written frame 25, so it may die after writing a frame and
+    # before answering it: the client re-sends that frame with its seq and timestamp, and replica 2
+    # answers it from the stored last answer instead of stepping it twice.
+    assert differ == 0
+    assert abs(r1 - recall(reference, gt)) <= 0.01
+    print(f"\nvprloc localize across a SIGKILL: {moved[0].strip()}; R@1 {r1:.3f} "
+          f"(no kill {recall(reference, gt):.3f}); {differ} of {len(frames)} answers differ from the no-kill run")
