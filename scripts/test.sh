@@ -16,4 +16,7 @@ fi
 export VPRLOC_AXE_JS="${VPRLOC_AXE_JS:-$AXE}"
 [ -x "${VPRLOC_CHROMIUM:-/usr/bin/chromium}" ] \
   || echo "test.sh: no chromium at ${VPRLOC_CHROMIUM:-/usr/bin/chromium}: the browser tests will skip (apt-get install chromium)" >&2
+# Lint and type-check the package first (configured in pyproject.toml); both must be clean.
+ruff check service
+mypy
 exec python -m pytest -q "$@"

@@ -15,6 +15,7 @@ import logging
 import signal
 import socket
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from .config import Settings
 from .metrics import Metrics
@@ -24,6 +25,11 @@ from .serving.pools import WorkerPools
 from .serving.session_store import FileSessionStore
 from .serving.sessions import SessionRegistry
 from .vpr.images import set_decode_concurrency
+
+if TYPE_CHECKING:  # imported where they are used: `vprloc --help` stays fast
+    import uvicorn
+
+    from .rpc.server import GrpcServer
 
 log = logging.getLogger("vprloc")
 
@@ -68,11 +74,11 @@ class ServiceContext:
 
         self.upload_limits = UploadLimits()
         self.executor_settings = executor_settings or ExecutorSettings()
-        self.executor = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
+        self.executor: Any = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
                                    settings.max_frame_bytes, settings.max_frame_pixels)
-        self.grpc = None
-        self.http = None
+        self.grpc: GrpcServer | None = None
+        self.http: uvicorn.Server | None = None
         self.tls = None  # service.tls.ServerTLS once started over TLS
         self.started = False
         self.draining = False
@@ -145,7 +151,7 @@ class ServiceContext:
             await self.grpc.start(s.host, self.grpc_port, serving=False)
             app = create_app(self)
             mount_dashboard(app, self)
-            ssl_options = {}
+            ssl_options: dict[str, Any] = {}
             if tls is not None:
                 ssl_options = {"ssl_certfile": str(tls.cert_file), "ssl_keyfile": str(tls.key_file),
                                "ssl_ca_certs": str(tls.client_ca_file) if tls.mutual else None,

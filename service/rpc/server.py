@@ -310,6 +310,7 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
             return LOCAL_ADMIN
         # auth is on but the interceptor did not hand a verified key over: refuse, never guess
         await context.abort(grpc.StatusCode.UNAUTHENTICATED, "no verified API key for this call")
+        raise AssertionError("context.abort returns by raising")
 
     async def _take_slot(self, caller: Caller, context) -> int:
         """Count one more localization call of the caller's key (no await between check and count)."""
@@ -521,8 +522,8 @@ def _open_problem(open_msg: pb.OpenSession) -> str | None:
 class GrpcServer:
     """Owns the grpc.aio server, the health service and the servicer."""
 
-    def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None, maps: Callable[[], list] = None,
-                 tls=None):
+    def __init__(self, settings, localizer: Localizer, verify=None, scope_allows=None,
+                 maps: Callable[[], list] | None = None, tls=None):
         """``tls``: a :class:`service.tls.ServerTLS` (checked PEM material) to serve over TLS, mutual TLS
         when it carries a client CA; None: plaintext."""
         self.settings = settings
@@ -591,8 +592,7 @@ class GrpcServer:
     async def start(self, host: str, port: int, serving: bool = True) -> int:
         """Serve; with ``serving=False`` the overall health stays NOT_SERVING until :meth:`set_serving`
         (a load balancer sends no robot before the maps are loaded)."""
-        if self.port is None:
-            self.bind(host, port)
+        bound = self.port if self.port is not None else self.bind(host, port)
         await self.server.start()
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
         await self.health.set("", status)
@@ -601,7 +601,7 @@ class GrpcServer:
         self._health_task = asyncio.create_task(self._health_loop())
         log.info("gRPC listening on %s:%s%s", host, self.port,
                  "" if self.tls is None else " (mutual TLS)" if self.tls.mutual else " (TLS)")
-        return self.port
+        return bound
 
     async def set_serving(self) -> None:
         if not self.servicer.draining.is_set():

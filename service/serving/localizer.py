@@ -67,7 +67,7 @@ class Localizer:
             await loop.run_in_executor(None, self._warm_up, loaded)
             for name in loaded.techniques:
                 if self.pools.remote(name):
-                    await self.pools.pool(name).warm(loaded.map, loaded.version)
+                    await self.pools.process_pool(name).warm(loaded.map, loaded.version)
 
     def _warm_up(self, loaded) -> None:
         """Score one blank VGA frame with each technique of a newly loaded map version: compiled

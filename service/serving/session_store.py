@@ -80,7 +80,10 @@ def split(snapshot: SessionSnapshot) -> tuple[dict, dict[str, np.ndarray]]:
 def pack(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
     """JSON metadata and arrays as one ``.npz`` archive in memory (no pickle)."""
     buffer = io.BytesIO()
-    np.savez(buffer, **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, **arrays)
+    if _META in arrays:
+        raise ValueError(f"{_META!r} is the metadata's name in a session archive, not an array's")
+    members: dict[str, np.ndarray] = {_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays}
+    np.savez(buffer, **members)  # type: ignore[arg-type]  # numpy's stub types the keywords as savez's flags
     return buffer.getvalue()
 
 
