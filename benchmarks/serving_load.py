@@ -733,21 +733,22 @@ def frame_costs(data_dir: Path, version: int, jpegs: list[bytes], repeats: int, 
     settings = Settings()
     jpeg = jpegs[0]
     buf = np.frombuffer(jpeg, np.uint8)
-    gray = decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels)
+    need = tech.input_spec()  # the server decodes each frame as the technique declares it needs it
+    gray = decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels, need)
     encoded = tech.encode(gray)
     acc = tech.ensemble.int_logits_batch(encoded[None]).numpy()
     options = SessionOptions((TECH,), 0.0, "a_music").validate((TECH,))
     method = new_method(options, n)
-    vectors = [tech.score(decode_frame(FrameInput(i, encoded=j), settings.max_frame_bytes, settings.max_frame_pixels))
-               for i, j in enumerate(jpegs)]
+    vectors = [tech.score(decode_frame(FrameInput(i, encoded=j), settings.max_frame_bytes, settings.max_frame_pixels,
+                                       need)) for i, j in enumerate(jpegs)]
     for i in range(40):  # a full history before timing
         method.step({TECH: vectors[i % len(vectors)]})
     it = iter(range(10 ** 9))
     parts = {
         "decode (cv2.imdecode)": median_ms(lambda: cv2.imdecode(buf, cv2.IMREAD_UNCHANGED), repeats),
         "decode (server: checks + imdecode + gray)": median_ms(
-            lambda: decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels),
-            repeats),
+            lambda: decode_frame(FrameInput(1, encoded=jpeg), settings.max_frame_bytes, settings.max_frame_pixels,
+                                 need), repeats),
         "regions (technique.encode)": median_ms(lambda: tech.encode(gray), repeats),
         "nets (ensemble.logits: projection, codes, int8 W O)": median_ms(lambda: tech.ensemble.logits(encoded), repeats),
         "vote (softmax + top-K from the integer logits)": median_ms(
