@@ -97,3 +97,14 @@ def test_each_technique_declares_the_image_it_reads():
     assert make_technique("cohog").input_spec().exact
     weights = {n: technique_class(n).fit_weight for n in TECHNIQUE_NAMES}
     assert weights["region_drosonet"] > weights["voting"] > weights["drosonet"] > weights["hog"]
+
+
+@pytest.mark.parametrize("name", ["drosonet", "voting", "region_drosonet", "flynet", "droso_tags"])
+def test_a_fitted_droso_family_technique_s_own_params_pass_its_checks(name):
+    """A technique's params() (what a model file records, what an extend carries over) are accepted
+    back by its own parameter checks: the stored projection checksum included."""
+    technique = make_technique(name)
+    params = technique.params()
+    assert "indices_sha" in params
+    technique_class(name).check_params(params)
+    assert make_technique(name, **params).params() == params
