@@ -7,6 +7,7 @@ import sys
 
 import pytest
 from alembic import command
+from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, text
 
 from service.db.engine import SchemaTooNew, alembic_config, ensure_schema, make_engine, migrate
@@ -16,7 +17,9 @@ pytest_plugins = ["tests.support.db"]
 
 
 def test_empty_and_older_schemas_are_migrated_current_ones_left(database_url):
-    assert ensure_schema(database_url) == "database schema migrated from empty to 0002"
+    head = ScriptDirectory.from_config(alembic_config(database_url)).get_current_head()
+    assert head is not None and head > "0001"
+    assert ensure_schema(database_url) == f"database schema migrated from empty to {head}"
     assert ensure_schema(database_url) is None
     engine = make_engine(database_url)
     try:
@@ -24,7 +27,7 @@ def test_empty_and_older_schemas_are_migrated_current_ones_left(database_url):
     finally:
         engine.dispose()
     command.downgrade(alembic_config(database_url), "0001")
-    assert ensure_schema(database_url) == "database schema migrated from 0001 to 0002"
+    assert ensure_schema(database_url) == f"database schema migrated from 0001 to {head}"
 
 
 def _stamp_unknown(url: str) -> None:
