@@ -50,7 +50,14 @@ class ServiceContext:
         self.store.recover()
         self.registry = MapRegistry(self.store, capacity=settings.registry_capacity)
         self.database_url = settings.resolved_database_url
-        migrated = ensure_schema(self.database_url)  # an empty or older schema: to head, under the migration lock
+        from sqlalchemy.exc import OperationalError
+
+        try:
+            migrated = ensure_schema(self.database_url)  # an empty or older schema: to head, under the migration lock
+        except OperationalError as exc:  # unreachable or unreadable now (a full disk): serve, and say so per call
+            log.error("the database is unavailable at start (%s); calls that need it answer UNAVAILABLE / 503 "
+                      "until it is back", type(exc.orig).__name__ if exc.orig is not None else "OperationalError")
+            migrated = None
         if migrated:
             log.info("%s", migrated)
         self.engine = make_engine(self.database_url)
