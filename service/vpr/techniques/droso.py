@@ -63,7 +63,7 @@ def _family_params(hidden: int, n_nets: int | None, quantize: bool) -> dict[str,
         "lr": Param(DEFAULT_SCHEDULE.lr, float, 1e-7, 10.0),
         "batch_size": Param(None, int, 1, 10_000_000, optional=True),
         "quantize": Param(quantize, bool),
-        "indices_sha": Param(None, str, 16, 16, optional=True),  # drosonet.indices_digest, in model files; checked on load
+        "indices_sha": Param(None, str, 16, 16, optional=True),  # drosonet.indices_digest; checked on load
     }
     if n_nets is None:
         del spec["n_nets"]
