@@ -18,21 +18,14 @@ from service.db.models import JobKind
 from service.jobs.queue import JobQueue
 from tests.support.api import route
 
+from tests.support.cli import run_cli, write_files  # noqa: E402
+
 pytestmark = pytest.mark.timeout(300)
 VPRLOC = [sys.executable, "-m", "service.cli"]
 
 
-def _run(capsys, *args) -> tuple[int, str, str]:
-    code = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def _write(folder: Path, files) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, data in files:
-        (folder / name).write_bytes(data)
-    return folder
+_run = run_cli
+_write = write_files
 
 
 @pytest.fixture

@@ -7,24 +7,16 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import main
 from service.client import LocalizationClient
 from tests.support.api import api_server, client, route, train, wait_job
+
+from tests.support.cli import run_cli, write_files  # noqa: E402
 
 pytestmark = pytest.mark.timeout(600)
 
 
-def _run(capsys, *args) -> tuple[int, str, str]:
-    code = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def _write(folder: Path, files) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, data in files:
-        (folder / name).write_bytes(data)
-    return folder
+_run = run_cli
+_write = write_files
 
 
 def _refused(capsys, args, *needles) -> None:
