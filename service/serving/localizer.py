@@ -124,8 +124,10 @@ class Localizer:
                 except FrameRejected:
                     self.metrics.frames.labels(map_label, "rejected").inc()
                     raise
-            outputs = await asyncio.gather(*(self._score(name, loaded, images.get(name), frame) for name in wanted),
-                                           return_exceptions=True)
+            # a method keeping candidate sets (large maps) takes each technique's best places, not N floats
+            keep = int(getattr(session.method, "candidates", 0) or 0)
+            outputs = await asyncio.gather(*(self._score(name, loaded, images.get(name), frame, keep)
+                                             for name in wanted), return_exceptions=True)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
                 raise stale()
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
@@ -158,17 +160,23 @@ class Localizer:
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer
 
-    async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput) -> np.ndarray:
+    async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput, keep: int = 0):
+        """One technique's output for the frame: its (N,) vector, or with ``keep`` > 0 its ``keep`` best
+        places (``Technique.score_candidates``)."""
         t0 = time.perf_counter()
         try:
             if self.pools.remote(name):
-                return await self.pools.process_pool(name).run_frame(loaded.map, loaded.version, frame)
+                return await self.pools.process_pool(name).run_frame(loaded.map, loaded.version, frame, keep)
             pool = self.pools.thread_pool(name)
             technique = loaded.techniques[name]
+
+            def score(im: np.ndarray):
+                return technique.score_candidates(im, keep) if keep > 0 else technique.score(im)
+
             if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
-                return await pool.run(technique.score, deadline=frame.deadline, prepare=lambda: decode_frame(
+                return await pool.run(score, deadline=frame.deadline, prepare=lambda: decode_frame(
                     frame, self.max_frame_bytes, self.max_frame_pixels, technique.input_spec()))
-            return await pool.run(lambda: technique.score(image), deadline=frame.deadline)
+            return await pool.run(lambda: score(image), deadline=frame.deadline)
         except (FrameRejected, FrameStale):
             raise  # the frame's fault (found when decoding it) or its age, not the technique's
         except Exception:

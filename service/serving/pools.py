@@ -214,13 +214,13 @@ class ProcessTechniquePool(_Admission):
             worker.pending.pop(req_id, None)
 
     # -- the pool's interface --------------------------------------------------------------------
-    async def run_frame(self, map_id: str, version: int, frame: FrameInput) -> np.ndarray:
-        """Scores of one frame with this technique."""
+    async def run_frame(self, map_id: str, version: int, frame: FrameInput, candidates: int = 0):
+        """Scores of one frame with this technique (its ``candidates`` best places when > 0)."""
         self._admit()
         ms: float | None = None
         try:
             out, ms = await self._request(None, "score", map_id, version, self.name, frame.seq, frame.encoded,
-                                          frame.raw, frame.deadline)
+                                          frame.raw, frame.deadline, candidates)
             return out
         finally:
             self._release(ms)

@@ -3,7 +3,8 @@ map version, loaded from the models store on first use and kept (a few versions,
 
 Used by :class:`service.serving.pools.ProcessTechniquePool` when a technique is listed in
 ``VPRLOC_PROCESS_TECHNIQUES``: the frame's bytes cross the process boundary, the decode and the
-technique run outside the server's GIL, and only the (N,) score vector comes back. :func:`main` is the
+technique run outside the server's GIL, and only the (N,) score vector (or, for a method keeping
+candidate sets, its best places) comes back. :func:`main` is the
 process: it answers the requests on its connection one at a time and exits when the server closes it
 (or dies). Map versions are
 immutable (:mod:`service.store.models_store`), so a worker's copy can never be stale: a new version is
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..vpr.candidates import Candidates
 from .frames import FrameInput, check_deadline, decode_frame
 
 _STATE: dict = {}
@@ -85,16 +87,18 @@ def _technique(map_id: str, version: int, name: str):
 
 
 def score(map_id: str, version: int, name: str, seq: int, encoded: bytes | None,
-          raw: tuple[int, int, bytes] | None, deadline: float | None = None) -> tuple[np.ndarray, float]:
-    """(scores, ms of this technique's work) of one frame; raises FrameRejected for a bad frame and
-    FrameStale, before any work, when the worker reaches the frame after its deadline."""
+          raw: tuple[int, int, bytes] | None, deadline: float | None = None,
+          candidates: int = 0) -> tuple[np.ndarray | Candidates, float]:
+    """(scores, ms of this technique's work) of one frame -- with ``candidates`` > 0 that many of its
+    best places (:class:`Candidates`, a few KB back instead of N floats); raises FrameRejected for a
+    bad frame and FrameStale, before any work, when the worker reaches the frame after its deadline."""
     check_deadline(name, deadline)
 
     tech = _technique(map_id, version, name)
     image = decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
                          _STATE["max_frame_pixels"], tech.input_spec())
     t0 = time.perf_counter()
-    out = tech.score(image)
+    out = tech.score_candidates(image, candidates) if candidates > 0 else tech.score(image)
     return out, (time.perf_counter() - t0) * 1e3
 
 

@@ -13,6 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..candidates import moments as _stats
+
 
 @njit(cache=True, inline="always")
 def _better(v, i, j):
@@ -91,22 +93,6 @@ def _sliding_max(row, W, out):
     # out[e] covers padded positions [e, e + 2W]
     for e in range(N + 2 * W):
         out[e] = max(suf[e], pref[e + 2 * W])
-
-
-@njit(cache=True, fastmath=True)
-def _stats(v):
-    """Mean and population std (two passes) of a finite vector; fastmath lets both reductions
-    vectorise (the inputs are finite, checked before)."""
-    n = v.shape[0]
-    s = 0.0
-    for i in range(n):
-        s += v[i]
-    m = s / n
-    q = 0.0
-    for i in range(n):
-        d = v[i] - m
-        q += d * d
-    return m, math.sqrt(q / n)
 
 
 # reassociation only (no "nnan"/"ninf"): the sum vectorises and NaN/inf still propagate
@@ -288,4 +274,196 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         stats[6] = 0.0
     else:
         stats[6] = (float(_window_max(raw[p, slot], best, W, N)) - m_) / sd_
+    return flags
+
+
+# -- candidate sets (``candidates.py``): each stored frame is its M best places, sorted by place --
+
+@njit(cache=True)
+def _lower_bound(ids, n, x):
+    """The first position in ids[:n] (increasing) whose id is >= x."""
+    lo = 0
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if ids[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
+def _kept_window_max(ids, vals, n, floor, c, W, N):
+    """max over the window [c-W, c+W] (clipped to [0, N-1]) of a stored candidate set: exact when a
+    kept place lies in the window (every other place is <= floor <= every kept value), the floor
+    otherwise (an upper bound)."""
+    lo = c - W
+    if lo < 0:
+        lo = 0
+    hi = c + W
+    if hi > N - 1:
+        hi = N - 1
+    j = _lower_bound(ids, n, lo)
+    m = floor
+    while j < n and ids[j] <= hi:
+        if vals[j] > m:
+            m = vals[j]
+        j += 1
+    return m
+
+
+@njit(cache=True)
+def _kept_value(ids, vals, n, floor, c):
+    j = _lower_bound(ids, n, c)
+    if j < n and ids[j] == c:
+        return vals[j]
+    return floor
+
+
+@njit(cache=True)
+def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
+                   kids, kvals, kcount, kfloor, mu, sd, frame_of, cand, theta, ranked_out, stats):
+    """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
+    with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
+    K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
+    every window read goes through :func:`_kept_window_max`; ``stats[7]`` receives the number of
+    candidates searched (K, or fewer when the frame kept fewer places)."""
+    F1 = F + 1
+    slot = t % F1
+    n_in = ids_in.shape[0]
+    degenerate = not (std > 1e-12 * abs(mean)) or std == 0.0
+
+    for i in range(n_in):
+        kids[p, slot, i] = ids_in[i]
+        kvals[p, slot, i] = vals_in[i]
+    kcount[p, slot] = n_in
+    kfloor[p, slot] = floor
+    mu[p, slot] = mean
+    sd[p, slot] = 0.0 if degenerate else std
+    frame_of[p, slot] = t
+
+    flags = 0
+    if degenerate:
+        prev = (t - 1) % F1
+        if t >= 1 and F >= 1 and frame_of[p, prev] == t - 1 and sd[p, prev] > 0.0:
+            # the previous frame's best kept places (but the last place), moved one place forward
+            n_prev = kcount[p, prev]
+            usable = _lower_bound(kids[p, prev], n_prev, N - 1)
+            take = min(K, usable)
+            if take >= 1:
+                topk(kvals[p, prev], usable, take, cand, 0)
+                for i in range(take):
+                    cand[i] = kids[p, prev, cand[i]] + 1
+                cand[:take].sort()
+                K = take
+                flags = 1
+            else:
+                flags = 2
+        else:
+            flags = 2
+        if flags == 2:
+            K = min(K, n_in)
+            for i in range(K):
+                cand[i] = ids_in[i]
+
+    for i in range(K):
+        theta[i] = 0.0
+    back = np.zeros(K if both else 1)
+    n_fr = 0
+    for f in range(F1):
+        tf = t - f
+        if tf < 0:
+            break
+        sl = tf % F1
+        if frame_of[p, sl] != tf:
+            continue
+        n_fr += 1
+        sdf = sd[p, sl]
+        if sdf == 0.0:
+            continue
+        mf = mu[p, sl]
+        rid = kids[p, sl]
+        rval = kvals[p, sl]
+        rn = kcount[p, sl]
+        rfl = kfloor[p, sl]
+        for i in range(K):
+            c = cand[i] - f
+            if c + W >= 0:
+                x = _kept_window_max(rid, rval, rn, rfl, c, W, N)
+                theta[i] += (float(x) - mf) / sdf
+            if both:
+                c = cand[i] + f
+                if c - W <= N - 1:
+                    x = _kept_window_max(rid, rval, rn, rfl, c, W, N)
+                    back[i] += (float(x) - mf) / sdf
+    if both:
+        for i in range(K):
+            if back[i] > theta[i]:
+                theta[i] = back[i]
+
+    n_rank = min(ranked_out.shape[0], K)
+    for r in range(ranked_out.shape[0]):
+        ranked_out[r] = -1
+    taken = np.zeros(K, dtype=np.bool_)
+    first = -1
+    for r in range(n_rank):
+        b = -1
+        for i in range(K):
+            if taken[i]:
+                continue
+            if b < 0 or theta[i] > theta[b]:
+                b = i
+            elif theta[i] == theta[b]:
+                vi = _kept_value(ids_in, vals_in, n_in, floor, cand[i])
+                vb = _kept_value(ids_in, vals_in, n_in, floor, cand[b])
+                if vi > vb or (vi == vb and cand[i] < cand[b]):
+                    b = i
+        taken[b] = True
+        ranked_out[r] = cand[b]
+        if r == 0:
+            first = b
+    best = cand[first]
+    th_m = theta[first]
+
+    tm = 0.0
+    for i in range(K):
+        tm += theta[i]
+    tm /= K
+    tv = 0.0
+    tmin = theta[0]
+    far = -np.inf
+    for i in range(K):
+        d = theta[i] - tm
+        tv += d * d
+        if theta[i] < tmin:
+            tmin = theta[i]
+        if abs(cand[i] - best) > 2 * W + 2 and theta[i] > far:
+            far = theta[i]
+    tsd = math.sqrt(tv / K)
+    if far == -np.inf:
+        far = tmin
+
+    match = best
+    if refine and W > 0 and not degenerate:
+        lo = max(best - W, 0)
+        hi = min(best + W, N - 1)
+        bv = _kept_value(ids_in, vals_in, n_in, floor, best)
+        j = _lower_bound(ids_in, n_in, lo)
+        while j < n_in and ids_in[j] <= hi:
+            if vals_in[j] > bv or (vals_in[j] == bv and ids_in[j] < match):
+                bv = vals_in[j]
+                match = ids_in[j]
+            j += 1
+    stats[0] = match
+    stats[1] = th_m
+    stats[2] = n_fr
+    stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
+    stats[4] = th_m - far
+    stats[5] = tsd
+    if degenerate:
+        stats[6] = 0.0
+    else:
+        stats[6] = (float(_kept_window_max(ids_in, vals_in, n_in, floor, best, W, N)) - mean) / std
+    stats[7] = K
     return flags

@@ -135,13 +135,14 @@ class AMuSIC:
                  rule: str = DEFAULT_RULE, confidence: str | None = None, refine: bool = False,
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
                  budget_ms: float | None = None, error: str = DEFAULT_ERROR,
-                 select_frames: int | None = DEFAULT_SELECT_FRAMES, **reliability: Any) -> None:
+                 select_frames: int | None = DEFAULT_SELECT_FRAMES, candidates: int | None = None,
+                 **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:
             raise ValueError(f"unknown A-MuSIC option(s) {sorted(unknown)}")
         self._music = MuSIC(techniques, n_places, k=k, f=f, w=w, rule=rule, confidence=confidence,
-                            refine=refine, directions=directions, **rel)
+                            refine=refine, directions=directions, candidates=candidates, **rel)
         if int(f) < 1:
             raise ValueError("A-MuSIC needs F >= 1 (the selection window and the t-test use F frames)")
         if not 0.0 < float(e) <= 1.0:
@@ -176,6 +177,11 @@ class AMuSIC:
     @property
     def F(self) -> int:
         return self._music.F
+
+    @property
+    def candidates(self) -> int:
+        """Places kept per frame and technique (0: whole vectors); see ``SICCore.candidates``."""
+        return self._music.candidates
 
     @property
     def params(self) -> dict[str, Any]:

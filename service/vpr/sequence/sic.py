@@ -58,6 +58,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..candidates import Candidates, check_candidates
 from . import _kernels as _k
 from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, clean_vector, pad_ranked
 
@@ -75,6 +76,21 @@ DEFAULT_K = 200
 DEFAULT_F = 80
 DEFAULT_W = 1
 DIRECTIONS = ("forward", "both")
+#: ``candidates=None`` (the default): maps of up to this many places keep whole vectors (exact; the
+#: F+1 stored vectors of a technique are 81 x N float32, 6.5 MB at N = 20 000), larger maps keep
+#: :data:`DEFAULT_CANDIDATES` places per frame (``candidates.py``; ``benchmarks/sequence_candidates.py``
+#: measures the difference).
+KEEP_WHOLE_UP_TO = 20_000
+DEFAULT_CANDIDATES = 1000
+
+
+def resolve_candidates(candidates: int | None, n_places: int) -> int:
+    """Places kept per stored frame for a map of ``n_places``: 0 means whole vectors."""
+    if candidates is None:
+        return 0 if n_places <= KEEP_WHOLE_UP_TO else DEFAULT_CANDIDATES
+    if int(candidates) < 0:
+        raise ValueError(f"candidates must be >= 0 (0: keep whole vectors), got {candidates}")
+    return int(candidates) if int(candidates) < n_places else 0
 
 
 @dataclass
@@ -105,7 +121,8 @@ class SICBank:
     """
 
     def __init__(self, n_places: int, n_techniques: int, k: int = DEFAULT_K, f: int = DEFAULT_F,
-                 w: int = DEFAULT_W, refine: bool = False, directions: str = "forward") -> None:
+                 w: int = DEFAULT_W, refine: bool = False, directions: str = "forward",
+                 candidates: int = 0) -> None:
         if n_places < 1:
             raise ValueError("n_places must be >= 1")
         if n_techniques < 1:
@@ -114,10 +131,14 @@ class SICBank:
             raise ValueError(f"SIC needs K >= 1, F >= 0, W >= 0 (got K={k}, F={f}, W={w})")
         if directions not in DIRECTIONS:
             raise ValueError(f"directions must be one of {DIRECTIONS}, got {directions!r}")
+        if int(candidates) < 0:
+            raise ValueError(f"candidates must be >= 0 (0: keep whole vectors), got {candidates}")
         self.n_places = int(n_places)
         self.n_techniques = int(n_techniques)
         self.k_requested = int(k)
-        self.K = min(int(k), self.n_places)
+        #: places kept per stored frame (0: the whole vector); keeping N or more is keeping all
+        self.M = int(candidates) if 0 < int(candidates) < self.n_places else 0
+        self.K = min(int(k), self.n_places, self.M or self.n_places)
         self.F = int(f)
         self.W = int(w)
         self.refine = bool(refine)
@@ -125,25 +146,40 @@ class SICBank:
         n_dir = 2 if directions == "both" else 1
         #: precompute window maxima per stored vector (O(N (2W+1))) only when that is cheaper than
         #: taking them per candidate (O(K (F+1) (2W+1) directions))
-        self.use_wmax = self.W > 0 and self.n_places < self.K * (self.F + 1) * n_dir
+        self.use_wmax = not self.M and self.W > 0 and self.n_places < self.K * (self.F + 1) * n_dir
         self.reset()
+
+    @property
+    def kept(self) -> bool:
+        """Stored frames are candidate sets (``candidates.py``) rather than whole vectors."""
+        return self.M > 0
 
     # -- state -------------------------------------------------------------------------------
     def reset(self) -> None:
-        T, F1, N, W = self.n_techniques, self.F + 1, self.n_places, self.W
-        self.raw = np.zeros((T, F1, N), dtype=np.float32)
-        self.wmax = np.zeros((T, F1, N + 2 * W) if self.use_wmax else (1, 1, 1), dtype=np.float32)
+        T, F1, N, W, M = self.n_techniques, self.F + 1, self.n_places, self.W, self.M
+        if M:
+            self.kids = np.zeros((T, F1, M), dtype=np.int32)
+            self.kvals = np.zeros((T, F1, M), dtype=np.float32)
+            self.kcount = np.zeros((T, F1), dtype=np.int64)
+            self.kfloor = np.zeros((T, F1), dtype=np.float32)
+        else:
+            self.raw = np.zeros((T, F1, N), dtype=np.float32)
+            self.wmax = np.zeros((T, F1, N + 2 * W) if self.use_wmax else (1, 1, 1), dtype=np.float32)
         self.mu = np.zeros((T, F1), dtype=np.float64)
         self.sd = np.zeros((T, F1), dtype=np.float64)   # 0 = constant vector (contributes nothing)
         self.frame_of = np.full((T, F1), -1, dtype=np.int64)
         # per-frame scratch and outputs (not state)
         self._cand = np.empty(self.K, dtype=np.int64)
         self._theta = np.empty(self.K)
-        self._stats = np.empty((T, 7))
+        self._stats = np.empty((T, 8))
         self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
         self._flags = np.empty(T, dtype=np.int64)
 
-    _STATE = ("raw", "wmax", "mu", "sd", "frame_of")
+    @property
+    def _STATE(self) -> tuple[str, ...]:
+        if self.M:
+            return ("kids", "kvals", "kcount", "kfloor", "mu", "sd", "frame_of")
+        return ("raw", "wmax", "mu", "sd", "frame_of")
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._STATE}
@@ -151,7 +187,7 @@ class SICBank:
     def load_state_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
         missing = [name for name in self._STATE if name not in arrays]
         if missing:
-            raise ValueError(f"SIC state is missing {missing}")
+            raise ValueError(f"SIC state is missing {missing} (saved with a different candidates setting?)")
         for name in self._STATE:
             cur = getattr(self, name)
             new = np.asarray(arrays[name], dtype=cur.dtype)
@@ -162,12 +198,19 @@ class SICBank:
             setattr(self, name, np.array(arrays[name], dtype=getattr(self, name).dtype))
 
     # -- one frame ---------------------------------------------------------------------------
-    def observe(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray]) -> SICFrame:
+    def observe(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates]) -> SICFrame:
         """Store the frame-``t`` vectors of the techniques ``present`` and run Eq. 5.1 / 5.2.
 
-        ``vectors[i]``: finite float32/float64 vector of length N for technique ``present[i]``.
-        Frames must come in increasing ``t``; a technique may skip frames.
+        ``vectors[i]``: finite float32/float64 vector of length N for technique ``present[i]``, or
+        (with ``candidates``) its checked :class:`Candidates`. Frames must come in increasing ``t``;
+        a technique may skip frames.
         """
+        if self.M:
+            return self._observe_kept(t, present, vectors)
+        dense = [v.dense() if isinstance(v, Candidates) else v for v in vectors]
+        return self._observe_whole(t, present, dense)
+
+    def _observe_whole(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray]) -> SICFrame:
         N, K = self.n_places, self.K
         P = len(present)
         stats, ranked, flags = self._stats[:P], self._ranked[:P], self._flags[:P]
@@ -192,16 +235,52 @@ class SICBank:
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
                         ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
 
+    def _observe_kept(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates]) -> SICFrame:
+        """:meth:`observe` over candidate sets: each frame is stored as its M best places
+        (``candidates.py``); a whole vector is reduced first (O(N), exact)."""
+        M, K = self.M, self.K
+        P = len(present)
+        stats, ranked, flags = self._stats[:P], self._ranked[:P], self._flags[:P]
+        kept: list[Candidates] = []
+        for i in range(P):
+            c = vectors[i]
+            if not isinstance(c, Candidates):
+                c = Candidates.from_vector(c, M)
+            elif c.size > M:  # more than asked for: keep the M best
+                top = np.sort(np.argpartition(c.values, c.size - M)[c.size - M:])
+                c = Candidates(c.ids[top], c.values[top], c.n_places, c.mean, c.std, float(c.values[top].min()))
+            kept.append(c)
+            k = min(K, c.size)
+            cand = self._cand
+            if k < c.size:
+                cand[:k] = np.sort(c.ids[np.argpartition(c.values, c.size - k)[c.size - k:]])
+            else:
+                cand[:k] = c.ids
+            flags[i] = _k.sic_frame_kept(c.ids, c.values, c.mean, c.std, np.float32(c.floor), int(present[i]),
+                                         int(t), k, self.F, self.W, self.directions == "both", self.refine,
+                                         self.n_places, self.kids, self.kvals, self.kcount, self.kfloor,
+                                         self.mu, self.sd, self.frame_of, cand, self._theta, ranked[i], stats[i])
+        degenerate = flags >= 1
+        match = stats[:, 0].astype(np.int64)
+        ranked = self._finish_ranked(ranked, match, kept, degenerate)
+        return SICFrame(np.asarray(present, dtype=np.int64), match, stats[:, 1].copy(),
+                        stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
+                        ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
+
     def _finish_ranked(self, ranked: np.ndarray, match: np.ndarray, vectors,
                        degenerate: np.ndarray) -> np.ndarray:
         """Refined match first; pad to 10 with the best current similarities when K < 10."""
         n_out = min(N_RANKED, self.n_places)
         out = np.full((len(match), n_out), -1, dtype=np.int64)
         for i in range(len(match)):
-            seq = [int(match[i])] + [int(c) for c in ranked[i] if c != match[i]]
+            seq = [int(match[i])] + [int(c) for c in ranked[i] if c != match[i] and c >= 0]
             if len(seq) < n_out and not degenerate[i]:
-                v = np.asarray(vectors[i])
-                extra = np.argsort(-v, kind="stable")[:n_out + len(seq)]
+                x = vectors[i]
+                if isinstance(x, Candidates):
+                    order = np.lexsort((x.ids, -x.values))[:n_out + len(seq)]
+                    extra = x.ids[order]
+                else:
+                    extra = np.argsort(-np.asarray(x), kind="stable")[:n_out + len(seq)]
                 seen = set(seq)
                 seq += [int(c) for c in extra if c not in seen]
             out[i, :min(len(seq), n_out)] = seq[:n_out]
@@ -266,7 +345,8 @@ class SICCore:
                  reliable_rule: str = DEFAULT_RELIABILITY_RULE,
                  reliable_threshold: float = DEFAULT_RELIABILITY_THRESHOLD,
                  reliable_tol: int = AGREE_TOL,
-                 reliable_frames: int = AGREE_FRAMES) -> None:
+                 reliable_frames: int = AGREE_FRAMES,
+                 candidates: int | None = None) -> None:
         techniques = tuple(str(t) for t in techniques)
         if not techniques:
             raise ValueError("MuSIC needs at least one technique")
@@ -291,17 +371,29 @@ class SICCore:
         self.reliable_tol = int(reliable_tol)
         self.reliable_frames = int(reliable_frames)
         self._index = {t: i for i, t in enumerate(techniques)}
-        self._bank = SICBank(n_places, len(techniques), k, f, w, refine, directions)
+        self._candidates_asked = None if candidates is None else int(candidates)
+        self._bank = SICBank(n_places, len(techniques), k, f, w, refine, directions,
+                             resolve_candidates(candidates, int(n_places)))
         self.reset()
 
     # -- configuration -----------------------------------------------------------------------
     @property
     def params(self) -> dict[str, Any]:
         b = self._bank
-        return {"k": b.k_requested, "f": b.F, "w": b.W, "rule": self.rule,
-                "confidence": self.confidence, "refine": b.refine, "directions": b.directions,
-                "reliable_rule": self.reliable_rule, "reliable_threshold": self.reliable_threshold,
-                "reliable_tol": self.reliable_tol, "reliable_frames": self.reliable_frames}
+        out = {"k": b.k_requested, "f": b.F, "w": b.W, "rule": self.rule,
+               "confidence": self.confidence, "refine": b.refine, "directions": b.directions,
+               "reliable_rule": self.reliable_rule, "reliable_threshold": self.reliable_threshold,
+               "reliable_tol": self.reliable_tol, "reliable_frames": self.reliable_frames}
+        if self._candidates_asked is not None:  # absent by default, so states saved before it still load
+            out["candidates"] = self._candidates_asked
+        return out
+
+    @property
+    def candidates(self) -> int:
+        """Places this method keeps per frame and technique (0: whole vectors). When it is above 0,
+        a technique may hand over :class:`~service.vpr.candidates.Candidates` of at least this
+        many places instead of its whole vector (``Technique.score_candidates``)."""
+        return self._bank.M
 
     @property
     def F(self) -> int:
@@ -338,13 +430,17 @@ class SICCore:
         failed: list[str] = []
         notes: list[str] = []
         present: list[int] = []
-        rows: list[np.ndarray] = []
+        rows: list[np.ndarray | Candidates] = []
         for name in allowed:
             if name not in vectors:
                 failed.append(name)
                 notes.append(f"{name} failed: no vector provided")
                 continue
-            v, note = clean_vector(name, vectors[name], self.n_places)
+            v: np.ndarray | Candidates | None
+            if isinstance(vectors[name], Candidates):
+                v, note = check_candidates(name, vectors[name], self.n_places)
+            else:
+                v, note = clean_vector(name, vectors[name], self.n_places)
             if note:
                 notes.append(note)
             if v is None:

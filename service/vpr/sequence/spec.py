@@ -69,7 +69,7 @@ _SIC_KEYS: dict[str, Callable[[str], Any]] = {
     "directions": _choice(DIRECTIONS), "confidence": _choice(CONFIDENCES),
     "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
     "reliable_tol": _positive_int, "reliable_frames": _positive_int,
-    "preset": _choice(tuple(MUSIC_PRESETS)), "rule": _choice(RULES),
+    "preset": _choice(tuple(MUSIC_PRESETS)), "rule": _choice(RULES), "candidates": _positive_int,
 }
 _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "single": {},
@@ -184,6 +184,8 @@ def parse(text: str) -> MethodSpec:
 #: Longest window of query frames a method may keep (SIC's F, SeqSLAM's ds, MPF's seq_len, ...): a
 #: method's state grows with window x map size (SeqSLAM keeps ds x N doubles per robot).
 MAX_WINDOW = 1000
+#: Most places SIC may keep per stored frame (``candidates``; its state is F+1 x this per technique).
+MAX_CANDIDATES = 100_000
 #: Most velocities SeqSLAM may search ((vmax - vmin) / vstep + 1).
 MAX_VELOCITIES = 1000
 _PLACES = "places"  # an upper bound that is the map's number of places (K, W and other counts of places)
@@ -192,6 +194,7 @@ _SIC_RANGES: dict[str, tuple] = {
     "k": (1, _PLACES, True, True), "f": (0, MAX_WINDOW, True, True), "w": (0, _PLACES, True, True),
     "reliable_tol": (0, _PLACES, True, True), "reliable_frames": (1, MAX_WINDOW, True, True),
     "reliable_threshold": (-math.inf, math.inf, False, False),
+    "candidates": (0, MAX_CANDIDATES, True, True),
 }
 _RANGES: dict[str, dict[str, tuple]] = {
     "single": {},

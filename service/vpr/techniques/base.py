@@ -32,6 +32,7 @@ from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
+from ..candidates import Candidates
 from ..images import ImageInput, check_image
 
 
@@ -208,6 +209,13 @@ class Technique(abc.ABC):
         """(N,) float32 similarity of one query image to every place of the map."""
         self.n_places  # raises NotFittedError early
         return self.match(self.encode(check_image(image, "query")))
+
+    def score_candidates(self, image: np.ndarray, m: int) -> Candidates:
+        """The query's ``m`` best places with its vector's statistics (:class:`Candidates`): what a
+        sequence method keeping candidate sets reads of a frame (``SICCore.candidates``), a few KB
+        instead of N floats. Here the exact reduction of :meth:`score`; a technique with an index
+        answers from the index without the N values."""
+        return Candidates.from_vector(self.score(image), m)
 
     def score_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(Q, N) float32 similarities of several query images."""

@@ -34,8 +34,9 @@ import numpy as np
 
 from .. import _kernels
 from .. import search as _search
+from ..candidates import Candidates
 from ..drosonet import DrosoEnsemble, indices_digest
-from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout
+from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout, check_image
 from .base import SEED, NotFittedError, Param, Technique, as_similarity, require
 from .droso import _check_grids
 
@@ -43,6 +44,9 @@ SEARCH_MODES = ("auto", "exact", "hnsw")
 #: below this many images, encode one by one with the compiled kernels (1.5 ms against 7 ms for one
 #: image through the batched int8 GEMMs, measured at Z = 2)
 SMALL_BATCH = 8
+#: places whose exact agreement estimates a query vector's mean and std when the index answers
+#: (``match_candidates``): 1024 x 1 968 bytes, about 0.7 ms of popcounts
+STAT_SAMPLE = 1024
 FAN_IN = round(0.1 * 2048)  # 10% of the 2048 inputs per column of H (ch. 3.1.1), as the family
 
 
@@ -115,6 +119,8 @@ class DrosoTags(Technique):
         self._codes: np.ndarray | None = None  # (N, packed_width(n_bits)) uint8
         self._search: _search.BinarySearch | None = None
         self._stored_bytes: int | None = None  # size of arrays(), cached (serialising an index is not free)
+        self._sample: np.ndarray | None = None  # _stat_sample's codes
+        self._sample_of: np.ndarray | None = None
 
     # -- encoding ------------------------------------------------------------------------------
     def encode_batch(self, images: Sequence[np.ndarray]) -> np.ndarray:
@@ -221,6 +227,38 @@ class DrosoTags(Technique):
             out[i] = sims[i][valid[i]].min()
             out[i, idx[i][valid[i]]] = sims[i][valid[i]]
         return out
+
+    def match_candidates(self, encoded: Any, m: int) -> Candidates:
+        """One encoded query's ``m`` best places (:class:`Candidates`). Exact search: the exact
+        reduction of its whole vector. With the index: the index's ``max(m, candidates)`` results
+        with their true agreement, the floor their smallest, and the mean and std of the whole
+        vector estimated on :data:`STAT_SAMPLE` evenly spaced places (exact popcounts), so no step
+        reads all N codes."""
+        q = self._check(np.asarray(encoded).reshape(1, -1))
+        codes, search = self._map()
+        if isinstance(search, _search.ExactSearch):
+            return Candidates.from_vector(self.n_bits - _search.hamming(q, codes)[0], m)
+        sims, idx = self.search(q, max(int(m), self.candidates))
+        valid = idx[0] >= 0
+        ids, vals = idx[0][valid], sims[0][valid]
+        order = np.argsort(ids)
+        sample = self._stat_sample()
+        s = (self.n_bits - _search.hamming(q, sample)[0]).astype(np.float64)
+        return Candidates(ids[order].astype(np.int64), np.ascontiguousarray(vals[order]), self.n_places,
+                          float(s.mean()), float(s.std()), float(vals.min()))
+
+    def score_candidates(self, image: np.ndarray, m: int) -> Candidates:
+        self.n_places
+        return self.match_candidates(self.encode(check_image(image, "query")), m)
+
+    def _stat_sample(self) -> np.ndarray:
+        """The codes of STAT_SAMPLE evenly spaced places (a contiguous copy, made once per map)."""
+        codes = self._map()[0]
+        if self._sample is None or self._sample_of is not codes:
+            step = max(1, codes.shape[0] // STAT_SAMPLE)
+            self._sample = np.ascontiguousarray(codes[::step][:STAT_SAMPLE])
+            self._sample_of = codes
+        return self._sample
 
     # -- persistence ---------------------------------------------------------------------------
     def params(self) -> dict[str, Any]:
