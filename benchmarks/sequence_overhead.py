@@ -6,7 +6,9 @@ of 40 frames (the history is full from frame F on). Four techniques, K = 200, F 
 choice) and W = 3 (Table 5.2), N = 1000, 10000, 100000; beside them SeqSLAM (one technique, OpenSeqSLAM2
 defaults) and MPF (the four techniques, 20 frames, jumps 0..5). "MuSIC F=0" keeps only the intake
 (reading, z-scoring and the top-K of each vector, no history search) to show what part of the cost
-grows with N.
+grows with N. The "kept 1000" rows are the same methods keeping candidate sets
+(``service/vpr/candidates.py``): each frame arrives as its 1000 best places, reduced outside the
+timed region as a technique worker reduces it; "whole" rows keep whole vectors (``candidates=0``).
 
 Two kinds of synthetic vectors: ``route`` (a bump travelling along the map plus Gaussian noise, like
 real similarity vectors: the top-K cluster around a few places) and ``random`` (pure noise: the top-K
@@ -37,9 +39,11 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, replay  # noqa: E402
 
 TECH = ("t1", "t2", "t3", "t4")
+KEPT = 1000
 WARMUP = 40
 
 
@@ -63,8 +67,28 @@ def vectors(kind: str, n: int, frames: int, seed: int):
     return score
 
 
+def kept(score, m: int):
+    """The same frames handed over as their ``m`` best places (``Candidates``), reduced outside the
+    timed region as a technique worker does (``Technique.score_candidates``)."""
+    cache: dict = {}
+
+    def fn(t: str, q: int):
+        v = score(t, q)
+        key = (t, id(v))
+        if key not in cache:
+            cache[key] = Candidates.from_vector(v, m)
+        return cache[key]
+
+    return fn
+
+
 def methods(n: int):
     return {
+        "SIC default F80, whole (1 tech.)": lambda: SIC(TECH[0], n, candidates=0),
+        "SIC default F80, kept 1000 (1 tech.)": lambda: SIC(TECH[0], n, candidates=KEPT),
+        "MuSIC default F80, whole (4 tech.)": lambda: MuSIC(TECH, n, candidates=0),
+        "MuSIC default F80, kept 1000 (4 tech.)": lambda: MuSIC(TECH, n, candidates=KEPT),
+        "A-MuSIC default, kept 1000 (4 tech.)": lambda: AMuSIC(TECH, n, candidates=KEPT),
         "MuSIC K200 F25 W1 (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=25, w=1),
         "MuSIC K200 F25 W3 (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=25, w=3),
         "A-MuSIC tuned, steady (4 tech.)": lambda: AMuSIC(TECH, n, k=200, f=25, w=1, e=0.5, error="current"),
@@ -96,6 +120,7 @@ def main() -> None:
     args = ap.parse_args()
     # compile the numba kernels before timing anything
     replay(MuSIC(TECH, 300, k=200, f=25, w=1), vectors("route", 300, 30, 0), 30)
+    replay(MuSIC(TECH, 3000, candidates=KEPT), kept(vectors("route", 3000, 30, 0), KEPT), 30)
 
     res = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                        "cpus": os.cpu_count()},
@@ -104,8 +129,10 @@ def main() -> None:
         table: dict = {}
         for n in args.sizes:
             score = vectors(kind, n, args.frames, seed=n)
+            kept_score = kept(score, KEPT)
             for name, make in methods(n).items():
-                table.setdefault(name, {})[n] = time_method(make, score, args.frames, args.repeats)
+                fn = kept_score if "kept" in name else score
+                table.setdefault(name, {})[n] = time_method(make, fn, args.frames, args.repeats)
                 print(f"[{kind}] N={n:>6} {name:34s} {table[name][n]['median_ms']:9.4f} ms", flush=True)
         res["results"][kind] = table
         print(f"\n{kind} vectors: median ms per frame (ratio to N={args.sizes[0]})")

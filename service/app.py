@@ -67,7 +67,8 @@ class ServiceContext:
         self.metrics = Metrics()
         self.sessions = SessionRegistry(settings.session_ttl_s, settings.max_sessions,
                                         store=self._session_store(settings),
-                                        write_every=settings.session_write_every)
+                                        write_every=settings.session_write_every,
+                                        candidates=settings.session_candidates)
         restored = self.sessions.restore()
         if restored:
             log.info("restored %d saved sessions", restored)

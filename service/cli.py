@@ -222,6 +222,7 @@ def _settings(args):
         api_key=getattr(args, "key", None), process_techniques=getattr(args, "process_techniques", None),
         technique_processes=getattr(args, "technique_processes", None),
         max_frame_age_ms=getattr(args, "max_frame_age_ms", None), max_decodes=getattr(args, "max_decodes", None),
+        session_candidates=getattr(args, "session_candidates", None),
         tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
         tls_client_ca=getattr(args, "tls_client_ca", None), insecure=getattr(args, "insecure", None),
         tls_ca=getattr(args, "tls_ca", None), tls_client_cert=getattr(args, "tls_client_cert", None),
@@ -1141,6 +1142,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--max-decodes", type=_count,
                     help="frame and upload decodes running at once; more wait (VPRLOC_MAX_DECODES; default: "
                          "the number of cores)")
+    sv.add_argument("--session-candidates", type=_positive_int, metavar="M",
+                    help="places SIC keeps per frame and technique in a session; 0: whole vectors "
+                         "(VPRLOC_SESSION_CANDIDATES; default: whole vectors up to 20 000 places, 1000 above)")
     sv.add_argument("--max-streams-per-key", type=_count,
                     help="concurrent streams (and LocalizeOnce calls) per API key; more get RESOURCE_EXHAUSTED "
                          "(VPRLOC_MAX_STREAMS_PER_KEY; default 16)")

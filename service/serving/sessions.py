@@ -106,19 +106,21 @@ class SessionOptions:
             raise SessionError(f"latency budget must be >= 0 ms, got {self.latency_budget_ms}")
         return SessionOptions(techniques, float(self.latency_budget_ms), method)
 
-    def method_spec(self) -> str:
+    def method_spec(self, candidates: int | None = None) -> str:
         """The sequence method string (``service.vpr.sequence.spec``). Sessions use the sequence
         layer's defaults, the one parameter set every entry point shares (chosen on the tuning
-        block, see ``service/vpr/sequence/sic.py`` and ``a_music.py``)."""
+        block, see ``service/vpr/sequence/sic.py`` and ``a_music.py``); ``candidates`` (the server's
+        ``session_candidates``) overrides how many places SIC keeps per frame (default: by map size)."""
         t = ",".join(self.techniques)
         if self.method == "single":
             return self.techniques[0]
+        keep = f";candidates={int(candidates)}" if candidates is not None else ""
         if len(self.techniques) == 1:
-            return f"sic({t})"
+            return f"sic({t}{keep})"
         if self.method == "music":
-            return f"music({t})"
+            return f"music({t}{keep})"
         budget = f";budget_ms={self.latency_budget_ms:g}" if self.latency_budget_ms > 0 else ""
-        return f"a_music({t}{budget})"
+        return f"a_music({t}{budget}{keep})"
 
 
 @dataclass
@@ -189,8 +191,9 @@ class Session:
                 state=copy_state(self.method.state_dict()), last=dict(self.last)), changes
 
 
-def new_method(options: SessionOptions, n_places: int, costs: dict[str, float] | None = None):
-    return build_method(parse_method(options.method_spec()), n_places=n_places, costs=costs or None)
+def new_method(options: SessionOptions, n_places: int, costs: dict[str, float] | None = None,
+               candidates: int | None = None):
+    return build_method(parse_method(options.method_spec(candidates)), n_places=n_places, costs=costs or None)
 
 
 
@@ -212,8 +215,10 @@ class SessionRegistry:
     """
 
     def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time,
-                 store: SessionStore | None = None, write_every: int = 1):
+                 store: SessionStore | None = None, write_every: int = 1, candidates: int | None = None):
         self.ttl_s = float(ttl_s)
+        #: places SIC keeps per frame and technique in these sessions (None: by map size, sic.py)
+        self.candidates = candidates
         self.max_sessions = int(max_sessions)
         self.store = store
         #: a store shared by replicas (service.serving.redis_store): sessions are leased, read on open
@@ -300,7 +305,7 @@ class SessionRegistry:
                 if hold:
                     current.streams += 1
                 return current, True
-            method = new_method(options, n_places, costs)
+            method = new_method(options, n_places, costs, self.candidates)
             if key not in self._sessions and len(self._sessions) >= self.max_sessions:
                 self._evict_one()
             self._restored.pop(key, None)
@@ -313,7 +318,7 @@ class SessionRegistry:
                 except (ValueError, KeyError, TypeError) as exc:  # e.g. the sequence layer's parameters changed
                     log.warning("saved session of robot %s on %s does not load (%s); starting afresh",
                                 robot_id, map_id, exc)
-                    method = new_method(options, n_places, costs)
+                    method = new_method(options, n_places, costs, self.candidates)
             session = Session(
                 session_id=saved.session_id if resumed else uuid.uuid4().hex[:16], robot_id=robot_id,
                 map_id=map_id, map_version=map_version, n_places=n_places, options=options, method=method,
@@ -387,7 +392,7 @@ class SessionRegistry:
                                  str(snapshot.options["method"]))
         n_places = int(snapshot.state.get("n_places", 0))
         try:
-            method = new_method(options, n_places)
+            method = new_method(options, n_places, candidates=self.candidates)
             method.load_state_dict(snapshot.state)
         except (ValueError, KeyError, TypeError) as exc:  # e.g. the sequence layer's parameters changed
             log.warning("the stored session of robot %s on %s does not load (%s)", robot_id, map_id, exc)

@@ -166,6 +166,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         if t >= 1 and F >= 1 and frame_of[p, prev] == t - 1 and sd[p, prev] > 0.0:
             # the previous frame's best places, moved one place forward (sequential assumption)
             topk(raw[p, prev], N - 1, K, cand, 1)
+            cand.sort()  # increasing, as the caller's top-K (sums over the candidates in one order)
             flags = 1
         else:
             for i in range(K):
@@ -323,11 +324,12 @@ def _kept_value(ids, vals, n, floor, c):
 
 @njit(cache=True)
 def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
-                   kids, kvals, kcount, kfloor, mu, sd, frame_of, cand, theta, ranked_out, stats):
+                   kids, kvals, kcount, kfloor, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch):
     """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
     with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
     K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
-    every window read goes through :func:`_kept_window_max`; ``stats[7]`` receives the number of
+    every window read takes the value :func:`_kept_window_max` gives (through ``scratch``: N float32,
+    all -inf on entry and on return); ``stats[7]`` receives the number of
     candidates searched (K, or fewer when the frame kept fewer places)."""
     F1 = F + 1
     slot = t % F1
@@ -387,16 +389,27 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         rval = kvals[p, sl]
         rn = kcount[p, sl]
         rfl = kfloor[p, sl]
+        # the frame's kept values are spread into ``scratch`` (N floats, -inf elsewhere), the windows
+        # read from it as from a whole vector (-inf: no kept place, the floor), and the M entries
+        # cleared again: O(M + K W) per frame of history, no search
+        for e in range(rn):
+            scratch[rid[e]] = rval[e]
         for i in range(K):
             c = cand[i] - f
             if c + W >= 0:
-                x = _kept_window_max(rid, rval, rn, rfl, c, W, N)
+                x = _window_max(scratch, c, W, N)
+                if x < rfl:
+                    x = rfl
                 theta[i] += (float(x) - mf) / sdf
             if both:
                 c = cand[i] + f
                 if c - W <= N - 1:
-                    x = _kept_window_max(rid, rval, rn, rfl, c, W, N)
+                    x = _window_max(scratch, c, W, N)
+                    if x < rfl:
+                        x = rfl
                     back[i] += (float(x) - mf) / sdf
+        for e in range(rn):
+            scratch[rid[e]] = -np.inf
     if both:
         for i in range(K):
             if back[i] > theta[i]:

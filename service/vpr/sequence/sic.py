@@ -174,6 +174,8 @@ class SICBank:
         self._stats = np.empty((T, 8))
         self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
         self._flags = np.empty(T, dtype=np.int64)
+        #: the kept-set kernel's scratch vector (all -inf between frames; not state)
+        self._scratch = np.full(N if M else 0, -np.inf, dtype=np.float32)
 
     @property
     def _STATE(self) -> tuple[str, ...]:
@@ -259,10 +261,14 @@ class SICBank:
             flags[i] = _k.sic_frame_kept(c.ids, c.values, c.mean, c.std, np.float32(c.floor), int(present[i]),
                                          int(t), k, self.F, self.W, self.directions == "both", self.refine,
                                          self.n_places, self.kids, self.kvals, self.kcount, self.kfloor,
-                                         self.mu, self.sd, self.frame_of, cand, self._theta, ranked[i], stats[i])
+                                         self.mu, self.sd, self.frame_of, cand, self._theta, ranked[i], stats[i],
+                                         self._scratch)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
-        ranked = self._finish_ranked(ranked, match, kept, degenerate)
+        if K < N_RANKED or self.refine or bool((stats[:, 7] < N_RANKED).any()):
+            ranked = self._finish_ranked(ranked, match, kept, degenerate)
+        else:
+            ranked = ranked.copy()
         return SICFrame(np.asarray(present, dtype=np.int64), match, stats[:, 1].copy(),
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
                         ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
