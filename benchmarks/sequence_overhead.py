@@ -93,6 +93,7 @@ def methods(n: int):
         "MuSIC K200 F25 W3 (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=25, w=3),
         "A-MuSIC tuned, steady (4 tech.)": lambda: AMuSIC(TECH, n, k=200, f=25, w=1, e=0.5, error="current"),
         "SIC K200 F25 W1 (1 tech.)": lambda: SIC(TECH[0], n, k=200, f=25, w=1),
+        "SIC K200 F25 W1, kept 1000 (1 tech.)": lambda: SIC(TECH[0], n, k=200, f=25, w=1, candidates=KEPT),
         "MuSIC F=0: intake only (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=0, w=1),
         "SeqSLAM ds10 (1 tech.)": lambda: SeqSLAM(TECH[0], n),
         "MPF 20 frames (4 tech.)": lambda: MPF(TECH, n),
