@@ -51,7 +51,7 @@ import secrets
 import shutil
 import socket
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -118,6 +118,11 @@ __all__ = [
     "Status", "StoreError", "TechniqueRecord", "VersionConflict", "VersionInfo", "VersionNotFound",
     "VersionNotReady",
 ]
+
+
+def _from_the_first(tech: Technique) -> int:
+    """A technique trained from scratch reads every reference."""
+    return 0
 
 
 class ModelsStore:
@@ -264,9 +269,10 @@ class ModelsStore:
             staging = vdir / f"artifacts.tmp-{os.getpid()}-{secrets.token_hex(4)}"
             try:
                 fit = fit or fit_here
+                first: Callable[[Technique], int] = _from_the_first
                 if info.extends is not None:
-                    fit = self._extension_fit(info, fit)
-                records = self._fit_all(info, unfitted, staging, report, fit)
+                    fit, first = self._extension_fit(info, fit)
+                records = self._fit_all(info, unfitted, staging, report, fit, first)
                 report(1.0 - COMMIT_SHARE, "commit", "publishing the model files")
                 fsync_tree(staging)
                 os.rename(staging, vdir / "artifacts")
@@ -319,42 +325,56 @@ class ModelsStore:
         return self.train_version(map_name, created.version, techniques=tuple(base.techniques), params=params,
                                   progress=progress)
 
-    def _extension_fit(self, info: VersionInfo, fit: FitFunction) -> FitFunction:
-        """How a version that extends another fits each technique: one whose map is a descriptor per
-        place (``appendable``) and that the base trained with the same parameters loads the base's
-        model and appends the new places (equal to fitting on all of them, in the time of the new
-        ones); any other technique (RegionDrosoNet: one output row per place) is fitted by ``fit`` on
-        all places."""
+    def _extension_fit(self, info: VersionInfo, fit: FitFunction) -> tuple[FitFunction, Callable[[Technique], int]]:
+        """How a version that extends another fits each technique, and the first reference each
+        needs. One whose map is a descriptor per place (``appendable``) and that the base trained
+        with the same parameters loads the base's model and appends the new places: equal to
+        fitting on all of them, and only the new references are decoded. Any other technique is
+        fitted by ``fit`` on all places, and its progress says so: RegionDrosoNet has one output
+        column per place, and training only the new ones did not come close to a full training
+        (``benchmarks/region_drosonet_extend.py``)."""
         assert info.extends is not None
         base = self.version_info(info.map, info.extends)
+        new = info.n_places - base.n_places
+
+        def appends(tech: Technique) -> bool:
+            record = base.techniques.get(tech.name)
+            return bool(tech.appendable and base.ready and record is not None and dict(record.params) == tech.params())
+
+        def first(tech: Technique) -> int:
+            return base.n_places if appends(tech) else 0
 
         def extension_fit(tech: Technique, references: Sequence[np.ndarray], progress) -> None:
-            record = base.techniques.get(tech.name)
-            if not (tech.appendable and base.ready and record is not None and dict(record.params) == tech.params()):
+            if not appends(tech):
+                why = ("its map is trained per place" if not tech.appendable
+                       else f"v{base.version} has no {tech.name} fitted with these parameters")
+                progress(0.0, f"{tech.name} cannot append places ({why}): trained again on all {info.n_places}")
                 fit(tech, references, progress)
                 return
+            progress(0.0, f"{tech.name}: appending {new} places to v{base.version}'s {base.n_places}")
             grown = self.load_artifact(info.map, base.version, tech.name)
-            grown.extend(references[base.n_places:], progress=progress)
+            grown.extend(references, progress=progress)  # the new references only (``first``)
             tech._load_arrays(grown.arrays(), grown.n_places)
             tech._n_places = grown.n_places
 
-        return extension_fit
+        return extension_fit, first
 
     def _fit_all(
         self, info: VersionInfo, unfitted: dict[str, Technique], staging: Path, report: ProgressReporter,
-        fit: FitFunction,
+        fit: FitFunction, first: Callable[[Technique], int],
     ) -> dict[str, TechniqueRecord]:
         report(0.0, "references", f"decoding {info.n_places} reference images")
         # Each technique is fitted on the references decoded as it reads frames in serving (its own
-        # input_spec); techniques with the same declaration share one decoded list.
-        decoded: dict[ImageInput, list[np.ndarray]] = {}
+        # input_spec), from the first one it needs (``first``: all but when it appends to a base
+        # version); techniques with the same declaration and start share one decoded list.
+        decoded: dict[tuple[ImageInput, int], list[np.ndarray]] = {}
         for tech in unfitted.values():
-            need = tech.input_spec()
-            if need not in decoded:
-                decoded[need] = self.load_references(info.map, info.version, need)
-                if len(decoded[need]) != info.n_places:
-                    raise StoreError(f"map '{info.map}' v{info.version}: {len(decoded[need])} reference files, "
-                                     f"the manifest records {info.n_places}")
+            key = (tech.input_spec(), first(tech))
+            if key not in decoded:
+                decoded[key] = self.load_references(info.map, info.version, key[0], start=key[1])
+                if len(decoded[key]) != info.n_places - key[1]:
+                    raise StoreError(f"map '{info.map}' v{info.version}: {len(decoded[key]) + key[1]} reference "
+                                     f"files, the manifest records {info.n_places}")
         staging.mkdir()
         weights = [tech.fit_weight for tech in unfitted.values()]
         span = 1.0 - REFERENCES_SHARE - COMMIT_SHARE
@@ -366,7 +386,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            fit(tech, decoded[tech.input_spec()], technique_progress(report, stage, start, share))
+            fit(tech, decoded[(tech.input_spec(), first(tech))], technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(
@@ -420,12 +440,13 @@ class ModelsStore:
         refs = self._version_dir(map_name, version) / "references"
         return sorted((p for p in refs.iterdir() if p.is_file()), key=lambda p: p.name)
 
-    def load_references(self, map_name: str, version: int, need: ImageInput | None = None) -> list[np.ndarray]:
-        """The decoded reference images of a version, in route order: as stored (grayscale or BGR
-        uint8) or, with a technique's ``need`` (its ``input_spec()``), as that technique reads them
-        in serving (:func:`service.vpr.images.decode_image`)."""
+    def load_references(self, map_name: str, version: int, need: ImageInput | None = None,
+                        start: int = 0) -> list[np.ndarray]:
+        """The decoded reference images of a version, in route order, from place ``start``: as stored
+        (grayscale or BGR uint8) or, with a technique's ``need`` (its ``input_spec()``), as that
+        technique reads them in serving (:func:`service.vpr.images.decode_image`)."""
         return [decode_image(p.read_bytes(), what=self._shown(p), need=need)
-                for p in self.reference_paths(map_name, version)]
+                for p in self.reference_paths(map_name, version)[start:]]
 
     def encoded_references(self, map_name: str, version: int) -> EncodedImages:
         """The reference files of a version, kept encoded, each technique decoding them with its own

@@ -32,6 +32,7 @@ def test_a_version_that_extends_another_is_trained_by_appending(server, tmp_path
     done, _ = wait_job(http, job["id"])
     assert done["status"] == "succeeded", done
     assert "references appended" in done["log_tail"]
+    assert "sad: appending 6 places to v1's 10" in done["log_tail"] and done["params"]["extends"] == 1
     detail = http.get("/api/v1/maps/street/versions/2").json()
     assert detail["status"] == "ready" and detail["techniques"]["droso_tags"]["resident_bytes"] > 0
     names = http.get("/api/v1/maps/street/versions/2").json()

@@ -29,8 +29,12 @@ def test_extend_appends_places_and_equals_a_build_on_all(route, tmp_path):
     store.train_version("street", base, techniques=techniques, params=params)
     before = {p.name: p.read_bytes() for p in (store.root / "maps" / "street" / f"v{base}" / "artifacts").iterdir()}
 
-    reports = []
-    info = store.extend_version("street", upload[8:], progress=lambda f, s, m: reports.append((f, s)))
+    reports, messages = [], []
+    info = store.extend_version("street", upload[8:],
+                                progress=lambda f, s, m: (reports.append((f, s)), messages.append(m)))
+    assert "sad: appending 6 places to v1's 8" in messages
+    assert ("region_drosonet cannot append places (its map is trained per place): trained again on all 14"
+            in messages)
     assert info.status == "ready" and info.n_places == 14 and info.version == base + 1
     assert store.place_names("street", info.version) == [name for name, _ in upload]
     assert f"v{base} + 6 places" == info.description
@@ -49,6 +53,21 @@ def test_extend_appends_places_and_equals_a_build_on_all(route, tmp_path):
     assert grown.techniques["region_drosonet"].n_places == 14  # trained again on all places
     s = grown.techniques["droso_tags"].score_batch(refs)
     assert np.array_equal(s.argmax(axis=1), np.arange(14))
+
+
+def test_appending_techniques_decode_only_the_new_references(route, tmp_path):
+    refs, _ = route
+    upload = _encode(refs)
+    store = ModelsStore(tmp_path / "store")
+    store.train_version("street", store.create_version("street", upload[:8]).version, techniques=("sad",))
+    grown = store.create_version("street", upload[8:], extends=1).version
+    first = store.reference_paths("street", grown)[0]
+    first.write_bytes(b"not an image any more")  # a base place: appending never reads it
+    assert store.train_version("street", grown, techniques=("sad",)).status == "ready"
+    again = store.create_version("street", upload[8:], extends=1).version
+    store.reference_paths("street", again)[0].write_bytes(b"not an image any more")
+    with pytest.raises(Exception, match="image"):  # a technique trained again reads every place
+        store.train_version("street", again, techniques=("sad",), params={"sad": {"dtype": "float16"}})
 
 
 def test_extend_refuses_a_map_without_a_ready_version_and_an_empty_upload(route, tmp_path):

@@ -15,7 +15,7 @@ import pytest
 
 from service.client import LocalizationClient
 from service.config import Settings
-from tests.support.api import route, train, upload, wait_job
+from tests.support.api import as_parts, route, train, upload, wait_job
 from tests.support.server import RunningServer
 from tests.support.web import AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, sign_in
 
@@ -86,6 +86,28 @@ def test_favicon_and_the_jobs_label(page, server):
     for path in ("/ui/maps", "/ui/evaluations", "/ui/sessions"):
         page.goto(path)
     assert page.failed_responses == []  # no 404 for /favicon.ico (nor anything else) on any page
+
+
+def test_an_extend_job_shows_as_one_with_the_version_it_grows(page, operator, shots):
+    _, http = operator
+    ref_files, _, _, _ = route(14)
+    upload(http, "lane", ref_files[:8])
+    assert wait_job(http, train(http, "lane", techniques=["sad"], params={})["id"])[0]["status"] == "succeeded"
+    response = http.post("/api/v1/maps/lane/versions", files=as_parts(ref_files[8:]), data={"extends": "1"})
+    assert response.status_code == 201, response.text
+    job = train(http, "lane", version=2, techniques=["sad"], params={})
+    assert job["params"]["extends"] == 1
+    assert wait_job(http, job["id"])[0]["status"] == "succeeded"
+    page.goto("/ui/jobs")
+    expect(page.locator(f"[data-job-row='{job['id']}'] td").nth(1)).to_have_text("extend")
+    page.goto(f"/ui/jobs/{job['id']}")
+    expect(page.locator("h1")).to_contain_text(f"Extend job #{job['id']}")
+    expect(page.locator("main")).to_contain_text("extends v1")
+    page.screenshot(path=str(shots / "extend-job.png"), full_page=True)
+    page.goto("/ui/maps/lane")
+    expect(page.locator("#v2 .facts")).to_contain_text("Extends")
+    expect(page.locator("#v2 .facts")).to_contain_text("14")
+    expect(page.locator("#v1 .facts")).not_to_contain_text("Extends")
 
 
 def test_delete_map_versions_refused_while_a_robot_streams(page, server, operator, shots):

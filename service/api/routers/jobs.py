@@ -61,7 +61,7 @@ def start_training(request: TrainRequest, _: Operator, db: DB, ctx: Ctx) -> JobO
     job = JobQueue(ctx.db).submit(
         JobKind.TRAIN,
         {"map": info.map, "version": info.version, "techniques": techniques, "params": request.params,
-         "seed": request.seed},
+         "seed": request.seed, **({"extends": info.extends} if info.extends is not None else {})},
         map_version_id=version_id,
         max_attempts=request.max_attempts or ctx.executor_settings.max_attempts,
         timeout_seconds=request.timeout_seconds or ctx.executor_settings.default_timeout_s,
