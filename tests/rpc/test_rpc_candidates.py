@@ -122,3 +122,14 @@ def test_a_worker_process_returns_the_candidates_not_the_vector(trained):
         assert isinstance(got, Candidates) and got.size == KEEP
         assert np.array_equal(got.ids, want.ids) and np.array_equal(got.values, want.values)
         assert (got.mean, got.std, got.floor) == (want.mean, want.std, want.floor)
+
+
+def test_the_serve_flag_and_the_environment_set_it(tmp_path, monkeypatch):
+    from service.config import load_settings
+    from tests.security.support import run_cli
+
+    monkeypatch.setenv("VPRLOC_SESSION_CANDIDATES", "500")
+    assert load_settings(data_dir=tmp_path).session_candidates == 500
+    assert load_settings(data_dir=tmp_path, session_candidates=0).session_candidates == 0
+    refused = run_cli("serve", "--data-dir", tmp_path / "e", "--session-candidates", "-2", timeout=120)
+    assert refused.returncode == 2 and "--session-candidates" in refused.stderr, refused.stderr

@@ -7,6 +7,7 @@ import pytest
 
 from service.vpr import search
 from service.vpr.artifacts import load_technique, save_technique
+from service.vpr.candidates import Candidates
 from service.vpr.datasets import load_traversal
 from service.vpr.metrics import GroundTruth, evaluate_similarity
 from service.vpr.techniques import NotFittedError, make_technique, technique_class
@@ -86,6 +87,31 @@ def test_with_the_index_the_candidates_carry_their_exact_agreement(images):  # n
     np.put_along_axis(rest, idx, False, axis=1)
     assert np.all(S[rest] == np.repeat(sims.min(axis=1), len(images) - 3))
     assert np.array_equal(S.argmax(axis=1), full.argmax(axis=1))
+
+
+def test_the_index_hands_a_sequence_method_candidates_with_their_exact_agreement(images):  # noqa: F811
+    exact = make_technique("droso_tags").fit(images)
+    indexed = make_technique("droso_tags", search="hnsw", candidates=3).fit(images)
+    for image, q in zip(perturbed(images), indexed.encode_batch(perturbed(images))):
+        full = exact.match(q)
+        c = indexed.match_candidates(q, 3)
+        assert c.size == 3 and np.all(np.diff(c.ids) > 0) and c.n_places == len(images)
+        assert np.array_equal(c.values, full[c.ids]) and c.floor == c.values.min()
+        # a map smaller than the statistics' sample: they are the whole vector's
+        assert c.mean == pytest.approx(float(full.mean())) and c.std == pytest.approx(float(full.std()))
+        served = indexed.score_candidates(image, 3)
+        assert np.array_equal(served.ids, c.ids) and np.array_equal(served.values, c.values)
+        # exact search: the exact reduction of the whole vector
+        e, want = exact.match_candidates(q, 2), Candidates.from_vector(full, 2)
+        assert np.array_equal(e.ids, want.ids) and (e.mean, e.std, e.floor) == (want.mean, want.std, want.floor)
+
+
+def test_a_technique_without_an_index_reduces_its_own_vector(images):  # noqa: F811
+    sad = make_technique("sad").fit(images)
+    for image in perturbed(images):
+        got, want = sad.score_candidates(image, 4), Candidates.from_vector(sad.score(image), 4)
+        assert np.array_equal(got.ids, want.ids) and np.array_equal(got.values, want.values)
+        assert (got.mean, got.std, got.floor) == (want.mean, want.std, want.floor)
 
 
 def test_auto_search_switches_to_the_index_at_the_threshold(images):  # noqa: F811
