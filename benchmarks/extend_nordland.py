@@ -1,14 +1,16 @@
 """Growing a map: Nordland summer places 1000..1499, extended by 1500..1999, against a map built from all 1000.
 
-    nice -n 10 python benchmarks/extend_nordland.py [--techniques droso_tags,hog,sad]
+    nice -n 10 python benchmarks/extend_nordland.py [--techniques droso_tags,hog,sad] [--out FILE]
 
 Through the models store in a temporary folder, as `vprloc map create/train/extend` run it: the base
 version (500 places) is created and trained, then extended by the next 500 (``extend_version``); a
 third version is created and trained from all 1000 at once. Each version is loaded and scored on the
 winter frames 1000..1999 (tolerance 1): R@1, VPR-Bench AUC and standard AUC, and the wall time of
 the extension against the full build (each includes writing and checksumming the model files).
-RegionDrosoNet is not in the default list: it cannot append (one output row per place) and is trained
-again on all places, so its extension costs a full build.
+RegionDrosoNet is not in the default list: it cannot append (one output column per place; training
+only the new columns was measured in ``region_drosonet_extend.py`` and does not come close) and is
+trained again on all places, so its extension costs a full build (``--techniques region_drosonet``
+measures that). The appending techniques decode only the new references.
 
 Writes benchmarks/results/extend_nordland.json. Reads ../shared/data/nordland in place.
 """
@@ -40,6 +42,9 @@ def upload(paths):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--techniques", default="droso_tags,hog,sad")
+    ap.add_argument("--base-places", type=int, default=500,
+                    help="places 1000 .. 1000+B-1 make the base version, the rest up to 1999 extend it")
+    ap.add_argument("--out", type=Path, default=RESULTS / "extend_nordland.json")
     args = ap.parse_args()
     if not (DATA / "nordland").is_dir():
         print(f"skipped: {DATA / 'nordland'} not found", file=sys.stderr)
@@ -52,10 +57,11 @@ def main() -> int:
     gt = GroundTruth.from_tolerance(1000, 1000, 1)
     with tempfile.TemporaryDirectory(prefix="vprloc-extend-") as root:
         store = ModelsStore(root)
-        base = store.create_version("nordland", upload(summer[1000:1500])).version
+        cut = 1000 + args.base_places
+        base = store.create_version("nordland", upload(summer[1000:cut])).version
         store.train_version("nordland", base, techniques=techniques)
         t0 = time.perf_counter()
-        grown = store.extend_version("nordland", upload(summer[1500:2000]))
+        grown = store.extend_version("nordland", upload(summer[cut:2000]))
         extend_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         full = store.create_version("nordland", upload(summer[1000:2000])).version
@@ -74,14 +80,15 @@ def main() -> int:
                 for k, a in registry.get("nordland", full).techniques[name].arrays().items())
             row["fit_seconds"] = {"extend": grown.techniques[name].fit_seconds,
                                   "full": store.version_info("nordland", full).techniques[name].fit_seconds}
+            row["fit_extend_over_full"] = row["fit_seconds"]["extend"] / row["fit_seconds"]["full"]
             out[name] = row
             print(f"{name}: {row}", flush=True)
-    doc = {"data": "base: nordland summer 1000..1499, extended by 1500..1999; full: 1000..1999 at once; "
-                   "queries winter 1000..1999, tolerance 1",
+    doc = {"data": f"base: nordland summer 1000..{cut - 1}, extended by {cut}..1999; full: 1000..1999 at once; "
+                   "queries winter 1000..1999, tolerance 1", "new_over_all_places": (2000 - cut) / 1000,
            "techniques": out, "extend_seconds": extend_s, "full_build_seconds": full_s,
            "extend_over_full": extend_s / full_s, "load_avg_1m": os.getloadavg()[0]}
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "extend_nordland.json").write_text(json.dumps(doc, indent=1))
+    args.out.parent.mkdir(exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=1))
     print(json.dumps({k: v for k, v in doc.items() if k != "techniques"}))
     return 0
 

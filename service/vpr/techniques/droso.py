@@ -177,6 +177,13 @@ class _DrosoFamily(Technique):
     def _load_arrays(self, arrays: dict[str, np.ndarray], n_places: int) -> None:
         self.ensemble.load_arrays(arrays, n_places)
 
+    def resident_bytes(self) -> int:
+        """The output layer (what the model file stores) and the projection indices H, which are
+        regenerated from the seed, not stored. The batched encoder's dense int8 H (2048 x h per net:
+        32 MB for RegionDrosoNet) is built only by batch scoring (training, evaluation) and is not
+        counted: a server scores single frames through the compiled kernels."""
+        return self.nbytes() + int(self.ensemble.idx.nbytes)
+
 
 class DrosoNet(_DrosoFamily):
     """A single DrosoNet (ch. 3.1.1); similarity = its logits."""
