@@ -1,10 +1,11 @@
 """SIC, MuSIC and A-MuSIC keeping candidate sets against keeping whole vectors, on real Nordland data.
 
 A method with ``candidates=M`` stores each frame as its M best places with the vector's mean, std
-and floor (``service/vpr/candidates.py``); a window with no kept place reads the floor instead of
-its true maximum. This measures what that changes: for each method and M, R@1, both AUCs, and the
+and floor (``service/vpr/candidates.py``); a window with no kept place is filled (``--fill``: the
+expected maximum of places not kept, capped at the floor, or the floor itself) instead of its true
+maximum. This measures what that changes: for each method and M, R@1, both AUCs, and the
 fraction of frames whose match equals the whole-vector method's match, plus how often the true
-place (tolerance 1) is among a frame's M best (what the floor approximation depends on).
+place (tolerance 1) is among a frame's M best (what the fill of the other windows depends on).
 
 Protocol (ALGORITHMS.md): M is chosen on the tuning block (places 0..999) and reported on the
 validation block (1000..1999); winter queries against summer references, tolerance 1. The
@@ -16,6 +17,7 @@ places) keeps 1% or less, so the small M here stand in for the kept fraction of 
 
     python benchmarks/sequence_candidates.py                 # both blocks
     python benchmarks/sequence_candidates.py --blocks tuning
+    python benchmarks/sequence_candidates.py --fill floor    # windows with no kept place read the floor
 
 Writes benchmarks/results/sequence_candidates.json.
 """
@@ -39,6 +41,7 @@ from quality_protocol import rdn_params  # noqa: E402
 
 from service.vpr.evaluation import evaluate_methods  # noqa: E402
 from service.vpr.metrics import GroundTruth  # noqa: E402
+from service.vpr.sequence import sic  # noqa: E402
 
 BLOCKS = {"tuning": 0, "validation": 1000}
 COUNT = 1000
@@ -60,7 +63,7 @@ def true_in_top(sim: np.ndarray, m: int, tol: int = 1) -> float:
     return float(np.mean((np.abs(top - truth) <= tol).any(axis=1)))
 
 
-def run_block(name: str, start: int, say) -> dict:
+def run_block(name: str, start: int, say, fill: str) -> dict:
     runs = {t: technique_run(t, start, COUNT, rdn_params("default") if t == "region_drosonet" else {}, say=say)
             for t in TECHNIQUES}  # the quality protocol's cache entries
     gt = GroundTruth.from_tolerance(COUNT, COUNT, 1)
@@ -91,8 +94,14 @@ def run_block(name: str, start: int, say) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--blocks", nargs="+", default=list(BLOCKS), choices=list(BLOCKS))
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "sequence_candidates.json")
+    ap.add_argument("--fill", choices=sic.FILLS, default=sic.FILL,
+                    help="how a window with no kept place is read (service/vpr/sequence/sic.py FILL)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: benchmarks/results/sequence_candidates.json (_floor.json with --fill floor)")
     args = ap.parse_args()
+    if args.out is None:
+        tail = "" if args.fill == "expected" else f"_{args.fill}"
+        args.out = REPO / "benchmarks" / "results" / f"sequence_candidates{tail}.json"
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     def say(msg: str) -> None:
@@ -100,8 +109,10 @@ def main() -> int:
 
     res = {"protocol": "winter vs summer, tolerance 1; M chosen on tuning, reported on validation",
            "load_avg_1m_start": os.getloadavg()[0], "blocks": {}}
+    sic.FILL = args.fill
+    res["fill"] = args.fill
     for b in args.blocks:
-        res["blocks"][b] = run_block(b, BLOCKS[b], say)
+        res["blocks"][b] = run_block(b, BLOCKS[b], say, args.fill)
     for b, block in res["blocks"].items():
         print(f"\n{b} block: R@1 / AUC (VPR-Bench) / same match as whole, by kept places M")
         print(f"{'method':36s} " + " ".join(f"{'M=' + str(m) if m else 'whole':>20s}" for m in KEPT))

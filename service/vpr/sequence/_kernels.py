@@ -322,9 +322,29 @@ def _kept_value(ids, vals, n, floor, c):
     return floor
 
 
+@njit(cache=True, inline="always")
+def _fill(c, W, N, rm, rs, floor, emax):
+    """The value of a window holding no kept place: the expected maximum of its n places drawn from
+    the places not kept (``rm + emax[n] * rs``), never above the floor. ``emax`` empty: the floor."""
+    if emax.shape[0] == 0:
+        return floor
+    lo = c - W
+    if lo < 0:
+        lo = 0
+    hi = c + W
+    if hi > N - 1:
+        hi = N - 1
+    n = hi - lo + 1
+    if n >= emax.shape[0]:
+        n = emax.shape[0] - 1
+    x = rm + emax[n] * rs
+    return x if x < floor else floor
+
+
 @njit(cache=True)
 def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
-                   kids, kvals, kcount, kfloor, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch):
+                   kids, kvals, kcount, kfloor, krest, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch,
+                   emax):
     """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
     with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
     K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
@@ -341,6 +361,22 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         kvals[p, slot, i] = vals_in[i]
     kcount[p, slot] = n_in
     kfloor[p, slot] = floor
+    # mean and std of the places not kept, from the whole vector's moments (exact for an exact
+    # reduction): what a window holding no kept place is filled from
+    rest = N - n_in
+    if rest > 0:
+        s1 = 0.0
+        s2 = 0.0
+        for i in range(n_in):
+            s1 += vals_in[i]
+            s2 += float(vals_in[i]) * float(vals_in[i])
+        rm = (N * mean - s1) / rest
+        rv = (N * (std * std + mean * mean) - s2) / rest - rm * rm
+        krest[p, slot, 0] = rm
+        krest[p, slot, 1] = math.sqrt(rv) if rv > 0.0 else 0.0
+    else:
+        krest[p, slot, 0] = floor
+        krest[p, slot, 1] = 0.0
     mu[p, slot] = mean
     sd[p, slot] = 0.0 if degenerate else std
     frame_of[p, slot] = t
@@ -389,8 +425,10 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         rval = kvals[p, sl]
         rn = kcount[p, sl]
         rfl = kfloor[p, sl]
+        rm = krest[p, sl, 0]
+        rs = krest[p, sl, 1]
         # the frame's kept values are spread into ``scratch`` (N floats, -inf elsewhere), the windows
-        # read from it as from a whole vector (-inf: no kept place, the floor), and the M entries
+        # read from it as from a whole vector (-inf: no kept place, filled), and the M entries
         # cleared again: O(M + K W) per frame of history, no search
         for e in range(rn):
             scratch[rid[e]] = rval[e]
@@ -398,15 +436,15 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
             c = cand[i] - f
             if c + W >= 0:
                 x = _window_max(scratch, c, W, N)
-                if x < rfl:
-                    x = rfl
+                if x == -np.inf:
+                    x = _fill(c, W, N, rm, rs, rfl, emax)
                 theta[i] += (float(x) - mf) / sdf
             if both:
                 c = cand[i] + f
                 if c - W <= N - 1:
                     x = _window_max(scratch, c, W, N)
-                    if x < rfl:
-                        x = rfl
+                    if x == -np.inf:
+                        x = _fill(c, W, N, rm, rs, rfl, emax)
                     back[i] += (float(x) - mf) / sdf
         for e in range(rn):
             scratch[rid[e]] = -np.inf

@@ -174,3 +174,36 @@ def test_the_method_string_takes_candidates_and_checks_them():
         check("sic(a;candidates=100001)", N)
     with pytest.raises(ValueError):
         parse("sic(a;candidates=-3)")
+
+
+@pytest.mark.parametrize("fill", ["expected", "floor"])
+def test_a_window_with_no_kept_place_reads_the_fill(fill, monkeypatch):
+    """Frame 0 keeps places 0..4; frame 1 peaks at place 30, so its trajectory's window in frame 0
+    (places 28..30) holds no kept place and reads the fill of frame 0's other places."""
+    from service.vpr.sequence import sic
+
+    monkeypatch.setattr(sic, "FILL", fill)
+    rng = np.random.default_rng(5)
+    n = 50
+    v0 = rng.normal(0, 1, n).astype(np.float32)
+    v0[:5] = 10 + np.arange(5, dtype=np.float32)
+    v1 = rng.normal(0, 1, n).astype(np.float32)
+    v1[30] = 20.0
+    method = SIC("a", n, k=5, f=1, w=1, rule="theta", confidence="theta", candidates=5)
+    method.step({"a": v0})
+    got = method.step({"a": v1})
+    assert got.match == 30
+    c0 = Candidates.from_vector(v0, 5)
+    assert list(c0.ids) == [0, 1, 2, 3, 4]
+    rest = np.delete(v0, c0.ids).astype(np.float64)
+    value = min(c0.floor, rest.mean() + sic.expected_maxima(3)[3] * rest.std()) if fill == "expected" else c0.floor
+    m1, s1 = moments(v1)
+    assert got.confidence == pytest.approx((20.0 - m1) / s1 + (value - c0.mean) / c0.std, rel=1e-9)
+
+
+def test_expected_maxima_are_the_normal_order_statistics():
+    from service.vpr.sequence.sic import expected_maxima
+
+    e = expected_maxima(5)  # exact: 0, 0, 0.5642, 0.8463, 1.0294, 1.1630
+    assert e[0] == e[1] == 0.0
+    assert np.allclose(e[2:], [0.5642, 0.8463, 1.0294, 1.1630], atol=0.03)

@@ -100,3 +100,20 @@ def test_budget_on_real_costs(corridor):
     assert "NetVLAD" not in r.runs_per_technique or r.runs_per_technique["NetVLAD"] == 0
     assert sum(costs[t] for t in a.active) <= 200.0
     assert m["recall_at_1"] > 0.95
+
+
+def test_keeping_candidate_sets_keeps_the_real_techniques_quality(corridor):
+    """SIC and MuSIC keeping each frame's best fifth of the places (candidates, K the same) against
+    the same methods keeping whole vectors, on VPR-Bench's real similarity matrices."""
+    mats, gt = corridor
+    n = gt.n_references
+    m = max(10, n // 5)
+    for make in (lambda c: SIC("NetVLAD", n, k=m, candidates=c), lambda c: SIC("HOG", n, k=m, candidates=c),
+                 lambda c: MuSIC(TECHNIQUES, n, k=m, candidates=c)):
+        kept_method, whole_method = make(m), make(0)
+        assert kept_method.candidates == m and whole_method.candidates == 0
+        kept_run, kept = _eval(kept_method, mats, gt)
+        whole_run, whole = _eval(whole_method, mats, gt)
+        for key in METRICS:
+            assert kept[key] >= whole[key] - 0.01, (key, kept[key], whole[key])
+        assert np.mean(kept_run.matches == whole_run.matches) >= 0.9
