@@ -11,7 +11,8 @@ Rows, all SIC with the defaults (K = 200, F = 80, W = 1):
 - ``whole``: the exact tags' whole (N,) vectors (what SIC read before candidate sets);
 - ``kept M``: the same vectors reduced to their M best places (exact reduction);
 - ``index kept M``: the HNSW index's M best (``DrosoTags.match_candidates``: mean and std estimated
-  on 1 024 places), what a server with the index hands a session; no step reads all N values.
+  on 1 024 places), what a server with the index hands a session; no step reads all N values;
+- ``index 1000, kept 200``: the index asked for 1000, the session keeping the best 200 of them.
 
 Per row: R@1, the fraction of frames whose match equals the whole-vector row's, SIC's step time per
 frame (median after 40 frames; the reduction to candidates is the technique's work and is timed
@@ -127,6 +128,14 @@ def main() -> int:
             "std_rel_error": float(np.median([abs(f.std - e[1]) / e[1] for f, e in zip(frames, exact_mu)])),
         }
         say(f"index kept {m}: {res['rows'][f'index kept {m}']}")
+    # the index asked for 1000 places, the session keeping the best 200 of them
+    frames = [indexed.match_candidates(q, 1000) for q in enc]
+    r = run(SIC("droso_tags", n, candidates=200), frames)
+    res["rows"]["index 1000, kept 200"] = {
+        "recall_at_1": float(correct(r["matches"]).mean()),
+        "same_match_as_whole": float(np.mean(r["matches"] == whole["matches"])),
+        "step_ms": r["step_ms"], "state_bytes": r["state_bytes"]}
+    say(f"index 1000, kept 200: {res['rows']['index 1000, kept 200']}")
     res["load_avg_1m_end"] = os.getloadavg()[0]
 
     print(f"\nSIC(droso_tags) on {n} places, winter 1000..1999 (single-frame R@1 "

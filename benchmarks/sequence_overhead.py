@@ -6,9 +6,10 @@ of 40 frames (the history is full from frame F on). Four techniques, K = 200, F 
 choice) and W = 3 (Table 5.2), N = 1000, 10000, 100000; beside them SeqSLAM (one technique, OpenSeqSLAM2
 defaults) and MPF (the four techniques, 20 frames, jumps 0..5). "MuSIC F=0" keeps only the intake
 (reading, z-scoring and the top-K of each vector, no history search) to show what part of the cost
-grows with N. The "kept 1000" rows are the same methods keeping candidate sets
-(``service/vpr/candidates.py``): each frame arrives as its 1000 best places, reduced outside the
-timed region as a technique worker reduces it; "whole" rows keep whole vectors (``candidates=0``).
+grows with N. The "kept M" rows are the same methods keeping candidate sets
+(``service/vpr/candidates.py``; M = 200 is the default above 20 000 places): each frame arrives as its
+M best places, reduced outside the timed region as a technique worker reduces it; "whole" rows keep
+whole vectors (``candidates=0``).
 
 Two kinds of synthetic vectors: ``route`` (a bump travelling along the map plus Gaussian noise, like
 real similarity vectors: the top-K cluster around a few places) and ``random`` (pure noise: the top-K
@@ -43,7 +44,7 @@ from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, replay  # noqa: E402
 
 TECH = ("t1", "t2", "t3", "t4")
-KEPT = 1000
+KEPT = (200, 1000)
 WARMUP = 40
 
 
@@ -85,15 +86,17 @@ def kept(score, m: int):
 def methods(n: int):
     return {
         "SIC default F80, whole (1 tech.)": lambda: SIC(TECH[0], n, candidates=0),
-        "SIC default F80, kept 1000 (1 tech.)": lambda: SIC(TECH[0], n, candidates=KEPT),
+        "SIC default F80, kept 200 (1 tech.)": lambda: SIC(TECH[0], n, candidates=200),
+        "SIC default F80, kept 1000 (1 tech.)": lambda: SIC(TECH[0], n, candidates=1000),
         "MuSIC default F80, whole (4 tech.)": lambda: MuSIC(TECH, n, candidates=0),
-        "MuSIC default F80, kept 1000 (4 tech.)": lambda: MuSIC(TECH, n, candidates=KEPT),
-        "A-MuSIC default, kept 1000 (4 tech.)": lambda: AMuSIC(TECH, n, candidates=KEPT),
+        "MuSIC default F80, kept 200 (4 tech.)": lambda: MuSIC(TECH, n, candidates=200),
+        "MuSIC default F80, kept 1000 (4 tech.)": lambda: MuSIC(TECH, n, candidates=1000),
+        "A-MuSIC default, kept 200 (4 tech.)": lambda: AMuSIC(TECH, n, candidates=200),
         "MuSIC K200 F25 W1 (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=25, w=1),
         "MuSIC K200 F25 W3 (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=25, w=3),
         "A-MuSIC tuned, steady (4 tech.)": lambda: AMuSIC(TECH, n, k=200, f=25, w=1, e=0.5, error="current"),
         "SIC K200 F25 W1 (1 tech.)": lambda: SIC(TECH[0], n, k=200, f=25, w=1),
-        "SIC K200 F25 W1, kept 1000 (1 tech.)": lambda: SIC(TECH[0], n, k=200, f=25, w=1, candidates=KEPT),
+        "SIC K200 F25 W1, kept 200 (1 tech.)": lambda: SIC(TECH[0], n, k=200, f=25, w=1, candidates=200),
         "MuSIC F=0: intake only (4 tech.)": lambda: MuSIC(TECH, n, k=200, f=0, w=1),
         "SeqSLAM ds10 (1 tech.)": lambda: SeqSLAM(TECH[0], n),
         "MPF 20 frames (4 tech.)": lambda: MPF(TECH, n),
@@ -121,7 +124,7 @@ def main() -> None:
     args = ap.parse_args()
     # compile the numba kernels before timing anything
     replay(MuSIC(TECH, 300, k=200, f=25, w=1), vectors("route", 300, 30, 0), 30)
-    replay(MuSIC(TECH, 3000, candidates=KEPT), kept(vectors("route", 3000, 30, 0), KEPT), 30)
+    replay(MuSIC(TECH, 3000, candidates=200), kept(vectors("route", 3000, 30, 0), 200), 30)
 
     res = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                        "cpus": os.cpu_count()},
@@ -130,9 +133,9 @@ def main() -> None:
         table: dict = {}
         for n in args.sizes:
             score = vectors(kind, n, args.frames, seed=n)
-            kept_score = kept(score, KEPT)
+            kept_score = {m: kept(score, m) for m in KEPT}
             for name, make in methods(n).items():
-                fn = kept_score if "kept" in name else score
+                fn = kept_score[int(name.split("kept ")[1].split()[0])] if "kept" in name else score
                 table.setdefault(name, {})[n] = time_method(make, fn, args.frames, args.repeats)
                 print(f"[{kind}] N={n:>6} {name:34s} {table[name][n]['median_ms']:9.4f} ms", flush=True)
         res["results"][kind] = table

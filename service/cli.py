@@ -1144,7 +1144,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "the number of cores)")
     sv.add_argument("--session-candidates", type=_positive_int, metavar="M",
                     help="places SIC keeps per frame and technique in a session; 0: whole vectors "
-                         "(VPRLOC_SESSION_CANDIDATES; default: whole vectors up to 20 000 places, 1000 above)")
+                         "(VPRLOC_SESSION_CANDIDATES; default: whole vectors up to 20 000 places, 200 above)")
     sv.add_argument("--max-streams-per-key", type=_count,
                     help="concurrent streams (and LocalizeOnce calls) per API key; more get RESOURCE_EXHAUSTED "
                          "(VPRLOC_MAX_STREAMS_PER_KEY; default 16)")

@@ -65,7 +65,7 @@ class Settings(BaseSettings):
         description="pixel decodes (frames and uploads) running at once in the server process; default: cores")
     session_candidates: int | None = Field(
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
-        "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 1000 above")
+        "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")
     # gRPC server
     max_concurrent_rpcs: int = Field(512, ge=1)
     keepalive_time_ms: int = Field(30_000, ge=1000)

@@ -78,10 +78,12 @@ DEFAULT_W = 1
 DIRECTIONS = ("forward", "both")
 #: ``candidates=None`` (the default): maps of up to this many places keep whole vectors (exact; the
 #: F+1 stored vectors of a technique are 81 x N float32, 6.5 MB at N = 20 000), larger maps keep
-#: :data:`DEFAULT_CANDIDATES` places per frame (``candidates.py``; ``benchmarks/sequence_candidates.py``
-#: measures the difference).
+#: :data:`DEFAULT_CANDIDATES` places per frame (``candidates.py``). Chosen on the Nordland tuning
+#: block (``benchmarks/sequence_candidates.py``), the smallest M within 0.01 R@1 of whole vectors for
+#: SIC(RegionDrosoNet), SIC(HOG), MuSIC and A-MuSIC: M = 200 = K (0.920 / 0.918 / 0.968 / 0.955
+#: against whole 0.920 / 0.840 / 0.963 / 0.954); M = 100 loses, as whole vectors with K = 100 do.
 KEEP_WHOLE_UP_TO = 20_000
-DEFAULT_CANDIDATES = 1000
+DEFAULT_CANDIDATES = 200
 
 
 #: How SIC reads a window that holds no kept place of a stored candidate set: ``"expected"``, the
