@@ -24,8 +24,10 @@ both said so), and RegionDrosoNet, whose output layer is computed (82 x 192 x N 
 match time is measured with random int8 weights of that shape (training a 100 000-place map is not
 run here; the match cost does not depend on the weights' values).
 
-Sequence overhead: SIC (K = 200, F = 25, W = 1) stepping over the tags' real similarity vectors
-of 120 consecutive winter frames, median ms per frame after 40 frames of warm-up.
+Sequence overhead: SIC stepping over the tags' real similarity vectors of 120 consecutive winter
+frames, median ms per frame after 40 frames of warm-up: K = 200, F = 25, W = 1 and the default
+(F = 80) with whole vectors, and the default as a session runs it (above 20 000 places, candidate
+sets of 200 places, handed over already reduced).
 
 Also ``reference_dtype``: HOG and SAD R@1 / AUC on the validation block (places 1000..1999, winter
 against summer, tolerance 1) with float32 and float16 references.
@@ -51,9 +53,9 @@ import torch  # noqa: E402
 from service.vpr.datasets import load_traversal  # noqa: E402
 from service.vpr.images import to_gray  # noqa: E402
 from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
+from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.search import hamming  # noqa: E402
 from service.vpr.sequence import SIC, replay  # noqa: E402
-from service.vpr.sequence.replay import from_matrices  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
 from service.vpr.techniques import droso, droso_tags, sad  # noqa: E402, F401  (loaded up front)
 from service.vpr.techniques.hog import DESCRIPTOR_SIZE  # noqa: E402
@@ -139,9 +141,21 @@ def batched_r1(tech, encoded: np.ndarray) -> float:
     return float(correct(np.concatenate(matches)).mean())
 
 
-def sequence_overhead(sim: np.ndarray) -> float:
-    rep = replay(SIC("t", sim.shape[1], k=200, f=25, w=1), from_matrices({"t": sim}), sim.shape[0])
-    return float(np.median(rep.step_ms[40:]))
+def sequence_overhead(sim: np.ndarray) -> dict:
+    """SIC's step per frame (median after 40 frames) on these real vectors: the thesis's K200 F25 W1
+    and the default (F80) keeping whole vectors, and the default as a session runs it on this map
+    (candidate sets above 20 000 places; the reduction is the technique's and is not timed)."""
+    n = sim.shape[1]
+    out = {}
+    for label, make in (("k200_f25_whole", lambda: SIC("t", n, k=200, f=25, w=1, candidates=0)),
+                        ("default_whole", lambda: SIC("t", n, candidates=0)),
+                        ("default", lambda: SIC("t", n))):
+        method = make()
+        frames = list(sim) if not method.candidates else [Candidates.from_vector(v, method.candidates) for v in sim]
+        rep = replay(method, lambda _t, q, frames=frames: frames[q], sim.shape[0])
+        out[label] = float(np.median(rep.step_ms[40:]))
+    out["default_candidates"] = SIC("t", n).candidates
+    return out
 
 
 def tags_rows(refs, winter_q, n: int) -> dict:
@@ -152,7 +166,7 @@ def tags_rows(refs, winter_q, n: int) -> dict:
            "bytes_per_place": tech.arrays()["codes"].shape[1], "encode_ms": time_encode(tech, winter_q),
            "match_ms": time_match(tech, enc), "recall_at_1_copies": batched_r1(tech, enc)}
     sim = tech.match_batch(enc[:120])
-    row["sic_overhead_ms_per_frame"] = sequence_overhead(sim)
+    row["sic_ms_per_frame"] = sequence_overhead(sim)
     out["droso_tags_exact"] = row
     say(f"N={n} droso_tags exact: {row}")
 

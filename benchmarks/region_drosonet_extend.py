@@ -42,7 +42,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from quality_cache import block  # noqa: E402
 
-from service.vpr.drosonet import DrosoEnsemble, TrainSchedule  # noqa: E402
+from service.vpr.drosonet import DrosoEnsemble  # noqa: E402
 from service.vpr.evaluation import images_for  # noqa: E402
 from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402

@@ -12,8 +12,10 @@ validation block (1000..1999); winter queries against summer references, toleran
 techniques' similarity matrices come from ``quality_cache.py`` (computed once, cached).
 
 Below M = 200 the method also searches only M candidates (K = min(200, M)); the rows "whole vectors
-with K = M" separate that from the floor. At N = 1000 an M of 50 keeps 5% of the map; the large-map default (M = 1000 of 100 000 or more
-places) keeps 1% or less, so the small M here stand in for the kept fraction of a large map.
+with K = M" separate that from the fill. At N = 1000 an M of 50 keeps 5% of the map; the large-map
+default (M = 200 of more than 20 000 places) keeps 1% or less, so the small M here stand in for the
+kept fraction of a large map (``sequence_candidates_large.py`` measures 100 000 places). The default
+M is the smallest within 0.01 R@1 of whole vectors for every method on the tuning block.
 
     python benchmarks/sequence_candidates.py                 # both blocks
     python benchmarks/sequence_candidates.py --blocks tuning
