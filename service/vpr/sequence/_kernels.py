@@ -435,16 +435,14 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         for i in range(K):
             c = cand[i] - f
             if c + W >= 0:
-                x = _window_max(scratch, c, W, N)
-                if x == -np.inf:
-                    x = _fill(c, W, N, rm, rs, rfl, emax)
+                # kept values are >= floor >= fill: the max is the kept maximum when the window
+                # holds one and the fill otherwise, with no branch to mispredict
+                x = max(_window_max(scratch, c, W, N), _fill(c, W, N, rm, rs, rfl, emax))
                 theta[i] += (float(x) - mf) / sdf
             if both:
                 c = cand[i] + f
                 if c - W <= N - 1:
-                    x = _window_max(scratch, c, W, N)
-                    if x == -np.inf:
-                        x = _fill(c, W, N, rm, rs, rfl, emax)
+                    x = max(_window_max(scratch, c, W, N), _fill(c, W, N, rm, rs, rfl, emax))
                     back[i] += (float(x) - mf) / sdf
         for e in range(rn):
             scratch[rid[e]] = -np.inf
