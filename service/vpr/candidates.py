@@ -6,9 +6,11 @@ trajectories of the current frame's K best places, each z-scored with its own ve
 frame can be kept as its M best places (ids and values), its mean and std over all N places, and a
 *floor*: a value no place outside the M is above. A window that holds a kept place then has its
 exact maximum (every other place in it is at most the floor, and every kept value at least the
-floor); a window with no kept place reads the floor, an upper bound of its true maximum. Storage
-and per-frame work are then O(M) instead of O(N): the thesis's own argument for SIC's cost being
-independent of N (ch. 5.2.2, Fig. 5.5), carried over to the memory and the per-frame intake.
+floor); a window with no kept place is filled (``sequence/sic.py``, ``FILL``): by default with the
+expected maximum of its places drawn from the places not kept, whose mean and std follow from the
+vector's moments and the kept values, never above the floor. Storage and per-frame work are then
+O(M) instead of O(N): the thesis's own argument for SIC's cost being independent of N (ch. 5.2.2,
+Fig. 5.5), carried over to the memory and the per-frame intake.
 
 Made by :meth:`Candidates.from_vector` (an exact reduction: floor = the M-th best value) or by a
 technique that never computes all N values (an approximate index: its M results, the mean and std

@@ -4,7 +4,9 @@
 the z-scored window maxima of the last F+1 frames along each candidate's trajectory, and ranks the
 candidates. Per frame it reads the vector a few times (mean, std, copy, top-K: O(N)) and does
 O(K (F+1) (2W+1)) work for the search -- or O(N (2W+1)) for the window maxima when that is smaller
--- never O(N F). See ``sic.py`` for the definition and the decisions.
+-- never O(N F). ``sic_frame_kept`` is the same frame over candidate sets (``..candidates``): O(M)
+per frame and O(M + K W) per frame of history, whatever N. See ``sic.py`` for the definition and
+the decisions.
 """
 from __future__ import annotations
 
@@ -296,9 +298,9 @@ def _lower_bound(ids, n, x):
 
 @njit(cache=True)
 def _kept_window_max(ids, vals, n, floor, c, W, N):
-    """max over the window [c-W, c+W] (clipped to [0, N-1]) of a stored candidate set: exact when a
-    kept place lies in the window (every other place is <= floor <= every kept value), the floor
-    otherwise (an upper bound)."""
+    """max over the window [c-W, c+W] (clipped to [0, N-1]) of a candidate set: exact when a kept
+    place lies in the window (every other place is <= floor <= every kept value), the floor
+    otherwise. Used for the current frame's own term, whose window holds the kept match."""
     lo = c - W
     if lo < 0:
         lo = 0
@@ -348,8 +350,9 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
     """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
     with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
     K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
-    every window read takes the value :func:`_kept_window_max` gives (through ``scratch``: N float32,
-    all -inf on entry and on return); ``stats[7]`` receives the number of
+    a window holding kept places reads their maximum, one holding none :func:`_fill` (through
+    ``scratch``: N float32, all -inf on entry and on return; ``emax``: ``sic.expected_maxima`` or
+    empty for the floor); ``krest`` keeps each stored frame's unkept mean and std; ``stats[7]`` receives the number of
     candidates searched (K, or fewer when the frame kept fewer places)."""
     F1 = F + 1
     slot = t % F1

@@ -21,6 +21,13 @@ Implementation (the search is independent of N for fixed K, thesis Fig. 5.5):
   they give identical theta. The inner loop is compiled with numba (``_kernels.py``).
 - At large N the K*(F+1) reads are scattered over F+1 vectors of N floats and become cache misses;
   ``benchmarks/sequence_overhead.py`` measures what that costs.
+- Candidate sets (``candidates=M``; by default on maps of more than ``KEEP_WHOLE_UP_TO`` places):
+  each stored frame is its M best places with its mean, std and floor (``..candidates``), so the
+  state is (F+1) x M per technique and nothing per frame is O(N) on this side; a technique may hand
+  over its candidates directly. A window holding a kept place reads its exact maximum, one holding
+  none the fill (``FILL``). With every window holding a kept place the results are identical to
+  whole vectors; ``benchmarks/sequence_candidates.py`` and ``sequence_candidates_large.py`` measure
+  the difference otherwise.
 
 Gap-filling decisions (not in the thesis; each is an option or a documented default):
 
