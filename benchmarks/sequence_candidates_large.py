@@ -14,7 +14,8 @@ Rows, all SIC with the defaults (K = 200, F = 80, W = 1):
   on 1 024 places), what a server with the index hands a session; no step reads all N values;
 - ``index 1000, kept 200``: the index asked for 1000, the session keeping the best 200 of them.
 
-Per row: R@1, the fraction of frames whose match equals the whole-vector row's, SIC's step time per
+Per row: R@1, the fraction of frames whose match equals the whole-vector row's (``same``) and whose
+match shows the same summer frame, a copy counting as its place (``place``), SIC's step time per
 frame (median after 40 frames; the reduction to candidates is the technique's work and is timed
 apart, per query), and the bytes of one technique's SIC state. Single-frame R@1 beside them.
 
@@ -40,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from map_scale import DATA, QUERIES, build, build_references, correct, say  # noqa: E402
+from map_scale import DATA, QUERIES, build, build_references, correct, frame_of, say  # noqa: E402
 
 from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.datasets import load_traversal  # noqa: E402
@@ -49,6 +50,11 @@ from service.vpr.sequence import SIC, replay  # noqa: E402
 
 KEPT = (200, 1000)
 WARMUP = 40
+
+
+def same_place(a: np.ndarray, b: np.ndarray) -> float:
+    """Fraction of frames whose two matches show the same summer frame (a place or a copy of it)."""
+    return float(np.mean(frame_of(a) == frame_of(b)))
 
 
 def state_bytes(method) -> int:
@@ -86,6 +92,7 @@ def main() -> int:
 
     whole = run(SIC("droso_tags", n, candidates=0), list(sim))
     res["rows"]["whole"] = {"recall_at_1": float(correct(whole["matches"]).mean()), "same_match_as_whole": 1.0,
+                            "same_place_as_whole": 1.0,
                             "step_ms": whole["step_ms"], "state_bytes": whole["state_bytes"]}
     say(f"whole: {res['rows']['whole']}")
     for m in KEPT:
@@ -95,6 +102,7 @@ def main() -> int:
         r = run(SIC("droso_tags", n, candidates=m), frames)
         res["rows"][f"kept {m}"] = {"recall_at_1": float(correct(r["matches"]).mean()),
                                     "same_match_as_whole": float(np.mean(r["matches"] == whole["matches"])),
+                                    "same_place_as_whole": same_place(r["matches"], whole["matches"]),
                                     "step_ms": r["step_ms"], "state_bytes": r["state_bytes"],
                                     "reduce_ms_per_query": reduce_ms}
         say(f"kept {m}: {res['rows'][f'kept {m}']}")
@@ -122,6 +130,7 @@ def main() -> int:
         res["rows"][f"index kept {m}"] = {
             "recall_at_1": float(correct(r["matches"]).mean()),
             "same_match_as_whole": float(np.mean(r["matches"] == whole["matches"])),
+            "same_place_as_whole": same_place(r["matches"], whole["matches"]),
             "step_ms": r["step_ms"], "state_bytes": r["state_bytes"],
             "match_candidates_ms_per_query": float(np.median(ms)),
             "mean_rel_error": float(np.median([abs(f.mean - e[0]) / e[1] for f, e in zip(frames, exact_mu)])),
@@ -134,16 +143,18 @@ def main() -> int:
     res["rows"]["index 1000, kept 200"] = {
         "recall_at_1": float(correct(r["matches"]).mean()),
         "same_match_as_whole": float(np.mean(r["matches"] == whole["matches"])),
+        "same_place_as_whole": same_place(r["matches"], whole["matches"]),
         "step_ms": r["step_ms"], "state_bytes": r["state_bytes"]}
     say(f"index 1000, kept 200: {res['rows']['index 1000, kept 200']}")
     res["load_avg_1m_end"] = os.getloadavg()[0]
 
     print(f"\nSIC(droso_tags) on {n} places, winter 1000..1999 (single-frame R@1 "
           f"{res['single_frame_recall_at_1']:.3f})")
-    print(f"{'row':16s} {'R@1':>6s} {'same':>6s} {'step ms':>8s} {'state KB':>9s} {'technique ms':>13s}")
+    print(f"{'row':22s} {'R@1':>6s} {'same':>6s} {'place':>6s} {'step ms':>8s} {'state KB':>9s} {'technique ms':>13s}")
     for name, row in res["rows"].items():
         tech_ms = row.get("match_candidates_ms_per_query", row.get("reduce_ms_per_query"))
-        print(f"{name:16s} {row['recall_at_1']:6.3f} {row['same_match_as_whole']:6.3f} {row['step_ms']:8.3f} "
+        print(f"{name:22s} {row['recall_at_1']:6.3f} {row['same_match_as_whole']:6.3f} "
+              f"{row['same_place_as_whole']:6.3f} {row['step_ms']:8.3f} "
               f"{row['state_bytes'] / 1024:9.0f} {'' if tech_ms is None else f'{tech_ms:13.3f}'}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
