@@ -130,6 +130,58 @@ def top_k_indices(v: np.ndarray, k: int) -> np.ndarray:
 
 
 @njit(cache=True)
+def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
+    """Eq. 5.2 and the ranking of the K candidates ``cand`` by their ``theta``: ``ranked_out`` gets the
+    best ones, best first (-1 past K); exact ties, common because neighbouring candidates share the
+    same window maxima, go to the better current similarity ``cur``, then to the lower place.
+    ``stats[1:6]`` get theta_m, the frames counted ``n_fr``, and the calibrated scores of ``music.py``
+    (standing, margin, std of theta). Returns the position of the best candidate in ``cand``."""
+    n_rank = min(ranked_out.shape[0], K)
+    for r in range(ranked_out.shape[0]):
+        ranked_out[r] = -1
+    taken = np.zeros(K, dtype=np.bool_)
+    first = -1
+    for r in range(n_rank):
+        b = -1
+        for i in range(K):
+            if taken[i]:
+                continue
+            if b < 0 or theta[i] > theta[b]:
+                b = i
+            elif theta[i] == theta[b] and (cur[i] > cur[b] or (cur[i] == cur[b] and cand[i] < cand[b])):
+                b = i
+        taken[b] = True
+        ranked_out[r] = cand[b]
+        if r == 0:
+            first = b
+    best = cand[first]
+    th_m = theta[first]
+    tm = 0.0
+    for i in range(K):
+        tm += theta[i]
+    tm /= K
+    tv = 0.0
+    tmin = theta[0]
+    far = -np.inf
+    for i in range(K):
+        d = theta[i] - tm
+        tv += d * d
+        if theta[i] < tmin:
+            tmin = theta[i]
+        if abs(cand[i] - best) > 2 * W + 2 and theta[i] > far:
+            far = theta[i]
+    tsd = math.sqrt(tv / K)
+    if far == -np.inf:
+        far = tmin
+    stats[1] = th_m
+    stats[2] = n_fr
+    stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
+    stats[4] = th_m - far
+    stats[5] = tsd
+    return first
+
+
+@njit(cache=True)
 def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
               cand, theta, ranked_out, stats):
     """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
@@ -214,49 +266,11 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
             if back[i] > theta[i]:
                 theta[i] = back[i]
 
-    # Eq. 5.2 and the ranking
-    n_rank = ranked_out.shape[0]
-    taken = np.zeros(K, dtype=np.bool_)
-    first = -1
-    for r in range(n_rank):
-        b = -1
-        for i in range(K):
-            if taken[i]:
-                continue
-            if b < 0 or theta[i] > theta[b]:
-                b = i
-            elif theta[i] == theta[b]:
-                # exact ties are common (neighbouring candidates share the same window maxima):
-                # the better current similarity wins, then the lower place index
-                vi = v[cand[i]]
-                vb = v[cand[b]]
-                if vi > vb or (vi == vb and cand[i] < cand[b]):
-                    b = i
-        taken[b] = True
-        ranked_out[r] = cand[b]
-        if r == 0:
-            first = b
-    best = cand[first]
-    th_m = theta[first]
-
-    # calibrated scores (music.py)
-    tm = 0.0
+    # Eq. 5.2, the ranking and the calibrated scores
+    cur = np.empty(K)
     for i in range(K):
-        tm += theta[i]
-    tm /= K
-    tv = 0.0
-    tmin = theta[0]
-    far = -np.inf
-    for i in range(K):
-        d = theta[i] - tm
-        tv += d * d
-        if theta[i] < tmin:
-            tmin = theta[i]
-        if abs(cand[i] - best) > 2 * W + 2 and theta[i] > far:
-            far = theta[i]
-    tsd = math.sqrt(tv / K)
-    if far == -np.inf:
-        far = tmin
+        cur[i] = v[cand[i]]
+    best = cand[_rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats)]
 
     match = best
     if refine and W > 0 and not degenerate:
@@ -267,11 +281,6 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
             if v[j] > v[match]:
                 match = j
     stats[0] = match
-    stats[1] = th_m
-    stats[2] = n_fr
-    stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
-    stats[4] = th_m - far
-    stats[5] = tsd
     # the current frame's own term (f = 0) of theta_m
     if degenerate:
         stats[6] = 0.0
@@ -454,47 +463,10 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
             if back[i] > theta[i]:
                 theta[i] = back[i]
 
-    n_rank = min(ranked_out.shape[0], K)
-    for r in range(ranked_out.shape[0]):
-        ranked_out[r] = -1
-    taken = np.zeros(K, dtype=np.bool_)
-    first = -1
-    for r in range(n_rank):
-        b = -1
-        for i in range(K):
-            if taken[i]:
-                continue
-            if b < 0 or theta[i] > theta[b]:
-                b = i
-            elif theta[i] == theta[b]:
-                vi = _kept_value(ids_in, vals_in, n_in, floor, cand[i])
-                vb = _kept_value(ids_in, vals_in, n_in, floor, cand[b])
-                if vi > vb or (vi == vb and cand[i] < cand[b]):
-                    b = i
-        taken[b] = True
-        ranked_out[r] = cand[b]
-        if r == 0:
-            first = b
-    best = cand[first]
-    th_m = theta[first]
-
-    tm = 0.0
+    cur = np.empty(K)
     for i in range(K):
-        tm += theta[i]
-    tm /= K
-    tv = 0.0
-    tmin = theta[0]
-    far = -np.inf
-    for i in range(K):
-        d = theta[i] - tm
-        tv += d * d
-        if theta[i] < tmin:
-            tmin = theta[i]
-        if abs(cand[i] - best) > 2 * W + 2 and theta[i] > far:
-            far = theta[i]
-    tsd = math.sqrt(tv / K)
-    if far == -np.inf:
-        far = tmin
+        cur[i] = _kept_value(ids_in, vals_in, n_in, floor, cand[i])
+    best = cand[_rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats)]
 
     match = best
     if refine and W > 0 and not degenerate:
@@ -508,11 +480,6 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
                 match = ids_in[j]
             j += 1
     stats[0] = match
-    stats[1] = th_m
-    stats[2] = n_fr
-    stats[3] = (th_m - tm) / tsd if tsd > 0.0 else 0.0
-    stats[4] = th_m - far
-    stats[5] = tsd
     if degenerate:
         stats[6] = 0.0
     else:
