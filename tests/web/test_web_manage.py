@@ -91,11 +91,11 @@ def test_favicon_and_the_jobs_label(page, server):
 def test_an_extend_job_shows_as_one_with_the_version_it_grows(page, operator, shots):
     _, http = operator
     ref_files, _, _, _ = route(14)
-    upload(http, "lane", ref_files[:8])
-    assert wait_job(http, train(http, "lane", techniques=["sad"], params={})["id"])[0]["status"] == "succeeded"
-    response = http.post("/api/v1/maps/lane/versions", files=as_parts(ref_files[8:]), data={"extends": "1"})
+    upload(http, "grow", ref_files[:8])
+    assert wait_job(http, train(http, "grow", techniques=["sad"], params={})["id"])[0]["status"] == "succeeded"
+    response = http.post("/api/v1/maps/grow/versions", files=as_parts(ref_files[8:]), data={"extends": "1"})
     assert response.status_code == 201, response.text
-    job = train(http, "lane", version=2, techniques=["sad"], params={})
+    job = train(http, "grow", version=2, techniques=["sad"], params={})
     assert job["params"]["extends"] == 1
     assert wait_job(http, job["id"])[0]["status"] == "succeeded"
     page.goto("/ui/jobs")
@@ -104,7 +104,7 @@ def test_an_extend_job_shows_as_one_with_the_version_it_grows(page, operator, sh
     expect(page.locator("h1")).to_contain_text(f"Extend job #{job['id']}")
     expect(page.locator("main")).to_contain_text("extends v1")
     page.screenshot(path=str(shots / "extend-job.png"), full_page=True)
-    page.goto("/ui/maps/lane")
+    page.goto("/ui/maps/grow")
     expect(page.locator("#v2 .facts")).to_contain_text("Extends")
     expect(page.locator("#v2 .facts")).to_contain_text("14")
     expect(page.locator("#v1 .facts")).not_to_contain_text("Extends")
