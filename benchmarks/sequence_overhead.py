@@ -74,11 +74,9 @@ def kept(score, m: int):
     cache: dict = {}
 
     def fn(t: str, q: int):
-        v = score(t, q)
-        key = (t, id(v))
-        if key not in cache:
-            cache[key] = Candidates.from_vector(v, m)
-        return cache[key]
+        if (t, q) not in cache:
+            cache[(t, q)] = Candidates.from_vector(score(t, q), m)
+        return cache[(t, q)]
 
     return fn
 

@@ -368,8 +368,8 @@ class ModelsStore:
         # input_spec), from the first one it needs (``first``: all but when it appends to a base
         # version); techniques with the same declaration and start share one decoded list.
         decoded: dict[tuple[ImageInput, int], list[np.ndarray]] = {}
-        for tech in unfitted.values():
-            key = (tech.input_spec(), first(tech))
+        keys = {name: (tech.input_spec(), first(tech)) for name, tech in unfitted.items()}
+        for key in keys.values():
             if key not in decoded:
                 decoded[key] = self.load_references(info.map, info.version, key[0], start=key[1])
                 if len(decoded[key]) != info.n_places - key[1]:
@@ -386,7 +386,7 @@ class ModelsStore:
             stage = f"fit:{name}"
             report(start, stage, f"fitting {name} on {info.n_places} places")
             t0 = time.perf_counter()
-            fit(tech, decoded[(tech.input_spec(), first(tech))], technique_progress(report, stage, start, share))
+            fit(tech, decoded[keys[name]], technique_progress(report, stage, start, share))
             fit_seconds = time.perf_counter() - t0
             saved = save_technique(tech, staging / name)
             records[name] = TechniqueRecord(

@@ -60,6 +60,7 @@ nothing from ``music.py``.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -112,6 +113,18 @@ def expected_maxima(n: int) -> np.ndarray:
     return np.array([0.0 if k <= 1 else inv((k - 0.375) / (k + 0.25)) for k in range(n + 1)], dtype=np.float64)
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(n: int) -> np.ndarray:
+    """The kept-set kernel's scratch vector of ``n`` float32, all -inf between frames (the kernel
+    restores that before it returns), so one per thread serves every session: not state."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf.shape[0] < n:
+        buf = _SCRATCH.buf = np.full(n, -np.inf, dtype=np.float32)
+    return buf[:n]
+
+
 def resolve_candidates(candidates: int | None, n_places: int) -> int:
     """Places kept per stored frame for a map of ``n_places``: 0 means whole vectors."""
     if candidates is None:
@@ -159,13 +172,11 @@ class SICBank:
             raise ValueError(f"SIC needs K >= 1, F >= 0, W >= 0 (got K={k}, F={f}, W={w})")
         if directions not in DIRECTIONS:
             raise ValueError(f"directions must be one of {DIRECTIONS}, got {directions!r}")
-        if int(candidates) < 0:
-            raise ValueError(f"candidates must be >= 0 (0: keep whole vectors), got {candidates}")
         self.n_places = int(n_places)
         self.n_techniques = int(n_techniques)
         self.k_requested = int(k)
         #: places kept per stored frame (0: the whole vector); keeping N or more is keeping all
-        self.M = int(candidates) if 0 < int(candidates) < self.n_places else 0
+        self.M = resolve_candidates(int(candidates), self.n_places)
         self.K = min(int(k), self.n_places, self.M or self.n_places)
         self.F = int(f)
         self.W = int(w)
@@ -203,8 +214,6 @@ class SICBank:
         self._stats = np.empty((T, 8))
         self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
         self._flags = np.empty(T, dtype=np.int64)
-        #: the kept-set kernel's scratch vector (all -inf between frames; not state)
-        self._scratch = np.full(N if M else 0, -np.inf, dtype=np.float32)
         if FILL not in FILLS:
             raise ValueError(f"sic.FILL must be one of {FILLS}, got {FILL!r}")
         self._emax = expected_maxima(2 * W + 1) if FILL == "expected" else np.zeros(0)
@@ -294,7 +303,7 @@ class SICBank:
                                          int(t), k, self.F, self.W, self.directions == "both", self.refine,
                                          self.n_places, self.kids, self.kvals, self.kcount, self.kfloor,
                                          self.krest, self.mu, self.sd, self.frame_of, cand, self._theta,
-                                         ranked[i], stats[i], self._scratch, self._emax)
+                                         ranked[i], stats[i], _scratch(self.n_places), self._emax)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
         if K < N_RANKED or self.refine or bool((stats[:, 7] < N_RANKED).any()):
