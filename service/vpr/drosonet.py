@@ -291,7 +291,7 @@ class DrosoEnsemble:
                chunk: int) -> np.ndarray:
         n = x.shape[0]
         codes = torch.cat([self.codes_batch(x[i:i + chunk], nets=nets) for i in range(0, n, chunk)])
-        codes = codes.permute(1, 0, 2).to(torch.bfloat16).contiguous()  # (T', N, h), binary: exact in bf16
+        codes = codes.permute(1, 0, 2).to(torch.float32).contiguous()  # (T', N, h), binary
         n_nets = len(nets)
         w = torch.stack([self.initial_weights(int(t), n) for t in nets])
         w.grad = torch.zeros_like(w)
@@ -307,18 +307,17 @@ class DrosoEnsemble:
             for start in range(0, n, batch):
                 rows = order[start:start + batch]
                 w.grad.zero_()
-                w_bf = w.detach().to(torch.bfloat16)
                 for c0 in range(0, len(rows), rows_per_chunk):
                     sub = rows[c0:c0 + rows_per_chunk]
                     c_sub = codes[:, sub]  # (T', b, h)
-                    logits = torch.bmm(c_sub, w_bf)  # (T', b, N), float32 accumulation, bf16 out
+                    logits = torch.bmm(c_sub, w.detach())  # (T', b, N)
                     grad = torch.softmax(logits, dim=2, dtype=torch.float32)
                     # d(mean cross-entropy)/d logits = (softmax - onehot) / batch
                     own = (slice(None), torch.arange(len(sub)), sub)  # each row's own place
                     epoch_loss += float(-torch.log(grad[own].clamp_min(1e-30)).sum()) / n_nets / n
                     grad[own] -= 1.0
-                    grad = grad.to(torch.bfloat16).mul_(1.0 / len(rows))
-                    w.grad += torch.bmm(c_sub.transpose(1, 2), grad).to(torch.float32)  # C^T dL/dlogits
+                    grad.mul_(1.0 / len(rows))
+                    w.grad += torch.bmm(c_sub.transpose(1, 2), grad)  # C^T dL/dlogits
                 opt.step()
             self.loss_history.append(epoch_loss)
             if progress is not None:
