@@ -94,7 +94,7 @@ def _kth_largest_of(dtype):
     return kth, kth_filtered
 
 
-_kth_largest_i16, _kth_largest_i16_filtered = _kth_largest_of(np.int16)
+_kth_largest_i16, _ = _kth_largest_of(np.int16)
 _kth_largest_i32, _kth_largest_i32_filtered = _kth_largest_of(np.int32)
 
 
@@ -144,16 +144,16 @@ def binarize_products(g, offset, nets, center, n_active, out):
 
 @njit(**_OPTS)
 def int8_logits(o, wq, scale, out):
-    """logits[t, n] = scale[t] * sum_{j: O[t,j]=1} Wq[t, j, n]  (the int8 layer W O, exact in int32)."""
+    """logits[t, n] = scale[t] * sum_{j: O[t,j]=1} Wq[t, j, n]  (the int8 layer W O, exact in int16)."""
     n_nets, hidden, n_places = wq.shape
-    acc = np.empty(n_places, dtype=np.int16)  # |sum| <= hidden * 127 = 24384 < 2**15 for hidden <= 258
+    acc = np.empty(n_places, dtype=np.int16)
+    act = np.empty(hidden, dtype=np.int64)
     for t in range(n_nets):
-        acc[:] = 0
+        c = 0
         for j in range(hidden):
-            if o[t, j]:
-                row = wq[t, j]
-                for n in range(n_places):
-                    acc[n] += row[n]
+            act[c] = j
+            c += 1 if o[t, j] else 0
+        _add_rows(wq[t], act, c, acc)
         s = scale[t]
         for n in range(n_places):
             out[t, n] = np.float32(acc[n]) * s
@@ -263,24 +263,74 @@ def exp_below(logits, m, out):
 
 @njit(**_OPTS)
 def _lane_sum(e):
-    """sum(e) in float32 over 16 fixed lanes, then in order: the same result for any caller."""
+    """sum(e) in float32 over 16 fixed lanes (lane l adds e[l], e[l + 16], ... in order), then the lanes
+    in order, then the tail: the same result for any caller. The lanes are locals, so they stay in
+    registers."""
     n = e.shape[0]
-    acc = np.zeros(_LANES, dtype=np.float32)
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+    s8 = s9 = s10 = s11 = s12 = s13 = s14 = s15 = np.float32(0.0)
     body = n - n % _LANES
-    for i0 in range(0, body, _LANES):
-        for j in range(_LANES):
-            acc[j] += e[i0 + j]
+    for i in range(0, body, _LANES):
+        s0 += e[i]
+        s1 += e[i + 1]
+        s2 += e[i + 2]
+        s3 += e[i + 3]
+        s4 += e[i + 4]
+        s5 += e[i + 5]
+        s6 += e[i + 6]
+        s7 += e[i + 7]
+        s8 += e[i + 8]
+        s9 += e[i + 9]
+        s10 += e[i + 10]
+        s11 += e[i + 11]
+        s12 += e[i + 12]
+        s13 += e[i + 13]
+        s14 += e[i + 14]
+        s15 += e[i + 15]
     s = np.float32(0.0)
-    for j in range(_LANES):
-        s += acc[j]
+    for v in (s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12, s13, s14, s15):
+        s += v
     for i in range(body, n):
         s += e[i]
     return s
 
 
+#: top-K candidates: places are split into this many groups (place i in group i % _GROUPS)
+_GROUPS = 128
+
+
 @njit(**_OPTS)
-def _vote_row(a, scale, k, logits, e, scratch, out):
-    """Add a net's top-K softmax values to ``out``: a (N,) int16 integer logits, scale their factor."""
+def _top_candidates(a, k, gmax, cand):
+    """Write to ``cand`` the indices of a superset of a's top ``k`` (ties kept) and return its size.
+
+    The k-th largest of the group maxima (group of i: i % _GROUPS) is a lower bound g of the k-th
+    largest value, since k groups each hold a value >= g; so every top-k value is >= g and sits in a
+    group whose maximum is >= g. Needs len(a) >= _GROUPS >= k. The group maxima are an element-wise
+    max over rows of _GROUPS values (vectorised); only the groups that reach g are read again."""
+    n = a.shape[0]
+    rows = n // _GROUPS
+    for g in range(_GROUPS):
+        gmax[g] = a[g]
+    for r in range(1, rows):
+        row = a[r * _GROUPS:(r + 1) * _GROUPS]
+        for g in range(_GROUPS):
+            gmax[g] = max(gmax[g], row[g])
+    for g in range(n - rows * _GROUPS):  # the last partial row
+        gmax[g] = max(gmax[g], a[rows * _GROUPS + g])
+    bound = _kth_largest_i16(gmax, k)
+    c = 0
+    for g in range(_GROUPS):
+        if gmax[g] >= bound:
+            for i in range(g, n, _GROUPS):  # branch-free compaction of the group's values >= bound
+                cand[c] = i
+                c += 1 if a[i] >= bound else 0
+    return c
+
+
+@njit(**_OPTS)
+def _vote_row(a, scale, k, logits, e, gmax, cand, vals, out):
+    """Add a net's top-K softmax values to ``out``: a (N,) int16 integer logits, scale their factor.
+    gmax (_GROUPS,) int16, cand (N,) int32 and vals (N,) int16 are scratch."""
     n = a.shape[0]
     top = a[0]
     for i in range(n):
@@ -288,36 +338,98 @@ def _vote_row(a, scale, k, logits, e, scratch, out):
         logits[i] = np.float32(a[i]) * scale
     exp_below(logits, np.float32(top) * scale, e)
     z = _lane_sum(e)
-    thr = _kth_largest_i16_filtered(a, k, scratch)
-    for i in range(n):  # branch-free, so it vectorises: adding 0.0 leaves out[i] as it is
-        out[i] += np.float64(e[i] / z) if a[i] >= thr else 0.0
+    if 4 * k > _GROUPS or n < 2 * _GROUPS:  # small maps or large K: one pass over every place
+        thr = _kth_largest_i16(a, k)
+        for i in range(n):  # branch-free, so it vectorises: adding 0.0 leaves out[i] as it is
+            out[i] += np.float64(e[i] / z) if a[i] >= thr else 0.0
+        return
+    c = _top_candidates(a, k, gmax, cand)
+    for j in range(c):
+        vals[j] = a[cand[j]]
+    thr = _kth_largest_i16(vals[:c], k)
+    for j in range(c):  # the same sums as the full pass: the other places would add 0.0
+        i = cand[j]
+        if a[i] >= thr:
+            out[i] += np.float64(e[i] / z)
 
 
 @njit(**_OPTS)
-def region_votes(x, region, idx, center, n_active, wq, scale, k, out):
+def _add_rows(w, act, c, acc):
+    """acc[:] = sum of the int8 rows w[act[i]], i < c, in int16 (exact: |acc| <= c * 127 < 2**15 for
+    c <= 258), eight rows per pass over acc."""
+    n = w.shape[1]
+    acc[:] = 0
+    body = c - c % 8
+    for i in range(0, body, 8):
+        r0, r1, r2, r3 = w[act[i]], w[act[i + 1]], w[act[i + 2]], w[act[i + 3]]
+        r4, r5, r6, r7 = w[act[i + 4]], w[act[i + 5]], w[act[i + 6]], w[act[i + 7]]
+        for m in range(n):
+            acc[m] += (((np.int16(r0[m]) + np.int16(r1[m])) + (np.int16(r2[m]) + np.int16(r3[m])))
+                       + ((np.int16(r4[m]) + np.int16(r5[m])) + (np.int16(r6[m]) + np.int16(r7[m]))))
+    for i in range(body, c):
+        r0 = w[act[i]]
+        for m in range(n):
+            acc[m] += r0[m]
+
+
+@njit(**_OPTS)
+def _project_sums(xr, idx, sums):
+    """One net's x H as exact integers: sums[j] = sum_k xr[idx[j, k]]."""
+    hidden, fan_in = idx.shape
+    for j in range(hidden):
+        s = 0
+        for k in range(fan_in):
+            s += np.int32(xr[idx[j, k]])
+        sums[j] = s
+
+
+@njit(**_OPTS)
+def _active_units(sums, center, centered, n_active, f, keys, act):
+    """List in ``act`` the units j with F[j] = float32(sums[j]) - center[j] >= its n_active-th largest
+    value (ties kept) and return how many. Uncentred (center 0) F is the integer sum itself, so the
+    threshold is found on the integers (fewer bisection steps, the same units)."""
+    hidden = sums.shape[0]
+    if centered:
+        for j in range(hidden):
+            f[j] = np.float32(sums[j]) - center[j]
+        _float_keys(f, keys)
+    else:
+        for j in range(hidden):
+            keys[j] = sums[j]
+    thr = _kth_largest_i32(keys, n_active)
+    c = 0
+    for j in range(hidden):
+        act[c] = j
+        c += 1 if keys[j] >= thr else 0
+    return c
+
+
+@njit(**_OPTS)
+def vote_scratch(n_places):
+    """The per-thread scratch of :func:`_vote_row`: logits, e, gmax, cand, vals."""
+    return (np.empty(n_places, np.float32), np.empty(n_places, np.float32), np.empty(_GROUPS, np.int16),
+            np.empty(n_places, np.int32), np.empty(n_places, np.int16))
+
+
+@njit(**_OPTS)
+def region_votes(x, region, idx, center, centered, n_active, wq, scale, k, out):
     """One query, every stage fused per net (Fig. 3.1 and Eq. 4.3-4.4): F = xH - center, O = top
     n_active of F, a = Wq O (int16, exact), then the net's top-K softmax vote into ``out`` (N,) float64."""
     n_nets, hidden = idx.shape[0], idx.shape[1]
     n_places = wq.shape[2]
     k = min(k, n_places)
+    sums = np.empty(hidden, dtype=np.int32)
     f = np.empty(hidden, dtype=np.float32)
     keys = np.empty(hidden, dtype=np.int32)
-    acc = np.empty(n_places, dtype=np.int16)  # |sum| <= hidden * 127 < 2**15 (hidden <= 258)
-    logits = np.empty(n_places, dtype=np.float32)
-    e = np.empty(n_places, dtype=np.float32)
-    scratch = np.empty(n_places, dtype=np.int16)
+    act = np.empty(hidden, dtype=np.int64)
+    acc = np.empty(n_places, dtype=np.int16)
+    logits, e, gmax, cand, vals = vote_scratch(n_places)
     out[:] = 0.0
     for t in range(n_nets):
-        _project_net(x[region[t]], idx[t], center[t], f)
-        _float_keys(f, keys)
-        thr = _kth_largest_i32(keys, n_active)
-        acc[:] = 0
-        for j in range(hidden):
-            if keys[j] >= thr:
-                row = wq[t, j]
-                for n in range(n_places):
-                    acc[n] += row[n]
-        _vote_row(acc, scale[t], k, logits, e, scratch, out)
+        _project_sums(x[region[t]], idx[t], sums)
+        c = _active_units(sums, center[t], centered, n_active, f, keys, act)
+        _add_rows(wq[t], act, c, acc)
+        _vote_row(acc, scale[t], k, logits, e, gmax, cand, vals, out)
     return out
 
 
@@ -326,13 +438,11 @@ def int_topk_vote_batch(a, scale, k, out):
     """:func:`region_votes`'s vote for a batch: a (Q, T, N) int16 = Wq O per query and net."""
     n_queries, n_nets, n_places = a.shape
     k = min(k, n_places)
-    logits = np.empty(n_places, dtype=np.float32)
-    e = np.empty(n_places, dtype=np.float32)
-    scratch = np.empty(n_places, dtype=np.int16)
+    logits, e, gmax, cand, vals = vote_scratch(n_places)
     for q in range(n_queries):
         out[q, :] = 0.0
         for t in range(n_nets):
-            _vote_row(a[q, t], scale[t], k, logits, e, scratch, out[q])
+            _vote_row(a[q, t], scale[t], k, logits, e, gmax, cand, vals, out[q])
     return out
 
 

@@ -43,13 +43,15 @@ import contextlib
 import hashlib
 import math
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
 import torch
 
-from . import _kernels
+from . import _batch_kernels, _kernels, cpu
 
 INPUT_DIM = 2048  # 64 x 32
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -131,6 +133,47 @@ class TrainSchedule:
 DEFAULT_SCHEDULE = TrainSchedule(epochs=60, lr=1e-2, batch_size=None)
 
 
+class _NetStep:
+    """One net's gradient for a batch of rows, into ``w.grad[t]``; returns the summed loss. Buffers
+    (logits, exp) are per thread; the rows are chunked so the logits stay within ``rows_per_chunk * N``."""
+
+    def __init__(self, codes: torch.Tensor, w: torch.Tensor, rows_per_chunk: int, bf16: bool) -> None:
+        self.codes, self.w, self.rows_per_chunk, self.bf16 = codes, w, rows_per_chunk, bf16
+        self.local = threading.local()
+
+    def _buffers(self, rows: int) -> tuple[torch.Tensor, np.ndarray]:
+        n = self.w.shape[2]
+        buf = getattr(self.local, "buf", None)
+        if buf is None or buf[0].shape[0] < rows:
+            buf = (torch.empty((rows, n), dtype=torch.float32), np.empty(n, np.float32))
+            self.local.buf = buf
+        return buf[0][:rows], buf[1]
+
+    def __call__(self, t: int, rows: torch.Tensor) -> float:
+        n = self.w.shape[2]
+        full = len(rows) == n
+        grad = self.w.grad[t]  # type: ignore[index]
+        grad.zero_()
+        wt = self.w.detach()[t]
+        if self.bf16:
+            wt = wt.to(torch.bfloat16)
+        loss = 0.0
+        for c0 in range(0, len(rows), self.rows_per_chunk):
+            sub = rows[c0:c0 + self.rows_per_chunk]
+            c = self.codes[t, c0:c0 + len(sub)] if full else self.codes[t].index_select(0, sub)
+            logits, e = self._buffers(len(sub))
+            if self.bf16:  # bf16 operands, float32 accumulation (codes are exact in bf16)
+                logits.copy_(torch.mm(c.to(torch.bfloat16), wt))
+            else:
+                torch.mm(c, wt, out=logits)
+            loss += _batch_kernels.softmax_grad(logits.numpy(), sub.numpy(), 1.0 / len(rows), e)
+            if self.bf16:
+                grad += torch.mm(c.T.to(torch.bfloat16), logits.to(torch.bfloat16)).to(torch.float32)
+            else:
+                grad.addmm_(c.T, logits)  # C^T dL/dlogits
+        return loss
+
+
 class DrosoEnsemble:
     """T DrosoNets over P input slots; ``fit`` learns W, ``logits``/``logits_batch`` score queries."""
 
@@ -195,15 +238,22 @@ class DrosoEnsemble:
             ).reshape(self.n_nets, self.hidden, self.fan_in).sum(axis=2, dtype=np.float64).astype(np.float32)
         )
 
-    def _slot_products(self, x: np.ndarray, wanted: np.ndarray):
-        """For each input slot holding a wanted net: (slot's nets, (Q, len * h) int32 ``(x - 128) H``),
-        by int8 GEMMs. x - 128 fits int8; each column of H has exactly fan_in ones, so the product is
-        ``x H - 128 * fan_in``."""
-        # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
-        xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
+    def _slot_products(self, x: np.ndarray, wanted: np.ndarray, dense_path: str):
+        """For each input slot holding a wanted net: (slot's nets, (Q, len * h) int32 F + offset, offset),
+        by dense GEMMs over the slot's H. ``int_mm``: int8 GEMMs of x - 128 (fits int8; each column of
+        H has exactly fan_in ones, so the product is ``x H - 128 * fan_in``); ``fp32``: float GEMMs of x,
+        exact (every sum is an integer <= fan_in * 255 < 2**24)."""
+        if dense_path == "int_mm":
+            # (P, Q, 2048) int8: uint8 v -> v - 128 bitwise, one contiguous (Q, 2048) matrix per slot
+            xs = torch.from_numpy(np.ascontiguousarray((x.view(np.int8) ^ np.int8(-128)).transpose(1, 0, 2)))
+        else:
+            xs = torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2))).to(torch.float32)
         for slot, (slot_nets, dense) in self._dense_slots().items():
             if wanted[slot_nets].any():
-                yield slot_nets, torch._int_mm(xs[slot], dense)
+                if dense_path == "int_mm":
+                    yield slot_nets, torch._int_mm(xs[slot], dense), 128 * self.fan_in
+                else:
+                    yield slot_nets, torch.mm(xs[slot], dense.to(torch.float32)).to(torch.int32), 0
 
     def _dense_slots(self) -> dict[int, tuple[np.ndarray, torch.Tensor]]:
         """Per input slot: its nets and their H side by side as a dense int8 (2048, n*h) matrix."""
@@ -219,17 +269,30 @@ class DrosoEnsemble:
             self._dense_h = slots
         return self._dense_h
 
+    def _centered(self) -> bool:
+        """Whether F subtracts a centre (else F is the integer sum and codes are found on integers)."""
+        return self.centering
+
     def codes_batch(self, x: np.ndarray, nets: np.ndarray | None = None) -> torch.Tensor:
-        """(Q, T', h) int8 binary codes O (top n_active of F, ties kept) of ``nets`` (default: all):
-        each slot's GEMM result goes straight into the compiled binarisation of the single-query path
-        (the same float32 F and the same threshold, so the codes are identical)."""
+        """(Q, T', h) int8 binary codes O (top n_active of F, ties kept) of ``nets`` (default: all),
+        identical to the single-query kernels' codes on every projection path (:mod:`service.vpr.cpu`):
+        ``gather`` sums each unit's fan_in pixels for 16 queries at once; ``int_mm`` and ``fp32`` run a
+        dense GEMM per slot and binarise its integer sums."""
         x = self._check_inputs(x, batched=True)
+        nets = np.arange(self.n_nets) if nets is None else np.asarray(nets, np.int64)
+        out = np.zeros((x.shape[0], len(nets), self.hidden), dtype=np.int8)
+        dense_path = cpu.path("projection")
+        if dense_path == "gather":
+            _batch_kernels.codes(_batch_kernels.lane_blocks(x), x.shape[0], self.region_of_net, self.idx,
+                                 self.center, self._centered(), self.n_active, nets, out)
+            return torch.from_numpy(out)
         wanted = np.zeros(self.n_nets, dtype=bool)
-        wanted[slice(None) if nets is None else nets] = True
-        out = np.zeros((x.shape[0], self.n_nets, self.hidden), dtype=np.int8)
-        for slot_nets, f in self._slot_products(x, wanted):
-            _kernels.binarize_products(f.numpy(), 128 * self.fan_in, slot_nets, self.center, self.n_active, out)
-        return torch.from_numpy(out if nets is None else np.ascontiguousarray(out[:, np.asarray(nets, np.int64)]))
+        wanted[nets] = True
+        full = np.zeros((x.shape[0], self.n_nets, self.hidden), dtype=np.int8)
+        for slot_nets, f, offset in self._slot_products(x, wanted, dense_path):
+            _kernels.binarize_products(f.numpy(), offset, slot_nets, self.center, self.n_active, full)
+        out[:] = full[:, nets]
+        return torch.from_numpy(out)
 
     # -- training --------------------------------------------------------------------------------
     def fit(
@@ -260,9 +323,9 @@ class DrosoEnsemble:
         rows that training all of them gives, which lets a cluster train one map's nets in
         independent tasks (:mod:`service.jobs.ray_executor`) and :meth:`set_weights` merge them.
 
-        ``threads``: torch's intra-op threads for the training GEMMs (default: every core). The float
-        sums of a GEMM depend on how it is split across threads (1 and 2 threads give weights that
-        differ by up to 0.017 at N=1000 and 60 epochs), so the same model needs the same count.
+        ``threads``: how many nets train at once (default: every core). Each net's GEMMs run on one
+        thread, so the weights do not depend on the count. They do depend on the ``train`` path
+        (fp32 or bf16, :mod:`service.vpr.cpu`), which the CPU chooses; both reach the same accuracy.
         """
         schedule = schedule or DEFAULT_SCHEDULE
         x = self._check_inputs(x, batched=True)
@@ -276,8 +339,8 @@ class DrosoEnsemble:
             self._set_center()
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
-        with _torch_threads(threads or os.cpu_count() or 1):  # training GEMMs are large: every core
-            return self._train(x, schedule, nets, progress, chunk)
+        with _torch_threads(1):  # one GEMM per net and thread: the threads are over nets
+            return self._train(x, schedule, nets, progress, chunk, threads or os.cpu_count() or 1)
 
     def initial_weights(self, net: int, n_places: int) -> torch.Tensor:
         """Net ``net``'s initial W, (h, N) float32: ``torch.nn.Linear``'s default uniform initialisation,
@@ -288,7 +351,11 @@ class DrosoEnsemble:
         return (torch.rand((self.hidden, n_places), generator=gen) * 2 - 1) * bound
 
     def _train(self, x: np.ndarray, schedule: TrainSchedule, nets: np.ndarray, progress: Progress | None,
-               chunk: int) -> np.ndarray:
+               chunk: int, threads: int) -> np.ndarray:
+        """Adam on the summed per-net mean cross-entropy. Each step runs net by net, nets spread over
+        ``threads`` threads: logits = C W (one GEMM, on the ``train`` path of :mod:`service.vpr.cpu`),
+        softmax and gradient in place (:func:`service.vpr._batch_kernels.softmax_grad`), then
+        dL/dW = C^T G (a second GEMM), in chunks of rows whose logits (~1 MB) stay in cache."""
         n = x.shape[0]
         codes = torch.cat([self.codes_batch(x[i:i + chunk], nets=nets) for i in range(0, n, chunk)])
         codes = codes.permute(1, 0, 2).to(torch.float32).contiguous()  # (T', N, h), binary
@@ -298,30 +365,25 @@ class DrosoEnsemble:
         opt = torch.optim.Adam([w], lr=schedule.lr, fused=True)
         batch = schedule.batch_size or n
         order_gen = torch.Generator().manual_seed(self.seed)  # the mini-batch order, shared by all nets
-        # rows per GEMM chunk: bound the (T', rows, N) float32 logits to ~1 GB however large the map
-        rows_per_chunk = max(1, min(batch, (1 << 28) // (n_nets * n)))
+        rows_per_chunk = max(1, min(batch, (1 << 18) // n))  # ~1 MB of logits: they stay in cache
+        step = _NetStep(codes, w, rows_per_chunk, bf16=cpu.path("train") == "bf16")
         self.loss_history = []  # per epoch: the mean over these nets of each net's mean cross-entropy
-        for epoch in range(schedule.epochs):
-            order = torch.randperm(n, generator=order_gen) if batch < n else torch.arange(n)
-            epoch_loss = 0.0
-            for start in range(0, n, batch):
-                rows = order[start:start + batch]
-                w.grad.zero_()
-                for c0 in range(0, len(rows), rows_per_chunk):
-                    sub = rows[c0:c0 + rows_per_chunk]
-                    c_sub = codes[:, sub]  # (T', b, h)
-                    logits = torch.bmm(c_sub, w.detach())  # (T', b, N)
-                    grad = torch.softmax(logits, dim=2, dtype=torch.float32)
-                    # d(mean cross-entropy)/d logits = (softmax - onehot) / batch
-                    own = (slice(None), torch.arange(len(sub)), sub)  # each row's own place
-                    epoch_loss += float(-torch.log(grad[own].clamp_min(1e-30)).sum()) / n_nets / n
-                    grad[own] -= 1.0
-                    grad.mul_(1.0 / len(rows))
-                    w.grad += torch.bmm(c_sub.transpose(1, 2), grad)  # C^T dL/dlogits
-                opt.step()
-            self.loss_history.append(epoch_loss)
-            if progress is not None:
-                progress((epoch + 1) / schedule.epochs, f"epoch {epoch + 1}/{schedule.epochs} loss {epoch_loss:.4f}")
+        workers = max(1, min(threads, n_nets))
+        groups = [list(range(i, n_nets, workers)) for i in range(workers)]
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for epoch in range(schedule.epochs):
+                order = torch.randperm(n, generator=order_gen) if batch < n else torch.arange(n)
+                epoch_loss = 0.0
+                for start in range(0, n, batch):
+                    rows = order[start:start + batch]
+                    losses = list(pool.map(lambda g: sum(step(t, rows) for t in g), groups))
+                    epoch_loss += sum(losses) / n_nets / n
+                    with _torch_threads(threads):
+                        opt.step()
+                self.loss_history.append(epoch_loss)
+                if progress is not None:
+                    progress((epoch + 1) / schedule.epochs,
+                             f"epoch {epoch + 1}/{schedule.epochs} loss {epoch_loss:.4f}")
         return w.detach().numpy()
 
     def set_weights(self, w: np.ndarray) -> None:
@@ -356,19 +418,37 @@ class DrosoEnsemble:
             return _kernels.int8_logits(o, self.wq, self.scale, out)
         return _kernels.float_logits(o, self.w, out)
 
+    def _int_logits_of_codes(self, o: np.ndarray, logits_path: str) -> np.ndarray:
+        """(Q, T, N) int16 ``Wq O`` of known codes o (Q, T, h) int8, on a ``logits`` path: ``gather`` sums
+        the active int8 rows; ``int_mm`` (int8 GEMMs, int32 accumulation) and ``fp32`` (exact: |Wq O| <=
+        h * 127 < 2**24) multiply every row. |value| <= h * 127 < 2**15: exact in int16."""
+        q = o.shape[0]
+        out = np.empty((q, self.n_nets, self.n_places), dtype=np.int16)
+        if logits_path == "gather":
+            return _batch_kernels.int_logits_of_codes(o, self.wq, out)
+        o_t = torch.from_numpy(np.ascontiguousarray(o.transpose(1, 0, 2)))  # (T, Q, h): one matrix per net
+        wq = torch.from_numpy(self.wq)
+        res = torch.from_numpy(out)
+        for t in range(self.n_nets):
+            if logits_path == "int_mm":
+                res[:, t] = torch._int_mm(o_t[t], wq[t])
+            else:
+                res[:, t] = torch.mm(o_t[t].to(torch.float32), wq[t].to(torch.float32)).to(torch.int16)
+        return out
+
     def int_logits_batch(self, x: np.ndarray) -> torch.Tensor:
-        """(Q, T, N) int16 ``Wq O`` of a batch, exact (int8 GEMMs with int32 accumulation); the logits
-        are these times ``scale``. Only for quantised ensembles."""
+        """(Q, T, N) int16 ``Wq O`` of a batch, exact, on the CPU's paths (:mod:`service.vpr.cpu`); the
+        logits are these times ``scale``. Only for quantised ensembles."""
         if not self.quantize:
             raise RuntimeError("integer logits need an int8 (quantised) ensemble")
-        o = self.codes_batch(x)  # (Q, T, h) int8
-        q = o.shape[0]
-        out = torch.empty((q, self.n_nets, self.n_places), dtype=torch.int16)
-        wq = torch.from_numpy(self.wq)
-        o_t = o.permute(1, 0, 2).contiguous()  # (T, Q, h): one contiguous code matrix per net
-        for t in range(self.n_nets):
-            out[:, t] = torch._int_mm(o_t[t], wq[t])  # |value| <= h * 127 < 2**15: exact in int16
-        return out
+        x = self._check_inputs(x, batched=True)
+        paths = cpu.paths()
+        if paths["projection"] == "gather" and paths["logits"] == "gather":
+            out = np.empty((x.shape[0], self.n_nets, self.n_places), dtype=np.int16)
+            _batch_kernels.int_logits(_batch_kernels.lane_blocks(x), x.shape[0], self.region_of_net, self.idx,
+                                      self.center, self._centered(), self.n_active, self.wq, out)
+            return torch.from_numpy(out)
+        return torch.from_numpy(self._int_logits_of_codes(self.codes_batch(x).numpy(), paths["logits"]))
 
     def logits_batch(self, x: np.ndarray) -> np.ndarray:
         """(Q, T, N) float32 logits of a batch (Q, P, 2048) uint8; equal to :meth:`logits` per query."""
@@ -391,8 +471,8 @@ class DrosoEnsemble:
             raise RuntimeError("the fused vote needs an int8 (quantised) ensemble")
         x = self._check_inputs(x, batched=False)
         out = np.empty(self.n_places, np.float64)
-        return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self.n_active, self.wq,
-                                     self._vote_scale(temperature), int(k), out)
+        return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self._centered(), self.n_active,
+                                     self.wq, self._vote_scale(temperature), int(k), out)
 
     def _vote_scale(self, temperature: float) -> np.ndarray:
         """The int8 logits' per-net factors divided by the vote temperature (float32, as the kernels read)."""
@@ -403,10 +483,21 @@ class DrosoEnsemble:
         return (self.scale / np.float32(temperature)).astype(np.float32)
 
     def topk_votes_batch(self, x: np.ndarray, k: int, temperature: float = 1.0) -> np.ndarray:
-        """(Q, N) float64: :meth:`topk_votes` of each input of a batch, bit-identical per query."""
-        a = self.int_logits_batch(x).numpy()
-        out = np.empty((a.shape[0], self.n_places), np.float64)
-        return _kernels.int_topk_vote_batch(a, self._vote_scale(temperature), int(k), out)
+        """(Q, N) float64: :meth:`topk_votes` of each input of a batch, bit-identical per query, on the
+        CPU's paths (:mod:`service.vpr.cpu`; with ``gather`` for both, every stage fused per net)."""
+        if not self.quantize:
+            raise RuntimeError("the fused vote needs an int8 (quantised) ensemble")
+        x = self._check_inputs(x, batched=True)
+        scale = self._vote_scale(temperature)
+        out = np.empty((x.shape[0], self.n_places), np.float64)
+        paths = cpu.paths()
+        if paths["projection"] == "gather" and paths["logits"] == "gather":
+            return _batch_kernels.votes(_batch_kernels.lane_blocks(x), x.shape[0], self.region_of_net, self.idx,
+                                        self.center, self._centered(), self.n_active, self.wq, scale, int(k), out)
+        o = self.codes_batch(x).numpy()
+        if paths["logits"] == "gather":
+            return _batch_kernels.votes_from_codes(o, self.wq, scale, int(k), out)
+        return _kernels.int_topk_vote_batch(self._int_logits_of_codes(o, paths["logits"]), scale, int(k), out)
 
     # -- persistence -----------------------------------------------------------------------------
     def config(self) -> dict:

@@ -223,14 +223,17 @@ def test_kth_largest_counts_ties_and_handles_negatives():
         a = rng.integers(-30000, 30000, 500).astype(np.int32)
         k = int(rng.integers(1, 501))
         assert _kernels._kth_largest_i32(a, k) == np.sort(a)[-k]
-    scratch = np.empty(2000, np.int16)
-    for trial in range(200):  # the sampled shortcut of the vote: same answer, ties and all
-        n = int(rng.integers(1, 2000))
+    gmax, cand = np.empty(_kernels._GROUPS, np.int16), np.empty(4000, np.int32)
+    for trial in range(200):  # the vote's candidates: a superset of the top k, ties and all
+        n = int(rng.integers(2 * _kernels._GROUPS, 4000))
         a = rng.integers(-50, 50 if trial % 2 else 30000, n).astype(np.int16)
         if trial % 5 == 0:
             a[:] = 7  # all equal
-        k = int(rng.integers(1, min(n, 60) + 1))
-        assert _kernels._kth_largest_i16_filtered(a, k, scratch[:n]) == np.sort(a)[-k], (n, k)
+        k = int(rng.integers(1, _kernels._GROUPS // 4 + 1))
+        c = _kernels._top_candidates(a, k, gmax, cand)
+        thr = np.sort(a)[-k]
+        assert set(np.flatnonzero(a >= thr)) <= set(cand[:c].tolist()), (n, k)
+        assert np.all(a[cand[:c]] >= np.sort(gmax)[-k]) and len(set(cand[:c].tolist())) == c
 
 
 def test_own_exp_is_accurate():
