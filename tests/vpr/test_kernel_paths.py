@@ -1,0 +1,137 @@
+"""Kernels chosen by the CPU (service/vpr/cpu.py): the rules, the override and its errors, and every
+path of every operation forced on this machine: batch codes, integer logits and votes bit-identical to
+the single-frame kernels; training paths (threads, fp32 and bf16) as the rules promise."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from service.vpr import _kernels, cpu
+from service.vpr.drosonet import DrosoEnsemble, TrainSchedule
+
+COMBOS = list(itertools.product(cpu.PATHS["projection"], cpu.PATHS["logits"]))
+
+
+def info(*flags: str) -> cpu.CpuInfo:
+    return cpu.CpuInfo(model="test", flags=frozenset(flags), torch_capability="AVX2", cores=2)
+
+
+def test_rules_take_the_native_instructions_only():
+    assert cpu.default_paths(info("avx2", "fma")) == {"train": "fp32", "projection": "gather", "logits": "gather"}
+    assert cpu.default_paths(info("avx2", "avx512f", "avx512_vnni"))["logits"] == "int_mm"
+    assert cpu.default_paths(info("avx2", "amx_int8", "amx_bf16"))["logits"] == "int_mm"
+    assert cpu.default_paths(info("avx2", "avx512_bf16"))["train"] == "bf16"
+    assert cpu.default_paths(info("avx2", "avx512f"))["train"] == "fp32"  # AVX-512 without bf16
+
+
+def test_cpu_flags_are_read_from_cpuinfo(tmp_path):
+    text = ("processor\t: 0\nmodel name\t: Some CPU 9000\nflags\t\t: fpu sse2 avx2 fma avx512_vnni\n\n"
+            "processor\t: 1\nmodel name\t: Some CPU 9000\nflags\t\t: fpu\n")
+    (tmp_path / "cpuinfo").write_text(text)
+    model, flags = cpu._read_cpuinfo(str(tmp_path / "cpuinfo"))
+    assert model == "Some CPU 9000" and {"avx2", "fma", "avx512_vnni"} <= flags
+    assert cpu._read_cpuinfo(str(tmp_path / "missing")) == ("", set())
+    here = cpu.describe()
+    assert set(here["kernels"]) == set(cpu.PATHS) and here["cpu"]["cores"] >= 1
+    assert all(f in cpu.FLAGS for f in here["cpu"]["flags"])
+
+
+def test_override_is_checked():
+    assert cpu.parse_paths("") == {}
+    assert cpu.parse_paths(" logits=fp32 , train=bf16") == {"logits": "fp32", "train": "bf16"}
+    for bad, words in (("logits", "expected op=path"), ("speed=fast", "expected op=path"),
+                       ("logits=avx", "logits has the paths"), ("train=int_mm", "train has the paths")):
+        with pytest.raises(ValueError, match=words) as err:
+            cpu.parse_paths(bad)
+        assert "\n" not in str(err.value) and cpu.ENV in str(err.value)
+    with pytest.raises(ValueError, match="unknown kernel path"):
+        with cpu.forced(logits="avx"):
+            pass
+    chosen = cpu.path("logits")
+    with cpu.forced(logits="fp32" if chosen != "fp32" else "gather"):
+        assert cpu.path("logits") != chosen
+    assert cpu.path("logits") == chosen
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["plain", "centred"])
+def ensemble(request):
+    """An int8 ensemble over 3 slots and 600 places (enough for the vote's candidate shortcut)."""
+    rng = np.random.default_rng(11)
+    x = rng.integers(0, 256, (600, 3, 2048), dtype=np.uint8)
+    ens = DrosoEnsemble(np.array([0, 0, 1, 2, 2]), n_slots=3, hidden=64, seed=5, centering=request.param)
+    ens.fit(x, TrainSchedule(epochs=3, lr=1e-2))
+    queries = rng.integers(0, 256, (35, 3, 2048), dtype=np.uint8)  # 35: two full lane blocks and a part
+    queries[3] = queries[2]  # a repeated query
+    queries[4] = 0  # an all-black one: ties everywhere
+    return ens, queries
+
+
+def single_codes(ens, xq):
+    f = _kernels.project(xq, ens.region_of_net, ens.idx, ens.center, np.empty((ens.n_nets, ens.hidden), np.float32))
+    return _kernels.binarize(f, ens.n_active, np.empty((ens.n_nets, ens.hidden), np.uint8)).astype(np.int8)
+
+
+@pytest.mark.parametrize("projection,logits", COMBOS)
+def test_every_batch_path_equals_the_single_frame_kernels(ensemble, projection, logits):
+    ens, queries = ensemble
+    codes = np.stack([single_codes(ens, xq) for xq in queries])
+    logits_1 = np.stack([ens.logits(xq) for xq in queries])
+    for k, temperature in ((20, 0.5), (7, 1.0), (200, 0.5)):  # candidates, and the full pass (k > 32)
+        votes_1 = np.stack([ens.topk_votes(xq, k, temperature) for xq in queries])
+        with cpu.forced(projection=projection, logits=logits):
+            assert np.array_equal(ens.topk_votes_batch(queries, k, temperature), votes_1), (k, temperature)
+    with cpu.forced(projection=projection, logits=logits):
+        assert np.array_equal(ens.codes_batch(queries).numpy(), codes)
+        assert np.array_equal(ens.codes_batch(queries, nets=[4, 1]).numpy(), codes[:, [4, 1]])
+        assert np.array_equal(ens.logits_batch(queries), logits_1)
+        for n in (1, 16, 17):
+            assert np.array_equal(ens.topk_votes_batch(queries[:n], 20, 0.5),
+                                  np.stack([ens.topk_votes(xq, 20, 0.5) for xq in queries[:n]]))
+
+
+def test_single_frame_vote_equals_the_full_pass(ensemble):
+    """The candidates of the vote (group maxima) change nothing: the same sums as adding every place."""
+    ens, queries = ensemble
+    a = ens.int_logits_batch(queries).numpy()
+    scale = ens._vote_scale(0.5)
+    got = _kernels.int_topk_vote_batch(a, scale, 20, np.empty((len(a), ens.n_places)))
+    want = np.zeros_like(got)
+    for q, t in itertools.product(range(len(a)), range(ens.n_nets)):
+        row = a[q, t].astype(np.float32) * scale[t]
+        e = _kernels.exp_below(row, np.float32(a[q, t].max()) * scale[t], np.empty_like(row))
+        z = np.float32(0.0)
+        for v in [e[i::16][: len(e) // 16].astype(np.float32) for i in range(16)]:
+            lane = np.float32(0.0)
+            for value in v:
+                lane = np.float32(lane + value)
+            z = np.float32(z + lane)
+        for value in e[len(e) - len(e) % 16:]:
+            z = np.float32(z + value)
+        keep = a[q, t] >= np.sort(a[q, t])[-20]
+        want[q] += np.where(keep, (e / z).astype(np.float64), 0.0)
+    assert np.array_equal(got, want)
+
+
+def test_training_weights_do_not_depend_on_the_thread_count():
+    rng = np.random.default_rng(3)
+    x = rng.integers(0, 256, (40, 2, 2048), dtype=np.uint8)
+    ens = DrosoEnsemble([0, 0, 1, 1, 1], 2, hidden=32, seed=4)
+    for schedule in (TrainSchedule(epochs=4, lr=1e-2), TrainSchedule(epochs=2, lr=1e-2, batch_size=16)):
+        one = ens.train_weights(x, schedule, threads=1)
+        assert np.array_equal(ens.train_weights(x, schedule, threads=2), one)
+        assert np.array_equal(ens.train_weights(x, schedule, threads=3), one)
+
+
+def test_bf16_training_path_learns_the_same_references():
+    rng = np.random.default_rng(5)
+    x = rng.integers(0, 256, (60, 2, 2048), dtype=np.uint8)
+    fitted = {}
+    for path in cpu.PATHS["train"]:
+        with cpu.forced(train=path):
+            fitted[path] = DrosoEnsemble([0, 0, 1, 1], 2, hidden=64, seed=2).fit(x, TrainSchedule(epochs=20, lr=1e-2))
+    assert not np.array_equal(fitted["fp32"].wq, fitted["bf16"].wq)  # a different path, really taken
+    for ens in fitted.values():
+        assert ens.loss_history[-1] < 0.3 * ens.loss_history[0]
+        assert np.mean(ens.logits_batch(x).sum(axis=1).argmax(axis=1) == np.arange(len(x))) == 1.0
