@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import errno
 import ipaddress
+import os
 import socket
 
 from .config import Settings
+from .vpr import cpu
 
 
 class StartupError(Exception):
@@ -96,6 +98,11 @@ def preflight(settings: Settings) -> None:
     both ports free. Run before the database, the sessions and the worker processes are touched, so a
     second server on a taken port changes nothing of the first one's and fails in a moment."""
     check_exposure(settings)
+    try:
+        cpu.parse_paths(os.environ.get(cpu.ENV, ""))
+    except ValueError as exc:
+        raise StartupError(str(exc)) from None
+    cpu.paths()  # the DrosoNet kernels for this CPU, chosen and logged once
     if settings.grpc_port and settings.grpc_port == settings.http_port:
         raise StartupError(f"--grpc-port and --http-port are both {settings.grpc_port}: give them different ports")
     if settings.grpc_port:

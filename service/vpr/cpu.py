@@ -62,7 +62,7 @@ class CpuInfo:
 
 
 def _read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str, set[str]]:
-    model, flags = "", set()
+    model, flags = "", set[str]()
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
             for line in fh:

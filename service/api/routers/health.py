@@ -2,7 +2,8 @@
 
 ``/health/live`` and ``/health/ready`` answer without a key (load balancers and orchestrators
 probe them) and name no map; ready means started, the served maps loaded and warmed
-(``serve_maps``) and not draining. Per-map readiness needs a key like every other read.
+(``serve_maps``) and not draining. Per-map readiness, and ``/health/info`` (the CPU, its flags and
+the kernel path of each DrosoNet operation, :mod:`service.vpr.cpu`), need a key like every other read.
 ``/metrics`` takes any key, the least being a ``metrics`` key, which reads nothing else (Prometheus
 sends it with ``authorization: {credentials_file: ...}`` in its scrape config).
 """
@@ -18,6 +19,7 @@ from ... import errors
 from ...auth import Principal
 from ...jobs.executor import queue_depth
 from ...db.models import Scope
+from ...vpr import cpu
 from ..deps import Ctx, Reader, require_scope
 
 router = APIRouter(tags=["health"])
@@ -46,6 +48,11 @@ def maps_ready(_: Reader, ctx: Ctx) -> dict:
         maps[name] = {"ready": bool(ctx.registry.ready(name)), "version": ctx.registry.current_version(name),
                       "last_error": None if last_error is None else errors.public_text(last_error)}
     return {"maps": maps}
+
+
+@router.get("/api/v1/health/info", summary="The server's CPU and the DrosoNet kernels chosen for it")
+def info(_: Reader) -> dict:
+    return cpu.describe()
 
 
 @router.get("/metrics", include_in_schema=False)
