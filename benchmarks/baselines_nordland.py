@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 from service.vpr.images import read_image  # noqa: E402
 from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 DEFAULT_DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data")) / "nordland"
 
@@ -139,7 +140,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/baselines_nordland.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "results": results,
     }
-    args.out.write_text(json.dumps(payload, indent=2) + "\n")
+    args.out.write_text(json.dumps(with_cpu(payload), indent=2) + "\n")
     print(f"\nwrote {args.out}")
     return 0
 

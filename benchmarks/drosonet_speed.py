@@ -1,5 +1,6 @@
 """RegionDrosoNet speed: single-query latency (one thread) against a straightforward per-net PyTorch
-implementation measured in the same run, batch throughput (both cores), model size.
+implementation of the same function (the default vote temperature) measured in the same run, batch
+throughput (both cores), model size, the CPU and the kernel paths chosen for it.
 
     python benchmarks/drosonet_speed.py [--places 1000] [--repeats 300]
 
@@ -24,6 +25,7 @@ import torch
 from service.vpr import _kernels
 from service.vpr.images import mosaic
 from service.vpr.techniques import make_technique
+from cpu_record import cpu_line, cpu_record  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -60,11 +62,11 @@ def timed(fn, repeats: int) -> dict:
 class PerNetTorch:
     """The straightforward implementation: a Python loop over the 82 nets, each a dense H matmul, a
     top-50% threshold and a dynamically quantised int8 ``nn.Linear`` (the thesis's PyTorch setup),
-    then softmax, top-K and the sum."""
+    then softmax of the logits over the technique's vote temperature, top-K and the sum."""
 
     def __init__(self, tech):
         ens = tech.ensemble
-        self.layout, self.k = tech.layout, tech.top_k
+        self.layout, self.k, self.temperature = tech.layout, tech.top_k, tech.vote_temperature
         self.nets = []
         for t in range(ens.n_nets):
             h = torch.zeros(2048, ens.hidden)
@@ -86,7 +88,7 @@ class PerNetTorch:
             f = regions[region] @ h - center
             thr = torch.topk(f, self.n_active).values[-1]
             o = (f >= thr).float()
-            s = torch.softmax(qlin(o[None])[0], dim=0)
+            s = torch.softmax(qlin(o[None])[0] / self.temperature, dim=0)
             top = torch.topk(s, self.k)
             votes.index_add_(0, top.indices, top.values)
         return votes.numpy()
@@ -111,6 +113,8 @@ def main() -> int:
 
     numba.set_num_threads(1)
     x = tech.encode(q)
+    x16 = tech.encode_batch(queries[:16])
+    x64 = tech.encode_batch(queries)
     f = np.empty((ens.n_nets, ens.hidden), np.float32)
     o = np.empty((ens.n_nets, ens.hidden), np.uint8)
     lg = np.empty((ens.n_nets, args.places), np.float32)
@@ -132,6 +136,14 @@ def main() -> int:
             lambda: _kernels.int_topk_vote_batch(acc, ens.scale, tech.top_k, np.empty((1, args.places))), r),
         "match (fused nets + vote)": timed(lambda: tech.match(x), r),
     }
+    # The batch paths, one thread, per query (service/vpr/cpu.py chooses the kernels)
+    batch_parts = {
+        "match, batch of 16": timed(lambda: ens.topk_votes_batch(x16, tech.top_k, tech.vote_temperature), max(5, r // 10)),
+        "int8 logits, batch of 64": timed(lambda: ens.int_logits_batch(x64), max(5, r // 20)),
+        "codes (x H, top 50%), batch of 64": timed(lambda: ens.codes_batch(x64), max(5, r // 20)),
+    }
+    for name, size in (("match, batch of 16", 16), ("int8 logits, batch of 64", 64), ("codes (x H, top 50%), batch of 64", 64)):
+        batch_parts[name] = {k: v / size for k, v in batch_parts[name].items()}
     # frame -> voted match, a different query frame each call (as a robot's stream is)
     cycle = iter(range(10**9))
     ours_t = timed(lambda: tech.score(queries[next(cycle) % len(queries)]), r)
@@ -155,26 +167,32 @@ def main() -> int:
     tech.match_batch(enc)
     match_qps = args.batch / (time.perf_counter() - t0)
 
+    cpu = cpu_record()
     result = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+        "machine": {"cpu": cpu["model"] or platform.processor() or platform.machine(), "flags": cpu["flags"],
+                    "torch_capability": cpu["torch_capability"], "kernels": cpu["kernels"], "cores": os.cpu_count(),
                     "load_avg_1m": os.getloadavg()[0]},
         "places": args.places,
         "single_query_ms": {"region_drosonet": ours_t, "per_net_pytorch_baseline": base_t,
                             "speedup_wall": base_ms / ours, "speedup_cpu": base_t["cpu_ms"] / ours_t["cpu_ms"],
-                            "argmax_agreement": float(agree), "parts": parts},
+                            "argmax_agreement": float(agree), "parts": parts,
+                            "batch_one_thread_per_query": batch_parts},
         "batch_queries_per_s": {"end_to_end": throughput, "pre_processing_only": enc_qps, "match_only": match_qps},
         "model_bytes_int8": tech.nbytes(),
         "thesis": {"region_drosonet_ms": 9.0, "voting32_ms": 3.0, "drosonet_ms": 1.0, "cpu": "Intel 12900K"},
     }
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "drosonet_speed.json").write_text(json.dumps(result, indent=1))
+    print(cpu_line())
     print(f"RegionDrosoNet, N={args.places}, 640x480 grayscale frame, one thread (load avg {result['machine']['load_avg_1m']:.1f})")
     print(f"{'stage':32s} {'wall ms':>9s} {'cpu ms':>9s}   (medians)")
     for name, t in parts.items():
         print(f"{name:32s} {t['wall_ms']:9.3f} {t['cpu_ms']:9.3f}")
+    for name, t in batch_parts.items():
+        print(f"{name + ' /query':32s} {t['wall_ms']:9.3f} {t['cpu_ms']:9.3f}")
     print(f"{'score (frame -> voted match)':32s} {ours:9.3f} {ours_t['cpu_ms']:9.3f}")
     print(f"{'per-net PyTorch baseline':32s} {base_ms:9.3f} {base_t['cpu_ms']:9.3f}   speed-up x{base_ms / ours:.1f} "
-          f"(cpu x{base_t['cpu_ms'] / ours_t['cpu_ms']:.1f}), argmax agreement {agree:.2f}")
+          f"(cpu x{base_t['cpu_ms'] / ours_t['cpu_ms']:.1f}), argmax agreement {agree:.2f} (same function)")
     print(f"thesis (12900K): 9 ms per match")
     print(f"batch, both cores: {throughput:.0f} queries/s end to end "
           f"(pre-processing alone {enc_qps:.0f}/s, nets+vote alone {match_qps:.0f}/s)")

@@ -19,6 +19,7 @@ import torch
 from service.vpr.datasets import load_traversal
 from service.vpr.metrics import GroundTruth, evaluate_similarity
 from service.vpr.techniques import make_technique
+from cpu_record import with_cpu  # noqa: E402
 
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -49,7 +50,7 @@ def main() -> int:
     out["load_avg_1m_after"] = os.getloadavg()[0]
     results = Path(__file__).resolve().parent / "results"
     results.mkdir(exist_ok=True)
-    (results / "drosonet_training.json").write_text(json.dumps(out, indent=1))
+    (results / "drosonet_training.json").write_text(json.dumps(with_cpu(out), indent=1))
     return 0
 
 

@@ -30,6 +30,7 @@ from service.store import MapRegistry, ModelsStore
 from service.vpr.datasets import list_images, load_traversal
 from service.vpr.metrics import GroundTruth, evaluate_similarity
 from service.vpr.techniques import droso, droso_tags, hog, sad  # noqa: F401  (loaded up front)
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -88,7 +89,7 @@ def main() -> int:
            "techniques": out, "extend_seconds": extend_s, "full_build_seconds": full_s,
            "extend_over_full": extend_s / full_s, "load_avg_1m": os.getloadavg()[0]}
     args.out.parent.mkdir(exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1))
+    args.out.write_text(json.dumps(with_cpu(doc), indent=1))
     print(json.dumps({k: v for k, v in doc.items() if k != "techniques"}))
     return 0
 

@@ -39,6 +39,7 @@ from service.vpr.evaluation import fit_and_score
 from service.vpr.images import ImageInput, declared_size, decode_image, reduction, to_gray
 from service.vpr.metrics import GroundTruth, evaluate_similarity
 from service.vpr.techniques import make_technique
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -205,7 +206,7 @@ def main() -> int:
         result["nordland"] = nordland(techniques + (["cohog"] if args.cohog else []))
     result["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "frame_pipeline.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / "frame_pipeline.json").write_text(json.dumps(with_cpu(result), indent=1))
 
     s = result["speed"]
     print(f"RegionDrosoNet, N={s['places']}, 640x480 q90 JPEG, one thread, medians of {s['repeats']} "

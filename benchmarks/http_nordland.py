@@ -29,6 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from service.http_client import ApiClient  # noqa: E402
 from service.vpr.datasets import list_images  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 METHODS = ["region_drosonet", "hog", "music(region_drosonet,hog,sad)"]
 METRICS = ["recall_at_1", "recall_at_5", "auc_vprbench", "auc", "ep", "r_at_100p", "pmr"]
@@ -111,7 +112,7 @@ def main() -> int:
                           for c in comparison.values())
     report["work_dir"] = str(work)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(report, indent=1))
+    Path(args.out).write_text(json.dumps(with_cpu(report), indent=1))
     print(f"{'method':36s} {'R@1 http':>9s} {'R@1 cli':>9s} {'AUC http':>9s} {'AUC cli':>9s}  matches")
     for name, c in comparison.items():
         print(f"{name:36s} {c['recall_at_1']['http']:9.4f} {c['recall_at_1']['cli']:9.4f} "

@@ -59,6 +59,7 @@ from service.vpr.sequence import SIC, replay  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
 from service.vpr.techniques import droso, droso_tags, sad  # noqa: E402, F401  (loaded up front)
 from service.vpr.techniques.hog import DESCRIPTOR_SIZE  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -300,7 +301,7 @@ def main() -> int:
     if args.tags_load_only:
         doc = {"load_avg_1m_start": os.getloadavg()[0], "threads": 1,
                "tags_hnsw_save_load": {str(n): tags_load_row(build_references(summer, n), n) for n in args.sizes}}
-        args.out.write_text(json.dumps(doc, indent=1))
+        args.out.write_text(json.dumps(with_cpu(doc), indent=1))
         return 0
     for n in args.sizes:
         t0 = time.perf_counter()
@@ -334,7 +335,7 @@ def main() -> int:
         del refs
         gc.collect()
         args.out.parent.mkdir(exist_ok=True)
-        args.out.write_text(json.dumps(doc, indent=1))
+        args.out.write_text(json.dumps(with_cpu(doc), indent=1))
     return 0
 
 

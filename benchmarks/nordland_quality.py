@@ -22,6 +22,7 @@ import torch
 from service.vpr.datasets import load_traversal
 from service.vpr.evaluation import evaluate_methods, fit_and_score
 from service.vpr.metrics import GroundTruth
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -71,7 +72,7 @@ def main() -> int:
     doc = {"data": f"nordland winter vs summer, places {args.start}..{args.start + args.count - 1}, tolerance 1",
            "load_avg_1m": os.getloadavg()[0], "seed": args.seed, "thesis": THESIS, "methods": table}
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "nordland_quality.json").write_text(json.dumps(doc, indent=1))
+    (RESULTS / "nordland_quality.json").write_text(json.dumps(with_cpu(doc), indent=1))
     cols = ["recall_at_1", "recall_at_5", "auc_vprbench", "auc", "ep", "ms_per_query", "fit_seconds", "technique_runs"]
     print(f"{'method':58s} " + " ".join(f"{c[:12]:>12s}" for c in cols))
     for m, r in table.items():

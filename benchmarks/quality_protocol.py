@@ -41,6 +41,7 @@ from service.vpr.metrics import GroundTruth  # noqa: E402
 from service.vpr.sequence import SingleFrame, from_matrices, replay  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
 from service.vpr.techniques.droso import RegionDrosoNet  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 BLOCKS = {"tuning": 0, "validation": 1000}
 COUNT = 1000
@@ -141,7 +142,7 @@ def main() -> int:
         doc["timing_validation"] = timing(BLOCKS["validation"], say)
     doc["load_avg_1m_end"] = os.getloadavg()[0]
     out = REPO / "benchmarks" / "results" / "quality_protocol.json"
-    out.write_text(json.dumps(doc, indent=1))
+    out.write_text(json.dumps(with_cpu(doc), indent=1))
     blocks = list(doc["results"])
     head = f"{'method':44s} {'set':8s}" + "".join(
         f" | {b[:5]:>5s} R@1 aucVB   auc     ms  runs prec  cov" for b in blocks)

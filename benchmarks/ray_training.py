@@ -28,6 +28,7 @@ import numpy as np
 
 from service.vpr.datasets import load_traversal
 from service.vpr.techniques import make_technique
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -93,7 +94,7 @@ def main() -> int:
         "runs": [{**r, "ratio_to_local": round(r["seconds"] / local_s, 3)} for r in runs],
     }
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "ray_training.json").write_text(json.dumps(doc, indent=1))
+    (RESULTS / "ray_training.json").write_text(json.dumps(with_cpu(doc), indent=1))
     print(f"{'run':32s} {'seconds':>8s} {'ratio':>7s}  identical int8 model")
     print(f"{f'local (one process, {host_threads} threads)':32s} {local_s:8.1f} {1.0:7.2f}  -")
     for r in doc["runs"]:

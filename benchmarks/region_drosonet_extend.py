@@ -46,6 +46,7 @@ from service.vpr.drosonet import DrosoEnsemble  # noqa: E402
 from service.vpr.evaluation import images_for  # noqa: E402
 from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 COLUMNS = ((0.01, 10), (0.01, 20), (0.01, 30), (0.01, 60), (0.02, 20), (0.02, 60))
 JOINT = ((20, 10, 0.002), (20, 20, 0.002), (10, 10, 0.001), (0, 20, 0.003))
@@ -148,7 +149,7 @@ def main() -> int:
             print(f"columns {e1} + joint {e2} lr={lr2:g}: {row}", flush=True)
     res["load_avg_1m_end"] = os.getloadavg()[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1))
+    args.out.write_text(json.dumps(with_cpu(res), indent=1))
     print(f"wrote {args.out}")
     return 0
 

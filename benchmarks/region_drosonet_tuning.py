@@ -28,6 +28,7 @@ from quality_cache import block  # noqa: E402
 
 from service.vpr.evaluation import fit_and_score, score_fitted  # noqa: E402
 from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 FULL = [[1, 1], [1, 4], [4, 1], [2, 4], [4, 2], [4, 4]]
 NO14 = [[1, 1], [4, 1], [2, 4], [4, 2], [4, 4]]
@@ -79,7 +80,7 @@ def main() -> None:
             print(f"[{time.strftime('%H:%M:%S')}] {name:14s} T={t:<5g} R@1 {m['recall_at_1']:.3f} "
                   f"aucVB {m['auc_vprbench']:.3f} auc {m['auc']:.3f} fit {run.fit_seconds:6.1f}s "
                   f"{r.ms_per_query:.2f} ms (load {load:.1f})", flush=True)
-        out_path.write_text(json.dumps(doc, indent=1))
+        out_path.write_text(json.dumps(with_cpu(doc), indent=1))
     print(f"wrote {out_path}")
 
 

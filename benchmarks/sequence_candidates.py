@@ -44,6 +44,7 @@ from quality_protocol import rdn_params  # noqa: E402
 from service.vpr.evaluation import evaluate_methods  # noqa: E402
 from service.vpr.metrics import GroundTruth  # noqa: E402
 from service.vpr.sequence import sic  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 BLOCKS = {"tuning": 0, "validation": 1000}
 COUNT = 1000
@@ -130,7 +131,7 @@ def main() -> int:
             f"{t} " + " ".join(f"{m}:{v:.2f}" for m, v in d.items()) for t, d in block["true_place_in_top_m"].items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1))
+    tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0

@@ -47,6 +47,7 @@ from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.datasets import load_traversal  # noqa: E402
 from service.vpr.images import to_gray  # noqa: E402
 from service.vpr.sequence import SIC, replay  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 KEPT = (200, 1000)
 WARMUP = 40
@@ -158,7 +159,7 @@ def main() -> int:
               f"{row['state_bytes'] / 1024:9.0f} {'' if tech_ms is None else f'{tech_ms:13.3f}'}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1))
+    tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0

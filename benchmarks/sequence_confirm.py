@@ -26,6 +26,7 @@ from sequence_corridor import run  # noqa: E402
 
 from service.vpr.metrics import GroundTruth  # noqa: E402
 from service.vpr.sequence import SIC, AMuSIC, MuSIC  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECHS = ("region_drosonet", "hog", "sad")
 
@@ -50,7 +51,7 @@ def main() -> None:
         res["a_music"].append({"params": kw, **m})
         print("A-MuSIC", kw, m, flush=True)
     out = REPO / "benchmarks" / "results" / "sequence_confirm.json"
-    out.write_text(json.dumps(res, indent=1))
+    out.write_text(json.dumps(with_cpu(res), indent=1))
     print(f"wrote {out}")
 
 

@@ -35,6 +35,7 @@ from service.vpr.metrics import GroundTruth, evaluate, evaluate_similarity  # no
 from service.vpr.sequence import (MPF, SIC, AMuSIC, MuSIC, SeqSLAM, from_matrices,  # noqa: E402
                                   replay)
 from service.vpr.sequence.a_music import PRESETS as A_PRESETS  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECHNIQUES = ("HOG", "CoHOG", "CALC", "NetVLAD")
 DEFAULT_DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data")) / "corridor"
@@ -154,7 +155,7 @@ def main() -> None:
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1))
+    tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
 

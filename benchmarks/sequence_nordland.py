@@ -37,6 +37,7 @@ from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
 from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM  # noqa: E402
 from service.vpr.sequence.a_music import PRESETS as A_PRESETS  # noqa: E402
 from service.vpr.techniques import make_technique  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 DEFAULT_DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data")) / "nordland"
 
@@ -119,7 +120,7 @@ def main() -> None:
                       f"{m['recall_at_1']:.3f}, coverage {m['reliable_coverage']:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1))
+    tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
 

@@ -42,6 +42,7 @@ sys.path.insert(0, str(REPO))
 
 from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, replay  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECH = ("t1", "t2", "t3", "t4")
 KEPT = (200, 1000)
@@ -147,7 +148,7 @@ def main() -> None:
         print()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1))
+    tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
 

@@ -36,6 +36,7 @@ from sequence_corridor import line, run  # noqa: E402
 
 from service.vpr.metrics import GroundTruth  # noqa: E402
 from service.vpr.sequence import SIC, AMuSIC, MuSIC  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECHS = ("region_drosonet", "hog", "sad")
 
@@ -92,7 +93,7 @@ def main() -> None:
         best = max((r for r in near if r["params"]["f"] == f_min), key=lambda r: (r["objective"], r["music"]["auc"]))
         res["sic_music_best"] = best["params"]
         say(f"SIC/MuSIC best: {best['params']} objective {best['objective']:.4f}")
-        out.write_text(json.dumps(res, indent=1))
+        out.write_text(json.dumps(with_cpu(res), indent=1))
     music_runs = len(TECHS) * n
     if "amusic" not in skip:
         res["a_music"] = []
@@ -115,7 +116,7 @@ def main() -> None:
                                         m["recall_at_1"]))
         res["a_music_best"] = best["params"]
         say(f"A-MuSIC best: {best['params']} R@1 {best['recall_at_1']} runs {best['runs_vs_music']}")
-        out.write_text(json.dumps(res, indent=1))
+        out.write_text(json.dumps(with_cpu(res), indent=1))
     if "reliable" not in skip:
         base = res.get("sic_music_best") or {}
         res["reliable"] = []
@@ -141,7 +142,7 @@ def main() -> None:
         best = max(ok, key=lambda r: (r["mean_coverage"], r["min_precision"]))
         res["reliable_best"] = best["params"]
         say(f"reliable best (precision >= 0.99 for MuSIC and every SIC, most coverage): {best['params']}")
-        out.write_text(json.dumps(res, indent=1))
+        out.write_text(json.dumps(with_cpu(res), indent=1))
     print(f"wrote {out}")
 
 

@@ -68,6 +68,7 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from cpu_record import with_cpu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -988,7 +989,7 @@ def main(argv=None) -> int:
           f"after {result['machine_after']['loadavg']}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     tmp_json = args.json.with_suffix(".json.tmp")
-    tmp_json.write_text(json.dumps(result, indent=1))
+    tmp_json.write_text(json.dumps(with_cpu(result), indent=1))
     tmp_json.replace(args.json)
     print(f"wrote {args.json}")
     return 0

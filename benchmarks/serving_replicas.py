@@ -46,6 +46,7 @@ import httpx  # noqa: E402
 
 from service.rpc.gen.vprloc.v1 import localization_pb2 as pb  # noqa: E402
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 CORRIDOR = REPO.parent / "shared" / "data" / "corridor"
 
@@ -181,7 +182,7 @@ def main() -> None:
                     proc.wait(60)
                 if shared:
                     RedisSessionStore(args.redis, prefix=prefix).clear()
-    Path(args.out).write_text(json.dumps(results, indent=1))
+    Path(args.out).write_text(json.dumps(with_cpu(results), indent=1))
     results["note"] = "load average of the shared 2-core machine is in each row; compare setups of one run"
     print(f"wrote {args.out}")
 

@@ -36,6 +36,7 @@ sys.path.insert(0, str(REPO))
 from service.auth import Principal, Scope  # noqa: E402
 from service.serving.session_store import FileSessionStore  # noqa: E402
 from service.serving.sessions import SessionOptions, SessionRegistry  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECHS = ("t1", "t2", "t3")
 KEY = Principal(key_id=1, prefix="BENCHKEY", scope=Scope.ROBOT, name="bench")
@@ -137,7 +138,7 @@ def main() -> None:
     args = parser.parse_args()
     doc = run(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1))
+    args.out.write_text(json.dumps(with_cpu(doc), indent=1))
     print(f"wrote {args.out}")
 
 

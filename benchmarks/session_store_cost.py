@@ -42,6 +42,7 @@ from service.auth import Principal, Scope  # noqa: E402
 from service.serving.redis_store import RedisSessionStore  # noqa: E402
 from service.serving.session_store import encode  # noqa: E402
 from service.serving.sessions import SessionOptions, SessionRegistry  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 TECHS = ("t1", "t2", "t3")
 KEY = Principal(key_id=1, prefix="BENCHKEY", scope=Scope.ROBOT, name="bench")
@@ -150,7 +151,7 @@ def main() -> None:
             store.close()
     results["machine"]["load_1min_after"] = os.getloadavg()[0]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=1))
+    Path(args.out).write_text(json.dumps(with_cpu(results), indent=1))
     print(f"wrote {args.out}")
 
 

@@ -26,6 +26,7 @@ from service.vpr.evaluation import evaluate_methods, fit_and_score
 from service.vpr.metrics import GroundTruth
 from service.vpr.search import packed_width
 from service.vpr.techniques import droso, droso_tags, hog, sad  # noqa: F401  (loaded up front)
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -91,7 +92,7 @@ def main() -> int:
         "validation": table,
     }
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "tags_nordland.json").write_text(json.dumps(doc, indent=1))
+    (RESULTS / "tags_nordland.json").write_text(json.dumps(with_cpu(doc), indent=1))
     print(f"{'method':58s} " + " ".join(f"{c[:12]:>12s}" for c in COLS))
     for m, r in table.items():
         cells = [f"{r[c]:12.3f}" if isinstance(r.get(c), float) else f"{r.get(c, ''):>12}" for c in COLS]

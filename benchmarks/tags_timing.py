@@ -23,6 +23,7 @@ import torch
 
 from service.vpr.datasets import load_traversal
 from service.vpr.techniques import make_technique
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -56,7 +57,7 @@ def main() -> int:
            "median_ms": med, "ratio_to_sad": {n: m / med["sad"] for n, m in med.items()},
            "ratio_to_region_drosonet": {n: m / med["region_drosonet"] for n, m in med.items()}}
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "tags_timing.json").write_text(json.dumps(doc, indent=1))
+    (RESULTS / "tags_timing.json").write_text(json.dumps(with_cpu(doc), indent=1))
     print(json.dumps(doc, indent=1))
     return 0
 

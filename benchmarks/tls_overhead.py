@@ -41,6 +41,7 @@ from service.client import LocalizationClient  # noqa: E402
 from service.tls import load_client_tls  # noqa: E402
 from tests.security.support import MAP, Served, free_port, make_certs, make_key, make_map  # noqa: E402
 from tests.support.server import encode_all  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 MODES = ("plaintext", "tls", "mtls")
 
@@ -149,7 +150,7 @@ def main() -> int:
     doc = {"args": vars(args), "frame_bytes_median": frame_bytes, "load_before": load_before,
            "load_after": os.getloadavg(), "machine": platform.platform(), "cpus": os.cpu_count(), "results": summary}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=1))
+    Path(args.out).write_text(json.dumps(with_cpu(doc), indent=1))
     print(f"wrote {args.out}")
     return 0
 

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from cpu_record import with_cpu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -149,7 +150,7 @@ def main() -> int:
     result = {"config": vars(args), "rounds": rounds, "median": med, "cpu_ratio": ratio,
               "loadavg_after": os.getloadavg(), "cpu_count": os.cpu_count()}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=2))
+    Path(args.json).write_text(json.dumps(with_cpu(result), indent=2))
     print(f"wrote {args.json}")
     return 0
 

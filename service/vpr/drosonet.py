@@ -33,9 +33,10 @@ Decisions where the thesis is silent (ALGORITHMS.md), each measured in the issue
   (one scale per net, like PyTorch's per-tensor dynamic quantization). Inference uses the int8 values
   directly with exact int32 accumulation; logits are ``scale * (Wq O)``.
 
-Two inference paths give bit-identical logits: :meth:`DrosoEnsemble.logits` for one query (compiled
-gathers over the sparse H and the active rows of the int8 W, :mod:`service.vpr._kernels`) and
-:meth:`DrosoEnsemble.logits_batch` for many (int8 GEMMs, ``torch._int_mm``).
+One query is scored by compiled gathers over the sparse H and sums of the active rows of the int8 W
+(:mod:`service.vpr._kernels`); a batch by the kernel paths :mod:`service.vpr.cpu` chooses for the CPU
+(16 queries per gather, :mod:`service.vpr._batch_kernels`, or dense GEMMs where the CPU has fast int8
+products). Integer arithmetic throughout, so every path gives bit-identical codes, logits and votes.
 """
 from __future__ import annotations
 
