@@ -18,6 +18,9 @@ to 640x480 grayscale frames (decoded, as drosonet_speed.py has them). Measured (
   its 60-epoch time is extrapolated from the per-epoch times (progress callbacks) and the fixed cost.
 
 Writes benchmarks/results/kernel_targets.json and prints the table with the CPU and its flags.
+``--paired`` instead runs the single-frame and batch-16 kernels of both trees in one process, call by
+call in turn (the before tree's ``service/vpr`` imported under another name), checks that both give the
+same votes, and writes kernel_targets_paired.json: the comparison least moved by a changing load.
 """
 from __future__ import annotations
 
@@ -119,6 +122,58 @@ def train(epochs: int | None) -> dict:
             "extrapolated": n_epochs != DEFAULT_SCHEDULE.epochs}
 
 
+def _vpr_of(tree: Path, name: str):
+    """The ``service.vpr`` package of another tree, imported as ``name`` (it imports only itself)."""
+    import importlib
+    import importlib.util
+
+    root = tree / "service" / "vpr"
+    spec = importlib.util.spec_from_file_location(name, root / "__init__.py", submodule_search_locations=[str(root)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    techniques = importlib.import_module(f"{name}.techniques")
+    registry = techniques._REGISTRY  # technique classes are found by absolute module name: point it here
+    for key, (mod, cls) in registry.items():
+        registry[key] = (mod.replace("service.vpr", name, 1), cls)
+    return importlib.import_module(f"{name}.artifacts")
+
+
+def paired(before: Path, repeats: int) -> dict:
+    """Both trees' kernels in this one process, call by call in turn, so both see the same load: the
+    single-frame match (and whether the two give the same votes) and the batch of 16."""
+    import numba
+    import torch
+
+    from service.vpr import artifacts
+
+    techs = {"before": _vpr_of(before, "vpr_before").load_technique(MODEL), "after": artifacts.load_technique(MODEL)}
+    where = {name: sys.modules[type(t.ensemble).__module__].__file__ for name, t in techs.items()}
+    assert where["before"].startswith(str(before)) and not where["after"].startswith(str(before)), where
+    queries = frames(64)
+    enc = {name: tech.encode_batch(queries) for name, tech in techs.items()}
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
+    same = all(np.array_equal(techs["before"].match(enc["before"][i]), techs["after"].match(enc["after"][i]))
+               for i in range(64))
+    out: dict = {"modules": where, "same_votes_64_queries": bool(same), "encoded_equal": bool(np.array_equal(enc["before"], enc["after"]))}
+    calls = {"single_fused_match_ms": (lambda name, i: techs[name].match(enc[name][i % 64]), 1, 100 * repeats),
+             "batch16_match_ms_per_query": (lambda name, i: techs[name].ensemble.topk_votes_batch(
+                 enc[name][16 * (i % 4):16 * (i % 4) + 16], techs[name].top_k, techs[name].vote_temperature), 16, 4 * repeats)}
+    for key, (fn, size, n) in calls.items():
+        times: dict[str, list[float]] = {"before": [], "after": []}
+        fn("before", 0), fn("after", 0)
+        for i in range(n):
+            for name in (("before", "after") if i % 2 == 0 else ("after", "before")):
+                c0 = time.thread_time()
+                fn(name, i)
+                times[name].append((time.thread_time() - c0) * 1e3 / size)
+        ratios = np.array(times["before"]) / np.array(times["after"])
+        out[key] = {"before_cpu_ms": float(np.median(times["before"])), "after_cpu_ms": float(np.median(times["after"])),
+                    "gain_median_of_pairs": float(np.median(ratios)), "pairs": n}
+    return out
+
+
 def child(tree: Path, args: list[str]) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree)}
     cmd = ["nice", "-n", "5", sys.executable, str(Path(__file__).resolve()), *args]
@@ -155,6 +210,8 @@ def main() -> int:
     ap.add_argument("--before-epochs", type=int, default=3)
     ap.add_argument("--measure", type=int, metavar="REPEATS", help=argparse.SUPPRESS)
     ap.add_argument("--train", type=int, metavar="EPOCHS", help=argparse.SUPPRESS)  # 0: the default schedule
+    ap.add_argument("--paired", action="store_true",
+                    help="only the single-frame and batch-16 kernels of both trees, in turn in one process")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "kernel_targets.json")
     args = ap.parse_args()
     if args.measure is not None:
@@ -170,6 +227,20 @@ def main() -> int:
     from cpu_record import cpu_line, cpu_record
 
     ensure_model()
+    if args.paired:
+        load0 = os.getloadavg()[0]
+        res = paired(args.before.resolve(), args.repeats)
+        doc = {"cpu": cpu_record(), "load_avg_1m": [load0, os.getloadavg()[0]], **res,
+               "command": " ".join(["python", "benchmarks/kernel_targets.py", *sys.argv[1:]])}
+        out = args.out.with_name(args.out.stem + "_paired.json")
+        out.write_text(json.dumps(doc, indent=1))
+        print(cpu_line())
+        print(f"same votes before and after on 64 queries: {res['same_votes_64_queries']}")
+        for key in ("single_fused_match_ms", "batch16_match_ms_per_query"):
+            r = res[key]
+            print(f"{key:30s} before {r['before_cpu_ms']:8.3f}  after {r['after_cpu_ms']:8.3f}  "
+                  f"gain {r['gain_median_of_pairs']:.2f}x (median of {r['pairs']} pairs, CPU ms)")
+        return 0
     trees = {"before": args.before.resolve(), "after": REPO}
     runs: dict[str, list] = {"before": [], "after": []}
     loads = [os.getloadavg()[0]]

@@ -135,20 +135,24 @@ DEFAULT_SCHEDULE = TrainSchedule(epochs=60, lr=1e-2, batch_size=None)
 
 
 class _NetStep:
-    """One net's gradient for a batch of rows, into ``w.grad[t]``; returns the summed loss. Buffers
-    (logits, exp) are per thread; the rows are chunked so the logits stay within ``rows_per_chunk * N``."""
+    """One net's gradient for a batch of rows, into ``w.grad[t]``; returns the summed loss. The codes
+    stay int8 (binary) and each chunk of rows is converted into a per-thread float buffer, as are its
+    logits; the chunks keep the logits within ``rows_per_chunk * N`` values."""
 
     def __init__(self, codes: torch.Tensor, w: torch.Tensor, rows_per_chunk: int, bf16: bool) -> None:
         self.codes, self.w, self.rows_per_chunk, self.bf16 = codes, w, rows_per_chunk, bf16
         self.local = threading.local()
 
-    def _buffers(self, rows: int) -> tuple[torch.Tensor, np.ndarray]:
-        n = self.w.shape[2]
+    def _buffers(self, rows: int) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """This thread's (codes, logits, exp) buffers for ``rows`` rows."""
         buf = getattr(self.local, "buf", None)
         if buf is None or buf[0].shape[0] < rows:
-            buf = (torch.empty((rows, n), dtype=torch.float32), np.empty(n, np.float32))
+            h, n = self.w.shape[1], self.w.shape[2]
+            dtype = torch.bfloat16 if self.bf16 else torch.float32
+            buf = (torch.empty((rows, h), dtype=dtype), torch.empty((rows, n), dtype=torch.float32),
+                   np.empty(n, np.float32))
             self.local.buf = buf
-        return buf[0][:rows], buf[1]
+        return buf[0][:rows], buf[1][:rows], buf[2]
 
     def __call__(self, t: int, rows: torch.Tensor) -> float:
         n = self.w.shape[2]
@@ -161,15 +165,15 @@ class _NetStep:
         loss = 0.0
         for c0 in range(0, len(rows), self.rows_per_chunk):
             sub = rows[c0:c0 + self.rows_per_chunk]
-            c = self.codes[t, c0:c0 + len(sub)] if full else self.codes[t].index_select(0, sub)
-            logits, e = self._buffers(len(sub))
+            c, logits, e = self._buffers(len(sub))
+            c.copy_(self.codes[t, c0:c0 + len(sub)] if full else self.codes[t].index_select(0, sub))
             if self.bf16:  # bf16 operands, float32 accumulation (codes are exact in bf16)
-                logits.copy_(torch.mm(c.to(torch.bfloat16), wt))
+                logits.copy_(torch.mm(c, wt))
             else:
                 torch.mm(c, wt, out=logits)
             loss += _batch_kernels.softmax_grad(logits.numpy(), sub.numpy(), 1.0 / len(rows), e)
             if self.bf16:
-                grad += torch.mm(c.T.to(torch.bfloat16), logits.to(torch.bfloat16)).to(torch.float32)
+                grad += torch.mm(c.T, logits.to(torch.bfloat16)).to(torch.float32)
             else:
                 grad.addmm_(c.T, logits)  # C^T dL/dlogits
         return loss
@@ -359,7 +363,7 @@ class DrosoEnsemble:
         dL/dW = C^T G (a second GEMM), in chunks of rows whose logits (~1 MB) stay in cache."""
         n = x.shape[0]
         codes = torch.cat([self.codes_batch(x[i:i + chunk], nets=nets) for i in range(0, n, chunk)])
-        codes = codes.permute(1, 0, 2).to(torch.float32).contiguous()  # (T', N, h), binary
+        codes = codes.permute(1, 0, 2).contiguous()  # (T', N, h) int8, binary
         n_nets = len(nets)
         w = torch.stack([self.initial_weights(int(t), n) for t in nets])
         w.grad = torch.zeros_like(w)
@@ -489,6 +493,8 @@ class DrosoEnsemble:
         if not self.quantize:
             raise RuntimeError("the fused vote needs an int8 (quantised) ensemble")
         x = self._check_inputs(x, batched=True)
+        if x.shape[0] == 1:  # one query: the single-frame kernel (a batch pays for 16 lanes of gathers)
+            return self.topk_votes(x[0], k, temperature)[None]
         scale = self._vote_scale(temperature)
         out = np.empty((x.shape[0], self.n_places), np.float64)
         paths = cpu.paths()
