@@ -5,7 +5,8 @@
     with LocalizationClient("127.0.0.1:50051", api_key) as client:
         with client.session(robot_id="robot-1", map_id="office") as session:
             for image in camera:                  # numpy uint8 image, or PNG/JPEG bytes
-                match = session.localize(image)   # dict: place_index, place_name, confidence, ...
+                match = session.localize(image)   # dict: place_index, place_name, confidence, ...,
+                                                  # pose (the matched place's, None for a map without poses)
 
 ``session.localize`` sends one frame and waits for its answer (one frame in flight), which is what a
 robot's control loop wants and never makes the server drop frames. ``session.send`` /
@@ -34,6 +35,7 @@ import numpy as np
 
 from .rpc.gen.vprloc.v1 import localization_pb2 as pb
 from .rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
+from .rpc.poses import pose_dict
 
 _END = object()
 
@@ -60,7 +62,8 @@ def answer_dict(resp: pb.LocalizeResponse) -> dict:
         return {"seq": m.seq, "place_index": m.place_index, "place_name": m.place_name,
                 "confidence": m.confidence, "technique": m.technique, "active": list(m.active),
                 "reselected": m.reselected, "reliable": m.reliable, "latency_ms": m.latency_ms,
-                "failed": list(m.failed), "dropped_before": m.dropped_before}
+                "failed": list(m.failed), "dropped_before": m.dropped_before,
+                "pose": pose_dict(m.pose) if m.HasField("pose") else None}
     if which == "error":
         return {"seq": resp.error.seq, "error": resp.error.code, "message": resp.error.message,
                 "dropped_before": resp.error.dropped_before}

@@ -32,6 +32,7 @@ import grpc
 from sqlalchemy import exc as sa_exc
 
 from .jobs.manage import JobActive, JobNotFound
+from .recordings.errors import RecordingError
 from .serving.sessions import (
     LeaseLost,
     SessionBusy,
@@ -51,6 +52,7 @@ from .store.models_store import (
     VersionNotReady,
 )
 from .vpr.artifacts import ModelFileError
+from .vpr.poses import PosesError
 
 log = logging.getLogger("vprloc.errors")
 
@@ -103,6 +105,9 @@ ERRORS: dict[type[Exception], Rule] = {
     InvalidParameters: Rule(400, Code.INVALID_ARGUMENT),
     StoreError: Rule(500, Code.INTERNAL, fault=True),  # a damaged version (unreadable manifest, ...)
     ModelFileError: Rule(500, Code.INTERNAL, fault=True),  # a model file fails its checks
+    # what a client sends: a recording (truncated, unknown topic, bad image message, ...), poses
+    RecordingError: Rule(400, Code.INVALID_ARGUMENT),
+    PosesError: Rule(400, Code.INVALID_ARGUMENT),
     # robot sessions
     SessionNotFound: Rule(404, Code.NOT_FOUND),
     SessionNotYours: Rule(403, Code.PERMISSION_DENIED),  # another API key's robot

@@ -16,7 +16,7 @@ _spec.loader.exec_module(import_graph)
 #: Rank of each top-level part of the package: a module may import only parts of a lower rank (or its own).
 RANK = {
     "vpr": 0,
-    "db": 1, "store": 1, "metrics": 1, "progress": 1, "logs": 1, "plots": 1, "tls": 1,
+    "db": 1, "store": 1, "recordings": 1, "metrics": 1, "progress": 1, "logs": 1, "plots": 1, "tls": 1,
     "config": 2, "auth": 2, "startup": 3,
     "jobs": 3, "serving": 3,
     "errors": 3.5,  # the one error table: above the store and serving (their exceptions), below the front doors

@@ -58,6 +58,7 @@ from ..store.models_store import MAP_NAME_PATTERN
 from .errors import ErrorInterceptor, method_kinds
 from .gen.vprloc.v1 import localization_pb2 as pb
 from .gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
+from .poses import pose_message
 
 log = logging.getLogger("vprloc.rpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Localization"].full_name
@@ -242,9 +243,12 @@ def _session_info(session, resumed: bool = False) -> pb.SessionInfo:
 
 
 def _match(answer: dict) -> pb.Match:
-    return pb.Match(**{k: answer[k] for k in (
+    match = pb.Match(**{k: answer[k] for k in (
         "seq", "place_index", "place_name", "confidence", "technique", "active", "reselected", "reliable",
         "latency_ms", "failed", "dropped_before")})
+    if answer.get("pose") is not None:  # the matched place's pose, when the map's places have poses
+        match.pose.CopyFrom(pose_message(answer["pose"]))
+    return match
 
 
 class Mailbox:

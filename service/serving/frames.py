@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..vpr.images import ImageError, ImageInput, ImageTooLarge, check_image, decode_for
+from ..vpr.images import ImageError, ImageInput, ImageTooLarge, check_image, check_pixels, decode_for
 
 
 class FrameRejected(Exception):
@@ -87,8 +87,10 @@ def decode_frame_for(frame: FrameInput, max_bytes: int, max_pixels: int,
         width, height, data = frame.raw
         if width <= 0 or height <= 0:
             raise FrameRejected("INVALID_SHAPE", f"raw frame has shape {width}x{height}")
-        if width * height > max_pixels:
-            raise FrameRejected("TOO_LARGE", f"{width}x{height} exceeds the limit of {max_pixels} pixels")
+        try:
+            check_pixels(width, height, f"raw frame {frame.seq}", max_pixels)
+        except ImageTooLarge as exc:
+            raise FrameRejected("TOO_LARGE", str(exc)) from None
         if len(data) != width * height:
             raise FrameRejected("INVALID_SHAPE",
                                 f"raw frame {width}x{height} needs {width * height} bytes, got {len(data)}")

@@ -150,7 +150,7 @@ class Localizer:
                 "confidence": float(result.confidence) if np.isfinite(result.confidence) else float("-inf"),
                 "technique": result.technique, "active": list(result.active), "reselected": bool(result.reselected),
                 "reliable": bool(result.reliable), "latency_ms": latency_ms, "failed": list(result.failed),
-                "dropped_before": int(dropped_before),
+                "dropped_before": int(dropped_before), "pose": loaded.pose(int(result.match)),
             }
             session.last = {"seq": frame.seq, "sent_at": frame.sent_at, "answer": answer}
             session.record(answer)

@@ -42,10 +42,17 @@ class VersionInfo:
     trainer: Mapping[str, Any] | None = None  # {"pid", "host", "started_at"} of the last training
     description: str = ""  # free text given at creation
     extends: int | None = None  # the version whose places this one starts with (ModelsStore.create_version)
+    #: the places' poses in ``poses.json``: {"kind", "frame_id", "orientation": bool, "sha256"}; None: no poses
+    poses: Mapping[str, Any] | None = None
 
     @property
     def ready(self) -> bool:
         return self.status == "ready"
+
+    @property
+    def has_poses(self) -> bool:
+        """Whether each place has a pose (:meth:`ModelsStore.place_poses`)."""
+        return self.poses is not None
 
     def to_manifest(self) -> dict[str, Any]:
         return {
@@ -67,6 +74,7 @@ class VersionInfo:
             "trainer": dict(self.trainer) if self.trainer is not None else None,
             "description": self.description,
             **({"extends": self.extends} if self.extends is not None else {}),
+            **({"poses": dict(self.poses)} if self.poses is not None else {}),
         }
 
     @classmethod
@@ -93,7 +101,18 @@ class VersionInfo:
             created_at=str(data["created_at"]), ready_at=data.get("ready_at"), error=data.get("error"),
             path=path, trainer=data.get("trainer"), description=str(data.get("description") or ""),
             extends=int(data["extends"]) if data.get("extends") is not None else None,
+            poses=_poses_record(data.get("poses")),
         )
+
+
+def _poses_record(record: Any) -> dict[str, Any] | None:
+    """The manifest's ``poses`` entry, checked (absent in versions made before places had poses)."""
+    if record is None:
+        return None
+    if not isinstance(record, Mapping) or not isinstance(record.get("sha256"), str):
+        raise ValueError(f"malformed poses record {record!r}")
+    return {"kind": str(record["kind"]), "frame_id": str(record.get("frame_id") or ""),
+            "orientation": bool(record.get("orientation")), "sha256": record["sha256"]}
 
 
 @dataclass

@@ -6,6 +6,7 @@ reference images, one name per place and, once trained, one model file per techn
     <root>/maps/<map>/v<version>/
         references/000000.<ext>    the uploaded reference images, original bytes, route order
         places.json                {"names": [...]}, one name per place
+        poses.json                 one pose per place, when the version has poses (see .place_poses)
         artifacts/<technique>.safetensors + <technique>.json   (format of service.vpr.artifacts)
         manifest.json              status, checksums and timings (see VersionInfo)
         .lock                      flock held by the process training this version
@@ -61,6 +62,8 @@ import numpy as np
 
 from ..vpr.artifacts import ModelFileError, load_technique, read_manifest, save_technique
 from ..vpr.images import EncodedImages, ImageError, ImageInput, decode_image
+from ..vpr.poses import Poses
+from . import place_poses
 from ..vpr.techniques import DEFAULT_TECHNIQUES, Technique
 from .checks import (
     MAP_NAME_PATTERN,
@@ -144,16 +147,19 @@ class ModelsStore:
         place_names: Sequence[str] | None = None,
         description: str = "",
         extends: int | None = None,
+        poses: Poses | None = None,
     ) -> VersionInfo:
         """Store a new version of ``map_name`` from ``(filename, bytes)`` pairs in route order.
 
         Every image is decoded and checked first; any problem raises :class:`InvalidUpload` naming
         the file, and nothing is stored. ``place_names`` defaults to the file names; ``description``
-        is free text kept in the manifest. Returns the new version, status ``created``.
+        is free text kept in the manifest; ``poses``: one pose per image (:meth:`place_poses`).
+        Returns the new version, status ``created``.
 
         ``extends``: a ready version of the same map whose places come first (its reference files
         and names, then ``images`` as places ``n .. n + len(images) - 1``). Training such a version
         appends the new places to the base's models where a technique can (see :meth:`train_version`).
+        The base's places and the new ones both have poses, or neither has.
         """
         check_map_name(map_name, InvalidUpload)
         if extends is not None:
@@ -164,6 +170,7 @@ class ModelsStore:
                 raise InvalidUpload("extending a map needs at least one new reference image")
             new_names = [check_upload_item(i, item)[0] for i, item in enumerate(images)] \
                 if place_names is None else list(place_names)
+            poses = place_poses.extended(self.place_poses(map_name, base.version), poses, base.version, len(images))
             images = [(p.name, p.read_bytes()) for p in self.reference_paths(map_name, base.version)] + list(images)
             place_names = self.place_names(map_name, base.version) + new_names
             description = description or f"v{base.version} + {len(new_names)} places"
@@ -184,6 +191,7 @@ class ModelsStore:
             files.append((filename, data))
             digests.append(hashlib.sha256(data).hexdigest())
         names = check_place_names([f for f, _ in files] if place_names is None else place_names, len(files))
+        poses = place_poses.checked(poses, len(files))
 
         staging, lock_fd = self._new_staging(map_name)
         try:
@@ -194,6 +202,10 @@ class ModelsStore:
                 write_file(refs / f"{i:0{digits}d}{extension(filename, data)}", data)
             fsync_dir(refs)
             write_file(staging / "places.json", json.dumps({"names": names}, indent=1).encode())
+            poses_record = None
+            if poses is not None:
+                poses_data, poses_record = place_poses.encode(poses)
+                write_file(staging / place_poses.POSES_FILE, poses_data)
             with self._map_lock(map_name):
                 version = self._next_version(map_name)
                 final = self._maps / map_name / f"v{version}"
@@ -201,7 +213,7 @@ class ModelsStore:
                     map=map_name, version=version, status="created", n_places=len(files), techniques={},
                     references_sha256=digest_of_digests(digests), created_at=now(), ready_at=None,
                     error=None, path=final, description=description,
-                    extends=None if extends is None else int(extends),
+                    extends=None if extends is None else int(extends), poses=poses_record,
                 )
                 write_file(staging / "manifest.json", manifest_bytes(info))
                 fsync_dir(staging)
@@ -306,6 +318,7 @@ class ModelsStore:
         base_version: int | None = None,
         place_names: Sequence[str] | None = None,
         progress: ProgressCallback | None = None,
+        poses: Poses | None = None,
     ) -> VersionInfo:
         """A new, ready version of ``map_name``: the places of ``base_version`` (default: the newest
         ready one) followed by ``images`` (place names default to the file names and continue the
@@ -318,7 +331,7 @@ class ModelsStore:
                 raise VersionNotReady(f"map '{map_name}' has no ready version to extend")
             base_version = ready[-1].version
         base = self.version_info(map_name, base_version)
-        created = self.create_version(map_name, images, place_names=place_names, extends=base.version)
+        created = self.create_version(map_name, images, place_names=place_names, extends=base.version, poses=poses)
         # indices_sha is re-derived from the seed (and checked when a model loads), so it is not passed
         params = {name: {k: v for k, v in r.params.items() if k != "indices_sha"}
                   for name, r in base.techniques.items()}
@@ -462,6 +475,14 @@ class ModelsStore:
             raise StoreError(self._shown(f"{path}: unreadable place names ({err})")) from err
         return [str(n) for n in names]
 
+    def place_poses(self, map_name: str, version: int) -> Poses | None:
+        """One pose per place, in route order, or None for a version whose places have no poses.
+        The file must match the checksum the manifest records (:class:`StoreError` otherwise)."""
+        info = self.version_info(map_name, version)
+        if info.poses is None:
+            return None
+        return place_poses.read(info.path, info.poses, info.n_places, self._shown)
+
     def artifact_path(self, map_name: str, version: int, technique: str) -> Path:
         """Where a technique's model file lives (``<path>.safetensors`` + ``<path>.json``)."""
         return self._version_dir(map_name, version) / "artifacts" / technique
@@ -512,6 +533,10 @@ class ModelsStore:
         try:
             if len(self.place_names(map_name, version)) != info.n_places:
                 problems.append(f"places.json does not hold {info.n_places} names")
+        except StoreError as err:
+            problems.append(str(err))
+        try:
+            self.place_poses(map_name, version)
         except StoreError as err:
             problems.append(str(err))
         for name, record in info.techniques.items():

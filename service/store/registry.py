@@ -32,13 +32,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
+from ..vpr.poses import Poses
 from ..vpr.techniques import Technique
 from .models_store import ModelsStore, StoreError, VersionInfo, VersionNotReady
 
 
 @dataclass(frozen=True)
 class LoadedMap:
-    """One map version in memory: its fitted techniques and place names, read-only."""
+    """One map version in memory: its fitted techniques, place names and poses, read-only."""
 
     map: str
     version: int
@@ -48,10 +49,18 @@ class LoadedMap:
     load_seconds: float
     loaded_at: float  # time.time() when the load finished
     nbytes: int  # the fitted state of every technique
+    poses: Poses | None = None  # one per place, when the version has poses
 
     @property
     def n_places(self) -> int:
         return len(self.place_names)
+
+    def pose(self, place: int) -> dict | None:
+        """The pose of a place as a dict (:meth:`service.vpr.poses.Poses.pose`); None without poses
+        or for an index that is not a place."""
+        if self.poses is None or not 0 <= place < len(self.poses):
+            return None
+        return self.poses.pose(place)
 
 
 class MapRegistry:
@@ -220,10 +229,11 @@ class MapRegistry:
         techniques = {
             name: self.store.load_artifact(info.map, info.version, name) for name in info.techniques
         }
+        poses = self.store.place_poses(info.map, info.version)
         return LoadedMap(
             map=info.map, version=info.version, place_names=names, techniques=MappingProxyType(techniques),
             info=info, load_seconds=time.perf_counter() - t0, loaded_at=time.time(),
-            nbytes=sum(t.nbytes() for t in techniques.values()),
+            nbytes=sum(t.nbytes() for t in techniques.values()), poses=poses,
         )
 
     def _insert(self, loaded: LoadedMap, make_current: bool) -> None:

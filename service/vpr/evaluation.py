@@ -10,6 +10,10 @@ decoded image to its similarity vector (pre-processing included, ch. 4.3.2), mea
 queries; the bulk of the scoring runs batched. A sequence method's ``ms_per_query`` is its own
 overhead plus the measured cost of the technique evaluations it actually asked for, per query
 (ch. 5.2.2 reports the same sum).
+
+With the poses of the map's places and of the queries (:mod:`service.vpr.poses`), every method also
+gets the position error of its matches in metres (:mod:`service.vpr.position_error`): the median and
+the share within 5, 10 and 25 m, beside R@1 and the AUCs.
 """
 from __future__ import annotations
 
@@ -21,6 +25,8 @@ import numpy as np
 
 from .images import EncodedImages, images_for
 from .metrics import GroundTruth, evaluate
+from .poses import Poses, PosesError, check_comparable
+from .position_error import position_error_summary
 from .techniques import Technique, make_technique, technique_class, trainable_names
 
 Images = Sequence[np.ndarray] | EncodedImages
@@ -123,8 +129,13 @@ def evaluate_methods(
     runs: Mapping[str, TechniqueRun],
     gt: GroundTruth,
     progress: Progress | None = None,
+    reference_poses: Poses | None = None,
+    query_poses: Poses | None = None,
 ) -> dict[str, MethodResult]:
-    """Evaluate every method on already scored techniques; sequence methods replay frame by frame."""
+    """Evaluate every method on already scored techniques; sequence methods replay frame by frame.
+
+    ``reference_poses`` (one per place) with ``query_poses`` (one per query): each method's metrics
+    also hold its position error (:func:`service.vpr.position_error.position_error_summary`)."""
     from .sequence.replay import from_matrices, replay
     from .sequence.spec import build as build_method
     from .sequence.spec import parse as parse_method
@@ -133,6 +144,7 @@ def evaluate_methods(
     n_queries = next(iter(runs.values())).similarity.shape[0]
     n_places = next(iter(runs.values())).similarity.shape[1]
     gt.validate(n_queries, n_places)
+    check_poses(reference_poses, query_poses, n_places, n_queries)
     results: dict[str, MethodResult] = {}
     for method in methods:
         spec = parse_method(method)
@@ -173,7 +185,23 @@ def evaluate_methods(
             rep.finite_confidences(), extra,
             chosen=list(rep.techniques), reselection_frames=[int(f) for f in rep.reselection_frames],
         )
+    if reference_poses is not None and query_poses is not None:
+        for res in results.values():
+            res.metrics.update(position_error_summary(reference_poses, res.matches, query_poses))
     return results
+
+
+def check_poses(reference_poses: Poses | None, query_poses: Poses | None, n_places: int, n_queries: int) -> None:
+    """Both or neither, one per place and one per query, comparable; :class:`PosesError` otherwise."""
+    if (reference_poses is None) != (query_poses is None):
+        raise PosesError("the position error needs the poses of both the places and the queries")
+    if reference_poses is None or query_poses is None:
+        return
+    if len(reference_poses) != n_places:
+        raise PosesError(f"{len(reference_poses)} place poses for {n_places} places")
+    if len(query_poses) != n_queries:
+        raise PosesError(f"{len(query_poses)} query poses for {n_queries} queries")
+    check_comparable(reference_poses, query_poses)
 
 
 def _top10(similarity: np.ndarray) -> np.ndarray:
@@ -191,9 +219,13 @@ def run_live(
     seed: int = 0,
     technique_params: Mapping[str, Mapping] | None = None,
     progress: Progress | None = None,
+    reference_poses: Poses | None = None,
+    query_poses: Poses | None = None,
 ) -> tuple[dict[str, MethodResult], dict[str, TechniqueRun]]:
-    """Fit and score every technique the methods need, then evaluate the methods."""
+    """Fit and score every technique the methods need, then evaluate the methods (with the position
+    error when the poses are given, see :func:`evaluate_methods`)."""
     gt.validate(len(queries), len(references))
+    check_poses(reference_poses, query_poses, len(references), len(queries))
     needed = techniques_of(methods)
     live = trainable_names()
     unknown = [t for t in needed if t not in live]
@@ -201,7 +233,7 @@ def run_live(
         raise ValueError(f"unknown technique(s) {', '.join(unknown)}; live techniques are {', '.join(live)}")
     params = technique_params or {}
     runs = {t: fit_and_score(t, references, queries, seed, params.get(t), progress) for t in needed}
-    return evaluate_methods(methods, runs, gt, progress), runs
+    return evaluate_methods(methods, runs, gt, progress, reference_poses, query_poses), runs
 
 
 def run_precomputed(
@@ -209,6 +241,8 @@ def run_precomputed(
     matrices: Mapping[str, np.ndarray],
     gt: GroundTruth,
     progress: Progress | None = None,
+    reference_poses: Poses | None = None,
+    query_poses: Poses | None = None,
 ) -> dict[str, MethodResult]:
     """Evaluate methods over stored similarity matrices (queries x references, higher = more similar)."""
     needed = techniques_of(methods)
@@ -221,4 +255,4 @@ def run_precomputed(
     if len(shapes) != 1:
         raise ValueError(f"precomputed matrices disagree in shape: {sorted(shapes)}")
     runs = {t: TechniqueRun(t, np.asarray(matrices[t], dtype=np.float32)) for t in needed}
-    return evaluate_methods(methods, runs, gt, progress)
+    return evaluate_methods(methods, runs, gt, progress, reference_poses, query_poses)

@@ -87,6 +87,17 @@ class ImageTooLarge(ImageError):
     """An image whose declared (header) size exceeds the pixel limit: refused before any pixel exists."""
 
 
+def check_pixels(width: int, height: int, what: str = "image", max_pixels: int = MAX_PIXELS) -> None:
+    """Refuse a declared size before any pixel is allocated: :class:`ImageTooLarge` above
+    ``max_pixels``, :class:`ImageError` for a side that is not positive. Every declared size goes
+    through here: an encoded image's header (:func:`decode_for`), a raw frame's, a recorded image
+    message's."""
+    if width <= 0 or height <= 0:
+        raise ImageError(f"{what}: declared size {width}x{height} is not an image")
+    if width * height > max_pixels:
+        raise ImageTooLarge(f"{what}: {width}x{height} exceeds the limit of {max_pixels} pixels")
+
+
 #: The encoded formats we decode, by the first bytes that identify them (the same signatures OpenCV's
 #: decoders match, so the decoder OpenCV picks is the one whose header we read). Anything else
 #: (GIF, JPEG 2000, HDR, EXR, PAM, PFM, BigTIFF, Sun raster, ...) is refused before it reaches OpenCV.
@@ -253,8 +264,7 @@ def decode_for(data: bytes, needs: Mapping[K, ImageInput | None], what: str = "i
     if not data:
         raise ImageError(f"{what}: empty file")
     fmt, width, height = declared_size(data, what)
-    if width * height > max_pixels:
-        raise ImageTooLarge(f"{what}: {width}x{height} exceeds the limit of {max_pixels} pixels")
+    check_pixels(width, height, what, max_pixels)
     decoded: dict[tuple[int, bool], np.ndarray] = {}
     out: dict[K, np.ndarray] = {}
     for key, need in needs.items():

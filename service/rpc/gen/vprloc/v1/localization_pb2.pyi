@@ -90,8 +90,52 @@ class SessionInfo(_message.Message):
     last_seen: float
     def __init__(self, session_id: _Optional[str] = ..., robot_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[int] = ..., n_places: _Optional[int] = ..., techniques: _Optional[_Iterable[str]] = ..., active: _Optional[_Iterable[str]] = ..., resumed: _Optional[bool] = ..., frames: _Optional[int] = ..., dropped_frames: _Optional[int] = ..., method: _Optional[str] = ..., latency_budget_ms: _Optional[float] = ..., last_seen: _Optional[float] = ...) -> None: ...
 
+class Point(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class Quaternion(_message.Message):
+    __slots__ = ("x", "y", "z", "w")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    W_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    w: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., w: _Optional[float] = ...) -> None: ...
+
+class GeoPoint(_message.Message):
+    __slots__ = ("latitude", "longitude", "altitude")
+    LATITUDE_FIELD_NUMBER: _ClassVar[int]
+    LONGITUDE_FIELD_NUMBER: _ClassVar[int]
+    ALTITUDE_FIELD_NUMBER: _ClassVar[int]
+    latitude: float
+    longitude: float
+    altitude: float
+    def __init__(self, latitude: _Optional[float] = ..., longitude: _Optional[float] = ..., altitude: _Optional[float] = ...) -> None: ...
+
+class PlacePose(_message.Message):
+    __slots__ = ("frame_id", "point", "geo", "orientation")
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    POINT_FIELD_NUMBER: _ClassVar[int]
+    GEO_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_FIELD_NUMBER: _ClassVar[int]
+    frame_id: str
+    point: Point
+    geo: GeoPoint
+    orientation: Quaternion
+    def __init__(self, frame_id: _Optional[str] = ..., point: _Optional[_Union[Point, _Mapping]] = ..., geo: _Optional[_Union[GeoPoint, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ...) -> None: ...
+
 class Match(_message.Message):
-    __slots__ = ("seq", "place_index", "place_name", "confidence", "technique", "active", "reselected", "reliable", "latency_ms", "failed", "dropped_before")
+    __slots__ = ("seq", "place_index", "place_name", "confidence", "technique", "active", "reselected", "reliable", "latency_ms", "failed", "dropped_before", "pose")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     PLACE_INDEX_FIELD_NUMBER: _ClassVar[int]
     PLACE_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +147,7 @@ class Match(_message.Message):
     LATENCY_MS_FIELD_NUMBER: _ClassVar[int]
     FAILED_FIELD_NUMBER: _ClassVar[int]
     DROPPED_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
     seq: int
     place_index: int
     place_name: str
@@ -114,7 +159,8 @@ class Match(_message.Message):
     latency_ms: float
     failed: _containers.RepeatedScalarFieldContainer[str]
     dropped_before: int
-    def __init__(self, seq: _Optional[int] = ..., place_index: _Optional[int] = ..., place_name: _Optional[str] = ..., confidence: _Optional[float] = ..., technique: _Optional[str] = ..., active: _Optional[_Iterable[str]] = ..., reselected: _Optional[bool] = ..., reliable: _Optional[bool] = ..., latency_ms: _Optional[float] = ..., failed: _Optional[_Iterable[str]] = ..., dropped_before: _Optional[int] = ...) -> None: ...
+    pose: PlacePose
+    def __init__(self, seq: _Optional[int] = ..., place_index: _Optional[int] = ..., place_name: _Optional[str] = ..., confidence: _Optional[float] = ..., technique: _Optional[str] = ..., active: _Optional[_Iterable[str]] = ..., reselected: _Optional[bool] = ..., reliable: _Optional[bool] = ..., latency_ms: _Optional[float] = ..., failed: _Optional[_Iterable[str]] = ..., dropped_before: _Optional[int] = ..., pose: _Optional[_Union[PlacePose, _Mapping]] = ...) -> None: ...
 
 class FrameError(_message.Message):
     __slots__ = ("seq", "code", "message", "dropped_before")
