@@ -35,6 +35,9 @@ class VersionOut(BaseModel):
     error: str | None
     description: str
     extends: int | None = Field(None, description="the version whose places this one starts with")
+    has_poses: bool = Field(False, description="whether each place has a pose (answers then carry it)")
+    poses: dict[str, Any] | None = Field(
+        None, description='the places\' poses: {"kind": "xyz" | "geo", "frame_id", "orientation": bool}; null: none')
 
     @classmethod
     def of(cls, info: VersionInfo) -> VersionOut:
@@ -44,7 +47,8 @@ class VersionOut(BaseModel):
                                "params": dict(r.params)}
                         for name, r in info.techniques.items()},
             created_at=info.created_at, ready_at=info.ready_at, error=info.error, description=info.description,
-            extends=info.extends,
+            extends=info.extends, has_poses=info.has_poses,
+            poses=None if info.poses is None else {k: info.poses[k] for k in ("kind", "frame_id", "orientation")},
         )
 
 

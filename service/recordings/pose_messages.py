@@ -72,7 +72,7 @@ class PoseTrack:
 
 def read_track(recording: Any, topic: str) -> PoseTrack:
     """Every usable pose of ``topic`` in ``recording`` (a :class:`~.source.Recording`)."""
-    info = recording.topic(topic, POSE_TYPES, "pose topic")
+    info = recording.topic(topic, POSE_TYPES, "a pose topic")
     track = PoseTrack(topic, [], [], [], [], kind="geo" if info.msgtype == NAV_SAT_FIX else "xyz")
     frames: set[str] = set()
     for index, log_ns, msgtype, msg in recording.messages(topic, MAX_POSE_MESSAGE_BYTES):

@@ -145,7 +145,7 @@ def iter_frames(path: str | PathLike[str], image_topic: str, pose_topic: str | N
 
 def _frames(rec: Recording, image_topic: str, pose_topic: str | None, every: Every | None, limits: Limits,
             max_gap: float, stats: Stats, progress: Callable[[int, int], None] | None) -> Iterator[RecordedFrame]:
-    info = rec.topic(image_topic, IMAGE_TYPES, "image topic")
+    info = rec.topic(image_topic, IMAGE_TYPES, "an image topic")
     if every is not None and every.needs_poses and pose_topic is None:
         raise RecordingError(f"--every {every}: a spacing in metres needs a pose topic")
     track = read_track(rec, pose_topic) if pose_topic is not None else None

@@ -88,8 +88,11 @@ class Recording:
         except RecordingError:
             raise
         except Exception as err:  # whatever a parser of an untrusted file raises means: damaged
+            detail = _one_line(err)
+            for folder in {str(self.path.resolve().parent), str(self.path.parent)}:
+                detail = detail.replace(folder.rstrip("/") + "/", "")  # the recording's name, not its folders
             raise RecordingUnreadable(f"{self.shown}: truncated or damaged, cannot {doing} it "
-                                      f"({type(err).__name__}: {_one_line(err)})") from err
+                                      f"({type(err).__name__}: {detail})") from err
 
     def close(self) -> None:
         if self._reader is not None and self._reader.stack is not None:
@@ -117,14 +120,14 @@ class Recording:
     def topic(self, name: str, accepted: Sequence[str], role: str) -> TopicInfo:
         """The topic ``name`` if it carries one of the ``accepted`` types and has messages;
         :class:`UnknownTopic`, :class:`WrongTopicType` or :class:`NoMessages` otherwise (``role``:
-        what the topic is asked for, e.g. ``"image topic"``)."""
+        what the topic is asked for, e.g. ``"an image topic"``)."""
         topics = self.topics()
         if name not in topics:
             listing = "; ".join(f"{t.name} ({short_type(t.msgtype)})" for t in topics.values()) or "none"
             raise UnknownTopic(f"{self.shown}: no topic {name!r} (topics: {listing})")
         info = topics[name]
         if info.msgtype not in accepted:
-            raise WrongTopicType(f"{self.shown}: {name} carries {short_type(info.msgtype)}, not an "
+            raise WrongTopicType(f"{self.shown}: {name} carries {short_type(info.msgtype)}, not "
                                  f"{role} ({', '.join(short_type(a) for a in accepted)})")
         if info.count == 0:
             raise NoMessages(f"{self.shown}: {name} has no message")

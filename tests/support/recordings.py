@@ -10,7 +10,7 @@ interpolation. Frame i is ``i / fps`` seconds after :data:`START_NS` and ``i * s
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -112,11 +112,16 @@ def raw_pixels(data: bytes, encoding: str) -> np.ndarray:
 def write_recording(path: Path, fmt: Format, images: Sequence[bytes], *, raw: str | None = None,
                     image_topic: str = "/camera/image", pose_topic: str | None = None, pose_kind: str = "odometry",
                     fps: float = 10.0, spacing: float = 2.0, header_stamps: bool = True,
-                    image_messages: Sequence | None = None, extra_topics: dict[str, str] | None = None) -> Path:
+                    image_messages: Sequence | None = None, extra_topics: dict[str, str] | None = None,
+                    pose_span: tuple[float, float] | None = None,
+                    pose_header: Callable[[int, float], tuple[float | None, str]] | None = None) -> Path:
     """A recording of ``images`` (image file bytes) on ``image_topic``: compressed as recorded, or raw
     in encoding ``raw``; with a pose topic of ``pose_kind`` when ``pose_topic`` is given.
-    ``image_messages``: callables ``(builder, i, seconds) -> message`` replacing the images (bad ones).
-    Returns the path to read (the .bag / .mcap file or the ROS 2 bag folder)."""
+    ``image_messages``: callables ``(builder, i, seconds) -> message`` replacing the images (bad ones);
+    ``extra_topics``: topic -> type of topics with no message; ``pose_span``: (from, until) seconds
+    the poses cover (default: all the frames); ``pose_header``: ``(k, seconds) -> (header seconds,
+    frame id)`` of pose message k. Returns the path to read (the .bag / .mcap file or the ROS 2 bag
+    folder)."""
     ts = typestore_for(fmt)
     build = _Messages(ts)
     image_type = IMAGE if raw else COMPRESSED
@@ -135,14 +140,16 @@ def write_recording(path: Path, fmt: Format, images: Sequence[bytes], *, raw: st
     if pose_topic is not None:
         rate = 2 * fps
         speed = spacing * fps
+        first, last = pose_span or (-0.5 / rate, frame_seconds(n - 1, fps) + 1.0 / rate)
         k = 0
         while True:
-            t = (k - 0.5) / rate
-            if t > frame_seconds(n - 1, fps) + 1.0 / rate:
+            t = first + k / rate
+            if t > last + 1e-9:
                 break
             x = speed * t
+            stamp, frame = (t if header_stamps else None, "map") if pose_header is None else pose_header(k, t)
             records.append((pose_topic, POSE_TYPES[pose_kind], t,
-                            build.pose(pose_kind, t if header_stamps else None, x, yaw=0.01 * x)))
+                            build.pose(pose_kind, stamp, x, yaw=0.01 * x, frame_id=frame)))
             k += 1
     for topic, msgtype in (extra_topics or {}).items():
         records.append((topic, msgtype, 0.0, None))  # a topic with no message
@@ -206,6 +213,16 @@ def _plain(msg):
     if isinstance(msg, np.ndarray):
         return msg.tobytes() if msg.dtype == np.uint8 else msg.tolist()
     return msg
+
+
+def declare_size(jpeg: bytes, width: int, height: int) -> bytes:
+    """A JPEG whose first SOF marker declares ``width`` x ``height`` (its pixels unchanged)."""
+    data = bytearray(jpeg)
+    i = 2
+    while not (0xC0 <= data[i + 1] <= 0xCF and data[i + 1] not in (0xC4, 0xC8, 0xCC)):
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    data[i + 5:i + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(data)
 
 
 def read_images(folder: Path, n: int, start: int = 0) -> list[bytes]:
