@@ -8,10 +8,17 @@ epochs); the store then leaves the version ``failed`` with no artifacts.
 Job parameters (``jobs.params``), as the API writes them:
 
 * ``train``: ``{"map", "version", "techniques": [...], "params": {technique: {...}}, "seed"}``.
-* ``evaluate``: ``{"map", "version", "methods": [...], "queries_dir", "tolerance" | "ground_truth",
-  "seed", "technique_params", "output_dir"}``; the result is ``vprloc eval``'s JSON document, and
-  ``output_dir`` receives ``results.json``, ``pr.png`` and, when a method chooses techniques,
-  ``selection.png``.
+* ``evaluate``: ``{"map", "version", "methods": [...], "queries_dir" | "query_recording",
+  "tolerance" | "ground_truth" | "ground_truth_radius_m", "query_poses", "seed", "technique_params",
+  "output_dir"}``; the result is ``vprloc eval``'s JSON document, and ``output_dir`` receives
+  ``results.json``, ``pr.png`` and, when a method chooses techniques, ``selection.png``.
+  ``query_recording``: ``{"path", "image_topic", "pose_topic", "every", "max_pixels", "max_bytes"}``
+  (all but the first two optional), a recording whose frames
+  are the queries (:func:`service.recordings.read_recording`; with a pose topic its poses are the
+  query poses). ``query_poses`` (:meth:`service.vpr.poses.Poses.to_json`): the poses of the queries
+  of ``queries_dir``. With query poses and a version whose places have poses, every method also
+  reports the position error in metres; ``ground_truth_radius_m`` makes the ground truth the
+  places within that many metres of each query.
 """
 from __future__ import annotations
 
@@ -23,6 +30,8 @@ from typing import Any
 from ..store.models_store import FitFunction, ModelsStore
 from ..vpr.evaluation import TechniqueRun, evaluate_methods, fit_and_score, score_fitted, techniques_of
 from ..vpr.metrics import GroundTruth
+from ..vpr.poses import Poses, PosesError
+from ..vpr.position_error import ground_truth_from_poses
 
 #: ``progress(fraction, stage, message)``, the models store's convention.
 Progress = Callable[[float, str, str], None]
@@ -50,10 +59,16 @@ def train(store: ModelsStore, params: Mapping[str, Any], progress: Progress,
     }
 
 
-def ground_truth_of(params: Mapping[str, Any], n_queries: int, n_references: int) -> GroundTruth:
-    """The job's ground truth: aligned within ``tolerance``, or the given ``query_to_reference`` lists."""
+def ground_truth_of(params: Mapping[str, Any], n_queries: int, n_references: int,
+                    reference_poses: Poses | None = None, query_poses: Poses | None = None) -> GroundTruth:
+    """The job's ground truth: the given ``query_to_reference`` lists, the places within
+    ``ground_truth_radius_m`` of each query (from the poses), or aligned within ``tolerance``."""
     if params.get("ground_truth") is not None:
         gt = GroundTruth.from_json(params["ground_truth"], n_references=n_references)
+    elif params.get("ground_truth_radius_m") is not None:
+        if reference_poses is None or query_poses is None:
+            raise PosesError("a ground truth from poses needs the poses of the map's places and of the queries")
+        gt = ground_truth_from_poses(reference_poses, query_poses, float(params["ground_truth_radius_m"]))
     else:
         gt = GroundTruth.from_tolerance(n_queries, n_references, int(params.get("tolerance", 1)))
     gt.validate(n_queries, n_references)
@@ -73,7 +88,6 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
     seed and parameters, as ``vprloc eval`` fits it.
     """
     from ..plots import plot_pr_curves, plot_selection
-    from ..vpr.datasets import read_traversal
 
     map_name, version = params["map"], int(params["version"])
     methods = list(params["methods"])
@@ -83,9 +97,13 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
     trained = dict(info.techniques) if info.ready else {}
     progress(0.01, "references", f"decoding {info.n_places} reference images")
     references = store.encoded_references(map_name, version)  # decoded per technique, as in serving
-    progress(0.03, "queries", f"reading the queries in {params['queries_dir']}")
-    _, queries = read_traversal(params["queries_dir"])
-    gt = ground_truth_of(params, len(queries), len(references))
+    queries, query_poses, label = _queries(params, progress)
+    reference_poses = None
+    if query_poses is not None:
+        reference_poses = store.place_poses(map_name, version)
+        if reference_poses is None:
+            raise PosesError(f"map '{map_name}' v{version} has no poses: the position error needs the places' poses")
+    gt = ground_truth_of(params, len(queries), len(references), reference_poses, query_poses)
     needed = techniques_of(methods)
     runs: dict[str, TechniqueRun] = {}
     for i, name in enumerate(needed):
@@ -100,11 +118,12 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
             runs[name] = fit_and_score(name, references, queries, seed, technique_params.get(name),
                                        progress=_at(progress, fraction, stage))
     progress(0.9, "methods", f"evaluating {len(methods)} method(s)")
-    results = evaluate_methods(methods, runs, gt, progress=lambda msg: progress(0.9, "methods", msg))
+    results = evaluate_methods(methods, runs, gt, progress=lambda msg: progress(0.9, "methods", msg),
+                               reference_poses=reference_poses, query_poses=query_poses)
     doc = {
-        "dataset": {"map": map_name, "version": version,
-                    "query": str(params.get("query_label") or params["queries_dir"]),
-                    "n_references": len(references), "n_queries": len(queries)},
+        "dataset": {"map": map_name, "version": version, "query": label,
+                    "n_references": len(references), "n_queries": len(queries),
+                    **({} if query_poses is None else {"query_poses": query_poses.describe()})},
         "seed": seed,
         "methods": {name: res.to_dict(per_query=True) for name, res in results.items()},
     }
@@ -118,3 +137,24 @@ def evaluate(store: ModelsStore, params: Mapping[str, Any], progress: Progress) 
     (out / RESULTS_JSON).write_text(json.dumps(doc, indent=1))
     doc["plots"] = plots
     return doc
+
+
+def _queries(params: Mapping[str, Any], progress: Progress) -> tuple[Any, Poses | None, str]:
+    """(the queries as a traversal, their poses or None, a label) from ``queries_dir`` or
+    ``query_recording`` (see the module docstring)."""
+    from ..vpr.datasets import read_traversal
+
+    recording = params.get("query_recording")
+    if recording is not None:
+        from ..recordings import Limits, read_recording
+
+        progress(0.03, "queries", f"reading {recording['image_topic']} of the recording {Path(recording['path']).name}")
+        limits = Limits(**{k: int(recording[k]) for k in ("max_pixels", "max_bytes") if recording.get(k)})
+        rec = read_recording(recording["path"], recording["image_topic"], recording.get("pose_topic"),
+                             every=recording.get("every"), limits=limits)
+        label = str(params.get("query_label") or f"{Path(recording['path']).name}:{recording['image_topic']}")
+        return rec.encoded(), rec.poses, label
+    progress(0.03, "queries", f"reading the queries in {params['queries_dir']}")
+    _, queries = read_traversal(params["queries_dir"])
+    poses = Poses.from_json(params["query_poses"]) if params.get("query_poses") is not None else None
+    return queries, poses, str(params.get("query_label") or params["queries_dir"])
