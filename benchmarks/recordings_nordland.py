@@ -78,9 +78,10 @@ def main() -> int:
         for i, data in enumerate(winter):
             (folder / f"{i:06d}.png").write_bytes(data)
         timings = {}
-        for label, call in (("folder (baseline)", lambda: read_traversal(folder)),
-                            ("ROS 2 bag, raw rgb8 + odometry", lambda: read_recording(ref_path, "/camera/image", "/odom")),
-                            ("MCAP, PNG + PoseStamped", lambda: read_recording(qry_path, "/camera/image", "/pose"))):
+        reads = (("folder (baseline)", lambda: read_traversal(folder)),
+                 ("ROS 2 bag, raw rgb8 + odometry", lambda: read_recording(ref_path, "/camera/image", "/odom")),
+                 ("MCAP, PNG + PoseStamped", lambda: read_recording(qry_path, "/camera/image", "/pose")))
+        for label, call in reads:
             t0 = time.perf_counter()
             value = call()
             timings[label] = time.perf_counter() - t0
