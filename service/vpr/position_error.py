@@ -24,6 +24,9 @@ from .poses import EARTH_RADIUS_M, FloatArray, Poses, PosesError, check_comparab
 
 THRESHOLDS_M: tuple[float, ...] = (5.0, 10.0, 25.0)
 GROUND_TRUTH_RADIUS_M = 25.0
+#: Relative slack of every distance comparison: a distance equal to a threshold or radius up to float
+#: rounding (e.g. 10.000000000000682 m between places 10 m apart) counts as within it.
+ROUNDING = 1e-9
 
 
 def position_errors(reference: Poses, matches: ArrayLike, queries: Poses) -> FloatArray:
@@ -42,11 +45,11 @@ def position_errors(reference: Poses, matches: ArrayLike, queries: Poses) -> Flo
 
 def position_error_metrics(errors: ArrayLike, thresholds: tuple[float, ...] = THRESHOLDS_M) -> dict[str, float | None]:
     """``position_error_median_m`` (None for no query) and ``within_<t>m`` (share of queries with an
-    error of at most t metres) for each threshold."""
+    error of at most t metres, up to :data:`ROUNDING`) for each threshold."""
     e = np.asarray(errors, dtype=np.float64)
     out: dict[str, float | None] = {"position_error_median_m": float(np.median(e)) if e.size else None}
     for t in thresholds:
-        out[f"within_{t:g}m"] = float(np.mean(e <= t)) if e.size else None
+        out[f"within_{t:g}m"] = float(np.mean(e <= t * (1 + ROUNDING))) if e.size else None
     return out
 
 
@@ -57,7 +60,8 @@ def position_error_summary(reference: Poses, matches: ArrayLike, queries: Poses,
 
 
 def ground_truth_from_poses(reference: Poses, queries: Poses, radius_m: float = GROUND_TRUTH_RADIUS_M) -> GroundTruth:
-    """The references within ``radius_m`` metres of each query (none: the query has no true match)."""
+    """The references within ``radius_m`` metres of each query, up to :data:`ROUNDING` (none: the query
+    has no true match)."""
     check_comparable(reference, queries)
     if not radius_m > 0:
         raise PosesError(f"the ground-truth radius must be positive, got {radius_m}")
@@ -66,8 +70,8 @@ def ground_truth_from_poses(reference: Poses, queries: Poses, radius_m: float = 
     if reference.kind == "geo":
         ref, qry = unit_sphere(reference), unit_sphere(queries)
         # a great-circle distance d is a chord of 2 R sin(d / 2R); widened a little for float rounding
-        radius = 2 * EARTH_RADIUS_M * np.sin(min(radius_m / (2 * EARTH_RADIUS_M), np.pi / 2)) * (1 + 1e-9)
+        radius = 2 * EARTH_RADIUS_M * np.sin(min(radius_m / (2 * EARTH_RADIUS_M), np.pi / 2)) * (1 + ROUNDING)
     else:
-        ref, qry, radius = reference.position, queries.position, radius_m * (1 + 1e-12)
+        ref, qry, radius = reference.position, queries.position, radius_m * (1 + ROUNDING)
     lists = cKDTree(ref).query_ball_point(qry, r=radius)
     return GroundTruth.from_lists([np.asarray(sorted(refs), dtype=np.int64) for refs in lists], len(reference))

@@ -45,6 +45,15 @@ def test_summary_is_the_median_and_the_shares_within_5_10_25_m():
     assert position_error_metrics([])["position_error_median_m"] is None
 
 
+def test_a_distance_equal_to_a_threshold_up_to_rounding_is_within_it():
+    # places 10 m apart, interpolated from time-stamped poses: 10.000000000000682 m between neighbours
+    summary = position_error_metrics([10.000000000000682, 10.1])
+    assert summary["within_10m"] == 0.5
+    refs = Poses("xyz", [[0.0, 0, 0], [10.000000000000682, 0, 0]], frame_id="map")
+    gt = ground_truth_from_poses(refs, Poses("xyz", [[0.0, 0, 0]], frame_id="map"), radius_m=10.0)
+    assert gt.correct_mask(np.array([[1]]))[0, 0]
+
+
 def test_incomparable_poses_are_refused():
     with pytest.raises(PosesError, match="frame 'map'.*'odom'"):
         position_errors(along_x(3), [0], along_x(1, frame="odom"))
