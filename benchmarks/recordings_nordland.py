@@ -32,6 +32,7 @@ from service.recordings import read_recording  # noqa: E402
 from service.store import ModelsStore  # noqa: E402
 from service.vpr.datasets import read_traversal  # noqa: E402
 from tests.support.recordings import read_images, write_recording  # noqa: E402
+from cpu_record import with_cpu  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
 DATA = Path(os.environ.get("VPRLOC_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -104,7 +105,7 @@ def main() -> int:
         result["methods"][name] = {c: res.get(c) for c in COLS}
     result["machine_after"] = machine()
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "recordings_nordland.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / "recordings_nordland.json").write_text(json.dumps(with_cpu(result), indent=1))
     print(f"Nordland places {args.start}..{args.start + args.count - 1}, summer ROS 2 bag -> map, winter MCAP -> "
           f"queries, ground truth within {args.spacing:g} m")
     print(f"{'method':<30} {'R@1':>6} {'AUC':>6} {'median m':>9} {'<=5m':>6} {'<=10m':>6} {'<=25m':>6}")
