@@ -16,9 +16,11 @@ as for a local fit (seam: :mod:`service.jobs.net_training`). Tasks write nothing
 the artifacts, atomically, as today. Other techniques (hog, sad, cohog) and evaluations run in the
 driver process, as with the local executor (they need the store's files, not a cluster).
 
-* **threads** — a training's float sums depend on torch's thread count, so each task trains with
-  ``ray_task_threads`` threads, by default this host's CPU count: the model the local executor would
-  train here, byte for byte (fewer threads per task are faster on small nodes; see the ``threads``
+* **threads** — each task trains its nets on ``ray_task_threads`` threads, by default this host's CPU
+  count (the weights do not depend on it: each net's GEMMs run on one thread); the training GEMMs'
+  kernel path (fp32, or bf16 where a CPU has it natively, :mod:`service.vpr.cpu`) is this driver's for
+  every task, so a mixed cluster trains the model the local executor would train here, byte for byte
+  (fewer threads per task are faster on small nodes; see the ``threads``
   argument of :meth:`~service.vpr.drosonet.DrosoEnsemble.train_weights`);
 * **progress** — a small actor (:class:`_Channel`, no CPU) receives every task's per-epoch progress;
   the driver polls it and reports the mean fraction through the job's progress callback;
@@ -45,6 +47,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ..vpr import cpu
 from ..vpr.drosonet import DrosoEnsemble, TrainSchedule
 from .config import ExecutorSettings
 from .executor import LocalExecutor
@@ -100,9 +103,10 @@ def _remote_parts():
 
         @ray.remote(num_cpus=1)
         def train_slice(config: dict[str, Any], x: np.ndarray, schedule: dict[str, Any], nets: list[int],
-                        threads: int | None, channel, key: int) -> tuple[np.ndarray, np.ndarray | None]:
-            """Train nets ``nets`` of the ensemble ``config`` on ``x`` with ``threads`` torch threads
-            (None: the task's CPUs); returns (their float W, the input means)."""
+                        threads: int | None, train_path: str, channel,
+                        key: int) -> tuple[np.ndarray, np.ndarray | None]:
+            """Train nets ``nets`` of the ensemble ``config`` on ``x`` with ``threads`` threads (None: the
+            task's CPUs) on the ``train_path`` GEMMs; returns (their float W, the input means)."""
             ensemble = DrosoEnsemble(**config)
             last = [0.0]
 
@@ -117,7 +121,8 @@ def _remote_parts():
 
             if threads is None:
                 threads = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1)) or 1
-            w = ensemble.train_weights(x, TrainSchedule(**schedule), nets=nets, progress=progress, threads=threads)
+            w = ensemble.train_weights(x, TrainSchedule(**schedule), nets=nets, progress=progress, threads=threads,
+                                       train_path=train_path)
             return w, (ensemble.mu if ensemble.centering else None)
 
         _REMOTE = (_Channel, train_slice)
@@ -132,8 +137,8 @@ class RayNetTrainer:
 
     Needs a connected driver (``ray.init`` done). ``slices``: tasks per training (None: the
     cluster's CPUs at the time); ``poll_s``: how often progress is relayed (and cancellation seen);
-    ``threads``: torch threads per task (None: its CPUs, 1); the model depends on it, see
-    :meth:`~service.vpr.drosonet.DrosoEnsemble.train_weights`.
+    ``threads``: training threads per task (None: its CPUs, 1); the model does not depend on it, but on
+    the ``train`` kernel path, which is the driver's (:meth:`~service.vpr.drosonet.DrosoEnsemble.train_weights`).
     """
 
     def __init__(self, slices: int | None = None, task_retries: int = 2, poll_s: float = 0.5,
@@ -159,7 +164,9 @@ class RayNetTrainer:
         channel = channel_class.remote()
         x_ref = ray.put(np.ascontiguousarray(x))
         task = train_slice.options(max_retries=self.task_retries, retry_exceptions=False)
-        pending = {task.remote(ensemble.config(), x_ref, schedule.to_dict(), nets, self.threads, channel, i): i
+        train_path = cpu.path("train")  # the driver's, for every task
+        pending = {task.remote(ensemble.config(), x_ref, schedule.to_dict(), nets, self.threads, train_path,
+                               channel, i): i
                    for i, nets in enumerate(slices)}
         done: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
         try:

@@ -319,6 +319,7 @@ class DrosoEnsemble:
         progress: Progress | None = None,
         chunk: int = 1024,
         threads: int | None = None,
+        train_path: str | None = None,
     ) -> np.ndarray:
         """Train the float W of ``nets`` (default: all) and return it, (len(nets), h, N) float32.
 
@@ -329,8 +330,9 @@ class DrosoEnsemble:
         independent tasks (:mod:`service.jobs.ray_executor`) and :meth:`set_weights` merge them.
 
         ``threads``: how many nets train at once (default: every core). Each net's GEMMs run on one
-        thread, so the weights do not depend on the count. They do depend on the ``train`` path
-        (fp32 or bf16, :mod:`service.vpr.cpu`), which the CPU chooses; both reach the same accuracy.
+        thread, so the weights do not depend on the count. They do depend on the GEMMs' path,
+        ``train_path`` (``fp32`` or ``bf16``; None: the CPU's choice, :mod:`service.vpr.cpu`): both reach
+        the same accuracy, but a cluster's tasks must share one path to give one model.
         """
         schedule = schedule or DEFAULT_SCHEDULE
         x = self._check_inputs(x, batched=True)
@@ -344,8 +346,11 @@ class DrosoEnsemble:
             self._set_center()
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
+        train_path = cpu.path("train") if train_path is None else train_path
+        if train_path not in cpu.PATHS["train"]:
+            raise ValueError(f"train_path must be one of {', '.join(cpu.PATHS['train'])}, got {train_path!r}")
         with _torch_threads(1):  # one GEMM per net and thread: the threads are over nets
-            return self._train(x, schedule, nets, progress, chunk, threads or os.cpu_count() or 1)
+            return self._train(x, schedule, nets, progress, chunk, threads or os.cpu_count() or 1, train_path)
 
     def initial_weights(self, net: int, n_places: int) -> torch.Tensor:
         """Net ``net``'s initial W, (h, N) float32: ``torch.nn.Linear``'s default uniform initialisation,
@@ -356,7 +361,7 @@ class DrosoEnsemble:
         return (torch.rand((self.hidden, n_places), generator=gen) * 2 - 1) * bound
 
     def _train(self, x: np.ndarray, schedule: TrainSchedule, nets: np.ndarray, progress: Progress | None,
-               chunk: int, threads: int) -> np.ndarray:
+               chunk: int, threads: int, train_path: str) -> np.ndarray:
         """Adam on the summed per-net mean cross-entropy. Each step runs net by net, nets spread over
         ``threads`` threads: logits = C W (one GEMM, on the ``train`` path of :mod:`service.vpr.cpu`),
         softmax and gradient in place (:func:`service.vpr._batch_kernels.softmax_grad`), then
@@ -371,7 +376,7 @@ class DrosoEnsemble:
         batch = schedule.batch_size or n
         order_gen = torch.Generator().manual_seed(self.seed)  # the mini-batch order, shared by all nets
         rows_per_chunk = max(1, min(batch, (1 << 18) // n))  # ~1 MB of logits: they stay in cache
-        step = _NetStep(codes, w, rows_per_chunk, bf16=cpu.path("train") == "bf16")
+        step = _NetStep(codes, w, rows_per_chunk, bf16=train_path == "bf16")
         self.loss_history = []  # per epoch: the mean over these nets of each net's mean cross-entropy
         workers = max(1, min(threads, n_nets))
         groups = [list(range(i, n_nets, workers)) for i in range(workers)]

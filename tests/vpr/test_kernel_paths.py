@@ -132,6 +132,12 @@ def test_bf16_training_path_learns_the_same_references():
         with cpu.forced(train=path):
             fitted[path] = DrosoEnsemble([0, 0, 1, 1], 2, hidden=64, seed=2).fit(x, TrainSchedule(epochs=20, lr=1e-2))
     assert not np.array_equal(fitted["fp32"].wq, fitted["bf16"].wq)  # a different path, really taken
+    explicit = DrosoEnsemble([0, 0, 1, 1], 2, hidden=64, seed=2)  # as a cluster's driver passes it
+    w = explicit.train_weights(x, TrainSchedule(epochs=20, lr=1e-2), train_path="bf16")
+    explicit.set_weights(w)
+    assert np.array_equal(explicit.wq, fitted["bf16"].wq)
+    with pytest.raises(ValueError, match="train_path must be one of fp32, bf16"):
+        explicit.train_weights(x, TrainSchedule(epochs=1), train_path="fp16")
     for ens in fitted.values():
         assert ens.loss_history[-1] < 0.3 * ens.loss_history[0]
         assert np.mean(ens.logits_batch(x).sum(axis=1).argmax(axis=1) == np.arange(len(x))) == 1.0
