@@ -263,8 +263,11 @@ def main() -> int:
         table[key] = {"label": label, "field": field, "before": b, "after": a,
                       "gain": (a / b) if higher else (b / a)}
     if args.train_repeats:
-        b = float(np.median([r["default_schedule_seconds"] for r in training["before"]]))
-        a = float(np.median([r["default_schedule_seconds"] for r in training["after"]]))
+        def seconds(r: dict) -> float:  # measured, or extrapolated when fewer epochs ran
+            return r["default_schedule_seconds"] if r["extrapolated"] else r["seconds"]
+
+        b = float(np.median([seconds(r) for r in training["before"]]))
+        a = float(np.median([seconds(r) for r in training["after"]]))
         table["training_seconds"] = {"label": "training N=1000, default schedule, s", "field": "seconds",
                                      "before": b, "after": a, "gain": b / a,
                                      "before_extrapolated_from_epochs": args.before_epochs}
