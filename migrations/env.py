@@ -25,6 +25,7 @@ from logging.config import fileConfig
 
 from alembic import context
 from sqlalchemy import Connection, pool, text
+from sqlalchemy.engine import make_url
 
 from service.db.engine import DATABASE_URL_ENV, make_engine, normalize_url
 from service.db.models import Base
@@ -90,7 +91,12 @@ def _run_locked_postgresql(connection: Connection) -> None:
 
 def run_migrations_online() -> None:
     """Connect and migrate. A connection of its own (no pool): its settings are changed above."""
-    engine = make_engine(database_url(), poolclass=pool.NullPool)
+    kwargs = {}
+    if make_url(database_url()).get_backend_name() == "postgresql":
+        # a migration may wait for another process's migration lock and run long statements: the
+        # serving connections' statement and lock timeouts are not for it
+        kwargs["connect_args"] = {"options": "-c statement_timeout=0 -c lock_timeout=0"}
+    engine = make_engine(database_url(), poolclass=pool.NullPool, **kwargs)
     try:
         with engine.connect() as connection:
             if engine.dialect.name == "sqlite":

@@ -164,8 +164,12 @@ class ServiceContext:
                 ssl_options = {"ssl_certfile": str(tls.cert_file), "ssl_keyfile": str(tls.key_file),
                                "ssl_ca_certs": str(tls.client_ca_file) if tls.mutual else None,
                                "ssl_cert_reqs": ssl.CERT_REQUIRED if tls.mutual else ssl.CERT_NONE}
+            from .api.http_server import install_log_throttles, throttled_exception_handler, uvicorn_options
+
+            asyncio.get_running_loop().set_exception_handler(throttled_exception_handler())  # accept errors (EMFILE)
             config = uvicorn.Config(app, host=s.host, port=http_port, log_level="warning", lifespan="off",
-                                    **ssl_options)
+                                    **uvicorn_options(s), **ssl_options)
+            install_log_throttles()
             self.http = uvicorn.Server(config)
             self._http_task = asyncio.create_task(self.http.serve(sockets=http_sockets))
             while not self.http.started:

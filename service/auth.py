@@ -47,6 +47,7 @@ __all__ = [
     "KEY_PREFIX",
     "KeyInfo",
     "KeyStore",
+    "KeyStoreUnavailable",
     "Principal",
     "Scope",
     "generate_key",
@@ -70,6 +71,34 @@ _SCOPE_RANK: dict[Scope, int] = {Scope.METRICS: -1, Scope.ROBOT: 0, Scope.OPERAT
 _MAX_NAME_LENGTH = 200  # ApiKey.name is VARCHAR(200)
 
 log = logging.getLogger("vprloc.auth")
+
+
+class KeyStoreUnavailable(Exception):
+    """The key store (the database) did not answer a key check in time, or failed: the caller gets
+    503 / UNAVAILABLE and tries again; nothing about the key is concluded."""
+
+
+async def verify_off_loop(verify: Callable[[str], "Principal | None"], plaintext: str,
+                          timeout_s: float = 3.0) -> "Principal | None":
+    """``verify(plaintext)`` on a worker thread, waited for at most ``timeout_s``: the event loop never
+    waits on the database. :class:`KeyStoreUnavailable` when the check fails (the database is down)
+    or takes longer (it hangs); None at once for what is not shaped like a key."""
+    import asyncio
+
+    if not well_formed(plaintext):
+        return None
+    try:
+        return await asyncio.wait_for(asyncio.to_thread(verify, plaintext), timeout_s)
+    except TimeoutError:
+        log.warning("an API key check took longer than %g s (the database hangs?): answering 503", timeout_s)
+        raise KeyStoreUnavailable("the key check timed out") from None
+    except SQLAlchemyError as exc:
+        raise KeyStoreUnavailable(f"the key check failed: {type(exc).__name__}") from exc
+
+
+def well_formed(plaintext: str) -> bool:
+    """Whether ``plaintext`` has the shape of a key (checked without the database)."""
+    return isinstance(plaintext, str) and _KEY_PATTERN.fullmatch(plaintext) is not None
 
 
 def generate_key() -> str:

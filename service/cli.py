@@ -234,6 +234,10 @@ def _settings(args):
         session_store_prefix=getattr(args, "session_store_prefix", None),
         session_lease_ms=getattr(args, "session_lease_ms", None),
         session_write_every=getattr(args, "session_write_every", None),
+        http_header_timeout_s=getattr(args, "http_header_timeout_s", None),
+        http_max_connections=getattr(args, "http_max_connections", None),
+        max_open_rpcs=getattr(args, "max_open_rpcs", None),
+        key_check_timeout_s=getattr(args, "key_check_timeout_s", None),
     )
 
 
@@ -1154,6 +1158,18 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--key-cache-s", type=_positive_float,
                     help="a verified API key is trusted this long: a revoked key's calls and open streams end "
                          "within it (VPRLOC_KEY_CACHE_S; default 5)")
+    sv.add_argument("--key-check-timeout-s", type=_positive_float,
+                    help="a key check waits this long for the database, then the call gets UNAVAILABLE; streams "
+                         "whose key is cached go on (VPRLOC_KEY_CHECK_TIMEOUT_S; default 3)")
+    sv.add_argument("--max-open-rpcs", type=_count,
+                    help="concurrent health and reflection calls (open without a key), on top of the "
+                         "authenticated calls' share (VPRLOC_MAX_OPEN_RPCS; default 32)")
+    sv.add_argument("--http-header-timeout-s", type=_positive_float,
+                    help="an HTTP request's line and headers must arrive within this long, or the connection "
+                         "is closed (VPRLOC_HTTP_HEADER_TIMEOUT_S; default 10)")
+    sv.add_argument("--http-max-connections", type=_count,
+                    help="open HTTP connections at most; beyond, new ones are closed at once "
+                         "(VPRLOC_HTTP_MAX_CONNECTIONS; default 1024)")
     sv.add_argument("--session-checkpoint-s", type=_positive_float,
                     help="changed sessions are written to the data dir this often, so a crash costs at most "
                          "this much sequence state (VPRLOC_SESSION_CHECKPOINT_S; default 5)")

@@ -57,6 +57,8 @@ class Settings(BaseSettings):
                                  "closed with DEADLINE_EXCEEDED; 0: never")
     key_cache_s: float = Field(5.0, gt=0, description="a verified API key is trusted this long before it is "
                                "checked again: a revoked key's calls and open streams end within it")
+    key_check_timeout_s: float = Field(3.0, gt=0, description="a key check waits this long for the database; "
+                                       "then the call gets UNAVAILABLE (streams with a cached key go on)")
     # frames
     max_frame_bytes: int = Field(8 << 20, ge=1024)
     max_frame_pixels: int = Field(4096 * 4096, ge=64, description="width x height a frame's header may declare")
@@ -67,13 +69,24 @@ class Settings(BaseSettings):
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
         "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")
     # gRPC server
-    max_concurrent_rpcs: int = Field(512, ge=1)
+    max_concurrent_rpcs: int = Field(512, ge=1, description="concurrent authenticated gRPC calls")
+    max_open_rpcs: int = Field(32, ge=1, description="concurrent calls of the methods open without a key "
+                               "(health, reflection), on top of max_concurrent_rpcs")
+    open_stream_lifetime_s: float = Field(60.0, gt=0, description="a health watch or reflection stream ends "
+                                          "after this long (the client opens another)")
     keepalive_time_ms: int = Field(30_000, ge=1000)
     keepalive_timeout_ms: int = Field(10_000, ge=1000)
     shutdown_grace_s: float = Field(5.0, ge=0)
     max_frame_age_ms: float = Field(
         250.0, ge=0, description="a streamed frame that waited this long for the technique workers gets a "
         "STALE error answer instead of a late match; 0: never")
+    # HTTP server (service/api/http_server.py)
+    http_header_timeout_s: float = Field(10.0, gt=0, description="a request's line and headers must arrive within "
+                                         "this long of its first byte, or the connection is closed (slow clients)")
+    http_max_connections: int = Field(1024, ge=1, description="open HTTP connections at most; beyond, a new one is "
+                                      "closed at once")
+    http_keep_alive_s: int = Field(5, ge=1, description="an idle kept-alive HTTP connection is closed after this long")
+    http_max_header_bytes: int = Field(16 * 1024, ge=1024, description="largest request line + headers")
     # technique workers and models
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")

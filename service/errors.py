@@ -31,7 +31,9 @@ from dataclasses import dataclass
 import grpc
 from sqlalchemy import exc as sa_exc
 
+from .auth import KeyStoreUnavailable
 from .jobs.manage import JobActive, JobNotFound
+from .logs import Throttle
 from .recordings.errors import RecordingError
 from .serving.sessions import (
     LeaseLost,
@@ -55,6 +57,7 @@ from .vpr.artifacts import ModelFileError
 from .vpr.poses import PosesError
 
 log = logging.getLogger("vprloc.errors")
+_tracebacks = Throttle(10.0)
 
 #: Longest message a client gets (characters). gRPC sends it percent-encoded in a trailer, which
 #: clients cap at 8 KB; 400 characters stay below that even when every one is a 4-byte character.
@@ -103,8 +106,11 @@ ERRORS: dict[type[Exception], Rule] = {
     VersionConflict: Rule(409, Code.FAILED_PRECONDITION),
     InvalidUpload: Rule(400, Code.INVALID_ARGUMENT),
     InvalidParameters: Rule(400, Code.INVALID_ARGUMENT),
-    StoreError: Rule(500, Code.INTERNAL, fault=True),  # a damaged version (unreadable manifest, ...)
-    ModelFileError: Rule(500, Code.INTERNAL, fault=True),  # a model file fails its checks
+    # server-side damage: a fixed message and an error id; the parser's text and the files' paths only in the log
+    StoreError: Rule(500, Code.INTERNAL, fault=True,  # a damaged version (unreadable manifest, ...)
+                     message="a stored map version cannot be read (damaged files on the server)"),
+    ModelFileError: Rule(500, Code.INTERNAL, fault=True,  # a model file fails its checks
+                         message="a model file of the map version failed its checks on the server"),
     # what a client sends: a recording (truncated, unknown topic, bad image message, ...), poses
     RecordingError: Rule(400, Code.INVALID_ARGUMENT),
     PosesError: Rule(400, Code.INVALID_ARGUMENT),
@@ -123,6 +129,10 @@ ERRORS: dict[type[Exception], Rule] = {
     JobActive: Rule(409, Code.FAILED_PRECONDITION),
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),
+    # the key check could not be done (the database hung or is down): logged, throttled, where it happened
+    KeyStoreUnavailable: Rule(503, Code.UNAVAILABLE,
+                              message="API keys cannot be checked right now (the database is unavailable); "
+                                      "try again later"),
     # the database: down, full or read-only
     sa_exc.OperationalError: Rule(503, Code.UNAVAILABLE, fault=True,
                                   message="the database is unavailable, full or read-only; try again later"),
@@ -174,9 +184,22 @@ def answer(exc: BaseException, where: str = "") -> Answer:
         log.debug("%s refused: %s", where or "request", text)
         return Answer(rule.http, rule.grpc, text)
     error_id = new_error_id()
-    log.error("%s failed (error id %s): %s: %s", where or "request", error_id, type(exc).__name__, exc,
-              exc_info=(type(exc), exc, exc.__traceback__))
+    # every fault gets its line (the id finds it); its traceback at most once per interval per kind of
+    # failure, so an outage or a flood of one failure does not write a traceback per request
+    with_traceback = _tracebacks.allow(_fault_site(exc)) is not None
+    log.error("%s failed (error id %s): %s: %s", where or "request", error_id, type(exc).__name__,
+              " ".join(str(exc).split())[:2000],
+              exc_info=(type(exc), exc, exc.__traceback__) if with_traceback else None)
     return Answer(rule.http, rule.grpc, bounded(f"{text} (error id {error_id})"), error_id)
+
+
+def _fault_site(exc: BaseException) -> str:
+    """The kind of a fault for the traceback throttle: its type and where it was raised."""
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    where = f"{tb.tb_frame.f_code.co_filename}:{tb.tb_lineno}" if tb is not None else ""
+    return f"{type(exc).__qualname__}@{where}"
 
 
 def new_error_id() -> str:
@@ -192,6 +215,11 @@ def public_text(text: str) -> str:
     """``text`` as a client may see it: one line, absolute paths cut to their last part
     (``/srv/data/maps/m/v1/artifacts/hog.safetensors`` -> ``hog.safetensors``), bounded length."""
     return bounded(_ABS_DIRS.sub("", " ".join(str(text).split())))
+
+
+def strip_paths(text: str) -> str:
+    """``text`` with every absolute path cut to its last part, its lines kept (a log tail stays a log)."""
+    return _ABS_DIRS.sub("", str(text))
 
 
 def bounded(text: str, limit: int = MAX_MESSAGE) -> str:

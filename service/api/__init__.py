@@ -1,4 +1,5 @@
-"""The HTTP API (FastAPI), served by the same process as gRPC; OpenAPI at ``/openapi.json``, docs at ``/docs``.
+"""The HTTP API (FastAPI), served by the same process as gRPC; OpenAPI at ``/openapi.json``, docs at
+``/docs`` (both need a key, as every route but the probes).
 
 Routes (``/api/v1``; every one needs ``authorization: Bearer <key>`` except the two probes):
 

@@ -76,7 +76,8 @@ def create_app(ctx) -> FastAPI:
         ctx.upload_limits = UploadLimits()
     # A middleware added later runs first: the catch-all, then the key, then the body size.
     app.add_middleware(BodySizeLimit, max_bytes=ctx.upload_limits.max_body_bytes)
-    app.add_middleware(AuthBeforeBody, verify=ctx.keys.verify, enabled=bool(ctx.settings.auth))
+    app.add_middleware(AuthBeforeBody, verify=ctx.keys.verify, enabled=bool(ctx.settings.auth),
+                       timeout_s=getattr(ctx.settings, "key_check_timeout_s", 3.0))
     app.add_middleware(UnexpectedErrors)
 
     async def mapped_error(request: Request, exc: Exception) -> JSONResponse:

@@ -6,6 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .. import errors
 from ..db.models import Job, JobKind, JobStatus
 from ..store.models_store import VersionInfo
 
@@ -103,9 +104,12 @@ class JobOut(BaseModel):
     finished_at: datetime | None
     queued_seconds: float | None = Field(description="created -> started (current attempt)")
     run_seconds: float | None = Field(description="started -> finished, or -> now while running")
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(description="what the job was asked to do (server-side folders are not shown)")
     result: dict[str, Any] | None
-    log_tail: str
+    log_tail: str = Field(description="the last lines of its log, absolute paths cut to their last part")
+    created_by: str | None = Field(None, description="prefix of the API key that started the job (None: started "
+                                   "on the server's data directory); only that key or an admin key may cancel or "
+                                   "delete it")
 
     @classmethod
     def of(cls, job: Job, now: datetime) -> JobOut:
@@ -113,15 +117,39 @@ class JobOut(BaseModel):
         end = job.finished_at or (now if job.status == JobStatus.RUNNING else None)
         return cls(
             id=job.id, kind=job.kind, status=job.status, map=params.get("map"), version=params.get("version"),
-            stage=job.stage, progress=job.progress, message=job.message, error=job.error, attempts=job.attempts,
+            stage=job.stage, progress=job.progress, message=scrub(job.message), error=scrub(job.error),
+            attempts=job.attempts,
             max_attempts=job.max_attempts, worker_id=job.worker_id, cancel_requested=job.cancel_requested,
             timeout_seconds=job.timeout_seconds, created_at=job.created_at, started_at=job.started_at,
             heartbeat_at=job.heartbeat_at, finished_at=job.finished_at,
             queued_seconds=(job.started_at - job.created_at).total_seconds() if job.started_at else None,
             run_seconds=(end - job.started_at).total_seconds() if job.started_at and end else None,
-            params={k: v for k, v in params.items() if k not in ("ground_truth",)},
-            result=job.result, log_tail=job.log_tail or "",
+            params={k: scrub(v) for k, v in params.items() if k not in HIDDEN_PARAMS},
+            result=scrub(job.result), log_tail=scrub(job.log_tail or ""), created_by=creator_of(job),
         )
+
+
+#: Job parameters a client never sees: the server's folders, the uploaded ground truth (large), who started it.
+HIDDEN_PARAMS = frozenset({"ground_truth", "queries_dir", "output_dir", "created_by"})
+#: The job parameter recording the API key that started a job (``{"key_id": ..., "prefix": ...}``).
+CREATOR_PARAM = "created_by"
+
+
+def creator_of(job: Job) -> str | None:
+    """The prefix of the API key that started ``job`` (None: started on the data directory)."""
+    creator = (job.params or {}).get(CREATOR_PARAM)
+    return str(creator.get("prefix") or "-") if isinstance(creator, dict) else None
+
+
+def scrub(value: Any) -> Any:
+    """``value`` with every absolute path in its strings cut to its last part (nested lists and dicts too)."""
+    if isinstance(value, str):
+        return errors.strip_paths(value)
+    if isinstance(value, list):
+        return [scrub(v) for v in value]
+    if isinstance(value, dict):
+        return {k: scrub(v) for k, v in value.items()}
+    return value
 
 
 class JobList(BaseModel):

@@ -35,11 +35,10 @@ from pathlib import PurePosixPath
 from fastapi import HTTPException
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
-from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .. import errors
-from ..auth import Principal
+from ..auth import Principal, verify_off_loop
 from ..db.models import Scope as KeyScope
 from ..errors import RequestRejected
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
@@ -235,6 +234,9 @@ async def _json_error(send: Send, status: int, message: str, headers: Sequence[t
     await send({"type": "http.response.body", "body": body})
 
 
+#: Paths that need an API key: the API, the metrics and the API's description (its OpenAPI document
+#: and the docs pages), as the README says; the dashboard's pages check their own sign-in.
+KEYED_PREFIXES = ("/api/v1/", "/metrics", "/openapi.json", "/docs", "/redoc")
 #: Routes that need no API key (load balancers probe them). Everything else under the prefixes of
 #: :class:`AuthBeforeBody` needs one.
 OPEN_PATHS = frozenset({"/api/v1/health/live", "/api/v1/health/ready"})
@@ -251,7 +253,8 @@ PRINCIPAL_STATE = "vprloc_principal"
 class AuthBeforeBody:
     """ASGI middleware: the caller's API key is verified from the headers before the body is received.
 
-    For the API (``/api/v1/`` and ``/metrics`` but the :data:`OPEN_PATHS`): no or a malformed
+    For the API (:data:`KEYED_PREFIXES`: ``/api/v1/``, ``/metrics``, ``/openapi.json``, ``/docs``, but
+    the :data:`OPEN_PATHS`): no or a malformed
     ``authorization: Bearer`` header, or a key that is unknown or revoked, is 401; a request that
     changes something (not GET/HEAD/OPTIONS) with a key below :data:`WRITE_SCOPE` is 403. Either is
     answered without reading the body and closes the connection. The dashboard's cookie sign-in
@@ -265,9 +268,11 @@ class AuthBeforeBody:
     """
 
     def __init__(self, app: ASGIApp, verify: Callable[[str], Principal | None], enabled: bool = True,
-                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics"), open_body_bytes: int = OPEN_BODY_BYTES) -> None:
+                 prefixes: tuple[str, ...] = KEYED_PREFIXES, open_body_bytes: int = OPEN_BODY_BYTES,
+                 timeout_s: float = 3.0) -> None:
         self.app = app
         self.verify = verify
+        self.timeout_s = float(timeout_s)
         self.enabled = enabled
         self.prefixes = prefixes
         self.open_app = BodySizeLimit(app, open_body_bytes)
@@ -286,8 +291,8 @@ class AuthBeforeBody:
         if header is None or scheme.lower() != "bearer" or not token.strip():
             await _json_error(send, 401, "missing 'authorization: Bearer <key>' header", challenge)
             return
-        try:
-            principal = await run_in_threadpool(self.verify, token.strip())
+        try:  # off the event loop and bounded: a hung database answers 503, never freezes the loop
+            principal = await verify_off_loop(self.verify, token.strip(), self.timeout_s)
         except Exception as exc:  # noqa: BLE001 - e.g. the database is down: the table's answer
             answer = errors.answer(exc, f"{scope.get('method')} {path} (checking the key)")
             extra = [(errors.ERROR_ID_KEY.encode(), answer.error_id.encode())] if answer.error_id else []

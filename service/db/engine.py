@@ -44,6 +44,36 @@ MIGRATIONS_DIR = Path(service.__file__).resolve().parents[1] / "migrations"
 
 PathLike = str | os.PathLike[str]
 
+#: PostgreSQL bounds, so a database that hangs costs a caller seconds, never forever (each can be
+#: changed with ``VPRLOC_DB_<NAME>``): connecting (libpq's ``connect_timeout``), one statement
+#: (``statement_timeout``, and ``lock_timeout`` for a row or table lock held elsewhere), data sent
+#: and not acknowledged (``tcp_user_timeout``: a peer gone from the network), and TCP keepalives.
+PG_CONNECT_TIMEOUT_S = 5
+PG_STATEMENT_TIMEOUT_MS = 15_000
+PG_LOCK_TIMEOUT_MS = 5_000
+PG_TCP_USER_TIMEOUT_MS = 10_000
+#: How long a caller waits for a free pooled connection.
+POOL_TIMEOUT_S = 10.0
+
+
+def _env_int(name: str, default: int) -> int:
+    try:
+        return int(os.environ.get(f"VPRLOC_DB_{name}", default))
+    except ValueError:
+        raise ValueError(f"VPRLOC_DB_{name} must be an integer, got {os.environ[f'VPRLOC_DB_{name}']!r}") from None
+
+
+def postgres_timeouts() -> dict[str, Any]:
+    """psycopg connection arguments bounding every wait on PostgreSQL (see the constants above)."""
+    statement = _env_int("STATEMENT_TIMEOUT_MS", PG_STATEMENT_TIMEOUT_MS)
+    lock = _env_int("LOCK_TIMEOUT_MS", PG_LOCK_TIMEOUT_MS)
+    return {
+        "connect_timeout": _env_int("CONNECT_TIMEOUT_S", PG_CONNECT_TIMEOUT_S),
+        "options": f"-c statement_timeout={statement} -c lock_timeout={lock}",
+        "tcp_user_timeout": _env_int("TCP_USER_TIMEOUT_MS", PG_TCP_USER_TIMEOUT_MS),
+        "keepalives": 1, "keepalives_idle": 10, "keepalives_interval": 3, "keepalives_count": 3,
+    }
+
 
 def default_database_url(data_dir: PathLike) -> str:
     """The embedded default: ``sqlite:///<data_dir>/vprloc.sqlite`` with an absolute path.
@@ -87,7 +117,8 @@ def make_engine(url: str | URL, **engine_kwargs: Any) -> Engine:
 
     SQLite: every connection gets foreign keys on, WAL and a busy timeout, and the database's
     folder is created if missing. PostgreSQL: pooled connections are checked before use
-    (``pool_pre_ping``), so a database restart costs one retry, not a failed request.
+    (``pool_pre_ping``), so a database restart costs one retry, not a failed request; connecting,
+    statements, locks and the wait for a pooled connection are bounded (:func:`postgres_timeouts`).
     """
     parsed = normalize_url(url)
     backend = parsed.get_backend_name()
@@ -100,7 +131,10 @@ def make_engine(url: str | URL, **engine_kwargs: Any) -> Engine:
         return engine
     if backend == "postgresql":
         engine_kwargs.setdefault("pool_pre_ping", True)
-        return create_engine(parsed, **engine_kwargs)
+        if "poolclass" not in engine_kwargs:  # the default queue pool: a bounded wait for a connection
+            engine_kwargs.setdefault("pool_timeout", POOL_TIMEOUT_S)
+        connect_args = {**postgres_timeouts(), **engine_kwargs.pop("connect_args", {})}
+        return create_engine(parsed, connect_args=connect_args, **engine_kwargs)
     raise ValueError(
         f"unsupported database {parsed.drivername!r}: use a sqlite:/// or postgresql+psycopg:// URL"
     )

@@ -14,11 +14,16 @@ client string can never outgrow the 8 KB trailer limit and reach the client as R
 from __future__ import annotations
 
 import inspect
+import logging
 from collections.abc import Mapping
 
 import grpc
 
 from .. import errors
+from ..logs import Throttle
+
+log = logging.getLogger("vprloc.rpc")
+_throttle = Throttle(10.0)
 
 
 class ErrorInterceptor(grpc.aio.ServerInterceptor):
@@ -41,15 +46,69 @@ class ErrorInterceptor(grpc.aio.ServerInterceptor):
             return _answering_handler(self.kinds[method], exc, method)
         if handler is None:
             return None
+        if handler.request_deserializer is not None:
+            handler = handler._replace(request_deserializer=_tolerant(handler.request_deserializer))
+        streaming = handler.request_streaming
         if handler.unary_unary is not None:
             return handler._replace(unary_unary=_unary(handler.unary_unary, method))
         if handler.stream_unary is not None:
-            return handler._replace(stream_unary=_unary(handler.stream_unary, method))
+            return handler._replace(stream_unary=_unary(handler.stream_unary, method, streaming))
         if handler.unary_stream is not None:
             return handler._replace(unary_stream=_streaming(handler.unary_stream, method))
         if handler.stream_stream is not None:
-            return handler._replace(stream_stream=_streaming(handler.stream_stream, method))
+            return handler._replace(stream_stream=_streaming(handler.stream_stream, method, streaming))
         return handler
+
+
+class Undecodable:
+    """What the request deserializer hands over for bytes that are not a message of the method's type
+    (gRPC would otherwise answer UNKNOWN "Unexpected <class DecodeError>" and log a traceback)."""
+
+    __slots__ = ("size",)
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+
+
+def _tolerant(deserializer):
+    def deserialize(data: bytes):
+        try:
+            return deserializer(data)
+        except Exception:  # noqa: BLE001 - protobuf's DecodeError, or anything a parser raises on garbage
+            return Undecodable(len(data or b""))
+    return deserialize
+
+
+def undecodable(request: Undecodable, index: int | None = None) -> errors.RequestRejected:
+    """The INVALID_ARGUMENT refusal of a message that does not decode (one line, nothing echoed)."""
+    which = "the request" if index is None else f"message {index} of the stream"
+    _throttle.log(log, logging.INFO, "undecodable", "refused %s: %d bytes that do not decode", which, request.size)
+    return errors.RequestRejected(400, f"{which} ({request.size} bytes) is not a valid protobuf message of "
+                                       "this method's type")
+
+
+class _Checked:
+    """A request stream whose messages that do not decode raise :func:`undecodable` when reached."""
+
+    def __init__(self, requests) -> None:
+        self._source = requests
+        self._requests = None  # gRPC's receiver starts reading when iterated: only once a handler asks
+        self._index = 0
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self):
+        if self._requests is None:
+            self._requests = self._source.__aiter__()
+        request = await self._requests.__anext__()
+        self._index += 1
+        if isinstance(request, Undecodable):
+            raise undecodable(request, self._index)
+        return request
+
+    def __getattr__(self, name):  # read() and the rest of the request iterator's interface
+        return getattr(self._source, name)
 
 
 class BoundedContext:
@@ -100,13 +159,23 @@ def _answering_handler(kind: tuple[bool, bool], exc: Exception, method: str):
     return grpc.unary_unary_rpc_method_handler(unary)
 
 
-def _unary(behavior, method: str):
+def _request(request, streaming: bool):
+    """The request as the handler gets it: a stream's messages checked as they come, a unary request
+    that does not decode refused before the handler runs."""
+    if streaming:
+        return _Checked(request)
+    if isinstance(request, Undecodable):
+        raise undecodable(request)
+    return request
+
+
+def _unary(behavior, method: str, streaming: bool = False):
     if not inspect.iscoroutinefunction(behavior):
         return behavior  # a synchronous handler (none in this service) is left as it is
 
     async def handle(request, context):
         try:
-            return await behavior(request, BoundedContext(context))
+            return await behavior(_request(request, streaming), BoundedContext(context))
         except grpc.aio.AbortError:
             raise
         except Exception as exc:  # noqa: BLE001 - every exception is answered from the table
@@ -115,10 +184,13 @@ def _unary(behavior, method: str):
     return handle
 
 
-def _streaming(behavior, method: str):
+def _streaming(behavior, method: str, streaming: bool = False):
     if inspect.isasyncgenfunction(behavior):
         async def stream(request, context):
-            responses = behavior(request, BoundedContext(context))
+            try:
+                responses = behavior(_request(request, streaming), BoundedContext(context))
+            except Exception as exc:  # noqa: BLE001 - a unary request that does not decode
+                await abort_with(context, exc, method)
             try:
                 async for response in responses:
                     yield response
@@ -131,5 +203,5 @@ def _streaming(behavior, method: str):
 
         return stream
     if inspect.iscoroutinefunction(behavior):  # a streaming handler that writes with context.write
-        return _unary(behavior, method)
+        return _unary(behavior, method, streaming)
     return behavior

@@ -38,10 +38,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import contextvars
 import inspect
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Awaitable, Callable
 
@@ -50,7 +52,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
-from ..auth import AUTH_DISABLED, Principal
+from ..auth import AUTH_DISABLED, KeyStoreUnavailable, Principal, well_formed
+from ..errors import RequestRejected
+from ..logs import Throttle
 from ..serving.frames import FrameInput, FrameRejected
 from ..serving.localizer import Localizer
 from ..serving.sessions import SessionOptions
@@ -63,6 +67,7 @@ from .poses import pose_message
 log = logging.getLogger("vprloc.rpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Localization"].full_name
 OPEN_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+_rejections = Throttle(10.0)  # "frame rejected" lines, per error code
 KEY_CACHE_S = 5.0  # default of Settings.key_cache_s: a revoked key stops working within this long
 
 
@@ -93,25 +98,29 @@ def current_caller() -> Caller | None:
     return _CALLER.get()
 
 
-def _with_caller(handler, caller: Caller):
-    """``handler`` with ``caller`` set in the context variable around its behaviour. Each call runs
-    in a task of its own, so the value is seen by this call (and tasks it starts) only."""
+def _with_caller(handler, caller: Caller, guard=None):
+    """``handler`` with ``caller`` set in the context variable around its behaviour (and inside
+    ``guard(context)``, an async context manager, when given). Each call runs in a task of its own,
+    so the value is seen by this call (and tasks it starts) only."""
+    guard = guard or (lambda context: contextlib.nullcontext())
 
     def unary_response(behavior):
         async def wrapped(request, context):
             _CALLER.set(caller)
-            return await behavior(request, context)
+            async with guard(context):
+                return await behavior(request, context)
         return wrapped
 
     def stream_response(behavior):
         async def wrapped(request, context):
             _CALLER.set(caller)
-            result = behavior(request, context)
-            if inspect.isasyncgen(result):
-                async for response in result:
-                    yield response
-            else:  # a handler writing with context.write
-                await result
+            async with guard(context):
+                result = behavior(request, context)
+                if inspect.isasyncgen(result):
+                    async for response in result:
+                        yield response
+                else:  # a handler writing with context.write
+                    await result
         return wrapped
 
     kw = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
@@ -125,25 +134,93 @@ def _with_caller(handler, caller: Caller):
 
 
 class AuthInterceptor(grpc.aio.ServerInterceptor):
-    """Rejects calls without a valid ``authorization: Bearer <key>`` of a sufficient scope."""
+    """Rejects calls without a valid ``authorization: Bearer <key>`` of a sufficient scope, and keeps
+    the server's concurrency for the calls that have one.
+
+    - **Key checks off the event loop**: a key not in the cache is looked up on a small thread pool of
+      its own, one lookup in flight per key however many calls present it, at most ``max_lookups``
+      calls waiting on lookups at once, each at most ``verify_timeout_s``: a hung or failed database
+      answers those calls UNAVAILABLE (logged once per interval) while every stream whose key is
+      cached goes on; a malformed key is refused without a lookup.
+    - **Open methods** (health, reflection) have ``max_open_calls`` concurrent calls of their own
+      (RESOURCE_EXHAUSTED beyond), and a health watch or reflection stream ends after
+      ``open_lifetime_s``: a flood of key-less streams cannot hold the server's calls.
+    - **Authenticated calls** get ``max_calls`` concurrent calls; the gRPC server's own limit is
+      the sum of the three, so neither of the others can take them.
+    """
 
     def __init__(self, verify: Callable[[str], object | None], required_scope: str = "robot",
-                 scope_allows: Callable[[str, str], bool] | None = None, cache_s: float = KEY_CACHE_S):
+                 scope_allows: Callable[[str, str], bool] | None = None, cache_s: float = KEY_CACHE_S, *,
+                 verify_timeout_s: float = 3.0, max_lookups: int = 64, lookup_threads: int = 4,
+                 max_open_calls: int = 32, open_lifetime_s: float = 60.0, max_calls: int = 512):
         self.verify = verify
         self.required_scope = required_scope
         self.scope_allows = scope_allows or (lambda granted, required: True)
         self.cache_s = float(cache_s)
+        self.verify_timeout_s = float(verify_timeout_s)
+        self.max_lookups = int(max_lookups)
+        self.max_open_calls = int(max_open_calls)
+        self.open_lifetime_s = float(open_lifetime_s)
+        self.max_calls = int(max_calls)
         self._cache: dict[str, tuple[float, object]] = {}
         self._checking: dict[str, asyncio.Future] = {}
+        self._lookup_pool = ThreadPoolExecutor(max(1, int(lookup_threads)), thread_name_prefix="key-check")
+        self.waiting = 0  # calls waiting on a key lookup
+        self.open_calls = 0  # health / reflection calls running
+        self.calls = 0  # authenticated calls running
+        self._throttle = Throttle(10.0)
 
-    def _principal(self, token: str):
+    def close(self) -> None:
+        self._lookup_pool.shutdown(wait=False, cancel_futures=True)
+
+    def _lookup(self, token: str) -> asyncio.Future:
+        """The key store's answer for ``token``: one lookup in flight per key, on the lookup threads."""
+        pending = self._checking.get(token)
+        if pending is None:
+            pending = asyncio.get_running_loop().run_in_executor(self._lookup_pool, self.verify, token)
+            self._checking[token] = pending
+
+            def done(fut, token=token):
+                if self._checking.get(token) is fut:
+                    del self._checking[token]
+                if not fut.cancelled():
+                    fut.exception()  # retrieved here: a failure is reported to each waiting call
+            pending.add_done_callback(done)
+        return pending
+
+    async def _verified(self, token: str):
+        """The key's answer from the key store, within ``verify_timeout_s``; KeyStoreUnavailable if
+        it fails, hangs or too many calls wait on lookups already."""
+        if self.waiting >= self.max_lookups:
+            self._throttle.log(log, logging.WARNING, "busy", "%d calls wait on API key checks: refusing more "
+                               "(UNAVAILABLE) until they finish", self.waiting)
+            raise KeyStoreUnavailable("too many API key checks in flight")
+        self.waiting += 1
+        try:
+            async with asyncio.timeout(self.verify_timeout_s):
+                return await asyncio.shield(self._lookup(token))
+        except TimeoutError:
+            self._throttle.log(log, logging.WARNING, "timeout", "an API key check took longer than %g s (the "
+                               "database hangs?): answering UNAVAILABLE", self.verify_timeout_s)
+            raise KeyStoreUnavailable("the key check timed out") from None
+        except Exception as exc:
+            reason = str(getattr(exc, "orig", None) or exc).strip().splitlines()[:1]
+            self._throttle.log(log, logging.WARNING, "failed", "an API key check failed (%s: %s): answering "
+                               "UNAVAILABLE", type(exc).__name__, reason[0] if reason else "")
+            raise KeyStoreUnavailable("the key check failed") from None
+        finally:
+            self.waiting -= 1
+
+    async def _principal(self, token: str):
         now = time.monotonic()
         hit = self._cache.get(token)
         if hit and now - hit[0] < self.cache_s:
             return hit[1]
-        principal = self.verify(token)
+        if not well_formed(token):
+            return None  # no lookup for what cannot be a key
+        principal = await self._verified(token)
         if principal is not None:
-            self._cache[token] = (now, principal)
+            self._cache[token] = (time.monotonic(), principal)
         else:
             self._cache.pop(token, None)
         return principal
@@ -155,15 +232,12 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         hit = self._cache.get(token)
         if hit and time.monotonic() - hit[0] < self.cache_s / 2:
             return True
-        pending = self._checking.get(token)
-        if pending is None:
-            pending = asyncio.ensure_future(asyncio.to_thread(self.verify, token))
-            self._checking[token] = pending
-            pending.add_done_callback(lambda _: self._checking.pop(token, None))
         try:
-            principal = await asyncio.shield(pending)
-        except Exception:
-            log.warning("re-checking an API key failed; its open streams go on", exc_info=True)
+            async with asyncio.timeout(self.verify_timeout_s):  # a hung database is not a revocation either
+                principal = await asyncio.shield(self._lookup(token))
+        except Exception as exc:
+            self._throttle.log(log, logging.WARNING, "recheck", "re-checking an API key failed (%s); its open "
+                               "streams go on", type(exc).__name__)
             return True
         if principal is None:
             self._cache.pop(token, None)
@@ -173,7 +247,8 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
 
     async def intercept_service(self, continuation, details):
         if details.method.startswith(OPEN_METHODS):
-            return await continuation(details)
+            handler = await continuation(details)
+            return None if handler is None else self._open_handler(handler)
         metadata = {k.lower(): v for k, v in (details.invocation_metadata or ())}
         header = metadata.get("authorization", "")
         code, message = None, None
@@ -183,7 +258,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
             code, message = grpc.StatusCode.UNAUTHENTICATED, "authorization metadata must be 'Bearer <key>'"
         else:
             token = header[7:].strip()
-            principal = self._principal(token)
+            principal = await self._principal(token)  # KeyStoreUnavailable: UNAVAILABLE (ErrorInterceptor)
             if principal is None:
                 code, message = grpc.StatusCode.UNAUTHENTICATED, "invalid or revoked API key"
             elif not self.scope_allows(getattr(principal, "scope", ""), self.required_scope):
@@ -192,8 +267,87 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         if handler is None:
             return handler
         if code is None:
-            return _with_caller(handler, Caller(principal, lambda: self.still_valid(token)))
+            return _with_caller(handler, Caller(principal, lambda: self.still_valid(token)), self._counted)
         return _aborting_handler(handler, code, message)
+
+    @contextlib.asynccontextmanager
+    async def _counted(self, context):
+        """One authenticated call: refused RESOURCE_EXHAUSTED beyond ``max_calls``."""
+        if self.calls >= self.max_calls:
+            self._throttle.log(log, logging.WARNING, "calls", "the server holds its maximum of %d calls: "
+                               "refusing more (RESOURCE_EXHAUSTED)", self.max_calls)
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                f"the server holds its maximum of {self.max_calls} calls; try again later")
+        self.calls += 1
+        try:
+            yield
+        finally:
+            self.calls -= 1
+
+    def _open_handler(self, handler):
+        """A health or reflection handler under the open methods' own cap and lifetime."""
+        interceptor = self
+
+        async def enter(context) -> None:
+            if interceptor.open_calls >= interceptor.max_open_calls:
+                interceptor._throttle.log(log, logging.WARNING, "open", "%d health/reflection calls open: "
+                                          "refusing more (RESOURCE_EXHAUSTED)", interceptor.open_calls)
+                await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                    f"at most {interceptor.max_open_calls} health and reflection calls at once; "
+                                    "try again later")
+            interceptor.open_calls += 1
+
+        lifetime = self.open_lifetime_s
+        ended = f"health and reflection streams end after {lifetime:g} s; open another"
+
+        def coroutine(behavior):  # unary answers, and Health.Watch (it writes with context.write)
+            async def wrapped(request, context):
+                await enter(context)
+                try:
+                    async with asyncio.timeout(lifetime):
+                        return await behavior(request, context)
+                except TimeoutError:
+                    await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, ended)
+                finally:
+                    interceptor.open_calls -= 1
+            return wrapped
+
+        def generator(behavior):  # reflection: a stream of requests, answered one by one
+            async def wrapped(request_iterator, context):
+                await enter(context)
+                try:
+                    async for response in behavior(_until(request_iterator, time.monotonic() + lifetime), context):
+                        yield response
+                finally:
+                    interceptor.open_calls -= 1
+            return wrapped
+
+        def wrap(behavior):
+            if behavior is None:
+                return None
+            if inspect.isasyncgenfunction(behavior):
+                return generator(behavior)
+            if inspect.iscoroutinefunction(behavior):
+                return coroutine(behavior)
+            return behavior
+
+        return handler._replace(unary_unary=wrap(handler.unary_unary), unary_stream=wrap(handler.unary_stream),
+                                stream_unary=wrap(handler.stream_unary), stream_stream=wrap(handler.stream_stream))
+
+
+async def _until(request_iterator, deadline: float):
+    """The requests of ``request_iterator`` until ``deadline`` (monotonic): then the request stream ends."""
+    iterator = request_iterator.__aiter__()
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return
+        try:
+            async with asyncio.timeout(remaining):
+                request = await iterator.__anext__()
+        except (StopAsyncIteration, TimeoutError):
+            return
+        yield request
 
 
 def _aborting_handler(handler, code, message):
@@ -370,7 +524,7 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message must be OpenSession")
         session, loaded, resumed = await self._open(first.open, context, caller, hold=True)
         metrics = self.localizer.metrics
-        ids = {"robot_id": session.robot_id, "session_id": session.session_id, "map_id": session.map_id,
+        ids = {"robot_id": session.robot, "session_id": session.session_id, "map_id": session.map_id,
                "map_version": session.map_version}
         mailbox = Mailbox(self.mailbox_depth)
         self._streams.add(mailbox)
@@ -390,6 +544,8 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                         break
                     activity["last"] = loop.time()
                     mailbox.put(_frame_input(req.frame, time.perf_counter(), self.max_frame_age_s))
+            except RequestRejected as exc:  # a message that does not decode: the stream ends INVALID_ARGUMENT
+                protocol_error.append(exc.message)
             except (asyncio.CancelledError, grpc.aio.AioRpcError):
                 pass
             finally:
@@ -436,8 +592,9 @@ class LocalizationServicer(pb_grpc.LocalizationServicer):
                     response = pb.LocalizeResponse(match=_match(answer))
                 except FrameRejected as exc:
                     # STALE comes in bursts under overload: not a line per frame at the default level
-                    log.log(logging.DEBUG if exc.code == "STALE" else logging.INFO, "frame rejected: %s",
-                            exc.message, extra=ids)
+                    # and a key sending bad frames by the thousand writes a line per interval, not per frame
+                    _rejections.log(log, logging.DEBUG if exc.code == "STALE" else logging.INFO, exc.code,
+                                    "frame rejected: %s", exc.message, extra=ids)
                     response = pb.LocalizeResponse(error=pb.FrameError(seq=frame.seq, code=exc.code,
                                                                        message=exc.message, dropped_before=dropped))
                 finally:
@@ -533,11 +690,18 @@ class GrpcServer:
         self.settings = settings
         self.localizer = localizer
         self.tls = tls
-        interceptors = []
+        interceptors: list[grpc.aio.ServerInterceptor] = []
+        self.auth: AuthInterceptor | None = None
+        lookups = 64  # calls waiting on key checks at most (AuthInterceptor.max_lookups)
         if settings.auth:
             if verify is None:
                 raise ValueError("auth is on but no key verifier was given")
-            interceptors.append(AuthInterceptor(verify, "robot", scope_allows, cache_s=settings.key_cache_s))
+            self.auth = AuthInterceptor(verify, "robot", scope_allows, cache_s=settings.key_cache_s,
+                                        verify_timeout_s=settings.key_check_timeout_s, max_lookups=lookups,
+                                        max_open_calls=settings.max_open_rpcs,
+                                        open_lifetime_s=settings.open_stream_lifetime_s,
+                                        max_calls=settings.max_concurrent_rpcs)
+            interceptors.append(self.auth)
         # The transport limit sits well above the frame limit, so an oversized frame gets a per-frame
         # TOO_LARGE answer and the stream goes on; only a message past twice the limit ends the stream.
         limit = 2 * settings.max_frame_bytes + 64 * 1024
@@ -545,7 +709,9 @@ class GrpcServer:
             # errors first: it answers the handlers' and the key check's exceptions from service.errors.ERRORS
             interceptors=[ErrorInterceptor(method_kinds(pb.DESCRIPTOR.services_by_name["Localization"])),
                           *interceptors],
-            maximum_concurrent_rpcs=settings.max_concurrent_rpcs,
+            # the authenticated calls' share, the open methods' share and the calls waiting on a key check:
+            # the interceptor keeps each within its own (so a key-less flood cannot take the robots' calls)
+            maximum_concurrent_rpcs=settings.max_concurrent_rpcs + settings.max_open_rpcs + lookups,
             options=[
                 ("grpc.max_receive_message_length", limit),
                 ("grpc.max_send_message_length", 4 << 20),
@@ -640,3 +806,5 @@ class GrpcServer:
         await self.health.enter_graceful_shutdown()
         self.servicer.begin_drain()
         await self.server.stop(grace)
+        if self.auth is not None:
+            self.auth.close()

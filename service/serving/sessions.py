@@ -7,10 +7,12 @@ newer version being swapped in never changes an open session under its feet.
 - **Resume.** A robot that reconnects within ``ttl_s`` of its last frame gets the same session back
   (``resumed=True``) and its sequence carries on. If the map's latest version changed meanwhile and the
   robot asked for the latest, the session restarts on the new version (place indices may differ).
-- **Ownership.** A session belongs to the API key that opened it (kept across restarts). Any other
-  key gets :class:`SessionNotYours` (PERMISSION_DENIED) for opening, resuming, resetting or reading
-  it, whatever ``reset`` says; admin keys may open, read and reset any session (the owner stays).
-  When the session is gone (TTL, eviction) the robot id is free again.
+- **Ownership.** A session belongs to (API key, robot id): the registry and the stores name it
+  :func:`scoped_robot_id`. A robot id names a robot *within* the key that speaks for it, so a key
+  that opens ``fleet-7`` first gets a session of its own and the real owner's key opens, resumes,
+  resets and reads its own as always: squatting is impossible. A session whose recorded owner is
+  another key (a forged stored state) is :class:`SessionNotYours`. An admin key reads and resets
+  the most recent session of a robot id under any key when it has none of its own.
 - **Expiry and cap.** Idle sessions older than the TTL are dropped; at most ``max_sessions`` exist.
   Opening one more first expires old ones, then evicts one idle session (no open stream) of the key
   holding the most sessions, its longest-idle one, so a key opening sessions by the hundred
@@ -158,6 +160,11 @@ class Session:
     def key(self) -> tuple[str, str]:
         return (self.robot_id, self.map_id)
 
+    @property
+    def robot(self) -> str:
+        """The robot id as the robot sent it (``robot_id`` is the registry's name, key included)."""
+        return plain_robot_id(self.robot_id)
+
     def active(self) -> tuple[str, ...]:
         return tuple(getattr(self.method, "active", ()) or self.method.wanted())
 
@@ -170,7 +177,7 @@ class Session:
 
     def info(self) -> dict:
         return {
-            "session_id": self.session_id, "robot_id": self.robot_id, "map_id": self.map_id,
+            "session_id": self.session_id, "robot_id": plain_robot_id(self.robot_id), "map_id": self.map_id,
             "map_version": self.map_version, "n_places": self.n_places, "techniques": list(self.options.techniques),
             "active": list(self.active()), "frames": self.frames, "dropped_frames": self.dropped,
             "method": self.options.method, "latency_budget_ms": self.options.latency_budget_ms,
@@ -200,6 +207,19 @@ def new_method(options: SessionOptions, n_places: int, costs: dict[str, float] |
 
 def _is_admin(caller: "Principal") -> bool:
     return caller.allows("admin")
+
+
+def scoped_robot_id(key_id: int, robot_id: str) -> str:
+    """The registry's and the stores' name of a robot: its id within the API key that speaks for it
+    (``"<key id>:<robot id>"``). Two keys naming the same robot id have two sessions, so no key can
+    take, block or read another key's robot by naming it first."""
+    return f"{int(key_id)}:{robot_id}"
+
+
+def plain_robot_id(scoped: str) -> str:
+    """The robot id as its robot sent it (what clients see) from :func:`scoped_robot_id`'s name."""
+    head, sep, rest = scoped.partition(":")
+    return rest if sep and head.isdigit() else scoped
 
 
 class SessionRegistry:
@@ -261,6 +281,7 @@ class SessionRegistry:
         if not robot_id or len(robot_id) > 128:
             raise SessionError("robot_id must be 1..128 characters")
         options = options.validate(available)
+        robot_id = scoped_robot_id(caller.key_id, robot_id)
         key = (robot_id, map_id)
         if not self.shared:
             return self._open(key, map_version, n_places, options, caller, reset, costs, hold, None)
@@ -366,14 +387,28 @@ class SessionRegistry:
         return True
 
     def get(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
-        """The live session; SessionNotFound, or SessionNotYours for another key's session."""
+        """The caller's key's session of the robot (live, or restored after a restart and not yet
+        resumed: then a detached copy); SessionNotFound when there is none. An admin key without
+        one of its own gets the most recent session of that robot id under any key."""
+        plain = robot_id
+        robot_id = scoped_robot_id(caller.key_id, plain)
         with self._lock:
             self._expire(self._clock())
             session = self._sessions.get((robot_id, map_id))
+            saved = self._restored.get((robot_id, map_id)) if session is None else None
+            if session is None and saved is None and _is_admin(caller):
+                others = [s for s in self._sessions.values()
+                          if s.map_id == map_id and plain_robot_id(s.robot_id) == plain]
+                if others:
+                    session = max(others, key=lambda s: s.last_seen)
+                    robot_id = session.robot_id
+        if session is None and saved is not None:
+            session = self._detached(saved)
         if self.shared and (session is None or session.streams == 0):
             session = self._stored(robot_id, map_id, session)  # whichever replica stepped it last
         if session is None:
-            raise SessionNotFound(f"no live session for robot '{robot_id}' on map '{map_id}'")
+            raise SessionNotFound(f"no live session for robot '{plain}' on map '{map_id}' under key "
+                                  f"{caller.prefix or '-'}")
         if session.owner_key_id != caller.key_id and not _is_admin(caller):
             raise SessionNotYours(f"robot '{robot_id}' on map '{map_id}' has a session of another API key; "
                                   f"key {caller.prefix or '-'} may not read or reset it")
@@ -388,6 +423,12 @@ class SessionRegistry:
         snapshot, fence = got
         if local is not None and fence == local.lease_token:
             return local
+        return self._detached(snapshot) or local
+
+    def _detached(self, snapshot: SessionSnapshot) -> Session | None:
+        """A session built from a snapshot, for reading (not registered; ``detached``); None when
+        the snapshot does not load."""
+        robot_id, map_id = snapshot.robot_id, snapshot.map_id
         options = SessionOptions(tuple(snapshot.options["techniques"]), float(snapshot.options["latency_budget_ms"]),
                                  str(snapshot.options["method"]))
         n_places = int(snapshot.state.get("n_places", 0))
@@ -396,7 +437,7 @@ class SessionRegistry:
             method.load_state_dict(snapshot.state)
         except (ValueError, KeyError, TypeError) as exc:  # e.g. the sequence layer's parameters changed
             log.warning("the stored session of robot %s on %s does not load (%s)", robot_id, map_id, exc)
-            return local
+            return None
         session = Session(session_id=snapshot.session_id, robot_id=robot_id, map_id=map_id,
                           map_version=snapshot.map_version, n_places=n_places, options=options, method=method,
                           frames=snapshot.frames, dropped=snapshot.dropped, owner_key_id=snapshot.owner_key_id,
@@ -408,6 +449,11 @@ class SessionRegistry:
         """Restart the robot's sequence. With a shared store a session this replica does not hold
         is reset under a lease of its own (:class:`SessionBusy` while another replica streams it)."""
         session = self.get(robot_id, map_id, caller=caller)
+        robot_id = session.robot_id  # the registry's name of it
+        if session.detached and not self.shared:  # restored, not resumed yet: its robot starts afresh
+            with self._lock:
+                self._restored.pop((robot_id, map_id), None)
+                self._gone.add((robot_id, map_id))
         token, fresh = 0, False
         if self.shared and session.streams == 0:
             token, fresh = self._shared.acquire(robot_id, map_id)

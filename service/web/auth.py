@@ -170,7 +170,7 @@ class CookieBearer:
     """ASGI middleware: the dashboard's session cookie becomes ``authorization: Bearer <key>`` on the API."""
 
     def __init__(self, app: ASGIApp, sessions: WebSessions | DbWebSessions,
-                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics")):
+                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics", "/openapi.json", "/docs", "/redoc")):
         self.app = app
         self.sessions = sessions
         self.prefixes = prefixes

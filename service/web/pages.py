@@ -15,7 +15,9 @@ from fastapi import APIRouter, Depends, Form, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, RedirectResponse, Response
 
-from ..auth import AUTH_DISABLED
+from sqlalchemy.exc import SQLAlchemyError
+
+from ..auth import AUTH_DISABLED, KeyStoreUnavailable, verify_off_loop
 from ..db.models import Scope
 from ..vpr.techniques import trainable_names
 from .auth import COOKIE, DbWebSessions, WebSessions
@@ -100,7 +102,11 @@ async def signin(request: Request, ctx: CtxDep, sessions: SessionsDep, key: str 
     if origin and urlsplit(origin).netloc not in hosts:  # a sign-in posted from another site
         return error_page(request, 403, "Sign-in is only accepted from this server's own sign-in page.")
     key = key.strip()
-    principal = ctx.keys.verify(key) if key else None
+    try:  # off the event loop, bounded: a database that is down or hangs is a 503 page, never a 500
+        principal = await verify_off_loop(ctx.keys.verify, key, ctx.settings.key_check_timeout_s) if key else None
+    except KeyStoreUnavailable:
+        return error_page(request, 503, "The database is unavailable, so keys cannot be checked; try again in "
+                                        "a moment.")
     error = None
     if not key:
         error = "Enter an API key."
@@ -111,7 +117,11 @@ async def signin(request: Request, ctx: CtxDep, sessions: SessionsDep, key: str 
                  "operator or admin key.")
     if error:
         return render(request, "signin.html", status=401, next=safe_next(next), error=error)
-    token = await run_in_threadpool(sessions.create, key)
+    try:
+        token = await run_in_threadpool(sessions.create, key)
+    except SQLAlchemyError:
+        return error_page(request, 503, "The database is unavailable, so you cannot sign in now; try again in "
+                                        "a moment.")
     response = RedirectResponse(safe_next(next), status_code=303)
     response.set_cookie(COOKIE, token, max_age=int(sessions.ttl_s), path="/", secure=True, httponly=True,
                         samesite="strict")

@@ -18,6 +18,8 @@ from fastapi import Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.routing import APIRoute
 from fastapi.templating import Jinja2Templates
+from sqlalchemy.exc import SQLAlchemyError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..auth import Principal
 from ..db.models import Scope
@@ -97,6 +99,14 @@ class DashboardRoute(APIRoute):
                 return RedirectResponse(f"/ui/signin?next={quote(target, safe='')}", status_code=303)
             except ApiError as err:
                 return error_page(request, err.status, err.detail)
+            except StarletteHTTPException as err:  # e.g. a body over the limit (413) while reading a form
+                response = error_page(request, err.status_code, str(err.detail))
+                if err.status_code == 413:
+                    response.headers["connection"] = "close"  # the rest of the body is not read
+                return response
+            except SQLAlchemyError:  # the database is down or hangs: a 503 page, not a traceback per request
+                log.warning("dashboard page %s: the database is unavailable", request.url.path)
+                return error_page(request, 503, "The database is unavailable; try again in a moment.")
             except Exception:  # noqa: BLE001 - logged with its traceback; the browser gets a sentence
                 log.exception("dashboard page %s failed", request.url.path)
                 return error_page(request, 500, "Something went wrong on the server while building this page. "
@@ -175,7 +185,7 @@ def render(request: Request, name: str, status: int = 200, **context) -> HTMLRes
 
 def error_page(request: Request, status: int, message: str) -> HTMLResponse:
     titles = {400: "Bad request", 403: "Not allowed", 404: "Not found", 409: "Conflict", 413: "Too large",
-              422: "Invalid request", 500: "Server error"}
+              422: "Invalid request", 500: "Server error", 503: "Unavailable"}
     return render(request, "error.html", status=status, title=titles.get(status, "Error"), message=message, code=status)
 
 

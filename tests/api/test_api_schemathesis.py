@@ -39,7 +39,7 @@ def fuzz_every_operation(server: RunningServer, headers: dict[str, str], example
     """
     from hypothesis import given
 
-    schema = schemathesis.openapi.from_url(f"{server.http_url}/openapi.json")
+    schema = schemathesis.openapi.from_url(f"{server.http_url}/openapi.json", headers=headers)  # needs a key
     failures: list[str] = []
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 12, [op.label for op in operations]

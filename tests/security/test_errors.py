@@ -138,7 +138,9 @@ def test_a_corrupted_model_file_is_internal_with_an_error_id_and_no_path(server,
         err = open_error(server, robot_id="r1", map_id="broken")
     assert err.code() == Code.INTERNAL
     details = err.details()
-    assert "checksum mismatch" in details and no_server_path(server, details), details
+    # a fixed message and the id (issue 22, case 5): neither the parser's text nor a path
+    assert details.startswith("a model file of the map version failed its checks on the server"), details
+    assert "checksum" not in details and "safetensors" not in details and no_server_path(server, details)
     trailer = dict(err.trailing_metadata())
     error_id = trailer[ERROR_ID_KEY]
     assert f"(error id {error_id})" in details
@@ -158,7 +160,8 @@ def test_a_damaged_manifest_is_500_with_an_error_id_over_http(server, caplog):
     assert response.status_code == 500
     body = response.json()
     assert body["error_id"] == response.headers[ERROR_ID_KEY]
-    assert "unreadable manifest" in body["detail"] and body["detail"].endswith(f"(error id {body['error_id']})")
+    assert body["detail"] == f"a stored map version cannot be read (damaged files on the server) (error id " \
+                             f"{body['error_id']})"  # fixed: no parser text (issue 22, case 5)
     assert no_server_path(server, response.text)
     assert any(body["error_id"] in r.getMessage() for r in caplog.records)
     version = listed["versions"][0]  # the listing reports the version as failed, path-free

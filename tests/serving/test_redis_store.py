@@ -17,7 +17,6 @@ from service.serving.sessions import (
     LeaseLost,
     SessionBusy,
     SessionNotFound,
-    SessionNotYours,
     SessionRegistry,
     SessionStoreUnavailable,
 )
@@ -176,7 +175,7 @@ def test_any_replica_reads_and_resets_the_stored_session(make_store):
     seen = two.get("r1", "map", caller=KEY_A)
     assert seen.detached and seen.frames == 5 and seen.session_id == session.session_id
     assert seen.active() == session.active()
-    with pytest.raises(SessionNotYours):
+    with pytest.raises(SessionNotFound):  # another key's r1 is another session (none here)
         two.get("r1", "map", caller=KEY_B)
     with pytest.raises(SessionBusy):  # replica one is streaming it
         two.reset("r1", "map", caller=KEY_A)
@@ -189,14 +188,17 @@ def test_any_replica_reads_and_resets_the_stored_session(make_store):
         two.get("nobody", "map", caller=KEY_A)
 
 
-def test_ownership_holds_across_replicas_and_a_refusal_gives_the_lease_back(make_store):
+def test_a_robot_id_is_per_key_across_replicas(make_store):
+    """Key B naming key A's robot on another replica gets a session (and a lease) of its own: A's
+    session is neither resumed by B nor blocked by B's stream."""
     one, two = SessionRegistry(store=make_store()), SessionRegistry(store=make_store(wait_s=0))
     session, _ = open_(one, hold=True, caller=KEY_A)
     session.frames = 1
     one.release(session)
-    with pytest.raises(SessionNotYours):
-        open_(two, hold=True, caller=KEY_B)
-    open_(one, hold=True, caller=KEY_A)  # the refused open did not keep the lease
+    other, resumed = open_(two, hold=True, caller=KEY_B)
+    assert not resumed and other.owner_key_id == KEY_B.key_id and other.session_id != session.session_id
+    again, resumed = open_(one, hold=True, caller=KEY_A)  # B's lease is on B's own session
+    assert again.owner_key_id == KEY_A.key_id
 
 
 def test_concurrent_opens_on_two_replicas_leave_one_holder(make_store):

@@ -27,6 +27,7 @@ from service.auth import KeyStore
 from service.client import LocalizationClient
 from service.db import make_engine, migrate, session_factory
 from service.serving.redis_store import RedisSessionStore
+from service.serving.sessions import scoped_robot_id
 from service.vpr.metrics import GroundTruth
 from tests.support import shared_data
 
@@ -275,8 +276,14 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
 
 
 @pytest.mark.realdata
-def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path):
+def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path,
+                                                                       postgres_url):
     (one, two), key = replicas
+    engine = make_engine(postgres_url)
+    try:  # the store names a robot within its key (service.serving.sessions.scoped_robot_id)
+        stored_as = scoped_robot_id(KeyStore(session_factory(engine)).verify(key).key_id, "cli-robot")
+    finally:
+        engine.dispose()
     _, queries, gt = corridor_map
     corridor = shared_data("corridor")
     with LocalizationClient(two.target, key) as client:
@@ -292,7 +299,7 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
     try:
         deadline = time.monotonic() + 120
         while True:  # a quarter of the route answered (and written) through replica 1
-            got = store.fetch("cli-robot", "corridor")
+            got = store.fetch(stored_as, "corridor")
             if got is not None and got[0].frames >= 25:
                 break
             assert proc.poll() is None and time.monotonic() < deadline, "the CLI never got a quarter through"

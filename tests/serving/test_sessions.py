@@ -10,9 +10,10 @@ from service.auth import Principal, Scope
 from service.serving.session_store import FileSessionStore, SessionSnapshot, decode, encode
 from service.serving.sessions import (
     SessionError,
-    SessionNotYours,
+    SessionNotFound,
     SessionOptions,
     SessionRegistry,
+    scoped_robot_id,
     TooManySessions,
 )
 
@@ -81,7 +82,7 @@ def test_cap_evicts_the_longest_idle_then_refuses():
     b.last_seen = clock.t
     clock.t += 1
     open_(reg, "c")  # evicts a, the longest idle
-    robots = {s.robot_id for s in reg.list()}
+    robots = {s.robot for s in reg.list()}
     assert robots == {"b", "c"}
     for s in reg.list():
         s.streams = 1  # both streaming: nothing can be evicted
@@ -134,7 +135,8 @@ def test_only_changed_sessions_are_written_and_gone_ones_deleted(tmp_path):
     a.record({"latency_ms": 1.0})
     a.last_seen = clock.t
     assert reg.checkpoint() == 1  # only a changed
-    assert store.path("b", "map").stat().st_mtime_ns == mtimes[store.path("b", "map").name]
+    assert store.path(scoped_robot_id(1, "b"), "map").stat().st_mtime_ns == \
+        mtimes[store.path(scoped_robot_id(1, "b"), "map").name]
     clock.t += 11  # both expire
     assert reg.checkpoint() == 0
     assert list(tmp_path.glob("*.session")) == []
@@ -180,7 +182,7 @@ def test_a_checkpoint_replaces_files_atomically_and_never_deletes_first(tmp_path
         stop.set()
         thread.join()
     assert errors == []
-    assert s.frames > 0 and store.path("r1", "map").exists()
+    assert s.frames > 0 and store.path(scoped_robot_id(1, "r1"), "map").exists()
 
 
 def test_snapshot_round_trip_and_damaged_files_are_skipped(tmp_path):
@@ -210,42 +212,44 @@ def test_damaged_saved_session_is_skipped(tmp_path):
     assert SessionRegistry(store=FileSessionStore(tmp_path)).restore() == 0
 
 
-def test_sessions_belong_to_the_key_that_opened_them():
+def test_sessions_belong_to_key_and_robot_id():
+    """A session belongs to (key, robot id): another key naming the robot gets its own (no squatting),
+    cannot read or reset the owner's (NOT_FOUND), and an admin reads and resets it."""
     reg = SessionRegistry()
     s, _ = open_(reg, caller=KEY_A)
     for kw in ({}, {"reset": True}):
-        with pytest.raises(SessionNotYours, match="another API key"):
-            open_(reg, caller=KEY_B, **kw)
-    with pytest.raises(SessionNotYours):
-        open_(reg, caller=OPERATOR)  # operator is not admin
-    with pytest.raises(SessionNotYours):
-        reg.get("r1", "map", caller=KEY_B)
-    with pytest.raises(SessionNotYours):
-        reg.reset("r1", "map", caller=KEY_B)
-    assert reg.get("r1", "map", caller=KEY_A) is s
-    # an admin may read, reset and open it; the owner stays
-    assert reg.get("r1", "map", caller=ADMIN) is s
-    reg.reset("r1", "map", caller=ADMIN)
-    s2, resumed = open_(reg, caller=ADMIN)
+        other, resumed = open_(reg, caller=KEY_B, **kw)  # key b's own r1
+        assert other is not s and other.owner_key_id == KEY_B.key_id
+    mine, _ = open_(reg, caller=OPERATOR)
+    assert mine is not s and mine.owner_key_id == OPERATOR.key_id
+    with pytest.raises(SessionNotFound):
+        reg.get("r1", "map", caller=ADMIN.__class__(key_id=9, prefix="Z", scope=Scope.ROBOT, name="z"))
+    assert reg.get("r1", "map", caller=KEY_A) is s and reg.get("r1", "map", caller=KEY_B) is other
+    assert s.robot == other.robot == "r1" and s.info()["robot_id"] == "r1"
+    # an admin without a session of its own reads and resets the most recent one; the owner stays
+    assert reg.get("r1", "map", caller=ADMIN).robot == "r1"
+    s.record({"latency_ms": 1.0})
+    reg.reset("r1", "map", caller=KEY_A)
+    assert s.frames == 0
+    s2, resumed = open_(reg, caller=KEY_A)
     assert resumed and s2 is s and s2.owner_key_id == KEY_A.key_id
-    s3, _ = open_(reg, caller=ADMIN, reset=True)
-    assert s3.owner_key_id == KEY_A.key_id
-    # another robot id is free for key b
-    s4, _ = open_(reg, "r2", caller=KEY_B)
-    assert s4.owner_key_id == KEY_B.key_id
 
 
 def test_restored_sessions_keep_their_owner(tmp_path):
     reg = SessionRegistry(ttl_s=60, store=FileSessionStore(tmp_path))
-    open_(reg, caller=KEY_A)
+    first, _ = open_(reg, caller=KEY_A)
+    first.record({"latency_ms": 1.0})
     reg.checkpoint()
     fresh = SessionRegistry(ttl_s=60, store=FileSessionStore(tmp_path))
     fresh.restore()
+    assert fresh.get("r1", "map", caller=KEY_A).frames == 1  # found before its robot reconnects
+    with pytest.raises(SessionNotFound):
+        fresh.get("r1", "map", caller=KEY_B)
     for kw in ({}, {"reset": True}):
-        with pytest.raises(SessionNotYours):
-            open_(fresh, caller=KEY_B, **kw)
+        other, resumed = open_(fresh, caller=KEY_B, **kw)
+        assert not resumed and other.owner_key_id == KEY_B.key_id
     s, resumed = open_(fresh, caller=KEY_A)
-    assert resumed and s.owner_key_id == KEY_A.key_id
+    assert resumed and s.owner_key_id == KEY_A.key_id and s.frames == 1
 
 
 def test_a_held_session_is_never_evicted_and_eviction_takes_the_biggest_owner_first():
@@ -258,10 +262,10 @@ def test_a_held_session_is_never_evicted_and_eviction_takes_the_biggest_owner_fi
     open_(reg, "a1", caller=KEY_A)
     clock.t += 1
     open_(reg, "a2", caller=KEY_A)  # key b holds the most: its idle b2 goes, not the older held one
-    assert {s.robot_id for s in reg.list()} == {"held", "a1", "a2"}
+    assert {s.robot for s in reg.list()} == {"held", "a1", "a2"}
     clock.t += 1
     open_(reg, "a3", caller=KEY_A)  # now key a holds the most: its longest idle a1 goes
-    assert {s.robot_id for s in reg.list()} == {"held", "a2", "a3"}
+    assert {s.robot for s in reg.list()} == {"held", "a2", "a3"}
     reg.release(held)
     assert held.streams == 0
 

@@ -46,7 +46,7 @@ from ...vpr.techniques import technique_class, trainable_names
 from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
 from ..uploads import UploadRejected, collect_images
-from .jobs import JobId, get_job
+from .jobs import JobId, check_may_change, creator_param, get_job
 from .maps import read_parts
 
 router = APIRouter(prefix="/evaluations", tags=["evaluations"],
@@ -215,7 +215,7 @@ async def start_evaluation(
         "map": info.map, "version": info.version, "methods": method_list, "seed": seed,
         "queries_dir": str(queries_dir), "query_label": label, "output_dir": str(job_dir / "out"),
         "tolerance": None if gt_doc is not None else (1 if tolerance is None else tolerance),
-        "ground_truth": gt_doc, "technique_params": params_doc,
+        "ground_truth": gt_doc, "technique_params": params_doc, **creator_param(principal),
     }
     version_id = catalog.sync_version(ctx.db, info).id
     job = JobQueue(ctx.db).submit(JobKind.EVALUATE, params, map_version_id=version_id,
@@ -255,6 +255,7 @@ def evaluation_plot(job_id: JobId, plot: Literal["pr", "selection"], _: Operator
 @router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}},
                summary="Delete a finished evaluation: its job, results, uploaded queries and plots; 409 while it runs")
-def delete_evaluation(job_id: JobId, _: Operator, ctx: Ctx) -> Response:
+def delete_evaluation(job_id: JobId, principal: Operator, db: DB, ctx: Ctx) -> Response:
+    check_may_change(get_job(db, job_id, JobKind.EVALUATE), principal, "delete")
     manage.delete_job(ctx.db, job_id, ctx.data_dir, kind=JobKind.EVALUATE)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -75,7 +75,7 @@ def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
 
 def sessions_on(ctx, map_name: str, version: int) -> list[str]:
     """The robots whose live session is on this map version."""
-    return [s.robot_id for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
+    return [s.info()["robot_id"] for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
 
 
 @router.post(
