@@ -130,8 +130,8 @@ ERRORS: dict[type[Exception], Rule] = {
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),
     # the key check could not be done (the database hung or is down): logged, throttled, where it happened
-    KeyStoreUnavailable: Rule(503, Code.UNAVAILABLE,
-                              message="API keys cannot be checked right now (the database is unavailable); "
+    KeyStoreUnavailable: Rule(503, Code.UNAVAILABLE, fault=True,
+                              message="the database is unavailable: API keys cannot be checked right now; "
                                       "try again later"),
     # the database: down, full or read-only
     sa_exc.OperationalError: Rule(503, Code.UNAVAILABLE, fault=True,

@@ -207,7 +207,7 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
             reason = str(getattr(exc, "orig", None) or exc).strip().splitlines()[:1]
             self._throttle.log(log, logging.WARNING, "failed", "an API key check failed (%s: %s): answering "
                                "UNAVAILABLE", type(exc).__name__, reason[0] if reason else "")
-            raise KeyStoreUnavailable("the key check failed") from None
+            raise KeyStoreUnavailable(f"the key check failed: {type(exc).__name__}") from exc
         finally:
             self.waiting -= 1
 

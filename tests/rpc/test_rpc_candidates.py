@@ -37,7 +37,7 @@ def stream(srv, robot, frames, method):
     with LocalizationClient(srv.grpc_target, key) as client:
         with client.session(robot, "route", techniques=list(TECHS), method=method, reset=True) as session:
             answers = [session.localize(f) for f in frames]
-        methods = [s.method for s in srv.ctx.sessions._sessions.values() if s.robot_id == robot]
+        methods = [s.method for s in srv.ctx.sessions._sessions.values() if s.robot == robot]
     return answers, methods[0]
 
 

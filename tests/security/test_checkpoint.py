@@ -18,6 +18,7 @@ import pytest
 
 from service.client import LocalizationClient
 from service.serving.session_store import FileSessionStore
+from service.serving.sessions import plain_robot_id
 from tests.security import quick_map
 
 pytestmark = pytest.mark.timeout(600)
@@ -86,7 +87,7 @@ def served(tmp_path):
 
 
 def _snapshots(data_dir: Path) -> dict[str, int]:
-    return {s.robot_id: s.frames for s in FileSessionStore(data_dir / "sessions").load()}
+    return {plain_robot_id(s.robot_id): s.frames for s in FileSessionStore(data_dir / "sessions").load()}
 
 
 def test_sessions_resume_after_kill_9(served):
@@ -125,9 +126,9 @@ def test_sessions_resume_after_kill_9(served):
         with b.session("robot-b", "route") as s:
             assert s.info["resumed"] and s.info["session_id"] == sid_b and s.info["frames"] == 3
             assert "error" not in s.localize(frames[3])
-        with pytest.raises(grpc.RpcError) as info:  # the owner survived the crash too
-            b.session("robot-a", "route", reset=True)
-        assert info.value.code() == grpc.StatusCode.PERMISSION_DENIED
+        with b.session("robot-a", "route", reset=True) as s:  # the owner survived the crash too: key b's
+            assert s.info["session_id"] != sid_a               # robot-a is a session of its own
+        assert a.get_session("robot-a", "route").session_id == sid_a
     print(f"\nkill -9 after {len(answered)} frames of robot-a: resumed at frame {resumed_frames}, a state "
           f"{age:.2f} s old (checkpoint every {CHECKPOINT_S} s)")
     assert age < 5 + 4 * CHECKPOINT_S  # a few seconds at most, with room for a busy machine

@@ -106,7 +106,7 @@ def test_a_hung_database_freezes_no_robot_and_recovers(proxied):
             t.join(60)
         during = len(answers) - before
         assert [r[0] for r in results] == [grpc.StatusCode.UNAVAILABLE] * 6, results
-        assert "API keys cannot be checked right now" in results[0][1]
+        assert results[0][1].startswith("the database is unavailable: API keys cannot be checked")
         assert page.status_code == 503, page.text
         assert during > 0 and all(ok for _, ok in answers)  # the victim was answered all along
         server.proxy.thaw()

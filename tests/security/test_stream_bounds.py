@@ -145,7 +145,7 @@ def test_concurrent_opens_never_overshoot_the_session_cap(trained):
                 [(e.code(), e.details()) for e in refused]
             assert len(held) == 8, f"{len(held)} streams held against a cap of 8"
             assert len(srv.ctx.sessions) <= 8
-            live = {s.robot_id: s for s in srv.ctx.sessions.list()}
+            live = {s.robot: s for s in srv.ctx.sessions.list()}
             for i, s in held.items():
                 assert f"race-{i}" in live, f"the session of held stream race-{i} was evicted"
                 # each concurrent call saw its own key: the session is owned by the key that opened it
