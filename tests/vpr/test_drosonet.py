@@ -347,23 +347,28 @@ def test_region_drosonet_thesis_parameters_build_the_thesis_network():
 
 def test_region_drosonet_vote_temperature_divides_the_logits():
     """T < 1 sharpens each net's softmax: the float path and the fused int8 path both apply it, and
-    at T = 1 the vote is the thesis's plain softmax."""
-    refs = blob_images(12)
+    at T = 1 the vote is the thesis's plain softmax. N = 40 places and K = 5, so the top-K cut keeps
+    a part of each net's softmax (with K >= N the cut would keep everything and never meet T)."""
+    refs = blob_images(40)
     queries = noisy(refs)
     for quantize in (True, False):
-        a = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=1.0, **FAST).fit(refs)
-        b = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=0.5, **FAST).fit(refs)
+        a = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=1.0, top_k=5,
+                           **FAST).fit(refs)
+        b = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=0.5, top_k=5,
+                           **FAST).fit(refs)
         sa, sb = a.score_batch(queries), b.score_batch(queries)
         assert not np.allclose(sa, sb)
         np.testing.assert_allclose(b.score(queries[2]), sb[2], rtol=1e-6)
         # by hand: the same nets' logits, divided by T, then the top-K vote
-        logits = b.ensemble.logits(b.encode_batch(queries[:1])[0])
-        probs = torch.softmax(torch.from_numpy(logits / 0.5), dim=-1).numpy()
-        expect = np.zeros(12)
-        for row in probs:
-            keep = row >= np.sort(row)[-min(b.top_k, 12)]
-            expect += np.where(keep, row, 0.0)
-        np.testing.assert_allclose(sb[0], expect, rtol=2e-4, atol=1e-6)
+        for tech, temp, got in ((a, 1.0, sa), (b, 0.5, sb)):
+            logits = tech.ensemble.logits(tech.encode_batch(queries[:1])[0]).astype(np.float64)
+            expect = np.zeros(40)
+            for row in logits:
+                e = np.exp((row - row.max()) / temp)
+                p = e / e.sum()
+                expect += np.where(row >= np.sort(row)[-5], p, 0.0)
+            assert (expect > 0).sum() < 40  # the cut met the softmax
+            np.testing.assert_allclose(got[0], expect, rtol=2e-4, atol=1e-6)
     with pytest.raises(ValueError):
         make_technique("region_drosonet", vote_temperature=0.0)
 

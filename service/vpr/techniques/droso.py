@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .. import _kernels
+from .. import _kernels, votes
 from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
 from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout, check_image, droso_input
 from .base import SEED, Param, Technique
@@ -239,6 +239,10 @@ class Voting(_DrosoFamily):
 #: of 60, T=0.5 0.481 / 0.841 / 0.404 (+0.003 R@1 for twice the training time); Z = 4 nets per
 #: region, T=0.5 0.485 / 0.840 / 0.408 (+0.007 R@1 for twice the nets, inference and training).
 VOTE_TEMPERATURE = 0.5
+#: The vote rule (:mod:`service.vpr.votes`): ``softmax`` is Eq. 4.3-4.4 (with ``vote_temperature``);
+#: ``borda`` and ``reciprocal`` read only the order of each net's top K. Chosen on the tuning block by
+#: ``benchmarks/tuning/vote.py``.
+VOTE_RULE = "softmax"
 
 
 class RegionDrosoNet(_DrosoFamily):
@@ -253,6 +257,8 @@ class RegionDrosoNet(_DrosoFamily):
         "nets_per_region": Param(2, int, 1, 16),
         "top_k": Param(20, int, 1, 100_000),
         "vote_temperature": Param(VOTE_TEMPERATURE, float, 0.01, 100.0),
+        "vote": Param(VOTE_RULE, str, choices=votes.RULES),
+        "vote_offset": Param(0.0, float, 0.0, 1e6),
         **_family_params(192, None, True),
     }
     #: the thesis's RegionDrosoNet (ch. 4, Eq. 4.3-4.5; training ch. 3.2.1 / 4.3.4): every grid of
@@ -260,11 +266,13 @@ class RegionDrosoNet(_DrosoFamily):
     #: x 200 full-batch epochs; ``make_technique("region_drosonet", **THESIS_PARAMS)``
     THESIS_PARAMS: dict[str, Any] = {
         "grids": [list(g) for g in REGION_GRIDS], "nets_per_region": 2, "top_k": 20, "vote_temperature": 1.0,
-        "epochs": 200, "lr": 1e-3, "batch_size": None, "hidden": 192, "centering": False, "quantize": True,
+        "vote": "softmax", "vote_offset": 0.0, "epochs": 200, "lr": 1e-3, "batch_size": None, "hidden": 192,
+        "centering": False, "quantize": True,
     }
 
     def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20,
-                 vote_temperature: float = VOTE_TEMPERATURE, **kwargs) -> None:
+                 vote_temperature: float = VOTE_TEMPERATURE, vote: str = VOTE_RULE, vote_offset: float = 0.0,
+                 **kwargs) -> None:
         pairs = [tuple(int(v) for v in g) for g in grids]
         if any(len(g) != 2 for g in pairs):
             raise ValueError(f"grids must be (rows, cols) pairs, got {list(grids)!r}")
@@ -273,8 +281,9 @@ class RegionDrosoNet(_DrosoFamily):
             raise ValueError(f"nets_per_region must be >= 1, got {nets_per_region}")
         if top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {top_k}")
-        if not (0 < vote_temperature < float("inf")):
-            raise ValueError(f"vote_temperature must be a positive number, got {vote_temperature}")
+        votes.check(vote, top_k, vote_temperature, vote_offset)
+        self.vote = str(vote)
+        self.vote_offset = float(vote_offset)
         self.nets_per_region = int(nets_per_region)
         self.top_k = int(top_k)
         self.vote_temperature = float(vote_temperature)
@@ -295,26 +304,44 @@ class RegionDrosoNet(_DrosoFamily):
         return logits if t == 1.0 else (logits / np.float32(t)).astype(np.float32)
 
     def _vote(self, logits):
+        if self.vote != "softmax":
+            return votes.rank_vote(logits, self.vote, self.top_k, self.vote_offset)
         return _kernels.topk_vote(softmax(self._tempered(logits)), self.top_k,
                                   np.empty(logits.shape[1], np.float64))
 
     def _vote_batch(self, logits):
+        if self.vote != "softmax":
+            return votes.rank_vote(logits, self.vote, self.top_k, self.vote_offset)
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
         return _kernels.topk_vote_batch(softmax(self._tempered(logits)), self.top_k, out)
+
+    def _int_logits(self, encoded: np.ndarray) -> np.ndarray:
+        """(T, N) int16 ``Wq O`` of one encoded query (the single-frame kernels' logits over the
+        per-net scale, recovered exactly: |Wq O| < 2**15)."""
+        logits, scale = self.ensemble.logits(encoded), self.ensemble.scale
+        assert scale is not None  # quantised and trained
+        return np.rint(logits / scale[:, None]).astype(np.int16)
 
     # int8 ensembles (the default) vote from the exact integer logits, every stage fused per net
     def match(self, encoded: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super().match(encoded)
+        if self.vote != "softmax":  # rank votes read the exact integer logits
+            return votes.rank_vote(self._int_logits(encoded), self.vote, self.top_k,
+                                   self.vote_offset).astype(np.float32)
         return self.ensemble.topk_votes(encoded, self.top_k, self.vote_temperature).astype(np.float32)
 
     def _match_block(self, block: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super()._match_block(block)
+        if self.vote != "softmax":
+            a = self.ensemble.int_logits_batch(block).numpy()
+            return votes.rank_vote(a, self.vote, self.top_k, self.vote_offset).astype(np.float32)
         return self.ensemble.topk_votes_batch(block, self.top_k, self.vote_temperature).astype(np.float32)
 
     def params(self):
         p = super().params()
         p.pop("n_nets")
         return {**p, "grids": [list(g) for g in self.layout.grids], "nets_per_region": self.nets_per_region,
-                "top_k": self.top_k, "vote_temperature": self.vote_temperature}
+                "top_k": self.top_k, "vote_temperature": self.vote_temperature, "vote": self.vote,
+                "vote_offset": self.vote_offset}
