@@ -183,12 +183,14 @@ def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
 
 @njit(cache=True)
 def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
-              cand, theta, ranked_out, stats):
+              cand, theta, ranked_out, stats, floor, cfloor):
     """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
     takes them with numpy's argpartition, faster than a heap here); for a constant vector they are
     replaced. Returns 0 (normal), 1 (constant vector, candidates from the
     previous frame) or 2 (constant vector, no usable history). ``stats`` receives
-    [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates."""
+    [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates.
+    ``floor``: the clip of this frame (its M-th largest value, or -inf for none), kept in ``cfloor``;
+    every window maximum read from a stored frame is raised to that frame's clip."""
     N = v.shape[0]
     F1 = F + 1
     slot = t % F1
@@ -203,6 +205,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     mu[p, slot] = m_
     sd[p, slot] = 0.0 if degenerate else sd_
     frame_of[p, slot] = t
+    cfloor[p, slot] = floor
     if use_wmax:
         _sliding_max(raw[p, slot], W, wmax[p, slot])
 
@@ -245,6 +248,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
             continue  # a constant vector carries no evidence
         mf = mu[p, sl]
         row = raw[p, sl]
+        fl = cfloor[p, sl]
         for i in range(K):
             c = cand[i] - f
             if c + W >= 0:
@@ -252,7 +256,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
                     x = wmax[p, sl, c + W]
                 else:
                     x = _window_max(row, c, W, N)
-                theta[i] += (float(x) - mf) / sdf
+                theta[i] += (float(max(x, fl)) - mf) / sdf
             if both:
                 c = cand[i] + f
                 if c - W <= N - 1:
@@ -260,7 +264,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
                         x = wmax[p, sl, c + W]
                     else:
                         x = _window_max(row, c, W, N)
-                    back[i] += (float(x) - mf) / sdf
+                    back[i] += (float(max(x, fl)) - mf) / sdf
     if both:
         for i in range(K):
             if back[i] > theta[i]:
@@ -285,7 +289,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     if degenerate:
         stats[6] = 0.0
     else:
-        stats[6] = (float(_window_max(raw[p, slot], best, W, N)) - m_) / sd_
+        stats[6] = (float(max(_window_max(raw[p, slot], best, W, N), floor)) - m_) / sd_
     return flags
 
 

@@ -73,7 +73,7 @@ from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, c
 #: The thesis's SIC / MuSIC parameters (ch. 5.2.3: K = 200, F = 20 "for fair comparison with
 #: SeqSLAM", W = 1), its choice rule (the largest theta_m, ch. 5.1.2) and its confidence (theta_m,
 #: Eq. 5.2): ``;preset=thesis``.
-THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta"}
+THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta", "clip": "none"}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
 #: RegionDrosoNet, HOG, SAD; ``benchmarks/sequence_tuning.py``), objective MuSIC R@1 + mean SIC
 #: R@1, the smallest F within 0.01 of the best. W: 1 beats 2 and 3 at every F (W = 3 lets the
@@ -105,12 +105,31 @@ FILL = "expected"
 
 
 def expected_maxima(n: int) -> np.ndarray:
-    """E[max of k standard normal draws] for k = 0 .. n (0 for k <= 1), by Blom's approximation
-    ``inv_cdf((k - 0.375) / (k + 0.25))`` (within 0.01 of the exact values for k <= 7)."""
-    from statistics import NormalDist
+    """E[max of k standard normal draws] for k = 0 .. n (0 for k <= 1), exact to about 1e-9:
+    ``integral of x k phi(x) Phi(x)^(k-1) dx`` by the trapezoidal rule on [-12, 12] (the integrand
+    is smooth and vanishes there). Blom's approximation ``inv_cdf((k - 0.375) / (k + 0.25))``, used
+    before, is off by +0.025 at k = 2 and +0.023 at k = 3, the window sizes of W = 1."""
+    from scipy.special import ndtr
 
-    inv = NormalDist().inv_cdf
-    return np.array([0.0 if k <= 1 else inv((k - 0.375) / (k + 0.25)) for k in range(n + 1)], dtype=np.float64)
+    x = np.linspace(-12.0, 12.0, 24001)
+    phi = np.exp(-0.5 * x * x) / np.sqrt(2.0 * np.pi)
+    cdf = ndtr(x)
+    dx = x[1] - x[0]
+    out = np.zeros(n + 1, dtype=np.float64)
+    for k in range(2, n + 1):
+        f = x * k * phi * cdf ** (k - 1)
+        out[k] = float((f.sum() - 0.5 * (f[0] + f[-1])) * dx)
+    return out
+
+
+#: How SIC reads a stored frame's values far below its best ones (one method at every map size):
+#: ``"floor"`` raises every value below the frame's M-th largest (M = ``candidates``, or
+#: :data:`DEFAULT_CANDIDATES` on whole vectors) to that value, so the whole-vector kernel and the
+#: candidate-set kernel (whose windows with no kept place read the floor) compute exactly the same
+#: theta; ``"none"`` is the thesis's raw z-scores (Eq. 5.3), and candidate sets then approximate it
+#: with :data:`FILL`. Chosen on the Nordland tuning block by ``benchmarks/tuning/clip.py``.
+CLIPS = ("none", "floor")
+DEFAULT_CLIP = "none"
 
 
 _SCRATCH = threading.local()
@@ -163,7 +182,7 @@ class SICBank:
 
     def __init__(self, n_places: int, n_techniques: int, k: int = DEFAULT_K, f: int = DEFAULT_F,
                  w: int = DEFAULT_W, refine: bool = False, directions: str = "forward",
-                 candidates: int = 0) -> None:
+                 candidates: int = 0, clip: str = DEFAULT_CLIP, clip_places: int = DEFAULT_CANDIDATES) -> None:
         if n_places < 1:
             raise ValueError("n_places must be >= 1")
         if n_techniques < 1:
@@ -172,11 +191,16 @@ class SICBank:
             raise ValueError(f"SIC needs K >= 1, F >= 0, W >= 0 (got K={k}, F={f}, W={w})")
         if directions not in DIRECTIONS:
             raise ValueError(f"directions must be one of {DIRECTIONS}, got {directions!r}")
+        if clip not in CLIPS:
+            raise ValueError(f"clip must be one of {CLIPS}, got {clip!r}")
+        self.clip = clip
         self.n_places = int(n_places)
         self.n_techniques = int(n_techniques)
         self.k_requested = int(k)
         #: places kept per stored frame (0: the whole vector); keeping N or more is keeping all
         self.M = resolve_candidates(int(candidates), self.n_places)
+        #: whole vectors clipped at their ``clip_m``-th largest value (0: not clipped)
+        self.clip_m = int(self.M or clip_places) if clip == "floor" else 0
         self.K = min(int(k), self.n_places, self.M or self.n_places)
         self.F = int(f)
         self.W = int(w)
@@ -204,6 +228,7 @@ class SICBank:
             self.krest = np.zeros((T, F1, 2), dtype=np.float64)
         else:
             self.raw = np.zeros((T, F1, N), dtype=np.float32)
+            self.cfloor = np.full((T, F1), -np.inf, dtype=np.float32)
             self.wmax = np.zeros((T, F1, N + 2 * W) if self.use_wmax else (1, 1, 1), dtype=np.float32)
         self.mu = np.zeros((T, F1), dtype=np.float64)
         self.sd = np.zeros((T, F1), dtype=np.float64)   # 0 = constant vector (contributes nothing)
@@ -216,18 +241,21 @@ class SICBank:
         self._flags = np.empty(T, dtype=np.int64)
         if FILL not in FILLS:
             raise ValueError(f"sic.FILL must be one of {FILLS}, got {FILL!r}")
-        self._emax = expected_maxima(2 * W + 1) if FILL == "expected" else np.zeros(0)
+        self._emax = expected_maxima(2 * W + 1) if FILL == "expected" and self.clip == "none" else np.zeros(0)
 
     @property
     def _STATE(self) -> tuple[str, ...]:
         if self.M:
             return ("kids", "kvals", "kcount", "kfloor", "krest", "mu", "sd", "frame_of")
-        return ("raw", "wmax", "mu", "sd", "frame_of")
+        return ("raw", "cfloor", "wmax", "mu", "sd", "frame_of")
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._STATE}
 
     def load_state_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
+        if not self.M and "cfloor" not in arrays and "raw" in arrays:
+            # a state saved before the clip existed: its stored frames are unclipped
+            arrays = {**arrays, "cfloor": np.full_like(self.cfloor, -np.inf)}
         missing = [name for name in self._STATE if name not in arrays]
         if missing:
             raise ValueError(f"SIC state is missing {missing} (saved with a different candidates setting?)")
@@ -265,9 +293,13 @@ class SICBank:
                 # ascending place order: the history reads then walk each stored vector forward
                 # (the results do not depend on the order)
                 cand[:] = np.sort(_k.top_k_indices(v, K))
+            floor = -np.inf
+            if 0 < self.clip_m < N:
+                top = cand if self.clip_m == K else _k.top_k_indices(v, self.clip_m)
+                floor = float(np.float32(v[top].min()))
             flags[i] = _k.sic_frame(v, int(present[i]), int(t), K, self.F, self.W, both, self.refine,
                                     self.use_wmax, raw, wmax, mu, sd, frame_of, cand, theta,
-                                    ranked[i], stats[i])
+                                    ranked[i], stats[i], np.float32(floor), self.cfloor)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
         if K < N_RANKED or self.refine:
@@ -393,7 +425,7 @@ class SICCore:
                  reliable_threshold: float = DEFAULT_RELIABILITY_THRESHOLD,
                  reliable_tol: int = AGREE_TOL,
                  reliable_frames: int = AGREE_FRAMES,
-                 candidates: int | None = None) -> None:
+                 candidates: int | None = None, clip: str | None = None) -> None:
         techniques = tuple(str(t) for t in techniques)
         if not techniques:
             raise ValueError("MuSIC needs at least one technique")
@@ -419,8 +451,10 @@ class SICCore:
         self.reliable_frames = int(reliable_frames)
         self._index = {t: i for i, t in enumerate(techniques)}
         self._candidates_asked = None if candidates is None else int(candidates)
+        self._clip_asked = clip
         self._bank = SICBank(n_places, len(techniques), k, f, w, refine, directions,
-                             resolve_candidates(candidates, int(n_places)))
+                             resolve_candidates(candidates, int(n_places)), DEFAULT_CLIP if clip is None else clip,
+                             int(candidates) if candidates else DEFAULT_CANDIDATES)
         self.reset()
 
     # -- configuration -----------------------------------------------------------------------
@@ -433,7 +467,14 @@ class SICCore:
                "reliable_tol": self.reliable_tol, "reliable_frames": self.reliable_frames}
         if self._candidates_asked is not None:  # absent by default, so states saved before it still load
             out["candidates"] = self._candidates_asked
+        if self._clip_asked is not None:  # likewise
+            out["clip"] = self._clip_asked
         return out
+
+    @property
+    def clip(self) -> str:
+        """How stored frames are clipped (:data:`CLIPS`)."""
+        return self._bank.clip
 
     @property
     def candidates(self) -> int:

@@ -34,7 +34,7 @@ from .music import CONFIDENCES, RELIABILITY_RULES, RULES, MuSIC
 from .music import PRESETS as MUSIC_PRESETS
 from .seqslam import DEFAULT_VMAX, DEFAULT_VMIN, DEFAULT_VSTEP
 from .seqslam import SeqSLAM
-from .sic import DIRECTIONS, SIC
+from .sic import CLIPS, DIRECTIONS, SIC
 
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 _CALL = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\((.*)\)$", re.S)
@@ -70,6 +70,7 @@ _SIC_KEYS: dict[str, Callable[[str], Any]] = {
     "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
     "reliable_tol": _positive_int, "reliable_frames": _positive_int,
     "preset": _choice(tuple(MUSIC_PRESETS)), "rule": _choice(RULES), "candidates": _positive_int,
+    "clip": _choice(CLIPS),
 }
 _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "single": {},

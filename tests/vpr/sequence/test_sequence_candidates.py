@@ -189,21 +189,25 @@ def test_a_window_with_no_kept_place_reads_the_fill(fill, monkeypatch):
     v0[:5] = 10 + np.arange(5, dtype=np.float32)
     v1 = rng.normal(0, 1, n).astype(np.float32)
     v1[30] = 20.0
-    method = SIC("a", n, k=5, f=1, w=1, rule="theta", confidence="theta", candidates=5)
+    method = SIC("a", n, k=5, f=1, w=1, rule="theta", confidence="theta", candidates=5, clip="none")
     method.step({"a": v0})
     got = method.step({"a": v1})
     assert got.match == 30
     c0 = Candidates.from_vector(v0, 5)
     assert list(c0.ids) == [0, 1, 2, 3, 4]
     rest = np.delete(v0, c0.ids).astype(np.float64)
-    value = min(c0.floor, rest.mean() + sic.expected_maxima(3)[3] * rest.std()) if fill == "expected" else c0.floor
+    # E[max of 3 standard normals] = 3 / (2 sqrt(pi)) (closed form), not the code's own table
+    value = min(c0.floor, rest.mean() + 1.5 / np.sqrt(np.pi) * rest.std()) if fill == "expected" else c0.floor
     m1, s1 = moments(v1)
     assert got.confidence == pytest.approx((20.0 - m1) / s1 + (value - c0.mean) / c0.std, rel=1e-9)
 
 
 def test_expected_maxima_are_the_normal_order_statistics():
+    """Closed forms for k = 2, 3 (1 / sqrt(pi), 3 / (2 sqrt(pi))) and Harter's (1961) table for
+    k = 4..7; Blom's approximation, used before, was 0.025 above at k = 2."""
     from service.vpr.sequence.sic import expected_maxima
 
-    e = expected_maxima(5)  # exact: 0, 0, 0.5642, 0.8463, 1.0294, 1.1630
+    e = expected_maxima(7)
     assert e[0] == e[1] == 0.0
-    assert np.allclose(e[2:], [0.5642, 0.8463, 1.0294, 1.1630], atol=0.03)
+    np.testing.assert_allclose(e[2:4], [1 / np.sqrt(np.pi), 1.5 / np.sqrt(np.pi)], atol=1e-9)
+    np.testing.assert_allclose(e[4:], [1.029375, 1.162964, 1.267206, 1.352178], atol=2e-6)

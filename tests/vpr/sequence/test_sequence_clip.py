@@ -1,0 +1,64 @@
+"""One SIC at every map size (sic.py ``clip``): with ``clip="floor"`` the whole-vector kernel and the
+candidate-set kernel compute the same theta, on real similarity vectors at a size where both run."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.vpr.sequence.sic import SIC, SICBank
+
+CORRIDOR = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "corridor" / "precomputed"
+
+
+def _matrices() -> dict[str, np.ndarray]:
+    if not CORRIDOR.is_dir():
+        pytest.skip(f"real similarity matrices not found at {CORRIDOR} (../shared/data is absent)")
+    return {name: np.load(CORRIDOR / f"{name}.npy") for name in ("HOG", "NetVLAD", "CALC")}
+
+
+@pytest.mark.parametrize("m,k,w", [(20, 20, 1), (40, 20, 1), (30, 10, 2)])
+def test_whole_and_candidate_kernels_agree_on_real_vectors(m, k, w):
+    """Corridor's real HOG / NetVLAD / CALC vectors (111 places): whole vectors clipped at their m-th
+    best value against candidate sets of m places, frame by frame, exactly (same float32 values)."""
+    differs = 0
+    for name, sim in _matrices().items():
+        n = sim.shape[1]
+        whole = SICBank(n, 1, k=k, f=10, w=w, candidates=0, clip="floor", clip_places=m)
+        kept = SICBank(n, 1, k=k, f=10, w=w, candidates=m, clip="floor")
+        unclipped = SICBank(n, 1, k=k, f=10, w=w, candidates=0, clip="none")
+        for t, v in enumerate(sim):
+            a = whole.observe(t, [0], [v])
+            b = kept.observe(t, [0], [v])
+            c = unclipped.observe(t, [0], [v])
+            assert a.match[0] == b.match[0], (name, t)
+            np.testing.assert_allclose(a.theta_m, b.theta_m, rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(a.ranked, b.ranked)
+            np.testing.assert_allclose(a.margin, b.margin, rtol=1e-12, atol=1e-12)
+            differs += int(not np.isclose(a.theta_m[0], c.theta_m[0]))
+    assert differs > 0  # the clip is not a no-op on these vectors
+
+
+def test_clip_raises_windows_to_the_floor_by_hand():
+    """Frame 0: places 0..2 high, the rest low; frame 1 peaks at place 8, so frame 0's window at
+    place 7 (places 6..8) holds only low values and reads frame 0's 3rd best value instead."""
+    n = 12
+    v0 = np.array([9, 8, 7, 1, 2, 0, -5, -6, -4, 0, 1, 2], dtype=np.float32)
+    v1 = np.zeros(n, dtype=np.float32)
+    v1[8] = 10.0
+    v1[3] = 1.0
+    for clip, window_value in (("none", -4.0), ("floor", 7.0)):
+        method = SIC("a", n, k=3, f=1, w=1, rule="theta", confidence="theta", clip=clip, candidates=0)
+        method._bank.clip_m = 3 if clip == "floor" else 0  # 3 places (the default, 200, exceeds N here)
+        method.step({"a": v0})
+        got = method.step({"a": v1})
+        assert got.match == 8
+        m0, s0 = v0.astype(np.float64).mean(), v0.astype(np.float64).std()
+        m1, s1 = v1.astype(np.float64).mean(), v1.astype(np.float64).std()
+        assert got.confidence == pytest.approx((10.0 - m1) / s1 + (window_value - m0) / s0, rel=1e-9)
+
+
+def test_bad_clip_is_refused():
+    with pytest.raises(ValueError, match="clip must be one of"):
+        SIC("a", 10, clip="zero")
