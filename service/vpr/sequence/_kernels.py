@@ -223,7 +223,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         if t >= 1 and F >= 1 and frame_of[p, prev] == t - 1 and sd[p, prev] > 0.0:
             # the previous frame's best places, moved one place forward (sequential assumption)
             topk(raw[p, prev], N - 1, K, cand, 1)
-            cand.sort()  # increasing, as the caller's top-K (sums over the candidates in one order)
+            cand[:K].sort()  # increasing, as the caller's top-K (sums over the candidates in one order)
             flags = 1
         else:
             for i in range(K):

@@ -81,7 +81,8 @@ ERRORS = ("theta", "current")
 #: thesis's choice rule and confidence (ch. 5.1.2, Eq. 5.2) and ALGORITHMS.md's error
 #: (-theta_m / (F+1)): ``;preset=thesis``.
 THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
-          "error": "theta", "select_frames": None, "clip": "none"}
+          "error": "theta", "select_frames": None, "clip": "none",
+          "predict": False}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
 #: RegionDrosoNet, HOG, SAD; grid F in 20..100, W in {1, 3}, E in {0.3, 0.5, 0.7}, both errors,
 #: rules theta and zmargin, P in {0.01, 0.05}; ``benchmarks/sequence_tuning.py``) by R@1 among
@@ -136,14 +137,15 @@ class AMuSIC:
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
                  budget_ms: float | None = None, error: str = DEFAULT_ERROR,
                  select_frames: int | None = DEFAULT_SELECT_FRAMES, candidates: int | None = None,
-                 clip: str | None = None,
+                 clip: str | None = None, predict: bool | None = None,
                  **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:
             raise ValueError(f"unknown A-MuSIC option(s) {sorted(unknown)}")
         self._music = MuSIC(techniques, n_places, k=k, f=f, w=w, rule=rule, confidence=confidence,
-                            refine=refine, directions=directions, candidates=candidates, clip=clip, **rel)
+                            refine=refine, directions=directions, candidates=candidates, clip=clip,
+                            predict=predict, **rel)
         if int(f) < 1:
             raise ValueError("A-MuSIC needs F >= 1 (the selection window and the t-test use F frames)")
         if not 0.0 < float(e) <= 1.0:

@@ -73,7 +73,7 @@ from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, c
 #: The thesis's SIC / MuSIC parameters (ch. 5.2.3: K = 200, F = 20 "for fair comparison with
 #: SeqSLAM", W = 1), its choice rule (the largest theta_m, ch. 5.1.2) and its confidence (theta_m,
 #: Eq. 5.2): ``;preset=thesis``.
-THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta", "clip": "none"}
+THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta", "clip": "none", "predict": False}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
 #: RegionDrosoNet, HOG, SAD; ``benchmarks/sequence_tuning.py``), objective MuSIC R@1 + mean SIC
 #: R@1, the smallest F within 0.01 of the best. W: 1 beats 2 and 3 at every F (W = 3 lets the
@@ -130,6 +130,11 @@ def expected_maxima(n: int) -> np.ndarray:
 #: with :data:`FILL`. Chosen on the Nordland tuning block by ``benchmarks/tuning/clip.py``.
 CLIPS = ("none", "floor")
 DEFAULT_CLIP = "none"
+#: ``predict=True``: each frame's candidates also hold the places the sequence predicts (the
+#: technique's previous match + 1 +- W), so SIC can recover a true place that fell out of the
+#: current frame's top K (fog, snow) on its history alone. The thesis scores only the current top K
+#: (``predict=False``). Chosen on the tuning block by ``benchmarks/tuning/predict.py``.
+DEFAULT_PREDICT = False
 
 
 _SCRATCH = threading.local()
@@ -182,7 +187,8 @@ class SICBank:
 
     def __init__(self, n_places: int, n_techniques: int, k: int = DEFAULT_K, f: int = DEFAULT_F,
                  w: int = DEFAULT_W, refine: bool = False, directions: str = "forward",
-                 candidates: int = 0, clip: str = DEFAULT_CLIP, clip_places: int = DEFAULT_CANDIDATES) -> None:
+                 candidates: int = 0, clip: str = DEFAULT_CLIP, clip_places: int = DEFAULT_CANDIDATES,
+                 predict: bool = False) -> None:
         if n_places < 1:
             raise ValueError("n_places must be >= 1")
         if n_techniques < 1:
@@ -194,6 +200,7 @@ class SICBank:
         if clip not in CLIPS:
             raise ValueError(f"clip must be one of {CLIPS}, got {clip!r}")
         self.clip = clip
+        self.predict = bool(predict)
         self.n_places = int(n_places)
         self.n_techniques = int(n_techniques)
         self.k_requested = int(k)
@@ -234,8 +241,10 @@ class SICBank:
         self.sd = np.zeros((T, F1), dtype=np.float64)   # 0 = constant vector (contributes nothing)
         self.frame_of = np.full((T, F1), -1, dtype=np.int64)
         # per-frame scratch and outputs (not state)
-        self._cand = np.empty(self.K, dtype=np.int64)
-        self._theta = np.empty(self.K)
+        self.last_match = np.full(T, -1, dtype=np.int64)  # each technique's match on frame last_frame
+        self.last_frame = np.full(T, -1, dtype=np.int64)
+        self._cand = np.empty(self.K + 2 * W + 1, dtype=np.int64)
+        self._theta = np.empty(self.K + 2 * W + 1)
         self._stats = np.empty((T, 8))
         self._ranked = np.empty((T, min(N_RANKED, self.K)), dtype=np.int64)
         self._flags = np.empty(T, dtype=np.int64)
@@ -246,8 +255,8 @@ class SICBank:
     @property
     def _STATE(self) -> tuple[str, ...]:
         if self.M:
-            return ("kids", "kvals", "kcount", "kfloor", "krest", "mu", "sd", "frame_of")
-        return ("raw", "cfloor", "wmax", "mu", "sd", "frame_of")
+            return ("kids", "kvals", "kcount", "kfloor", "krest", "mu", "sd", "frame_of", "last_match", "last_frame")
+        return ("raw", "cfloor", "wmax", "mu", "sd", "frame_of", "last_match", "last_frame")
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).copy() for name in self._STATE}
@@ -256,6 +265,9 @@ class SICBank:
         if not self.M and "cfloor" not in arrays and "raw" in arrays:
             # a state saved before the clip existed: its stored frames are unclipped
             arrays = {**arrays, "cfloor": np.full_like(self.cfloor, -np.inf)}
+        if "last_match" not in arrays:  # saved before predicted places: no previous match known
+            arrays = {**arrays, "last_match": np.full_like(self.last_match, -1),
+                      "last_frame": np.full_like(self.last_frame, -1)}
         missing = [name for name in self._STATE if name not in arrays]
         if missing:
             raise ValueError(f"SIC state is missing {missing} (saved with a different candidates setting?)")
@@ -292,14 +304,16 @@ class SICBank:
             if K < N:
                 # ascending place order: the history reads then walk each stored vector forward
                 # (the results do not depend on the order)
-                cand[:] = np.sort(_k.top_k_indices(v, K))
+                cand[:K] = np.sort(_k.top_k_indices(v, K))
             floor = -np.inf
             if 0 < self.clip_m < N:
-                top = cand if self.clip_m == K else _k.top_k_indices(v, self.clip_m)
+                top = cand[:K] if self.clip_m == K else _k.top_k_indices(v, self.clip_m)
                 floor = float(np.float32(v[top].min()))
-            flags[i] = _k.sic_frame(v, int(present[i]), int(t), K, self.F, self.W, both, self.refine,
+            k = self._with_predicted(int(present[i]), int(t), K)
+            flags[i] = _k.sic_frame(v, int(present[i]), int(t), k, self.F, self.W, both, self.refine,
                                     self.use_wmax, raw, wmax, mu, sd, frame_of, cand, theta,
                                     ranked[i], stats[i], np.float32(floor), self.cfloor)
+            self.last_match[present[i]], self.last_frame[present[i]] = int(stats[i, 0]), int(t)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
         if K < N_RANKED or self.refine:
@@ -331,11 +345,14 @@ class SICBank:
                 cand[:k] = np.sort(c.ids[np.argpartition(c.values, c.size - k)[c.size - k:]])
             else:
                 cand[:k] = c.ids
+            if k < self.n_places:
+                k = self._with_predicted(int(present[i]), int(t), k)
             flags[i] = _k.sic_frame_kept(c.ids, c.values, c.mean, c.std, np.float32(c.floor), int(present[i]),
                                          int(t), k, self.F, self.W, self.directions == "both", self.refine,
                                          self.n_places, self.kids, self.kvals, self.kcount, self.kfloor,
                                          self.krest, self.mu, self.sd, self.frame_of, cand, self._theta,
                                          ranked[i], stats[i], _scratch(self.n_places), self._emax)
+            self.last_match[present[i]], self.last_frame[present[i]] = int(stats[i, 0]), int(t)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
         if K < N_RANKED or self.refine or bool((stats[:, 7] < N_RANKED).any()):
@@ -345,6 +362,19 @@ class SICBank:
         return SICFrame(np.asarray(present, dtype=np.int64), match, stats[:, 1].copy(),
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
                         ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
+
+    def _with_predicted(self, p: int, t: int, k: int) -> int:
+        """With ``predict``: add to the k candidates in ``self._cand`` (increasing) the places the
+        sequence predicts, technique p's previous match + 1 +- W (when it matched frame t - 1), so a
+        true place outside the current frame's top K can still win on its history. Returns the new
+        count; ``self._cand[:count]`` stays increasing and without repeats."""
+        if not self.predict or k >= self.n_places or self.last_frame[p] != t - 1 or self.last_match[p] < 0:
+            return k
+        nxt = min(int(self.last_match[p]) + 1, self.n_places - 1)
+        extra = np.arange(max(0, nxt - self.W), min(self.n_places - 1, nxt + self.W) + 1)
+        merged = np.union1d(self._cand[:k], extra)
+        self._cand[:merged.size] = merged
+        return int(merged.size)
 
     def _finish_ranked(self, ranked: np.ndarray, match: np.ndarray, vectors,
                        degenerate: np.ndarray) -> np.ndarray:
@@ -425,7 +455,8 @@ class SICCore:
                  reliable_threshold: float = DEFAULT_RELIABILITY_THRESHOLD,
                  reliable_tol: int = AGREE_TOL,
                  reliable_frames: int = AGREE_FRAMES,
-                 candidates: int | None = None, clip: str | None = None) -> None:
+                 candidates: int | None = None, clip: str | None = None,
+                 predict: bool | None = None) -> None:
         techniques = tuple(str(t) for t in techniques)
         if not techniques:
             raise ValueError("MuSIC needs at least one technique")
@@ -452,9 +483,11 @@ class SICCore:
         self._index = {t: i for i, t in enumerate(techniques)}
         self._candidates_asked = None if candidates is None else int(candidates)
         self._clip_asked = clip
+        self._predict_asked = None if predict is None else bool(predict)
         self._bank = SICBank(n_places, len(techniques), k, f, w, refine, directions,
                              resolve_candidates(candidates, int(n_places)), DEFAULT_CLIP if clip is None else clip,
-                             int(candidates) if candidates else DEFAULT_CANDIDATES)
+                             int(candidates) if candidates else DEFAULT_CANDIDATES,
+                             DEFAULT_PREDICT if predict is None else bool(predict))
         self.reset()
 
     # -- configuration -----------------------------------------------------------------------
@@ -469,6 +502,8 @@ class SICCore:
             out["candidates"] = self._candidates_asked
         if self._clip_asked is not None:  # likewise
             out["clip"] = self._clip_asked
+        if self._predict_asked is not None:
+            out["predict"] = self._predict_asked
         return out
 
     @property

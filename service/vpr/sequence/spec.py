@@ -70,7 +70,7 @@ _SIC_KEYS: dict[str, Callable[[str], Any]] = {
     "reliable_rule": _choice(RELIABILITY_RULES), "reliable_threshold": float,
     "reliable_tol": _positive_int, "reliable_frames": _positive_int,
     "preset": _choice(tuple(MUSIC_PRESETS)), "rule": _choice(RULES), "candidates": _positive_int,
-    "clip": _choice(CLIPS),
+    "clip": _choice(CLIPS), "predict": _bool,
 }
 _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "single": {},

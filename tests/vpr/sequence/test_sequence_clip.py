@@ -62,3 +62,36 @@ def test_clip_raises_windows_to_the_floor_by_hand():
 def test_bad_clip_is_refused():
     with pytest.raises(ValueError, match="clip must be one of"):
         SIC("a", 10, clip="zero")
+
+
+def test_both_kernels_agree_with_predicted_places_on_real_vectors():
+    sim = _matrices()["HOG"]
+    n = sim.shape[1]
+    whole = SICBank(n, 1, k=10, f=10, w=1, candidates=0, clip="floor", clip_places=20, predict=True)
+    kept = SICBank(n, 1, k=10, f=10, w=1, candidates=20, clip="floor", predict=True)
+    for t, v in enumerate(sim):
+        a, b = whole.observe(t, [0], [v]), kept.observe(t, [0], [v])
+        assert a.match[0] == b.match[0], t
+        np.testing.assert_allclose(a.theta_m, b.theta_m, rtol=1e-12, atol=1e-12)
+
+
+def test_predicted_places_recover_a_true_place_outside_the_top_k():
+    """A route 0, 1, 2, ...: the true place is the best of every frame but frames 10..14 (fog), where
+    it sits below K decoys. Without prediction SIC can only choose among the decoys there; with the
+    previous match + 1 +- W among the candidates, the history carries the true place through."""
+    rng = np.random.default_rng(3)
+    n, k = 300, 5
+    frames = []
+    for t in range(25):
+        v = rng.normal(0, 1, n).astype(np.float32)
+        if 10 <= t <= 14:
+            v[t] = 1.0
+            v[200 + rng.choice(50, size=k, replace=False)] = 4.0  # K decoys, far away
+        else:
+            v[t] = 6.0
+        frames.append(v)
+    for predict, want in ((False, False), (True, True)):
+        method = SIC("a", n, k=k, f=8, w=1, predict=predict)
+        got = [method.step({"a": v}).match for v in frames]
+        assert all(abs(got[t] - t) <= 1 for t in range(10)), got
+        assert all(abs(got[t] - t) <= 1 for t in range(10, 15)) is want, got
