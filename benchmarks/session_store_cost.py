@@ -5,14 +5,16 @@ Builds ``--robots`` A-MuSIC sessions (three techniques, the service's tuned pres
 :class:`RedisSessionStore` (the real Redis at ``--redis``, a key prefix of this run's own, deleted
 at the end), each holding its lease as a streaming robot does. Then every robot steps its session
 at ``--rate`` Hz for ``--seconds`` on one asyncio loop, exactly as the server's frame path does it:
-``method.step`` under the session's lock, then ``write_through`` (snapshot copy, ``.npz`` encode,
-one ``EVALSHA`` carrying the bytes: fence check, lease renewal, ``HSET``) on the registry's store
-threads awaited from the loop. The **added latency** of a frame is the time from the end of its
-step to the write's completion (what a robot waits longer for its answer); the same loop without a
-store is the baseline, run in the same process, and its figure is
-the loop's own scheduling noise. p50 / p99 over every frame (with ``--write-every`` k, the frames
-that write and those that do not), plus the whole snapshot's and a delta's bytes and the frames
-that missed their slot (the loop fell behind the schedule).
+``method.step`` under the session's lock, then ``write_through`` (the ring rows the frame wrote,
+read from the live buffers and signed, with the metadata: one ``EVALSHA`` carrying them: fence
+check, lease renewal, ``HSET``) on the registry's store threads awaited from the loop. The
+**added latency** of a frame is the time from the end of its step to the write's completion (what
+a robot waits longer for its answer); the same loop without a store is the baseline, run in the
+same process, and its figure is the loop's own scheduling noise. p50 / p99 over every frame
+(with ``--write-every`` k, the frames that write and those that do not), plus the whole
+snapshot's bytes, the median bytes of one frame's write (``delta_bytes_median``; ``full_every``
+0: whole snapshots only on a new lease or a reset) and the frames that missed their slot (the
+loop fell behind the schedule).
 
     python benchmarks/session_store_cost.py     # 64 robots x 5 Hz; 111 and 1000 places; every 1 and 5 frames
     python benchmarks/session_store_cost.py --robots 128 --rate 10 --seconds 20
@@ -60,6 +62,7 @@ async def run(reg: SessionRegistry, sessions, places: int, rate: float, seconds:
     period = 1.0 / rate
     added: list[float] = []
     late = [0]
+    written.clear()
     rng = np.random.default_rng(seed)
     pool = [vectors_for(rng, places, w) for w in range(0, places, max(1, places // 50))]
     t_start = loop.time() + 0.5
@@ -79,6 +82,7 @@ async def run(reg: SessionRegistry, sessions, places: int, rate: float, seconds:
             t0 = time.perf_counter()
             if shared:
                 await loop.run_in_executor(reg.io, reg.write_through, session)
+                written.append(reg.store.last_write[1])  # type: ignore[union-attr]
             else:
                 await asyncio.sleep(0)  # the baseline: one trip through the loop, no store
             added.append((time.perf_counter() - t0) * 1e3)
@@ -87,6 +91,9 @@ async def run(reg: SessionRegistry, sessions, places: int, rate: float, seconds:
 
     await asyncio.gather(*(robot(i, s) for i, s in enumerate(sessions)))
     return added, late[0]
+
+
+written: list[int] = []  # bytes of each write (the store's last one, read right after it)
 
 
 def pct(values, q):
@@ -109,7 +116,8 @@ def main() -> None:
                "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                            "load_1min_before": os.getloadavg()[0]}, "runs": []}
     for places, write_every in [(p, w) for p in args.places for w in args.write_every]:
-        store = RedisSessionStore(args.redis, prefix=f"vprloc-bench:{uuid.uuid4().hex[:10]}:", ttl_s=600)
+        store = RedisSessionStore(args.redis, prefix=f"vprloc-bench:{uuid.uuid4().hex[:10]}:", ttl_s=600,
+                                  secret=os.urandom(32))
         try:
             row = {"places": places, "write_every": write_every, "full_every": store.full_every}
             for shared in (False, True):
@@ -133,8 +141,7 @@ def main() -> None:
                               "max_ms": round(max(added), 3)}
                 if shared:
                     row["snapshot_bytes"] = len(encode(sessions[0].snapshot()[0]))
-                    deltas = store.redis.lrange(store._keys(sessions[0].robot_id, "map")[3], 0, -1)
-                    row["delta_bytes_median"] = int(np.median([len(d) for d in deltas])) if deltas else None
+                    row["delta_bytes_median"] = int(np.median(written)) if written else None
                     row["added_p50_ms"] = round(row["redis"]["p50_ms"] - row["baseline"]["p50_ms"], 3)
                     row["added_p99_ms"] = round(row["redis"]["p99_ms"] - row["baseline"]["p99_ms"], 3)
                     for session in sessions:

@@ -100,12 +100,15 @@ class ServiceContext:
         """The file store in the data dir (one server), or the shared Redis store (replicas)."""
         if not settings.session_store:
             return FileSessionStore(self.sessions_dir)
-        from .serving.redis_store import open_store
+        from .serving.redis_store import load_secret, open_store
         from .serving.sessions import SessionStoreUnavailable
 
         try:
+            secret = load_secret(self.data_dir, settings.session_store_secret)
             return open_store(settings.session_store, prefix=settings.session_store_prefix,
-                              lease_ms=settings.session_lease_ms, ttl_s=settings.session_ttl_s)
+                              lease_ms=settings.session_lease_ms, ttl_s=settings.session_ttl_s, secret=secret)
+        except OSError as exc:
+            raise StartupError(f"--session-store: the data dir's session_store.key: {exc.strerror}") from None
         except (ValueError, SessionStoreUnavailable) as exc:
             raise StartupError(f"--session-store: {exc}") from None
 

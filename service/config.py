@@ -45,6 +45,10 @@ class Settings(BaseSettings):
     session_store_prefix: str = Field(
         "vprloc:", min_length=1, max_length=64, description="shared store: prefix of every key it writes "
         "(several deployments on one Redis each take their own)")
+    session_store_secret: str | None = Field(
+        None, min_length=16, repr=False, description="shared store: the key its fields are signed with, the "
+        "same on every replica (environment only, never a flag: VPRLOC_SESSION_STORE_SECRET); default: "
+        "<data_dir>/session_store.key, made on first use, so replicas sharing a data dir agree")
     session_lease_ms: int = Field(
         3000, ge=200, description="shared store: a replica's lease on a robot's session lapses this long after "
         "its last frame or renewal, so the robot of a killed replica resumes on another within it")

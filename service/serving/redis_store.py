@@ -1,18 +1,30 @@
-"""Sessions shared by server replicas: a Redis store with leases and fencing tokens.
+"""Sessions shared by server replicas: a Redis store with leases, fencing tokens and signed fields.
 
 Several replicas behind one load balancer serve one fleet; a robot whose replica dies reconnects to
 another and must carry on with its sequence state (thesis ch. 5.1.3: A-MuSIC's history, active
 subset and trigger statistics). Each session lives in Redis under three keys (``<h>`` a hash of
 robot and map, as in the file store, so a robot id never becomes part of a key):
 
-- ``<prefix>s:<h>`` a hash ``{data: <encoded snapshot>, fence: <token of its writer>}`` and
-  ``<prefix>d:<h>`` a list of **deltas** written since, both expiring ``ttl_ms`` after the last
-  write (the session TTL: an idle robot's session goes by itself). A-MuSIC's state is mostly ring
-  buffers of the last F frames' similarity vectors (``3 x 26 x N`` floats twice: 75 KB at 111
-  places, 0.7 MB at 1000), of which one frame changes one slot; so a write is a delta against the
-  previous write (the rows of each array whose bytes changed: about one slot's bytes) and every
-  ``full_every``-th write (or the first under a new token) the whole snapshot, which clears the list.
-  A reader applies the deltas to the snapshot in order, read in one transaction;
+- ``<prefix>s:<h>`` a Redis hash, expiring ``ttl_ms`` after the last write (the session TTL: an
+  idle robot's session goes by itself). A-MuSIC's state is mostly ring buffers of the last F+1
+  frames' similarity vectors (``3 x 26 x N`` floats twice: 0.6 MB at 1000 places), of which one frame
+  changes one slot per technique that scored it. So each **ring row** (technique, slot) is a field
+  of its own, ``r<g>:<i>``, holding its frame id and that row of every ring array
+  (``SICBank.state_arrays``); the field ``m`` holds the metadata, the small arrays and the layout
+  (every array's type and shape, which arrays are rings). A write sends ``m`` and the rows whose
+  frame changed since this holder's previous write, read straight from the live ring buffers
+  (:meth:`RedisSessionStore.prepare`): O(new frame) at every map size, no copy or diff of the whole
+  state. The first write under a new lease, after a reset or into a new session writes every field.
+- **Signed.** Every field is ``HMAC-SHA256(secret, session key, field name, bytes)`` followed by its
+  bytes; the secret is shared by the replicas (:func:`load_secret`), never stored in Redis. A field
+  that does not verify (a forged owner, a row moved from another session), a row whose frame id is
+  not the one the signed ``m`` records (an old row replayed), or a layout that does not fit makes the
+  whole session unreadable: the robot starts afresh, the forger gains nothing. What remains possible
+  to someone who can write to Redis is replaying a whole older state of the same session (or
+  deleting it): the sequence goes back, the owner stays.
+- **Bounded.** A stored session of more than ``max_bytes`` (or more fields than a session has) is
+  refused inside Redis, unsent; the fields are read one by one, declared types numeric and declared
+  shapes within ``max_bytes`` before anything is allocated; nothing is compressed, so nothing inflates.
 - ``<prefix>l:<h>`` the **lease**: ``"<holder> <token>"``, set with ``SET NX PX`` semantics, so one
   replica at a time steps the session; it expires ``lease_ms`` after its last renewal, so a replica
   killed with SIGKILL gives the session up by itself within that time;
@@ -20,16 +32,18 @@ robot and map, as in the file store, so a robot id never becomes part of a key):
   the writer's token and is refused unless the counter still equals it (checked and written in one
   Lua script, atomically in Redis), so a replica that stalled past its lease and was replaced can
   never overwrite the newer holder's state: its write fails with :class:`LeaseLost` and its stream
-  ends instead of answering from a stale sequence.
+  ends instead of answering from a stale sequence. Row writes go only onto the same token's own
+  full write (the hash's ``fence`` field), so a reader always sees one writer's consistent state.
 
 The lease is re-entrant for its holder (a second stream of the same robot on the same replica keeps
 the token). A refused acquisition raises :class:`SessionBusy` after waiting up to ``wait_s`` for
 the lease to expire (the previous holder may be dead). Cost per frame: one ``EVALSHA`` round trip
-carrying a delta (measured by ``benchmarks/session_store_cost.py``).
+carrying the new rows (measured by ``benchmarks/session_store_cost.py``).
 """
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import logging
 import os
@@ -39,15 +53,16 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
 
-from .session_store import SessionSnapshot, SessionStore, join, pack, split, unpack
+from .session_store import ARRAY_KEY, MAX_MEMBERS, MAX_STATE_BYTES, SessionSnapshot, SessionStore, join, split
 from .sessions import LeaseLost, SessionBusy, SessionStoreUnavailable
 
 log = logging.getLogger("vprloc.sessions")
-__all__ = ["LeaseLost", "RedisSessionStore", "SessionBusy", "SessionStoreUnavailable", "open_store"]
+__all__ = ["LeaseLost", "RedisSessionStore", "SessionBusy", "SessionStoreUnavailable", "load_secret", "open_store"]
 
 
 # KEYS: lease, fence. ARGV: holder, lease_ms. Returns {token, fresh}: fresh=1 on a new acquisition,
@@ -67,29 +82,39 @@ redis.call('SET', KEYS[1], ARGV[1] .. ' ' .. token, 'PX', ARGV[2])
 return {token, 1}
 """
 
-# KEYS: lease, fence, session, deltas. ARGV: holder, token, lease_ms, bytes, ttl_ms, mode, deltas_expected.
+# KEYS: lease, fence, session. ARGV: holder, token, lease_ms, ttl_ms, mode, then field, value pairs.
 # Written only while the fence still equals the writer's token (nobody acquired since); the lease
-# is renewed (re-set if it had lapsed without anyone taking it). mode 'full' replaces the snapshot
-# and clears the deltas; mode 'delta' appends one, only onto this token's own snapshot with the
-# expected number of deltas (else -1: write a full one). Returns 1, 0 when fenced off, or -1.
+# is renewed (re-set if it had lapsed without anyone taking it). mode 'full' replaces the session's
+# hash; mode 'rows' writes its fields onto it, only onto this token's own full write (else -1:
+# write a full one). Returns 1, 0 when fenced off, or -1.
 _SAVE = """
 if tonumber(redis.call('GET', KEYS[2]) or '0') ~= tonumber(ARGV[2]) then return 0 end
 local cur = redis.call('GET', KEYS[1])
 local mine = ARGV[1] .. ' ' .. ARGV[2]
 if cur and cur ~= mine then return 0 end
-if ARGV[6] == 'delta' then
-  if redis.call('HGET', KEYS[3], 'fence') ~= ARGV[2] or redis.call('LLEN', KEYS[4]) ~= tonumber(ARGV[7]) then
-    return -1
-  end
-  redis.call('RPUSH', KEYS[4], ARGV[4])
+if ARGV[5] == 'rows' then
+  if redis.call('HGET', KEYS[3], 'fence') ~= ARGV[2] then return -1 end
 else
-  redis.call('HSET', KEYS[3], 'data', ARGV[4], 'fence', ARGV[2])
-  redis.call('DEL', KEYS[4])
+  redis.call('DEL', KEYS[3])
 end
+redis.call('HSET', KEYS[3], 'fence', ARGV[2], unpack(ARGV, 6))
 redis.call('SET', KEYS[1], mine, 'PX', ARGV[3])
-redis.call('PEXPIRE', KEYS[3], ARGV[5])
-redis.call('PEXPIRE', KEYS[4], ARGV[5])
+redis.call('PEXPIRE', KEYS[3], ARGV[4])
 return 1
+"""
+
+# KEYS: session. ARGV: max_fields, max_bytes. The session's hash, or {-1} when it has more fields or
+# bytes than a session can (nothing of it is sent, so a planted giant costs this server nothing).
+_FETCH = """
+local n = redis.call('HLEN', KEYS[1])
+if n == 0 then return {} end
+if n > tonumber(ARGV[1]) then return {-1} end
+local total = 0
+for _, f in ipairs(redis.call('HKEYS', KEYS[1])) do
+  total = total + redis.call('HSTRLEN', KEYS[1], f) + string.len(f)
+  if total > tonumber(ARGV[2]) then return {-1} end
+end
+return redis.call('HGETALL', KEYS[1])
 """
 
 # KEYS: lease, fence. ARGV: holder, token, lease_ms. Renews a lease still ours; 1 or 0.
@@ -109,101 +134,91 @@ return 0
 """
 
 
+_MAGIC = b"VPRS2"
+_MAC = 32  # HMAC-SHA256
+_FRAME_ID = np.dtype("<i8")
+
+
+@dataclass
+class _Layout:
+    """Where a session's arrays go: ``small`` ones whole in the ``m`` field, ring buffers row by row.
+
+    ``rings[g] = (frame_of, members)``: ``members`` are the arrays whose first two axes are those of
+    the integer array ``frame_of`` (technique, slot); row ``i`` of the flattened first two axes of
+    every member is stored in the field ``r<g>:<i>`` with the frame id ``frame_of.flat[i]``.
+    """
+
+    small: list[str]
+    rings: list[tuple[str, list[str]]]
+    signature: tuple  # the rings' arrays, types and shapes: rows go onto a write of the same signature
+
+
 @dataclass
 class _Chain:
+    """What this holder last wrote of one session: under which token and session epoch, in which
+    layout, and each ring's ``frame_of`` then (its rows that differ now are the new ones)."""
+
     token: int
-    arrays: dict  # the arrays of the last write (copies: the snapshot owns them)
-    deltas: int  # deltas written since the last whole snapshot
+    epoch: int
+    signature: tuple
+    frame_of: list[np.ndarray]
 
 
-_UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
-_DELTA_MAGIC = b"VPRD1"
+@dataclass
+class PendingWrite:
+    """The bytes of one write (:meth:`RedisSessionStore.prepare`), sent by :meth:`RedisSessionStore.commit`."""
+
+    key: tuple[str, str]
+    keys: list[str]
+    token: int
+    mode: str  # 'full' (the hash replaced) or 'rows' (fields written onto this token's own full write)
+    fields: list[bytes]  # name, value, name, value ...
+    chain: _Chain | None
+
+    @property
+    def nbytes(self) -> int:
+        return sum(len(f) for f in self.fields[1::2])
 
 
-def frame_arrays(head: dict, arrays: dict[str, np.ndarray]) -> bytes:
-    """A delta's bytes: magic, a length-prefixed JSON header (the metadata and each array's name,
-    type, shape), then the arrays' raw bytes. Lighter than an ``.npz`` (a zip member per array),
-    which matters at one write per frame; numeric types only, so it can hold no code either."""
-    index = []
+def _rings(plain, arrays: dict[str, np.ndarray], out: list[tuple[str, list[str]]]) -> None:
+    """Find the ring buffers of a split state (``SICBank.state_arrays``' layout): in a dict holding
+    ``<p>frame_of`` (a 2-D integer array), every other array ``<p>*`` with the same first two axes."""
+    if isinstance(plain, list):
+        for v in plain:
+            _rings(v, arrays, out)
+        return
+    if not isinstance(plain, dict) or set(plain) == {ARRAY_KEY}:
+        return
+    refs = {k: v[ARRAY_KEY] for k, v in plain.items() if isinstance(v, dict) and set(v) == {ARRAY_KEY}}
+    for k, name in refs.items():
+        fo = arrays[name]
+        if not k.endswith("frame_of") or fo.ndim != 2 or fo.dtype.kind not in "iu" or fo.size == 0:
+            continue
+        p = k[: -len("frame_of")]
+        members = [m for kk, m in refs.items() if kk != k and kk.startswith(p)
+                   and arrays[m].ndim >= 2 and arrays[m].shape[:2] == fo.shape]
+        if members:
+            out.append((name, members))
+    for v in plain.values():
+        _rings(v, arrays, out)
+
+
+def layout_of(meta: dict, arrays: dict[str, np.ndarray]) -> _Layout:
+    rings: list[tuple[str, list[str]]] = []
+    _rings(meta.get("state"), arrays, rings)
+    in_ring = {m for _, members in rings for m in members}
     for name, a in arrays.items():
         if a.dtype.kind not in "biuf":
             raise ValueError(f"session state array {name} is of type {a.dtype}, not numeric")
-        index.append([name, a.dtype.str, list(a.shape)])
-    header = json.dumps({"head": head, "arrays": index}).encode()
-    body = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
-    return _DELTA_MAGIC + len(header).to_bytes(4, "big") + header + body
+    small = [n for n in arrays if n not in in_ring]
+    signature = tuple((fo, arrays[fo].shape, tuple((m, arrays[m].dtype.str, arrays[m].shape) for m in members))
+                      for fo, members in rings)
+    return _Layout(small, rings, signature)
 
 
-def unframe_arrays(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    """The (head, arrays) of :func:`frame_arrays`; ValueError for anything else."""
-    try:
-        if not data.startswith(_DELTA_MAGIC):
-            raise ValueError("no delta header")
-        n = int.from_bytes(data[5:9], "big")
-        header = json.loads(data[9:9 + n].decode())
-        offset, arrays = 9 + n, {}
-        for name, dtype, shape in header["arrays"]:
-            dt = np.dtype(dtype)
-            if dt.kind not in "biuf":
-                raise ValueError(f"array type {dtype}")
-            count = int(np.prod(shape, dtype=np.int64))
-            size = count * dt.itemsize
-            if offset + size > len(data):
-                raise ValueError("truncated")
-            arrays[str(name)] = np.frombuffer(data, dtype=dt, count=count, offset=offset).reshape(shape)
-            offset += size
-        if offset != len(data):
-            raise ValueError("trailing bytes")
-        return header["head"], arrays
-    except (KeyError, TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"not a session delta ({type(exc).__name__})") from None
-
-
-def _rows(a: np.ndarray) -> np.ndarray:
-    """``a`` as a 2-D array of rows along its last axis."""
-    return np.ascontiguousarray(a).reshape(-1, a.shape[-1])
-
-
-def make_delta(meta: dict, arrays: dict[str, np.ndarray], previous: dict[str, np.ndarray]) -> bytes | None:
-    """``arrays`` as a delta against ``previous``: an array of two or more axes with the shape and type
-    of its previous self goes as the rows (along the last axis) whose bytes changed and their
-    indices, so a ring buffer's new slot costs its own bytes; any other array goes whole. None when
-    the arrays' names differ (then a whole snapshot is written)."""
-    if arrays.keys() != previous.keys():
-        return None
-    parts = {}
-    for name, new in arrays.items():
-        old = previous[name]
-        if new.ndim < 2 or new.shape != old.shape or new.dtype != old.dtype or new.size == 0:
-            parts[f"f{name}"] = new
-            continue
-        a, b = _rows(new), _rows(old)
-        same_size = _UINT.get(a.dtype.itemsize, np.uint8)  # compared as bits: NaN == NaN, -0.0 != 0.0
-        changed = np.flatnonzero(np.any(a.view(same_size) != b.view(same_size), axis=1))
-        parts[f"i{name}"] = changed.astype(np.int32)
-        parts[f"v{name}"] = a[changed]
-    return frame_arrays({"delta": 1, "meta": meta}, parts)
-
-
-def apply_delta(arrays: dict[str, np.ndarray], delta: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    """The (metadata, arrays) after one :func:`make_delta`; ValueError when it does not fit."""
-    head, parts = unframe_arrays(delta)
-    names = {k[1:] for k in parts if k[0] in "fi"}
-    if head.get("delta") != 1 or names != arrays.keys():
-        raise ValueError("a session delta that does not fit its snapshot")
-    out = {}
-    for name in names:
-        if f"f{name}" in parts:
-            out[name] = parts[f"f{name}"]
-            continue
-        old, index, rows = arrays[name], parts[f"i{name}"], parts.get(f"v{name}")
-        table = _rows(old).copy()
-        if (rows is None or rows.dtype != old.dtype or rows.shape != (len(index), table.shape[1])
-                or (len(index) and (index.min() < 0 or index.max() >= len(table)))):
-            raise ValueError("a session delta that does not fit its snapshot")
-        table[index] = rows
-        out[name] = table.reshape(old.shape)
-    return head["meta"], out
+def _row(a: np.ndarray, i: int) -> bytes:
+    """Row ``i`` of ``a``'s first two axes flattened (a view of the live buffer, then its bytes)."""
+    return a.reshape(a.shape[0] * a.shape[1], -1)[i].tobytes()
 
 
 def holder_id() -> str:
@@ -212,21 +227,27 @@ def holder_id() -> str:
 
 
 class RedisSessionStore(SessionStore):
-    """The :class:`SessionStore` of replicas: snapshots, leases and fencing tokens in one Redis.
+    """The :class:`SessionStore` of replicas: sessions, leases and fencing tokens in one Redis.
 
     Args:
         url: ``redis://host:port/db`` (``rediss://`` for TLS), as ``--session-store`` takes it.
         prefix: key prefix (tests use a unique one each).
         lease_ms: a lease not renewed for this long expires (a dead replica's robots move after it).
-        ttl_s: a snapshot not written for this long expires (the session TTL).
+        ttl_s: a session not written for this long expires (the session TTL).
         wait_s: how long :meth:`acquire` waits for another holder's lease to lapse.
+        secret: the key every field is signed with (HMAC-SHA256), the same on every replica
+            (``--session-store-secret`` or ``<data_dir>/session_store.key``: :func:`load_secret`);
+            None: a random one, so this store reads only what it wrote itself.
+        max_bytes: a stored session larger than this is refused unread (``MAX_STATE_BYTES``).
     """
 
     shared = True
+    #: kept for the benchmarks' records: whole snapshots are written only on a new lease or epoch
+    full_every = 0
 
     def __init__(self, url: str, *, prefix: str = "vprloc:", lease_ms: int = 3000, ttl_s: float = 300.0,
                  wait_s: float | None = None, holder: str | None = None, timeout_s: float = 2.0,
-                 full_every: int = 32):
+                 secret: bytes | None = None, max_bytes: int = MAX_STATE_BYTES):
         import redis
 
         parts = urlsplit(url)
@@ -238,14 +259,20 @@ class RedisSessionStore(SessionStore):
         self.ttl_ms = int(ttl_s * 1000)
         self.wait_s = self.lease_ms / 1000 + 0.5 if wait_s is None else float(wait_s)
         self.holder = holder or holder_id()
-        self.full_every = max(1, int(full_every))  # 1: every write a whole snapshot
+        if secret is not None and len(secret) < 16:
+            raise ValueError("the session store secret must be at least 16 bytes")
+        self._secret = bytes(secret) if secret is not None else os.urandom(32)
+        self.max_bytes = int(max_bytes)
         self._chains: dict[tuple[str, str], _Chain] = {}  # what this holder last wrote, per session
         self._chains_lock = threading.Lock()
+        #: the mode and bytes of this store's last write ('full' or 'rows'), for tests and benchmarks
+        self.last_write: tuple[str, int] = ("", 0)
         self._errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
         self.redis = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
                                           health_check_interval=30)
         self._acquire = self.redis.register_script(_ACQUIRE)
         self._save = self.redis.register_script(_SAVE)
+        self._fetch = self.redis.register_script(_FETCH)
         self._renew = self.redis.register_script(_RENEW)
         self._release = self.redis.register_script(_RELEASE)
 
@@ -253,9 +280,15 @@ class RedisSessionStore(SessionStore):
     def _hash(self, robot_id: str, map_id: str) -> str:
         return hashlib.sha256(json.dumps([robot_id, map_id]).encode()).hexdigest()[:32]
 
-    def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str, str]:
+    def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str]:
         h = self._hash(robot_id, map_id)
-        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}", f"{self.prefix}d:{h}"
+        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}"
+
+    def _mac(self, session_key: str, field: bytes, body: bytes) -> bytes:
+        """A field's signature: bound to this session's key and the field's name, so no field moves
+        to another session or another row unnoticed."""
+        return hmac.digest(self._secret, b"vprloc-session-2\0%s\0%s\0%s" % (session_key.encode(), field, body),
+                           "sha256")
 
     def _call(self, fn, *args, **kw):
         try:
@@ -273,7 +306,7 @@ class RedisSessionStore(SessionStore):
     # -- leases ----------------------------------------------------------------------------------
     def try_acquire(self, robot_id: str, map_id: str) -> tuple[int, bool] | None:
         """(token, fresh) when this holder now holds the lease, None when another one does."""
-        lease, fence, _, _ = self._keys(robot_id, map_id)
+        lease, fence, _ = self._keys(robot_id, map_id)
         token, fresh = self._call(self._acquire, keys=[lease, fence], args=[self.holder, self.lease_ms])
         return (int(token), bool(fresh)) if token else None
 
@@ -293,7 +326,7 @@ class RedisSessionStore(SessionStore):
             delay = min(delay * 2, 0.2)
 
     def renew(self, robot_id: str, map_id: str, token: int) -> bool:
-        lease, fence, _, _ = self._keys(robot_id, map_id)
+        lease, fence, _ = self._keys(robot_id, map_id)
         return bool(self._call(self._renew, keys=[lease, fence], args=[self.holder, token, self.lease_ms]))
 
     def release(self, robot_id: str, map_id: str, token: int) -> None:
@@ -302,55 +335,162 @@ class RedisSessionStore(SessionStore):
             self._chains.pop((robot_id, map_id), None)
         self._call(self._release, keys=[lease], args=[self.holder, token])
 
-    # -- snapshots -------------------------------------------------------------------------------
+    # -- sessions --------------------------------------------------------------------------------
     def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None:
-        """The stored snapshot (its deltas applied) and the token of its writer (None: none, or
-        unreadable). Snapshot and deltas are read in one transaction."""
-        _, _, key, deltas_key = self._keys(robot_id, map_id)
-
-        def read():
-            pipe = self.redis.pipeline(transaction=True)
-            pipe.hmget(key, ["data", "fence"])
-            pipe.lrange(deltas_key, 0, -1)
-            return pipe.execute()
-
-        (data, fence), deltas = self._call(read)
-        if data is None:
+        """The stored session and the token of its writer (None: none, or unreadable: too large,
+        a signature that does not verify, a field that does not fit its declared layout)."""
+        key = self._keys(robot_id, map_id)[2]
+        n_fields = 2 + MAX_MEMBERS
+        got = self._call(self._fetch, keys=[key], args=[n_fields, self.max_bytes])
+        if not got:
             return None
         try:
-            meta, arrays = unpack(data)
-            for delta in deltas:
-                meta, arrays = apply_delta(arrays, delta)
-            return join(meta, arrays), int(fence or 0)
+            if got == [-1]:
+                raise ValueError(f"more than {self.max_bytes} bytes or {n_fields} fields (not read)")
+            fields = dict(zip(got[0::2], got[1::2]))
+            return self._decode(key, fields, robot_id, map_id)
         except ValueError as exc:  # costs that robot its sequence history, nothing more
             log.warning("skipping the shared session of robot %s on %s: %s", robot_id, map_id, exc)
             return None
 
-    def write(self, snapshot: SessionSnapshot, token: int) -> None:
-        """Store ``snapshot`` under the lease ``token`` (renewing it): a delta against this holder's
-        previous write, or every ``full_every``-th time the whole snapshot; :class:`LeaseLost` if
-        another holder acquired the session since."""
+    def _decode(self, key: str, fields: dict[bytes, bytes], robot_id: str,
+                map_id: str) -> tuple[SessionSnapshot, int]:
+        """Every field checked before it is trusted: signature first, then declared types, shapes and
+        sizes bounded (``max_bytes`` in all) before anything is allocated, then each row's length and
+        frame id against the signed ``frame_of``."""
+        m = fields.pop(b"m", None)
+        fields.pop(b"fence", None)
+        if m is None or len(m) < _MAC + len(_MAGIC) + 4:
+            raise ValueError("no signed session record")
+        body = m[_MAC:]
+        if not hmac.compare_digest(m[:_MAC], self._mac(key, b"m", body)):
+            raise ValueError("its signature does not verify (not written by a replica with this secret)")
+        if not body.startswith(_MAGIC):
+            raise ValueError("not a session record of this format")
+        try:
+            n = int.from_bytes(body[5:9], "big")
+            header = json.loads(body[9:9 + n].decode())
+            meta, token = header["meta"], int(header["token"])
+            declared = [(str(name), np.dtype(dt), tuple(int(x) for x in shape)) for name, dt, shape in header["arrays"]]
+            rings = [(str(fo), [str(x) for x in members]) for fo, members in header["rings"]]
+        except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"a session header that does not parse ({type(exc).__name__})") from None
+        if not isinstance(meta, dict) or meta.get("robot_id") != robot_id or meta.get("map_id") != map_id:
+            raise ValueError("a record of another robot or map")
+        total = 0
+        for name, dt, shape in declared:
+            if dt.kind not in "biuf" or dt.hasobject or any(x < 0 for x in shape):
+                raise ValueError(f"array {name} of type {dt} and shape {shape}")
+            total += int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+            if total > self.max_bytes:
+                raise ValueError(f"arrays declaring more than {self.max_bytes} bytes")
+        kinds = {name: (dt, shape) for name, dt, shape in declared}
+        in_ring = {m_ for _, members in rings for m_ in members}
+        if len(kinds) != len(declared) or not in_ring <= kinds.keys():
+            raise ValueError("a layout that does not fit its arrays")
+        arrays: dict[str, np.ndarray] = {}
+        offset = 9 + n
+        for name, dt, shape in declared:
+            if name in in_ring:
+                continue
+            size = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+            if offset + size > len(body):
+                raise ValueError("a truncated session record")
+            arrays[name] = np.frombuffer(body, dtype=dt, count=size // dt.itemsize, offset=offset).reshape(shape).copy()
+            offset += size
+        if offset != len(body):
+            raise ValueError("trailing bytes in a session record")
+        for g, (fo_name, members) in enumerate(rings):
+            fo = arrays.get(fo_name)
+            if fo is None or fo.ndim != 2 or fo.dtype.kind not in "iu":
+                raise ValueError("a ring without its frame index")
+            rows = fo.shape[0] * fo.shape[1]
+            buffers = []
+            for name in members:
+                dt, shape = kinds[name]
+                if len(shape) < 2 or shape[:2] != fo.shape:
+                    raise ValueError(f"ring array {name} of shape {shape}")
+                arrays[name] = np.empty(shape, dtype=dt)
+                buffers.append(arrays[name].reshape(rows, -1).view(np.uint8))
+            row_bytes = _FRAME_ID.itemsize + sum(b.shape[1] for b in buffers)
+            flat = fo.reshape(-1)
+            for i in range(rows):
+                field = b"r%d:%d" % (g, i)
+                value = fields.pop(field, None)
+                if value is None or len(value) != _MAC + row_bytes:
+                    raise ValueError(f"row {field.decode()} missing or of the wrong size")
+                row = value[_MAC:]
+                if not hmac.compare_digest(value[:_MAC], self._mac(key, field, row)):
+                    raise ValueError(f"row {field.decode()}: its signature does not verify")
+                if int.from_bytes(row[:8], "little", signed=True) != int(flat[i]):
+                    raise ValueError(f"row {field.decode()} holds another frame than the record says")
+                at = _FRAME_ID.itemsize
+                for b in buffers:
+                    b[i] = np.frombuffer(row, dtype=np.uint8, count=b.shape[1], offset=at)
+                    at += b.shape[1]
+        if fields:
+            raise ValueError(f"{len(fields)} fields that no record names")
+        return join(meta, arrays), token
+
+    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> PendingWrite:
+        """The bytes that store ``snapshot`` under ``token``, taken while the caller holds the
+        session still (its arrays may be the live buffers: ``state_view``). Onto this holder's own
+        last write under the same token, session ``epoch`` and layout only the ring rows whose frame
+        changed are written (one row per technique that scored the frame: O(new frame), whatever
+        the map's size) with the small arrays and metadata; otherwise (a new lease, a reset, a
+        new session, ``epoch`` None) every field."""
         key = (snapshot.robot_id, snapshot.map_id)
         keys = list(self._keys(*key))
+        session_key = keys[2]
         meta, arrays = split(snapshot)
+        layout = layout_of(meta, arrays)
         with self._chains_lock:
             chain = self._chains.pop(key, None)
-        result = -1
-        if chain is not None and chain.token == token and chain.deltas + 1 < self.full_every:
-            delta = make_delta(meta, arrays, chain.arrays)
-            if delta is not None:
-                result = self._call(self._save, keys=keys, args=[self.holder, token, self.lease_ms, delta,
-                                                                 self.ttl_ms, "delta", chain.deltas])
-                deltas = chain.deltas + 1
-        if result == -1:  # no chain to extend (first write, new token, full_every reached, shapes changed)
-            result = self._call(self._save, keys=keys, args=[self.holder, token, self.lease_ms, pack(meta, arrays),
-                                                             self.ttl_ms, "full", 0])
-            deltas = 0
+        rows_mode = (chain is not None and epoch is not None and chain.token == token and chain.epoch == epoch
+                     and chain.signature == layout.signature)
+        fields: list[bytes] = []
+        frame_of = []
+        for g, (fo_name, members) in enumerate(layout.rings):
+            flat = arrays[fo_name].reshape(-1)
+            changed = (np.flatnonzero(flat != chain.frame_of[g]) if rows_mode and chain is not None
+                       else range(len(flat)))
+            for i in changed:
+                row = flat[i:i + 1].astype(_FRAME_ID).tobytes() + b"".join(_row(arrays[m], int(i)) for m in members)
+                name = b"r%d:%d" % (g, i)
+                fields += [name, self._mac(session_key, name, row) + row]
+            frame_of.append(flat.copy())
+        header = json.dumps({"meta": meta, "token": int(token),
+                             "arrays": [[n, a.dtype.str, list(a.shape)] for n, a in arrays.items()],
+                             "rings": [[fo, members] for fo, members in layout.rings]}).encode()
+        body = b"".join([_MAGIC, len(header).to_bytes(4, "big"), header,
+                         *(np.ascontiguousarray(arrays[n]).tobytes() for n in layout.small)])
+        fields += [b"m", self._mac(session_key, b"m", body) + body]
+        chain_after = None if epoch is None else _Chain(int(token), int(epoch), layout.signature, frame_of)
+        return PendingWrite(key, keys, int(token), "rows" if rows_mode else "full", fields, chain_after)
+
+    def commit(self, pending: PendingWrite) -> bool:
+        """Send :meth:`prepare`'s write; False when a row write found no full write of this token
+        under it (then prepare again: it writes every field), :class:`LeaseLost` when another holder
+        acquired the session since."""
+        result = self._call(self._save, keys=pending.keys,
+                            args=[self.holder, pending.token, self.lease_ms, self.ttl_ms, pending.mode,
+                                  *pending.fields])
+        if result == -1:
+            return False
         if result != 1:
-            raise LeaseLost(f"robot '{snapshot.robot_id}' on map '{snapshot.map_id}' was taken over by another "
+            raise LeaseLost(f"robot '{pending.key[0]}' on map '{pending.key[1]}' was taken over by another "
                             "server replica; reconnect to resume")
-        with self._chains_lock:
-            self._chains[key] = _Chain(token, arrays, deltas)
+        if pending.chain is not None:
+            with self._chains_lock:
+                self._chains[pending.key] = pending.chain
+        self.last_write = (pending.mode, pending.nbytes)
+        return True
+
+    def write(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> None:
+        """Store ``snapshot`` under the lease ``token`` (renewing it): :meth:`prepare` then
+        :meth:`commit`; :class:`LeaseLost` if another holder acquired the session since."""
+        if not self.commit(self.prepare(snapshot, token, epoch)):
+            self.commit(self.prepare(snapshot, token, None))
 
     # -- SessionStore ------------------------------------------------------------------------------
     def save(self, snapshot: SessionSnapshot) -> None:
@@ -373,6 +513,37 @@ class RedisSessionStore(SessionStore):
 
     def close(self) -> None:
         self.redis.close()
+
+
+def load_secret(data_dir: Path, configured: str | None = None) -> bytes:
+    """The key session fields are signed with: ``configured`` (``--session-store-secret``, at least
+    16 characters), else ``<data_dir>/session_store.key``, 32 random bytes created (mode 0600,
+    atomically: replicas starting together on one data dir agree) on first use. Replicas with data
+    dirs of their own must be given the same secret."""
+    if configured:
+        if len(configured.encode()) < 16:
+            raise ValueError("the session store secret must be at least 16 characters")
+        return configured.encode()
+    path = Path(data_dir) / "session_store.key"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, os.urandom(32).hex().encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)  # fails when another replica created it first: theirs is kept
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink(missing_ok=True)
+    secret = path.read_bytes().strip()
+    if len(secret) < 16:
+        raise ValueError(f"{path.name} in the data dir holds no usable secret (delete it to make a new one)")
+    return secret
 
 
 def open_store(url: str, **kw) -> RedisSessionStore:

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import uuid
+import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -39,6 +40,8 @@ log = logging.getLogger("vprloc.sessions")
 #: Format of an encoded snapshot; a file of another format is skipped (and logged) on load.
 FORMAT = 1
 _ARRAY = "__array__"
+#: how a split state names one of its arrays: {ARRAY_KEY: name}
+ARRAY_KEY = _ARRAY
 _META = "meta"
 
 
@@ -87,17 +90,70 @@ def pack(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
-def unpack(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    """(metadata, arrays) of a :func:`pack` archive; ValueError for anything else."""
+#: The most bytes a session's state may hold, whatever its encoding declares (checked before
+#: anything is allocated or inflated). The largest real state: A-MuSIC over 6 techniques with whole
+#: vectors at 20 000 places (above that SIC keeps candidate sets), two float32 ring buffers of
+#: 6 x 26 x 20 000: 25 MB.
+MAX_STATE_BYTES = 64 << 20
+#: members of one archive at most (a snapshot has a few dozen)
+MAX_MEMBERS = 4096
+
+
+def unpack(data: bytes, max_bytes: int = MAX_STATE_BYTES) -> tuple[dict, dict[str, np.ndarray]]:
+    """(metadata, arrays) of a :func:`pack` archive; ValueError for anything else.
+
+    Read member by member, each checked before a byte of it is read: stored (``np.savez`` never
+    compresses, so a deflated member is refused without inflating it), its declared size within what
+    is left of ``max_bytes``, its ``.npy`` header a numeric type and a shape whose bytes are exactly
+    the member's; no pickle.
+    """
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
+        arrays: dict[str, np.ndarray] = {}
+        left = int(max_bytes)
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            members = archive.infolist()
+            if len(members) > MAX_MEMBERS:
+                raise ValueError(f"{len(members)} members")
+            for info in members:
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise ValueError(f"member {info.filename} is compressed")
+                if not info.filename.endswith(".npy") or info.file_size > left:
+                    raise ValueError(f"member {info.filename} of {info.file_size} bytes")
+                left -= info.file_size
+                with archive.open(info) as f:
+                    arrays[info.filename[:-4]] = _read_npy(f, info.file_size)
         meta = json.loads(arrays.pop(_META).tobytes().decode())
-    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError, AttributeError) as exc:
+    except (OSError, KeyError, EOFError, UnicodeDecodeError, ValueError, zipfile.BadZipFile) as exc:
         raise ValueError(f"not a session snapshot ({type(exc).__name__}: {exc})") from None
     if not isinstance(meta, dict):
         raise ValueError("not a session snapshot (its metadata is not an object)")
     return meta, arrays
+
+
+def _read_npy(f, size: int) -> np.ndarray:
+    """One ``.npy`` member of ``size`` bytes: header checked (numeric, C or Fortran order, shape
+    bytes == what the member holds) before its data is read."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f, max_header_size=4096)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f, max_header_size=4096)
+    else:
+        raise ValueError(f"npy version {version}")
+    if dtype.kind not in "biuf" or dtype.hasobject:
+        raise ValueError(f"array type {dtype}")
+    count = 1
+    for n in shape:
+        if not isinstance(n, int) or n < 0:
+            raise ValueError(f"shape {shape}")
+        count *= n
+    header = f.tell()
+    if header + count * dtype.itemsize != size:
+        raise ValueError(f"shape {shape} of {dtype} does not fill its {size} bytes")
+    a = np.empty(count, dtype=dtype)
+    if a.nbytes and f.readinto(a.view(np.uint8).data) != a.nbytes:
+        raise ValueError("truncated member")
+    return a.reshape(shape[::-1]).T if fortran else a.reshape(shape)
 
 
 def encode(snapshot: SessionSnapshot) -> bytes:
@@ -164,6 +220,10 @@ class SharedSessionStore(Protocol):
     def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None: ...
 
     def write(self, snapshot: SessionSnapshot, token: int) -> None: ...
+
+    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> Any: ...
+
+    def commit(self, pending: Any) -> bool: ...
 
 
 class FileSessionStore(SessionStore):

@@ -35,6 +35,7 @@ newer version being swapped in never changes an open session under its feet.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import threading
 import time
 import uuid
@@ -56,6 +57,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("vprloc.sessions")
 
 METHODS = ("a_music", "music", "single")
+_EPOCHS = itertools.count(1)
 
 
 class SessionError(Exception):
@@ -153,6 +155,9 @@ class Session:
     lease_token: int = 0  # with a shared store: the fencing token this replica holds the session under
     detached: bool = False  # a copy read from the shared store, not one of this replica's sessions
     last: dict = field(default_factory=dict)  # the last stepped frame {seq, sent_at, answer}: never stepped twice
+    #: which sequence state this is: new for every Session object and on every reset, so a shared
+    #: store writes whole what it cannot extend row by row (ring rows restart their frame ids)
+    epoch: int = field(default_factory=lambda: next(_EPOCHS))
 
     @property
     def key(self) -> tuple[str, str]:
@@ -177,6 +182,16 @@ class Session:
             "last_seen": self.last_seen, "streams": self.streams, "last_latency_ms": self.last_latency_ms,
             "recent": list(self.recent)[-5:], "owner": self.owner_prefix,
         }
+
+    def view(self) -> SessionSnapshot:
+        """The resumable state with the sequence object's live arrays (``state_view``, no copy):
+        valid only while the caller holds :attr:`lock` (a shared store encoding the new rows)."""
+        state_view = getattr(self.method, "state_view", None)
+        return SessionSnapshot(
+            robot_id=self.robot_id, map_id=self.map_id, map_version=self.map_version,
+            session_id=self.session_id, owner_key_id=self.owner_key_id, owner_prefix=self.owner_prefix,
+            options=_plain_options(self.options), frames=self.frames, dropped=self.dropped, last_seen=self.last_seen,
+            state=state_view() if state_view is not None else self.method.state_dict(), last=dict(self.last))
 
     def snapshot(self) -> tuple[SessionSnapshot, int]:
         """The resumable state, copied under the session's lock (the live state moves on meanwhile),
@@ -359,10 +374,14 @@ class SessionRegistry:
             return False
         if not force and session.frames - session.saved_frames < self.write_every:
             return False
-        with session.write_lock:  # snapshot and write in one step: writes reach the store in order
-            snapshot, changes = session.snapshot()
-            self._shared.write(snapshot, session.lease_token)
-            session.saved_changes, session.saved_at, session.saved_frames = changes, time.monotonic(), snapshot.frames
+        with session.write_lock:  # encode and write in one step: writes reach the store in order
+            for epoch in (session.epoch, None):  # None: a full write, when rows found nothing to go onto
+                with session.lock:  # the new rows are read from the live ring buffers, held still
+                    changes, frames = session.changes, session.frames
+                    pending = self._shared.prepare(session.view(), session.lease_token, epoch)
+                if self._shared.commit(pending):
+                    break
+            session.saved_changes, session.saved_at, session.saved_frames = changes, time.monotonic(), frames
         return True
 
     def get(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
@@ -415,6 +434,7 @@ class SessionRegistry:
         try:
             with session.lock:
                 session.method.reset()
+                session.epoch = next(_EPOCHS)
                 session.frames = 0
                 session.saved_frames = 0
                 session.dropped = 0

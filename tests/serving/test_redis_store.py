@@ -5,8 +5,12 @@ Redis answers there.
 """
 from __future__ import annotations
 
+import os
 import threading
+import tracemalloc
 import uuid
+import zipfile
+import io
 
 import numpy as np
 import pytest
@@ -21,9 +25,13 @@ from service.serving.sessions import (
     SessionRegistry,
     SessionStoreUnavailable,
 )
+from service.serving.sessions import SessionOptions
 from tests.serving.test_sessions import KEY_A, KEY_B, feed, open_
 
-REDIS_URL = "redis://127.0.0.1:6379/0"
+TECHS3 = ("t1", "t2", "t3")
+
+REDIS_URL = os.environ.get("VPRLOC_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+SECRET = b"the replicas' shared test secret"
 
 
 @pytest.fixture
@@ -33,7 +41,7 @@ def make_store():
     stores = []
 
     def make(**kw):
-        store = RedisSessionStore(REDIS_URL, prefix=prefix, **kw)
+        store = RedisSessionStore(REDIS_URL, prefix=prefix, **{"secret": SECRET, **kw})
         if not store.ping():
             pytest.skip("no Redis at 127.0.0.1:6379")
         stores.append(store)
@@ -68,30 +76,157 @@ def test_round_trip_under_a_lease(make_store):
     assert store.acquire("r1", "map") == (token, False)
 
 
-def test_writes_are_deltas_between_whole_snapshots_and_read_back_exactly(make_store):
-    """A ring buffer with one slot changing per write, as A-MuSIC's: each write is a delta of about
-    one slot's bytes, every ``full_every``-th a whole snapshot; any reader sees the latest state."""
-    writer, reader = make_store(full_every=4), make_store()
-    token, _ = writer.acquire("r1", "map")
-    ring = np.zeros((3, 26, 1000), np.float32)
+def _stream(reg, session, frames, places, rng, write=True):
+    """``frames`` frames of a robot along the route: A-MuSIC steps, the registry writes through."""
+    for _ in range(frames):
+        where = session.frames % places
+        bump = np.exp(-0.5 * ((np.arange(places) - where) / 2.0) ** 2).astype(np.float32) * 3
+        with session.lock:
+            session.method.step({t: rng.standard_normal(places).astype(np.float32) + bump
+                                 for t in session.method.wanted()})
+        session.frames += 1
+        session.changes += 1
+        if write:
+            reg.write_through(session)
+
+
+@pytest.mark.parametrize("write_every", [1, 3])
+def test_writes_are_the_new_ring_rows_and_read_back_bit_identical(make_store, write_every):
+    """A-MuSIC at 1000 places: after a first whole write each write-through sends the metadata and one
+    ring row per technique that scored the frame (read from the live buffers), never the whole state;
+    a reader on another store rebuilds the state bit for bit, across resets and write_every > 1."""
+    writer, reader = make_store(), make_store()
+    reg = SessionRegistry(store=writer, write_every=write_every)
+    session, _ = reg.open("r1", "map", 1, 1000, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
     rng = np.random.default_rng(0)
-    sent = []
-    for frame in range(11):
-        ring[:, frame % 26] = rng.standard_normal((3, 1000))
-        snap = snapshot(frames=frame)
-        snap.state = {"raw": ring.copy(), "frame_of": np.arange(26) + frame, "active": ["a"]}
-        writer.write(snap, token)
-        _, _, key, deltas = writer._keys("r1", "map")
-        sent.append(sum(len(d) for d in writer.redis.lrange(deltas, -1, -1)) if frame % 4 else
-                    len(writer.redis.hget(key, "data")))
-        assert writer.redis.llen(deltas) == frame % 4
-        got, _ = reader.fetch("r1", "map")
-        assert got.frames == frame and got.state["active"] == ["a"]
-        np.testing.assert_array_equal(got.state["raw"], ring)
-        np.testing.assert_array_equal(got.state["frame_of"], np.arange(26) + frame)
-    whole, delta = sent[0], max(sent[1:4])
-    print(f"\nwhole snapshot {whole} bytes, delta {delta} bytes")
-    assert delta < whole / 10  # one slot of 26 changed, plus the small arrays and the metadata
+    sizes = []
+    for step in range(60):
+        if step == 30:
+            reg.reset("r1", "map", caller=KEY_A)  # ring frame ids start again: written whole once
+        _stream(reg, session, 1, 1000, rng)
+        if session.saved_frames == session.frames:
+            sizes.append((step, *writer.last_write, len(session.active())))
+            got, token = reader.fetch("r1", "map")
+            assert token == session.lease_token and got.frames == session.frames
+            _assert_same_state(got.state, session.method.state_dict())
+    full = [n for _, mode, n, _ in sizes if mode == "full"]
+    rows = [(n, active) for _, mode, n, active in sizes if mode == "rows"]
+    assert len(full) <= 2 and len(rows) >= 60 // write_every - 3
+    whole = max(full)
+    assert whole > 1_900_000  # 3 x 81 rows (F = 80) of 1000 + 1002 float32 and the rest
+    row_bytes = (1000 + 1002) * 4 + 16 + 8 + 32  # raw, wmax, mu, sd, frame id, signature
+    for n, active in rows:  # the rows of the frames since the last write, plus metadata and small arrays
+        assert n <= write_every * 3 * row_bytes + 20_000, (n, active)
+    print(f"\nwhole {whole} bytes, row writes {min(n for n, _ in rows)}..{max(n for n, _ in rows)} bytes")
+    reg.release(session)
+
+
+def test_a_forged_owner_or_a_moved_row_is_refused(make_store):
+    """Fields are signed with the replicas' secret: an owner edited in Redis, a row copied from another
+    robot's session or an old row replayed make the stored session unreadable (the robot starts
+    afresh, the forger's key gets nothing); a store with another secret reads nothing."""
+    store = make_store()
+    reg = SessionRegistry(store=store)
+    rng = np.random.default_rng(1)
+    for robot in ("r1", "r2"):
+        s, _ = reg.open(robot, "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
+        _stream(reg, s, 5, 100, rng)
+        reg.release(s)
+    key1, key2 = store._keys("r1", "map")[2], store._keys("r2", "map")[2]
+    assert store.fetch("r1", "map") is not None
+    assert make_store(secret=b"another deployment's secret").fetch("r1", "map") is None
+
+    old_row = store.redis.hget(key1, "r0:3")
+    store.redis.hset(key1, "r0:3", store.redis.hget(key2, "r0:3"))  # another robot's row, same slot
+    assert store.fetch("r1", "map") is None
+    store.redis.hset(key1, "r0:3", old_row)
+    assert store.fetch("r1", "map") is not None
+    s, _ = reg.open("r1", "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
+    stale = store.redis.hget(key1, "r0:5")
+    _stream(reg, s, 81, 100, rng)  # every slot rewritten (F = 80)
+    fresh = store.redis.hget(key1, "r0:5")
+    store.redis.hset(key1, "r0:5", stale)  # a row this session really wrote, 81 frames ago
+    assert store.fetch("r1", "map") is None
+    store.redis.hset(key1, "r0:5", fresh)
+    reg.release(s)
+    assert store.fetch("r1", "map")[0].frames == 86
+
+    m = store.redis.hget(key1, "m")
+    forged = m.replace(b'"owner_key_id": 1', b'"owner_key_id": 2')
+    assert forged != m
+    store.redis.hset(key1, "m", forged)
+    assert store.fetch("r1", "map") is None
+    other = SessionRegistry(store=make_store(wait_s=0))
+    taken, resumed = other.open("r1", "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_B, hold=True)
+    assert not resumed and taken.frames == 0  # a fresh session: nothing of key A's robot handed over
+    other.release(taken)
+
+
+def _deflate_bomb(size: int) -> bytes:
+    """An ``.npz``-shaped zip of about 1 MB whose one member inflates to ``size`` bytes of zeros."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        with z.open("meta.npy", "w", force_zip64=True) as f:
+            chunk = bytes(16 << 20)
+            for _ in range(size // len(chunk)):
+                f.write(chunk)
+    return buffer.getvalue()
+
+
+def test_planted_giants_are_refused_without_being_read_or_inflated(make_store, tmp_path):
+    """A 1 GiB deflated member in a 1 MiB blob (issue 22, 6), refused without inflating wherever it is
+    planted: in Redis (a field of its own, or the record), in a file checkpoint; a stored session over
+    the store's size bound is refused inside Redis, unsent; a record declaring 1 GiB of arrays (signed,
+    as by a replica with a bug) is refused before anything is allocated."""
+    from service.serving.session_store import FileSessionStore, SessionSnapshot, encode, pack, unpack
+
+    bomb = _deflate_bomb(1 << 30)
+    assert len(bomb) < 2 << 20
+    store = make_store(max_bytes=4 << 20)
+    reg = SessionRegistry(store=store)
+    s, _ = reg.open("r1", "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
+    _stream(reg, s, 3, 100, np.random.default_rng(2))
+    reg.release(s)
+    key = store._keys("r1", "map")[2]
+    files = FileSessionStore(tmp_path)
+    files.folder.mkdir(exist_ok=True)
+    (tmp_path / f"{'0' * 32}.session").write_bytes(bomb)
+    tracemalloc.start()
+    try:
+        store.redis.hset(key, "m", bomb)
+        assert store.fetch("r1", "map") is None
+        store.redis.hset(key, "m", store._mac(key, b"m", bomb) + bomb)  # even signed
+        assert store.fetch("r1", "map") is None
+        with pytest.raises(ValueError, match="compressed"):
+            unpack(bomb)
+        assert list(files.load()) == []
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 << 20, f"{peak / 2**20:.0f} MiB allocated reading the bomb"
+
+    store.redis.hset(key, "m", bytes(5 << 20))  # over max_bytes: Redis refuses to send it
+    assert store.fetch("r1", "map") is None
+    snap = SessionSnapshot(robot_id="r1", map_id="map", map_version=1, session_id="s", owner_key_id=1,
+                           owner_prefix="AAAAAAAA", options={}, frames=0, dropped=0, last_seen=0.0,
+                           state={"sic_frame_of": np.zeros((1, 2), np.int64),
+                                  "sic_raw": np.zeros((1, 2, 4), np.float32)})
+    pending = store.prepare(snap, 1)
+    fields = dict(zip(pending.fields[0::2], pending.fields[1::2]))
+    body = fields[b"m"][32:].replace(b"[1, 2, 4]", b"[1, 2, 134217728]")
+    store.redis.delete(key)
+    store.redis.hset(key, mapping={b"m": store._mac(key, b"m", body) + body,
+                                   **{k: v for k, v in fields.items() if k != b"m"}})
+    tracemalloc.start()
+    try:
+        assert store.fetch("r1", "map") is None
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 << 20
+    # and a real snapshot still reads back through the hardened archive reader
+    assert unpack(encode(snap))[0]["robot_id"] == "r1"
+    assert unpack(pack({"format": 1}, {"x": np.arange(3)}))[1]["x"].tolist() == [0, 1, 2]
 
 
 def test_a_second_holder_is_refused_the_lease(make_store):

@@ -26,7 +26,7 @@ import pytest
 from service.auth import KeyStore
 from service.client import LocalizationClient
 from service.db import make_engine, migrate, session_factory
-from service.serving.redis_store import RedisSessionStore
+from service.serving.redis_store import RedisSessionStore, load_secret
 from service.vpr.metrics import GroundTruth
 from tests.support import shared_data
 
@@ -288,7 +288,7 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
          "--ground-truth", str(corridor / "ground_truth.json")],
         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True)
-    store = RedisSessionStore(REDIS_URL, prefix=prefix)
+    store = RedisSessionStore(REDIS_URL, prefix=prefix, secret=load_secret(corridor_map[0]))  # the replicas' key
     try:
         deadline = time.monotonic() + 120
         while True:  # a quarter of the route answered (and written) through replica 1

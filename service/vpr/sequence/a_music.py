@@ -324,10 +324,17 @@ class AMuSIC:
 
     # -- persistence -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        return self._state(self._music.state_dict())
+
+    def state_view(self) -> dict[str, Any]:
+        """:meth:`state_dict` without copying MuSIC's ring buffers (``SICCore.state_view``)."""
+        return self._state(self._music.state_view())
+
+    def _state(self, music: dict[str, Any]) -> dict[str, Any]:
         F = self.F
         return {
             "kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
-            "params": self.params, "music": self._music.state_dict(), "costs": dict(self.costs),
+            "params": self.params, "music": music, "costs": dict(self.costs),
             "phase": self._phase, "sel_n": self._sel_n, "sel_seen": self._sel_seen,
             "sel_counts": dict(self._sel_counts),
             "sel_errors": (np.stack(self._sel_errors) if self._sel_errors

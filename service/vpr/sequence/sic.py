@@ -224,8 +224,13 @@ class SICBank:
             return ("kids", "kvals", "kcount", "kfloor", "krest", "mu", "sd", "frame_of")
         return ("raw", "wmax", "mu", "sd", "frame_of")
 
-    def state_arrays(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name).copy() for name in self._STATE}
+    def state_arrays(self, copy: bool = True) -> dict[str, np.ndarray]:
+        """The state's arrays: copies, or with ``copy=False`` the live buffers themselves (valid only
+        while nothing steps the bank: a caller holding it still writes them out row by row). Every
+        array but ``frame_of`` whose first two axes are (technique, slot) is a ring buffer: row
+        ``[t, s]`` holds the frame ``frame_of[t, s]`` (-1: none since the last reset), and a row
+        changes only when a new frame is stored into its slot."""
+        return {name: getattr(self, name).copy() if copy else getattr(self, name) for name in self._STATE}
 
     def load_state_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
         missing = [name for name in self._STATE if name not in arrays]
@@ -548,10 +553,18 @@ class SICCore:
 
     # -- persistence -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        return self._state(copy=True)
+
+    def state_view(self) -> dict[str, Any]:
+        """:meth:`state_dict` without copying the ring buffers (``SICBank.state_arrays``): for a
+        caller that holds this object still while it reads them (a session writing its new rows)."""
+        return self._state(copy=False)
+
+    def _state(self, copy: bool) -> dict[str, Any]:
         state = {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
                  "params": self.params, "frame": self._frame, "prev_match": self._prev_match,
                  "agree_run": self._agree_run}
-        state.update({f"sic_{k}": v for k, v in self._bank.state_arrays().items()})
+        state.update({f"sic_{k}": v for k, v in self._bank.state_arrays(copy).items()})
         return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
