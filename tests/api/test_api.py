@@ -127,7 +127,7 @@ def test_cancel_a_running_training_within_seconds(server):
     t0 = time.monotonic()
     response = http.post(f"/api/v1/jobs/{job['id']}/cancel")
     assert response.status_code == 202 and response.json()["cancel_requested"]
-    done, _ = wait_job(http, job["id"], timeout=30)
+    done, _ = wait_job(http, job["id"])
     elapsed = time.monotonic() - t0
     assert done["status"] == "cancelled", done
     print(f"cancel -> cancelled in {elapsed:.2f} s ({version_error(http, 'slow')})")

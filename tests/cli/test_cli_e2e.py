@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.waits import wait_ready_line
+
 VPRLOC = [sys.executable, "-m", "service.cli"]
 
 
@@ -40,13 +42,9 @@ def served(tmp_path):
                                  "--http-port", str(http_port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 text=True)
         procs.append(proc)
-        deadline = time.time() + 60
-        for line in proc.stdout:
-            if "vprloc serving" in line:
-                return proc
-            if time.time() > deadline:
-                break
-        raise AssertionError("vprloc serve did not come up")
+        # the event: its ready line (or its exit); its output is read on to the end so the pipe never fills
+        wait_ready_line(proc)
+        return proc
 
     yield data_dir, f"127.0.0.1:{grpc_port}", start
     for proc in procs:

@@ -20,6 +20,7 @@ from service.db.engine import make_engine, migrate, session_factory
 from service.jobs.queue import pid_alive, pids_of
 from tests.support.api import TEST_ENV, api_server, client, route, train, upload, wait_job
 from tests.support import REPO
+from tests.support.waits import wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -27,17 +28,22 @@ pytestmark = pytest.mark.timeout(600)
 SLOW = {"region_drosonet": {"epochs": 60, "lr": 1e-2, "batch_size": 16}}
 
 
-def wait_mid_training(http: httpx.Client, job_id: int, timeout: float = 120) -> dict:
-    """Wait until the job has trained RegionDrosoNet's first epoch (of many); returns the job."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = http.get(f"/api/v1/jobs/{job_id}").json()
+def wait_mid_training(http: httpx.Client, job_id: int) -> dict:
+    """Wait until the job has trained RegionDrosoNet's first epoch (of many); returns the job. The event;
+    the patience (VPRLOC_TEST_PATIENCE_S) counts from the job's last change."""
+    last: list[dict] = []
+
+    def training():
+        job = http.get(f"/api/v1/jobs/{job_id}", timeout=60).json()
+        last[:] = [job]
         if job["status"] == "running" and job["stage"] == "fit:region_drosonet" and "epoch" in (job["message"] or ""):
             assert job["progress"] < 0.9, job
             return job
         assert job["status"] in ("queued", "running"), job
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} never reached an epoch of RegionDrosoNet")
+        return None
+
+    return wait_for(training, f"job {job_id} never reached an epoch of RegionDrosoNet",
+                    progress=lambda: tuple(last[0].get(k) for k in ("status", "stage", "message")) if last else None)
 
 
 def worker_pid(job: dict) -> int:
@@ -46,11 +52,8 @@ def worker_pid(job: dict) -> int:
     return child
 
 
-def wait_dead(pid: int, timeout: float = 10) -> None:
-    deadline = time.monotonic() + timeout
-    while pid_alive(pid):
-        assert time.monotonic() < deadline, f"process {pid} still alive"
-        time.sleep(0.05)
+def wait_dead(pid: int) -> None:
+    wait_for(lambda: not pid_alive(pid), f"process {pid} still alive", interval=0.05)
 
 
 def assert_clean_version(data_dir: Path, name: str, version: int, status: str | tuple[str, ...]) -> None:
@@ -109,7 +112,7 @@ def test_timeout_stops_the_job(tmp_path, database_url, monkeypatch):
         upload(http, "route", refs)
         job = train(http, "route", techniques=("region_drosonet",),
                     params={"region_drosonet": {"epochs": 100_000, "lr": 1e-2, "batch_size": 16}}, timeout_seconds=8)
-        done, _ = wait_job(http, job["id"], timeout=60)
+        done, _ = wait_job(http, job["id"])
         assert done["status"] == "failed" and "timed out after 8 s" in done["error"], done
         # 'created' when a loaded machine spent the 8 s starting the worker, before training began
         assert_clean_version(server.ctx.data_dir, "route", 1, ("failed", "created"))
@@ -162,7 +165,7 @@ def test_kill_server_mid_training_then_restart(tmp_path, database_url):
         job = train(http, "route", techniques=("region_drosonet",), params=SLOW)
         pid = worker_pid(wait_mid_training(http, job["id"]))
         server.kill()
-        wait_dead(pid, timeout=5)  # the worker dies with its server (PR_SET_PDEATHSIG / parent check)
+        wait_dead(pid)  # the worker dies with its server (PR_SET_PDEATHSIG / parent check)
     finally:
         server.terminate()
     engine = make_engine(database_url)
@@ -200,7 +203,7 @@ def test_vprloc_worker_runs_jobs_and_survives_kill(tmp_path, database_url):
         host, executor_pid, child = pids_of(running["worker_id"])
         assert executor_pid == worker.process.pid
         worker.kill()
-        wait_dead(child, timeout=5)
+        wait_dead(child)
         worker = ServerProcess("worker", data, database_url, {})
         done, _ = wait_job(http, job["id"])
         assert done["status"] == "succeeded" and done["attempts"] == 2, done

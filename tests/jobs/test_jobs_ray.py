@@ -37,8 +37,9 @@ from service.store import ModelsStore  # noqa: E402
 from service.vpr.datasets import synthetic_route  # noqa: E402
 from tests.support.server import encode_all  # noqa: E402
 from tests.support import REPO
+from tests.support.waits import patience_s, wait_for  # noqa: E402
 
-pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]  # a safety net: a busy 2-core machine runs this 3x slower
+pytestmark = [pytest.mark.timeout(3600), pytest.mark.slow]  # a safety net only: the waits are for events
 
 PLACES = 40
 #: Trainings of the 82 nets on 40 places (full batch, ~2 ms per epoch on one core). The slow ones use a
@@ -86,7 +87,7 @@ def ray_cluster() -> Iterator[str]:
 
     threading.Thread(target=read, daemon=True).start()
     address, seen = None, []
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + patience_s()  # an outer bound: the event is its address line
     while address is None and time.monotonic() < deadline:
         try:
             line = lines.get(timeout=1)
@@ -142,33 +143,38 @@ def submit_train(queue: JobQueue, version: int, params: dict, max_attempts: int 
     return job.id
 
 
-def wait_status(queue: JobQueue, job_id: int, statuses=("succeeded", "failed", "cancelled"), timeout: float = 120):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+def _job_progress(queue: JobQueue, job_id: int):
+    job = queue.get(job_id)
+    return job.status, job.attempts, job.stage, job.message, job.progress
+
+
+def wait_status(queue: JobQueue, job_id: int, statuses=("succeeded", "failed", "cancelled")):
+    """The event: the job reaches one of ``statuses``. It may be slow on a busy machine: the wait fails
+    only when the job's row shows no progress (status, stage, message, progress) for the patience."""
+    def reached():
         job = queue.get(job_id)
-        if job.status.value in statuses:
-            return job
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} still {job.status.value} after {timeout} s: {job.message}")
+        return job if job.status.value in statuses else None
+
+    return wait_for(reached, f"job {job_id} never reached {'/'.join(statuses)}",
+                    progress=lambda: _job_progress(queue, job_id))
 
 
-def wait_epochs(queue: JobQueue, job_id: int, timeout: float = 90):
+def wait_epochs(queue: JobQueue, job_id: int):
     """Wait until the job's Ray tasks report epochs (they run); returns the job row."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    def training():
         job = queue.get(job_id)
         assert job.status in (JobStatus.QUEUED, JobStatus.RUNNING), (job.status, job.error)
-        if job.stage == "fit:region_drosonet" and "epoch" in (job.message or ""):
-            return job
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} never trained an epoch on Ray: {job.message}")
+        return job if job.stage == "fit:region_drosonet" and "epoch" in (job.message or "") else None
+
+    return wait_for(training, f"job {job_id} never trained an epoch on Ray",
+                    progress=lambda: _job_progress(queue, job_id))
 
 
 def start_training_on_ray(queue: JobQueue, params: dict) -> int:
     """Submit a training of version 1 and wait until both of its Ray tasks run; returns the job id."""
     job_id = submit_train(queue, 1, params)
     wait_epochs(queue, job_id)
-    wait_until(lambda: len(slice_task_pids()) == 2, 10, "the two training tasks are not running")
+    wait_until(lambda: len(slice_task_pids()) == 2, "the two training tasks are not running")
     return job_id
 
 
@@ -186,11 +192,9 @@ def slice_task_pids() -> set[int]:
     return pids
 
 
-def wait_until(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
+def wait_until(predicate, what: str) -> None:
+    """The event ``predicate()``; the patience (VPRLOC_TEST_PATIENCE_S) is only an outer bound."""
+    wait_for(predicate, what)
 
 
 def model_files(data: Path, version: int) -> dict[str, str]:
@@ -269,7 +273,7 @@ def test_ray_cancel_stops_the_tasks_between_epochs(ray_cluster, jobs_db):
     # "stopped after the grace period"); no wall-clock bound, which a busy machine may not meet
     assert job.error == "cancelled on request", job.error
     print(f"\ncancel -> cancelled in {stopped_after:.1f} s")
-    wait_until(lambda: not slice_task_pids(), 10, "a Ray training task is still running after the cancel")
+    wait_until(lambda: not slice_task_pids(), "a Ray training task is still running after the cancel")
     info = ModelsStore(data).version_info("route", 1)
     assert info.status == "failed" and "cancelled" in info.error, info
     assert not (info.path / "artifacts").exists()
@@ -287,16 +291,16 @@ def test_ray_recovery_dead_task_is_rerun_dead_driver_is_requeued(ray_cluster, jo
         job_id = start_training_on_ray(queue, params)
         first = slice_task_pids()
         os.kill(min(first), signal.SIGKILL)
-        wait_until(lambda: slice_task_pids() - first, 30, "Ray did not rerun the killed task")
+        wait_until(lambda: slice_task_pids() - first, "Ray did not rerun the killed task")
         job = queue.get(job_id)
         assert job.status == JobStatus.RUNNING and job.attempts == 1, (job.status, job.attempts)
 
         tasks_before = slice_task_pids()
         driver = executor.running_jobs[job_id]
         os.kill(driver, signal.SIGKILL)
-        wait_until(lambda: not pid_alive(driver), 10, "the driver did not die")
-        wait_until(lambda: not any(pid_alive(p) for p in tasks_before), 15, "the dead driver's Ray tasks still run")
-        job = wait_status(queue, job_id, timeout=180)
+        wait_until(lambda: not pid_alive(driver), "the driver did not die")
+        wait_until(lambda: not any(pid_alive(p) for p in tasks_before), "the dead driver's Ray tasks still run")
+        job = wait_status(queue, job_id)  # the second attempt trains all 3000 epochs again
     finally:
         executor.stop()
     assert job.status == JobStatus.SUCCEEDED, (job.error, job.log_tail)

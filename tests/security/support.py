@@ -14,6 +14,7 @@ import trustme
 
 from service.vpr.datasets import synthetic_route
 from tests.support.server import encode_all
+from tests.support.waits import wait_for
 
 VPRLOC = [sys.executable, "-m", "service.cli"]
 MAP = "route"
@@ -125,16 +126,16 @@ class Served:
             if line.startswith("vprloc serving"):
                 self.ready.set()
 
-    def wait_ready(self, timeout: float = 120) -> "Served":
-        deadline = time.monotonic() + timeout
-        while not self.ready.is_set():
-            if self.proc.poll() is not None:
+    def wait_ready(self) -> "Served":
+        """The event: its ready line; fails when it exits, or prints nothing for the patience."""
+        def up():
+            if self.proc.poll() is not None and not self.ready.is_set():
                 for reader in self._readers:
                     reader.join(5)
                 raise AssertionError(f"vprloc serve exited {self.proc.returncode}: {self.stderr[-5:]}")
-            if time.monotonic() > deadline:
-                raise AssertionError(f"vprloc serve not ready in {timeout} s: {self.stderr[-5:]}")
-            self.ready.wait(0.1)
+            return self.ready.wait(0.1)
+
+        wait_for(up, f"vprloc serve not ready: {self.stderr[-5:]}", progress=lambda: len(self.stderr), interval=0)
         return self
 
     def wait_exit(self, timeout: float = 120) -> tuple[int, float]:

@@ -19,6 +19,7 @@ import pytest
 from service.client import LocalizationClient
 from service.serving.session_store import FileSessionStore
 from tests.security import quick_map
+from tests.support.waits import wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -49,11 +50,11 @@ class Served:
         self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--data-dir", str(self.data_dir),
                                       "--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port)],
                                      stdout=out, stderr=subprocess.STDOUT, env=env)
-        deadline = time.monotonic() + 120
-        while "vprloc serving" not in self.log.read_text()[offset:]:
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"vprloc serve did not come up:\n{self.log.read_text()[-3000:]}")
-            time.sleep(0.1)
+        try:  # the event: its ready line; fails when it exits, or its log stops growing for the patience
+            wait_for(lambda: "vprloc serving" in self.log.read_text()[offset:], "vprloc serve did not come up",
+                     alive=lambda: self.proc.poll() is None, progress=lambda: self.log.stat().st_size)
+        except AssertionError as error:
+            raise AssertionError(f"{error}:\n{self.log.read_text()[-3000:]}") from None
 
     def kill9(self) -> None:
         self.proc.send_signal(signal.SIGKILL)

@@ -17,6 +17,7 @@ from service.config import Settings
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from tests.security import quick_map
 from tests.support.server import RunningServer
+from tests.support.waits import wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -35,14 +36,8 @@ def _open(client, robot, **kw):
         return err
 
 
-def _wait_for(condition, timeout=60.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+def _wait_for(condition, what="condition"):
+    return wait_for(condition, f"waiting for {what}", interval=0.05)
 
 
 def _close_all(streams):

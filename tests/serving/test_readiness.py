@@ -12,6 +12,7 @@ from service.config import Settings
 from service.store import ModelsStore
 from service.vpr.datasets import synthetic_route
 from tests.support.server import RunningServer, encode_all
+from tests.support.waits import wait_for
 
 
 def _grpc_status(target: str) -> int:
@@ -27,11 +28,8 @@ def build_map(data_dir, name="route", places=12):
     store.train_version(name, info.version, techniques=("hog",), seed=0)
 
 
-def _wait(predicate, timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.05)
+def _wait(predicate):
+    wait_for(predicate, "the awaited state never came", interval=0.05)
 
 
 def test_ready_only_once_the_served_maps_are_loaded(tmp_path, monkeypatch):

@@ -1,4 +1,5 @@
-"""The shared session store against the real Redis at 127.0.0.1:6379: round trip, leases, fencing.
+"""The shared session store against a real Redis (VPRLOC_TEST_REDIS_URL, default 127.0.0.1:6379 db 15, never
+db 0): round trip, leases, fencing.
 
 Each test uses a key prefix of its own and deletes its keys afterwards. Skipped, saying why, when no
 Redis answers there.
@@ -6,7 +7,6 @@ Redis answers there.
 from __future__ import annotations
 
 import threading
-import uuid
 
 import numpy as np
 import pytest
@@ -21,21 +21,22 @@ from service.serving.sessions import (
     SessionRegistry,
     SessionStoreUnavailable,
 )
+from tests.support.isolation import redis_key_prefix, test_redis_url
 from tests.serving.test_sessions import KEY_A, KEY_B, feed, open_
 
-REDIS_URL = "redis://127.0.0.1:6379/0"
+REDIS_URL = test_redis_url()  # VPRLOC_TEST_REDIS_URL, never db 0
 
 
 @pytest.fixture
 def make_store():
     """``make_store(**kw)``: a store on one per-test prefix (each call a new holder, as a replica is)."""
-    prefix = f"vprloc-test:{uuid.uuid4().hex[:12]}:"
+    prefix = redis_key_prefix()
     stores = []
 
     def make(**kw):
         store = RedisSessionStore(REDIS_URL, prefix=prefix, **kw)
         if not store.ping():
-            pytest.skip("no Redis at 127.0.0.1:6379")
+            pytest.skip(f"no Redis at {REDIS_URL} (set VPRLOC_TEST_REDIS_URL)")
         stores.append(store)
         return store
 

@@ -16,7 +16,6 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import grpc
@@ -29,9 +28,11 @@ from service.db import make_engine, migrate, session_factory
 from service.serving.redis_store import RedisSessionStore
 from service.vpr.metrics import GroundTruth
 from tests.support import shared_data
+from tests.support.isolation import redis_key_prefix, test_redis_url
+from tests.support.waits import wait_for
 
 REPO = Path(__file__).resolve().parents[2]
-REDIS_URL = "redis://127.0.0.1:6379/0"
+REDIS_URL = test_redis_url()  # VPRLOC_TEST_REDIS_URL, never db 0
 LEASE_MS = 1000
 
 
@@ -53,9 +54,9 @@ def corridor_map(tmp_path_factory):
 @pytest.fixture
 def prefix():
     """A Redis key prefix of this test's own, deleted afterwards."""
-    store = RedisSessionStore(REDIS_URL, prefix=f"vprloc-test:{uuid.uuid4().hex[:12]}:")
+    store = RedisSessionStore(REDIS_URL, prefix=redis_key_prefix())
     if not store.ping():
-        pytest.skip("no Redis at 127.0.0.1:6379")
+        pytest.skip(f"no Redis at {REDIS_URL} (set VPRLOC_TEST_REDIS_URL)")
     yield store.prefix
     store.clear()
     store.close()
@@ -78,15 +79,10 @@ class Replica:
         self.target = re.search(r"gRPC (\S+:\d+)", line).group(1)
         self.http_url = re.search(r"HTTP (http://\S+:\d+)", line).group(1)
 
-    def wait_ready(self, timeout: float = 120) -> None:
-        """Until /api/v1/health/ready answers 200 (the corridor map loaded and warmed)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            assert self.process.poll() is None, "replica exited"
-            if httpx.get(f"{self.http_url}/api/v1/health/ready", timeout=10).status_code == 200:
-                return
-            time.sleep(0.1)
-        raise AssertionError("replica never became ready")
+    def wait_ready(self) -> None:
+        """Until /api/v1/health/ready answers 200 (the corridor map loaded and warmed), failing if it exits."""
+        wait_for(lambda: httpx.get(f"{self.http_url}/api/v1/health/ready", timeout=30).status_code == 200,
+                 "replica never became ready", alive=lambda: self.process.poll() is None)
 
     def kill(self) -> None:
         self.process.send_signal(signal.SIGKILL)
@@ -259,13 +255,11 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
     """Both replicas report ``version`` and open new sessions on it; ``old`` streams on."""
     headers = {"authorization": f"Bearer {key}"}
     for replica in (one, two):  # each watcher picks it up (VPRLOC_VERSION_WATCH_S, 1 s here)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers=headers, timeout=10).json()
-            if maps["maps"]["corridor"]["version"] == version:
-                break
-            time.sleep(0.2)
-        assert maps["maps"]["corridor"]["version"] == version, maps
+        def serves(replica=replica):
+            maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers=headers, timeout=30).json()
+            return maps["maps"]["corridor"]["version"] == version
+
+        wait_for(serves, f"replica never served version {version}", alive=lambda r=replica: r.process.poll() is None)
     for frame in queries[1:4]:
         assert "error" not in old.localize(frame)  # the open stream kept its version
     for client in (c1, c2):
@@ -290,13 +284,16 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
         text=True)
     store = RedisSessionStore(REDIS_URL, prefix=prefix)
     try:
-        deadline = time.monotonic() + 120
-        while True:  # a quarter of the route answered (and written) through replica 1
+        def quarter():  # a quarter of the route answered (and written) through replica 1
             got = store.fetch("cli-robot", "corridor")
-            if got is not None and got[0].frames >= 25:
-                break
-            assert proc.poll() is None and time.monotonic() < deadline, "the CLI never got a quarter through"
-            time.sleep(0.01)
+            return got is not None and got[0].frames >= 25
+
+        def frames():
+            got = store.fetch("cli-robot", "corridor")
+            return got[0].frames if got else 0
+
+        wait_for(quarter, "the CLI never got a quarter through", progress=frames, alive=lambda: proc.poll() is None,
+                 interval=0.01)
         one.kill()
     finally:
         store.close()

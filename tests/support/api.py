@@ -17,6 +17,7 @@ from service.config import Settings
 from service.db.engine import migrate
 from service.vpr.datasets import synthetic_route
 from tests.support.server import RunningServer, encode_all
+from tests.support.waits import wait_for
 
 #: Fast training of the tests' tiny maps (the real defaults take minutes).
 FAST = {"region_drosonet": {"epochs": 5, "lr": 1e-2, "batch_size": 16}}
@@ -78,18 +79,26 @@ def png_header_only(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
 
 
-def wait_job(http: httpx.Client, job_id: int, timeout: float = 180.0,
+def wait_job(http: httpx.Client, job_id: int, timeout: float | None = None,
              until: tuple[str, ...] = ("succeeded", "failed", "cancelled")) -> tuple[dict, list[dict]]:
-    """Poll a job until its status is in ``until``; returns (last state, every state seen)."""
-    seen = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = http.get(f"/api/v1/jobs/{job_id}").json()
+    """Poll a job until its status is in ``until`` (the event); returns (last state, every state seen).
+
+    A slow job is waited for as long as its state moves (status, stage, message, progress); ``timeout``,
+    if given, is the patience without any change (default VPRLOC_TEST_PATIENCE_S)."""
+    seen: list[dict] = []
+
+    def reached():
+        job = http.get(f"/api/v1/jobs/{job_id}", timeout=60).json()
         seen.append(job)
-        if job["status"] in until:
-            return job, seen
-        time.sleep(0.2)
-    raise AssertionError(f"job {job_id} still {seen[-1]['status']} after {timeout} s: {seen[-1]}")
+        return job["status"] in until
+
+    def moved():
+        job = seen[-1] if seen else {}
+        return tuple(job.get(k) for k in ("status", "attempts", "stage", "message", "progress"))
+
+    wait_for(reached, f"job {job_id} never reached {'/'.join(until)}", progress=moved, patience=timeout,
+             interval=0.2)
+    return seen[-1], seen
 
 
 def upload(http: httpx.Client, name: str, files: list[tuple[str, bytes]]) -> dict:

@@ -4,8 +4,9 @@ Load them for the whole suite with ``pytest_plugins = ["tests.support.db"]`` in
 ``tests/conftest.py`` (or import the fixtures you use into a test module).
 
 * ``sqlite_url``: a SQLite file in the test's ``tmp_path`` (empty, not migrated).
-* ``postgres_url``: a throwaway PostgreSQL database ``vprloc_test_<random>``, created for the test
-  and dropped after it, so parallel runs never share state. Skipped, saying why, when PostgreSQL is
+* ``postgres_url``: a throwaway PostgreSQL database ``<VPRLOC_TEST_PREFIX>_<random>`` (default prefix
+  ``vprloc_test``, see tests/support/isolation.py), created for the test and dropped after it, so
+  parallel runs never share state. Skipped, saying why, when PostgreSQL is
   unreachable; set ``VPRLOC_REQUIRE_POSTGRES=1`` to make that a failure instead (e.g. in CI).
 * ``database_url``: parametrised over both (test ids ``[sqlite]`` and ``[postgresql]``).
 * ``migrated_database_url``: ``database_url`` brought to the newest migration.
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import functools
 import os
-import secrets
 from collections.abc import Iterator
 
 import pytest
@@ -30,6 +30,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import NullPool
 
 from service.db import make_engine, migrate, normalize_url, session_factory
+from tests.support.isolation import database_name
 
 POSTGRES_URL_ENV = "VPRLOC_TEST_POSTGRES_URL"
 REQUIRE_POSTGRES_ENV = "VPRLOC_REQUIRE_POSTGRES"
@@ -80,7 +81,7 @@ def sqlite_url(tmp_path) -> str:
 def postgres_url() -> Iterator[str]:
     """URL of a new, empty PostgreSQL database, dropped after the test (open connections too)."""
     admin_url = _admin_url_or_skip()
-    name = f"vprloc_test_{secrets.token_hex(6)}"
+    name = database_name()
     admin = create_engine(admin_url, poolclass=NullPool, isolation_level="AUTOCOMMIT")
     try:
         with admin.connect() as connection:
