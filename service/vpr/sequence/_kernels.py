@@ -183,14 +183,15 @@ def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
 
 @njit(cache=True)
 def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
-              cand, theta, ranked_out, stats, floor, cfloor):
+              cand, theta, ranked_out, stats, floor, cfloor, history):
     """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
     takes them with numpy's argpartition, faster than a heap here); for a constant vector they are
     replaced. Returns 0 (normal), 1 (constant vector, candidates from the
     previous frame) or 2 (constant vector, no usable history). ``stats`` receives
     [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates.
     ``floor``: the clip of this frame (its M-th largest value, or -inf for none), kept in ``cfloor``;
-    every window maximum read from a stored frame is raised to that frame's clip."""
+    every window maximum read from a stored frame is raised to that frame's clip. ``history``: sum
+    over at most this many frames (the current one included; F + 1 for the whole of Eq. 5.1)."""
     N = v.shape[0]
     F1 = F + 1
     slot = t % F1
@@ -235,7 +236,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         theta[i] = 0.0
     back = np.zeros(K if both else 1)
     n_fr = 0
-    for f in range(F1):
+    for f in range(min(F1, history)):
         tf = t - f
         if tf < 0:
             break
@@ -359,7 +360,7 @@ def _fill(c, W, N, rm, rs, floor, emax):
 @njit(cache=True)
 def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
                    kids, kvals, kcount, kfloor, krest, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch,
-                   emax):
+                   emax, history):
     """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
     with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
     K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
@@ -425,7 +426,7 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         theta[i] = 0.0
     back = np.zeros(K if both else 1)
     n_fr = 0
-    for f in range(F1):
+    for f in range(min(F1, history)):
         tf = t - f
         if tf < 0:
             break

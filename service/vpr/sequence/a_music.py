@@ -82,7 +82,7 @@ ERRORS = ("theta", "current")
 #: (-theta_m / (F+1)): ``;preset=thesis``.
 THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
           "error": "theta", "select_frames": None, "clip": "none",
-          "predict": False}
+          "predict": False, "select_history": "full"}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
 #: RegionDrosoNet, HOG, SAD; grid F in 20..100, W in {1, 3}, E in {0.3, 0.5, 0.7}, both errors,
 #: rules theta and zmargin, P in {0.01, 0.05}; ``benchmarks/sequence_tuning.py``) by R@1 among
@@ -104,6 +104,13 @@ DEFAULT_ERROR = "current"
 #: (MuSIC 0.963). Shorter selections cost less, so the t-test's re-selections are affordable and
 #: the subset follows the route; 20 frames still give rho from 20 MuSIC choices.
 DEFAULT_SELECT_FRAMES: int | None = 20
+#: How a selection stage compares techniques (rho, Eq. 5.5): ``"full"`` (the thesis) counts MuSIC's
+#: choice on each technique's whole history, so a technique that was inactive (at most the stage's
+#: frames) competes against the incumbents' F + 1; ``"equal"`` counts the choice over the stage's own
+#: frames only, which every technique ran (the match itself still uses the whole history). Chosen
+#: on the tuning block by ``benchmarks/tuning/sequence.py amusic``.
+SELECT_HISTORIES = ("full", "equal")
+DEFAULT_SELECT_HISTORY = "full"
 #: ``thesis`` is the thesis exactly; ``tuned`` is a deprecated alias of the defaults (see
 #: ``music.PRESETS``).
 PRESETS = {"thesis": dict(THESIS), "tuned": {}}
@@ -137,7 +144,7 @@ class AMuSIC:
                  directions: str = "forward", costs: Mapping[str, float] | None = None,
                  budget_ms: float | None = None, error: str = DEFAULT_ERROR,
                  select_frames: int | None = DEFAULT_SELECT_FRAMES, candidates: int | None = None,
-                 clip: str | None = None, predict: bool | None = None,
+                 clip: str | None = None, predict: bool | None = None, select_history: str = DEFAULT_SELECT_HISTORY,
                  **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
@@ -154,6 +161,9 @@ class AMuSIC:
             raise ValueError(f"P must be in (0, 1), got {p}")
         if error not in ERRORS:
             raise ValueError(f"unknown error {error!r}; choose one of {ERRORS}")
+        if select_history not in SELECT_HISTORIES:
+            raise ValueError(f"select_history must be one of {SELECT_HISTORIES}, got {select_history!r}")
+        self.select_history = select_history
         if select_frames is not None and int(select_frames) < 1:
             raise ValueError(f"select_frames must be >= 1, got {select_frames}")
         self.error = error
@@ -188,8 +198,11 @@ class AMuSIC:
 
     @property
     def params(self) -> dict[str, Any]:
-        return {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms,
-                "error": self.error, "select_frames": self.select_frames}
+        out = {**self._music.params, "e": self.E, "p": self.P, "budget_ms": self.budget_ms,
+               "error": self.error, "select_frames": self.select_frames}
+        if self.select_history != "full":  # absent for the thesis's, so states saved before it still load
+            out["select_history"] = self.select_history
+        return out
 
     def _check_cost(self, name: str, ms: float) -> None:
         if name not in self.techniques:
@@ -244,7 +257,13 @@ class AMuSIC:
     def step(self, vectors: Mapping[str, Any]) -> FrameResult:
         running = tuple(self.wanted())
         selecting = self._phase == "select"
-        ev = self._music.evaluate(vectors, running)
+        if selecting and self.select_history == "equal":
+            # rho from equal histories: only this stage's frames, on which every technique ran
+            chosen = self._music.evaluate(vectors, running, history=self._sel_seen + 1).technique
+            ev = self._music.evaluate(vectors, running, again=True)
+        else:
+            ev = self._music.evaluate(vectors, running)
+            chosen = ev.technique
         reliable = self._music.judge(ev)
         F = self.F
         if self.error == "theta":  # epsilon (gap-filling 1)
@@ -254,8 +273,8 @@ class AMuSIC:
         notes = list(ev.notes)
         if selecting:
             self._sel_seen += 1
-            if ev.technique:
-                self._sel_counts[ev.technique] += 1
+            if chosen:
+                self._sel_counts[chosen] += 1
                 self._sel_n += 1
             self._sel_errors.append(np.array([errors.get(t, np.nan) for t in self.techniques]))
             if self._sel_seen >= self.select_frames:

@@ -243,6 +243,7 @@ class SICBank:
         # per-frame scratch and outputs (not state)
         self.last_match = np.full(T, -1, dtype=np.int64)  # each technique's match on frame last_frame
         self.last_frame = np.full(T, -1, dtype=np.int64)
+        self._before: tuple[np.ndarray, np.ndarray, int] | None = None  # last matches before frame t
         self._cand = np.empty(self.K + 2 * W + 1, dtype=np.int64)
         self._theta = np.empty(self.K + 2 * W + 1)
         self._stats = np.empty((T, 8))
@@ -284,21 +285,31 @@ class SICBank:
                                  "(different N, K, F, W or directions?)")
         for name in self._STATE:
             setattr(self, name, np.array(arrays[name], dtype=getattr(self, name).dtype))
+        self._before = None
 
     # -- one frame ---------------------------------------------------------------------------
-    def observe(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates]) -> SICFrame:
+    def observe(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates],
+                history: int | None = None) -> SICFrame:
         """Store the frame-``t`` vectors of the techniques ``present`` and run Eq. 5.1 / 5.2.
 
         ``vectors[i]``: finite float32/float64 vector of length N for technique ``present[i]``, or
         (with ``candidates``) its checked :class:`Candidates`. Frames must come in increasing ``t``;
-        a technique may skip frames.
+        a technique may skip frames. ``history``: theta sums at most this many frames (the current
+        one included; default all F + 1). Observing frame t again with the same vectors is idempotent
+        but for the techniques' last matches, which the last call sets.
         """
+        h = self.F + 1 if history is None else max(1, int(history))
+        before = self._before
+        if before is not None and before[2] == t:  # frame t again: from the last matches before it
+            self.last_match[:], self.last_frame[:] = before[0], before[1]
+        else:
+            self._before = (self.last_match.copy(), self.last_frame.copy(), t)
         if self.M:
-            return self._observe_kept(t, present, vectors)
+            return self._observe_kept(t, present, vectors, h)
         dense = [v.dense() if isinstance(v, Candidates) else v for v in vectors]
-        return self._observe_whole(t, present, dense)
+        return self._observe_whole(t, present, dense, h)
 
-    def _observe_whole(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray]) -> SICFrame:
+    def _observe_whole(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray], h: int) -> SICFrame:
         N, K = self.n_places, self.K
         P = len(present)
         stats, ranked, flags = self._stats[:P], self._ranked[:P], self._flags[:P]
@@ -317,7 +328,7 @@ class SICBank:
             k = self._with_predicted(int(present[i]), int(t), K)
             flags[i] = _k.sic_frame(v, int(present[i]), int(t), k, self.F, self.W, both, self.refine,
                                     self.use_wmax, raw, wmax, mu, sd, frame_of, cand, theta,
-                                    ranked[i], stats[i], np.float32(floor), self.cfloor)
+                                    ranked[i], stats[i], np.float32(floor), self.cfloor, h)
             self.last_match[present[i]], self.last_frame[present[i]] = int(stats[i, 0]), int(t)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
@@ -329,7 +340,8 @@ class SICBank:
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
                         ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
 
-    def _observe_kept(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates]) -> SICFrame:
+    def _observe_kept(self, t: int, present: Sequence[int], vectors: Sequence[np.ndarray | Candidates],
+                      h: int) -> SICFrame:
         """:meth:`observe` over candidate sets: each frame is stored as its M best places
         (``candidates.py``); a whole vector is reduced first (O(N), exact)."""
         M, K = self.M, self.K
@@ -356,7 +368,7 @@ class SICBank:
                                          int(t), k, self.F, self.W, self.directions == "both", self.refine,
                                          self.n_places, self.kids, self.kvals, self.kcount, self.kfloor,
                                          self.krest, self.mu, self.sd, self.frame_of, cand, self._theta,
-                                         ranked[i], stats[i], _scratch(self.n_places), self._emax)
+                                         ranked[i], stats[i], _scratch(self.n_places), self._emax, h)
             self.last_match[present[i]], self.last_frame[present[i]] = int(stats[i, 0]), int(t)
         degenerate = flags >= 1
         match = stats[:, 0].astype(np.int64)
@@ -548,13 +560,19 @@ class SICCore:
                            ev.scores, ev.notes)
 
     # -- the algorithm -----------------------------------------------------------------------
-    def evaluate(self, vectors: Mapping[str, Any], allowed: Sequence[str]) -> Evaluation:
-        """Run SIC on the ``allowed`` techniques' vectors of this frame and choose one."""
+    def evaluate(self, vectors: Mapping[str, Any], allowed: Sequence[str], history: int | None = None,
+                 again: bool = False) -> Evaluation:
+        """Run SIC on the ``allowed`` techniques' vectors of this frame and choose one. ``history``:
+        theta over at most this many frames; ``again``: the same frame as the previous call (the
+        clock does not move; A-MuSIC's selection scores a frame on equal histories, then in full)."""
         unknown = [name for name in vectors if name not in self._index]
         if unknown:
             raise ValueError(f"unknown technique(s) {unknown}; this method runs {list(self.techniques)}")
-        t = self._frame
-        self._frame += 1
+        if again:
+            t = self._frame - 1
+        else:
+            t = self._frame
+            self._frame += 1
         failed: list[str] = []
         notes: list[str] = []
         present: list[int] = []
@@ -580,7 +598,7 @@ class SICCore:
             match = min(self._prev_match + 1, self.n_places - 1) if self._prev_match >= 0 else 0
             return Evaluation(t, "", int(match), float("-inf"), pad_ranked([match]), tuple(failed),
                               tuple(notes))
-        out = self._bank.observe(t, present, rows)
+        out = self._bank.observe(t, present, rows, history)
         n = np.maximum(out.n_frames, 1)
         if self.rule == "theta":
             score = out.theta_m / n

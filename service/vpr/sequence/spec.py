@@ -26,7 +26,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from .a_music import ERRORS, AMuSIC
+from .a_music import ERRORS, SELECT_HISTORIES, AMuSIC
 from .a_music import PRESETS as A_MUSIC_PRESETS
 from .base import SingleFrame
 from .mpf import MPF
@@ -77,7 +77,8 @@ _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "sic": _SIC_KEYS,
     "music": _SIC_KEYS,
     "a_music": {**_SIC_KEYS, "e": float, "p": float, "budget_ms": float, "select_frames": _positive_int,
-                "error": _choice(ERRORS), "preset": _choice(tuple(A_MUSIC_PRESETS))},
+                "error": _choice(ERRORS), "select_history": _choice(SELECT_HISTORIES),
+                "preset": _choice(tuple(A_MUSIC_PRESETS))},
     "seqslam": {"ds": _positive_int, "vmin": float, "vmax": float, "vstep": float,
                 "enhance_window": _positive_int, "match_window": _positive_int},
     "mpf": {"seq_len": _positive_int, "max_jump": _positive_int, "match_window": _positive_int},

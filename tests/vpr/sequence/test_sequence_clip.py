@@ -95,3 +95,44 @@ def test_predicted_places_recover_a_true_place_outside_the_top_k():
         got = [method.step({"a": v}).match for v in frames]
         assert all(abs(got[t] - t) <= 1 for t in range(10)), got
         assert all(abs(got[t] - t) <= 1 for t in range(10, 15)) is want, got
+
+
+@pytest.mark.parametrize("predict", [False, True])
+def test_a_truncated_history_equals_a_method_that_saw_only_those_frames(predict):
+    """``evaluate(history=h)`` (A-MuSIC's equal-history selection) gives what a fresh MuSIC fed only
+    the last h frames gives; evaluating the same frame ``again`` in full then gives the full result."""
+    from service.vpr.sequence import MuSIC
+
+    mats = _matrices()
+    names = list(mats)
+    n = mats["HOG"].shape[1]
+    full = MuSIC(names, n, f=12, predict=predict)
+    ref = MuSIC(names, n, f=12, predict=predict)
+    h = 5
+    for t in range(40):
+        row = {k: m[t] for k, m in mats.items()}
+        fresh = MuSIC(names, n, f=12, predict=predict)
+        for s in range(max(0, t - h + 1), t):  # the frames before t within the history
+            fresh.evaluate({k: m[s] for k, m in mats.items()}, names)
+        got = fresh.evaluate(row, names)
+        short = full.evaluate(row, names, history=h)
+        if not predict or t < h:  # with prediction, the fresh method's first frame has no previous match
+            assert (short.technique, short.match) == (got.technique, got.match), t
+            assert short.scores == pytest.approx(got.scores, rel=1e-9)
+        again = full.evaluate(row, names, again=True)
+        whole = ref.evaluate(row, names)
+        assert (again.technique, again.match, again.scores) == (whole.technique, whole.match, whole.scores), t
+
+
+def test_a_music_equal_history_selection_runs_and_bad_values_are_refused():
+    from service.vpr.sequence import AMuSIC, build
+
+    mats = _matrices()
+    n = mats["HOG"].shape[1]
+    a = AMuSIC(list(mats), n, f=10, select_frames=5, select_history="equal")
+    for t in range(30):
+        a.step({k: m[t] for k, m in mats.items()})
+    assert a.params["select_history"] == "equal"
+    assert build("a_music(HOG,CALC;select_history=equal)", n).select_history == "equal"
+    with pytest.raises(ValueError, match="select_history must be one of"):
+        AMuSIC(list(mats), n, select_history="longest")
