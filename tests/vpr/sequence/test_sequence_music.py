@@ -104,11 +104,22 @@ def test_scores_and_result_fields():
 
 
 def test_reliability_flag_is_more_precise_than_the_matches():
+    """The "agree" flag recomputed here from the matches alone (the definition: AGREE_FRAMES frames in
+    a row within AGREE_TOL of the previous match + 1), and its precision on this route: measured
+    0.987 at coverage 0.52 against 0.873 for all matches (margins 0.02 and 0.1)."""
+    from service.vpr.sequence.base import AGREE_FRAMES, AGREE_TOL
+
     mats = {"a": noisy_diagonal(Q, N, 0.9, seed=4)}
-    r = replay(MuSIC(["a"], N, f=10), from_matrices(mats), Q)
+    r = replay(MuSIC(["a"], N, f=10, reliable_frames=20, reliable_tol=1), from_matrices(mats), Q)
     ok = np.abs(r.matches - PATH) <= 1
-    assert 0.3 < r.reliable.mean() < 1.0
-    assert ok[r.reliable].mean() > ok.mean()
+    assert r.reliable.mean() >= 0.42 and ok[r.reliable].mean() >= 0.967 and ok.mean() <= 0.9
+    for frames, tol in ((20, 1), (AGREE_FRAMES, AGREE_TOL), (5, 2)):
+        r = replay(MuSIC(["a"], N, f=10, reliable_frames=frames, reliable_tol=tol), from_matrices(mats), Q)
+        run, expect = 0, []
+        for t, m in enumerate(r.matches.tolist()):
+            run = run + 1 if t > 0 and abs(m - min(r.matches[t - 1] + 1, N - 1)) <= tol else 0
+            expect.append(run >= frames)
+        np.testing.assert_array_equal(r.reliable, expect)
 
 
 def test_invalid_options():

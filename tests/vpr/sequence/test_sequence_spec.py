@@ -97,9 +97,23 @@ def test_build_budget_needs_costs():
 
 
 def test_built_methods_are_interchangeable():
+    """Every kind built from its text runs the same replay, and gives what the class built directly
+    with the same options gives (so ``spec.build`` adds nothing and drops nothing)."""
+    from service.vpr.sequence import MPF, SIC, AMuSIC, MuSIC, SeqSLAM, SingleFrame
+
     mats = {"a": noisy_diagonal(60, 80, 0.5, seed=1), "b": noisy_diagonal(60, 80, 0.5, seed=2)}
-    for text in ("a", "sic(a)", "music(a,b)", "a_music(a,b;f=10)", "seqslam(a)", "mpf(a,b)"):
+    direct = {"a": SingleFrame("a", 80), "sic(a)": SIC("a", 80), "music(a,b)": MuSIC(["a", "b"], 80),
+              "a_music(a,b;f=10)": AMuSIC(["a", "b"], 80, f=10), "seqslam(a)": SeqSLAM("a", 80),
+              "mpf(a,b)": MPF(["a", "b"], 80)}
+    # measured: single 0.45, SIC / MuSIC / A-MuSIC 1.0, SeqSLAM 0.68, MPF 0.88 (margin 0.1)
+    floor = {"a": 0.35, "sic(a)": 0.9, "music(a,b)": 0.9, "a_music(a,b;f=10)": 0.9, "seqslam(a)": 0.58,
+             "mpf(a,b)": 0.78}
+    for text, same in direct.items():
         r = replay(build(text, 80), from_matrices(mats), 60)
         assert r.matches.shape == (60,) and r.ranked.shape == (60, 10)
         assert np.isfinite(r.confidences).all()
-        assert r.overhead_ms_per_query >= 0
+        d = replay(same, from_matrices(mats), 60)
+        np.testing.assert_array_equal(r.matches, d.matches)
+        np.testing.assert_array_equal(r.confidences, d.confidences)
+        rate = float((np.abs(r.matches - np.arange(60)) <= 1).mean())
+        assert rate >= floor[text], (text, rate)
