@@ -81,10 +81,17 @@ class ServiceContext:
         from .jobs import ExecutorSettings
 
         self.upload_limits = UploadLimits()
+        from .decoding import DecoderPool
+        from .vpr.images import DECODE_BYTES_PER_PIXEL
+
+        largest = max(settings.max_frame_pixels, self.upload_limits.max_image_pixels)
+        self.decoders = DecoderPool(settings.decoder_processes, settings.decode_cpu_s, settings.decodes_per_key,
+                                    memory_bytes=DECODE_BYTES_PER_PIXEL * largest + (64 << 20),
+                                    inline_work=settings.decode_inline_work)
         self.executor_settings = executor_settings or ExecutorSettings()
         self.executor: Any = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
-                                   settings.max_frame_bytes, settings.max_frame_pixels)
+                                   settings.max_frame_bytes, settings.max_frame_pixels, decoders=self.decoders)
         self.grpc: GrpcServer | None = None
         self.http: uvicorn.Server | None = None
         self.tls = None  # service.tls.ServerTLS once started over TLS
@@ -156,6 +163,7 @@ class ServiceContext:
                 bind_port(s.host, grpc_port, "gRPC", "--grpc-port")  # raises naming the port when it is taken
                 raise StartupError(f"cannot bind gRPC to {s.host}:{grpc_port}") from None
             await self.pools.start_processes()  # technique worker processes up before the first robot
+            self.decoders.start()  # decoder processes spawn in their own threads
             await self.grpc.start(s.host, self.grpc_port, serving=False)
             app = create_app(self)
             mount_dashboard(app, self)
@@ -213,6 +221,7 @@ class ServiceContext:
         for sock in http_sockets:
             sock.close()
         self.pools.shutdown()
+        await asyncio.to_thread(self.decoders.close)
         self.engine.dispose()
 
     async def _preload_maps(self) -> None:
@@ -313,6 +322,7 @@ class ServiceContext:
             self.http.should_exit = True
             await self._http_task
         self.pools.shutdown()
+        await asyncio.to_thread(self.decoders.close)
         self.engine.dispose()
         self.started = False
 

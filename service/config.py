@@ -63,6 +63,15 @@ class Settings(BaseSettings):
     max_decodes: int = Field(
         default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
         description="pixel decodes (frames and uploads) running at once in the server process; default: cores")
+    decoder_processes: int = Field(2, ge=1, description="processes that decode the frames and uploads whose "
+                                   "header declares more work than decode_inline_work, each stopped at decode_cpu_s")
+    decode_cpu_s: float = Field(2.0, gt=0, description="CPU seconds one decode in a decoder process may take; past "
+                                "it the process is killed and replaced and the image refused (TOO_LARGE / 413)")
+    decodes_per_key: int = Field(1, ge=1, description="decoder processes one API key may hold at once; its other "
+                                 "decodes wait for its own")
+    decode_inline_work: int = Field(8_000_000, ge=0, description="pixels x JPEG scans up to which a decode runs in "
+                                    "the server's threads (bounded by the header pass); above, in a decoder "
+                                    "process; 0: every encoded frame and upload")
     session_candidates: int | None = Field(
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
         "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")

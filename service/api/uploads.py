@@ -29,7 +29,7 @@ import json
 import stat
 import zipfile
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import PurePosixPath
 
 from fastapi import HTTPException
@@ -41,6 +41,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from .. import errors
 from ..auth import Principal
 from ..db.models import Scope as KeyScope
+from ..decoding import DecoderBusy, DecoderPool
 from ..errors import RequestRejected
 from ..vpr.datasets import SUPPORTED_EXTENSIONS
 from ..vpr.images import ImageError, ImageTooLarge, decode_image
@@ -138,8 +139,11 @@ def read_zip(data: bytes, limits: UploadLimits) -> list[tuple[str, bytes]]:
 
 def collect_images(
     files: Sequence[tuple[str, bytes]], archive: bytes | None, limits: UploadLimits, what: str = "upload",
+    decoders: DecoderPool | None = None, key: Hashable = None,
 ) -> list[tuple[str, bytes]]:
-    """Validated ``(filename, bytes)`` images in route (filename) order from files and/or a zip."""
+    """Validated ``(filename, bytes)`` images in route (filename) order from files and/or a zip; an
+    image whose header declares more work than ``decoders.inline_work`` is decoded in one of the
+    decoder processes, under its CPU deadline and the per-key bound of ``key`` (the caller's key id)."""
     if len(files) > limits.max_images:
         raise UploadRejected(413, f"{len(files)} files uploaded; the limit is {limits.max_images} images")
     items = [(check_name(name, limits, "file"), data) for name, data in files]
@@ -161,9 +165,14 @@ def collect_images(
         if PurePosixPath(name).suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise UploadRejected(400, f"{name!r} is not an image file (accepted: {', '.join(SUPPORTED_EXTENSIONS)})")
         try:  # by content, whatever the name says: the header's size is checked before any pixel exists
-            decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
+            if decoders is not None and decoders.heavy(data):
+                decoders.decode_for(data, {0: None}, repr(name), limits.max_image_pixels, key)
+            else:
+                decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
         except ImageTooLarge as err:
             raise UploadRejected(413, str(err)) from err
+        except DecoderBusy as err:
+            raise UploadRejected(503, str(err)) from err
         except ImageError as err:
             raise UploadRejected(400, str(err)) from err
     return items

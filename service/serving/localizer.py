@@ -19,16 +19,19 @@ import time
 
 import numpy as np
 
+from ..decoding import DecoderBusy, DecoderPool
 from ..metrics import Metrics
-from .frames import FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
+from ..vpr.images import ImageError, ImageTooLarge
+from .frames import GRAY, FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
 from .pools import WorkerPools
 from .sessions import Session, SessionOptions, SessionRegistry
 
 
 class Localizer:
     def __init__(self, registry, sessions: SessionRegistry, pools: WorkerPools, metrics: Metrics,
-                 max_frame_bytes: int, max_frame_pixels: int):
+                 max_frame_bytes: int, max_frame_pixels: int, decoders: DecoderPool | None = None):
         self.registry = registry
+        self.decoders = decoders  # frames declaring more work than decoders.inline_work are decoded there
         self.sessions = sessions
         self.pools = pools
         self.metrics = metrics
@@ -113,7 +116,11 @@ class Localizer:
             # Each technique gets the frame at its own declared input (Technique.input_spec).
             images: dict[str, np.ndarray] = {}
             local = [name for name in wanted if not self.pools.remote(name)]
-            if len(local) >= 2:
+            if self.decoders is not None and frame.encoded and self.decoders.heavy(frame.encoded):
+                # a frame whose header declares more work than a few ms: decoded in a decoder process
+                # under its CPU deadline and its key's bound, no server thread held while it waits
+                images = await self._decode_apart(session, loaded, frame, wanted)
+            elif len(local) >= 2:
                 needs = {name: loaded.techniques[name].input_spec() for name in local}
                 try:
                     check_deadline("frame", frame.deadline)
@@ -160,12 +167,40 @@ class Localizer:
         self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
         return answer
 
+    async def _decode_apart(self, session: Session, loaded, frame: FrameInput, wanted: list[str]) -> dict:
+        """Every wanted technique's image of a heavy frame, from the decoder pool (keyed by the
+        session's owner), or :class:`FrameRejected`: ``TOO_LARGE`` past the CPU deadline or the header
+        pass's bounds, ``INVALID_IMAGE`` for an unreadable frame, ``STALE`` when the key's earlier
+        frames keep its decoders busy past this frame's deadline."""
+        assert self.decoders is not None and frame.encoded
+        data = frame.encoded
+        if len(data) > self.max_frame_bytes:
+            raise FrameRejected("TOO_LARGE", f"frame {frame.seq} is {len(data)} bytes (limit {self.max_frame_bytes})")
+        needs = {name: loaded.techniques[name].input_spec() or GRAY for name in wanted}
+        wait = None if frame.deadline is None else max(0.0, frame.deadline - time.perf_counter())
+        label = session.map_id
+        try:
+            return await self.decoders.decode_for_async(data, needs, f"frame {frame.seq}", self.max_frame_pixels,
+                                                        session.owner_key_id, wait)
+        except ImageTooLarge as exc:
+            self.metrics.frames.labels(label, "rejected").inc()
+            raise FrameRejected("TOO_LARGE", str(exc)) from None
+        except DecoderBusy as exc:
+            self.metrics.frames.labels(label, "stale").inc()
+            raise FrameRejected("STALE", str(exc)) from None
+        except ImageError as exc:
+            self.metrics.frames.labels(label, "rejected").inc()
+            raise FrameRejected("INVALID_IMAGE", str(exc)) from None
+
     async def _score(self, name: str, loaded, image: np.ndarray | None, frame: FrameInput, keep: int = 0):
         """One technique's output for the frame: its (N,) vector, or with ``keep`` > 0 its ``keep`` best
         places (``Technique.score_candidates``)."""
         t0 = time.perf_counter()
         try:
             if self.pools.remote(name):
+                if image is not None and image.ndim == 2:  # decoded apart: its grey pixels, not the file
+                    frame = FrameInput(frame.seq, raw=(image.shape[1], image.shape[0], image.tobytes()),
+                                       received=frame.received, deadline=frame.deadline)
                 return await self.pools.process_pool(name).run_frame(loaded.map, loaded.version, frame, keep)
             pool = self.pools.thread_pool(name)
             technique = loaded.techniques[name]

@@ -23,6 +23,7 @@ import functools
 import io
 import math
 import os
+import re
 import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -125,33 +126,225 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
-def declared_size(data: bytes, what: str = "image") -> tuple[str, int, int]:
-    """(format, width, height) read from the header alone, no pixel decoded; :class:`ImageError` for
-    bytes that are not an accepted format or whose header cannot be read.
+@dataclass(frozen=True)
+class Header:
+    """What an encoded image's header says it costs to decode, read without decoding a pixel
+    (:func:`read_header`): the declared size, samples per pixel and bits per sample, the largest
+    block the decoder must hold at once besides its output (a TIFF tile or strip, a progressive
+    JPEG's coefficient buffer), and a JPEG's scans (each one a pass of the entropy decoder over
+    every block of its components)."""
 
-    The header is read by Pillow's parser of that format, as its lazy ``Image.open`` does (JPEG
+    fmt: str
+    width: int
+    height: int
+    channels: int = 3  # samples per pixel as stored (a palette counts as 3, alpha included)
+    bits: int = 8  # bits per sample
+    scans: int = 1  # JPEG: SOS markers (1 for other formats)
+    progressive: bool = False
+    tile: tuple[int, int] | None = None  # TIFF: the tile (or strip: width x rows) the decoder fills
+    work_bytes: int = 0  # what the decoder holds besides its output (tile/strip buffer, coefficients)
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+    @property
+    def wide(self) -> bool:
+        """More than 8 bits per sample: decoded straight to 8 bits (OpenCV's 8-bit reads drop the low
+        byte), never through a 16-bit image of the whole frame."""
+        return self.bits > 8
+
+    def output_bytes(self) -> int:
+        """The decoded array's size: 8-bit samples, at most 4 of them (a wide image: 1 or 3)."""
+        if self.wide:
+            return self.pixels * (1 if self.channels == 1 else 3)
+        return self.pixels * min(4, max(1, self.channels))
+
+
+#: Bytes one decode may hold (its output plus the decoder's own buffers), per pixel of the pixel limit:
+#: an 8-bit BGR frame at the limit is 3 of them, a progressive colour JPEG's coefficients up to 6 more.
+DECODE_BYTES_PER_PIXEL = 10
+#: The most scans a progressive JPEG may have (libjpeg's own scripts use 10 for colour, 6 for grey),
+#: and scans x pixels at most this many times the pixel limit: the entropy decoder walks every block
+#: of a scan's components in every scan, so the cost is scans x pixels whatever the file's size.
+MAX_JPEG_SCANS = 64
+JPEG_SCAN_PASSES = 16
+#: Marker segments a JPEG may have before its image ends (a file of millions of tiny segments is
+#: refused by the header pass instead of costing the decoder a call per segment).
+MAX_JPEG_SEGMENTS = 4096
+
+
+def read_header(data: bytes, what: str = "image") -> Header:
+    """The header of accepted image bytes (:class:`Header`), no pixel decoded; :class:`ImageError`
+    for bytes that are not an accepted format or whose header cannot be read.
+
+    The size is read by Pillow's parser of that format, as its lazy ``Image.open`` does (JPEG
     markers with fill bytes and every SOF type, PNG's IHDR, the first TIFF IFD, BMP and PNM headers;
     no pixel is touched), called directly: the format is the one :func:`sniff_format` found (the
     decoder OpenCV will pick), and Pillow's own bomb check, which would hide the size, is not in the way.
     WebP is the exception: Pillow's WebP reader creates libwebp's animation decoder, which reserves
     the whole canvas (2 GB of address space for a 16383x16383 file), so the size is read from the
     RIFF chunk header as libwebp's ``WebPGetFeatures`` does (VP8X canvas, else VP8/VP8L frame).
+    A JPEG's markers are then walked to the end of the image (scans counted, stopping past the cap);
+    a TIFF's tile or strip and sample layout come from its first IFD.
     """
     fmt = sniff_format(data)
     if fmt is None:
         raise ImageError(f"{what}: not a readable image: not one of the accepted formats "
                          f"({', '.join(FORMATS)}; recognised by content, not by name)")
+    header: Header | None = None
     if fmt == "WEBP":
         size = _webp_size(data)
+        if size is not None:
+            alpha = data[12:16] == b"VP8X" and bool(data[20] & 0x10)
+            header = Header(fmt, size[0], size[1], channels=4 if alpha else 3)
     else:
         try:  # the format's own Pillow parser, straight (no guessing, no bomb check of its own)
             with _PILLOW_READERS[fmt](io.BytesIO(data)) as im:
-                size = im.size
-        except (OSError, SyntaxError, ValueError, EOFError, IndexError, KeyError, struct_error):
-            size = None
-    if size is None or size[0] <= 0 or size[1] <= 0:
+                header = _header_of(fmt, im, data)
+        except (OSError, SyntaxError, ValueError, EOFError, IndexError, KeyError, TypeError, struct_error):
+            header = None
+    if header is None or header.width <= 0 or header.height <= 0:
         raise ImageError(f"{what}: unreadable {fmt} header (corrupt, truncated or an unsupported variant)")
-    return fmt, int(size[0]), int(size[1])
+    return header
+
+
+def declared_size(data: bytes, what: str = "image") -> tuple[str, int, int]:
+    """(format, width, height) read from the header alone (:func:`read_header`)."""
+    header = read_header(data, what)
+    return header.fmt, header.width, header.height
+
+
+_MODE_CHANNELS = {"1": 1, "L": 1, "I": 1, "F": 1, "LA": 2, "La": 2, "P": 3, "PA": 4, "RGB": 3, "YCbCr": 3,
+                  "LAB": 3, "HSV": 3, "RGBA": 4, "RGBa": 4, "RGBX": 4, "CMYK": 4}
+
+
+def _header_of(fmt: str, im: ImageFile.ImageFile, data: bytes) -> Header:
+    width, height = (int(v) for v in im.size)
+    channels = _MODE_CHANNELS.get(im.mode, 1 if im.mode.startswith("I;16") else 4)
+    if fmt == "PNG":  # IHDR: bit depth, colour type (0 grey, 2 RGB, 3 palette, 4 grey+alpha, 6 RGBA)
+        bits, ctype = data[24], data[25]
+        return Header(fmt, width, height, channels={0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(ctype, 4), bits=bits)
+    if fmt == "TIFF":
+        return _tiff_header(im, width, height)  # a TiffImageFile: its first IFD in tag_v2
+    if fmt == "JPEG":
+        return _jpeg_header(data, width, height)
+    if fmt == "PNM":
+        return Header(fmt, width, height, channels=channels, bits=16 if _pnm_maxval(data) > 255 else 8)
+    return Header(fmt, width, height, channels=channels)
+
+
+def _tiff_header(im: ImageFile.ImageFile, width: int, height: int) -> Header:
+    """A TIFF's first IFD: samples, bits and the tile or strip libtiff fills before OpenCV copies it
+    out (TIFF 6.0 sections 7 and 15). A tile is at most the image rounded up to 16 (tiles are
+    multiples of 16 and no tile lies wholly outside the image); a strip at most the image's rows."""
+    tags = im.tag_v2  # type: ignore[attr-defined]  # a TiffImageFile
+    samples = int(tags.get(277, 1))
+    bits_value = tags.get(258, 1)
+    bits = max(int(b) for b in bits_value) if isinstance(bits_value, tuple) else int(bits_value)
+    if 322 in tags or 323 in tags:
+        tile = (int(tags.get(322, 0)), int(tags.get(323, 0)))
+        if tile[0] <= 0 or tile[1] <= 0:
+            raise ValueError("tile without a size")
+    else:
+        rows = int(tags.get(278, height))
+        tile = (width, min(max(rows, 1), height))
+    sample_bytes = max(1, -(-bits // 8))
+    planes = samples if int(tags.get(284, 1)) == 2 else 1  # separate planes: one sample per tile
+    work = tile[0] * tile[1] * (samples // planes or 1) * sample_bytes
+    return Header("TIFF", width, height, channels=samples, bits=bits, tile=tile, work_bytes=work)
+
+
+#: The next marker after a scan's entropy-coded data: 0xFF followed by neither a stuffed zero, a
+#: restart marker (RSTn: inside the scan) nor a fill byte (T.81 B.1.1.2, B.1.1.5).
+_NEXT_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+
+
+def _jpeg_header(data: bytes, width: int, height: int) -> Header:
+    """A JPEG's markers walked from SOI to EOI (T.81 B.1-B.2): the frame (SOFn: precision,
+    components and their sampling factors, progressive or not) and every scan (SOS), with the
+    entropy-coded data between scans skipped by :data:`_NEXT_MARKER`. The walk stops once the scans
+    pass :data:`MAX_JPEG_SCANS` (the count is then only known to be above it)."""
+    i, n, scans, segments = 2, len(data), 0, 0
+    precision, progressive, sampling = 8, False, [(1, 1)] * 3
+    while i + 4 <= n and scans <= MAX_JPEG_SCANS:
+        if data[i] != 0xFF:
+            break
+        while i + 1 < n and data[i + 1] == 0xFF:  # fill bytes
+            i += 1
+        marker = data[i + 1]
+        if marker == 0xD9:  # EOI
+            break
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # parameterless
+            i += 2
+            continue
+        segments += 1
+        if segments > MAX_JPEG_SEGMENTS:
+            raise ValueError("too many segments")
+        end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            precision, count = data[i + 4], data[i + 9]
+            progressive = marker in (0xC2, 0xC6, 0xCA, 0xCE)
+            sampling = [(data[i + 11 + 3 * c] >> 4, data[i + 11 + 3 * c] & 15) for c in range(count)]
+        if marker == 0xDA:
+            scans += 1
+            found = _NEXT_MARKER.search(data, end)
+            if found is None:
+                break
+            i = found.start()
+        else:
+            i = end
+    work = 0
+    if progressive:  # the whole image's coefficients are kept between scans: 64 x int16 per block
+        hmax = max(h for h, _ in sampling) or 1
+        vmax = max(v for _, v in sampling) or 1
+        for h, v in sampling:  # a component's blocks: its subsampled size in 8x8 blocks (A.1.1)
+            work += math.ceil(math.ceil(width * h / hmax) / 8) * math.ceil(math.ceil(height * v / vmax) / 8) * 128
+    return Header("JPEG", width, height, channels=len(sampling), bits=precision, scans=max(scans, 1),
+                  progressive=progressive, work_bytes=work)
+
+
+def _pnm_maxval(data: bytes) -> int:
+    """The maxval of a PNM header (P2/P3/P5/P6; 1 for the bitmaps P1/P4), comments skipped."""
+    if data[1:2] in (b"1", b"4"):
+        return 1
+    tokens: list[bytes] = []
+    for line in data[2:512].split(b"\n"):
+        tokens += line.split(b"#", 1)[0].split()
+        if len(tokens) >= 3:
+            return int(tokens[2])
+    raise ValueError("no maxval")
+
+
+def check_header(header: Header, what: str = "image", max_pixels: int = MAX_PIXELS) -> None:
+    """Refuse, before a pixel is allocated, an image whose decode would cost more than the pixel
+    limit allows, whatever its file size: the declared size (:func:`check_pixels`); a TIFF tile
+    larger than its image (the image rounded up to 16) -- a lie, :class:`ImageError`; the memory the
+    decode holds, its output plus the decoder's largest buffer, above :data:`DECODE_BYTES_PER_PIXEL`
+    bytes per pixel of the limit (samples and bits per sample counted), and a JPEG's scans above
+    :data:`MAX_JPEG_SCANS` or scans x pixels above :data:`JPEG_SCAN_PASSES` x the limit --
+    :class:`ImageTooLarge`. Each message is one line naming the image and the limit."""
+    check_pixels(header.width, header.height, what, max_pixels)
+    if header.channels > 4 or header.bits > 16:
+        raise ImageError(f"{what}: {header.fmt} with {header.channels} samples of {header.bits} bits per "
+                         "pixel is not supported (at most 4 samples of 16 bits)")
+    if header.tile is not None and header.fmt == "TIFF":
+        tw, th = header.tile
+        if tw > -(-header.width // 16) * 16 or th > -(-header.height // 16) * 16:
+            raise ImageError(f"{what}: TIFF tile {tw}x{th} is larger than its {header.width}x{header.height} "
+                             "image")
+    budget = DECODE_BYTES_PER_PIXEL * max_pixels
+    cost = header.output_bytes() + header.work_bytes
+    if cost > budget:
+        raise ImageTooLarge(f"{what}: decoding this {header.width}x{header.height} {header.fmt} "
+                            f"({header.channels} x {header.bits}-bit samples) needs {cost >> 20} MB; the limit "
+                            f"is {budget >> 20} MB ({DECODE_BYTES_PER_PIXEL} bytes x {max_pixels} pixels)")
+    if header.scans > 1:
+        allowed = min(MAX_JPEG_SCANS, max(1, JPEG_SCAN_PASSES * max_pixels // header.pixels))
+        if header.scans > allowed:
+            count = f"more than {MAX_JPEG_SCANS}" if header.scans > MAX_JPEG_SCANS else str(header.scans)
+            raise ImageTooLarge(f"{what}: JPEG with {count} scans; at most {allowed} for "
+                                f"{header.width}x{header.height} pixels")
 
 
 def _webp_size(data: bytes) -> tuple[int, int] | None:
@@ -263,8 +456,9 @@ def decode_for(data: bytes, needs: Mapping[K, ImageInput | None], what: str = "i
     """
     if not data:
         raise ImageError(f"{what}: empty file")
-    fmt, width, height = declared_size(data, what)
-    check_pixels(width, height, what, max_pixels)
+    header = read_header(data, what)
+    check_header(header, what, max_pixels)
+    fmt, width, height = header.fmt, header.width, header.height
     decoded: dict[tuple[int, bool], np.ndarray] = {}
     out: dict[K, np.ndarray] = {}
     for key, need in needs.items():
@@ -272,7 +466,7 @@ def decode_for(data: bytes, needs: Mapping[K, ImageInput | None], what: str = "i
         color = need is None or need.color
         scale = (f, color if f > 1 else True)
         if scale not in decoded:
-            decoded[scale] = _decode(data, what, fmt, width, height, f, color)
+            decoded[scale] = _decode(data, what, header, f, color)
         image = decoded[scale]
         if need is not None and not need.color and image.ndim == 3:
             gray = (f, False)
@@ -283,11 +477,18 @@ def decode_for(data: bytes, needs: Mapping[K, ImageInput | None], what: str = "i
     return out
 
 
-def _decode(data: bytes, what: str, fmt: str, width: int, height: int, f: int, color: bool) -> np.ndarray:
-    """One OpenCV decode at scale 1/f (1: as stored, IMREAD_UNCHANGED), checked against the header."""
+def _decode(data: bytes, what: str, header: Header, f: int, color: bool) -> np.ndarray:
+    """One OpenCV decode at scale 1/f (1: as stored, IMREAD_UNCHANGED; more than 8 bits per sample:
+    straight to 8 bits, grey or BGR), checked against the header."""
+    fmt, width, height = header.fmt, header.width, header.height
     buf = np.frombuffer(data, dtype=np.uint8)
-    # IMREAD_UNCHANGED ignores EXIF orientation; the reduced decode must too, or the two would differ.
-    flags = cv2.IMREAD_UNCHANGED if f == 1 else _REDUCED[(color, f)] | cv2.IMREAD_IGNORE_ORIENTATION
+    # IMREAD_UNCHANGED ignores EXIF orientation; the other reads must too, or they would differ.
+    if f > 1:
+        flags = _REDUCED[(color, f)] | cv2.IMREAD_IGNORE_ORIENTATION
+    elif header.wide:  # the high byte of each sample (as UNCHANGED >> 8), alpha dropped, no 16-bit frame
+        flags = (cv2.IMREAD_GRAYSCALE if header.channels == 1 else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+    else:
+        flags = cv2.IMREAD_UNCHANGED
     try:
         with _decode_slot():
             image = cv2.imdecode(buf, flags)

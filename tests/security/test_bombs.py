@@ -176,7 +176,9 @@ def server(tmp_path_factory):
     queries = make_map(data_dir, places=20)
     robot, operator = make_key(data_dir, "robot"), make_key(data_dir, "operator")
     grpc_port, http_port = free_port(), free_port()
-    served = Served("--data-dir", data_dir, "--grpc-port", grpc_port, "--http-port", http_port)
+    # no frame age limit: on a loaded machine a frame may wait, and every answer here must be TOO_LARGE
+    served = Served("--data-dir", data_dir, "--grpc-port", grpc_port, "--http-port", http_port,
+                    "--max-frame-age-ms", "0")
     try:
         served.wait_ready()
         good = cv2.imencode(".jpg", queries[3])[1].tobytes()
@@ -286,7 +288,8 @@ def test_peak_memory_under_three_concurrent_bomb_streams(server):
     print(f"\nserver VmHWM before {before / 1024:.1f} MB, after three concurrent bomb streams "
           f"{after / 1024:.1f} MB: growth {growth_mb:.1f} MB over {sum(map(len, answers))} bomb frames")
     assert all(len(a) == 20 * len(BOMBS) for a in answers)
-    assert all(ans.get("error") == "TOO_LARGE" for a in answers for ans in a)
+    codes = {ans.get("error") for a in answers for ans in a}
+    assert codes == {"TOO_LARGE"}, [ans for a in answers for ans in a if ans.get("error") != "TOO_LARGE"][:3]
     assert growth_mb < 300, growth_mb  # one decoded 16383x16383 BGR frame alone would be 805 MB
     assert_still_answers(server, "after-flood")
 

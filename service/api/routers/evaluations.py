@@ -203,7 +203,8 @@ async def start_evaluation(
         folder, n_queries = dataset_folder(query_path, ctx.settings.dataset_roots)
         images = None
     else:
-        images = await run_in_threadpool(collect_images, parts, archive_bytes, ctx.upload_limits, "query upload")
+        images = await run_in_threadpool(collect_images, parts, archive_bytes, ctx.upload_limits, "query upload",
+                                         ctx.decoders, principal.key_id)
         n_queries = len(images)
     gt_doc = parse_ground_truth(gt_bytes, tolerance, n_queries, info.n_places)  # before anything is stored
     if images is None:

@@ -87,7 +87,7 @@ def sessions_on(ctx, map_name: str, version: int) -> list[str]:
 )
 async def create_version(
     name: MapName,
-    _: Operator,
+    principal: Operator,
     ctx: Ctx,
     files: Annotated[list[UploadFile] | None, File(description="reference images")] = None,
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
@@ -101,7 +101,8 @@ async def create_version(
     parts = await read_parts(files)
     archive_bytes = await archive.read() if archive is not None else None
     names = parse_place_names(place_names)
-    images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
+    images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload",
+                                     ctx.decoders, principal.key_id)
     info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends)
     await run_in_threadpool(catalog.sync_version, ctx.db, info)
     return VersionOut.of(info)
