@@ -569,6 +569,7 @@ def summarise(name: str, rate: float, outs: list[dict], server_cpu_s: float, act
                       "late_skipped_frames": total("late_skipped"),
                       "cpu_cores": sum(o["cpu_s"] for o in outs) / wall if wall else None},
         "server_cpu_cores": server_cpu_s / wall if wall else None,
+        "server_cpu_ms_per_frame": server_cpu_s * 1e3 / answered if answered else None,
     }
     # The generator is the bottleneck when it cannot keep its own schedule: frames skipped because it
     # fell a whole period behind, or a send lateness p99 beyond half a period.
@@ -787,7 +788,8 @@ def print_phase(s: dict) -> None:
           f"p99 {_f(lat['p99'], '{:.2f}')}, max {_f(lat['max'])}")
     print(f"  round trip  p50 {_f(rtt['p50'], '{:.2f}')} ms, p90 {_f(rtt['p90'], '{:.2f}')}, "
           f"p99 {_f(rtt['p99'], '{:.2f}')}, max {_f(rtt['max'])}")
-    print(f"  cpu         server {_f(s['server_cpu_cores'], '{:.2f}')} cores, generator "
+    print(f"  cpu         server {_f(s['server_cpu_cores'], '{:.2f}')} cores "
+          f"({_f(s.get('server_cpu_ms_per_frame'), '{:.2f}')} ms per answered frame), generator "
           f"{_f(g['cpu_cores'], '{:.2f}')} cores; send lateness p99 {_f(g['send_lateness_ms']['p99'])} ms, "
           f"loop lag p99 {_f(g['loop_lag_ms']['p99'])} ms{' (GENERATOR-BOUND)' if g['bottleneck'] else ''}")
     print(f"  checks      duplicates {c['duplicates']}, out of order {c['out_of_order']}, gap mismatches "

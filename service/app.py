@@ -76,7 +76,8 @@ class ServiceContext:
         self.pools = WorkerPools(settings.technique_workers, settings.technique_queue,
                                  process_techniques=settings.process_techniques,
                                  processes=settings.technique_processes, data_dir=str(self.data_dir),
-                                 max_frame_bytes=settings.max_frame_bytes, max_frame_pixels=settings.max_frame_pixels)
+                                 max_frame_bytes=settings.max_frame_bytes, max_frame_pixels=settings.max_frame_pixels,
+                                 max_batch=settings.max_batch, max_batch_delay_us=settings.max_batch_delay_us)
         from .api.uploads import UploadLimits
         from .jobs import ExecutorSettings
 

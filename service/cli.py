@@ -234,6 +234,7 @@ def _settings(args):
         session_store_prefix=getattr(args, "session_store_prefix", None),
         session_lease_ms=getattr(args, "session_lease_ms", None),
         session_write_every=getattr(args, "session_write_every", None),
+        max_batch=getattr(args, "max_batch", None), max_batch_delay_us=getattr(args, "max_batch_delay_us", None),
     )
 
 
@@ -1136,6 +1137,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "repeatable (VPRLOC_DATASET_ROOTS, ':'-separated; default: none, query_path refused)")
     sv.add_argument("--technique-processes", type=_positive_int,
                     help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
+    sv.add_argument("--max-batch", type=_count,
+                    help="frames of different robots waiting for the same technique and map version scored "
+                         "together, at most (only where batch scores equal single-frame ones bit for bit); 1: each "
+                         "frame alone (VPRLOC_MAX_BATCH; default 16)")
+    sv.add_argument("--max-batch-delay-us", type=_positive_int,
+                    help="microseconds a worker waits after a batch's first frame for more; 0: it takes what is "
+                         "waiting (VPRLOC_MAX_BATCH_DELAY_US; default 0)")
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")

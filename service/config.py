@@ -81,6 +81,13 @@ class Settings(BaseSettings):
     # technique workers and models
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")
+    max_batch: int = Field(
+        16, ge=1, le=1024, description="frames of different robots waiting for the same technique and map version "
+        "scored together, at most (dynamic batching; only techniques whose batch scores equal single-frame "
+        "ones bit for bit); 1: every frame alone")
+    max_batch_delay_us: int = Field(
+        0, ge=0, le=1_000_000, description="how long a worker waits after a batch's first frame for more to arrive "
+        "(microseconds); 0: it takes what is waiting (under load frames queue while the workers are busy)")
     process_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="techniques scored in worker processes (decode included), outside the server's GIL")
     technique_processes: int = Field(2, ge=1, description="worker processes per technique in process_techniques")

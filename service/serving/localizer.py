@@ -126,8 +126,14 @@ class Localizer:
                     raise
             # a method keeping candidate sets (large maps) takes each technique's best places, not N floats
             keep = int(getattr(session.method, "candidates", 0) or 0)
-            outputs = await asyncio.gather(*(self._score(name, loaded, images.get(name), frame, keep)
-                                             for name in wanted), return_exceptions=True)
+            if len(wanted) == 1:  # the common case: awaited here, no task to schedule around it
+                try:
+                    outputs = [await self._score(wanted[0], loaded, images.get(wanted[0]), frame, keep)]
+                except Exception as exc:  # noqa: BLE001 - as gather's return_exceptions
+                    outputs = [exc]
+            else:
+                outputs = await asyncio.gather(*(self._score(name, loaded, images.get(name), frame, keep)
+                                                 for name in wanted), return_exceptions=True)
             if wanted and all(isinstance(o, FrameStale) for o in outputs):  # too late for every technique
                 raise stale()
             rejected = next((o for o in outputs if isinstance(o, FrameRejected)), None)
@@ -169,14 +175,12 @@ class Localizer:
                 return await self.pools.process_pool(name).run_frame(loaded.map, loaded.version, frame, keep)
             pool = self.pools.thread_pool(name)
             technique = loaded.techniques[name]
-
-            def score(im: np.ndarray):
-                return technique.score_candidates(im, keep) if keep > 0 else technique.score(im)
-
             if image is None:  # this technique decodes the frame itself, untimed (its cost is the scoring)
-                return await pool.run(score, deadline=frame.deadline, prepare=lambda: decode_frame(
-                    frame, self.max_frame_bytes, self.max_frame_pixels, technique.input_spec()))
-            return await pool.run(lambda: score(image), deadline=frame.deadline)
+                return await pool.score(technique, prepare=lambda: decode_frame(
+                    frame, self.max_frame_bytes, self.max_frame_pixels, technique.input_spec()),
+                    deadline=frame.deadline, keep=keep)
+            # batched with other robots' frames for the same technique and map version where exact
+            return await pool.score(technique, image, deadline=frame.deadline, keep=keep)
         except (FrameRejected, FrameStale):
             raise  # the frame's fault (found when decoding it) or its age, not the technique's
         except Exception:

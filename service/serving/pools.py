@@ -20,11 +20,14 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
+from ..vpr.candidates import Candidates
 from . import technique_process
 from .frames import FrameInput, check_deadline
 
@@ -44,6 +47,8 @@ class _Admission:
         self.cost_ms = initial_cost_ms
         self.runs = 0
         self.rejected = 0
+        self.batches = 0  # batches scored and the frames in them (dynamic batching)
+        self.batched_frames = 0
 
     def _admit(self) -> None:
         with self._lock:
@@ -64,12 +69,142 @@ class _Admission:
         return self._inflight
 
 
-class TechniquePool(_Admission):
-    """A technique's bounded pool of threads (in the server's process)."""
+@dataclass(eq=False)
+class _Item:
+    """One frame waiting for a batch: its technique object (one map version's), its decoded image or
+    the decode to run first, its deadline and how many candidates it wants (0: the whole vector)."""
 
-    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None):
+    technique: Any
+    image: np.ndarray | None
+    prepare: Callable[[], np.ndarray] | None
+    deadline: float | None
+    keep: int
+    future: asyncio.Future
+    loop: asyncio.AbstractEventLoop
+    queued: float = field(default_factory=time.perf_counter)
+
+
+def _settle(future: asyncio.Future, result, exc) -> None:
+    if not future.done():  # its caller may have gone (the stream ended)
+        future.set_exception(exc) if exc is not None else future.set_result(result)
+
+
+class TechniquePool(_Admission):
+    """A technique's bounded pool of threads (in the server's process).
+
+    **Dynamic batching** (:meth:`score`, ``max_batch`` > 1, techniques whose ``batch_exact`` holds):
+    frames of any robots waiting for the same technique object (the same map version) are scored
+    together by ``Technique.score_batch``, which gives each frame exactly what scoring it alone
+    gives, at a fraction of the cost per frame (RegionDrosoNet on this AVX2 CPU: 0.73 ms per query in
+    a batch of 16 against 2.33 ms alone). A free worker thread takes every frame waiting, up to
+    ``max_batch``, in arrival order; with ``max_batch_delay_us`` > 0 it first waits that long after the
+    oldest frame's arrival for the batch to fill. Under load the frames queue while the workers are
+    busy, so batches form without waiting. Each frame's deadline is checked when its batch is formed
+    (a stale frame is neither decoded nor scored) and its decode runs in the batch's thread; one
+    frame the decoder refuses fails alone. A batch of one scores on the single-frame path.
+    """
+
+    def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None,
+                 max_batch: int = 1, max_batch_delay_us: int = 0):
         super().__init__(name, queue_limit, initial_cost_ms)
+        self.workers = int(workers)
         self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
+        self.max_batch = max(1, int(max_batch))
+        self.max_batch_delay_s = max(0, int(max_batch_delay_us)) / 1e6
+        self._queue: deque[_Item] = deque()
+        self._ready = threading.Condition()
+        self._draining = 0  # worker threads taking batches from the queue
+
+    async def score(self, technique, image: np.ndarray | None = None, *,
+                    prepare: Callable[[], np.ndarray] | None = None, deadline: float | None = None, keep: int = 0):
+        """``technique``'s output for one frame (``image``, or ``prepare()``'s decode, run on the worker
+        and not counted in the cost): its (N,) scores, or with ``keep`` > 0 its ``keep`` best places;
+        batched with other robots' frames where the technique allows it (class docstring).
+        :class:`FrameStale` if the frame's batch forms after ``deadline``."""
+        if self.max_batch <= 1 or not getattr(technique, "batch_exact", False):
+            def one(im: np.ndarray):
+                return technique.score_candidates(im, keep) if keep > 0 else technique.score(im)
+
+            if image is None:
+                return await self.run(one, deadline=deadline, prepare=prepare)
+            return await self.run(lambda: one(image), deadline=deadline)
+        self._admit()
+        loop = asyncio.get_running_loop()
+        item = _Item(technique, image, prepare, deadline, keep, loop.create_future(), loop)
+        with self._ready:
+            self._queue.append(item)
+            start = self._draining < self.workers
+            if start:
+                self._draining += 1
+            else:
+                self._ready.notify()
+        if start:
+            try:
+                self.executor.submit(self._drain)
+            except RuntimeError:  # shut down
+                with self._ready:
+                    self._draining -= 1
+                raise
+        return await item.future
+
+    def _take(self) -> list[_Item] | None:
+        """The next batch: the oldest waiting frame and those after it for the same technique object,
+        up to ``max_batch`` (others stay queued, in order); None when nothing waits."""
+        with self._ready:
+            if not self._queue:
+                self._draining -= 1
+                return None
+            if self.max_batch_delay_s > 0:
+                until = self._queue[0].queued + self.max_batch_delay_s
+                while len(self._queue) < self.max_batch and (wait := until - time.perf_counter()) > 0:
+                    self._ready.wait(wait)
+            first = self._queue[0].technique
+            batch: list[_Item] = []
+            others: list[_Item] = []
+            while self._queue and len(batch) < self.max_batch:
+                item = self._queue.popleft()
+                (batch if item.technique is first else others).append(item)
+            self._queue.extendleft(reversed(others))
+            return batch
+
+    def _drain(self) -> None:
+        while (batch := self._take()) is not None:
+            self._run_batch(batch)
+
+    def _finish(self, item: _Item, result=None, exc: BaseException | None = None, ms: float | None = None) -> None:
+        self._release(ms)
+        item.loop.call_soon_threadsafe(_settle, item.future, result, exc)
+
+    def _run_batch(self, batch: list[_Item]) -> None:
+        images, live = [], []
+        for item in batch:
+            try:
+                check_deadline(self.name, item.deadline)
+                images.append(item.image if item.image is not None else item.prepare())  # type: ignore[misc]
+                live.append(item)
+            except BaseException as exc:  # noqa: BLE001 - stale or refused: this frame's answer alone
+                self._finish(item, exc=exc)
+        if not live:
+            return
+        technique = live[0].technique
+        t0 = time.perf_counter()
+        try:
+            if len(live) == 1:
+                outs = [technique.score_candidates(images[0], live[0].keep) if live[0].keep > 0
+                        else technique.score(images[0])]
+            else:
+                scores = technique.score_batch(images)
+                outs = [Candidates.from_vector(row, item.keep) if item.keep > 0 else row
+                        for row, item in zip(scores, live)]
+        except Exception as exc:  # noqa: BLE001 - the technique failed: every frame of the batch hears it
+            for item in live:
+                self._finish(item, exc=exc)
+            return
+        ms = (time.perf_counter() - t0) * 1e3 / len(live)
+        self.batches += 1
+        self.batched_frames += len(live)
+        for item, out in zip(live, outs):
+            self._finish(item, result=out, ms=ms)
 
     async def run(self, fn: Callable, deadline: float | None = None, prepare: Callable | None = None) -> np.ndarray:
         """``fn()`` on a worker thread, or ``fn(prepare())`` with ``prepare`` (a decode) run first and
@@ -123,15 +258,17 @@ class ProcessTechniquePool(_Admission):
     other (``multiprocessing.Connection``'s framing, which the worker uses as is). There is no feeder
     or result thread, so a frame costs the server one write and one read on the loop (about half of
     ``ProcessPoolExecutor``'s CPU per frame: x2.2 less in ``benchmarks/worker_ipc.py``). A frame goes to the
-    worker with the fewest frames in flight. A worker that dies (its socket reaches EOF) fails only
-    the frames it had (:class:`WorkerDied`) and is replaced at once; admission (``queue_limit``) is as
-    for threads. The pool belongs to the event loop that started it."""
+    worker with the fewest frames in flight; a worker scores the frames waiting on its socket
+    together (up to ``max_batch``, :func:`service.serving.technique_process.main`). A worker that
+    dies (its socket reaches EOF) fails only the frames it had (:class:`WorkerDied`) and is
+    replaced at once; admission (``queue_limit``) is as for threads. The pool belongs to the event
+    loop that started it."""
 
     def __init__(self, name: str, workers: int, queue_limit: int, data_dir: str, max_frame_bytes: int,
-                 max_frame_pixels: int):
+                 max_frame_pixels: int, max_batch: int = 1):
         super().__init__(name, queue_limit)
         self._n_workers = workers
-        self._initargs = (str(data_dir), int(max_frame_bytes), int(max_frame_pixels))
+        self._initargs = (str(data_dir), int(max_frame_bytes), int(max_frame_pixels), max(1, int(max_batch)))
         self._workers: list[_WorkerProcess] = []
         self._next_id = 0
         self._closed = False
@@ -273,9 +410,11 @@ class WorkerPools:
 
     def __init__(self, workers: int = 2, queue_limit: int = 64, process_techniques: tuple[str, ...] = (),
                  processes: int = 2, data_dir: str | None = None, max_frame_bytes: int = 0,
-                 max_frame_pixels: int = 0):
+                 max_frame_pixels: int = 0, max_batch: int = 1, max_batch_delay_us: int = 0):
         self.workers = workers
         self.queue_limit = queue_limit
+        self.max_batch = max(1, int(max_batch))
+        self.max_batch_delay_us = max(0, int(max_batch_delay_us))
         self.process_techniques = frozenset(process_techniques)
         if self.process_techniques and data_dir is None:
             raise ValueError("technique worker processes need the models store's data dir")
@@ -300,9 +439,11 @@ class WorkerPools:
                 if name in self.process_techniques:
                     processes, data_dir, max_bytes, max_pixels = self._process_args
                     self._pools[name] = ProcessTechniquePool(name, processes, self.queue_limit, data_dir,
-                                                             max_bytes, max_pixels)
+                                                             max_bytes, max_pixels, self.max_batch)
                 else:
-                    self._pools[name] = TechniquePool(name, self.workers, self.queue_limit)
+                    self._pools[name] = TechniquePool(name, self.workers, self.queue_limit,
+                                                      max_batch=self.max_batch,
+                                                      max_batch_delay_us=self.max_batch_delay_us)
             return self._pools[name]
 
     def process_pool(self, name: str) -> ProcessTechniquePool:
@@ -328,7 +469,8 @@ class WorkerPools:
             pool.cost_ms = ms
 
     def stats(self) -> dict[str, dict]:
-        return {n: {"cost_ms": p.cost_ms, "runs": p.runs, "rejected": p.rejected, "inflight": p.inflight}
+        return {n: {"cost_ms": p.cost_ms, "runs": p.runs, "rejected": p.rejected, "inflight": p.inflight,
+                    "batches": p.batches, "batched_frames": p.batched_frames}
                 for n, p in self._pools.items()}
 
     def shutdown(self) -> None:

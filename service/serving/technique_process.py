@@ -42,29 +42,88 @@ def init(data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
     _STATE.update(data_dir=data_dir, max_frame_bytes=max_frame_bytes, max_frame_pixels=max_frame_pixels)
 
 
-def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int) -> None:
-    """The worker process: ``(id, op, args)`` requests in, ``(id, ok, value)`` answers out, in order;
-    an exception (a bad frame's :class:`FrameRejected` included) is the answer's value."""
+def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int, max_batch: int = 1) -> None:
+    """The worker process: ``(id, op, args)`` requests in, ``(id, ok, value)`` answers out; an
+    exception (a bad frame's :class:`FrameRejected` included) is the answer's value. The ``score``
+    requests already waiting on the connection (up to ``max_batch``) for one technique of one map
+    version whose ``batch_exact`` holds are scored together (:func:`score_many`): the same answers
+    as one by one, at the batch kernels' cost per frame."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when its workers stop (Ctrl-C drains)
     init(data_dir, max_frame_bytes, max_frame_pixels)
     ops: dict[str, Callable[..., Any]] = {"score": score, "warm": warm, "ready": ready}
     while True:
         try:
-            req_id, op, args = pickle.loads(conn.recv_bytes())
+            requests = [pickle.loads(conn.recv_bytes())]
+            while len(requests) < max_batch and conn.poll(0):
+                requests.append(pickle.loads(conn.recv_bytes()))
         except (EOFError, OSError):
             return  # the server closed the connection or exited
+        replies: list[tuple] = []
+        scores = [r for r in requests if r[1] == "score"]
+        if len(scores) > 1:
+            replies += score_many(scores)
+        for req_id, op, args in requests:
+            if op == "score" and len(scores) > 1:
+                continue
+            try:
+                replies.append((req_id, True, ops[op](*args)))
+            except Exception as exc:  # noqa: BLE001 - every failure goes back to the frame that caused it
+                replies.append((req_id, False, exc))
+        for reply in replies:
+            try:
+                data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception:  # a value or exception that does not pickle goes back as its text
+                data = pickle.dumps((reply[0], False, RuntimeError(f"{type(reply[2]).__name__}: {reply[2]}")))
+            try:
+                conn.send_bytes(data)
+            except OSError:
+                return
+
+
+def score_many(requests: list[tuple]) -> list[tuple]:
+    """Answers ``(id, ok, value)`` to several ``score`` requests: those of one (map, version,
+    technique) with ``batch_exact`` decoded one by one (a stale or refused frame answers alone) and
+    scored in one ``score_batch``; any other scored alone."""
+    replies: list[tuple] = []
+    groups: dict[tuple, list[tuple]] = {}
+    for req in requests:
+        groups.setdefault(tuple(req[2][:3]), []).append(req)
+    for (map_id, version, name), group in groups.items():
         try:
-            reply = (req_id, True, ops[op](*args))
-        except Exception as exc:  # noqa: BLE001 - every failure goes back to the frame that caused it
-            reply = (req_id, False, exc)
+            tech = _technique(map_id, version, name)
+        except Exception as exc:  # noqa: BLE001
+            replies += [(req_id, False, exc) for req_id, _, _ in group]
+            continue
+        if len(group) == 1 or not getattr(tech, "batch_exact", False):
+            for req_id, _, args in group:
+                try:
+                    replies.append((req_id, True, score(*args)))
+                except Exception as exc:  # noqa: BLE001
+                    replies.append((req_id, False, exc))
+            continue
+        live, images = [], []
+        for req_id, _, args in group:
+            seq, encoded, raw, deadline = args[3:7]
+            try:
+                check_deadline(name, deadline)
+                images.append(decode_frame(FrameInput(seq, encoded=encoded, raw=raw), _STATE["max_frame_bytes"],
+                                           _STATE["max_frame_pixels"], tech.input_spec()))
+                live.append((req_id, args[7] if len(args) > 7 else 0))
+            except Exception as exc:  # noqa: BLE001 - this frame's answer alone
+                replies.append((req_id, False, exc))
+        if not live:
+            continue
+        t0 = time.perf_counter()
         try:
-            data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception:  # a value or exception that does not pickle goes back as its text
-            data = pickle.dumps((req_id, False, RuntimeError(f"{type(reply[2]).__name__}: {reply[2]}")))
-        try:
-            conn.send_bytes(data)
-        except OSError:
-            return
+            rows = tech.score_batch(images) if len(images) > 1 else [tech.score(images[0])]
+        except Exception as exc:  # noqa: BLE001
+            replies += [(req_id, False, exc) for req_id, _ in live]
+            continue
+        ms = (time.perf_counter() - t0) * 1e3 / len(live)
+        for (req_id, keep), row in zip(live, rows):
+            out = Candidates.from_vector(row, keep) if keep > 0 else np.ascontiguousarray(row)
+            replies.append((req_id, True, (out, ms)))
+    return replies
 
 
 def ready() -> int:

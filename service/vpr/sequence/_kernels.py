@@ -6,7 +6,8 @@ candidates. Per frame it reads the vector a few times (mean, std, copy, top-K: O
 O(K (F+1) (2W+1)) work for the search -- or O(N (2W+1)) for the window maxima when that is smaller
 -- never O(N F). ``sic_frame_kept`` is the same frame over candidate sets (``..candidates``): O(M)
 per frame and O(M + K W) per frame of history, whatever N. See ``sic.py`` for the definition and
-the decisions.
+the decisions. Every kernel releases the GIL (``nogil``): a server steps many robots' sessions at
+once, and the kernels touch only their own arrays (each session's own, under its lock).
 """
 from __future__ import annotations
 
@@ -18,13 +19,13 @@ from numba import njit
 from ..candidates import moments as _stats
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _better(v, i, j):
     """Place i ranks before place j: larger value, ties to the lower index."""
     return v[i] > v[j] or (v[i] == v[j] and i < j)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sift(v, heap, pos, k):
     while True:
         left = 2 * pos + 1
@@ -43,7 +44,7 @@ def _sift(v, heap, pos, k):
             return
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def topk(v, n, k, out, shift):
     """out[:k] = the k best of v[:n] (any order) + shift; a min-heap whose root is the worst kept."""
     for i in range(k):
@@ -59,7 +60,7 @@ def topk(v, n, k, out, shift):
             out[i] += shift
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _window_max(row, c, W, N):
     lo = c - W
     if lo < 0:
@@ -74,7 +75,7 @@ def _window_max(row, c, W, N):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sliding_max(row, W, out):
     """out[e] = max(row[e-2W .. e] clipped to [0, N-1]) for e in [0, N+2W): the window maximum
     around place e - W, for the extended centres -W .. N-1+W (van Herk / Gil-Werman, O(N))."""
@@ -98,7 +99,7 @@ def _sliding_max(row, W, out):
 
 
 # reassociation only (no "nnan"/"ninf"): the sum vectorises and NaN/inf still propagate
-@njit(cache=True, fastmath={"reassoc", "nsz", "contract"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def finite_sum(v):
     """Sum of v in float64; non-finite iff v holds a NaN or an inf (or the sum overflows)."""
     s = 0.0
@@ -129,7 +130,7 @@ def top_k_indices(v: np.ndarray, k: int) -> np.ndarray:
     return idx[np.argpartition(v[idx], count - k)[count - k:]]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
     """Eq. 5.2 and the ranking of the K candidates ``cand`` by their ``theta``: ``ranked_out`` gets the
     best ones, best first (-1 past K); exact ties, common because neighbouring candidates share the
@@ -181,7 +182,7 @@ def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
     return first
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
               cand, theta, ranked_out, stats, floor, cfloor):
     """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
@@ -295,7 +296,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
 
 # -- candidate sets (``candidates.py``): each stored frame is its M best places, sorted by place --
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lower_bound(ids, n, x):
     """The first position in ids[:n] (increasing) whose id is >= x."""
     lo = 0
@@ -309,7 +310,7 @@ def _lower_bound(ids, n, x):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _kept_window_max(ids, vals, n, floor, c, W, N):
     """max over the window [c-W, c+W] (clipped to [0, N-1]) of a candidate set: exact when a kept
     place lies in the window (every other place is <= floor <= every kept value), the floor
@@ -329,7 +330,7 @@ def _kept_window_max(ids, vals, n, floor, c, W, N):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _kept_value(ids, vals, n, floor, c):
     j = _lower_bound(ids, n, c)
     if j < n and ids[j] == c:
@@ -337,7 +338,7 @@ def _kept_value(ids, vals, n, floor, c):
     return floor
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _fill(c, W, N, rm, rs, floor, emax):
     """The value of a window holding no kept place: the expected maximum of its n places drawn from
     the places not kept (``rm + emax[n] * rs``), never above the floor. ``emax`` empty: the floor."""
@@ -356,7 +357,7 @@ def _fill(c, W, N, rm, rs, floor, emax):
     return x if x < floor else floor
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
                    kids, kvals, kcount, kfloor, krest, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch,
                    emax):

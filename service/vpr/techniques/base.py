@@ -113,6 +113,10 @@ class Technique(abc.ABC):
     needs_user_file: ClassVar[bool] = False
     #: its map is one descriptor per place, so places can be appended without refitting (:meth:`extend`)
     appendable: ClassVar[bool] = False
+    #: :meth:`score_batch` gives each query exactly (bit for bit) what :meth:`score` gives it alone,
+    #: so a server may score the frames of several robots together (dynamic batching) without changing
+    #: an answer. False where a batched GEMM rounds differently from the single query's (HOG, CNNs).
+    batch_exact: ClassVar[bool] = False
     #: the image the technique reads (instances whose parameters change it override input_spec)
     input: ClassVar[ImageInput] = ImageInput()
 

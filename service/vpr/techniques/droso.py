@@ -81,6 +81,7 @@ class _DrosoFamily(Technique):
     """Shared plumbing: build the ensemble, train it, persist it; subclasses define the vote."""
 
     seeded = True
+    batch_exact = True  # the batch kernels' integer logits and votes equal the single frame's (service/vpr/cpu.py)
     fit_weight = 2.0
     input = ImageInput(size=DROSO_SIZE)  # a 64x32 grayscale image (ch. 3.1.1)
     n_nets_default: int = 1

@@ -82,6 +82,7 @@ class SAD(Technique):
 
     name = "sad"
     appendable = True
+    batch_exact = True  # each query's differences are reduced on their own, in the same order
     params_spec = {"mode": Param("zscore", str, choices=MODES), "chunk": Param(DEFAULT_CHUNK, int, 1, 1 << 20),
                    "dtype": Param("float32", str, choices=REFERENCE_DTYPES)}
     input = ImageInput(size=SIZE)
