@@ -76,15 +76,23 @@ class ServiceContext:
         self.pools = WorkerPools(settings.technique_workers, settings.technique_queue,
                                  process_techniques=settings.process_techniques,
                                  processes=settings.technique_processes, data_dir=str(self.data_dir),
-                                 max_frame_bytes=settings.max_frame_bytes, max_frame_pixels=settings.max_frame_pixels)
+                                 max_frame_bytes=settings.max_frame_bytes, max_frame_pixels=settings.max_frame_pixels,
+                                 max_batch=settings.max_batch, max_batch_delay_us=settings.max_batch_delay_us)
         from .api.uploads import UploadLimits
         from .jobs import ExecutorSettings
 
         self.upload_limits = UploadLimits()
+        from .decoding import DecoderPool
+        from .vpr.images import DECODE_BYTES_PER_PIXEL
+
+        largest = max(settings.max_frame_pixels, self.upload_limits.max_image_pixels)
+        self.decoders = DecoderPool(settings.decoder_processes, settings.decode_cpu_s, settings.decodes_per_key,
+                                    memory_bytes=DECODE_BYTES_PER_PIXEL * largest + (64 << 20),
+                                    inline_work=settings.decode_inline_work)
         self.executor_settings = executor_settings or ExecutorSettings()
         self.executor: Any = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
-                                   settings.max_frame_bytes, settings.max_frame_pixels)
+                                   settings.max_frame_bytes, settings.max_frame_pixels, decoders=self.decoders)
         self.grpc: GrpcServer | None = None
         self.http: uvicorn.Server | None = None
         self.tls = None  # service.tls.ServerTLS once started over TLS
@@ -100,12 +108,15 @@ class ServiceContext:
         """The file store in the data dir (one server), or the shared Redis store (replicas)."""
         if not settings.session_store:
             return FileSessionStore(self.sessions_dir)
-        from .serving.redis_store import open_store
+        from .serving.redis_store import load_secret, open_store
         from .serving.sessions import SessionStoreUnavailable
 
         try:
+            secret = load_secret(self.data_dir, settings.session_store_secret)
             return open_store(settings.session_store, prefix=settings.session_store_prefix,
-                              lease_ms=settings.session_lease_ms, ttl_s=settings.session_ttl_s)
+                              lease_ms=settings.session_lease_ms, ttl_s=settings.session_ttl_s, secret=secret)
+        except OSError as exc:
+            raise StartupError(f"--session-store: the data dir's session_store.key: {exc.strerror}") from None
         except (ValueError, SessionStoreUnavailable) as exc:
             raise StartupError(f"--session-store: {exc}") from None
 
@@ -156,6 +167,7 @@ class ServiceContext:
                 bind_port(s.host, grpc_port, "gRPC", "--grpc-port")  # raises naming the port when it is taken
                 raise StartupError(f"cannot bind gRPC to {s.host}:{grpc_port}") from None
             await self.pools.start_processes()  # technique worker processes up before the first robot
+            self.decoders.start()  # decoder processes spawn in their own threads
             await self.grpc.start(s.host, self.grpc_port, serving=False)
             app = create_app(self)
             mount_dashboard(app, self)
@@ -217,6 +229,7 @@ class ServiceContext:
         for sock in http_sockets:
             sock.close()
         self.pools.shutdown()
+        await asyncio.to_thread(self.decoders.close)
         self.engine.dispose()
 
     async def _preload_maps(self) -> None:
@@ -317,6 +330,7 @@ class ServiceContext:
             self.http.should_exit = True
             await self._http_task
         self.pools.shutdown()
+        await asyncio.to_thread(self.decoders.close)
         self.engine.dispose()
         self.started = False
 

@@ -6,7 +6,8 @@ candidates. Per frame it reads the vector a few times (mean, std, copy, top-K: O
 O(K (F+1) (2W+1)) work for the search -- or O(N (2W+1)) for the window maxima when that is smaller
 -- never O(N F). ``sic_frame_kept`` is the same frame over candidate sets (``..candidates``): O(M)
 per frame and O(M + K W) per frame of history, whatever N. See ``sic.py`` for the definition and
-the decisions.
+the decisions. Every kernel releases the GIL (``nogil``): a server steps many robots' sessions at
+once, and the kernels touch only their own arrays (each session's own, under its lock).
 """
 from __future__ import annotations
 
@@ -18,13 +19,13 @@ from numba import njit
 from ..candidates import moments as _stats
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _better(v, i, j):
     """Place i ranks before place j: larger value, ties to the lower index."""
     return v[i] > v[j] or (v[i] == v[j] and i < j)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sift(v, heap, pos, k):
     while True:
         left = 2 * pos + 1
@@ -43,7 +44,7 @@ def _sift(v, heap, pos, k):
             return
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def topk(v, n, k, out, shift):
     """out[:k] = the k best of v[:n] (any order) + shift; a min-heap whose root is the worst kept."""
     for i in range(k):
@@ -59,7 +60,7 @@ def topk(v, n, k, out, shift):
             out[i] += shift
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _window_max(row, c, W, N):
     lo = c - W
     if lo < 0:
@@ -74,7 +75,7 @@ def _window_max(row, c, W, N):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sliding_max(row, W, out):
     """out[e] = max(row[e-2W .. e] clipped to [0, N-1]) for e in [0, N+2W): the window maximum
     around place e - W, for the extended centres -W .. N-1+W (van Herk / Gil-Werman, O(N))."""
@@ -98,7 +99,7 @@ def _sliding_max(row, W, out):
 
 
 # reassociation only (no "nnan"/"ninf"): the sum vectorises and NaN/inf still propagate
-@njit(cache=True, fastmath={"reassoc", "nsz", "contract"})
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def finite_sum(v):
     """Sum of v in float64; non-finite iff v holds a NaN or an inf (or the sum overflows)."""
     s = 0.0
@@ -129,7 +130,7 @@ def top_k_indices(v: np.ndarray, k: int) -> np.ndarray:
     return idx[np.argpartition(v[idx], count - k)[count - k:]]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
     """Eq. 5.2 and the ranking of the K candidates ``cand`` by their ``theta``: ``ranked_out`` gets the
     best ones, best first (-1 past K); exact ties, common because neighbouring candidates share the
@@ -181,14 +182,17 @@ def _rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats):
     return first
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame_of,
-              cand, theta, ranked_out, stats):
+              cand, theta, ranked_out, stats, floor, cfloor, history):
     """One frame of SIC for technique p. ``cand`` holds the K best places of v on entry (the caller
     takes them with numpy's argpartition, faster than a heap here); for a constant vector they are
     replaced. Returns 0 (normal), 1 (constant vector, candidates from the
     previous frame) or 2 (constant vector, no usable history). ``stats`` receives
-    [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates."""
+    [match, theta_m, n_frames, standing, margin, std(theta), f=0 term of theta_m]; ``ranked_out`` the top candidates.
+    ``floor``: the clip of this frame (its M-th largest value, or -inf for none), kept in ``cfloor``;
+    every window maximum read from a stored frame is raised to that frame's clip. ``history``: sum
+    over at most this many frames (the current one included; F + 1 for the whole of Eq. 5.1)."""
     N = v.shape[0]
     F1 = F + 1
     slot = t % F1
@@ -203,6 +207,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     mu[p, slot] = m_
     sd[p, slot] = 0.0 if degenerate else sd_
     frame_of[p, slot] = t
+    cfloor[p, slot] = floor
     if use_wmax:
         _sliding_max(raw[p, slot], W, wmax[p, slot])
 
@@ -220,7 +225,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         if t >= 1 and F >= 1 and frame_of[p, prev] == t - 1 and sd[p, prev] > 0.0:
             # the previous frame's best places, moved one place forward (sequential assumption)
             topk(raw[p, prev], N - 1, K, cand, 1)
-            cand.sort()  # increasing, as the caller's top-K (sums over the candidates in one order)
+            cand[:K].sort()  # increasing, as the caller's top-K (sums over the candidates in one order)
             flags = 1
         else:
             for i in range(K):
@@ -232,7 +237,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
         theta[i] = 0.0
     back = np.zeros(K if both else 1)
     n_fr = 0
-    for f in range(F1):
+    for f in range(min(F1, history)):
         tf = t - f
         if tf < 0:
             break
@@ -245,6 +250,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
             continue  # a constant vector carries no evidence
         mf = mu[p, sl]
         row = raw[p, sl]
+        fl = cfloor[p, sl]
         for i in range(K):
             c = cand[i] - f
             if c + W >= 0:
@@ -252,7 +258,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
                     x = wmax[p, sl, c + W]
                 else:
                     x = _window_max(row, c, W, N)
-                theta[i] += (float(x) - mf) / sdf
+                theta[i] += (float(max(x, fl)) - mf) / sdf
             if both:
                 c = cand[i] + f
                 if c - W <= N - 1:
@@ -260,7 +266,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
                         x = wmax[p, sl, c + W]
                     else:
                         x = _window_max(row, c, W, N)
-                    back[i] += (float(x) - mf) / sdf
+                    back[i] += (float(max(x, fl)) - mf) / sdf
     if both:
         for i in range(K):
             if back[i] > theta[i]:
@@ -285,13 +291,13 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     if degenerate:
         stats[6] = 0.0
     else:
-        stats[6] = (float(_window_max(raw[p, slot], best, W, N)) - m_) / sd_
+        stats[6] = (float(max(_window_max(raw[p, slot], best, W, N), floor)) - m_) / sd_
     return flags
 
 
 # -- candidate sets (``candidates.py``): each stored frame is its M best places, sorted by place --
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lower_bound(ids, n, x):
     """The first position in ids[:n] (increasing) whose id is >= x."""
     lo = 0
@@ -305,7 +311,7 @@ def _lower_bound(ids, n, x):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _kept_window_max(ids, vals, n, floor, c, W, N):
     """max over the window [c-W, c+W] (clipped to [0, N-1]) of a candidate set: exact when a kept
     place lies in the window (every other place is <= floor <= every kept value), the floor
@@ -325,7 +331,7 @@ def _kept_window_max(ids, vals, n, floor, c, W, N):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _kept_value(ids, vals, n, floor, c):
     j = _lower_bound(ids, n, c)
     if j < n and ids[j] == c:
@@ -333,7 +339,7 @@ def _kept_value(ids, vals, n, floor, c):
     return floor
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _fill(c, W, N, rm, rs, floor, emax):
     """The value of a window holding no kept place: the expected maximum of its n places drawn from
     the places not kept (``rm + emax[n] * rs``), never above the floor. ``emax`` empty: the floor."""
@@ -352,10 +358,10 @@ def _fill(c, W, N, rm, rs, floor, emax):
     return x if x < floor else floor
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refine, N,
                    kids, kvals, kcount, kfloor, krest, mu, sd, frame_of, cand, theta, ranked_out, stats, scratch,
-                   emax):
+                   emax, history):
     """``sic_frame`` over candidate sets: the frame arrives as its kept places ``ids_in`` (increasing)
     with ``vals_in``, the whole vector's ``mean`` / ``std`` and the ``floor``; ``cand[:K]`` holds its
     K best places on entry, increasing. Same flags, ``stats`` and ``ranked_out`` as ``sic_frame``;
@@ -421,7 +427,7 @@ def sic_frame_kept(ids_in, vals_in, mean, std, floor, p, t, K, F, W, both, refin
         theta[i] = 0.0
     back = np.zeros(K if both else 1)
     n_fr = 0
-    for f in range(F1):
+    for f in range(min(F1, history)):
         tf = t - f
         if tf < 0:
             break
