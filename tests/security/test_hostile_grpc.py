@@ -37,7 +37,7 @@ OPEN_CAP = 8
 def server(tmp_path_factory):
     data_dir = tmp_path_factory.mktemp("hostile-grpc")
     frames = quick_map(data_dir)[:6]
-    settings = Settings(data_dir=data_dir, max_open_rpcs=OPEN_CAP, open_stream_lifetime_s=4.0,
+    settings = Settings(data_dir=data_dir, max_open_rpcs=OPEN_CAP, open_stream_lifetime_s=30.0,
                         max_concurrent_rpcs=16)
     with RunningServer(settings) as srv:
         srv.robot = srv.create_key("robot")

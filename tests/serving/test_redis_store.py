@@ -6,10 +6,8 @@ Redis answers there.
 """
 from __future__ import annotations
 
-import os
 import threading
 import tracemalloc
-import uuid
 import zipfile
 import io
 
@@ -19,6 +17,7 @@ import pytest
 from service.serving.redis_store import RedisSessionStore, open_store
 from service.serving.session_store import SessionSnapshot
 from service.serving.sessions import (
+    scoped_robot_id,
     LeaseLost,
     SessionBusy,
     SessionNotFound,
@@ -107,7 +106,7 @@ def test_writes_are_the_new_ring_rows_and_read_back_bit_identical(make_store, wr
         _stream(reg, session, 1, 1000, rng)
         if session.saved_frames == session.frames:
             sizes.append((step, *writer.last_write, len(session.active())))
-            got, token = reader.fetch("r1", "map")
+            got, token = reader.fetch(session.robot_id, "map")  # the registry names it within its key
             assert token == session.lease_token and got.frames == session.frames
             _assert_same_state(got.state, session.method.state_dict())
     full = [n for _, mode, n, _ in sizes if mode == "full"]
@@ -128,35 +127,36 @@ def test_a_forged_owner_or_a_moved_row_is_refused(make_store):
     afresh, the forger's key gets nothing); a store with another secret reads nothing."""
     store = make_store()
     reg = SessionRegistry(store=store)
+    R1, R2 = scoped_robot_id(KEY_A.key_id, "r1"), scoped_robot_id(KEY_A.key_id, "r2")  # the registry's names
     rng = np.random.default_rng(1)
     for robot in ("r1", "r2"):
         s, _ = reg.open(robot, "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
         _stream(reg, s, 5, 100, rng)
         reg.release(s)
-    key1, key2 = store._keys("r1", "map")[2], store._keys("r2", "map")[2]
-    assert store.fetch("r1", "map") is not None
-    assert make_store(secret=b"another deployment's secret").fetch("r1", "map") is None
+    key1, key2 = store._keys(R1, "map")[2], store._keys(R2, "map")[2]
+    assert store.fetch(R1, "map") is not None
+    assert make_store(secret=b"another deployment's secret").fetch(R1, "map") is None
 
     old_row = store.redis.hget(key1, "r0:3")
     store.redis.hset(key1, "r0:3", store.redis.hget(key2, "r0:3"))  # another robot's row, same slot
-    assert store.fetch("r1", "map") is None
+    assert store.fetch(R1, "map") is None
     store.redis.hset(key1, "r0:3", old_row)
-    assert store.fetch("r1", "map") is not None
+    assert store.fetch(R1, "map") is not None
     s, _ = reg.open("r1", "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_A, hold=True)
     stale = store.redis.hget(key1, "r0:5")
     _stream(reg, s, 81, 100, rng)  # every slot rewritten (F = 80)
     fresh = store.redis.hget(key1, "r0:5")
     store.redis.hset(key1, "r0:5", stale)  # a row this session really wrote, 81 frames ago
-    assert store.fetch("r1", "map") is None
+    assert store.fetch(R1, "map") is None
     store.redis.hset(key1, "r0:5", fresh)
     reg.release(s)
-    assert store.fetch("r1", "map")[0].frames == 86
+    assert store.fetch(R1, "map")[0].frames == 86
 
     m = store.redis.hget(key1, "m")
     forged = m.replace(b'"owner_key_id": 1', b'"owner_key_id": 2')
     assert forged != m
     store.redis.hset(key1, "m", forged)
-    assert store.fetch("r1", "map") is None
+    assert store.fetch(R1, "map") is None
     other = SessionRegistry(store=make_store(wait_s=0))
     taken, resumed = other.open("r1", "map", 1, 100, TECHS3, SessionOptions(), caller=KEY_B, hold=True)
     assert not resumed and taken.frames == 0  # a fresh session: nothing of key A's robot handed over
