@@ -56,10 +56,20 @@ def _load_precomputed(folder: Path) -> dict:
     return matrices
 
 
-def _ground_truth(args, n_queries: int, n_references: int):
+def _ground_truth(args, n_queries: int, n_references: int, poses=None):
     from .vpr.metrics import GroundTruth
 
-    if args.ground_truth:
+    if getattr(args, "radius_m", None) is not None or (poses is not None and args.tolerance is None
+                                                        and not args.ground_truth):
+        from .vpr.position_error import GROUND_TRUTH_RADIUS_M, ground_truth_from_poses
+
+        if poses is None:
+            raise CLIError("--radius-m needs the poses of both traversals (--pose-topic, or --poses and "
+                           "--query-poses beside folders)")
+        gt = ground_truth_from_poses(poses[0], poses[1], args.radius_m or GROUND_TRUTH_RADIUS_M)
+    elif args.tolerance is None and not args.ground_truth:
+        raise CLIError("eval needs --tolerance K or --ground-truth FILE when the traversals have no poses")
+    elif args.ground_truth:
         path = Path(args.ground_truth)
         if not path.is_file():
             raise CLIError(f"{path}: ground-truth file not found")
@@ -75,11 +85,18 @@ def _print_table(results: dict, out=None) -> None:
     cols = [("method", None), ("R@1", "recall_at_1"), ("R@5", "recall_at_5"), ("R@10", "recall_at_10"),
             ("AUC(VPR-Bench)", "auc_vprbench"), ("AUC(std)", "auc"), ("EP", "ep"), ("R@100P", "r_at_100p"),
             ("ms/query", "ms_per_query"), ("fit s", "fit_seconds"), ("runs", "technique_runs")]
+    if any(res.get("position_error_median_m") is not None for res in results.values()):
+        from .cli_recordings import POSITION_COLUMNS
+
+        cols[4:4] = list(POSITION_COLUMNS)  # the metres beside R@1 and the AUCs
     rows = []
     for name, res in results.items():
         row = [name]
         for _, key in cols[1:]:
             v = res.get(key)
+            if key == "position_error_median_m":
+                row.append(_metres(v).removesuffix(" m"))
+                continue
             row.append("-" if v is None else (f"{v:d}" if isinstance(v, int) else f"{v:.3f}"))
         rows.append(row)
     widths = [max(len(c[0]), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
@@ -113,9 +130,13 @@ def cmd_eval(args) -> int:
         results = evaluation.run_precomputed(methods, matrices, gt, say)
         dataset = {"precomputed": str(args.precomputed), "n_queries": shape[0], "n_references": shape[1]}
     else:
-        references, queries, dataset = _load_traversals(args, say)
-        gt = _ground_truth(args, len(queries), len(references))
-        results, _ = evaluation.run_live(methods, references, queries, gt, seed=args.seed, progress=say)
+        references, queries, dataset, poses = _load_traversals(args, say)
+        gt = _ground_truth(args, len(queries), len(references), poses)
+        if poses is not None:
+            dataset["ground_truth"] = _gt_label(args)
+        results, _ = evaluation.run_live(methods, references, queries, gt, seed=args.seed, progress=say,
+                                         reference_poses=None if poses is None else poses[0],
+                                         query_poses=None if poses is None else poses[1])
     table = {name: res.to_dict(per_query=False) for name, res in results.items()}
     _print_table(table)
     if args.json:
@@ -152,8 +173,22 @@ def _eval_over_http(args, methods: list[str], say) -> int:
         if not path.is_file():
             raise CLIError(f"{path}: ground-truth file not found")
         ground_truth = json.loads(path.read_text())
+    from . import cli_recordings as rec
+
+    recording = rec.check_flags(args.query, "--query", args.query_image_topic or args.image_topic,
+                                args.query_pose_topic or args.pose_topic, args.every, args.query_poses)
+    if args.poses or args.query_poses:
+        raise CLIError("--poses and --query-poses do not apply with --http: the map's places carry their own "
+                       "poses, and the queries' come from a recording's --pose-topic")
     with _api_client(settings) as api:
-        if args.query_on_server:
+        if recording:
+            say(f"uploading the recording {args.query}")
+            submitted = api.evaluate(args.map, methods, recording=rec.upload_parts(args.query),
+                                     image_topic=args.query_image_topic or args.image_topic,
+                                     pose_topic=args.query_pose_topic or args.pose_topic, every=args.every,
+                                     version=args.map_version, tolerance=args.tolerance, ground_truth=ground_truth,
+                                     ground_truth_radius_m=args.radius_m, seed=args.seed)
+        elif args.query_on_server:
             submitted = api.evaluate(args.map, methods, query_path=str(Path(args.query).resolve()),
                                      version=args.map_version, tolerance=args.tolerance, ground_truth=ground_truth,
                                      seed=args.seed)
@@ -184,6 +219,16 @@ def _eval_over_http(args, methods: list[str], say) -> int:
     return 0
 
 
+def _gt_label(args) -> str:
+    from .vpr.position_error import GROUND_TRUTH_RADIUS_M
+
+    if args.ground_truth:
+        return f"file {args.ground_truth}"
+    if args.tolerance is not None:
+        return f"aligned +-{args.tolerance}"
+    return f"places within {args.radius_m or GROUND_TRUTH_RADIUS_M:g} m of the query's pose"
+
+
 def _load_traversals(args, say):
     from .vpr.datasets import read_traversal, synthetic_route
 
@@ -192,9 +237,34 @@ def _load_traversals(args, say):
             raise CLIError("--synthetic excludes --reference and --query")
         say(f"synthetic route: {args.synthetic} places, seed {args.seed}")
         references, queries = synthetic_route(args.synthetic, seed=args.seed)
-        return references, queries, {"synthetic": args.synthetic}
+        return references, queries, {"synthetic": args.synthetic}, None
     if not (args.reference and args.query):
         raise CLIError("give --reference DIR and --query DIR (or --precomputed DIR, or --synthetic N)")
+    from . import cli_recordings as rec
+
+    recorded = [rec.is_recording(p) for p in (args.reference, args.query)]
+    topic_flags = (args.image_topic, args.pose_topic, args.every, args.query_image_topic, args.query_pose_topic)
+    if any(recorded) or any(topic_flags) or args.poses or args.query_poses:
+        if args.slice:
+            raise CLIError("--slice applies to two folders of images; subsample a recording with --every")
+        settings = _settings(args)
+        say(f"reading {args.reference} and {args.query}")
+        ref = rec.load(args.reference, "--reference", settings, args.image_topic, args.pose_topic, args.every,
+                       args.poses, say=say)
+        qry = rec.load(args.query, "--query", settings, args.query_image_topic or args.image_topic,
+                       args.query_pose_topic or args.pose_topic, args.every, args.query_poses, say=say)
+        for t in (ref, qry):
+            say.line(t.describe())
+        if (ref.poses is None) != (qry.poses is None):
+            which = "reference" if ref.poses is None else "query"
+            print(f"vprloc eval: the {which} has no poses: no position error (give both a pose topic)",
+                  file=sys.stderr)
+        poses = (ref.poses, qry.poses) if ref.poses is not None and qry.poses is not None else None
+        from .vpr.images import EncodedImages
+
+        dataset = {"reference": ref.source, "query": qry.source, "n_references": len(ref.images),
+                   "n_queries": len(qry.images)}
+        return EncodedImages(ref.images), EncodedImages(qry.images), dataset, poses
     say(f"reading {args.reference} and {args.query}")
     _, references = read_traversal(args.reference)  # decoded per technique, as serving decodes frames
     _, queries = read_traversal(args.query)
@@ -207,7 +277,7 @@ def _load_traversals(args, say):
         references, queries = references[start:end], queries[start:end]
         dataset["slice"] = [start, end]
     dataset.update(n_references=len(references), n_queries=len(queries))
-    return references, queries, dataset
+    return references, queries, dataset, None
 
 
 # -- service verbs -----------------------------------------------------------------------------
@@ -415,20 +485,47 @@ def _read_upload(folder: str):
 
 
 def cmd_map_create(args) -> int:
-    settings = _settings(args)
-    if settings.http:
-        with _api_client(settings) as api:
-            info = api.create_map(args.name, _read_upload(args.reference))
-        print(f"map {info['map']} version {info['version']}: {info['n_places']} places, status {info['status']}")
-        return 0
-    from .store import ModelsStore
+    from . import cli_recordings as rec
 
+    settings = _settings(args)
     names = None
     if args.place_names:
         names = [line.strip() for line in Path(args.place_names).read_text().splitlines() if line.strip()]
-    info = ModelsStore(settings.data_dir).create_version(args.name, _read_upload(args.reference), place_names=names)
-    print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}")
+    if settings.http:
+        recording = rec.check_flags(args.reference, "--reference", args.image_topic, args.pose_topic, args.every,
+                                    args.poses)
+        with _api_client(settings) as api:
+            if recording:
+                info = api.create_map(args.name, recording=rec.upload_parts(args.reference),
+                                      image_topic=args.image_topic, pose_topic=args.pose_topic, every=args.every,
+                                      place_names=names)
+            else:
+                info = api.create_map(args.name, _read_upload(args.reference), place_names=names,
+                                      poses_csv=rec.poses_csv_part(args.poses))
+        print(f"map {info['map']} version {info['version']}: {info['n_places']} places, status {info['status']}"
+              f"{_poses_note(info)}")
+        return 0
+    from .store import ModelsStore
+
+    say = Reporter(args.quiet)
+    ref = rec.load(args.reference, "--reference", settings, args.image_topic, args.pose_topic, args.every,
+                   args.poses, say=say)
+    if ref.source.get("format"):
+        say.line(ref.describe())
+    info = ModelsStore(settings.data_dir).create_version(args.name, ref.images, place_names=names or ref.names,
+                                                         poses=ref.poses)
+    print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}"
+          f"{_poses_note({'poses': info.poses})}")
     return 0
+
+
+def _poses_note(version: dict) -> str:
+    """``, places with poses (xyz in map)`` for a version whose places have poses, else ``""``."""
+    poses = version.get("poses")
+    if not poses:
+        return ""
+    where = f" in {poses['frame_id']}" if poses.get("frame_id") and poses.get("kind") == "xyz" else ""
+    return f", places with poses ({poses['kind']}{where})"
 
 
 def _technique_list(text: str | None, settings) -> tuple[str, ...]:
@@ -771,10 +868,19 @@ def cmd_map_show(args) -> int:
         size = sum(t.get("bytes") or 0 for t in v["techniques"].values())
         techniques = ", ".join(f"{name} {t['fit_seconds']:.1f}s" if t.get("fit_seconds") is not None else name
                                for name, t in v["techniques"].items()) or "-"
-        rows.append((f"v{v['version']}", v["status"], str(v["n_places"]), _when(v["created_at"]), _size(size),
-                     techniques + (f" ({v['error']})" if v.get("error") else "")))
-    _table(("VERSION", "STATUS", "PLACES", "CREATED", "MODELS", "TECHNIQUES (fit time)"), rows, "(no versions)")
+        rows.append((f"v{v['version']}", v["status"], str(v["n_places"]), _poses_cell(v), _when(v["created_at"]),
+                     _size(size), techniques + (f" ({v['error']})" if v.get("error") else "")))
+    _table(("VERSION", "STATUS", "PLACES", "POSES", "CREATED", "MODELS", "TECHNIQUES (fit time)"), rows,
+           "(no versions)")
     return 0
+
+
+def _poses_cell(version: dict) -> str:
+    """``map show``'s POSES column: ``xyz (map)``, ``geo``, or ``none``."""
+    poses = version.get("poses") if version.get("has_poses") else None
+    if not poses:
+        return "none"
+    return poses["kind"] + (f" ({poses['frame_id']})" if poses.get("frame_id") and poses["kind"] == "xyz" else "")
 
 
 def cmd_map_delete(args) -> int:
@@ -873,8 +979,12 @@ def cmd_jobs_logs(args) -> int:
 
 
 def cmd_map_extend(args) -> int:
+    from . import cli_recordings as rec
+
     settings = _settings(args)
     if settings.http:  # upload the new places as a version extending the base, then train it like the base
+        recording = rec.check_flags(args.reference, "--reference", args.image_topic, args.pose_topic, args.every,
+                                    args.poses)
         with _api_client(settings) as api:
             versions = api.get_map(args.name)["versions"]
             ready = [v for v in versions if v["status"] == "ready"]
@@ -883,7 +993,12 @@ def cmd_map_extend(args) -> int:
             if base is None or base["status"] != "ready":
                 which = f"v{args.base_version} is not a ready version" if args.base_version else "no ready version"
                 raise CLIError(f"map {args.name}: {which} to extend")
-            created = api.create_map(args.name, _read_upload(args.reference), extends=base["version"])
+            if recording:
+                created = api.create_map(args.name, extends=base["version"], recording=rec.upload_parts(args.reference),
+                                         image_topic=args.image_topic, pose_topic=args.pose_topic, every=args.every)
+            else:
+                created = api.create_map(args.name, _read_upload(args.reference), extends=base["version"],
+                                         poses_csv=rec.poses_csv_part(args.poses))
             params = {n: {k: v for k, v in t["params"].items() if k != "indices_sha"}
                       for n, t in base["techniques"].items()}
             job = api.train_map(args.name, created["version"], list(base["techniques"]), params)
@@ -897,9 +1012,13 @@ def cmd_map_extend(args) -> int:
     from .store import ModelsStore
 
     say = Reporter(args.quiet)
+    new = rec.load(args.reference, "--reference", settings, args.image_topic, args.pose_topic, args.every,
+                   args.poses, say=say)
+    if new.source.get("format"):
+        say.line(new.describe())
     t0 = time.perf_counter()
     info = ModelsStore(settings.data_dir).extend_version(
-        args.name, _read_upload(args.reference), base_version=args.base_version,
+        args.name, new.images, base_version=args.base_version, place_names=new.names, poses=new.poses,
         progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
     print(f"map {info.map} version {info.version}: {info.status}, {info.n_places} places "
           f"({info.description}) in {time.perf_counter() - t0:.1f} s")
@@ -933,12 +1052,18 @@ def cmd_worker(args) -> int:
 
 
 def cmd_localize(args) -> int:
-    from .vpr.datasets import list_images
+    from contextlib import nullcontext
+
+    from . import cli_recordings as rec
 
     settings = _settings(args)
-    files = list_images(args.query)
+    frames_in, total, what = rec.query_frames(args.query, settings, args.image_topic, args.pose_topic, args.every)
+    if args.mcap and not str(args.mcap).endswith(".mcap"):
+        raise CLIError(f"--mcap {args.mcap}: name the run's file *.mcap")
     say = Reporter(args.quiet)
-    frames = []
+    pacer = rec.Pacer(args.rate)
+    frames: list[dict] = []
+    query_poses: list[dict | None] = []
     options = {}
     if args.techniques:
         options["techniques"] = _technique_list(args.techniques, settings)
@@ -946,26 +1071,56 @@ def cmd_localize(args) -> int:
         options["latency_budget_ms"] = args.budget_ms
     if args.method:
         options["method"] = args.method
+    of = f"/{total}" if total else ""
     with _grpc_client(settings) as client:
         with client.session(args.robot_id, args.map, reset=not args.resume, **options) as session:
-            say(f"session {session.info['session_id']} on {args.map} v{session.info['map_version']} "
-                f"({session.info['n_places']} places, techniques {', '.join(session.info['techniques'])})")
-            for i, path in enumerate(files):
-                answer = session.localize(path.read_bytes())
-                frames.append(answer)
-                if "error" in answer:
-                    say(f"frame {answer['seq']}: {answer['error']}: {answer['message']}")
-                elif i % 25 == 0 or i == len(files) - 1:
-                    say(f"frame {i + 1}/{len(files)}: place {answer['place_index']} ({answer['technique']}, "
-                        f"{answer['latency_ms']:.1f} ms)")
+            version = session.info["map_version"]
+            say(f"session {session.info['session_id']} on {args.map} v{version} "
+                f"({session.info['n_places']} places, techniques {', '.join(session.info['techniques'])}); "
+                f"streaming {what}" + (" at the recorded rate" if pacer.recorded else ""))
+            run = None
+            if args.mcap:
+                from .recordings import RunWriter
+
+                run = RunWriter(args.mcap, args.map, version)
+            with run if run is not None else nullcontext():
+                for i, frame in enumerate(frames_in):
+                    pacer.wait(frame.stamp_ns)
+                    answer = session.localize(frame.data)
+                    if frame.stamp_ns is not None:
+                        answer["stamp_ns"] = frame.stamp_ns
+                    if frame.pose is not None:
+                        answer["query_pose"] = frame.pose
+                    frames.append(answer)
+                    query_poses.append(frame.pose)
+                    if run is not None:
+                        run.write(frame.stamp_ns if frame.stamp_ns is not None else time.time_ns(), frame.data,
+                                  answer, frame.pose)
+                    if "error" in answer:
+                        say(f"frame {answer['seq']}: {answer['error']}: {answer['message']}")
+                    elif i % 25 == 0 or (total and i == total - 1):
+                        say(f"frame {i + 1}{of}: place {answer['place_index']} ({answer['technique']}, "
+                            f"{answer['latency_ms']:.1f} ms)" + (f", at {rec.pose_text(answer['pose'])}"
+                                                                  if answer.get("pose") else ""))
             for move in getattr(session, "failovers", ()):  # every one, never throttled away
                 say.line(f"frame {move['seq']}: {move['from']} failed; resumed on {move['to']} after "
                          f"{move['seconds']:.1f} s ({move['frames']} frames kept)")
+    say.close()
+    errors = rec.localize_errors(frames, query_poses)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"frames": frames}, indent=1))
+        doc: dict = {"frames": frames}
+        if errors is not None:
+            doc["position_error"] = errors
+        Path(args.json).write_text(json.dumps(doc, indent=1))
     answered = [f for f in frames if "error" not in f]
-    print(f"{len(answered)}/{len(frames)} frames answered")
+    print(f"{len(answered)}/{len(frames)} frames answered" + (f"; written to {args.mcap}" if args.mcap else ""))
+    if answered and answered[-1].get("pose") is not None:
+        print(f"last answer: place {answered[-1]['place_index']} at {rec.pose_text(answered[-1]['pose'])}")
+    if errors is not None:
+        print(f"position error over {errors['frames']} frames with poses: median "
+              f"{_metres(errors['position_error_median_m'])}, within 5 m {errors['within_5m']:.3f}, "
+              f"10 m {errors['within_10m']:.3f}, 25 m {errors['within_25m']:.3f}")
     if args.tolerance is not None or args.ground_truth:
         from .vpr.metrics import GroundTruth
 
@@ -976,6 +1131,12 @@ def cmd_localize(args) -> int:
         correct = sum(gt.is_correct(q, m) for q, m in enumerate(matches) if m >= 0)
         print(f"R@1 {correct / len(frames):.3f}")
     return 0
+
+
+def _metres(value) -> str:
+    import math
+
+    return "-" if value is None else ("inf" if math.isinf(value) else f"{value:.1f} m")
 
 
 def cmd_demo(args) -> int:
@@ -1056,6 +1217,28 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def rec_flags(p, what: str, query: bool = False, poses_csv: bool = True) -> None:
+    """The flags of a reference or query that is a robot recording (:mod:`service.cli_recordings`)."""
+    g = p.add_argument_group("recordings (a ROS 1 .bag, a ROS 2 bag folder or .db3, an .mcap with ROS 2 "
+                             "CDR messages)")
+    g.add_argument("--image-topic", metavar="T", help=f"the camera topic of {what} (sensor_msgs/Image or "
+                                                      "CompressedImage)")
+    g.add_argument("--pose-topic", metavar="P", help="its poses (nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                                                     "PoseWithCovarianceStamped, sensor_msgs/NavSatFix), "
+                                                     "interpolated at each image's time stamp")
+    g.add_argument("--every", metavar="SPACING", help="keep a frame every SPACING: 0.5s, 500ms (time) or 2m "
+                                                      "(distance, needs --pose-topic); default every frame")
+    if query:
+        g.add_argument("--query-image-topic", metavar="T", help="the query's camera topic when it differs")
+        g.add_argument("--query-pose-topic", metavar="P", help="the query's pose topic when it differs")
+    if poses_csv:
+        g.add_argument("--poses", metavar="CSV", help="beside a folder of images: one pose per image (columns x, "
+                                                      "y[, z][, qx, qy, qz, qw | yaw][, frame_id][, image], or "
+                                                      "latitude, longitude[, altitude])")
+    if query and poses_csv:
+        g.add_argument("--query-poses", metavar="CSV", help="beside the query folder: one pose per query image")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vprloc", description="Visual place recognition localization service")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -1071,6 +1254,10 @@ def build_parser() -> argparse.ArgumentParser:
     gt.add_argument("--tolerance", type=_positive_int, metavar="K",
                     help="aligned traversals: query q matches references q-K..q+K")
     gt.add_argument("--ground-truth", metavar="FILE", help='JSON {"query_to_reference": [[...], ...]}')
+    gt.add_argument("--radius-m", type=_positive_float, metavar="M",
+                    help="with poses: the correct places of a query are those within M metres of its pose "
+                         "(the default when both traversals have poses: 25)")
+    rec_flags(ev, "both traversals", query=True)
     ev.add_argument("--methods", required=True,
                     help="comma-separated: drosonet, voting, region_drosonet, flynet, hog, cohog, sad, "
                          "precomputed names, sic(t), seqslam(t), music(t1,t2), a_music(t1,t2[;budget_ms=X]), "
@@ -1206,8 +1393,11 @@ def build_parser() -> argparse.ArgumentParser:
         dest="map_command", required=True)
     mc = maps.add_parser("create", help="create a new map version from a folder of reference images")
     mc.add_argument("name")
-    mc.add_argument("--reference", required=True, help="folder of reference images (route order = filename order)")
-    mc.add_argument("--place-names", help="text file, one place name per line (default: the file names)")
+    mc.add_argument("--reference", required=True, help="folder of reference images (route order = filename order), "
+                                                        "or a recording (with --image-topic)")
+    mc.add_argument("--place-names", help="text file, one place name per line (default: the file names; for a "
+                                          "recording, the message index and time)")
+    rec_flags(mc, "the recording")
     server_flags(mc, ports=False)
     client_flags(mc)
     mc.set_defaults(func=cmd_map_create)
@@ -1227,8 +1417,10 @@ def build_parser() -> argparse.ArgumentParser:
     me = maps.add_parser("extend", help="a new version: the newest ready version's places plus new ones")
     me.add_argument("name")
     me.add_argument("--reference", required=True,
-                    help="folder of the new places' images (route order = filename order)")
+                    help="folder of the new places' images (route order = filename order), or a recording "
+                         "(with --image-topic)")
     me.add_argument("--base-version", type=_positive_int, help="default: the newest ready version")
+    rec_flags(me, "the recording")
     me.add_argument("--wait", action="store_true", help="with --http: wait for the training job to finish")
     server_flags(me, ports=False)
     client_flags(me)
@@ -1285,8 +1477,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     lo = sub.add_parser("localize", help="stream a folder of frames over gRPC as a robot would")
     lo.add_argument("--map", required=True)
-    lo.add_argument("--query", required=True, help="folder of frames (filename order)")
-    lo.add_argument("--json", metavar="OUT", help="write the per-frame answers")
+    lo.add_argument("--query", required=True, help="folder of frames (filename order), or a recording (with "
+                                                    "--image-topic)")
+    lo.add_argument("--json", metavar="OUT", help="write the per-frame answers (each with the matched place's "
+                                                  "'pose')")
+    rec_flags(lo, "the recording", poses_csv=False)
+    lo.add_argument("--rate", choices=["recorded", "fast"], default="recorded",
+                    help="a recording's frames at the rate they were recorded (default), or each as soon as the "
+                         "previous one is answered")
+    lo.add_argument("--mcap", metavar="RUN", help="write the run as MCAP with Foxglove's schemas (query images, "
+                                                  "matched poses, estimated position, answers)")
     lo.add_argument("--robot-id", default="cli-robot")
     lo.add_argument("--techniques", help="comma-separated subset of the map's techniques")
     lo.add_argument("--method", choices=["a_music", "music", "single"])
@@ -1328,7 +1528,7 @@ def _known_error(exc: Exception) -> tuple[str, int] | None:
 
     if isinstance(exc, ApiError):
         text = str(exc) + (f" ({_KEY_HINT})" if exc.status == 401 else "")
-        return text, EXIT_USAGE if exc.status in (400, 422) else EXIT_RUNTIME
+        return text, EXIT_USAGE if exc.status in (400, 413, 422) else EXIT_RUNTIME  # 413: the input is too large
     import httpx
 
     if isinstance(exc, httpx.TransportError):  # unreachable, refused, or a TLS handshake that failed
@@ -1400,12 +1600,14 @@ def _computes(args) -> bool:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None:
+    if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None \
+            and args.radius_m is None and not (args.pose_topic or args.query_pose_topic or args.query_poses):
         if args.synthetic or args.http or args.map:
             # synthetic routes are aligned; an evaluation job defaults to tolerance 1 on the server
             args.tolerance = 1
         else:
-            parser.error("eval needs --tolerance K or --ground-truth FILE")
+            parser.error("eval needs --tolerance K or --ground-truth FILE (or the poses of both traversals: "
+                         "--pose-topic P, --radius-m M)")
     if _computes(args):
         import torch
 

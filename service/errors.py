@@ -32,7 +32,7 @@ import grpc
 from sqlalchemy import exc as sa_exc
 
 from .jobs.manage import JobActive, JobNotFound
-from .recordings.errors import RecordingError
+from .recordings.errors import ImageMessageTooLarge, RecordingError
 from .serving.sessions import (
     LeaseLost,
     SessionBusy,
@@ -84,13 +84,16 @@ class Rule:
 
     ``message``: None shows the exception's own (one-lined, bounded, path-free) message; a string is
     shown instead of it. ``fault``: a server-side failure, logged with its traceback and answered
-    with an error id.
+    with an error id. ``names``: the message holds names that look like absolute paths but are not
+    (ROS topics, ``/camera/image``) and carries no path of ours (a recording's errors name the file
+    only), so absolute-looking parts are kept.
     """
 
     http: int
     grpc: grpc.StatusCode
     fault: bool = False
     message: str | None = None
+    names: bool = False
 
 
 #: The one table: exception type -> how it is answered. Subclasses follow their listed parent
@@ -106,7 +109,8 @@ ERRORS: dict[type[Exception], Rule] = {
     StoreError: Rule(500, Code.INTERNAL, fault=True),  # a damaged version (unreadable manifest, ...)
     ModelFileError: Rule(500, Code.INTERNAL, fault=True),  # a model file fails its checks
     # what a client sends: a recording (truncated, unknown topic, bad image message, ...), poses
-    RecordingError: Rule(400, Code.INVALID_ARGUMENT),
+    RecordingError: Rule(400, Code.INVALID_ARGUMENT, names=True),  # topics: /camera/image
+    ImageMessageTooLarge: Rule(413, Code.RESOURCE_EXHAUSTED, names=True),  # as a too-large image upload
     PosesError: Rule(400, Code.INVALID_ARGUMENT),
     # robot sessions
     SessionNotFound: Rule(404, Code.NOT_FOUND),
@@ -169,7 +173,8 @@ def answer(exc: BaseException, where: str = "") -> Answer:
     ``where`` names the call for the log (e.g. ``"GET /api/v1/maps"`` or a gRPC method).
     """
     rule = rule_for(exc)
-    text = rule.message if rule.message is not None else public_text(str(exc) or type(exc).__name__)
+    own = str(exc) or type(exc).__name__
+    text = rule.message if rule.message is not None else bounded(own) if rule.names else public_text(own)
     if not rule.fault:
         log.debug("%s refused: %s", where or "request", text)
         return Answer(rule.http, rule.grpc, text)

@@ -74,16 +74,30 @@ class ApiClient:
         return response
 
     # -- maps ----------------------------------------------------------------------------------
-    def create_map(self, name: str, images: Sequence[tuple[str, bytes]], place_names: Sequence[str] | None = None,
-                   description: str = "", extends: int | None = None) -> dict[str, Any]:
+    def create_map(self, name: str, images: Sequence[tuple[str, bytes]] | None = None,
+                   place_names: Sequence[str] | None = None, description: str = "", extends: int | None = None,
+                   *, poses_csv: tuple[str, bytes] | None = None, recording: Sequence[tuple[str, bytes]] | None = None,
+                   image_topic: str | None = None, pose_topic: str | None = None,
+                   every: str | None = None) -> dict[str, Any]:
         """Upload a reference traversal as a new version of map ``name`` (with ``extends``: the places
-        of that ready version followed by these); returns the version."""
+        of that ready version followed by these); returns the version. The traversal is ``images``
+        (with ``poses_csv``: ``(filename, bytes)`` of a CSV of one pose per image) or a ``recording``
+        (its file, or a ROS 2 bag folder's files) read on the server from ``image_topic`` (and
+        ``pose_topic``, subsampled ``every``)."""
         data = {"description": description}
         if extends is not None:
             data["extends"] = str(int(extends))
         if place_names is not None:
             data["place_names"] = json.dumps(list(place_names))
-        files = {"archive": ("references.zip", zip_images(images), "application/zip")}
+        files: list[tuple[str, tuple[str, bytes, str]]] = []
+        if recording is not None:
+            data.update({k: v for k, v in (("image_topic", image_topic), ("pose_topic", pose_topic),
+                                           ("every", every)) if v})
+            files += [("recording", (part_name, part, "application/octet-stream")) for part_name, part in recording]
+        else:
+            files.append(("archive", ("references.zip", zip_images(images or []), "application/zip")))
+            if poses_csv is not None:
+                files.append(("poses", (poses_csv[0], poses_csv[1], "text/csv")))
         return self._check(self.http.post(f"/api/v1/maps/{name}/versions", data=data, files=files)).json()
 
     def get_map(self, name: str) -> dict[str, Any]:
@@ -148,11 +162,16 @@ class ApiClient:
     def evaluate(self, map_name: str, methods: Sequence[str], queries: Sequence[tuple[str, bytes]] | None = None,
                  *, query_path: str | Path | None = None, version: int | None = None, tolerance: int | None = None,
                  ground_truth: Mapping[str, Any] | None = None, seed: int = 0,
-                 technique_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+                 technique_params: Mapping[str, Mapping[str, Any]] | None = None,
+                 recording: Sequence[tuple[str, bytes]] | None = None, image_topic: str | None = None,
+                 pose_topic: str | None = None, every: str | None = None,
+                 ground_truth_radius_m: float | None = None) -> dict[str, Any]:
         """Queue an evaluation of ``methods`` against a map version; returns ``{"job": ..., ...}``.
 
         Give the queries as ``(filename, bytes)`` (sent as one zip) or, with an admin key, as a
-        server-side ``query_path``; the ground truth as a ``tolerance`` or a ``ground_truth`` dict.
+        server-side ``query_path``, or as a ``recording`` (its file or a ROS 2 bag folder's files) read
+        from ``image_topic`` (``pose_topic``: the queries' poses, for the position error); the ground
+        truth as a ``tolerance``, a ``ground_truth`` dict or, with poses, ``ground_truth_radius_m``.
         """
         data: dict[str, Any] = {"map": map_name, "methods": ",".join(methods), "seed": str(seed)}
         if version is not None:
@@ -163,11 +182,16 @@ class ApiClient:
             data["technique_params"] = json.dumps(technique_params)
         if query_path is not None:
             data["query_path"] = str(query_path)
-        files = {}
+        data.update({k: str(v) for k, v in (("image_topic", image_topic), ("pose_topic", pose_topic),
+                                            ("every", every), ("ground_truth_radius_m", ground_truth_radius_m))
+                     if v is not None})
+        files: list[tuple[str, tuple[str, bytes, str]]] = []
         if queries is not None:
-            files["archive"] = ("queries.zip", zip_images(queries), "application/zip")
+            files.append(("archive", ("queries.zip", zip_images(queries), "application/zip")))
+        for part_name, part in recording or ():
+            files.append(("recording", (part_name, part, "application/octet-stream")))
         if ground_truth is not None:
-            files["ground_truth"] = ("ground_truth.json", json.dumps(ground_truth).encode(), "application/json")
+            files.append(("ground_truth", ("ground_truth.json", json.dumps(ground_truth).encode(), "application/json")))
         return self._check(self.http.post("/api/v1/evaluations", data=data, files=files or None)).json()
 
     def evaluation(self, job_id: int) -> dict[str, Any]:

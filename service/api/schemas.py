@@ -157,6 +157,9 @@ class SessionOut(BaseModel):
     method: str
     last_seen: float
     recent: list[dict[str, Any]]
+    estimate: dict[str, Any] | None = Field(
+        None, description="the robot's estimated position: {place_index, place_name, pose, reliable, seq} of its "
+                          "latest reliable answer (else its latest); null when the map's places have no poses")
 
 
 class SessionList(BaseModel):

@@ -30,7 +30,7 @@ import stat
 import zipfile
 import zlib
 from collections.abc import Callable, Sequence
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 from fastapi import HTTPException
 from pydantic import Field
@@ -304,3 +304,53 @@ class AuthBeforeBody:
         scope = dict(scope)
         scope["state"] = {**(scope.get("state") or {}), PRINCIPAL_STATE: principal}
         await self.app(scope, receive, send)
+
+
+def save_recording(parts: Sequence[tuple[str, bytes]], folder: Path, limits: UploadLimits) -> Path:
+    """Write an uploaded recording into ``folder`` (created) and return the path to read: one part is
+    the recording file itself (a ``.bag``, ``.mcap`` or ``.db3``), several are the files of a ROS 2 bag
+    folder (``metadata.yaml`` among them), named ``file`` or ``bag/file`` (one folder name for all: the
+    bag's name). Names are checked as any upload's."""
+    if not parts:
+        raise UploadRejected(400, "empty recording upload: send the recording as a 'recording' part")
+    if len(parts) > 64:
+        raise UploadRejected(413, f"{len(parts)} recording parts; a ROS 2 bag folder has at most 64 files here")
+    names = [PurePosixPath(check_name(name, limits, "recording file")).parts for name, _ in parts]
+    bags = {n[0] for n in names if len(n) == 2}
+    if any(len(n) > 2 for n in names) or (len(parts) == 1 and len(names[0]) != 1) or len(bags) > 1 \
+            or (bags and any(len(n) != 2 for n in names)):
+        raise UploadRejected(400, "recording file names: one file, or a ROS 2 bag folder's files as 'file' or "
+                                  "'bag/file' (one folder, no sub-folders)")
+    files = [n[-1] for n in names]
+    if len(set(files)) != len(files):
+        raise UploadRejected(400, "a recording file name appears twice")
+    if len(parts) > 1 and "metadata.yaml" not in files:
+        raise UploadRejected(400, "several recording parts are a ROS 2 bag folder's files: metadata.yaml is missing")
+    folder.mkdir(parents=True)
+    if len(parts) == 1:
+        (folder / files[0]).write_bytes(parts[0][1])
+        return folder / files[0]
+    bag = folder / (bags.pop() if bags else "bag")
+    bag.mkdir()
+    for name, (_, data) in zip(files, parts):
+        (bag / name).write_bytes(data)
+    return bag
+
+
+def read_uploaded_recording(path: Path, image_topic: str, pose_topic: str | None, every: str | None,
+                            limits: UploadLimits, max_frame_bytes: int):
+    """A saved upload read as a traversal (:func:`service.recordings.read_recording`), with the image
+    uploads' limits: every message's image through the pixel limit (413 above it, as an image's), at
+    most ``max_images`` frames kept and ``max_uncompressed_bytes`` of them."""
+    from ..recordings import Limits, read_recording
+
+    traversal = read_recording(path, image_topic, pose_topic, every,
+                               Limits(max_pixels=limits.max_image_pixels, max_bytes=max_frame_bytes))
+    if len(traversal) > limits.max_images:
+        raise UploadRejected(413, f"{len(traversal)} frames kept from {traversal.source}; the limit is "
+                                  f"{limits.max_images} images (subsample with every, e.g. 0.5s or 2m)")
+    total = sum(len(f.data) for f in traversal.frames)
+    if total > limits.max_uncompressed_bytes:
+        raise UploadRejected(413, f"{total} bytes of images in the frames kept; the limit is "
+                                  f"{limits.max_uncompressed_bytes}")
+    return traversal

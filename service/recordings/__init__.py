@@ -14,6 +14,7 @@ from .errors import (
     BadImageMessage,
     BadMessage,
     BadPoseMessage,
+    ImageMessageTooLarge,
     NoMessages,
     RecordingError,
     RecordingUnreadable,
@@ -30,7 +31,8 @@ from .sampling import Every, parse_every
 from .source import Recording, TopicInfo
 
 __all__ = [
-    "IMAGE_TYPES", "POSE_TYPES", "BadImageMessage", "BadMessage", "BadPoseMessage", "Every", "Limits", "NoMessages",
+    "IMAGE_TYPES", "POSE_TYPES", "BadImageMessage", "BadMessage", "BadPoseMessage", "Every",
+    "ImageMessageTooLarge", "Limits", "NoMessages",
     "RecordedFrame", "RecordedTraversal", "Recording", "RecordingError", "RecordingUnreadable", "RunWriter", "Stats",
     "TimestampsOutOfOrder", "TopicInfo", "UnknownTopic", "UnsupportedEncoding", "WrongTopicType", "iter_frames",
     "list_topics", "parse_every", "read_recording",

@@ -36,6 +36,11 @@ class BadImageMessage(BadMessage):
     """An image message that contradicts itself or declares more than the limits (size, pixels, bytes)."""
 
 
+class ImageMessageTooLarge(BadImageMessage):
+    """An image message that declares more pixels or bytes than the limits (answered as a too-large
+    image upload: 413 / RESOURCE_EXHAUSTED)."""
+
+
 class BadPoseMessage(BadMessage):
     """A pose message that cannot be used (a frame id that changes within the topic, ...)."""
 

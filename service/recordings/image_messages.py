@@ -22,8 +22,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..vpr.images import MAX_PIXELS, ImageError, check_image, check_pixels, declared_size, sniff_format
-from .errors import BadImageMessage, UnsupportedEncoding
+from ..vpr.images import (
+    MAX_PIXELS,
+    ImageError,
+    ImageTooLarge,
+    check_image,
+    check_pixels,
+    declared_size,
+    sniff_format,
+)
+from .errors import BadImageMessage, ImageMessageTooLarge, UnsupportedEncoding
 
 RAW_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -77,7 +85,7 @@ def check_message(msg: Any, msgtype: str, what: str, limits: Limits) -> tuple[in
         if not data:
             raise BadImageMessage(f"{what}: no image data")
         if len(data) > limits.max_bytes:
-            raise BadImageMessage(f"{what}: {len(data)} bytes of image (limit {limits.max_bytes})")
+            raise ImageMessageTooLarge(f"{what}: {len(data)} bytes of image (limit {limits.max_bytes})")
         if sniff_format(data) is None:
             raise UnsupportedEncoding(f"{what}: compressed data (format {str(msg.format)[:60]!r}) is not one of the "
                                       "accepted image formats (JPEG, PNG, WebP, TIFF, BMP, PNM)")
@@ -85,7 +93,7 @@ def check_message(msg: Any, msgtype: str, what: str, limits: Limits) -> tuple[in
             _, width, height = declared_size(data, what)
             check_pixels(width, height, what, limits.max_pixels)
         except ImageError as err:
-            raise BadImageMessage(str(err)) from None
+            raise (ImageMessageTooLarge if isinstance(err, ImageTooLarge) else BadImageMessage)(str(err)) from None
         return width, height
     encoding = str(msg.encoding)
     spec = ENCODINGS.get(encoding)
@@ -96,7 +104,7 @@ def check_message(msg: Any, msgtype: str, what: str, limits: Limits) -> tuple[in
     try:
         check_pixels(width, height, what, limits.max_pixels)
     except ImageError as err:
-        raise BadImageMessage(str(err)) from None
+        raise (ImageMessageTooLarge if isinstance(err, ImageTooLarge) else BadImageMessage)(str(err)) from None
     row = width * spec.channels * spec.depth
     if step < row:
         raise BadImageMessage(f"{what}: step {step} is shorter than a {width}-pixel {encoding} row ({row} bytes)")

@@ -98,6 +98,11 @@ class RecordedTraversal:
     def place_names(self) -> list[str]:
         return [f.name for f in self.frames]
 
+    def qualified_names(self) -> list[str]:
+        """Place names unique across recordings too: ``<recording>:<index>_<time>s`` (a map extended by
+        another recording of the same clock keeps every name distinct)."""
+        return [f"{self.source}:{f.name}" for f in self.frames]
+
     def encoded(self) -> EncodedImages:
         """The frames as a traversal for evaluation (decoded per technique, as serving decodes)."""
         return EncodedImages([(f"{self.source}:{self.image_topic}#{f.index}", f.data) for f in self.frames])

@@ -5,7 +5,8 @@ A recording is one of (recognised by content, and the name must agree with it):
 * a ROS 1 bag: a ``.bag`` file (``#ROSBAG V2.0``);
 * a ROS 2 bag: a folder holding ``metadata.yaml`` and its storage files (sqlite3 ``.db3`` or ``.mcap``),
   or one such ``.db3`` file on its own;
-* an MCAP file: ``.mcap`` with ROS 2 (CDR) messages and their schemas.
+* an MCAP file: ``.mcap`` with ROS 2 (CDR) messages and their schemas (``rosbags`` reads no other
+  encoding: an MCAP of protobuf or JSON messages is refused as :class:`~.errors.UnsupportedEncoding`).
 
 Messages are read with ``rosbags`` (no ROS installation), its types taken from the definitions the
 recording carries, and come in the order they were logged. Every message's serialized size is
@@ -21,7 +22,15 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
-from .errors import BadMessage, NoMessages, RecordingError, RecordingUnreadable, UnknownTopic, WrongTopicType
+from .errors import (
+    BadMessage,
+    NoMessages,
+    RecordingError,
+    RecordingUnreadable,
+    UnknownTopic,
+    UnsupportedEncoding,
+    WrongTopicType,
+)
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -78,6 +87,8 @@ class Recording:
         if not self.path.exists():
             raise RecordingUnreadable(f"{self.shown}: no such file or folder")
         self.kind = sniff(self.path)
+        if self.kind == "mcap":
+            _check_mcap_encoding(self.path, self.shown)
         self._reader: Any = None
         self._reader = self._guard(lambda: AnyReader([self.path]), "open")
         self._guard(self._reader.open, "open")
@@ -154,6 +165,26 @@ class Recording:
                                   f"decode message {index} of {topic} in")
             yield index, int(log_time), connection.msgtype, message
             index += 1
+
+
+def _check_mcap_encoding(path: Path, shown: str) -> None:
+    """:class:`UnsupportedEncoding` for an MCAP file whose messages are not ROS 2 (CDR): ``rosbags``
+    reads only those (an MCAP of protobuf or JSON messages, e.g. Foxglove's own, is refused here by
+    name rather than as damaged). A file whose summary cannot be read is left to the reader's checks."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            profile = reader.get_header().profile
+            summary = reader.get_summary()
+    except Exception:  # noqa: BLE001 - truncated or damaged: the reader says so in its words
+        return
+    encodings = sorted({c.message_encoding for c in (summary.channels.values() if summary else ())} - {"cdr"})
+    if encodings or (profile and profile != "ros2"):
+        what = ", ".join(encodings) if encodings else f"profile {profile!r}"
+        raise UnsupportedEncoding(f"{shown}: an MCAP of {what} messages; only ROS 2 (CDR) messages are read from MCAP "
+                                  "(re-record with ros2 bag record, or convert)")
 
 
 def _one_line(err: BaseException) -> str:

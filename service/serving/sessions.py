@@ -175,8 +175,19 @@ class Session:
             "active": list(self.active()), "frames": self.frames, "dropped_frames": self.dropped,
             "method": self.options.method, "latency_budget_ms": self.options.latency_budget_ms,
             "last_seen": self.last_seen, "streams": self.streams, "last_latency_ms": self.last_latency_ms,
-            "recent": list(self.recent)[-5:], "owner": self.owner_prefix,
+            "recent": list(self.recent)[-5:], "owner": self.owner_prefix, "estimate": self.estimate(),
         }
+
+    def estimate(self) -> dict | None:
+        """Where the robot is estimated to be: the matched place of its latest *reliable* answer (as the
+        MCAP export's ``/vprloc/estimate``), else of its latest answer (``reliable`` false); None when
+        the map's places have no poses or nothing was answered yet."""
+        answers = [a for a in self.recent if a.get("pose")]
+        if not answers:
+            return None
+        best = next((a for a in reversed(answers) if a.get("reliable")), answers[-1])
+        return {"place_index": best.get("place_index"), "place_name": best.get("place_name"), "pose": best["pose"],
+                "reliable": bool(best.get("reliable")), "seq": best.get("seq")}
 
     def snapshot(self) -> tuple[SessionSnapshot, int]:
         """The resumable state, copied under the session's lock (the live state moves on meanwhile),

@@ -14,12 +14,13 @@ from urllib.parse import quote, urlsplit
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, RedirectResponse, Response
+from markupsafe import Markup
 
 from ..auth import AUTH_DISABLED
 from ..db.models import Scope
 from ..vpr.techniques import trainable_names
 from .auth import COOKIE, DbWebSessions, WebSessions
-from .figures import loss_curves, make_thumbnail, results_csv, svg_plot
+from .figures import loss_curves, make_thumbnail, results_csv, svg_plot, trajectory_svg
 from .render import HERE, ApiError, DashboardRoute, NeedSignIn, Viewer, error_page, relative, render
 
 #: Methods offered by the evaluation form (more can be typed in).
@@ -27,6 +28,8 @@ METHOD_CHOICES = ("region_drosonet", "hog", "sad", "cohog", "sic(hog)", "seqslam
                   "music(region_drosonet,hog,sad)", "a_music(region_drosonet,hog,sad)", "mpf(region_drosonet,hog,sad)")
 
 router = APIRouter(route_class=DashboardRoute, include_in_schema=False)
+#: Trajectories the sessions page draws besides those robots localize on (the served versions of maps with poses).
+MAX_SESSION_PLOTS = 6
 
 
 # ------------------------------------------------------------------------------------ dependencies
@@ -138,12 +141,29 @@ async def maps_page(request: Request, viewer: ViewerDep) -> Response:
 async def map_page(request: Request, name: str, viewer: ViewerDep, ctx: CtxDep) -> Response:
     doc = await viewer.api(f"/maps/{quote(name)}")
     jobs = (await viewer.api("/jobs", map=name, limit=20))["jobs"]
+    robots = (await viewer.api("/sessions"))["sessions"] if any(v.get("has_poses") for v in doc["versions"]) else []
     for v in doc["versions"]:
         n = v["n_places"]
         k = min(n, 6)
         v["thumbs"] = sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(k)}) if n else []
+        if v.get("has_poses"):
+            v["trajectory"] = await trajectory_of(viewer, name, v["version"], robots)
     return render(request, "map.html", map=doc, jobs=jobs, techniques=trainable_names(),
                   default_techniques=list(ctx.settings.default_techniques))
+
+
+async def trajectory_of(viewer: Viewer, name: str, version: int, sessions: list[dict]) -> Markup | None:
+    """The inline SVG of a map version's trajectory with the robots localizing on it at their
+    estimated positions (None when the version's places have no poses)."""
+    try:
+        poses = await viewer.api(f"/maps/{quote(name)}/versions/{version}/poses")
+    except ApiError as err:
+        if err.status == 404:
+            return None
+        raise
+    robots = [{"robot_id": s["robot_id"], **s["estimate"]} for s in sessions
+              if s["map_id"] == name and s["map_version"] == version and s.get("estimate")]
+    return Markup(trajectory_svg(poses, name, version, robots))  # noqa: S704 - built from escaped parts
 
 
 @router.get("/ui/maps/{name}/versions/{version}/thumbs/{index}")
@@ -241,4 +261,24 @@ async def evaluation_csv(job_id: int, viewer: ViewerDep) -> Response:
 @router.get("/ui/sessions")
 async def sessions_page(request: Request, viewer: ViewerDep) -> Response:
     live = (await viewer.api("/sessions"))["sessions"]
-    return render(request, "sessions.html", sessions=live, now=time.time())
+    plots = []
+    wanted = {(s["map_id"], s["map_version"]) for s in live if s.get("estimate")}
+    for m in (await viewer.api("/maps"))["maps"]:  # the served version of maps with poses: robots may come
+        served = next((v for v in m["versions"] if v["version"] == m["ready_version"]), None)
+        if served is not None and served.get("has_poses") and len(wanted) < MAX_SESSION_PLOTS:
+            wanted.add((m["name"], served["version"]))
+    for map_name, version in sorted(wanted):
+        svg = await trajectory_of(viewer, map_name, version, live)
+        if svg is not None:
+            plots.append({"map": map_name, "version": version, "svg": svg})
+    return render(request, "sessions.html", sessions=live, plots=plots, now=time.time(), pose_text=pose_text)
+
+
+def pose_text(pose: dict | None) -> str:
+    """A robot's estimated position in a few characters (the page's script writes the same)."""
+    if not pose:
+        return "-"
+    if "latitude" in pose:
+        return f"{pose['latitude']:.5f}, {pose['longitude']:.5f}"
+    p = pose["position"]
+    return f"({p['x']:.1f}, {p['y']:.1f}) m in {pose.get('frame_id') or '?'}"

@@ -15,6 +15,7 @@ from service.recordings import (
     BadImageMessage,
     BadMessage,
     BadPoseMessage,
+    ImageMessageTooLarge,
     Limits,
     NoMessages,
     RecordingError,
@@ -44,7 +45,10 @@ def refused(kind: type[RecordingError], path, *args, match: str, **kw) -> Record
     message = str(info.value)
     assert "\n" not in message and len(message) < 600, message
     said = answer(info.value)
-    assert (said.http, said.grpc) == (400, grpc.StatusCode.INVALID_ARGUMENT)
+    if isinstance(info.value, ImageMessageTooLarge):  # as a too-large image upload
+        assert (said.http, said.grpc) == (413, grpc.StatusCode.RESOURCE_EXHAUSTED)
+    else:
+        assert (said.http, said.grpc) == (400, grpc.StatusCode.INVALID_ARGUMENT)
     return info.value
 
 
@@ -140,10 +144,10 @@ def test_time_stamps_out_of_order(tmp_path, corridor):
 def test_an_image_message_declaring_a_huge_size_is_refused_before_its_pixels_are_read(tmp_path, corridor):
     path = write_recording(tmp_path / "raw", "mcap", [], image_messages=[_raw("mono8", width=100_000, height=100_000,
                                                                               step=100_000, data_len=64)])
-    refused(BadImageMessage, path, TOPIC, match="100000x100000 exceeds the limit of")
+    refused(ImageMessageTooLarge, path, TOPIC, match="100000x100000 exceeds the limit of")
     bomb = declare_size(corridor[0], 60_000, 60_000)
     path = write_recording(tmp_path / "jpeg", "ros1", [], image_messages=[_compressed(corridor[0]), _compressed(bomb)])
-    refused(BadImageMessage, path, TOPIC, match="message 1: 60000x60000 exceeds the limit of")
+    refused(ImageMessageTooLarge, path, TOPIC, match="message 1: 60000x60000 exceeds the limit of")
     # the service's own, lower limit (max_frame_pixels) applies as given
     refused(BadImageMessage, write_recording(tmp_path / "small", "ros1", corridor[:2]), TOPIC,
             limits=Limits(max_pixels=100 * 100), match="160x120 exceeds the limit of 10000 pixels")

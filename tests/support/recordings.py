@@ -229,3 +229,33 @@ def read_images(folder: Path, n: int, start: int = 0) -> list[bytes]:
     """The bytes of ``n`` image files of a dataset folder in name order, from ``start``."""
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
     return [p.read_bytes() for p in files[start:start + n]]
+
+
+def bad_recordings(folder: Path, images: Sequence[bytes]) -> dict[str, tuple[Path, str, str]]:
+    """One recording of each kind a user can get wrong, written into ``folder``: name -> (path, the
+    image topic to ask for, a piece of the one line that refuses it)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    out: dict[str, tuple[Path, str, str]] = {}
+    whole = write_recording(folder / "truncated", "ros1", images, pose_topic="/odom")
+    whole.write_bytes(whole.read_bytes()[: len(whole.read_bytes()) // 2])
+    out["truncated"] = (whole, "/camera/image", "truncated or damaged")
+    out["unknown topic"] = (write_recording(folder / "unknown", "mcap", images[:3]), "/camera/left",
+                            "no topic '/camera/left'")
+
+    def depth(b, i, seconds):
+        msg = b.raw(seconds, np.zeros((8, 8), dtype=np.float32).view(np.uint8).reshape(8, 32), "32FC1")
+        msg.width, msg.step = 8, 32
+        return msg
+
+    out["unsupported encoding"] = (write_recording(folder / "depth", "ros2-sqlite3", [], image_messages=[depth] * 3),
+                                   "/camera/image", "encoding '32FC1' is not read")
+    out["topic without images"] = (write_recording(folder / "odom", "ros2-mcap", images[:3], pose_topic="/odom"),
+                                   "/odom", "/odom carries nav_msgs/Odometry, not an image topic")
+    stamps = [0.0, 0.1, 0.2, 0.15, 0.3]
+    out["out of order"] = (write_recording(folder / "order", "ros1", [], image_messages=[
+        (lambda b, i, s: b.compressed(None if s is None else stamps[i], images[i % len(images)]))] * len(stamps)),
+        "/camera/image", "time stamps out of order")
+    bomb = declare_size(images[0], 60_000, 60_000)
+    out["huge image"] = (write_recording(folder / "bomb", "mcap", [images[0], bomb, images[1]]), "/camera/image",
+                         "60000x60000 exceeds the limit of")
+    return out

@@ -39,13 +39,15 @@ from ...jobs.queue import JobQueue
 from ...vpr.datasets import list_images
 from ...vpr.evaluation import techniques_of
 from ...vpr.metrics import GroundTruth
+from ...vpr.poses import check_comparable
+from ...vpr.position_error import GROUND_TRUTH_RADIUS_M
 from ...vpr.sequence.spec import check as check_method
 from ...vpr.sequence.spec import parse as parse_method
 from ...vpr.sequence.spec import split_methods
 from ...vpr.techniques import technique_class, trainable_names
 from ..deps import DB, Ctx, Operator
 from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
-from ..uploads import UploadRejected, collect_images
+from ..uploads import UploadRejected, collect_images, read_uploaded_recording, save_recording
 from .jobs import JobId, get_job
 from .maps import read_parts
 
@@ -184,6 +186,14 @@ async def start_evaluation(
     ground_truth: Annotated[UploadFile | None, File(description='JSON {"query_to_reference": [[...]]}')] = None,
     seed: Annotated[int, Form(ge=0, le=2**31 - 1)] = 0,
     technique_params: Annotated[str | None, Form(max_length=20_000, description="JSON {technique: {...}}")] = None,
+    recording: Annotated[list[UploadFile] | None, File(description="the queries as a recording file, or a ROS 2 "
+                                                                   "bag folder's files")] = None,
+    image_topic: Annotated[str | None, Form(max_length=256, description="the recording's camera topic")] = None,
+    pose_topic: Annotated[str | None, Form(max_length=256, description="the recording's pose topic: the "
+                                           "queries' poses, for the position error in metres")] = None,
+    every: Annotated[str | None, Form(max_length=32, description="keep a query frame every 0.5s / 2m")] = None,
+    ground_truth_radius_m: Annotated[float | None, Form(gt=0, le=1e6, description="with poses: the correct "
+                                                        "places are those within this many metres")] = None,
 ) -> EvaluationOut:
     parse_methods(methods)  # the syntax first: a bad method is 400 whatever the map
     versions = ctx.store.versions(map)
@@ -195,6 +205,16 @@ async def start_evaluation(
     archive_bytes = await archive.read() if archive is not None else None
     gt_bytes = await ground_truth.read() if ground_truth is not None else None
     job_dir = FilePath(ctx.data_dir).resolve() / "evaluations" / secrets.token_hex(8)
+    if recording:
+        if parts or archive_bytes is not None or query_path is not None:
+            raise UploadRejected(400, "give the queries either as images, as query_path or as a recording")
+        if not image_topic:
+            raise UploadRejected(400, "a recording needs its image_topic")
+        rec_parts = await read_parts(recording)
+        return await _start_recorded(request, ctx, info, method_list, params_doc, seed, job_dir, rec_parts,
+                                     image_topic, pose_topic, every or None, tolerance, gt_bytes, ground_truth_radius_m)
+    if image_topic or pose_topic or every or ground_truth_radius_m is not None:
+        raise UploadRejected(400, "image_topic, pose_topic, every and ground_truth_radius_m apply to recorded queries")
     if query_path is not None:
         if not principal.allows(Scope.ADMIN):
             raise HTTPException(status.HTTP_403_FORBIDDEN, "query_path (a server-side folder) needs an admin key")
@@ -217,12 +237,59 @@ async def start_evaluation(
         "tolerance": None if gt_doc is not None else (1 if tolerance is None else tolerance),
         "ground_truth": gt_doc, "technique_params": params_doc,
     }
+    return _submit(request, ctx, info, params)
+
+
+def _submit(request: Request, ctx, info, params: dict) -> EvaluationOut:
+    """Queue the evaluation job of ``params`` on the map version ``info``."""
     version_id = catalog.sync_version(ctx.db, info).id
     job = JobQueue(ctx.db).submit(JobKind.EVALUATE, params, map_version_id=version_id,
                                   max_attempts=ctx.executor_settings.max_attempts,
                                   timeout_seconds=ctx.executor_settings.default_timeout_s)
     with ctx.db() as db:
         return evaluation_out(request, db, job)
+
+
+async def _start_recorded(request: Request, ctx, info, method_list: list[str], params_doc: dict, seed: int,
+                          job_dir: FilePath, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
+                          every: str | None, tolerance: int | None, gt_bytes: bytes | None,
+                          radius_m: float | None) -> EvaluationOut:
+    """An evaluation whose queries are an uploaded recording: kept in the job's folder and read once
+    here (every message checked, as a map upload's), so a bad one is refused before the job exists;
+    the job reads it again (``query_recording``)."""
+    try:
+        path = await run_in_threadpool(save_recording, parts, job_dir / "recording", ctx.upload_limits)
+        traversal = await run_in_threadpool(read_uploaded_recording, path, image_topic, pose_topic, every,
+                                            ctx.upload_limits, ctx.settings.max_frame_bytes)
+        n_queries = len(traversal)
+        if radius_m is not None or (tolerance is None and gt_bytes is None and traversal.poses is not None):
+            if gt_bytes is not None or tolerance is not None:
+                raise UploadRejected(400, "give one ground truth: tolerance, ground_truth or ground_truth_radius_m")
+            if traversal.poses is None or not info.has_poses:
+                raise UploadRejected(400, "ground_truth_radius_m needs the queries' poses (pose_topic) and a map "
+                                          "version whose places have poses")
+            gt_doc, radius = None, (radius_m if radius_m is not None else GROUND_TRUTH_RADIUS_M)
+        else:
+            gt_doc, radius = parse_ground_truth(gt_bytes, tolerance, n_queries, info.n_places), None
+        if traversal.poses is not None and info.has_poses:
+            check_comparable(ctx.store.place_poses(info.map, info.version), traversal.poses, "the map's places",
+                             "the queries")
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(job_dir, ignore_errors=True)  # nothing kept of a refused upload
+        raise
+    params = {
+        "map": info.map, "version": info.version, "methods": method_list, "seed": seed,
+        "query_recording": {"path": str(path), "image_topic": image_topic, "pose_topic": pose_topic, "every": every,
+                            "max_pixels": ctx.upload_limits.max_image_pixels,
+                            "max_bytes": ctx.settings.max_frame_bytes},
+        "query_label": f"{traversal.source} ({traversal.format}), {image_topic}: {n_queries} frames",
+        "output_dir": str(job_dir / "out"),
+        "tolerance": None if gt_doc is not None or radius is not None else (1 if tolerance is None else tolerance),
+        "ground_truth": gt_doc, "ground_truth_radius_m": radius, "technique_params": params_doc,
+    }
+    return _submit(request, ctx, info, params)
 
 
 @router.get("", response_model=EvaluationList, summary="List evaluation jobs, newest first")

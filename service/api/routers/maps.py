@@ -6,15 +6,18 @@ The models store's files are the truth; each change is mirrored into the ``maps`
 from __future__ import annotations
 
 import json
+import tempfile
+from pathlib import Path as FilePath
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, HTTPException, Path, Response, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 
 from ...jobs import catalog, manage
+from ...vpr.poses import read_poses_csv
 from ..deps import Ctx, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
-from ..uploads import UploadRejected, collect_images
+from ..uploads import UploadRejected, collect_images, read_uploaded_recording, save_recording
 
 router = APIRouter(prefix="/maps", tags=["maps"], responses={401: {"model": Problem}, 403: {"model": Problem}})
 
@@ -82,8 +85,12 @@ def sessions_on(ctx, map_name: str, version: int) -> list[str]:
     "/{name}/versions", status_code=status.HTTP_201_CREATED, response_model=VersionOut,
     responses={400: {"model": Problem}, 413: {"model": Problem}},
     summary="Upload a reference traversal as a new version of the map (created if new)",
-    description="Send the images as repeated `files` parts and/or one zip `archive`; route order is "
-                "filename order. Every image is validated before anything is stored.",
+    description="Send the images as repeated `files` parts and/or one zip `archive` (route order is "
+                "filename order; `poses`: a CSV of one pose per image), or a robot recording as `recording` "
+                "(a ROS 1 .bag, an .mcap of ROS 2 CDR messages, a ROS 2 .db3, or a ROS 2 bag folder's files "
+                "as repeated parts) with its `image_topic` and optionally `pose_topic` and `every`. Every "
+                "image (every message's, for a recording) is validated against the upload limits before "
+                "anything is stored.",
 )
 async def create_version(
     name: MapName,
@@ -96,21 +103,65 @@ async def create_version(
     extends: Annotated[int | None, Form(ge=1, description="a ready version whose places come first: the new "
                                         "version is that one grown by the uploaded places, and training "
                                         "it appends them where a technique can")] = None,
+    poses: Annotated[UploadFile | None, File(description="with images: a CSV of one pose per image")] = None,
+    recording: Annotated[list[UploadFile] | None, File(description="a recording file, or a ROS 2 bag "
+                                                                   "folder's files")] = None,
+    image_topic: Annotated[str | None, Form(max_length=256, description="the recording's camera topic")] = None,
+    pose_topic: Annotated[str | None, Form(max_length=256, description="the recording's pose topic")] = None,
+    every: Annotated[str | None, Form(max_length=32, description="keep a frame every 0.5s / 2m")] = None,
 ) -> VersionOut:
     limits = ctx.upload_limits
     parts = await read_parts(files)
     archive_bytes = await archive.read() if archive is not None else None
     names = parse_place_names(place_names)
-    images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
-    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends)
+    place_poses = None
+    if recording:
+        if parts or archive_bytes is not None or poses is not None:
+            raise UploadRejected(400, "give either images (files, archive, poses) or a recording, not both")
+        if not image_topic:
+            raise UploadRejected(400, "a recording needs its image_topic")
+        traversal = await run_in_threadpool(_read_recording, ctx, await read_parts(recording), image_topic,
+                                            pose_topic, every)
+        images, place_poses = traversal.images(), traversal.poses
+        names = names or traversal.qualified_names()
+        if not description and extends is None:
+            description = f"{traversal.source} ({traversal.format}), {image_topic}"[:2000]
+    else:
+        if image_topic or pose_topic or every:
+            raise UploadRejected(400, "image_topic, pose_topic and every apply to a recording upload")
+        images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
+        if poses is not None:
+            text = (await poses.read()).decode("utf-8-sig", errors="replace")
+            place_poses = read_poses_csv(None, [n for n, _ in images], text=text)
+    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends, place_poses)
     await run_in_threadpool(catalog.sync_version, ctx.db, info)
     return VersionOut.of(info)
+
+
+def _read_recording(ctx, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
+                    every: str | None):
+    """An uploaded recording read in a scratch folder, removed once read (the frames are kept)."""
+    with tempfile.TemporaryDirectory(prefix="vprloc-recording-") as scratch:
+        path = save_recording(parts, FilePath(scratch) / "upload", ctx.upload_limits)
+        return read_uploaded_recording(path, image_topic, pose_topic, every or None, ctx.upload_limits,
+                                       ctx.settings.max_frame_bytes)
 
 
 @router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
             summary="Read a map version")
 def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> VersionOut:
     return VersionOut.of(ctx.store.version_info(name, version))
+
+
+@router.get("/{name}/versions/{version}/poses", responses={404: {"model": Problem}},
+            summary="The poses of a version's places, in route order (404 when its places have none)")
+def read_poses(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> dict:
+    """``{"kind": "xyz" | "geo", "frame_id", "position": [[x, y, z] | [lat, lon, alt], ...],
+    "orientation": [[x, y, z, w], ...] | null}``, one row per place."""
+    poses = ctx.store.place_poses(name, version)
+    if poses is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"map '{name}' v{version}: its places have no poses")
+    return poses.to_json()
 
 
 @router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,

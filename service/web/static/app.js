@@ -308,6 +308,48 @@
     setTimeout(tick, 2000);
   })();
 
+  /* Robots on a map's trajectory (figures.trajectory_svg draws the same markers; its data-* attributes
+     give the projection from world metres to SVG units). */
+  var ROBOT_COLORS = ["#b3471d", "#6a3d9a", "#2e7d32", "#8a6d00", "#1f5fa8"], SVGNS = "http://www.w3.org/2000/svg";
+  function poseText(p) {
+    if (!p) return "-";
+    if (p.latitude !== undefined) return p.latitude.toFixed(5) + ", " + p.longitude.toFixed(5);
+    return "(" + p.position.x.toFixed(1) + ", " + p.position.y.toFixed(1) + ") m in " + (p.frame_id || "?");
+  }
+  function svgPoint(svg, p) {
+    var d = svg.dataset, x, y, k = Math.PI / 180 * 6371008.8;
+    if (p.latitude !== undefined) { x = (p.longitude - +d.lon0) * +d.cos * k; y = (p.latitude - +d.lat0) * k; }
+    else { x = p.position.x; y = p.position.y; }
+    return [+d.ox + +d.k * (x - +d.minx), +d.oy + +d.k * (+d.maxy - y)];
+  }
+  function moveRobots(list) {
+    document.querySelectorAll("svg[data-trajectory]").forEach(function (svg) {
+      var layer = svg.querySelector("g.robots"), seen = {};
+      list.forEach(function (s) {
+        if (s.map_id !== svg.dataset.map || String(s.map_version) !== svg.dataset.version || !s.estimate) return;
+        seen[s.robot_id] = true;
+        var at = svgPoint(svg, s.estimate.pose), g = null;
+        layer.querySelectorAll("g.robot").forEach(function (el) { if (el.dataset.robot === s.robot_id) g = el; });
+        if (!g) {
+          var color = ROBOT_COLORS[layer.children.length % ROBOT_COLORS.length];
+          g = document.createElementNS(SVGNS, "g"); g.setAttribute("class", "robot"); g.dataset.robot = s.robot_id;
+          var c = document.createElementNS(SVGNS, "circle"), t = document.createElementNS(SVGNS, "text");
+          c.setAttribute("r", "7"); c.setAttribute("fill", color); c.setAttribute("stroke", "#fff"); c.setAttribute("stroke-width", "2");
+          c.appendChild(document.createElementNS(SVGNS, "title"));
+          t.setAttribute("font-family", "sans-serif"); t.setAttribute("font-size", "12"); t.setAttribute("font-weight", "bold");
+          t.setAttribute("fill", color); t.textContent = s.robot_id;
+          g.appendChild(c); g.appendChild(t); layer.appendChild(g);
+        }
+        var circle = g.querySelector("circle"), label = g.querySelector("text");
+        circle.setAttribute("cx", at[0].toFixed(1)); circle.setAttribute("cy", at[1].toFixed(1));
+        circle.setAttribute("fill-opacity", s.estimate.reliable ? "1" : "0.45");
+        circle.querySelector("title").textContent = s.robot_id + (s.estimate.reliable ? "" : " (not yet reliable)");
+        label.setAttribute("x", (at[0] + 10).toFixed(1)); label.setAttribute("y", (at[1] + 4).toFixed(1));
+      });
+      layer.querySelectorAll("g.robot").forEach(function (el) { if (!seen[el.dataset.robot]) el.remove(); });
+    });
+  }
+
   /* Live sessions. */
   var sessions = document.querySelector("table[data-live-sessions]");
   if (sessions) (function () {
@@ -330,9 +372,11 @@
             cell(tr, (s.last_latency_ms || 0).toFixed(1) + " ms", "num");
             cell(tr, String(s.frames), "num"); cell(tr, String(s.dropped_frames), "num");
             cell(tr, Math.max(0, Math.round(now - s.last_seen)) + " s ago");
+            cell(tr, s.estimate ? poseText(s.estimate.pose) + (s.estimate.reliable ? "" : " (not yet reliable)") : "-");
             frag.appendChild(tr);
           });
           body.replaceChildren(frag);
+          moveRobots(r.data.sessions);
           count.textContent = String(r.data.sessions.length);
           empty.hidden = r.data.sessions.length > 0;
         }
