@@ -513,7 +513,7 @@ def cmd_map_create(args) -> int:
     if ref.source.get("format"):
         say.line(ref.describe())
     info = ModelsStore(settings.data_dir).create_version(args.name, ref.images, place_names=names or ref.names,
-                                                         poses=ref.poses)
+                                                         description=ref.description, poses=ref.poses)
     print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}"
           f"{_poses_note({'poses': info.poses})}")
     return 0

@@ -88,6 +88,12 @@ class Traversal:
     poses: Any  # service.vpr.poses.Poses | None
     source: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def description(self) -> str:
+        """A map version's description of a recording (the API's words): ``route.bag (ROS 1 bag), /camera``."""
+        s = self.source
+        return f"{s['source']} ({s['format']}), {s['image_topic']}" if "format" in s else ""
+
     def describe(self) -> str:
         if "format" in self.source:
             s = self.source

@@ -160,6 +160,8 @@ def trajectory_svg(poses: dict, map_name: str, version: int, robots: list[dict] 
     xs, ys = [p[0] for p in points] or [0.0], [p[1] for p in points] or [0.0]
     min_x, max_x, min_y, max_y = min(xs), max(xs), min(ys), max(ys)
     span_x, span_y = max(max_x - min_x, 1e-6), max(max_y - min_y, 1e-6)
+    # as tall as the route needs (a straight route gets a low strip, not a tall empty box)
+    height = int(min(height, max(150, 2 * pad + 18 + 24 + (width - 2 * pad) * span_y / span_x)))
     k = min((width - 2 * pad) / span_x, (height - 2 * pad - 18) / span_y)
     ox = pad + ((width - 2 * pad) - k * (max_x - min_x)) / 2
     oy = pad + ((height - 2 * pad - 18) - k * (max_y - min_y)) / 2
@@ -209,5 +211,6 @@ def robot_marker(robot: dict, at: tuple[float, float], index: int) -> str:
     state = "" if robot.get("reliable") else " (not yet reliable)"
     return (f'<g class="robot" data-robot="{rid}"><circle cx="{x:.1f}" cy="{y:.1f}" r="7" fill="{color}" '
             f'fill-opacity="{1.0 if robot.get("reliable") else 0.45}" stroke="#fff" stroke-width="2">'
-            f'<title>{rid}{state}</title></circle><text x="{x + 10:.1f}" y="{y + 4:.1f}" font-family="sans-serif" '
-            f'font-size="12" font-weight="bold" fill="{color}">{rid}</text></g>')
+            f'<title>{rid}{state}</title></circle><text x="{x:.1f}" y="{y - 11:.1f}" text-anchor="middle" '
+            f'font-family="sans-serif" font-size="12" font-weight="bold" fill="{color}" stroke="#fff" '
+            f'stroke-width="3" paint-order="stroke">{rid}</text></g>')

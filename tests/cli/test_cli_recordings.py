@@ -117,7 +117,8 @@ def served(corridor, tmp_path_factory):
     assert main(["map", "create", "hall", "--reference", str(corridor["reference"]), "--image-topic", CAM,
                  "--pose-topic", "/odom", "--quiet", "--data-dir", str(data)]) == 0
     assert main(["map", "train", "hall", "--techniques", "hog,sad", "--quiet", "--data-dir", str(data)]) == 0
-    with RunningServer(Settings(data_dir=data, session_ttl_s=60)) as server:
+    # a frame is never STALE here: answers must not depend on the shared machine's load
+    with RunningServer(Settings(data_dir=data, session_ttl_s=60, max_frame_age_ms=0)) as server:
         server.key = server.create_key("robot")
         yield server
 

@@ -45,7 +45,7 @@ def server(recorded):
     with pytest.MonkeyPatch.context() as mp:
         for name, value in WEB_TEST_ENV.items():
             mp.setenv(name, value)
-        with RunningServer(Settings(data_dir=tmp / "data", session_ttl_s=120)) as srv:
+        with RunningServer(Settings(data_dir=tmp / "data", session_ttl_s=120, max_frame_age_ms=0)) as srv:
             yield srv
 
 

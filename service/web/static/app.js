@@ -337,14 +337,15 @@
           c.setAttribute("r", "7"); c.setAttribute("fill", color); c.setAttribute("stroke", "#fff"); c.setAttribute("stroke-width", "2");
           c.appendChild(document.createElementNS(SVGNS, "title"));
           t.setAttribute("font-family", "sans-serif"); t.setAttribute("font-size", "12"); t.setAttribute("font-weight", "bold");
-          t.setAttribute("fill", color); t.textContent = s.robot_id;
+          t.setAttribute("text-anchor", "middle"); t.setAttribute("stroke", "#fff"); t.setAttribute("stroke-width", "3");
+          t.setAttribute("paint-order", "stroke"); t.setAttribute("fill", color); t.textContent = s.robot_id;
           g.appendChild(c); g.appendChild(t); layer.appendChild(g);
         }
         var circle = g.querySelector("circle"), label = g.querySelector("text");
         circle.setAttribute("cx", at[0].toFixed(1)); circle.setAttribute("cy", at[1].toFixed(1));
         circle.setAttribute("fill-opacity", s.estimate.reliable ? "1" : "0.45");
         circle.querySelector("title").textContent = s.robot_id + (s.estimate.reliable ? "" : " (not yet reliable)");
-        label.setAttribute("x", (at[0] + 10).toFixed(1)); label.setAttribute("y", (at[1] + 4).toFixed(1));
+        label.setAttribute("x", at[0].toFixed(1)); label.setAttribute("y", (at[1] - 11).toFixed(1));
       });
       layer.querySelectorAll("g.robot").forEach(function (el) { if (!seen[el.dataset.robot]) el.remove(); });
     });
