@@ -67,6 +67,15 @@ class Settings(BaseSettings):
     max_decodes: int = Field(
         default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
         description="pixel decodes (frames and uploads) running at once in the server process; default: cores")
+    decoder_processes: int = Field(2, ge=1, description="processes that decode the frames and uploads whose "
+                                   "header declares more work than decode_inline_work, each stopped at decode_cpu_s")
+    decode_cpu_s: float = Field(2.0, gt=0, description="CPU seconds one decode in a decoder process may take; past "
+                                "it the process is killed and replaced and the image refused (TOO_LARGE / 413)")
+    decodes_per_key: int = Field(1, ge=1, description="decoder processes one API key may hold at once; its other "
+                                 "decodes wait for its own")
+    decode_inline_work: int = Field(8_000_000, ge=0, description="pixels x JPEG scans up to which a decode runs in "
+                                    "the server's threads (bounded by the header pass); above, in a decoder "
+                                    "process; 0: every encoded frame and upload")
     session_candidates: int | None = Field(
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
         "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")
@@ -81,6 +90,13 @@ class Settings(BaseSettings):
     # technique workers and models
     technique_workers: int = Field(2, ge=1, description="threads per technique worker pool")
     technique_queue: int = Field(64, ge=1, description="frames waiting per technique before new ones fail fast")
+    max_batch: int = Field(
+        16, ge=1, le=1024, description="frames of different robots waiting for the same technique and map version "
+        "scored together, at most (dynamic batching; only techniques whose batch scores equal single-frame "
+        "ones bit for bit); 1: every frame alone")
+    max_batch_delay_us: int = Field(
+        0, ge=0, le=1_000_000, description="how long a worker waits after a batch's first frame for more to arrive "
+        "(microseconds); 0: it takes what is waiting (under load frames queue while the workers are busy)")
     process_techniques: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="techniques scored in worker processes (decode included), outside the server's GIL")
     technique_processes: int = Field(2, ge=1, description="worker processes per technique in process_techniques")

@@ -94,7 +94,7 @@ def sessions_on(ctx, map_name: str, version: int) -> list[str]:
 )
 async def create_version(
     name: MapName,
-    _: Operator,
+    principal: Operator,
     ctx: Ctx,
     files: Annotated[list[UploadFile] | None, File(description="reference images")] = None,
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
@@ -129,7 +129,8 @@ async def create_version(
     else:
         if image_topic or pose_topic or every:
             raise UploadRejected(400, "image_topic, pose_topic and every apply to a recording upload")
-        images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload")
+        images = await run_in_threadpool(collect_images, parts, archive_bytes, limits, "map upload",
+                                         ctx.decoders, principal.key_id)
         if poses is not None:
             text = (await poses.read()).decode("utf-8-sig", errors="replace")
             place_poses = read_poses_csv(None, [n for n, _ in images], text=text)
