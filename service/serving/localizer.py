@@ -38,6 +38,15 @@ class Localizer:
         self.max_frame_bytes = max_frame_bytes
         self.max_frame_pixels = max_frame_pixels
         self._warmed: set[int] = set()
+        self._children: dict[tuple, object] = {}  # labelled metric children by (metric, labels)
+
+    def _child(self, metric, *labels: str):
+        """``metric.labels(*labels)``, looked up once (the per-frame counters and histograms)."""
+        key = (id(metric), labels)
+        child = self._children.get(key)
+        if child is None:
+            child = self._children[key] = metric.labels(*labels)
+        return child
 
     # -- sessions ------------------------------------------------------------------------------
     async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
@@ -74,13 +83,16 @@ class Localizer:
 
     def _warm_up(self, loaded) -> None:
         """Score one blank VGA frame with each technique of a newly loaded map version: compiled
-        kernels and caches are ready before the first robot frame, and the pools get a first cost
+        kernels (the batch kernels too, where frames are batched) and caches are ready before the
+        first robot frame, and the pools get a first cost
         for the latency budgets. (The very first call in a process costs ~0.6 s.)"""
         blank = np.full((480, 640), 128, dtype=np.uint8)
         for name, technique in loaded.techniques.items():
             if self.pools.remote(name):
                 continue  # warmed in its worker processes (open)
             technique.score(blank)
+            if self.pools.max_batch > 1 and technique.batch_exact:  # the batch kernels compile too (~1 s)
+                technique.score_batch([blank, blank])
             t0 = time.perf_counter()
             technique.score(blank)
             self.pools.seed_cost(name, (time.perf_counter() - t0) * 1e3)
@@ -169,8 +181,8 @@ class Localizer:
             session.record(answer)
             if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
                 await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
-        self.metrics.frames.labels(map_label, "answered").inc()
-        self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
+        self._child(self.metrics.frames, map_label, "answered").inc()
+        self._child(self.metrics.latency, map_label).observe(latency_ms / 1e3)
         return answer
 
     async def _decode_apart(self, session: Session, loaded, frame: FrameInput, wanted: list[str]) -> dict:
@@ -222,4 +234,4 @@ class Localizer:
             self.metrics.technique_failures.labels(name).inc()
             raise
         finally:
-            self.metrics.technique_seconds.labels(name).observe(time.perf_counter() - t0)
+            self._child(self.metrics.technique_seconds, name).observe(time.perf_counter() - t0)

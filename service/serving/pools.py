@@ -89,6 +89,11 @@ def _settle(future: asyncio.Future, result, exc) -> None:
         future.set_exception(exc) if exc is not None else future.set_result(result)
 
 
+def _settle_all(done: list[tuple[asyncio.Future, Any, BaseException | None]]) -> None:
+    for future, result, exc in done:
+        _settle(future, result, exc)
+
+
 class TechniquePool(_Admission):
     """A technique's bounded pool of threads (in the server's process).
 
@@ -203,8 +208,12 @@ class TechniquePool(_Admission):
         ms = (time.perf_counter() - t0) * 1e3 / len(live)
         self.batches += 1
         self.batched_frames += len(live)
+        by_loop: dict[asyncio.AbstractEventLoop, list] = {}
         for item, out in zip(live, outs):
-            self._finish(item, result=out, ms=ms)
+            self._release(ms)
+            by_loop.setdefault(item.loop, []).append((item.future, out, None))
+        for loop, done in by_loop.items():  # one wake-up of the event loop per batch, not per frame
+            loop.call_soon_threadsafe(_settle_all, done)
 
     async def run(self, fn: Callable, deadline: float | None = None, prepare: Callable | None = None) -> np.ndarray:
         """``fn()`` on a worker thread, or ``fn(prepare())`` with ``prepare`` (a decode) run first and

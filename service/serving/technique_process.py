@@ -50,6 +50,7 @@ def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int, max_b
     as one by one, at the batch kernels' cost per frame."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when its workers stop (Ctrl-C drains)
     init(data_dir, max_frame_bytes, max_frame_pixels)
+    _STATE["max_batch"] = max(1, int(max_batch))
     ops: dict[str, Callable[..., Any]] = {"score": score, "warm": warm, "ready": ready}
     while True:
         try:
@@ -166,6 +167,8 @@ def warm(map_id: str, version: int, name: str) -> float:
     tech = _technique(map_id, version, name)
     blank = np.full((480, 640), 128, dtype=np.uint8)
     tech.score(blank)
+    if _STATE.get("max_batch", 1) > 1 and getattr(tech, "batch_exact", False):
+        tech.score_batch([blank, blank])  # the batch kernels compile too
     t0 = time.perf_counter()
     tech.score(blank)
     return (time.perf_counter() - t0) * 1e3
