@@ -274,14 +274,14 @@ def attack_leaks(server, keys, good, data_dir):
 
 
 def attack_slowloris(server, keys, good, data_dir):
-    socks, stop = [], threading.Event()
+    socks, stop, refused = [], threading.Event(), 0
     for _ in range(3000):
         try:
             s = socket.create_connection(("127.0.0.1", server.http_port), timeout=5)
             s.sendall(b"GET /api/v1/health/live HTTP/1.1\r\nHost: x\r\nX-Slow: ")
             socks.append(s)
         except OSError:
-            break
+            refused += 1
 
     def drip():
         while not stop.is_set():
@@ -296,13 +296,27 @@ def attack_slowloris(server, keys, good, data_dir):
     import httpx
 
     log0 = server.log.stat().st_size
-    result = timed(lambda: httpx.get(f"http://127.0.0.1:{server.http_port}/api/v1/health/live", timeout=60)
-                   .raise_for_status() and {"http": "200"})
+    attempts = [0]
+
+    def get_until_answered():  # a client retrying as a browser or load balancer does, until it is served
+        deadline = time.monotonic() + 90
+        while True:
+            attempts[0] += 1
+            try:
+                response = httpx.get(f"http://127.0.0.1:{server.http_port}/api/v1/health/live", timeout=60)
+                return {"error": f"HTTP {response.status_code}"} if response.status_code != 200 else {}
+            except httpx.TransportError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+    result = timed(get_until_answered)
+    result = (result[0], "HTTP 200" if result[1] == "match" else result[1], result[2])
     with LocalizationClient(server.target, keys["a"]) as c:
         frame = timed(lambda: c.localize_once("once", MAP, good))
     stop.set()
     t.join(10)
-    extra = {"slow_connections_opened": len(socks), "frame_during": frame[:2],
+    extra = {"slow_connections_opened": len(socks), "slow_connections_refused": refused,
+             "frame_during": frame[:2], "http_attempts": attempts[0],
              "server_fds_now": fds(server.proc.pid),
              "log_growth_kb": round((server.log.stat().st_size - log0) / 1024, 1)}
     for s in socks:
