@@ -92,7 +92,10 @@ def free_port() -> int:
 
 
 def tree_python(tree: Path) -> str:
-    return str(tree / ".venv" / "bin" / "python")
+    """The tree's own venv; a checkout without one (a plain worktree of this tree) runs on this python,
+    from its own folder (``-m`` and ``-c`` put the working directory first on the path)."""
+    venv = tree / ".venv" / "bin" / "python"
+    return str(venv) if venv.exists() else sys.executable
 
 
 def status_kb(pid: int, field: str) -> int:
