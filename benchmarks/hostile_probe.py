@@ -1,5 +1,6 @@
 """Issue 22, cases 3, 4, 5, 7 and 8, before/after in one run: a real ``vprloc serve`` of each tree
-(``--before``: a worktree with its own venv; after: this one), a fresh server and data dir per case.
+(``--before``: a worktree with its own venv; after: this one): per tree one server and data dir for
+cases 3 to 7, run one after the other, and one for case 8 (PostgreSQL behind a proxy).
 
 In every case key B's robot (the *victim*) streams an ordinary frame after frame on its own stream
 while the attack runs, and one legitimate call is timed during the attack. Measured per case:
@@ -375,14 +376,17 @@ def drop_database(url: str, admin: str) -> None:
     engine.dispose()
 
 
-def run_case(tree: Path, case: str) -> dict:
+def run_cases(tree: Path, cases: list[str]) -> list[dict]:
+    """The cases on one server of ``tree`` (one data dir and set of keys), one after the other: the
+    victim's stream and the peak RSS are taken afresh for each case. ``hung-db`` needs a server of its
+    own (PostgreSQL behind the proxy): give it alone."""
     with tempfile.TemporaryDirectory(prefix="hostile-probe-") as tmp:
         d = Path(tmp)
         db, proxy = None, None
-        if case == "hung-db":
+        if "hung-db" in cases:
             db = postgres_database()
             if db is None:
-                return {"case": case, "skipped": "no PostgreSQL at 127.0.0.1:5432"}
+                return [{"case": "hung-db", "skipped": "no PostgreSQL at 127.0.0.1:5432"}]
         try:
             out = subprocess.run([tree_python(tree), "-c", SETUP, str(d), db[0] if db else ""], cwd=tree,
                                  check=True, capture_output=True, text=True,
@@ -396,19 +400,23 @@ def run_case(tree: Path, case: str) -> dict:
                 proxy = TcpProxy("127.0.0.1", 5432)
                 url = make_url(db[0]).set(port=proxy.port).render_as_string(hide_password=False)
             server = Server(tree, d, d / "server.log", url)
+            rows = []
             try:
                 with LocalizationClient(server.target, keys["a"]) as c:  # warm the map and key A
                     c.localize_once("warm", MAP, good)
-                victim = Victim(server, keys["b"], good).start()
-                attack = {"squat": attack_squat, "flood": attack_flood, "leaks": attack_leaks,
-                          "slowloris": attack_slowloris, "hung-db": attack_hung_db}[case]
-                kwargs = {"proxy": proxy} if case == "hung-db" else {}
-                (seconds, outcome, details), extra = attack(server, keys, good, d, **kwargs)
-                row = {"case": case, **victim.finish(), "time_to_answer_s": seconds, "outcome": outcome,
-                       "details": details, **extra}
+                for case in cases:
+                    victim = Victim(server, keys["b"], good).start()
+                    attack = {"squat": attack_squat, "flood": attack_flood, "leaks": attack_leaks,
+                              "slowloris": attack_slowloris, "hung-db": attack_hung_db}[case]
+                    kwargs = {"proxy": proxy} if case == "hung-db" else {}
+                    (seconds, outcome, details), extra = attack(server, keys, good, d, **kwargs)
+                    rows.append({"case": case, **victim.finish(), "time_to_answer_s": seconds, "outcome": outcome,
+                                 "details": details, **extra, "load_avg": [round(x, 2) for x in os.getloadavg()]})
+                    print(json.dumps({"tree": str(tree), **rows[-1]}), flush=True)
+                    time.sleep(12 if case == "slowloris" else 1)  # the slow connections are cut meanwhile
             finally:
                 server.stop()
-            return row
+            return rows
         finally:
             if proxy is not None:
                 proxy.close()
@@ -427,12 +435,11 @@ def main() -> None:
                                     text=True).stdout.strip() for name, t in trees.items()}
     print(cpu_line(), flush=True)
     rows = []
-    for case in args.cases:
+    groups = [[c for c in args.cases if c != "hung-db"], [c for c in args.cases if c == "hung-db"]]
+    for group in [g for g in groups if g]:
         for name, tree in trees.items():  # interleaved: the machine's load falls on both trees
-            row = {"tree": name, "commit": commits[name], **run_case(tree, case),
-                   "load_avg": [round(x, 2) for x in os.getloadavg()]}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            rows += [{"tree": name, "commit": commits[name], **row} for row in run_cases(tree, group)]
+    rows.sort(key=lambda r: (CASES.index(r["case"]), r["tree"] != "before"))
     print(f"\n{'case':<10} {'tree':<7} {'peak RSS +MB':>12} {'victim gap s':>12} {'answer s':>9}  outcome")
     for r in rows:
         if "skipped" in r:
