@@ -238,16 +238,20 @@ def attack_squat(server, keys, good, data_dir):
 def attack_flood(server, keys, good, data_dir):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    channel = grpc.insecure_channel(server.target)
-    stub = health_pb2_grpc.HealthStub(channel)
-    watches = [stub.Watch(health_pb2.HealthCheckRequest(service="")) for _ in range(600)]
-    time.sleep(3)  # the flood is in place
+    # 8 connections of 75 streams: one HTTP/2 connection would queue most streams on the client side
+    channels = [grpc.insecure_channel(server.target, options=[("grpc.use_local_subchannel_pool", 1)])
+                for _ in range(8)]
+    watches = [health_pb2_grpc.HealthStub(ch).Watch(health_pb2.HealthCheckRequest(service=""))
+               for ch in channels for _ in range(75)]
+    time.sleep(5)  # the flood is in place
     with LocalizationClient(server.target, keys["a"]) as c:
         result = timed(lambda: c.localize_once("once", MAP, good))
+    refused = sum(1 for w in watches if w.done() and w.code() == grpc.StatusCode.RESOURCE_EXHAUSTED)
     for w in watches:
         w.cancel()
-    channel.close()
-    return result, {}
+    for ch in channels:
+        ch.close()
+    return result, {"watches_refused": refused}
 
 
 def attack_leaks(server, keys, good, data_dir):
