@@ -214,3 +214,24 @@ def test_robot_carried_away_recovers_and_small_maps_work():
     small = {t: noisy_diagonal(60, 8, 0.2, seed=s, path=np.arange(60) % 8) for s, t in enumerate("ab")}
     rs = replay(AMuSIC(["a", "b"], 8, f=10, w=1), from_matrices(small), 60)   # N = 8 < K = 200
     assert rs.ranked.shape == (60, 10) and (rs.ranked[:, 8:] == -1).all()
+
+
+def test_the_default_selection_is_shorter_than_f_and_the_first_test_waits_two_windows():
+    """The defaults (no options): a selection of DEFAULT_SELECT_FRAMES frames with every technique,
+    then only the chosen ones; ``ch`` stays empty for the first F steady frames (the selection is
+    shorter than F, so it cannot pair with them), and only the F after those can trigger a re-selection.
+    With 'good' degraded from the end of the selection on, the re-selection starts exactly at frame
+    select_frames + 2F (the first t-test), not before."""
+    S, f = am.DEFAULT_SELECT_FRAMES, am.DEFAULT_F
+    assert S is not None and S < f  # the path this test covers
+    q = S + 2 * f + 40
+    good = noisy_diagonal(q, N, 0.35, seed=1)
+    good[S + f:] = np.random.default_rng(5).standard_normal((q - S - f, N)).astype(np.float32)
+    mats = {"good": good, "bad": np.random.default_rng(3).standard_normal((q, N)).astype(np.float32)}
+    a = AMuSIC(list(mats), N)
+    assert (a.F, a.select_frames) == (f, S)
+    r = replay(a, from_matrices(mats), q)
+    assert [res.reselected for res in r.results[:S]] == [True] * S
+    assert r.results[S - 1].next_wanted == ("good",)
+    first = next(i for i in range(S, q) if r.results[i].reselected)
+    assert first == S + 2 * f, first
