@@ -72,6 +72,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "sequence_candidates_large.json")
+    ap.add_argument("--clips", default="",
+                    help="comma-separated SIC clips (sic.CLIPS): the whole and kept rows for each, no index rows")
     args = ap.parse_args()
     torch.set_num_threads(1)
     _, summer = load_traversal(DATA / "nordland" / "summer")
@@ -90,6 +92,8 @@ def main() -> int:
     enc = tech.encode_batch(queries)
     sim = np.concatenate([tech.match_batch(enc[i:i + 100]) for i in range(0, len(enc), 100)])
     res["single_frame_recall_at_1"] = float(correct(sim.argmax(axis=1)).mean())
+    if args.clips:
+        return by_clip(args, res, n, sim)
 
     whole = run(SIC("droso_tags", n, candidates=0), list(sim))
     res["rows"]["whole"] = {"recall_at_1": float(correct(whole["matches"]).mean()), "same_match_as_whole": 1.0,
@@ -161,6 +165,25 @@ def main() -> int:
     tmp = args.out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(with_cpu(res), indent=1))
     tmp.replace(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def by_clip(args, res: dict, n: int, sim: np.ndarray) -> int:
+    """Whole vectors against candidate sets of 200 for each clip (one SIC at every size)."""
+    res["sic"] = "K=200 W=1, F and the rest as in code; clip per row"
+    for clip in args.clips.split(","):
+        whole = run(SIC("droso_tags", n, candidates=0, clip=clip), list(sim))
+        kept = run(SIC("droso_tags", n, candidates=200, clip=clip), [Candidates.from_vector(v, 200) for v in sim])
+        for name, r in ((f"{clip} whole", whole), (f"{clip} kept 200", kept)):
+            res["rows"][name] = {"recall_at_1": float(correct(r["matches"]).mean()),
+                                 "same_match_as_whole": float(np.mean(r["matches"] == whole["matches"])),
+                                 "same_place_as_whole": same_place(r["matches"], whole["matches"]),
+                                 "step_ms": r["step_ms"], "state_bytes": r["state_bytes"]}
+            say(f"{name}: {res['rows'][name]}")
+    res["load_avg_1m_end"] = os.getloadavg()[0]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(with_cpu(res), indent=1))
     print(f"wrote {args.out}")
     return 0
 

@@ -7,7 +7,6 @@ import json
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from service.vpr import _kernels
 from service.vpr.artifacts import ModelFileError, load_technique, save_technique
@@ -352,9 +351,9 @@ def test_region_drosonet_vote_temperature_divides_the_logits():
     refs = blob_images(40)
     queries = noisy(refs)
     for quantize in (True, False):
-        a = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=1.0, top_k=5,
+        a = make_technique("region_drosonet", seed=3, quantize=quantize, vote="softmax", vote_temperature=1.0, top_k=5,
                            **FAST).fit(refs)
-        b = make_technique("region_drosonet", seed=3, quantize=quantize, vote_temperature=0.5, top_k=5,
+        b = make_technique("region_drosonet", seed=3, quantize=quantize, vote="softmax", vote_temperature=0.5, top_k=5,
                            **FAST).fit(refs)
         sa, sb = a.score_batch(queries), b.score_batch(queries)
         assert not np.allclose(sa, sb)

@@ -84,31 +84,29 @@ THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "conf
           "error": "theta", "select_frames": None, "clip": "none",
           "predict": False, "select_history": "full"}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
-#: RegionDrosoNet, HOG, SAD; grid F in 20..100, W in {1, 3}, E in {0.3, 0.5, 0.7}, both errors,
-#: rules theta and zmargin, P in {0.01, 0.05}; ``benchmarks/sequence_tuning.py``) by R@1 among
-#: the settings that run at most half of MuSIC's technique evaluations. W = 1 (W = 3: R@1 <= 0.52
-#: at every F). F = 80: R@1 0.895 at F=40, 0.896 at 60, 0.913 at 80 (44% of MuSIC's runs, one
-#: re-selection), 0.915 at 100 (53%). error="current" re-selects less than "theta" (1 against 3
-#: at F=80: 44% against 55% of the runs, same R@1). E and P changed nothing at F=80 (one technique,
-#: RegionDrosoNet, carries 80 of 80 selection frames), so Table 5.2's E = 0.7 and P = 0.01 stay.
-#: The rule: zmargin (0.911) and theta (0.913) differ by two frames; zmargin is MuSIC's default.
+#: RegionDrosoNet, HOG, SAD) by ``benchmarks/tuning/sequence.py amusic`` (``results/tuning/amusic.json``:
+#: E in {0.5, 0.7, 0.9} x error x selection frames in {10, 20, F} x P in {0.01, 0.05} x selection
+#: history, with MuSIC's K, F, W, rule, clip and prediction), rule fixed before the run: the largest
+#: R@1 among settings that run at most half of MuSIC's technique evaluations, within 0.005 of it the
+#: fewest runs, then Table 5.2's E and P. Winner: E = 0.9, error ``current``, 10 selection frames,
+#: P = 0.01: R@1 0.992 (MuSIC 0.993) at 41% of MuSIC's runs, 2 re-selections. Beside it: E = 0.7,
+#: ``current``, 20 frames 0.992 at 44%; 10 frames 0.980 at 35%; error ``theta`` re-selects more
+#: (E = 0.5, F frames: 4 re-selections, 57% of the runs, against 1 and 44% with ``current``).
 DEFAULT_K = 200
 DEFAULT_F = 80
 DEFAULT_W = 1
-DEFAULT_E = 0.7
+DEFAULT_E = 0.9
 DEFAULT_P = 0.01
 DEFAULT_ERROR = "current"
-#: How many frames a selection stage runs every technique (the thesis: F, decision 3). On the tuning
-#: block with the other defaults (``benchmarks/sequence_confirm.py``), R@1 / runs against MuSIC's:
-#: 10 frames 0.920 / 35%, 20 frames 0.954 / 44%, 40 frames 0.954 / 49%, F = 80 frames 0.927 / 44%
-#: (MuSIC 0.963). Shorter selections cost less, so the t-test's re-selections are affordable and
-#: the subset follows the route; 20 frames still give rho from 20 MuSIC choices.
-DEFAULT_SELECT_FRAMES: int | None = 20
+#: How many frames a selection stage runs every technique (the thesis: F, decision 3); chosen in the
+#: same grid. Shorter selections cost less, so the t-test's re-selections are affordable.
+DEFAULT_SELECT_FRAMES: int | None = 10
 #: How a selection stage compares techniques (rho, Eq. 5.5): ``"full"`` (the thesis) counts MuSIC's
 #: choice on each technique's whole history, so a technique that was inactive (at most the stage's
 #: frames) competes against the incumbents' F + 1; ``"equal"`` counts the choice over the stage's own
-#: frames only, which every technique ran (the match itself still uses the whole history). Chosen
-#: on the tuning block by ``benchmarks/tuning/sequence.py amusic``.
+#: frames only, which every technique ran (the match itself still uses the whole history). On the
+#: tuning block the two gave identical results in all 36 pairs of the grid, so the tie goes to the
+#: thesis's ``"full"``.
 SELECT_HISTORIES = ("full", "equal")
 DEFAULT_SELECT_HISTORY = "full"
 #: ``thesis`` is the thesis exactly; ``tuned`` is a deprecated alias of the defaults (see

@@ -39,16 +39,16 @@ from ._kernels import finite_sum
 N_RANKED = 10
 #: The ``"agree"`` reliability flag of SIC, MuSIC and A-MuSIC: the match lies within ``AGREE_TOL`` places of
 #: the previous match moved one place forward, on ``AGREE_FRAMES`` frames in a row. Chosen on the
-#: Nordland tuning block (places 0..999; ``benchmarks/sequence_tuning.py``): the most coverage with
-#: a precision of the flagged matches >= 0.99 for MuSIC and for SIC of each of RegionDrosoNet, HOG
-#: and SAD. Precision / coverage there: 5 frames +-2 (the previous default) MuSIC 0.993 / 0.94 but
-#: SIC(HOG) 0.969, SIC(SAD) 0.969; 12 frames +-1 SIC(SAD) 0.982; 20 frames +-1 MuSIC 0.995 / 0.81,
-#: SIC(RegionDrosoNet) 1.000 / 0.68, SIC(HOG) 1.000 / 0.63, SIC(SAD) 1.000 / 0.27. Adding a
-#: threshold on the chosen technique's standing does not calibrate across techniques (HOG's
-#: standing rarely reaches 2: coverage 0.26). The single-frame, SeqSLAM and MPF flag
-#: (:class:`SequenceAgreement`) keeps 5 frames +-2: it was not re-measured.
-AGREE_TOL = 1
-AGREE_FRAMES = 20
+#: Nordland tuning block (places 0..999; ``benchmarks/tuning/sequence.py reliable``,
+#: ``results/tuning/reliable.json``, with the sequence defaults of this round): the most mean
+#: coverage with a precision of the flagged matches >= 0.99 for MuSIC and for SIC of each of
+#: RegionDrosoNet, HOG and SAD. Minimum precision / mean coverage: 8 frames +-2 0.990 / 0.974 (just
+#: under 0.99), 12 frames +-2 0.994 / 0.965 (the default; MuSIC 1.000 / 0.980), 12 frames +-1 0.993 /
+#: 0.928, 20 frames +-1 (the previous default) 1.000 / 0.890. A stopped robot (map or query frames
+#: standing still) breaks the agreement and the flag: not handled here. The single-frame, SeqSLAM
+#: and MPF flag (:class:`SequenceAgreement`) keeps 5 frames +-2: it was not re-measured.
+AGREE_TOL = 2
+AGREE_FRAMES = 12
 
 
 @dataclass(frozen=True)

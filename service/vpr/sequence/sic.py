@@ -75,23 +75,25 @@ from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, c
 #: Eq. 5.2): ``;preset=thesis``.
 THESIS = {"k": 200, "f": 20, "w": 1, "rule": "theta", "confidence": "theta", "clip": "none", "predict": False}
 #: The defaults, chosen on the Nordland tuning block (places 0..999, winter vs summer, tolerance 1;
-#: RegionDrosoNet, HOG, SAD; ``benchmarks/sequence_tuning.py``), objective MuSIC R@1 + mean SIC
-#: R@1, the smallest F within 0.01 of the best. W: 1 beats 2 and 3 at every F (W = 3 lets the
-#: argmax wander: MuSIC F=25 0.50 against 0.88 at W = 1). F, MuSIC / mean SIC R@1 (zmargin):
-#: 20 0.853 / 0.635, 25 0.881 / 0.738, 40 0.933 / 0.843, 60 0.949 / 0.850, 80 0.964 / 0.858,
-#: 100 0.964 / 0.866 (100 is the largest F of the thesis's own grid, Table 5.1). K stays 200.
+#: RegionDrosoNet (its default vote), HOG, SAD) by ``benchmarks/tuning/sequence.py`` one choice at a
+#: time, each JSON in ``benchmarks/results/tuning/`` holding the grid and the rule fixed before the
+#: run; objective MuSIC R@1 + mean SIC R@1 (``fw.json``: the smallest F within 0.01 of the best). With
+#: clip and prediction on, F / W = 1 (MuSIC, SIC RegionDrosoNet / HOG / SAD): 20 0.875 (0.863 / 0.867 /
+#: 0.191), 40 0.964 (0.942 / 0.953 / 0.836), 60 0.984 (0.958 / 0.967 / 0.905), 80 0.984 (0.977 /
+#: 0.967 / 0.971), 100 0.984 (0.977 / 0.967 / 1.000); W = 2 loses at every F (MuSIC <= 0.56). K: 200
+#: requested, capped at the clip's M (below).
 DEFAULT_K = 200
 DEFAULT_F = 80
 DEFAULT_W = 1
 DIRECTIONS = ("forward", "both")
 #: ``candidates=None`` (the default): maps of up to this many places keep whole vectors (exact; the
 #: F+1 stored vectors of a technique are 81 x N float32, 6.5 MB at N = 20 000), larger maps keep
-#: :data:`DEFAULT_CANDIDATES` places per frame (``candidates.py``). Chosen on the Nordland tuning
-#: block (``benchmarks/sequence_candidates.py``), the smallest M within 0.01 R@1 of whole vectors for
-#: SIC(RegionDrosoNet), SIC(HOG), MuSIC and A-MuSIC: M = 200 = K (0.920 / 0.918 / 0.968 / 0.955
-#: against whole 0.920 / 0.840 / 0.963 / 0.954); M = 100 loses, as whole vectors with K = 100 do.
+#: :data:`DEFAULT_CANDIDATES` places per frame (``candidates.py``). With ``clip="floor"`` M is also
+#: the whole vectors' clip and K's cap, so both compute the same method. Chosen on the tuning block
+#: (``candidates.json``: the smallest M within 0.005 of the best objective), MuSIC / mean SIC R@1:
+#: M = 50 0.992 / 0.977, 100 0.993 / 0.972, 200 0.993 / 0.972, 400 0.993 / 0.967.
 KEEP_WHOLE_UP_TO = 20_000
-DEFAULT_CANDIDATES = 200
+DEFAULT_CANDIDATES = 50
 
 
 #: How SIC reads a window that holds no kept place of a stored candidate set: ``"expected"``, the
@@ -127,14 +129,18 @@ def expected_maxima(n: int) -> np.ndarray:
 #: :data:`DEFAULT_CANDIDATES` on whole vectors) to that value, so the whole-vector kernel and the
 #: candidate-set kernel (whose windows with no kept place read the floor) compute exactly the same
 #: theta; ``"none"`` is the thesis's raw z-scores (Eq. 5.3), and candidate sets then approximate it
-#: with :data:`FILL`. Chosen on the Nordland tuning block by ``benchmarks/tuning/clip.py``.
+#: with :data:`FILL`. Chosen on the tuning block (``clip.json``; whole vectors, M = 200, the old
+#: F = 80 zmargin): MuSIC 0.965 either way, SIC RegionDrosoNet / HOG / SAD 0.906 / 0.840 / 0.830
+#: unclipped, 0.907 / 0.918 / 0.836 clipped (a window far below the frame's best says only "not
+#: here", and its depth was noise).
 CLIPS = ("none", "floor")
-DEFAULT_CLIP = "none"
+DEFAULT_CLIP = "floor"
 #: ``predict=True``: each frame's candidates also hold the places the sequence predicts (the
 #: technique's previous match + 1 +- W), so SIC can recover a true place that fell out of the
 #: current frame's top K (fog, snow) on its history alone. The thesis scores only the current top K
-#: (``predict=False``). Chosen on the tuning block by ``benchmarks/tuning/predict.py``.
-DEFAULT_PREDICT = False
+#: (``predict=False``). Chosen on the tuning block (``predict.json``): MuSIC 0.965 -> 0.984, SIC
+#: RegionDrosoNet 0.907 -> 0.977, HOG 0.918 -> 0.967, SAD 0.836 -> 0.971.
+DEFAULT_PREDICT = True
 
 
 _SCRATCH = threading.local()
@@ -187,7 +193,7 @@ class SICBank:
 
     def __init__(self, n_places: int, n_techniques: int, k: int = DEFAULT_K, f: int = DEFAULT_F,
                  w: int = DEFAULT_W, refine: bool = False, directions: str = "forward",
-                 candidates: int = 0, clip: str = DEFAULT_CLIP, clip_places: int = DEFAULT_CANDIDATES,
+                 candidates: int = 0, clip: str = "none", clip_places: int = DEFAULT_CANDIDATES,
                  predict: bool = False) -> None:
         if n_places < 1:
             raise ValueError("n_places must be >= 1")
@@ -208,7 +214,9 @@ class SICBank:
         self.M = resolve_candidates(int(candidates), self.n_places)
         #: whole vectors clipped at their ``clip_m``-th largest value (0: not clipped)
         self.clip_m = int(self.M or clip_places) if clip == "floor" else 0
-        self.K = min(int(k), self.n_places, self.M or self.n_places)
+        # K is capped at the places kept -- and, clipped, at the clip's places, so that whole vectors and
+        # candidate sets search the same candidates (one method at every size)
+        self.K = min(int(k), self.n_places, self.M or self.n_places, self.clip_m or self.n_places)
         self.F = int(f)
         self.W = int(w)
         self.refine = bool(refine)
@@ -418,16 +426,14 @@ CONFIDENCES = ("theta", "score")
 RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 
 #: The default choice rule (MuSIC; for SIC it only names the ``confidence="score"`` value), chosen
-#: on the tuning block with F and W (``benchmarks/sequence_tuning.py``): MuSIC(region_drosonet, hog,
-#: sad) R@1 at W = 1, theta / zmargin / margin: F=40 0.894 / 0.933 / 0.933, F=80 0.939 / 0.964 /
-#: 0.963, F=100 0.955 / 0.964 / 0.965 (standing is level with theta). zmargin and margin tie; zmargin
-#: is scale-free. The thesis rule loses because theta sums z-scores and a heavy-tailed technique
-#: (SAD) gets larger theta whatever its accuracy (ALGORITHMS.md).
-DEFAULT_RULE = "zmargin"
-#: The default confidence (the choice score), chosen with the rule: at F=80 W=1 zmargin, MuSIC
-#: standard AUC 0.964 with "score", 0.961 with "theta" on the tuning block (VPR-Bench AUC 0.9997
-#: either way). With the thesis rule "theta" is the thesis's own confidence (the preset).
-DEFAULT_CONFIDENCE = "score"
+#: on the tuning block with the clip, prediction, F = 80 and W = 1 above (``rule.json``: the larger
+#: MuSIC R@1, then its standard AUC): theta 0.993, standing 0.991, margin 0.987, zmargin 0.984. The
+#: thesis's rule lost before because theta sums z-scores and a heavy-tailed technique (SAD) got larger
+#: theta whatever its accuracy; the clip takes those tails away.
+DEFAULT_RULE = "theta"
+#: The default confidence, chosen with the rule: MuSIC standard AUC 0.993 with "theta" (the thesis's
+#: Eq. 5.2), 0.992 with "score".
+DEFAULT_CONFIDENCE = "theta"
 #: The default reliability flag: ``"agree"`` with ``base.AGREE_TOL`` / ``base.AGREE_FRAMES`` (the
 #: measurements are there); the other rules are options.
 DEFAULT_RELIABILITY_RULE = "agree"

@@ -229,21 +229,21 @@ class Voting(_DrosoFamily):
         return {**super().params(), "window_fraction": self.window_fraction}
 
 
-#: RegionDrosoNet's vote temperature: each net's logits are divided by it before the softmax of the
-#: top-K vote (Eq. 4.3-4.4; the thesis's plain softmax is 1). Below 1 the vote trusts each net's own
-#: best places more. Chosen on the Nordland tuning block (places 0..999, winter vs summer,
-#: tolerance 1; ``benchmarks/region_drosonet_tuning.py``), R@1 / VPR-Bench AUC / standard AUC at
-#: lr 1e-2 x 60 epochs, all grids: T=1 0.470 / 0.818 / 0.385, T=0.5 0.478 / 0.842 / 0.402,
-#: T=0.33 0.469 / 0.843 / 0.395, T=0.25 0.463 / 0.844 / 0.391. The other candidates of the
-#: outside review (measured there on the validation block) were re-measured on the tuning block and
-#: not adopted: without the (1,4) grid T=0.5 0.462 / 0.862 / 0.398 (R@1 lower); 120 epochs instead
-#: of 60, T=0.5 0.481 / 0.841 / 0.404 (+0.003 R@1 for twice the training time); Z = 4 nets per
-#: region, T=0.5 0.485 / 0.840 / 0.408 (+0.007 R@1 for twice the nets, inference and training).
+#: RegionDrosoNet's vote (:mod:`service.vpr.votes`), chosen on the Nordland tuning block (places
+#: 0..999, winter vs summer, tolerance 1) by ``benchmarks/tuning/vote.py`` on the nets of the default
+#: schedule (``benchmarks/tuning/schedule.py``; results/tuning/{schedule,vote}.json), rule fixed
+#: before the run: the largest R@1, within 0.005 of it the largest standard AUC. R@1 / VPR-Bench AUC
+#: / standard AUC: softmax T=1 K=20 (the thesis) 0.471 / 0.817 / 0.385; softmax T=0.5 K=20 (the
+#: previous default, whose T had been measured on the validation block) 0.476 / 0.842 / 0.401; Borda
+#: K=20 0.520 / 0.848 / 0.441; reciprocal rank K=50 offset 5 0.525 / 0.851 / 0.447 (the default);
+#: reciprocal K=20 offset 5 0.522 / 0.852 / 0.445. A rank vote reads only each net's order, so a
+#: net whose softmax is flat counts as much as a peaked one. Checked under the sequences (not used
+#: for the choice): MuSIC 0.963 -> 0.965, SIC(RegionDrosoNet) 0.921 -> 0.906 at the old SIC defaults.
+VOTE_RULE = "reciprocal"
+VOTE_TOP_K = 50
+VOTE_OFFSET = 5.0
+#: The softmax vote's temperature (used with ``vote="softmax"``; the thesis's is 1).
 VOTE_TEMPERATURE = 0.5
-#: The vote rule (:mod:`service.vpr.votes`): ``softmax`` is Eq. 4.3-4.4 (with ``vote_temperature``);
-#: ``borda`` and ``reciprocal`` read only the order of each net's top K. Chosen on the tuning block by
-#: ``benchmarks/tuning/vote.py``.
-VOTE_RULE = "softmax"
 
 
 class RegionDrosoNet(_DrosoFamily):
@@ -256,10 +256,10 @@ class RegionDrosoNet(_DrosoFamily):
     params_spec = {
         "grids": Param([list(g) for g in REGION_GRIDS], list, 1, 16, check=_check_grids),
         "nets_per_region": Param(2, int, 1, 16),
-        "top_k": Param(20, int, 1, 100_000),
+        "top_k": Param(VOTE_TOP_K, int, 1, 100_000),
         "vote_temperature": Param(VOTE_TEMPERATURE, float, 0.01, 100.0),
         "vote": Param(VOTE_RULE, str, choices=votes.RULES),
-        "vote_offset": Param(0.0, float, 0.0, 1e6),
+        "vote_offset": Param(VOTE_OFFSET, float, 0.0, 1e6),
         **_family_params(192, None, True),
     }
     #: the thesis's RegionDrosoNet (ch. 4, Eq. 4.3-4.5; training ch. 3.2.1 / 4.3.4): every grid of
@@ -271,8 +271,8 @@ class RegionDrosoNet(_DrosoFamily):
         "centering": False, "quantize": True,
     }
 
-    def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = 20,
-                 vote_temperature: float = VOTE_TEMPERATURE, vote: str = VOTE_RULE, vote_offset: float = 0.0,
+    def __init__(self, grids=REGION_GRIDS, nets_per_region: int = 2, top_k: int = VOTE_TOP_K,
+                 vote_temperature: float = VOTE_TEMPERATURE, vote: str = VOTE_RULE, vote_offset: float = VOTE_OFFSET,
                  **kwargs) -> None:
         pairs = [tuple(int(v) for v in g) for g in grids]
         if any(len(g) != 2 for g in pairs):

@@ -14,6 +14,10 @@ from tests.vpr.sequence.helpers import correct_rate, noisy_diagonal
 Q = N = 300
 PATH = np.arange(Q)
 F = 20
+#: the settings these tests were written for (selection of F frames, zmargin, the unclipped SIC without
+#: predicted places); the defaults are tested in test_the_default_selection_is_shorter_than_f... and
+#: tests/vpr/test_defaults.py
+OLD = dict(f=F, w=1, select_frames=F, rule="zmargin", confidence="score", clip="none", predict=False)
 
 
 def three_techniques(degrade_at: int | None = None) -> dict[str, np.ndarray]:
@@ -39,7 +43,7 @@ def test_thesis_preset_is_table_5_2_and_the_default_is_the_tuning_choice():
 
 def test_first_selection_runs_everything_then_only_the_useful():
     mats = three_techniques()
-    a = AMuSIC(list(mats), N, f=F, w=1, e=0.7, error="current")
+    a = AMuSIC(list(mats), N, **OLD, e=0.7, error="current")
     r = replay(a, from_matrices(mats), Q)
     for q in range(F):
         assert r.results[q].reselected and r.results[q].active == ("good", "ok", "bad")
@@ -53,7 +57,7 @@ def test_first_selection_runs_everything_then_only_the_useful():
 
 def test_degradation_triggers_a_reselection_with_all_techniques():
     mats = three_techniques(degrade_at=150)
-    r = replay(AMuSIC(list(mats), N, f=F, w=1, e=0.7, p=0.01, error="current"), from_matrices(mats), Q)
+    r = replay(AMuSIC(list(mats), N, **OLD, e=0.7, p=0.01, error="current"), from_matrices(mats), Q)
     assert r.reselections >= 1
     start = min(q for q in r.reselection_frames if q >= F)
     assert 150 <= start <= 150 + 2 * F          # noticed within two test windows
@@ -68,11 +72,11 @@ def test_thesis_error_also_finds_the_degradation_but_triggers_spuriously():
     The ``current`` error (the f = 0 term only) does not have that problem."""
     steady = three_techniques()
     sf = from_matrices(steady)
-    thesis = replay(AMuSIC(list(steady), N, f=F, w=1, error="theta"), sf, Q)
-    current = replay(AMuSIC(list(steady), N, f=F, w=1, error="current"), sf, Q)
+    thesis = replay(AMuSIC(list(steady), N, **OLD, error="theta"), sf, Q)
+    current = replay(AMuSIC(list(steady), N, **OLD, error="current"), sf, Q)
     assert thesis.reselections > current.reselections == 0
     changed = three_techniques(degrade_at=150)
-    r = replay(AMuSIC(list(changed), N, f=F, w=1, error="theta"), from_matrices(changed), Q)
+    r = replay(AMuSIC(list(changed), N, **OLD, error="theta"), from_matrices(changed), Q)
     assert any(150 <= q <= 150 + 2 * F for q in r.reselection_frames)
     assert "good" not in r.results[-1].active
 
@@ -80,8 +84,8 @@ def test_thesis_error_also_finds_the_degradation_but_triggers_spuriously():
 def test_fewer_runs_than_music_on_a_steady_route():
     mats = three_techniques()
     sf = from_matrices(mats)
-    music = replay(MuSIC(list(mats), N, f=F, w=1), sf, Q)
-    adaptive = replay(AMuSIC(list(mats), N, f=F, w=1, error="current"), sf, Q)
+    music = replay(MuSIC(list(mats), N, **{k: v for k, v in OLD.items() if k != "select_frames"}), sf, Q)
+    adaptive = replay(AMuSIC(list(mats), N, **OLD, error="current"), sf, Q)
     assert adaptive.technique_runs <= 0.6 * music.technique_runs
     assert correct_rate(adaptive.matches, PATH) >= correct_rate(music.matches, PATH) - 0.02
 
@@ -89,14 +93,14 @@ def test_fewer_runs_than_music_on_a_steady_route():
 def test_latency_budget_keeps_the_best_that_fits():
     mats = three_techniques()
     costs = {"good": 30.0, "ok": 5.0, "bad": 1.0}
-    a = AMuSIC(list(mats), N, f=F, w=1, e=0.9, costs=costs, budget_ms=10.0)
+    a = AMuSIC(list(mats), N, **OLD, e=0.9, costs=costs, budget_ms=10.0)
     # 'good' alone exceeds the budget: it is left out of selections too
     assert a.wanted() == ["ok", "bad"]
     r = replay(a, from_matrices(mats), 60)
     assert a.active == ("ok",)  # MuSIC chose 'ok' on every selection frame: rho = 1 >= E alone
     assert all(sum(costs[t] for t in res.active) <= 10.0 for res in r.results)
     # a measured cost that breaks the budget re-fits the subset at once
-    a2 = AMuSIC(list(mats), N, f=F, w=1, e=0.9, costs={"good": 5.0, "ok": 5.0, "bad": 1.0}, budget_ms=10.0)
+    a2 = AMuSIC(list(mats), N, **OLD, e=0.9, costs={"good": 5.0, "ok": 5.0, "bad": 1.0}, budget_ms=10.0)
     replay(a2, from_matrices(mats), F + 1)
     assert "good" in a2.active
     a2.update_cost("good", 50.0)
@@ -117,7 +121,7 @@ def test_selection_never_empty_when_nothing_fits():
 
 def test_an_active_technique_failing_keeps_the_session_going():
     mats = three_techniques()
-    a = AMuSIC(list(mats), N, f=F, w=1, e=0.99, error="current")   # keeps 'good' and 'ok' active
+    a = AMuSIC(list(mats), N, **OLD, e=0.99, error="current")   # keeps 'good' and 'ok' active
 
     def score(t, q):
         if t == "good" and 100 <= q < 110:
@@ -134,7 +138,7 @@ def test_an_active_technique_failing_keeps_the_session_going():
 
 def test_all_active_failing_starts_a_reselection():
     mats = three_techniques()
-    a = AMuSIC(list(mats), N, f=F, w=1, e=0.7, error="current")
+    a = AMuSIC(list(mats), N, **OLD, e=0.7, error="current")
 
     def score(t, q):
         if t == "good" and q == 100:
@@ -183,8 +187,8 @@ def test_state_dict_round_trip_resumes_identically():
 
 def test_batch_replay_equals_online():
     mats = three_techniques(degrade_at=150)
-    batch = replay(AMuSIC(list(mats), N, f=F, w=1), from_matrices(mats), Q)
-    a = AMuSIC(list(mats), N, f=F, w=1)
+    batch = replay(AMuSIC(list(mats), N, **OLD), from_matrices(mats), Q)
+    a = AMuSIC(list(mats), N, **OLD)
     online = []
     for q in range(Q):
         online.append(a.step({t: mats[t][q] for t in a.wanted()}))
@@ -208,7 +212,7 @@ def test_robot_carried_away_recovers_and_small_maps_work():
     path = np.concatenate([np.arange(0, 150), np.arange(220, 290)])
     mats = {t: noisy_diagonal(220, N, noise, seed=s, path=path)
             for s, (t, noise) in enumerate((("good", 0.35), ("ok", 0.8)))}
-    r = replay(AMuSIC(list(mats), N, f=F, w=1, error="current"), from_matrices(mats), 220)
+    r = replay(AMuSIC(list(mats), N, **OLD, error="current"), from_matrices(mats), 220)
     ok = np.abs(r.matches - path) <= 1
     assert int(np.argmax(ok[150:])) <= F and ok[150 + F:].mean() > 0.95
     small = {t: noisy_diagonal(60, 8, 0.2, seed=s, path=np.arange(60) % 8) for s, t in enumerate("ab")}

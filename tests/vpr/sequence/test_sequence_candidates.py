@@ -93,7 +93,7 @@ def test_bad_candidates_fail_the_technique_for_that_frame_and_the_next_frame_is_
 @pytest.mark.parametrize("directions", ["forward", "both"])
 @pytest.mark.parametrize("refine", [False, True])
 def test_keeping_all_but_the_minimum_gives_the_whole_vector_results_exactly(w, directions, refine):
-    kw = dict(k=60, f=12, w=w, directions=directions, refine=refine)
+    kw = dict(k=60, f=12, w=w, directions=directions, refine=refine, clip="none")  # the unclipped method
     whole = MuSIC(["a", "b"], N, candidates=0, **kw)
     kept = MuSIC(["a", "b"], N, candidates=N - 1, **kw)
     assert (whole.candidates, kept.candidates) == (0, N - 1)
@@ -102,8 +102,8 @@ def test_keeping_all_but_the_minimum_gives_the_whole_vector_results_exactly(w, d
 
 
 def test_a_music_keeping_candidates_equals_whole_vectors_and_the_reduction_can_be_the_callers():
-    whole = AMuSIC(["a", "b"], N, candidates=0, f=10, select_frames=5)
-    kept = AMuSIC(["a", "b"], N, candidates=N - 1, f=10, select_frames=5)
+    whole = AMuSIC(["a", "b"], N, candidates=0, f=10, select_frames=5, clip="none")
+    kept = AMuSIC(["a", "b"], N, candidates=N - 1, f=10, select_frames=5, clip="none")
     for row in frames(120, seed=4):
         handed = {t: Candidates.from_vector(v, N - 1) for t, v in row.items()}
         assert kept.step(handed).to_dict() == whole.step(row).to_dict()

@@ -25,8 +25,11 @@ def heavy_tailed_pair() -> dict[str, np.ndarray]:
 def test_default_rule_is_the_tuning_choice_and_the_preset_the_thesis():
     """The rules' quality is measured on real data (tests/vpr/test_quality_realdata.py); here only
     which rule each parameter set uses."""
-    assert MuSIC(["a"], 10).rule == "zmargin"
-    assert build("music(a,b;preset=thesis)", 10).rule == "theta"
+    from service.vpr.sequence import sic
+
+    assert MuSIC(["a"], 10).rule == sic.DEFAULT_RULE  # tests/vpr/test_defaults.py: the tuning winner
+    t = build("music(a,b;preset=thesis)", 10)
+    assert (t.rule, t.clip, t.params["predict"], t.F) == ("theta", "none", False, 20)
 
 
 def test_a_failing_technique_mid_sequence_is_skipped_and_reported():
@@ -89,7 +92,7 @@ def test_batch_equals_online_and_state_round_trip():
     resumed.load_state_dict(state)
     assert [resumed.step({t: mats[t][q] for t in mats}) for q in range(150, Q)] == online[150:]
     with pytest.raises(ValueError):
-        MuSIC(list(mats), N, f=15, rule="theta").load_state_dict(state)
+        MuSIC(list(mats), N, f=15, rule="zmargin").load_state_dict(state)
 
 
 def test_scores_and_result_fields():

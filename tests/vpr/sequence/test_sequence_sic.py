@@ -96,8 +96,8 @@ def test_k_below_ten_pads_ranked_with_current_similarity():
 def test_refine_recovers_the_place_inside_a_wide_window():
     S = noisy_diagonal(300, 300, 0.5, seed=7, width=0.7)
     path = np.arange(300)
-    plain = replay(SIC("t", 300, w=3, f=25), from_matrices({"t": S}), 300)
-    refined = replay(SIC("t", 300, w=3, f=25, refine=True), from_matrices({"t": S}), 300)
+    plain = replay(SIC("t", 300, w=3, f=25, clip="none", predict=False), from_matrices({"t": S}), 300)
+    refined = replay(SIC("t", 300, w=3, f=25, refine=True, clip="none", predict=False), from_matrices({"t": S}), 300)
     assert np.all(np.abs(refined.matches - plain.matches) <= 3)  # never leaves the window
     assert correct_rate(refined.matches, path, tol=0) > correct_rate(plain.matches, path, tol=0)
 
