@@ -62,6 +62,9 @@ class ServiceContext:
             log.info("%s", migrated)
         self.engine = make_engine(self.database_url)
         self.db = session_factory(self.engine)
+        from .db.live import server_id
+
+        self.server_id = server_id()  # its rows in live_sessions (service.db.live)
         self.keys = KeyStore(self.db)
         self.scope_allows = scope_allows
         self.metrics = Metrics()
@@ -192,6 +195,14 @@ class ServiceContext:
         self._preload_task = asyncio.create_task(self._preload_maps())
         self._watch_task = asyncio.create_task(self._watch_versions())
         self._checkpoint_task = asyncio.create_task(self._checkpoint_sessions())
+        self._sessions_changed = asyncio.Event()
+        loop = asyncio.get_running_loop()
+
+        def opened() -> None:  # from any thread: publish the sessions now
+            loop.call_soon_threadsafe(self._sessions_changed.set)
+
+        self.sessions.on_open = opened
+        self._publish_task = asyncio.create_task(self._publish_sessions())
         self.started = True
         log.info("HTTP listening on %s://%s:%s", self.http_scheme, s.host, self.http_port)
 
@@ -265,6 +276,9 @@ class ServiceContext:
         server, `vprloc map train` on the data dir, a worker on another machine). Open streams keep the
         version they opened with; new sessions get the new one; a version that fails to load leaves
         the old one serving (the registry records why)."""
+        from .store.errors import MapNotFound, VersionNotReady
+
+        self._watch_errors: dict[str, str] = {}
         while True:
             await asyncio.sleep(self.settings.version_watch_s)
             for name in {loaded.map for loaded in self.registry.loaded()}:
@@ -281,8 +295,58 @@ class ServiceContext:
                                     self.registry.last_error(name), extra={"map_id": name})
                     else:
                         log.info("map %s now serves version %s", name, after, extra={"map_id": name})
-                except Exception:
-                    log.exception("checking map %s for a new version failed", name)
+                except (MapNotFound, VersionNotReady) as exc:  # deleted behind this server's back
+                    why = f"map '{name}' was deleted from the store ({exc}); this server no longer serves it"
+                    self.registry.forget(name, why)
+                    self._watch_errors.pop(name, None)
+                    log.warning("%s: new sessions and open streams on it answer NOT_FOUND", why,
+                                extra={"map_id": name})
+                except Exception as exc:  # said once per distinct failure, not on every tick
+                    said = f"{type(exc).__name__}: {exc}"
+                    if self._watch_errors.get(name) != said:
+                        self._watch_errors[name] = said
+                        log.error("checking map %s for a new version failed (%s); retrying every %g s quietly",
+                                  name, said, self.settings.version_watch_s, extra={"map_id": name})
+                else:
+                    self._watch_errors.pop(name, None)
+
+    async def _publish_sessions(self) -> None:
+        """Keep this server's live sessions in the database (:mod:`service.db.live`): on every opened
+        session at once, and every few seconds (their heartbeat), so that a delete through any door —
+        the local ``vprloc map delete``, another replica's API — refuses a version a robot is on."""
+        from .db import live
+
+        interval = min(self.settings.version_watch_s, live.FRESH_S / 3)
+        failing = False
+        while True:
+            self._sessions_changed.clear()
+            rows = [(s.robot_id, s.map_id, s.map_version, s.last_seen) for s in self.sessions.list()]
+            try:
+                await asyncio.to_thread(live.publish, self.db, self.server_id, rows, self.settings.session_ttl_s)
+                if failing:
+                    log.info("publishing the live sessions to the database works again")
+                failing = False
+            except Exception as exc:
+                if not failing:  # once, not every interval
+                    log.warning("publishing the live sessions to the database failed (%s); until it works, "
+                                "deletes through other doors do not see this server's robots", type(exc).__name__)
+                failing = True
+            try:
+                await asyncio.wait_for(self._sessions_changed.wait(), interval)
+            except TimeoutError:
+                pass
+
+    def robots_on(self, map_name: str, version: int) -> list[str]:
+        """The robots on ``map_name`` v``version``: this server's sessions and every other server's
+        published ones (what a delete through this server's API refuses on)."""
+        from .db import live
+
+        mine = {s.robot_id for s in self.sessions.list() if s.map_id == map_name and s.map_version == version}
+        try:
+            others = live.robots_on(self.db, map_name, version, exclude_server=self.server_id)
+        except Exception:  # the database is down: the delete itself will say so
+            others = []
+        return sorted(mine | set(others))
 
     async def _checkpoint_sessions(self) -> None:
         """Every ``session_checkpoint_s``, write the sessions that changed (in a thread: the loop
@@ -302,7 +366,7 @@ class ServiceContext:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
         for task in (getattr(self, "_watch_task", None), getattr(self, "_checkpoint_task", None),
-                     getattr(self, "_preload_task", None)):
+                     getattr(self, "_preload_task", None), getattr(self, "_publish_task", None)):
             if task is not None:
                 task.cancel()
         if self.executor is not None:
@@ -312,6 +376,12 @@ class ServiceContext:
             await self.grpc.stop()
         saved = await asyncio.to_thread(self.sessions.checkpoint)  # waits for a tick's checkpoint in flight
         log.info("saved %d sessions", saved)
+        from .db import live
+
+        try:
+            await asyncio.to_thread(live.withdraw, self.db, self.server_id)
+        except Exception as exc:  # they stop counting once their heartbeat is stale
+            log.warning("withdrawing the live sessions from the database failed (%s)", type(exc).__name__)
         if self.http is not None:
             self.http.should_exit = True
             await self._http_task

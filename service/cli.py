@@ -234,7 +234,25 @@ def _settings(args):
         session_store_prefix=getattr(args, "session_store_prefix", None),
         session_lease_ms=getattr(args, "session_lease_ms", None),
         session_write_every=getattr(args, "session_write_every", None),
+        **_generated_settings(args),
     )
+
+
+def _generated_settings(args) -> dict:
+    """The values of the flags :func:`settings_flags` made (`vprloc serve`): one per Settings field."""
+    from .config import Settings
+
+    names = set(Settings.model_fields) - _NOT_SERVE_FLAGS - _EXPLICIT_SETTINGS
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+
+
+#: Settings _settings() maps by hand (some from flags of other names).
+_EXPLICIT_SETTINGS = {
+    "dataset_roots", "data_dir", "database_url", "http_port", "grpc_port", "host", "grpc", "http", "api_key",
+    "process_techniques", "technique_processes", "max_frame_age_ms", "max_decodes", "session_candidates",
+    "tls_cert", "tls_key", "tls_client_ca", "insecure", "tls_ca", "tls_client_cert", "tls_client_key",
+    "max_streams_per_key", "stream_idle_s", "key_cache_s", "session_checkpoint_s", "session_store",
+    "session_store_prefix", "session_lease_ms", "session_write_every"}
 
 
 def _grpc_client(settings):
@@ -426,6 +444,7 @@ def cmd_map_create(args) -> int:
     names = None
     if args.place_names:
         names = [line.strip() for line in Path(args.place_names).read_text().splitlines() if line.strip()]
+    _require_migrated(settings)
     info = ModelsStore(settings.data_dir).create_version(args.name, _read_upload(args.reference), place_names=names)
     print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}")
     return 0
@@ -460,7 +479,7 @@ def cmd_map_train(args) -> int:
 
 
 def _train_here(local, name: str, version: int | None, techniques: tuple[str, ...], seed: int, say,
-                params: dict | None = None) -> int:
+                params: dict | None = None, done=None) -> int:
     """A local training, recorded as a job of this process (``vprloc jobs list`` shows it like a
     server's): the row is born running, heart-beats from a thread, keeps the throttled log tail,
     and ``vprloc jobs cancel ID`` from another shell stops it between epochs."""
@@ -524,7 +543,8 @@ def _train_here(local, name: str, version: int | None, techniques: tuple[str, ..
     _finish_here(queue, store, db, job.id, worker, reporter, status, error, info, summary)
     if status == JobStatus.CANCELLED:
         raise RuntimeFailure(f"training job {job.id} cancelled; map '{info.map}' v{info.version} is not trained")
-    print(f"map {result.map} version {result.version}: {result.status} ({', '.join(techniques)}); job {job.id}")
+    print(done(result, job.id) if done is not None else
+          f"map {result.map} version {result.version}: {result.status} ({', '.join(techniques)}); job {job.id}")
     return 0
 
 
@@ -549,9 +569,9 @@ def _dashboard_url(settings, job: dict) -> str:
 def _follow_job(api, job_id: int, say, poll_s: float = 1.0) -> dict:
     """Poll a job until it ends, showing its progress (a bar on a terminal, throttled lines otherwise)."""
     def show(job: dict) -> None:
-        done = round(100 * job["progress"])
-        say(f"job {job_id} {done}% {job['stage'] or job['status']}: {job['message'] or ''}".rstrip(" :"),
-            job["progress"])
+        from .http_client import job_line
+
+        say(job_line(job), job["progress"])
 
     try:
         return api.wait_job(job_id, on_change=show, poll_s=poll_s)
@@ -564,18 +584,34 @@ class RuntimeFailure(Exception):
     """An expected failure that is not a usage error (a refused delete, a failed job): one line, exit 1."""
 
 
+def _require_migrated(settings) -> None:
+    """A ``--database-url`` (or VPRLOC_DATABASE_URL) is not migrated by the local verbs: it must be at head."""
+    if settings.database_url is not None:
+        from .db.engine import schema_behind
+
+        behind = schema_behind(settings.database_url)
+        if behind:
+            raise CLIError(f"{behind}: run `vprloc migrate --database-url URL` first")
+
+
 class _Local:
     """The management verbs on the data directory and its database directly (no server).
 
     The embedded SQLite default migrates itself; a ``--database-url`` must be migrated already
-    (``vprloc migrate``). A running server's live sessions are not visible from here: deleting a
-    version a robot streams against is refused only through ``--http``.
+    (``vprloc migrate``). Running servers publish their live sessions to the database
+    (:mod:`service.db.live`): deleting a version a robot is on is refused here as through ``--http``.
     """
 
     def __init__(self, settings) -> None:
         from .store import ModelsStore
 
         self.settings = settings
+        data_dir = Path(settings.data_dir)
+        if not data_dir.is_dir():  # a typo'd --data-dir: say so instead of making that folder
+            raise CLIError(f"no data directory at {data_dir.resolve()}: give the real one with --data-dir DIR "
+                           "(VPRLOC_DATA_DIR; default ./models_store), or make a new one with "
+                           f"`vprloc map create NAME --reference DIR --data-dir {settings.data_dir}`")
+        _require_migrated(settings)
         self.store = ModelsStore(settings.data_dir)
         self._engine = None
         self._db = None
@@ -614,15 +650,26 @@ class _Local:
         return {"name": name, "versions": [VersionOut.of(v).model_dump(mode="json") for v in versions],
                 "ready_version": max(ready) if ready else None}
 
+    def _robots_on(self, map_name: str, version: int) -> list[str]:
+        from .db import live
+
+        return live.robots_on(self.db, map_name, version)  # what every running server published
+
+    def _ttl(self, map_name: str) -> float:
+        """The session TTL of the servers holding the map (what a refusal names), else this one's."""
+        from .db import live
+
+        return live.session_ttl(self.db, map_name) or self.settings.session_ttl_s
+
     def delete_map(self, name: str) -> None:
         from .jobs import manage
 
-        manage.delete_map(self.store, self.db, name)
+        manage.delete_map(self.store, self.db, name, sessions_on=self._robots_on, ttl_s=self._ttl(name))
 
     def delete_version(self, name: str, version: int) -> None:
         from .jobs import manage
 
-        manage.delete_version(self.store, self.db, name, version)
+        manage.delete_version(self.store, self.db, name, version, sessions_on=self._robots_on, ttl_s=self._ttl(name))
 
     def list_jobs(self, kind=None, status=None, map_name=None, limit=50) -> list[dict]:
         from sqlalchemy import select
@@ -816,7 +863,9 @@ def cmd_jobs_show(args) -> int:
     target = f"map {j['map']} v{j['version']}" if j.get("map") else "no map"
     print(f"job {j['id']}: {j['kind']} {target}, {j['status']}, {round(100 * j['progress'])}% "
           f"(attempt {j['attempts']} of {j['max_attempts']})")
-    print(f"  stage:    {j['stage'] or '-'}: {j['message'] or ''}".rstrip())
+    from .http_client import stage_text
+
+    print(f"  stage:    {stage_text(j['stage'], j['message']) or '-'}")
     print(f"  created:  {_when(j['created_at'])}   started: {_when(j['started_at'])}   "
           f"finished: {_when(j['finished_at'])}")
     if j.get("params", {}).get("techniques"):
@@ -894,16 +943,37 @@ def cmd_map_extend(args) -> int:
                 print(f"training job {job['id']}: {job['status']}")
                 return 0 if job["status"] == "succeeded" else 1
         return 0
-    from .store import ModelsStore
-
+    # here: the new version, then its training as a job of this process, as `map train` does (every
+    # training is a job: `vprloc jobs list` shows it, `vprloc jobs cancel` stops it between epochs)
     say = Reporter(args.quiet)
     t0 = time.perf_counter()
-    info = ModelsStore(settings.data_dir).extend_version(
-        args.name, _read_upload(args.reference), base_version=args.base_version,
-        progress=lambda frac, stage, msg: say(f"{stage}: {msg} ({frac:.0%})"))
-    print(f"map {info.map} version {info.version}: {info.status}, {info.n_places} places "
-          f"({info.description}) in {time.perf_counter() - t0:.1f} s")
-    return 0
+    local = _Local(settings)
+    try:
+        store = local.store
+        base = _extend_base(store, args.name, args.base_version)
+        created = store.create_version(args.name, _read_upload(args.reference), extends=base.version)
+        params = {n: {k: v for k, v in r.params.items() if k != "indices_sha"} for n, r in base.techniques.items()}
+        return _train_here(local, args.name, created.version, tuple(base.techniques), 0, say, params,
+                           done=lambda info, job_id: f"map {info.map} version {info.version}: {info.status}, "
+                           f"{info.n_places} places ({info.description}) in {time.perf_counter() - t0:.1f} s; "
+                           f"job {job_id}")
+    finally:
+        local.close()
+
+
+def _extend_base(store, name: str, base_version: int | None):
+    """The ready version a local `map extend` grows (default: the newest ready one)."""
+    from .store import VersionNotReady
+
+    if base_version is None:
+        ready = [v for v in store.versions(name) if v.ready]
+        if not ready:
+            raise VersionNotReady(f"map '{name}' has no ready version to extend")
+        return ready[-1]
+    base = store.version_info(name, base_version)
+    if not base.ready:
+        raise VersionNotReady(f"map '{name}' v{base_version} is {base.status}, not a ready version to extend")
+    return base
 
 
 def cmd_worker(args) -> int:
@@ -1049,11 +1119,81 @@ def client_tls_flags(p) -> None:
     p.add_argument("--tls-client-key", metavar="FILE", help="its private key, PEM (VPRLOC_TLS_CLIENT_KEY)")
 
 
+#: The arguments being parsed (main sets it): a usage error can name the one that confused argparse.
+_ARGV: list[str] = []
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors in one line, pointing at the verb's ``--help`` (not argparse's usage block)."""
 
     def error(self, message: str):
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        hint = ""
+        if "the following arguments are required" in message:
+            dashed = [a for a in _ARGV if a.startswith("-") and a != "--" and a.split("=")[0] not in
+                      self._option_string_actions]
+            if dashed:  # `keys revoke -QsxKvsT`: a value that starts with '-' reads as an unknown flag
+                shown = " ".join(a for a in _ARGV if a not in dashed)
+                hint = (f"; '{dashed[0]}' starts with '-', so it reads as a flag: put `--` before it, e.g. "
+                        f"`vprloc {shown} -- {dashed[0]}`")
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}{hint} (see `{self.prog} --help`)\n")
+
+
+#: Settings fields of the client verbs (not flags of `vprloc serve`), and those serve spells otherwise.
+_NOT_SERVE_FLAGS = {"grpc", "http", "api_key", "tls_ca", "tls_client_cert", "tls_client_key", "auth",
+                    "dataset_roots"}
+
+
+def settings_flags(parser: argparse.ArgumentParser) -> None:
+    """A flag ``--<field>`` for every :class:`service.config.Settings` field the parser does not have yet,
+    generated from the field (its type, its description, ``VPRLOC_<FIELD>`` and its default), so that
+    every setting of the server is a flag of `vprloc serve` (tests/cli/test_cli_flags.py checks it)."""
+    from .config import Settings
+
+    group = parser.add_argument_group("every other setting (each also VPRLOC_<NAME>)")
+    for name, field in Settings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        if name in _NOT_SERVE_FLAGS or flag in parser._option_string_actions:
+            continue
+        kind, shown = _flag_kind(field.annotation), _shown_default(field)
+        help_text = f"{field.description or name.replace('_', ' ')} (VPRLOC_{name.upper()}; default {shown})"
+        if kind is bool:
+            group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif kind is tuple:
+            group.add_argument(flag, dest=name, metavar="A,B", type=_comma_list, help=help_text)
+        else:
+            unit = name.rsplit("_", 1)[-1]
+            group.add_argument(flag, dest=name, type=kind, metavar=unit.upper() if unit in ("s", "ms") else "N"
+                               if kind is int else "VALUE", help=help_text)
+
+
+def _flag_kind(annotation):
+    """bool, int, float, tuple (comma-separated) or str for a Settings annotation."""
+    import typing
+
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _flag_kind(args[0])
+    if origin is tuple:
+        return tuple
+    if args and origin is not None and origin is not tuple:  # X | None
+        return _flag_kind(args[0])
+    return annotation if annotation in (bool, int, float) else str
+
+
+def _shown_default(field) -> str:
+    if field.default_factory is not None:
+        return "by the machine"
+    value = field.default
+    if value is None or value == ():
+        return "none"
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _comma_list(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1171,6 +1311,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --session-store: write a session through every this many frames "
                          "(VPRLOC_SESSION_WRITE_EVERY; default 1)")
     executor_flags(sv)
+    settings_flags(sv)
     sv.set_defaults(func=cmd_serve)
 
     mg = sub.add_parser("migrate", help="bring the database schema to the latest migration")
@@ -1323,6 +1464,8 @@ def _known_error(exc: Exception) -> tuple[str, int] | None:
         text = f"{code.name}: {exc.details()}"
         if code == grpc.StatusCode.UNAUTHENTICATED:
             text += f" ({_KEY_HINT})"
+        elif code == grpc.StatusCode.UNAVAILABLE:
+            text += f" ({_grpc_unavailable_hint(exc.details() or '')})"
         return text, EXIT_USAGE if code == grpc.StatusCode.INVALID_ARGUMENT else EXIT_RUNTIME
     from .http_client import ApiError
 
@@ -1333,7 +1476,8 @@ def _known_error(exc: Exception) -> tuple[str, int] | None:
 
     if isinstance(exc, httpx.TransportError):  # unreachable, refused, or a TLS handshake that failed
         where = f" {exc.request.url.scheme}://{exc.request.url.netloc.decode()}" if _has_request(exc) else ""
-        return f"cannot talk to the HTTP API{where}: {str(exc) or type(exc).__name__}", EXIT_RUNTIME
+        text = f"cannot talk to the HTTP API{where}: {str(exc) or type(exc).__name__}"
+        return text + _http_transport_hint(exc, where), EXIT_RUNTIME
     from .startup import StartupError
 
     if isinstance(exc, StartupError):  # a server started by another verb (demo): a taken port, a bad TLS file
@@ -1354,6 +1498,35 @@ def _known_error(exc: Exception) -> tuple[str, int] | None:
     if isinstance(exc, (StoreError, JobActive, JobNotFound)):
         return str(exc), EXIT_RUNTIME
     return None
+
+
+def _grpc_unavailable_hint(details: str) -> str:
+    """What to do about a gRPC UNAVAILABLE: most often a plaintext client at a TLS server or back."""
+    lowered = details.lower()
+    if "socket closed" in lowered or "connection reset" in lowered or "end of file" in lowered:
+        return ("the server closed the connection: if it serves TLS, give its CA with --tls-ca FILE "
+                "(VPRLOC_TLS_CA)")
+    if "ssl" in lowered or "handshake" in lowered or "certificate" in lowered:
+        return ("the TLS handshake failed: check --tls-ca FILE is the CA that signed the server's certificate, "
+                "that the certificate names this host, or that the server serves TLS at all")
+    return "is `vprloc serve` running at that --grpc address (VPRLOC_GRPC)?"
+
+
+def _http_transport_hint(exc, where: str) -> str:
+    """What to do about an HTTP transport failure: http:// to a TLS server, an unverified certificate."""
+    import httpx
+
+    text = str(exc).lower()
+    if "certificate verify failed" in text or "certificate_verify_failed" in text:
+        return (" (the server's certificate is not signed by a CA this client trusts: give that CA with "
+                "--tls-ca FILE, VPRLOC_TLS_CA; the certificate must name the host in the URL)")
+    if where.startswith(" http://") and isinstance(exc, (httpx.RemoteProtocolError, httpx.ReadError)):
+        return f" (if the server serves TLS, use https://{where[len(' http://'):]} with --tls-ca FILE)"
+    if "wrong version number" in text or "record layer" in text:
+        return " (the server does not serve TLS there: use http://)"
+    if isinstance(exc, httpx.ConnectError):
+        return " (is `vprloc serve` running at that --http URL, VPRLOC_HTTP?)"
+    return ""
 
 
 def _database_error(exc) -> str:
@@ -1397,9 +1570,22 @@ def _computes(args) -> bool:
     return command in _COMPUTING or (command, getattr(args, "map_command", None)) in _COMPUTING
 
 
+def _leaf_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The parser of the verb ``args`` were parsed for (``vprloc map delete``'s, not ``vprloc``'s)."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, subs[0].dest, None) if subs else None
+        if not subs or name not in subs[0].choices:
+            return parser
+        parser = subs[0].choices[name]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    _ARGV[:] = list(sys.argv[1:] if argv is None else argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the verb they were given to, with its --help (not the top-level one)
+        _leaf_parser(parser, args).error(f"unrecognized arguments: {' '.join(unknown)}")
     if getattr(args, "command", None) == "eval" and args.tolerance is None and args.ground_truth is None:
         if args.synthetic or args.http or args.map:
             # synthetic routes are aligned; an evaluation job defaults to tolerance 1 on the server

@@ -8,6 +8,9 @@
                 match = session.localize(image)   # dict: place_index, place_name, confidence, ...,
                                                   # pose (the matched place's, None for a map without poses)
 
+Each ``client.session`` starts a new sequence; ``client.session(..., resume=True)`` continues the robot's
+previous one (within the server's session TTL, 300 s by default), as ``vprloc localize --resume`` does.
+
 ``session.localize`` sends one frame and waits for its answer (one frame in flight), which is what a
 robot's control loop wants and never makes the server drop frames. ``session.send`` /
 ``session.receive`` decouple the two for clients that stream at a fixed rate. A frame the server
@@ -74,8 +77,13 @@ class StreamSession:
     """One open ``Localize`` stream."""
 
     def __init__(self, stub, metadata, robot_id: str, map_id: str, map_version: int = 0,
-                 techniques=(), latency_budget_ms: float = 0.0, method: str = "", reset: bool = False,
-                 timeout: float | None = None):
+                 techniques=(), latency_budget_ms: float = 0.0, method: str = "", reset: bool | None = None,
+                 timeout: float | None = None, resume: bool = False):
+        """A new sequence unless ``resume`` (as `vprloc localize` without ``--resume``): the robot's
+        previous session on this map is reset, so its first answers never come from the last run's
+        sequence. ``resume=True`` continues it (a reconnect within the server's session TTL);
+        ``reset`` (True/False) overrides both."""
+        reset = (not resume) if reset is None else reset
         self._requests: queue.Queue = queue.Queue()
         open_msg = pb.OpenSession(robot_id=robot_id, map_id=map_id, map_version=map_version, reset=reset,
                                   options=pb.SessionOptions(techniques=list(techniques),
@@ -156,11 +164,14 @@ class FailoverSession:
                  **options):
         self.client = client
         self.robot_id, self.map_id = robot_id, map_id
-        self.options = {k: v for k, v in options.items() if k != "reset"}
+        self.options = {k: v for k, v in options.items() if k not in ("reset", "resume")}
         self.failover_s = float(failover_s)
         self.failovers: list[dict] = []
         self._seq = 0
-        self.stream = self._connect(reset=bool(options.get("reset", False)), first=True)
+        reset = options.get("reset")
+        # the first open starts fresh unless asked to resume (as StreamSession); every failover resumes
+        self.stream = self._connect(reset=(not options.get("resume", False)) if reset is None else bool(reset),
+                                    first=True)
         self.info = self.stream.info
 
     @property
@@ -263,7 +274,11 @@ class LocalizationClient:
     def session(self, robot_id: str, map_id: str, **options):
         """The robot's stream: a :class:`StreamSession` on one address, a :class:`FailoverSession`
         (same ``localize``; ``failover_s``) on several, on a ``dns:///`` name (reconnecting through
-        gRPC's resolver, which may pick another record) or when ``failover_s`` is given."""
+        gRPC's resolver, which may pick another record) or when ``failover_s`` is given.
+
+        It starts a new sequence unless ``resume=True`` (the default of `vprloc localize` too, whose
+        ``--resume`` is this): resuming continues the robot's session within the server's session TTL
+        (``session_ttl_s``, 300 s by default). A failover always resumes on the next replica."""
         if len(self.targets) == 1 and "failover_s" not in options and not self.targets[0].startswith("dns:"):
             return StreamSession(self.stub, self.metadata, robot_id, map_id, **options)
         return FailoverSession(self, robot_id, map_id, **options)

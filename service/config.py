@@ -1,4 +1,5 @@
-"""Service configuration: every setting is an environment variable ``VPRLOC_<NAME>`` and a CLI flag.
+"""Service configuration: every setting is an environment variable ``VPRLOC_<NAME>`` and a flag of
+``vprloc serve`` (``--<name>``, generated from the fields here for those the CLI does not spell itself).
 
 Precedence: command-line flag > environment variable > default. The defaults are the embedded,
 single-node setup: data (models store and SQLite database) under ``./models_store``, HTTP on 8000,
@@ -34,8 +35,11 @@ class Settings(BaseSettings):
     insecure: bool = Field(False, description="allow serving a non-loopback host without TLS (plaintext)")
 
     # sessions
-    session_ttl_s: float = Field(300.0, gt=0, description="a robot reconnecting within this resumes its sequence")
-    max_sessions: int = Field(256, ge=1)
+    session_ttl_s: float = Field(300.0, gt=0, description="an idle session (no open stream) lives this long after "
+                                 "its last frame: a robot reconnecting within it resumes its sequence, and a "
+                                 "delete of its map version is refused until it ends")
+    max_sessions: int = Field(256, ge=1, description="live sessions this server holds at most (the idle one of "
+                              "the key holding most is evicted first)")
     session_checkpoint_s: float = Field(
         5.0, gt=0, description="live sessions that changed are written to <data_dir>/sessions this often "
         "(atomically), so after a crash a robot resumes from a state at most this old")
@@ -62,7 +66,8 @@ class Settings(BaseSettings):
     key_cache_s: float = Field(5.0, gt=0, description="a verified API key is trusted this long before it is "
                                "checked again: a revoked key's calls and open streams end within it")
     # frames
-    max_frame_bytes: int = Field(8 << 20, ge=1024)
+    max_frame_bytes: int = Field(8 << 20, ge=1024, description="an encoded frame larger than this gets a "
+                                 "TOO_LARGE answer")
     max_frame_pixels: int = Field(4096 * 4096, ge=64, description="width x height a frame's header may declare")
     max_decodes: int = Field(
         default_factory=lambda: max(1, os.cpu_count() or 1), ge=1,
@@ -71,10 +76,12 @@ class Settings(BaseSettings):
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
         "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")
     # gRPC server
-    max_concurrent_rpcs: int = Field(512, ge=1)
-    keepalive_time_ms: int = Field(30_000, ge=1000)
-    keepalive_timeout_ms: int = Field(10_000, ge=1000)
-    shutdown_grace_s: float = Field(5.0, ge=0)
+    max_concurrent_rpcs: int = Field(512, ge=1, description="gRPC calls served at once; more get RESOURCE_EXHAUSTED")
+    keepalive_time_ms: int = Field(30_000, ge=1000, description="gRPC keepalive pings this often")
+    keepalive_timeout_ms: int = Field(10_000, ge=1000, description="a connection whose ping is not answered "
+                                      "within this is closed")
+    shutdown_grace_s: float = Field(5.0, ge=0, description="on SIGTERM, frames already accepted are answered "
+                                    "for up to this long")
     max_frame_age_ms: float = Field(
         250.0, ge=0, description="a streamed frame that waited this long for the technique workers gets a "
         "STALE error answer instead of a late match; 0: never")

@@ -34,6 +34,22 @@ def zip_images(images: Sequence[tuple[str, bytes]]) -> bytes:
     return buffer.getvalue()
 
 
+def stage_text(stage: str | None, message: str | None) -> str:
+    """A job's stage and message as one phrase: "fit:hog: 3/40 references", "done" (not "done: done"),
+    "" when it has neither (a queued job)."""
+    parts = [p for p in (stage, message) if p and p != "-"]
+    if len(parts) == 2 and parts[0] == parts[1]:
+        parts = parts[:1]
+    return ": ".join(parts)
+
+
+def job_line(job: Mapping[str, Any]) -> str:
+    """One progress line of a job: "job 3 queued", "job 3 running 40%: fit:hog: epoch 4/10"."""
+    what = stage_text(job.get("stage"), job.get("message"))
+    done = f" {job['progress']:.0%}" if job.get("status") != "queued" else ""
+    return f"job {job['id']} {job['status']}{done}" + (f": {what}" if what else "")
+
+
 class ApiClient:
     """``ApiClient("http://host:8000", key)``; every method raises :class:`ApiError` on a 4xx/5xx.
 
@@ -135,8 +151,7 @@ class ApiClient:
             if on_change is not None and seen != last:
                 on_change(job)
             if progress is not None and seen != last:
-                progress(f"job {job_id} {job['status']}: {job['stage'] or '-'}: {job['message'] or ''} "
-                         f"({job['progress']:.0%})")
+                progress(job_line(job))
             last = seen
             if job["status"] in FINISHED:
                 return job

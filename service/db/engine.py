@@ -146,6 +146,26 @@ class SchemaTooNew(Exception):
     """The database was migrated by a newer vprloc (its revision is unknown here): refuse to touch it."""
 
 
+def schema_behind(url: str | URL) -> str | None:
+    """Why the database is not at the newest migration (no vprloc tables, or an older revision), or None."""
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(alembic_config(url)).get_current_head()
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            current = MigrationContext.configure(connection).get_current_revision()
+    finally:
+        engine.dispose()
+    if current == head:
+        return None
+    shown = make_url(url).render_as_string(hide_password=True)
+    if current is None:
+        return f"the database {shown} has no vprloc tables (not migrated)"
+    return f"the database {shown} is at schema revision {current}, this vprloc needs {head}"
+
+
 def ensure_schema(url: str | URL) -> str | None:
     """Bring an empty or older database to head under the migration lock (see :func:`migrate`);
     returns what was done (None: already at head). A revision this code does not know (a newer

@@ -1,4 +1,5 @@
-"""ORM models: maps and their versions, jobs, evaluations, API keys and dashboard sign-ins.
+"""ORM models: maps and their versions, jobs, evaluations, API keys, dashboard sign-ins and the live
+robot sessions servers hold.
 
 The schema is owned by the Alembic migrations in ``migrations/versions``; these classes describe
 the same tables for the ORM, and ``tests/test_db.py`` checks with Alembic's autogenerate compare
@@ -234,6 +235,9 @@ class Job(Base):
         CheckConstraint("timeout_seconds IS NULL OR timeout_seconds > 0", name="timeout_positive"),
         # The queue's query: the oldest queued job first.
         Index("ix_jobs_status_created_at", "status", "created_at"),
+        # SQLite: ids are never reused (AUTOINCREMENT, sqlite_sequence), so /ui/jobs/1 stays job 1 after
+        # its deletion; PostgreSQL's sequence never reuses them anyway.
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -342,3 +346,33 @@ class WebSignIn(Base):
 
     def __repr__(self) -> str:
         return f"WebSignIn(id={self.id!r}, api_key_id={self.api_key_id!r}, expires_at={self.expires_at!r})"
+
+
+class LiveSession(Base):
+    """A robot session a running server holds (streaming, or idle within ``session_ttl_s``), published
+    by that server every few seconds so that a delete through any door — the local ``vprloc map
+    delete``, another replica's API — sees it and refuses the version (:mod:`service.db.live`).
+
+    A server replaces its rows on every publish (``heartbeat_at``) and deletes them when it stops;
+    rows of a server that died stop counting once their heartbeat is older than the freshness window.
+    """
+
+    __tablename__ = "live_sessions"
+    __table_args__ = (UniqueConstraint("server_id", "robot_id", "map_name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    #: the publishing server: host, pid and a random part, unique per process
+    server_id: Mapped[str] = mapped_column(String(200), index=True)
+    robot_id: Mapped[str] = mapped_column(String(128))
+    map_name: Mapped[str] = mapped_column(String(200), index=True)
+    map_version: Mapped[int] = mapped_column(Integer)
+    #: the session's last frame
+    last_seen: Mapped[datetime] = mapped_column()
+    #: the server's session TTL: an idle session ends this long after its last frame
+    ttl_s: Mapped[float] = mapped_column(Float)
+    #: when the server last published it: the row counts while this is fresh
+    heartbeat_at: Mapped[datetime] = mapped_column(index=True)
+
+    def __repr__(self) -> str:
+        return (f"LiveSession(server_id={self.server_id!r}, robot_id={self.robot_id!r}, map_name={self.map_name!r}, "
+                f"map_version={self.map_version!r})")

@@ -5,9 +5,10 @@ One supervisor thread loops every ``poll_s``:
 * **reap** — a worker process that exited while its row still says ``running`` under its id died
   (``kill -9``, out of memory, a crash in native code): the job is requeued while attempts remain,
   else failed, and the models store's ``recover()`` marks a half-trained version ``failed``;
-* **cancel** — a running job with a cancel request gets ``cancel_grace_s`` to stop by itself (the
-  training checks between epochs), then its process is terminated (SIGTERM, then SIGKILL) and the
-  job marked ``cancelled``;
+* **cancel** — a running job with a cancel request stops by itself at its next epoch boundary (the
+  training checks between epochs; the job and version then say "cancelled on request"). Only a worker
+  that makes no progress for ``cancel_grace_s`` plus twice its longest step so far (an epoch, as seen
+  from its progress writes) is terminated (SIGTERM, then SIGKILL) and the job marked ``cancelled``;
 * **timeout** — a job running longer than its ``timeout_seconds`` is terminated and ``failed``;
 * **recover** — running jobs of *other* executors that stopped heart-beating (a server or a
   ``vprloc worker`` killed elsewhere) are taken back, see :meth:`JobQueue.recover`;
@@ -62,6 +63,25 @@ class _Running:
     started: float = field(default_factory=time.monotonic)
     timeout_s: float | None = None
     cancel_seen: float | None = None
+    #: the job's last progress (stage, message, fraction) as seen here, when it changed, and the longest
+    #: gap between two changes so far: about one epoch of a training (which checks for a cancel per epoch)
+    last_progress: tuple | None = None
+    progress_at: float = field(default_factory=time.monotonic)
+    longest_gap: float = 0.0
+
+    def saw(self, row, now: float) -> None:
+        progress = (row.stage, row.message, row.progress)
+        if progress != self.last_progress:
+            if self.last_progress is not None:
+                self.longest_gap = max(self.longest_gap, now - self.progress_at)
+            self.last_progress, self.progress_at = progress, now
+
+    def cancel_overdue(self, now: float, grace_s: float) -> bool:
+        """A cancelled job stops at its next epoch boundary: its worker is stopped by force only when it
+        made no progress for twice its longest step so far plus the grace (a worker stuck, not slow)."""
+        assert self.cancel_seen is not None
+        quiet_since = max(self.cancel_seen, self.progress_at)
+        return now - quiet_since >= grace_s + 2 * self.longest_gap and now - self.cancel_seen >= grace_s
 
     @property
     def worker(self) -> str:
@@ -186,9 +206,10 @@ class LocalExecutor:
         if row is None or row.status != JobStatus.RUNNING:
             return  # finishing: the process exits next
         now = time.monotonic()
+        run.saw(row, now)
         if row.cancel_requested:
             run.cancel_seen = run.cancel_seen or now
-            if now - run.cancel_seen >= self.settings.cancel_grace_s:
+            if run.cancel_overdue(now, self.settings.cancel_grace_s):
                 self._terminate(run)
                 self._end(run, JobStatus.CANCELLED, "cancelled: the worker was stopped after the grace period")
         elif run.timeout_s is not None and now - run.started >= run.timeout_s:

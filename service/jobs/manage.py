@@ -5,7 +5,8 @@ buttons and the local ``vprloc map delete`` / ``vprloc jobs delete`` (which work
 directory without a server). A refusal names what holds the thing and what to do:
 
 - a version (or a map with such a version) a **live robot session** serves: the caller passes
-  ``sessions_on(map, version)``, the robots on it (only a running server knows its sessions);
+  ``sessions_on(map, version)``, the robots on it (the servers publish theirs to the database,
+  :mod:`service.db.live`, so a local delete sees them too);
 - a version with a **queued or running job** (a training, or an evaluation against it):
   cancel the job first (``vprloc jobs cancel ID``);
 - a version **being trained** by a process outside the queue (the models store's lock);
@@ -55,14 +56,17 @@ def active_jobs_on(db: sessionmaker[Session], map_name: str, version: int | None
 
 
 def check_version_free(store: ModelsStore, db: sessionmaker[Session], map_name: str, version: int,
-                       sessions_on: SessionsOn = _no_sessions) -> None:
-    """Raise :class:`VersionConflict` (409) with the reason when the version is in use."""
+                       sessions_on: SessionsOn = _no_sessions, ttl_s: float | None = None) -> None:
+    """Raise :class:`VersionConflict` (409) with the reason when the version is in use (``ttl_s``: the
+    session TTL the refusal names)."""
     robots = list(sessions_on(map_name, version))
     if robots:
         shown = ", ".join(sorted(robots)[:3]) + (" ..." if len(robots) > 3 else "")
+        ttl = f"{ttl_s:g} s" if ttl_s is not None else "session_ttl_s"
         raise VersionConflict(
             f"map '{map_name}' v{version} serves {len(robots)} live session(s) (robot {shown}); "
-            "delete it once they have ended (an idle session ends after VPRLOC_SESSION_TTL_S)")
+            f"delete it once they have ended (an idle session ends {ttl} after its last frame: "
+            "--session-ttl-s, VPRLOC_SESSION_TTL_S)")
     jobs = active_jobs_on(db, map_name, version)
     if jobs:
         job = jobs[0]
@@ -72,20 +76,20 @@ def check_version_free(store: ModelsStore, db: sessionmaker[Session], map_name: 
 
 
 def delete_version(store: ModelsStore, db: sessionmaker[Session], map_name: str, version: int,
-                   sessions_on: SessionsOn = _no_sessions) -> None:
+                   sessions_on: SessionsOn = _no_sessions, ttl_s: float | None = None) -> None:
     """Delete one version (its files, its row; its jobs keep their history) unless it is in use."""
     store.version_info(map_name, version)  # 404 first
-    check_version_free(store, db, map_name, version, sessions_on)
+    check_version_free(store, db, map_name, version, sessions_on, ttl_s)
     store.delete_version(map_name, version)  # VersionConflict while a process outside the queue trains it
     catalog.delete_version(db, map_name, version)
 
 
 def delete_map(store: ModelsStore, db: sessionmaker[Session], map_name: str,
-               sessions_on: SessionsOn = _no_sessions) -> list[int]:
+               sessions_on: SessionsOn = _no_sessions, ttl_s: float | None = None) -> list[int]:
     """Delete a map and all its versions unless one is in use; returns the versions deleted."""
     versions = [v.version for v in store.versions(map_name)]  # MapNotFound first
     for version in versions:
-        check_version_free(store, db, map_name, version, sessions_on)
+        check_version_free(store, db, map_name, version, sessions_on, ttl_s)
     store.delete_map(map_name)
     catalog.delete_map(db, map_name)
     return versions

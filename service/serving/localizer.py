@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from ..metrics import Metrics
+from ..store.errors import MapNotFound
 from .frames import FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
 from .pools import WorkerPools
 from .sessions import Session, SessionOptions, SessionRegistry
@@ -87,6 +88,9 @@ class Localizer:
     async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
         """Localize one frame; raises FrameRejected for a frame that cannot be used or (code ``STALE``)
         that no technique could start on before its deadline."""
+        gone = self.registry.gone(session.map_id)
+        if gone is not None:  # deleted behind this server's back: the stream ends NOT_FOUND
+            raise MapNotFound(gone)
         loop = asyncio.get_running_loop()
         received = frame.received or time.perf_counter()
         map_label = session.map_id

@@ -249,6 +249,8 @@ class SessionRegistry:
         self._restored: dict[tuple[str, str], SessionSnapshot] = {}
         self._gone: set[tuple[str, str]] = set()  # sessions whose stored snapshot is to be deleted
         self._checkpoint_lock = threading.Lock()  # one checkpoint at a time
+        #: called (from any thread) after a session is opened or resumed: the server publishes its sessions
+        self.on_open: Callable[[], None] | None = None
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -278,7 +280,7 @@ class SessionRegistry:
         options = options.validate(available)
         key = (robot_id, map_id)
         if not self.shared:
-            return self._open(key, map_version, n_places, options, caller, reset, costs, hold, None)
+            return self._opened(self._open(key, map_version, n_places, options, caller, reset, costs, hold, None))
         # Shared store: take the lease (waiting for a dead replica's to lapse), then read the stored
         # state unless this replica's copy is the newest (it holds the token the store was written with).
         token, fresh = self._shared.acquire(robot_id, map_id)
@@ -290,11 +292,16 @@ class SessionRegistry:
                 got = self._shared.fetch(robot_id, map_id)
                 if got is not None and (current is None or got[1] != current.lease_token):
                     claim["saved"], claim["stale"] = got[0], current is not None
-            return self._open(key, map_version, n_places, options, caller, reset, costs, hold, claim)
+            return self._opened(self._open(key, map_version, n_places, options, caller, reset, costs, hold, claim))
         except BaseException:
             if fresh:
                 self._shared.release(robot_id, map_id, token)
             raise
+
+    def _opened(self, result: tuple[Session, bool]) -> tuple[Session, bool]:
+        if self.on_open is not None:
+            self.on_open()
+        return result
 
     def _open(self, key, map_version, n_places, options, caller, reset, costs, hold, claim):
         robot_id, map_id = key

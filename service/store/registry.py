@@ -76,6 +76,7 @@ class MapRegistry:
         self._current: dict[str, int] = {}  # map -> the version get(map) answers with
         self._errors: dict[str, str] = {}
         self._load_locks: weakref.WeakValueDictionary[str, threading.Lock] = weakref.WeakValueDictionary()
+        self._gone: dict[str, str] = {}  # map -> why it is no longer served (deleted from the store)
 
     # -- serving -------------------------------------------------------------------------------
     def get(self, map_name: str, version: int | None = None) -> LoadedMap:
@@ -141,6 +142,19 @@ class MapRegistry:
                 del self._cache[key]
             self._current.pop(map_name, None)
             self._errors.pop(map_name, None)
+
+    def forget(self, map_name: str, why: str) -> None:
+        """The map vanished from the store (deleted behind this server's back): evict it and remember
+        why, so that open streams on it end (:meth:`gone`) instead of serving a ghost. A later load of
+        a map of that name (re-created) clears the mark."""
+        self.evict(map_name)
+        with self._lock:
+            self._gone[map_name] = why
+
+    def gone(self, map_name: str) -> str | None:
+        """Why the map is no longer served (see :meth:`forget`), or None."""
+        with self._lock:
+            return self._gone.get(map_name)
 
     # -- health and metrics --------------------------------------------------------------------
     def loaded(self) -> list[LoadedMap]:
@@ -240,6 +254,7 @@ class MapRegistry:
         """Add a loaded version (and make it current: the atomic swap), then evict down to capacity."""
         key = (loaded.map, loaded.version)
         with self._lock:
+            self._gone.pop(loaded.map, None)  # served again (re-created)
             if make_current:
                 previous = self._current.get(loaded.map)
                 self._current[loaded.map] = loaded.version

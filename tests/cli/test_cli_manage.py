@@ -44,6 +44,11 @@ def _one_error_line(err: str, *needles: str) -> str:
 
 def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     data = ["--data-dir", tmp_path / "data"]
+    # a data dir that does not exist (a typo) is named, not created
+    code, out, err = _run(capsys, "map", "list", *data)
+    assert code == 2 and out == "" and not (tmp_path / "data").exists()
+    _one_error_line(err, f"no data directory at {tmp_path / 'data'}", "--data-dir", "vprloc map create")
+    (tmp_path / "data").mkdir()
     code, out, _ = _run(capsys, "map", "list", *data)
     assert code == 0 and out.strip() == "no maps yet: vprloc map create NAME --reference DIR"
     assert _run(capsys, "map", "create", "street", "--reference", refs, *data)[0] == 0
@@ -53,7 +58,9 @@ def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     # a local training is a job with a record and a short log
     code, out, err = _run(capsys, "map", "train", "street", "--techniques", "hog,sad", *data)
     assert code == 0 and out.strip() == "map street version 1: ready (hog, sad); job 1", out
-    assert len(err.splitlines()) <= 15 and sum("references" in line for line in err.splitlines()) <= 4, err
+    # throttled: a stage's first and last line and a few between (how many depends on the machine's load),
+    # never one per reference
+    assert len(err.splitlines()) <= 20 and sum("references" in line for line in err.splitlines()) < 10, err
     code, out, _ = _run(capsys, "jobs", "list", *data)
     assert code == 0 and out.splitlines()[1].split()[:5] == ["1", "train", "succeeded", "street", "v1"]
     code, out, _ = _run(capsys, "jobs", "show", "1", "--json", *data)

@@ -158,6 +158,10 @@ def test_constraint_and_index_names_match(engine: Engine) -> None:
         found |= {uq["name"] for uq in inspector.get_unique_constraints(table.name)}
         found |= {ck["name"] for ck in inspector.get_check_constraints(table.name)}
         found |= {ix["name"] for ix in inspector.get_indexes(table.name)}
+        if engine.dialect.name == "sqlite" and table.kwargs.get("sqlite_autoincrement"):
+            # AUTOINCREMENT needs the column's own PRIMARY KEY clause, which SQLite cannot name
+            expected.discard(table.primary_key.name)
+            found.discard(None)
         assert found == expected, table.name
 
 
@@ -319,3 +323,45 @@ def test_api_key_prefix_is_unique(engine: Engine) -> None:
         )
         with pytest.raises(IntegrityError):
             session.commit()
+
+
+def test_job_ids_are_never_reused(db_sessions) -> None:
+    """A deleted job's id is not handed to the next job (SQLite: AUTOINCREMENT, migration 0004), so
+    /ui/jobs/<id> never shows another job later."""
+    from service.db.models import Job, JobKind
+
+    with db_sessions() as session, session.begin():
+        first, second = Job(kind=JobKind.TRAIN, params={}), Job(kind=JobKind.TRAIN, params={})
+        session.add_all([first, second])
+    with db_sessions() as session, session.begin():
+        session.delete(session.get(Job, second.id))
+    with db_sessions() as session, session.begin():
+        third = Job(kind=JobKind.TRAIN, params={})
+        session.add(third)
+    assert third.id > second.id > first.id
+
+
+def test_job_ids_of_an_old_sqlite_database_are_not_reused_after_the_upgrade(sqlite_url) -> None:
+    """A database made before 0004 keeps its jobs (ids, rows) and, from then on, never reuses an id."""
+    from alembic import command
+    from sqlalchemy import text
+
+    config = alembic_config(sqlite_url)
+    command.upgrade(config, "0003")
+    engine = make_engine(sqlite_url)
+    try:
+        with engine.begin() as connection:
+            for _ in range(3):
+                connection.execute(text("INSERT INTO jobs (kind, status, params) VALUES ('train', 'queued', '{}')"))
+            connection.execute(text("DELETE FROM jobs WHERE id = 3"))
+        command.upgrade(config, "head")
+        with engine.begin() as connection:
+            assert [r[0] for r in connection.execute(text("SELECT id FROM jobs ORDER BY id"))] == [1, 2]
+            connection.execute(text("INSERT INTO jobs (kind, status, params) VALUES ('train', 'queued', '{}')"))
+            connection.execute(text("DELETE FROM jobs WHERE id = 3"))
+            connection.execute(text("INSERT INTO jobs (kind, status, params) VALUES ('train', 'queued', '{}')"))
+            assert [r[0] for r in connection.execute(text("SELECT id FROM jobs ORDER BY id"))] == [1, 2, 4]
+            sql = connection.execute(text("SELECT sql FROM sqlite_master WHERE name = 'jobs'")).scalar()
+            assert "AUTOINCREMENT" in sql
+    finally:
+        engine.dispose()

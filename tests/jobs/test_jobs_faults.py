@@ -118,6 +118,30 @@ def test_timeout_stops_the_job(tmp_path, database_url, monkeypatch):
         assert_clean_version(server.ctx.data_dir, "route", 1, ("failed", "created"))
 
 
+def test_cancel_stops_a_training_at_its_next_epoch_even_with_no_grace(tmp_path, database_url, monkeypatch):
+    """Cancel means cancel: the training stops by itself at its next epoch boundary (the job says
+    "cancelled on request", the version "cancelled"), not killed after a fixed grace period, which a
+    slow epoch outlasts (here the grace is 0 s: the old executor killed the worker at once)."""
+    from tests.support import api as api_support
+
+    monkeypatch.setitem(api_support.TEST_ENV, "VPRLOC_JOBS_CANCEL_GRACE_S", "0")
+    refs = route(20)[0]
+    with api_server(tmp_path / "data", database_url, monkeypatch) as server:
+        http = client(server)
+        upload(http, "route", refs)
+        job = train(http, "route", techniques=("region_drosonet",),
+                    params={"region_drosonet": {"epochs": 1_000_000, "lr": 1e-2, "batch_size": 16}})
+        running = wait_mid_training(http, job["id"])
+        pid = worker_pid(running)
+        assert http.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 202
+        done, _ = wait_job(http, job["id"])
+        assert done["status"] == "cancelled" and done["error"] == "cancelled on request", done
+        wait_dead(pid)
+        version = http.get("/api/v1/maps/route/versions/1").json()
+        assert "cancelled" in version["error"] and "died" not in version["error"], version
+        assert_clean_version(server.ctx.data_dir, "route", 1, "failed")
+
+
 class ServerProcess:
     """``vprloc serve`` (or ``vprloc worker``) as a child process of the test."""
 

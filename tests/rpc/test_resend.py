@@ -21,7 +21,7 @@ def test_a_resent_frame_is_not_stepped_twice(tmp_path, monkeypatch):
         first.send(frames[0], seq=1, timestamp=1000.5)
         a = first.receive()
         first.close()
-        again = StreamSession(c.stub, c.metadata, "robot-r", "route")  # resumed
+        again = StreamSession(c.stub, c.metadata, "robot-r", "route", resume=True)  # resumed
         assert again.info["resumed"] and again.info["frames"] == 1
         again.send(frames[0], seq=1, timestamp=1000.5)  # the same frame, re-sent
         b = again.receive()

@@ -203,6 +203,25 @@ def test_reflection_lists_the_service(server):
     channel.close()
 
 
+def test_the_client_starts_fresh_unless_asked_to_resume_as_vprloc_localize_does(client, trained):
+    """The Python client and `vprloc localize` agree (issue 26): a second run of a robot starts a new
+    sequence, so its first answers are not the previous run's last place; ``resume=True`` continues."""
+    from service.cli import build_parser
+
+    _, _, queries = trained
+    frames = encode_all(queries[:4], ".jpg")
+    with client.session("robot-fresh", "route") as s:
+        for f in frames[:3]:
+            s.localize(f)
+    with client.session("robot-fresh", "route") as s:
+        assert not s.info["resumed"] and s.info["frames"] == 0
+        s.localize(frames[0])
+    with client.session("robot-fresh", "route", resume=True) as s:
+        assert s.info["resumed"] and s.info["frames"] == 1
+    localize = build_parser().parse_args(["localize", "--map", "m", "--query", "q"])
+    assert localize.resume is False  # `vprloc localize` resumes only with --resume
+
+
 def test_reconnect_resumes_the_sequence(client, trained):
     _, _, queries = trained
     frames = encode_all(queries[:6], ".jpg")
@@ -210,7 +229,7 @@ def test_reconnect_resumes_the_sequence(client, trained):
         for f in frames[:3]:
             s.localize(f)
         first_id = s.info["session_id"]
-    with client.session("robot-resume", "route") as s:
+    with client.session("robot-resume", "route", resume=True) as s:
         assert s.info["resumed"] and s.info["session_id"] == first_id and s.info["frames"] == 3
         s.localize(frames[3])
     info = client.get_session("robot-resume", "route")
@@ -277,7 +296,7 @@ def test_graceful_shutdown_answers_accepted_frames_and_sessions_resume_after_res
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
     with RunningServer(settings) as srv:
         with LocalizationClient(srv.grpc_target, key) as c:
-            with c.session("robot-restart", "route") as s:
+            with c.session("robot-restart", "route", resume=True) as s:
                 assert s.info["resumed"] and s.info["frames"] == 5
                 assert "error" not in s.localize(frames[5])
 

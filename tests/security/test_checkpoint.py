@@ -117,13 +117,13 @@ def test_sessions_resume_after_kill_9(served):
 
     server.start()
     with LocalizationClient(server.target, keys["a"]) as a, LocalizationClient(server.target, keys["b"]) as b:
-        with a.session("robot-a", "route") as s:
+        with a.session("robot-a", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["session_id"] == sid_a
             resumed_frames = s.info["frames"]
             assert 5 <= resumed_frames <= len(answered)
             age = killed_at - answered[resumed_frames - 1]  # how old the resumed state was at the kill
             assert "error" not in s.localize(frames[resumed_frames % len(frames)])
-        with b.session("robot-b", "route") as s:
+        with b.session("robot-b", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["session_id"] == sid_b and s.info["frames"] == 3
             assert "error" not in s.localize(frames[3])
         with pytest.raises(grpc.RpcError) as info:  # the owner survived the crash too

@@ -343,6 +343,7 @@ def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs):
     plain = run_cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot, "--quiet")
     assert plain.returncode == 1 and plain.stderr.startswith("vprloc: error: UNAVAILABLE: ")
     assert len(plain.stderr.strip().splitlines()) == 1
+    assert "--tls-ca FILE" in plain.stderr, plain.stderr  # the fix, named (issue 26)
     created = run_cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
                       "--key", srv.operator, env={"VPRLOC_TLS_CA": str(certs.ca)})
     assert created.returncode == 0 and ": 6 places" in created.stdout, created.stderr
@@ -350,7 +351,11 @@ def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs):
                         "--key", srv.operator)
     assert untrusted.returncode == 1 and len(untrusted.stderr.strip().splitlines()) == 1
     assert untrusted.stderr.startswith(f"vprloc: error: cannot talk to the HTTP API {srv.https}: ")
-    assert "CERTIFICATE_VERIFY_FAILED" in untrusted.stderr
+    assert "CERTIFICATE_VERIFY_FAILED" in untrusted.stderr and "--tls-ca FILE" in untrusted.stderr
+    # http:// to a TLS server: "Server disconnected without sending a response" no more: use https://
+    wrong_scheme = run_cli("map", "list", "--http", srv.https.replace("https", "http"), "--key", srv.operator)
+    assert wrong_scheme.returncode == 1 and len(wrong_scheme.stderr.strip().splitlines()) == 1, wrong_scheme.stderr
+    assert f"use {srv.https}" in wrong_scheme.stderr and "--tls-ca" in wrong_scheme.stderr, wrong_scheme.stderr
     over_plain = run_cli("map", "train", MAP, "--http", srv.https.replace("https", "http"), "--key", srv.operator,
                          "--tls-ca", certs.ca)
     assert over_plain.returncode == 2 and "need an https:// URL" in over_plain.stderr

@@ -201,7 +201,7 @@ def test_two_replicas_never_step_one_session_at_once(replicas, corridor_map):
         assert outcomes[other] == grpc.StatusCode.UNAVAILABLE
 
         holding.close()  # the stream's end writes the session and gives the lease up
-        moved = c2.session("robot-x", "corridor")
+        moved = c2.session("robot-x", "corridor", resume=True)
         assert moved.info["resumed"] and moved.info["frames"] == 4
         moved.close()
 

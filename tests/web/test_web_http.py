@@ -138,3 +138,26 @@ def test_with_auth_off_the_pages_need_no_sign_in(tmp_path, monkeypatch):
             response = http.get(path)
             assert response.status_code == 200, (path, response.text[:300])
         assert "auth disabled" in http.get("/ui/maps").text
+
+
+def test_the_evaluations_form_offers_only_trained_versions(server):
+    """Failed, training and untrained versions cannot be evaluated: the form does not offer them."""
+    from tests.support.api import route
+
+    store = server.ctx.store
+    files = route(12)[0]
+    ready = store.create_version("evalform", files)
+    store.train_version("evalform", ready.version, techniques=("hog",))
+    failed = store.create_version("evalform", files)
+
+    def fail(*_):
+        raise RuntimeError("a training that failed")
+
+    with pytest.raises(RuntimeError):
+        store.train_version("evalform", failed.version, techniques=("hog",), progress=fail)
+    untrained = store.create_version("evalform", files)
+    assert store.version_info("evalform", failed.version).status == "failed"
+    http, _ = signed_in(server)
+    page = http.get("/ui/evaluations").text
+    assert f'value="evalform@{ready.version}"' in page
+    assert f'value="evalform@{failed.version}"' not in page and f'value="evalform@{untrained.version}"' not in page

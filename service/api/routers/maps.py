@@ -68,14 +68,16 @@ def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
 def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
     """409 with the reason while a version serves a live session, has a queued or running job, or is
     being trained."""
-    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v))
+    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v),
+                      ttl_s=ctx.settings.session_ttl_s)
     ctx.registry.evict(name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 def sessions_on(ctx, map_name: str, version: int) -> list[str]:
-    """The robots whose live session is on this map version."""
-    return [s.robot_id for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
+    """The robots whose live session is on this map version, on this server or any other that
+    publishes its sessions to the database (service.db.live)."""
+    return ctx.robots_on(map_name, version)
 
 
 @router.post(
@@ -117,7 +119,8 @@ def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> 
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
 def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
     """409 with the reason while it serves a live session, has a queued or running job, or is being trained."""
-    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v))
+    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v),
+                          ttl_s=ctx.settings.session_ttl_s)
     if ctx.registry.current_version(name) == version:
         ctx.registry.evict(name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
