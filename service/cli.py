@@ -591,7 +591,7 @@ def _require_migrated(settings) -> None:
 
         behind = schema_behind(settings.database_url)
         if behind:
-            raise CLIError(f"{behind}: run `vprloc migrate --database-url URL` first")
+            raise RuntimeFailure(f"{behind}: {_MIGRATE_HINT}")
 
 
 class _Local:
@@ -1135,7 +1135,7 @@ class _Parser(argparse.ArgumentParser):
                 shown = " ".join(a for a in _ARGV if a not in dashed)
                 hint = (f"; '{dashed[0]}' starts with '-', so it reads as a flag: put `--` before it, e.g. "
                         f"`vprloc {shown} -- {dashed[0]}`")
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}{hint} (see `{self.prog} --help`)\n")
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}{hint} (see {self.prog} --help)\n")
 
 
 #: Settings fields of the client verbs (not flags of `vprloc serve`), and those serve spells otherwise.

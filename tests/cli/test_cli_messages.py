@@ -28,8 +28,8 @@ def test_an_unmigrated_database_names_vprloc_migrate(tmp_path, capsys):
     for verb in (["map", "list"], ["map", "show", "street"], ["map", "create", "street", "--reference", refs],
                  ["jobs", "list"]):
         code, out, err = run_cli(capsys, *verb, "--data-dir", data, "--database-url", url)
-        assert code == 2 and out == "", (verb, out, err)
-        _one_error_line(err, "no vprloc tables", "vprloc migrate --database-url")
+        assert code == 1 and out == "", (verb, out, err)
+        _one_error_line(err, "no vprloc tables", "run `vprloc migrate` with the same --database-url")
     assert not (data / "maps").exists() or not any((data / "maps").iterdir())  # nothing created
     assert run_cli(capsys, "migrate", "--data-dir", data, "--database-url", url)[0] == 0
     assert run_cli(capsys, "map", "list", "--data-dir", data, "--database-url", url)[0] == 0
@@ -49,7 +49,7 @@ def test_the_dash_hint_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["keys", "revoke", "-QsxKvsT", "--data-dir", str(tmp_path)])
     line = _usage_line(capsys.readouterr().err, "PREFIX", "'-QsxKvsT' starts with '-'", "-- -QsxKvsT",
-                       "vprloc keys revoke --help")
+                       "(see vprloc keys revoke --help)")
     assert line.startswith("vprloc keys revoke: error: ")
 
 
@@ -61,7 +61,7 @@ def test_an_unknown_flag_points_to_its_verbs_help(capsys):
             main(argv)
         assert exited.value.code == 2
         _usage_line(capsys.readouterr().err, f"{prog}: error: unrecognized arguments: {argv[-2] if argv[0] == 'serve' else argv[-1]}",
-                    f"`{prog} --help`")
+                    f"(see {prog} --help)")
 
 
 def test_a_jobs_stage_reads_as_one_phrase():
