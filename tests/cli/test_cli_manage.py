@@ -214,3 +214,23 @@ def test_help_does_not_import_torch():
     started = time.monotonic()  # not asserted: the machine may be busy; shown with -s
     subprocess.run([*VPRLOC, "--help"], capture_output=True, timeout=120, check=True)
     print(f"vprloc --help: {time.monotonic() - started:.2f} s")
+
+
+def test_a_local_extend_is_a_job(tmp_path, refs, capsys):
+    """`vprloc map extend` without a server trains the new version as a job of this process, as `map train`
+    does (issue 26: every training is a job)."""
+    data = ["--data-dir", tmp_path / "data"]
+    assert _run(capsys, "map", "create", "street", "--reference", refs, *data)[0] == 0
+    assert _run(capsys, "map", "train", "street", "--techniques", "hog,sad", "--quiet", *data)[0] == 0
+    more = _write(tmp_path / "more", route(36)[0][30:])
+    code, out, err = _run(capsys, "map", "extend", "street", "--reference", more, "--quiet", *data)
+    assert code == 0 and out.startswith("map street version 2: ready, 36 places (") and out.strip().endswith("; job 2")
+    code, out, _ = _run(capsys, "jobs", "list", "--json", *data)
+    jobs = {j["id"]: j for j in json.loads(out)}
+    assert jobs[2]["kind"] == "train" and jobs[2]["status"] == "succeeded" and jobs[2]["version"] == 2, jobs
+    assert jobs[2]["params"]["techniques"] == ["hog", "sad"]
+    # job ids are never reused: delete job 2, the next training is job 3
+    assert _run(capsys, "jobs", "delete", "2", *data)[0] == 0
+    again = _write(tmp_path / "again", route(42)[0][36:])
+    code, out, err = _run(capsys, "map", "extend", "street", "--reference", again, "--quiet", *data)
+    assert code == 0 and out.strip().endswith("; job 3"), (out, err)

@@ -55,7 +55,7 @@ def test_another_key_cannot_open_resume_reset_or_read_a_robots_session(server, t
             sid = s.info["session_id"]
         for name in ("other", "operator"):
             with _client(server, name) as intruder:
-                _denied(lambda: intruder.session("robot-7", "route"))              # resume
+                _denied(lambda: intruder.session("robot-7", "route", resume=True))  # resume
                 _denied(lambda: intruder.session("robot-7", "route", reset=True))  # wipe
                 _denied(lambda: intruder.localize_once("robot-7", "route", frames[0]))
                 _denied(lambda: intruder.get_session("robot-7", "route"))
@@ -63,7 +63,7 @@ def test_another_key_cannot_open_resume_reset_or_read_a_robots_session(server, t
         # nothing of the owner's session changed
         info = owner.get_session("robot-7", "route")
         assert info.session_id == sid and info.frames == 4
-        with owner.session("robot-7", "route") as s:
+        with owner.session("robot-7", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["session_id"] == sid and s.info["frames"] == 4
             assert "error" not in s.localize(frames[4])
 
@@ -88,10 +88,10 @@ def test_admin_may_read_and_reset_and_the_owner_keeps_the_session(server, traine
                 s.localize(f)
         assert admin.get_session("robot-adm", "route").frames == 3
         assert admin.reset_session("robot-adm", "route").frames == 0
-        with admin.session("robot-adm", "route") as s:  # an admin may also stream on it
+        with admin.session("robot-adm", "route", resume=True) as s:  # an admin may also stream on it
             assert s.info["resumed"]
         # the owner still owns it; another robot key still may not
-        with owner.session("robot-adm", "route") as s:
+        with owner.session("robot-adm", "route", resume=True) as s:
             assert s.info["resumed"]
         with _client(server, "other") as intruder:
             _denied(lambda: intruder.get_session("robot-adm", "route"))
@@ -125,7 +125,7 @@ def test_restored_sessions_keep_their_owner(trained, tmp_path):
                 s.localize(f)
     with RunningServer(settings) as srv:  # a clean stop saved the session; this server restores it
         with LocalizationClient(srv.grpc_target, other_key) as intruder:
-            _denied(lambda: intruder.session("robot-p", "route"))
+            _denied(lambda: intruder.session("robot-p", "route", resume=True))
             _denied(lambda: intruder.session("robot-p", "route", reset=True))
-        with LocalizationClient(srv.grpc_target, owner_key) as c, c.session("robot-p", "route") as s:
+        with LocalizationClient(srv.grpc_target, owner_key) as c, c.session("robot-p", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["frames"] == 3

@@ -96,7 +96,7 @@ def test_idle_streams_are_closed_and_free_their_slot(trained):
             assert "no OpenSession for 1 s" in info.value.details()
             requests.put(None)
             # both slots are free again; the robot resumes its session
-            with c.session("idle-1", "route") as s, c.session("idle-2", "route") as s2:
+            with c.session("idle-1", "route", resume=True) as s, c.session("idle-2", "route") as s2:
                 assert s.info["resumed"]
                 # a stream that keeps sending is never idle, however long it lasts
                 t0 = time.monotonic()
