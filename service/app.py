@@ -325,13 +325,19 @@ class ServiceContext:
         the local ``vprloc map delete``, another replica's API — refuses a version a robot is on."""
         from .db import live
 
-        interval = min(self.settings.version_watch_s, live.FRESH_S / 3)
+        from concurrent.futures import ThreadPoolExecutor
+
+        interval = min(self.settings.version_watch_s, 10.0)
         failing = False
+        loop = asyncio.get_running_loop()
+        # a thread of its own: map loads and warm-ups on the default executor never delay a heartbeat
+        writer = ThreadPoolExecutor(1, thread_name_prefix="live-sessions")
         while True:
             self._sessions_changed.clear()
             rows = [(s.robot_id, s.map_id, s.map_version, s.last_seen) for s in self.sessions.list()]
             try:
-                await asyncio.to_thread(live.publish, self.db, self.server_id, rows, self.settings.session_ttl_s)
+                await loop.run_in_executor(writer, live.publish, self.db, self.server_id, rows,
+                                           self.settings.session_ttl_s)
                 if failing:
                     log.info("publishing the live sessions to the database works again")
                 failing = False

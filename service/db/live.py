@@ -5,7 +5,7 @@ and whenever a robot opens one (:func:`publish`), and withdraws them when it sto
 Whoever deletes a map version — the local ``vprloc map delete`` on the data directory, any replica's
 API — asks :func:`robots_on` and refuses while a robot is on it, as the server's own delete does with
 its in-memory sessions. A server that died without withdrawing stops counting once its rows'
-heartbeat is older than the freshness window (:data:`FRESH_S`, or three publish intervals).
+heartbeat is older than the freshness window (:data:`FRESH_S`).
 """
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from .models import LiveSession, utcnow
 
-#: Rows whose heartbeat is older than this many seconds belong to a server that is gone.
-FRESH_S = 30.0
+#: Rows whose heartbeat is older than this many seconds belong to a server that is gone (generous: a
+#: server on a loaded machine publishes late, and a refused delete is cheaper than a ghost map).
+FRESH_S = 120.0
 
 
 def server_id() -> str:

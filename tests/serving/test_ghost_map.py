@@ -87,14 +87,15 @@ def test_a_local_delete_sees_the_servers_robots_and_the_server_drops_a_deleted_m
             # the server published the session as it opened: no wait needed, the row is there
             assert robots_on(data, "street", 1) == ["robot-1"]
             local = local_delete(data, "street")
-            assert local.returncode == 1 and local.stdout == "", local
+            assert local.returncode == 1 and local.stdout == "", (local, reader.text()[-3000:])
             lines = local.stderr.strip().splitlines()
             assert len(lines) == 1 and "robot robot-1" in lines[0] and f"{TTL_S:g} s after its last frame" in lines[0]
             assert "VPRLOC_SESSION_TTL_S" in lines[0], lines
             # exactly as through the server's API
             refused = httpx.delete(f"{http_url}/api/v1/maps/street", headers={"authorization": f"Bearer {admin_key}"})
             assert refused.status_code == 409 and "robot robot-1" in refused.text, refused.text
-            assert local_delete(data, "street", "--version", "1").returncode == 1
+            again = local_delete(data, "street", "--version", "1")
+            assert again.returncode == 1, (again, robots_on(data, "street", 1), reader.text()[-3000:])
             assert "error" not in session.localize(frames[1])  # still served
         # the stream ended; the idle session lives TTL_S more, and a local delete is refused until then
         wait_for(lambda: robots_on(data, "street", 1) == [], "the idle session never ended")
