@@ -179,8 +179,12 @@ class ServiceContext:
                 ssl_options = {"ssl_certfile": str(tls.cert_file), "ssl_keyfile": str(tls.key_file),
                                "ssl_ca_certs": str(tls.client_ca_file) if tls.mutual else None,
                                "ssl_cert_reqs": ssl.CERT_REQUIRED if tls.mutual else ssl.CERT_NONE}
+            from .api.http_server import install_log_throttles, throttled_exception_handler, uvicorn_options
+
+            asyncio.get_running_loop().set_exception_handler(throttled_exception_handler())  # accept errors (EMFILE)
             config = uvicorn.Config(app, host=s.host, port=http_port, log_level="warning", lifespan="off",
-                                    **ssl_options)
+                                    **uvicorn_options(s), **ssl_options)
+            install_log_throttles()
             self.http = uvicorn.Server(config)
             self._http_task = asyncio.create_task(self.http.serve(sockets=http_sockets))
             while not self.http.started:
@@ -335,7 +339,7 @@ class ServiceContext:
         writer = ThreadPoolExecutor(1, thread_name_prefix="live-sessions")
         while True:
             self._sessions_changed.clear()
-            rows = [(s.robot_id, s.map_id, s.map_version, s.last_seen) for s in self.sessions.list()]
+            rows = [(s.robot, s.map_id, s.map_version, s.last_seen) for s in self.sessions.list()]
             try:
                 await loop.run_in_executor(writer, live.publish, self.db, self.server_id, rows,
                                            self.settings.session_ttl_s)
@@ -357,7 +361,7 @@ class ServiceContext:
         published ones (what a delete through this server's API refuses on)."""
         from .db import live
 
-        mine = {s.robot_id for s in self.sessions.list() if s.map_id == map_name and s.map_version == version}
+        mine = {s.robot for s in self.sessions.list() if s.map_id == map_name and s.map_version == version}
         try:
             others = live.robots_on(self.db, map_name, version, exclude_server=self.server_id)
         except Exception:  # the database is down: the delete itself will say so
