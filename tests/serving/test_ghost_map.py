@@ -52,7 +52,8 @@ def served(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO), "VPRLOC_JOBS_EMBEDDED": "0", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data), "--grpc-port", "0", "--http-port",
-         "0", "--session-ttl-s", str(TTL_S), "--version-watch-s", str(WATCH_S)],
+         "0", "--session-ttl-s", str(TTL_S), "--version-watch-s", str(WATCH_S),
+         "--stream-idle-s", "0"],  # the robot's stream stays open while the CLI runs, however slowly
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         reader, ready = wait_ready_line(proc)
