@@ -164,18 +164,25 @@ def collect_images(
     for name, data in items:
         if PurePosixPath(name).suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise UploadRejected(400, f"{name!r} is not an image file (accepted: {', '.join(SUPPORTED_EXTENSIONS)})")
-        try:  # by content, whatever the name says: the header's size is checked before any pixel exists
-            if decoders is not None and decoders.heavy(data):
-                decoders.decode_for(data, {0: None}, repr(name), limits.max_image_pixels, key)
-            else:
-                decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
-        except ImageTooLarge as err:
-            raise UploadRejected(413, str(err)) from err
-        except DecoderBusy as err:
-            raise UploadRejected(503, str(err)) from err
-        except ImageError as err:
-            raise UploadRejected(400, str(err)) from err
+        check_image(data, repr(name), limits, decoders, key)
     return items
+
+
+def check_image(data: bytes, what: str, limits: UploadLimits, decoders: DecoderPool | None = None,
+                key: Hashable = None) -> None:
+    """One uploaded image decoded as a check (in a decoder process when its header declares heavy work);
+    :class:`UploadRejected` 413 / 503 / 400 otherwise."""
+    try:  # by content, whatever the name says: the header's size is checked before any pixel exists
+        if decoders is not None and decoders.heavy(data):
+            decoders.decode_for(data, {0: None}, what, limits.max_image_pixels, key)
+        else:
+            decode_image(data, what=what, max_pixels=limits.max_image_pixels)
+    except ImageTooLarge as err:
+        raise UploadRejected(413, str(err)) from err
+    except DecoderBusy as err:
+        raise UploadRejected(503, str(err)) from err
+    except ImageError as err:
+        raise UploadRejected(400, str(err)) from err
 
 
 class BodySizeLimit:
@@ -347,10 +354,12 @@ def save_recording(parts: Sequence[tuple[str, bytes]], folder: Path, limits: Upl
 
 
 def read_uploaded_recording(path: Path, image_topic: str, pose_topic: str | None, every: str | None,
-                            limits: UploadLimits, max_frame_bytes: int):
+                            limits: UploadLimits, max_frame_bytes: int, decoders: DecoderPool | None = None,
+                            key: Hashable = None):
     """A saved upload read as a traversal (:func:`service.recordings.read_recording`), with the image
     uploads' limits: every message's image through the pixel limit (413 above it, as an image's), at
-    most ``max_images`` frames kept and ``max_uncompressed_bytes`` of them."""
+    most ``max_images`` frames kept and ``max_uncompressed_bytes`` of them, and each kept frame decoded
+    as an uploaded image is (:func:`check_image`: heavy ones in the decoder processes, per key)."""
     from ..recordings import Limits, read_recording
 
     traversal = read_recording(path, image_topic, pose_topic, every,
@@ -362,4 +371,6 @@ def read_uploaded_recording(path: Path, image_topic: str, pose_topic: str | None
     if total > limits.max_uncompressed_bytes:
         raise UploadRejected(413, f"{total} bytes of images in the frames kept; the limit is "
                                   f"{limits.max_uncompressed_bytes}")
+    for frame in traversal.frames:
+        check_image(frame.data, f"{traversal.source}: {image_topic} message {frame.index}", limits, decoders, key)
     return traversal

@@ -11,7 +11,7 @@ import pytest
 
 from tests.support import shared_data
 from tests.support.api import api_server
-from tests.support.cli import run_cli
+from tests.support.cli import run_cli, write_files
 from tests.support.recordings import bad_recordings, read_images, write_recording
 
 pytestmark = pytest.mark.timeout(600)
@@ -81,6 +81,17 @@ def test_map_create_extend_and_eval_through_the_api(recordings, tmp_path, sqlite
         for method in ("hog", "sic(hog)"):
             assert doc["methods"][method]["per_query"]["match"] == local_doc["methods"][method]["per_query"]["match"]
             assert doc["methods"][method]["within_5m"] == local_doc["methods"][method]["within_5m"]
+        # a folder of images with a poses CSV, uploaded
+        folder = write_files(tmp_path / "imgs", [(f"{i:04d}.jpg", d) for i, d in
+                                                 enumerate(read_images(shared_data("corridor", "reference"), 5))])
+        (tmp_path / "poses.csv").write_text("x,y,yaw\n" + "".join(f"{i * 3.0},1.5,0.1\n" for i in range(5)))
+        code, out, err = run_cli(capsys, "map", "create", "lab", "--reference", folder, "--poses",
+                                 tmp_path / "poses.csv", *remote)
+        assert code == 0, err
+        assert out == "map lab version 1: 5 places, status created, places with poses (xyz)\n"
+        got = httpx.get(f"{server.http_url}/api/v1/maps/lab/versions/1/poses",
+                        headers={"authorization": f"Bearer {remote[3]}"}).json()
+        assert [row[0] for row in got["position"]] == [0.0, 3.0, 6.0, 9.0, 12.0] and len(got["orientation"]) == 5
 
 
 @pytest.mark.parametrize("kind", ["truncated", "unknown topic", "unsupported encoding", "topic without images",

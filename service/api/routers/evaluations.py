@@ -212,7 +212,8 @@ async def start_evaluation(
             raise UploadRejected(400, "a recording needs its image_topic")
         rec_parts = await read_parts(recording)
         return await _start_recorded(request, ctx, info, method_list, params_doc, seed, job_dir, rec_parts,
-                                     image_topic, pose_topic, every or None, tolerance, gt_bytes, ground_truth_radius_m)
+                                     image_topic, pose_topic, every or None, tolerance, gt_bytes, ground_truth_radius_m,
+                                     principal.key_id)
     if image_topic or pose_topic or every or ground_truth_radius_m is not None:
         raise UploadRejected(400, "image_topic, pose_topic, every and ground_truth_radius_m apply to recorded queries")
     if query_path is not None:
@@ -254,14 +255,14 @@ def _submit(request: Request, ctx, info, params: dict) -> EvaluationOut:
 async def _start_recorded(request: Request, ctx, info, method_list: list[str], params_doc: dict, seed: int,
                           job_dir: FilePath, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
                           every: str | None, tolerance: int | None, gt_bytes: bytes | None,
-                          radius_m: float | None) -> EvaluationOut:
+                          radius_m: float | None, key=None) -> EvaluationOut:
     """An evaluation whose queries are an uploaded recording: kept in the job's folder and read once
     here (every message checked, as a map upload's), so a bad one is refused before the job exists;
     the job reads it again (``query_recording``)."""
     try:
         path = await run_in_threadpool(save_recording, parts, job_dir / "recording", ctx.upload_limits)
         traversal = await run_in_threadpool(read_uploaded_recording, path, image_topic, pose_topic, every,
-                                            ctx.upload_limits, ctx.settings.max_frame_bytes)
+                                            ctx.upload_limits, ctx.settings.max_frame_bytes, ctx.decoders, key)
         n_queries = len(traversal)
         if radius_m is not None or (tolerance is None and gt_bytes is None and traversal.poses is not None):
             if gt_bytes is not None or tolerance is not None:

@@ -121,7 +121,7 @@ async def create_version(
         if not image_topic:
             raise UploadRejected(400, "a recording needs its image_topic")
         traversal = await run_in_threadpool(_read_recording, ctx, await read_parts(recording), image_topic,
-                                            pose_topic, every)
+                                            pose_topic, every, principal.key_id)
         images, place_poses = traversal.images(), traversal.poses
         names = names or traversal.qualified_names()
         if not description and extends is None:
@@ -140,12 +140,12 @@ async def create_version(
 
 
 def _read_recording(ctx, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
-                    every: str | None):
+                    every: str | None, key):
     """An uploaded recording read in a scratch folder, removed once read (the frames are kept)."""
     with tempfile.TemporaryDirectory(prefix="vprloc-recording-") as scratch:
         path = save_recording(parts, FilePath(scratch) / "upload", ctx.upload_limits)
         return read_uploaded_recording(path, image_topic, pose_topic, every or None, ctx.upload_limits,
-                                       ctx.settings.max_frame_bytes)
+                                       ctx.settings.max_frame_bytes, ctx.decoders, key)
 
 
 @router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
