@@ -30,16 +30,15 @@ import stat
 import zipfile
 import zlib
 from collections.abc import Callable, Hashable, Sequence
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 from fastapi import HTTPException
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
-from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .. import errors
-from ..auth import Principal
+from ..auth import Principal, verify_off_loop
 from ..db.models import Scope as KeyScope
 from ..decoding import DecoderBusy, DecoderPool
 from ..errors import RequestRejected
@@ -164,18 +163,25 @@ def collect_images(
     for name, data in items:
         if PurePosixPath(name).suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise UploadRejected(400, f"{name!r} is not an image file (accepted: {', '.join(SUPPORTED_EXTENSIONS)})")
-        try:  # by content, whatever the name says: the header's size is checked before any pixel exists
-            if decoders is not None and decoders.heavy(data):
-                decoders.decode_for(data, {0: None}, repr(name), limits.max_image_pixels, key)
-            else:
-                decode_image(data, what=repr(name), max_pixels=limits.max_image_pixels)
-        except ImageTooLarge as err:
-            raise UploadRejected(413, str(err)) from err
-        except DecoderBusy as err:
-            raise UploadRejected(503, str(err)) from err
-        except ImageError as err:
-            raise UploadRejected(400, str(err)) from err
+        check_image(data, repr(name), limits, decoders, key)
     return items
+
+
+def check_image(data: bytes, what: str, limits: UploadLimits, decoders: DecoderPool | None = None,
+                key: Hashable = None) -> None:
+    """One uploaded image decoded as a check (in a decoder process when its header declares heavy work);
+    :class:`UploadRejected` 413 / 503 / 400 otherwise."""
+    try:  # by content, whatever the name says: the header's size is checked before any pixel exists
+        if decoders is not None and decoders.heavy(data):
+            decoders.decode_for(data, {0: None}, what, limits.max_image_pixels, key)
+        else:
+            decode_image(data, what=what, max_pixels=limits.max_image_pixels)
+    except ImageTooLarge as err:
+        raise UploadRejected(413, str(err)) from err
+    except DecoderBusy as err:
+        raise UploadRejected(503, str(err)) from err
+    except ImageError as err:
+        raise UploadRejected(400, str(err)) from err
 
 
 class BodySizeLimit:
@@ -244,6 +250,9 @@ async def _json_error(send: Send, status: int, message: str, headers: Sequence[t
     await send({"type": "http.response.body", "body": body})
 
 
+#: Paths that need an API key: the API, the metrics and the API's description (its OpenAPI document
+#: and the docs pages), as the README says; the dashboard's pages check their own sign-in.
+KEYED_PREFIXES = ("/api/v1/", "/metrics", "/openapi.json", "/docs", "/redoc")
 #: Routes that need no API key (load balancers probe them). Everything else under the prefixes of
 #: :class:`AuthBeforeBody` needs one.
 OPEN_PATHS = frozenset({"/api/v1/health/live", "/api/v1/health/ready"})
@@ -260,7 +269,8 @@ PRINCIPAL_STATE = "vprloc_principal"
 class AuthBeforeBody:
     """ASGI middleware: the caller's API key is verified from the headers before the body is received.
 
-    For the API (``/api/v1/`` and ``/metrics`` but the :data:`OPEN_PATHS`): no or a malformed
+    For the API (:data:`KEYED_PREFIXES`: ``/api/v1/``, ``/metrics``, ``/openapi.json``, ``/docs``, but
+    the :data:`OPEN_PATHS`): no or a malformed
     ``authorization: Bearer`` header, or a key that is unknown or revoked, is 401; a request that
     changes something (not GET/HEAD/OPTIONS) with a key below :data:`WRITE_SCOPE` is 403. Either is
     answered without reading the body and closes the connection. The dashboard's cookie sign-in
@@ -274,9 +284,11 @@ class AuthBeforeBody:
     """
 
     def __init__(self, app: ASGIApp, verify: Callable[[str], Principal | None], enabled: bool = True,
-                 prefixes: tuple[str, ...] = ("/api/v1/", "/metrics"), open_body_bytes: int = OPEN_BODY_BYTES) -> None:
+                 prefixes: tuple[str, ...] = KEYED_PREFIXES, open_body_bytes: int = OPEN_BODY_BYTES,
+                 timeout_s: float = 3.0) -> None:
         self.app = app
         self.verify = verify
+        self.timeout_s = float(timeout_s)
         self.enabled = enabled
         self.prefixes = prefixes
         self.open_app = BodySizeLimit(app, open_body_bytes)
@@ -295,8 +307,8 @@ class AuthBeforeBody:
         if header is None or scheme.lower() != "bearer" or not token.strip():
             await _json_error(send, 401, "missing 'authorization: Bearer <key>' header", challenge)
             return
-        try:
-            principal = await run_in_threadpool(self.verify, token.strip())
+        try:  # off the event loop and bounded: a hung database answers 503, never freezes the loop
+            principal = await verify_off_loop(self.verify, token.strip(), self.timeout_s)
         except Exception as exc:  # noqa: BLE001 - e.g. the database is down: the table's answer
             answer = errors.answer(exc, f"{scope.get('method')} {path} (checking the key)")
             extra = [(errors.ERROR_ID_KEY.encode(), answer.error_id.encode())] if answer.error_id else []
@@ -313,3 +325,57 @@ class AuthBeforeBody:
         scope = dict(scope)
         scope["state"] = {**(scope.get("state") or {}), PRINCIPAL_STATE: principal}
         await self.app(scope, receive, send)
+
+
+def save_recording(parts: Sequence[tuple[str, bytes]], folder: Path, limits: UploadLimits) -> Path:
+    """Write an uploaded recording into ``folder`` (created) and return the path to read: one part is
+    the recording file itself (a ``.bag``, ``.mcap`` or ``.db3``), several are the files of a ROS 2 bag
+    folder (``metadata.yaml`` among them), named ``file`` or ``bag/file`` (one folder name for all: the
+    bag's name). Names are checked as any upload's."""
+    if not parts:
+        raise UploadRejected(400, "empty recording upload: send the recording as a 'recording' part")
+    if len(parts) > 64:
+        raise UploadRejected(413, f"{len(parts)} recording parts; a ROS 2 bag folder has at most 64 files here")
+    names = [PurePosixPath(check_name(name, limits, "recording file")).parts for name, _ in parts]
+    bags = {n[0] for n in names if len(n) == 2}
+    if any(len(n) > 2 for n in names) or (len(parts) == 1 and len(names[0]) != 1) or len(bags) > 1 \
+            or (bags and any(len(n) != 2 for n in names)):
+        raise UploadRejected(400, "recording file names: one file, or a ROS 2 bag folder's files as 'file' or "
+                                  "'bag/file' (one folder, no sub-folders)")
+    files = [n[-1] for n in names]
+    if len(set(files)) != len(files):
+        raise UploadRejected(400, "a recording file name appears twice")
+    if len(parts) > 1 and "metadata.yaml" not in files:
+        raise UploadRejected(400, "several recording parts are a ROS 2 bag folder's files: metadata.yaml is missing")
+    folder.mkdir(parents=True)
+    if len(parts) == 1:
+        (folder / files[0]).write_bytes(parts[0][1])
+        return folder / files[0]
+    bag = folder / (bags.pop() if bags else "bag")
+    bag.mkdir()
+    for name, (_, data) in zip(files, parts):
+        (bag / name).write_bytes(data)
+    return bag
+
+
+def read_uploaded_recording(path: Path, image_topic: str, pose_topic: str | None, every: str | None,
+                            limits: UploadLimits, max_frame_bytes: int, decoders: DecoderPool | None = None,
+                            key: Hashable = None):
+    """A saved upload read as a traversal (:func:`service.recordings.read_recording`), with the image
+    uploads' limits: every message's image through the pixel limit (413 above it, as an image's), at
+    most ``max_images`` frames kept and ``max_uncompressed_bytes`` of them, and each kept frame decoded
+    as an uploaded image is (:func:`check_image`: heavy ones in the decoder processes, per key)."""
+    from ..recordings import Limits, read_recording
+
+    traversal = read_recording(path, image_topic, pose_topic, every,
+                               Limits(max_pixels=limits.max_image_pixels, max_bytes=max_frame_bytes))
+    if len(traversal) > limits.max_images:
+        raise UploadRejected(413, f"{len(traversal)} frames kept from {traversal.source}; the limit is "
+                                  f"{limits.max_images} images (subsample with every, e.g. 0.5s or 2m)")
+    total = sum(len(f.data) for f in traversal.frames)
+    if total > limits.max_uncompressed_bytes:
+        raise UploadRejected(413, f"{total} bytes of images in the frames kept; the limit is "
+                                  f"{limits.max_uncompressed_bytes}")
+    for frame in traversal.frames:
+        check_image(frame.data, f"{traversal.source}: {image_topic} message {frame.index}", limits, decoders, key)
+    return traversal

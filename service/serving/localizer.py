@@ -21,6 +21,7 @@ import numpy as np
 
 from ..decoding import DecoderBusy, DecoderPool
 from ..metrics import Metrics
+from ..store.errors import MapNotFound
 from ..vpr.images import ImageError, ImageTooLarge
 from .frames import GRAY, FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
 from .pools import WorkerPools
@@ -38,6 +39,15 @@ class Localizer:
         self.max_frame_bytes = max_frame_bytes
         self.max_frame_pixels = max_frame_pixels
         self._warmed: set[int] = set()
+        self._children: dict[tuple, object] = {}  # labelled metric children by (metric, labels)
+
+    def _child(self, metric, *labels: str):
+        """``metric.labels(*labels)``, looked up once (the per-frame counters and histograms)."""
+        key = (id(metric), labels)
+        child = self._children.get(key)
+        if child is None:
+            child = self._children[key] = metric.labels(*labels)
+        return child
 
     # -- sessions ------------------------------------------------------------------------------
     async def open(self, robot_id: str, map_id: str, version: int | None, options: SessionOptions,
@@ -74,13 +84,16 @@ class Localizer:
 
     def _warm_up(self, loaded) -> None:
         """Score one blank VGA frame with each technique of a newly loaded map version: compiled
-        kernels and caches are ready before the first robot frame, and the pools get a first cost
+        kernels (the batch kernels too, where frames are batched) and caches are ready before the
+        first robot frame, and the pools get a first cost
         for the latency budgets. (The very first call in a process costs ~0.6 s.)"""
         blank = np.full((480, 640), 128, dtype=np.uint8)
         for name, technique in loaded.techniques.items():
             if self.pools.remote(name):
                 continue  # warmed in its worker processes (open)
             technique.score(blank)
+            if self.pools.max_batch > 1 and technique.batch_exact:  # the batch kernels compile too (~1 s)
+                technique.score_batch([blank, blank])
             t0 = time.perf_counter()
             technique.score(blank)
             self.pools.seed_cost(name, (time.perf_counter() - t0) * 1e3)
@@ -90,6 +103,9 @@ class Localizer:
     async def process(self, session: Session, loaded, frame: FrameInput, dropped_before: int = 0) -> dict:
         """Localize one frame; raises FrameRejected for a frame that cannot be used or (code ``STALE``)
         that no technique could start on before its deadline."""
+        gone = self.registry.gone(session.map_id)
+        if gone is not None:  # deleted behind this server's back: the stream ends NOT_FOUND
+            raise MapNotFound(gone)
         loop = asyncio.get_running_loop()
         received = frame.received or time.perf_counter()
         map_label = session.map_id
@@ -169,8 +185,8 @@ class Localizer:
             session.record(answer)
             if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
                 await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
-        self.metrics.frames.labels(map_label, "answered").inc()
-        self.metrics.latency.labels(map_label).observe(latency_ms / 1e3)
+        self._child(self.metrics.frames, map_label, "answered").inc()
+        self._child(self.metrics.latency, map_label).observe(latency_ms / 1e3)
         return answer
 
     async def _decode_apart(self, session: Session, loaded, frame: FrameInput, wanted: list[str]) -> dict:
@@ -222,4 +238,4 @@ class Localizer:
             self.metrics.technique_failures.labels(name).inc()
             raise
         finally:
-            self.metrics.technique_seconds.labels(name).observe(time.perf_counter() - t0)
+            self._child(self.metrics.technique_seconds, name).observe(time.perf_counter() - t0)

@@ -26,6 +26,7 @@ from service.auth import KeyStore
 from service.client import LocalizationClient
 from service.db import make_engine, migrate, session_factory
 from service.serving.redis_store import RedisSessionStore, load_secret
+from service.serving.sessions import scoped_robot_id
 from service.vpr.metrics import GroundTruth
 from tests.support import shared_data
 from tests.support.isolation import redis_key_prefix, test_redis_url
@@ -201,7 +202,7 @@ def test_two_replicas_never_step_one_session_at_once(replicas, corridor_map):
         assert outcomes[other] == grpc.StatusCode.UNAVAILABLE
 
         holding.close()  # the stream's end writes the session and gives the lease up
-        moved = c2.session("robot-x", "corridor")
+        moved = c2.session("robot-x", "corridor", resume=True)
         assert moved.info["resumed"] and moved.info["frames"] == 4
         moved.close()
 
@@ -269,8 +270,14 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
 
 
 @pytest.mark.realdata
-def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path):
+def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path,
+                                                                       postgres_url):
     (one, two), key = replicas
+    engine = make_engine(postgres_url)
+    try:  # the store names a robot within its key (service.serving.sessions.scoped_robot_id)
+        stored_as = scoped_robot_id(KeyStore(session_factory(engine)).verify(key).key_id, "cli-robot")
+    finally:
+        engine.dispose()
     _, queries, gt = corridor_map
     corridor = shared_data("corridor")
     with LocalizationClient(two.target, key) as client:
@@ -285,11 +292,11 @@ def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, 
     store = RedisSessionStore(REDIS_URL, prefix=prefix, secret=load_secret(corridor_map[0]))  # the replicas' key
     try:
         def quarter():  # a quarter of the route answered (and written) through replica 1
-            got = store.fetch("cli-robot", "corridor")
+            got = store.fetch(stored_as, "corridor")
             return got is not None and got[0].frames >= 25
 
         def frames():
-            got = store.fetch("cli-robot", "corridor")
+            got = store.fetch(stored_as, "corridor")
             return got[0].frames if got else 0
 
         wait_for(quarter, "the CLI never got a quarter through", progress=frames, alive=lambda: proc.poll() is None,
