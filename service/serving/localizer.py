@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import logging
 import time
 
 import numpy as np
@@ -25,6 +26,9 @@ from ..vpr.images import ImageError, ImageTooLarge
 from .frames import GRAY, FrameInput, FrameRejected, FrameStale, check_deadline, decode_frame, decode_frame_for
 from .pools import WorkerPools
 from .sessions import Session, SessionOptions, SessionRegistry
+from .technique_process import batch_crossover
+
+log = logging.getLogger("vprloc.serving")
 
 
 class Localizer:
@@ -91,8 +95,11 @@ class Localizer:
             if self.pools.remote(name):
                 continue  # warmed in its worker processes (open)
             technique.score(blank)
-            if self.pools.max_batch > 1 and technique.batch_exact:  # the batch kernels compile too (~1 s)
-                technique.score_batch([blank, blank])
+            if self.pools.max_batch > 1 and technique.batch_exact:  # compiles the batch kernels too (~1 s)
+                smallest = batch_crossover(technique, self.pools.max_batch)
+                self.pools.thread_pool(name).min_batch[technique] = smallest
+                log.info("%s on %s v%d: frames batched from %s at a time", name, loaded.map, loaded.version,
+                         smallest if smallest <= self.pools.max_batch else "never (one by one is cheaper)")
             t0 = time.perf_counter()
             technique.score(blank)
             self.pools.seed_cost(name, (time.perf_counter() - t0) * 1e3)

@@ -20,6 +20,7 @@ import socket
 import struct
 import threading
 import time
+import weakref
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ class _Admission:
         self.cost_ms = initial_cost_ms
         self.runs = 0
         self.rejected = 0
-        self.batches = 0  # batches scored and the frames in them (dynamic batching)
+        self.batches = 0  # score_batch calls and the frames in them (dynamic batching)
         self.batched_frames = 0
 
     def _admit(self) -> None:
@@ -106,7 +107,8 @@ class TechniquePool(_Admission):
     oldest frame's arrival for the batch to fill. Under load the frames queue while the workers are
     busy, so batches form without waiting. Each frame's deadline is checked when its batch is formed
     (a stale frame is neither decoded nor scored) and its decode runs in the batch's thread; one
-    frame the decoder refuses fails alone. A batch of one scores on the single-frame path.
+    frame the decoder refuses fails alone. A batch smaller than the technique's measured crossover
+    (:attr:`min_batch`) is scored frame by frame on the single-frame path, in the same thread.
     """
 
     def __init__(self, name: str, workers: int, queue_limit: int, initial_cost_ms: float | None = None,
@@ -116,6 +118,9 @@ class TechniquePool(_Admission):
         self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"tech-{name}")
         self.max_batch = max(1, int(max_batch))
         self.max_batch_delay_s = max(0, int(max_batch_delay_us)) / 1e6
+        #: per technique object, the smallest batch scored by score_batch (smaller ones frame by frame):
+        #: measured when its map version is warmed up (technique_process.batch_crossover); default 8
+        self.min_batch: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._queue: deque[_Item] = deque()
         self._ready = threading.Condition()
         self._draining = 0  # worker threads taking batches from the queue
@@ -193,10 +198,11 @@ class TechniquePool(_Admission):
             return
         technique = live[0].technique
         t0 = time.perf_counter()
+        together = len(live) >= max(2, self.min_batch.get(technique, 8))  # else one by one costs less (measured)
         try:
-            if len(live) == 1:
-                outs = [technique.score_candidates(images[0], live[0].keep) if live[0].keep > 0
-                        else technique.score(images[0])]
+            if not together:
+                outs = [technique.score_candidates(im, item.keep) if item.keep > 0 else technique.score(im)
+                        for im, item in zip(images, live)]
             else:
                 scores = technique.score_batch(images)
                 outs = [Candidates.from_vector(row, item.keep) if item.keep > 0 else row
@@ -206,8 +212,9 @@ class TechniquePool(_Admission):
                 self._finish(item, exc=exc)
             return
         ms = (time.perf_counter() - t0) * 1e3 / len(live)
-        self.batches += 1
-        self.batched_frames += len(live)
+        if together:
+            self.batches += 1
+            self.batched_frames += len(live)
         by_loop: dict[asyncio.AbstractEventLoop, list] = {}
         for item, out in zip(live, outs):
             self._release(ms)

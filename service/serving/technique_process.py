@@ -95,7 +95,8 @@ def score_many(requests: list[tuple]) -> list[tuple]:
         except Exception as exc:  # noqa: BLE001
             replies += [(req_id, False, exc) for req_id, _, _ in group]
             continue
-        if len(group) == 1 or not getattr(tech, "batch_exact", False):
+        smallest = _STATE.get("min_batch", {}).get((map_id, version, name), 8)  # measured by warm()
+        if len(group) < max(2, smallest) or not getattr(tech, "batch_exact", False):
             for req_id, _, args in group:
                 try:
                     replies.append((req_id, True, score(*args)))
@@ -125,6 +126,34 @@ def score_many(requests: list[tuple]) -> list[tuple]:
             out = Candidates.from_vector(row, keep) if keep > 0 else np.ascontiguousarray(row)
             replies.append((req_id, True, (out, ms)))
     return replies
+
+
+def batch_crossover(tech, max_batch: int, repeats: int = 3, timer: Callable[[], float] = time.perf_counter) -> int:
+    """The smallest batch from which ``tech.score_batch`` costs less per frame than ``tech.score``
+    one frame at a time, measured here on blank VGA frames (best of ``repeats``); ``max_batch`` + 1
+    when no batch up to ``max_batch`` does. The batch kernels pay for whole groups of queries
+    (RegionDrosoNet's projection gathers 16 queries per lane group), so a batch of 2 can cost more
+    per frame than a single frame: smaller batches are scored one frame at a time."""
+    if max_batch <= 1 or not getattr(tech, "batch_exact", False):
+        return max_batch + 1
+    blank = np.full((480, 640), 128, dtype=np.uint8)
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = timer()
+            fn()
+            times.append(timer() - t0)
+        return min(times)
+
+    tech.score_batch([blank, blank])  # compiled and warm before timing
+    single = best(lambda: tech.score(blank))
+    k = 2
+    while k <= max_batch:
+        if best(lambda: tech.score_batch([blank] * k)) / k < single:
+            return k
+        k *= 2
+    return max_batch + 1
 
 
 def ready() -> int:
@@ -167,8 +196,8 @@ def warm(map_id: str, version: int, name: str) -> float:
     tech = _technique(map_id, version, name)
     blank = np.full((480, 640), 128, dtype=np.uint8)
     tech.score(blank)
-    if _STATE.get("max_batch", 1) > 1 and getattr(tech, "batch_exact", False):
-        tech.score_batch([blank, blank])  # the batch kernels compile too
+    if _STATE.get("max_batch", 1) > 1 and getattr(tech, "batch_exact", False):  # the batch kernels compile too
+        _STATE.setdefault("min_batch", {})[(map_id, version, name)] = batch_crossover(tech, _STATE["max_batch"])
     t0 = time.perf_counter()
     tech.score(blank)
     return (time.perf_counter() - t0) * 1e3

@@ -70,6 +70,13 @@ def test_many_concurrent_robots_get_bit_identical_answers_in_their_own_order(rou
 
     with RunningServer(_settings(data_dir, max_batch=16, max_batch_delay_us=3000, technique_workers=1)) as many:
         key = many.create_key("robot")
+        crossover = {}
+        for name in ("region_drosonet", "sad"):  # measured at warm-up on this tiny map; every batch here
+            pool = many.ctx.pools.thread_pool(name)
+            crossover[name] = dict(pool.min_batch).values()
+            for technique in list(pool.min_batch):
+                pool.min_batch[technique] = 2  # of two or more goes through score_batch
+        assert all(crossover.values()), crossover  # the warm-up measured each batched technique
         together: dict[str, list[dict]] = {}
         start = threading.Barrier(ROBOTS)
 
@@ -91,7 +98,7 @@ def test_many_concurrent_robots_get_bit_identical_answers_in_their_own_order(rou
         assert [a["seq"] for a in got] == list(range(1, FRAMES + 1))  # this robot's own order
         assert all("place_index" in a for a in got), got
         assert [_fields(a) for a in got] == [_fields(a) for a in alone[robot]], robot
-    # batches really formed for the exact techniques, never for HOG
+    # batches really went through score_batch for the exact techniques, never for HOG
     for name in ("region_drosonet", "sad"):
         assert stats[name]["batched_frames"] > stats[name]["batches"] > 0, stats[name]
     assert stats["hog"]["batches"] == 0
@@ -125,7 +132,31 @@ def test_a_frame_that_waits_past_its_deadline_in_a_batch_queue_is_stale(route):
     assert "place_index" in first and "place_index" in after
     assert late["seq"] == 2 and late["error"] == "STALE", late
     assert info.frames == 2
-    assert stats["batched_frames"] == 2  # the stale frame was never scored
+    assert stats["runs"] == 3  # the blocker and two frames: the stale frame was never scored
+
+
+def test_the_warm_up_measures_where_batches_start_to_pay():
+    """A batch-exact technique whose batch kernel costs a fixed 16 lanes is batched only from the
+    size where that is cheaper per frame than one by one; an inexact one never (costs on a clock
+    the technique advances itself, so nothing here depends on the machine's speed)."""
+    from service.serving.technique_process import batch_crossover
+
+    clock = [0.0]
+
+    class Lanes(_Exact):
+        def score(self, image):
+            clock[0] += 4.0
+            return super().score(image)
+
+        def score_batch(self, images):
+            clock[0] += 4.0 * max(16, len(images)) / 3  # 16 lanes, each a third of a single frame
+            return super().score_batch(images)
+
+    assert batch_crossover(Lanes(), 16, timer=lambda: clock[0]) == 8  # 21.3 for up to 16: 2.7 each from 8
+    assert batch_crossover(Lanes(), 4, timer=lambda: clock[0]) == 5  # never within 4 (5.3 each)
+    inexact = Lanes()
+    inexact.batch_exact = False
+    assert batch_crossover(inexact, 16, timer=lambda: clock[0]) == 17
 
 
 class _Exact:
@@ -147,12 +178,13 @@ class _Exact:
 
 def test_a_batch_holds_one_technique_object_and_a_bad_frame_fails_alone():
     """Frames for two map versions (two technique objects) never share a batch; a frame whose decode
-    fails gets its own error and the rest of its batch is scored."""
+    fails gets its own error and the rest of its batch is scored together."""
     from service.serving.frames import FrameRejected
 
     async def scenario():
         pool = TechniquePool("t", workers=1, queue_limit=64, max_batch=8, max_batch_delay_us=20_000)
         a, b = _Exact(), _Exact()
+        pool.min_batch[a] = 2  # as measured at warm-up for a technique whose batches pay from two frames
         try:
             def bad():
                 raise FrameRejected("INVALID_IMAGE", "not an image")
