@@ -96,7 +96,7 @@ def test_idle_streams_are_closed_and_free_their_slot(trained):
             assert "no OpenSession for 1 s" in info.value.details()
             requests.put(None)
             # both slots are free again; the robot resumes its session
-            with c.session("idle-1", "route") as s, c.session("idle-2", "route") as s2:
+            with c.session("idle-1", "route", resume=True) as s, c.session("idle-2", "route") as s2:
                 assert s.info["resumed"]
                 # a stream that keeps sending is never idle, however long it lasts
                 t0 = time.monotonic()
@@ -140,7 +140,7 @@ def test_concurrent_opens_never_overshoot_the_session_cap(trained):
                 [(e.code(), e.details()) for e in refused]
             assert len(held) == 8, f"{len(held)} streams held against a cap of 8"
             assert len(srv.ctx.sessions) <= 8
-            live = {s.robot_id: s for s in srv.ctx.sessions.list()}
+            live = {s.robot: s for s in srv.ctx.sessions.list()}
             for i, s in held.items():
                 assert f"race-{i}" in live, f"the session of held stream race-{i} was evicted"
                 # each concurrent call saw its own key: the session is owned by the key that opened it

@@ -46,9 +46,9 @@ from ...vpr.sequence.spec import parse as parse_method
 from ...vpr.sequence.spec import split_methods
 from ...vpr.techniques import technique_class, trainable_names
 from ..deps import DB, Ctx, Operator
-from ..schemas import MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
-from ..uploads import UploadRejected, collect_images, read_uploaded_recording, save_recording
-from .jobs import JobId, get_job
+from ..schemas import CREATOR_PARAM, MAP_NAME, EvaluationList, EvaluationOut, JobOut, Problem
+from ..uploads import PRINCIPAL_STATE, UploadRejected, collect_images, read_uploaded_recording, save_recording
+from .jobs import JobId, check_may_change, creator_param, get_job
 from .maps import read_parts
 
 router = APIRouter(prefix="/evaluations", tags=["evaluations"],
@@ -212,7 +212,8 @@ async def start_evaluation(
             raise UploadRejected(400, "a recording needs its image_topic")
         rec_parts = await read_parts(recording)
         return await _start_recorded(request, ctx, info, method_list, params_doc, seed, job_dir, rec_parts,
-                                     image_topic, pose_topic, every or None, tolerance, gt_bytes, ground_truth_radius_m)
+                                     image_topic, pose_topic, every or None, tolerance, gt_bytes, ground_truth_radius_m,
+                                     principal.key_id)
     if image_topic or pose_topic or every or ground_truth_radius_m is not None:
         raise UploadRejected(400, "image_topic, pose_topic, every and ground_truth_radius_m apply to recorded queries")
     if query_path is not None:
@@ -236,13 +237,16 @@ async def start_evaluation(
         "map": info.map, "version": info.version, "methods": method_list, "seed": seed,
         "queries_dir": str(queries_dir), "query_label": label, "output_dir": str(job_dir / "out"),
         "tolerance": None if gt_doc is not None else (1 if tolerance is None else tolerance),
-        "ground_truth": gt_doc, "technique_params": params_doc,
+        "ground_truth": gt_doc, "technique_params": params_doc, **creator_param(principal),
     }
     return _submit(request, ctx, info, params)
 
 
 def _submit(request: Request, ctx, info, params: dict) -> EvaluationOut:
-    """Queue the evaluation job of ``params`` on the map version ``info``."""
+    """Queue the evaluation job of ``params`` on the map version ``info``, recording who starts it."""
+    principal = getattr(request.state, PRINCIPAL_STATE, None)
+    if principal is not None and CREATOR_PARAM not in params:
+        params = {**params, **creator_param(principal)}
     version_id = catalog.sync_version(ctx.db, info).id
     job = JobQueue(ctx.db).submit(JobKind.EVALUATE, params, map_version_id=version_id,
                                   max_attempts=ctx.executor_settings.max_attempts,
@@ -254,14 +258,14 @@ def _submit(request: Request, ctx, info, params: dict) -> EvaluationOut:
 async def _start_recorded(request: Request, ctx, info, method_list: list[str], params_doc: dict, seed: int,
                           job_dir: FilePath, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
                           every: str | None, tolerance: int | None, gt_bytes: bytes | None,
-                          radius_m: float | None) -> EvaluationOut:
+                          radius_m: float | None, key=None) -> EvaluationOut:
     """An evaluation whose queries are an uploaded recording: kept in the job's folder and read once
     here (every message checked, as a map upload's), so a bad one is refused before the job exists;
     the job reads it again (``query_recording``)."""
     try:
         path = await run_in_threadpool(save_recording, parts, job_dir / "recording", ctx.upload_limits)
         traversal = await run_in_threadpool(read_uploaded_recording, path, image_topic, pose_topic, every,
-                                            ctx.upload_limits, ctx.settings.max_frame_bytes)
+                                            ctx.upload_limits, ctx.settings.max_frame_bytes, ctx.decoders, key)
         n_queries = len(traversal)
         if radius_m is not None or (tolerance is None and gt_bytes is None and traversal.poses is not None):
             if gt_bytes is not None or tolerance is not None:
@@ -323,6 +327,7 @@ def evaluation_plot(job_id: JobId, plot: Literal["pr", "selection"], _: Operator
 @router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}},
                summary="Delete a finished evaluation: its job, results, uploaded queries and plots; 409 while it runs")
-def delete_evaluation(job_id: JobId, _: Operator, ctx: Ctx) -> Response:
+def delete_evaluation(job_id: JobId, principal: Operator, db: DB, ctx: Ctx) -> Response:
+    check_may_change(get_job(db, job_id, JobKind.EVALUATE), principal, "delete")
     manage.delete_job(ctx.db, job_id, ctx.data_dir, kind=JobKind.EVALUATE)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
