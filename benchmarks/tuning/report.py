@@ -69,17 +69,22 @@ def candidates_vs_whole(mats: dict, seq: dict, gt) -> dict:
     methods = {"SIC(RegionDrosoNet)": (lambda **kw: SIC("region_drosonet", COUNT, **kw), ["region_drosonet"]),
                "SIC(HOG)": (lambda **kw: SIC("hog", COUNT, **kw), ["hog"]),
                "MuSIC": (lambda **kw: MuSIC(TECHS, COUNT, **kw), list(TECHS))}
+    from service.vpr.sequence.sic import DEFAULT_CANDIDATES
+
+    ok = lambda r: gt.correct_mask(r.matches[:, None])[:, 0]  # noqa: E731
     for clip in ("none", "floor"):
         for label, (method, names) in methods.items():
             kw = {**seq, "clip": clip}
             used = {t: mats[t] for t in names}
+            # whole vectors (clipped at DEFAULT_CANDIDATES places with clip=floor) against candidate sets
             whole = replay(method(**kw, candidates=0), from_matrices(used), COUNT)
-            kept = replay(method(**kw, candidates=200), from_matrices(used), COUNT)
-            ok = lambda r: gt.correct_mask(r.matches[:, None])[:, 0]  # noqa: E731
-            out[f"{label} clip={clip}"] = {"whole_recall_at_1": round(float(ok(whole).mean()), 4),
-                                           "kept200_recall_at_1": round(float(ok(kept).mean()), 4),
-                                           "same_match": round(float(np.mean(whole.matches == kept.matches)), 4)}
-            print(f"candidates vs whole, {label} clip={clip}: {out[f'{label} clip={clip}']}", flush=True)
+            row = {"whole_recall_at_1": round(float(ok(whole).mean()), 4)}
+            for m in sorted({DEFAULT_CANDIDATES, 200}):
+                kept = replay(method(**kw, candidates=m), from_matrices(used), COUNT)
+                row[f"kept{m}_recall_at_1"] = round(float(ok(kept).mean()), 4)
+                row[f"kept{m}_same_match"] = round(float(np.mean(whole.matches == kept.matches)), 4)
+            out[f"{label} clip={clip}"] = row
+            print(f"candidates vs whole, {label} clip={clip}: {row}", flush=True)
     return out
 
 
@@ -129,6 +134,19 @@ def failing_frames(mats: dict, seq: dict, gt) -> list[dict]:
 
 def main() -> None:
     gt = ground_truth()
+    if sys.argv[1:] == ["--candidates-only"]:  # re-measure only the comparison (no validation figure)
+        import json
+
+        from common import RESULTS
+
+        path = RESULTS / "report.json"
+        doc = json.loads(path.read_text())
+        _, seq_new, _ = new_settings()
+        mats = block_rows(TUNING, {**winner("schedule"), **winner("vote")}, seq_new, winner("amusic"), gt)[1]
+        doc["candidates_vs_whole_tuning"] = candidates_vs_whole(mats, seq_new, gt)
+        doc["candidates_command"] = "nice -n 10 python benchmarks/tuning/report.py --candidates-only"
+        path.write_text(json.dumps(doc, indent=1))
+        return
     rdn_new, seq_new, am_new = new_settings()
     doc: dict = {"command": "nice -n 10 python benchmarks/tuning/report.py",
                  "blocks": {"tuning": "nordland 0..999",

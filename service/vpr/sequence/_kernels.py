@@ -275,7 +275,7 @@ def sic_frame(v, p, t, K, F, W, both, refine, use_wmax, raw, wmax, mu, sd, frame
     # Eq. 5.2, the ranking and the calibrated scores
     cur = np.empty(K)
     for i in range(K):
-        cur[i] = v[cand[i]]
+        cur[i] = max(v[cand[i]], floor)  # clipped as the stored frame is (a kept set reads the floor)
     best = cand[_rank_and_score(theta, cand, cur, K, W, n_fr, ranked_out, stats)]
 
     match = best
