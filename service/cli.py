@@ -1092,6 +1092,7 @@ def cmd_localize(args) -> int:
                 for i, frame in enumerate(frames_in):
                     pacer.wait(frame.stamp_ns)
                     answer = session.localize(frame.data)
+                    answer.setdefault("pose", None)  # every answer has the key; a frame's error answer matched no place
                     if frame.stamp_ns is not None:
                         answer["stamp_ns"] = frame.stamp_ns
                     if frame.pose is not None:
