@@ -63,9 +63,9 @@ def test_a_squatter_cannot_take_a_robot_id_from_its_owner(server, trained):
             assert owner.get_session("fleet-7", "route").frames == 3
             assert squatter.get_session("fleet-7", "route").frames == 2
         # B reopening (resuming) its own session changes nothing of A's
-        with squatter.session("fleet-7", "route") as b:
+        with squatter.session("fleet-7", "route", resume=True) as b:
             assert b.info["resumed"] and b.info["frames"] == 2
-        with owner.session("fleet-7", "route") as a:
+        with owner.session("fleet-7", "route", resume=True) as a:
             assert a.info["resumed"] and a.info["frames"] == 3
 
 
@@ -80,7 +80,7 @@ def test_another_key_cannot_resume_reset_or_read_a_robots_session(server, traine
             with _client(server, name) as intruder:
                 _not_found(lambda: intruder.get_session("robot-7", "route"))
                 _not_found(lambda: intruder.reset_session("robot-7", "route"))
-                with intruder.session("robot-7", "route") as t:  # its own session, not the owner's
+                with intruder.session("robot-7", "route", resume=True) as t:  # its own session, not the owner's
                     assert not t.info["resumed"] and t.info["session_id"] != sid and t.info["frames"] == 0
                 with intruder.session("robot-7", "route", reset=True) as t:
                     assert t.info["session_id"] != sid
@@ -88,7 +88,7 @@ def test_another_key_cannot_resume_reset_or_read_a_robots_session(server, traine
         # nothing of the owner's session changed
         info = owner.get_session("robot-7", "route")
         assert info.session_id == sid and info.frames == 4
-        with owner.session("robot-7", "route") as s:
+        with owner.session("robot-7", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["session_id"] == sid and s.info["frames"] == 4
             assert "error" not in s.localize(frames[4])
 
@@ -115,7 +115,7 @@ def test_admin_may_read_and_reset_and_the_owner_keeps_the_session(server, traine
             sid = s.info["session_id"]
         assert admin.get_session("robot-adm", "route").frames == 3  # it has none of its own: the owner's
         assert admin.reset_session("robot-adm", "route").frames == 0
-        with owner.session("robot-adm", "route") as s:  # the owner still owns it
+        with owner.session("robot-adm", "route", resume=True) as s:  # the owner still owns it
             assert s.info["resumed"] and s.info["session_id"] == sid and s.info["frames"] == 0
         with admin.session("robot-adm", "route") as s:  # an admin streaming opens its own
             assert not s.info["resumed"] and s.info["session_id"] != sid
@@ -158,7 +158,7 @@ def test_restored_sessions_keep_their_owner_and_get_session_finds_them(trained, 
             assert info.session_id == sid and info.frames == 3 and info.robot_id == "robot-p"
         with LocalizationClient(srv.grpc_target, other_key) as intruder:
             _not_found(lambda: intruder.get_session("robot-p", "route"))
-            with intruder.session("robot-p", "route") as t:
+            with intruder.session("robot-p", "route", resume=True) as t:
                 assert not t.info["resumed"] and t.info["session_id"] != sid
-        with LocalizationClient(srv.grpc_target, owner_key) as c, c.session("robot-p", "route") as s:
+        with LocalizationClient(srv.grpc_target, owner_key) as c, c.session("robot-p", "route", resume=True) as s:
             assert s.info["resumed"] and s.info["frames"] == 3 and s.info["session_id"] == sid
