@@ -16,6 +16,7 @@ from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from service.store import ModelsStore
 from tests.support.server import RunningServer, build_map, encode_all
+from tests.support.waits import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -351,11 +352,11 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
                     assert "error" not in s.localize(f)
                 v2 = store.create_version("route", upload).version
                 store.train_version("route", v2, techniques=("hog", "sad"))
-                deadline = time.time() + 20
-                while srv.ctx.registry.current_version("route") != v2 and time.time() < deadline:
-                    assert "error" not in s.localize(frames[4])  # the open stream keeps answering
-                    time.sleep(0.1)
-                assert srv.ctx.registry.current_version("route") == v2
+                def swapped():  # the event: the watcher swapped v2 in; the open stream keeps answering meanwhile
+                    assert "error" not in s.localize(frames[4])
+                    return srv.ctx.registry.current_version("route") == v2
+
+                wait_for(swapped, "the server never swapped v2 in")
                 for f in frames[5:]:
                     answer = s.localize(f)
                     assert "error" not in answer
@@ -367,10 +368,8 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
             store.train_version("route", v3, techniques=("sad",))
             artifact = next((local / "maps" / "route" / f"v{v3}" / "artifacts").glob("*.safetensors"))
             artifact.write_bytes(artifact.read_bytes()[:100])
-            deadline = time.time() + 60  # the event: the registry tried v3 and recorded why it failed
-            while not srv.ctx.registry.last_error("route") and time.time() < deadline:
-                time.sleep(0.1)
-            assert srv.ctx.registry.last_error("route")
+            # the event: the registry tried v3 and recorded why it failed
+            wait_for(lambda: srv.ctx.registry.last_error("route"), "the registry never tried the corrupt v3")
             assert srv.ctx.registry.current_version("route") == v2
             with c.session("robot-after", "route") as s3:
                 assert s3.info["map_version"] == v2

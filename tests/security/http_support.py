@@ -10,6 +10,7 @@ from pathlib import Path
 from service.store import ModelsStore
 from service.vpr.datasets import synthetic_route
 from tests.support.server import encode_all
+from tests.support.waits import patience_s
 
 
 def hog_map(data_dir: Path, name: str = "route", places: int = 12, techniques=("hog", "sad")) -> list[bytes]:
@@ -50,7 +51,7 @@ def big_upload(http_url: str, total: int, headers: dict[str, str] | None = None,
     chunk = b"\0" * (1 << 20)
     sock.setblocking(False)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + patience_s()  # an outer bound: the events are the server's answer or its reads
         while sent < total and time.monotonic() < deadline:
             readable, writable, _ = select.select([sock] if read_while_sending else [], [sock], [], 5)
             if readable:

@@ -20,6 +20,7 @@ from service.config import Settings
 from service.vpr.datasets import synthetic_route
 from tests.support import SHARED_DATA
 from tests.support.server import RunningServer, encode_all
+from tests.support.waits import patience_s
 from tests.support.web import (AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, screenshot, sign_in,
                                zip_bytes)
 
@@ -31,7 +32,7 @@ from playwright.sync_api import expect  # noqa: E402  (after the skip: Playwrigh
 
 STATE: dict = {}
 PLACES = 20
-TRAIN_TIMEOUT_MS = 240_000
+TRAIN_TIMEOUT_MS = int(patience_s() * 1000)  # an outer bound (VPRLOC_TEST_PATIENCE_S): the event is 100 %
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +93,9 @@ def page(browser, server, operator_key):
     context.close()
 
 
-def wait_true(page, expression: str, timeout_s: float = 30.0) -> None:
+def wait_true(page, expression: str, timeout_s: float | None = None) -> None:
     """Poll ``expression`` through page.evaluate (wait_for_function would eval() in the page, which its CSP forbids)."""
+    timeout_s = patience_s() if timeout_s is None else timeout_s  # an outer bound: the event is the expression
     deadline = time.monotonic() + timeout_s
     while not page.evaluate(expression):
         if time.monotonic() > deadline:
