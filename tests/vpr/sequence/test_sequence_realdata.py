@@ -37,7 +37,7 @@ def test_sic_raises_every_technique_above_single_frame(corridor):
     n = gt.n_references
     for t in TECHNIQUES:
         single = evaluate_similarity(mats[t], gt)
-        for kw in (dict(k=200, f=20, w=1), dict(k=200, f=25, w=1)):   # thesis, tuned
+        for kw in (dict(k=200, f=20, w=1), dict()):   # the thesis's K, F, W; the defaults
             _, seq = _eval(SIC(t, n, **kw), mats, gt)
             for key in METRICS:
                 assert seq[key] > single[key], (t, kw, key, seq[key], single[key])
@@ -55,16 +55,17 @@ def test_music_at_least_as_good_as_the_best_sic(corridor):
 
 
 def test_a_music_saves_technique_runs(corridor):
-    """The default's selection window (F = 80 frames, all four techniques) is most of this 111-frame
-    route, so it saves a fifth of MuSIC's runs here (351 of 444); with a window of 25 frames it saves
-    a third. Either way it keeps MuSIC's quality."""
+    """The defaults (selection stages of DEFAULT_SELECT_FRAMES = 10 frames with all four techniques,
+    then the chosen ones) run 242 of MuSIC's 444 technique evaluations on this 111-frame route (55%),
+    at MuSIC's quality (R@1 1.000 both); F = 25 instead of 80 changes nothing here. Thresholds: the
+    measured share + 0.05, MuSIC's quality - 0.02."""
     mats, gt = corridor
     n = gt.n_references
     music_r, music = _eval(MuSIC(TECHNIQUES, n), mats, gt)
     assert music_r.technique_runs == 4 * gt.n_queries
-    for kw, share in ((dict(), 0.85), (dict(f=25), 0.7)):
+    for kw in (dict(), dict(f=25)):
         a_r, a = _eval(AMuSIC(TECHNIQUES, n, **kw), mats, gt)
-        assert a_r.technique_runs <= share * music_r.technique_runs, (kw, a_r.technique_runs)
+        assert a_r.technique_runs <= 0.60 * music_r.technique_runs, (kw, a_r.technique_runs)
         for key in METRICS:
             assert a[key] >= music[key] - 0.02, (kw, key)
     # the thesis's own configuration (Table 5.2) runs more on this short route: 111 frames against a
