@@ -71,14 +71,16 @@ def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
 def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
     """409 with the reason while a version serves a live session, has a queued or running job, or is
     being trained."""
-    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v))
+    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v),
+                      ttl_s=ctx.settings.session_ttl_s)
     ctx.registry.evict(name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 def sessions_on(ctx, map_name: str, version: int) -> list[str]:
-    """The robots whose live session is on this map version."""
-    return [s.info()["robot_id"] for s in ctx.sessions.list() if s.map_id == map_name and s.map_version == version]
+    """The robots whose live session is on this map version, on this server or any other that
+    publishes its sessions to the database (service.db.live)."""
+    return ctx.robots_on(map_name, version)
 
 
 @router.post(
@@ -121,7 +123,7 @@ async def create_version(
         if not image_topic:
             raise UploadRejected(400, "a recording needs its image_topic")
         traversal = await run_in_threadpool(_read_recording, ctx, await read_parts(recording), image_topic,
-                                            pose_topic, every)
+                                            pose_topic, every, principal.key_id)
         images, place_poses = traversal.images(), traversal.poses
         names = names or traversal.qualified_names()
         if not description and extends is None:
@@ -140,12 +142,12 @@ async def create_version(
 
 
 def _read_recording(ctx, parts: list[tuple[str, bytes]], image_topic: str, pose_topic: str | None,
-                    every: str | None):
+                    every: str | None, key):
     """An uploaded recording read in a scratch folder, removed once read (the frames are kept)."""
     with tempfile.TemporaryDirectory(prefix="vprloc-recording-") as scratch:
         path = save_recording(parts, FilePath(scratch) / "upload", ctx.upload_limits)
         return read_uploaded_recording(path, image_topic, pose_topic, every or None, ctx.upload_limits,
-                                       ctx.settings.max_frame_bytes)
+                                       ctx.settings.max_frame_bytes, ctx.decoders, key)
 
 
 @router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
@@ -169,7 +171,8 @@ def read_poses(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> di
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
 def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
     """409 with the reason while it serves a live session, has a queued or running job, or is being trained."""
-    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v))
+    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v),
+                          ttl_s=ctx.settings.session_ttl_s)
     if ctx.registry.current_version(name) == version:
         ctx.registry.evict(name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
