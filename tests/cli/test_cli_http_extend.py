@@ -29,5 +29,9 @@ def test_map_extend_over_http(tmp_path, sqlite_url, monkeypatch, capsys):
         assert main(["map", "extend", "m", "--reference", str(second), "--wait", "--quiet", *remote]) == 0
         out = capsys.readouterr().out
         assert "version 2: 12 places (v1 + 4 places)" in out and "succeeded" in out
+        # its progress lines read as sentences: no "job 3 queued: -:  (0%)" (issue 26)
+        assert main(["map", "extend", "m", "--reference", str(second), "--base-version", "1", "--wait", *remote]) == 0
+        err = capsys.readouterr().err
+        assert "job 3 " in err and "-:" not in err and ":  (" not in err, err
         assert main(["map", "extend", "m", "--reference", str(second), "--base-version", "5", *remote]) == 2
         assert "v5 is not a ready version" in capsys.readouterr().err
