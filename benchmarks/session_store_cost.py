@@ -14,7 +14,8 @@ same process, and its figure is the loop's own scheduling noise. p50 / p99 over 
 (with ``--write-every`` k, the frames that write and those that do not), plus the whole
 snapshot's bytes, the median bytes of one frame's write (``delta_bytes_median``; ``full_every``
 0: whole snapshots only on a new lease or a reset) and the frames that missed their slot (the
-loop fell behind the schedule).
+loop fell behind the schedule). ``single_session``: the store's own cost, one session written
+through frame by frame on one thread (wall and CPU per write), apart from any loop backlog.
 
     python benchmarks/session_store_cost.py     # 64 robots x 5 Hz; 111 and 1000 places; every 1 and 5 frames
     python benchmarks/session_store_cost.py --robots 128 --rate 10 --seconds 20
@@ -96,6 +97,41 @@ async def run(reg: SessionRegistry, sessions, places: int, rate: float, seconds:
 written: list[int] = []  # bytes of each write (the store's last one, read right after it)
 
 
+def single_session(url: str, places: int, frames: int = 300) -> dict:
+    """The store's own cost per frame, apart from any loop backlog: one A-MuSIC session (three
+    techniques) with a full history, ``frames`` frames stepped and written through one at a time on
+    this thread; wall time and this process's CPU time of each ``write_through``."""
+    store = RedisSessionStore(url, prefix=f"vprloc-bench:{uuid.uuid4().hex[:10]}:", ttl_s=600, secret=os.urandom(32))
+    try:
+        reg = SessionRegistry(store=store)
+        session, _ = reg.open("robot", "map", 1, places, TECHS, SessionOptions(), caller=KEY, hold=True)
+        rng = np.random.default_rng(0)
+        pool = [vectors_for(rng, places, w) for w in range(0, places, max(1, places // 50))]
+        for f in range(100):
+            session.method.step({t: pool[f % len(pool)][t] for t in session.method.wanted()})
+        reg.write_through(session, force=True)
+        walls, cpus = [], []
+        for f in range(frames):
+            with session.lock:
+                session.method.step({t: pool[f % len(pool)][t] for t in session.method.wanted()})
+            session.frames += 1
+            session.changes += 1
+            w0, c0 = time.perf_counter(), time.process_time()
+            reg.write_through(session)
+            walls.append((time.perf_counter() - w0) * 1e3)
+            cpus.append((time.process_time() - c0) * 1e3)
+        reg.release(session)
+        row = {"places": places, "frames": frames, "active": len(session.active()),
+               "wall_p50_ms": round(pct(walls, 50), 3), "wall_p99_ms": round(pct(walls, 99), 3),
+               "cpu_mean_ms": round(float(np.mean(cpus)), 3), "bytes_last_write": store.last_write[1]}
+        print(f"{places:5d} places  one session  write_through wall p50 {row['wall_p50_ms']} ms  p99 "
+              f"{row['wall_p99_ms']} ms  CPU {row['cpu_mean_ms']} ms  {row['bytes_last_write']} bytes", flush=True)
+        return row
+    finally:
+        store.clear()
+        store.close()
+
+
 def pct(values, q):
     return float(np.percentile(values, q)) if values else float("nan")
 
@@ -156,6 +192,7 @@ def main() -> None:
         finally:
             store.clear()
             store.close()
+    results["single_session"] = [single_session(args.redis, places) for places in args.places]
     results["machine"]["load_1min_after"] = os.getloadavg()[0]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(with_cpu(results), indent=1))
