@@ -60,6 +60,8 @@ nothing from ``music.py``.
 """
 from __future__ import annotations
 
+import functools
+
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
@@ -108,7 +110,13 @@ def expected_maxima(n: int) -> np.ndarray:
     """E[max of k standard normal draws] for k = 0 .. n (0 for k <= 1), exact to about 1e-9:
     ``integral of x k phi(x) Phi(x)^(k-1) dx`` by the trapezoidal rule on [-12, 12] (the integrand
     is smooth and vanishes there). Blom's approximation ``inv_cdf((k - 0.375) / (k + 0.25))``, used
-    before, is off by +0.025 at k = 2 and +0.023 at k = 3, the window sizes of W = 1."""
+    before, is off by +0.025 at k = 2 and +0.023 at k = 3, the window sizes of W = 1. Computed once
+    per ``n`` (every SIC reset asks; a server resets a session per robot that connects)."""
+    return _expected_maxima(int(n)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _expected_maxima(n: int) -> np.ndarray:
     from scipy.special import ndtr
 
     x = np.linspace(-12.0, 12.0, 24001)
