@@ -7,7 +7,7 @@ JPEG frame after frame on its own stream. Measured:
 
 - **peak RSS**: the largest sum of ``VmRSS`` over the server and all its child processes (decoder
   and technique processes), sampled every 20 ms during the case, minus the same sum just before it
-  (the server's own ``VmHWM`` growth beside it);
+  once the tree has settled (the server's own ``VmHWM`` growth beside it);
 - **victim gap**: the longest time key B's robot waited between two answers during the attack;
 - **time to answer**: the attacker's slowest hostile frame (its answer: error code or match).
 
@@ -101,6 +101,18 @@ def tree_rss_kb(pid: int) -> int:
     return sum(status_kb(p, "VmRSS") for p in [pid, *descendants(pid)])
 
 
+def settle(pid: int, timeout: float = 120.0) -> None:
+    """Wait until the server's process tree stops growing: its RSS within 2 MB over one second."""
+    deadline = time.monotonic() + timeout
+    last = tree_rss_kb(pid)
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        now = tree_rss_kb(pid)
+        if abs(now - last) < 2048:
+            return
+        last = now
+
+
 class Server:
     def __init__(self, tree: Path, data_dir: Path):
         self.grpc_port, self.http_port = free_port(), free_port()
@@ -139,6 +151,7 @@ def run_case(tree: Path, case: str, repeat: int) -> dict:
             opts = {"method": "single", "techniques": ["sad", "hog"]}
             with LocalizationClient(target, keys["a"]) as c:  # warm both keys' paths
                 assert "error" not in c.localize_once("warm-a", MAP, good, **opts)
+            settle(server.proc.pid)  # the decoder processes (after) have imported and idle
             base_rss = tree_rss_kb(server.proc.pid)
             base_hwm = status_kb(server.proc.pid, "VmHWM")
             peak = [base_rss]

@@ -20,8 +20,9 @@ server's threads:
   growing;
 - a key runs at most ``per_key`` decodes at once; its further decodes wait in its own queue
   (at most ``queued_per_key``; past that :class:`DecoderBusy` at once) and the next free process
-  takes the oldest waiting decode of a key below its bound. A key sending stuck decodes thus waits
-  for its own deadlines, and another key's decode gets a process within one deadline.
+  takes, among the keys below their bound, the waiting decode of the key served longest ago (its
+  oldest). A key sending stuck decodes thus waits for its own deadlines, and another key's decode
+  goes ahead of that key's next one: it gets a process within one deadline (and a replacement's start).
 
 Callers in threads use :meth:`DecoderPool.decode_for`, callers on an event loop
 :meth:`DecoderPool.decode_for_async` (no thread is held while a decode waits). Decodes at or below
@@ -154,6 +155,8 @@ class DecoderPool:
         self._queue: deque[_Job] = deque()
         self._running: dict[Hashable, int] = {}
         self._queued: dict[Hashable, int] = {}
+        self._last_served: dict[Hashable, int] = {}  # key -> when its last decode was dispatched
+        self._dispatched = 0
         self._closed = False
         self._slots = [_Slot() for _ in range(processes)]
         self._threads: list[threading.Thread] = []
@@ -191,8 +194,9 @@ class DecoderPool:
 
     # -- decoding ------------------------------------------------------------------------------
     def heavy(self, data: bytes) -> bool:
-        """Is this decode one for the pool (declared work above ``inline_work``)?"""
-        return is_heavy(data, self.inline_work)
+        """Is this decode one for the pool (declared work above ``inline_work``, the pool started and
+        not closed)? A pool that is not running leaves every decode to its caller's thread."""
+        return bool(self._threads) and not self._closed and is_heavy(data, self.inline_work)
 
     def submit(self, data: bytes, needs: Mapping[Any, ImageInput | None], what: str, max_pixels: int,
                key: Hashable) -> concurrent.futures.Future:
@@ -238,27 +242,31 @@ class DecoderPool:
 
     # -- the driver threads --------------------------------------------------------------------
     def _next(self) -> _Job | None:
+        """The next decode to run: among the waiting decodes of keys below their bound, the key
+        served longest ago first, then the oldest of its decodes (so a key whose decodes keep
+        hitting the deadline does not go ahead of another key's waiting decode)."""
         with self._cond:
-            while True:
-                if self._closed:
-                    return None
-                for job in self._queue:
-                    if job.future.cancelled():
-                        continue
-                    if self._running.get(job.key, 0) < self.per_key:
-                        self._queue.remove(job)
-                        if not job.future.set_running_or_notify_cancel():
-                            self._forget(job.key)
-                            break
-                        running = self._running.get(job.key, 0) + 1
-                        self._running[job.key] = running
-                        self.peak_per_key = max(self.peak_per_key, running)
-                        return job
-                else:
-                    self._drop_cancelled()
+            while not self._closed:
+                self._drop_cancelled()
+                runnable = [j for j in self._queue if self._running.get(j.key, 0) < self.per_key]
+                if not runnable:
                     self._cond.wait()
                     continue
-                # a cancelled job was dropped: look again
+                job = min(runnable, key=lambda j: self._last_served.get(j.key, -1))  # first of equals: oldest
+                self._queue.remove(job)
+                if not job.future.set_running_or_notify_cancel():  # cancelled since
+                    self._forget(job.key)
+                    continue
+                running = self._running.get(job.key, 0) + 1
+                self._running[job.key] = running
+                self.peak_per_key = max(self.peak_per_key, running)
+                self._dispatched += 1
+                self._last_served[job.key] = self._dispatched
+                if len(self._last_served) > 4096:  # forget keys with nothing waiting or running
+                    self._last_served = {k: v for k, v in self._last_served.items()
+                                         if k in self._queued or k in self._running}
+                return job
+            return None
 
     def _drop_cancelled(self) -> None:
         for job in [j for j in self._queue if j.future.cancelled()]:

@@ -13,10 +13,12 @@ either into ``(filename, bytes)`` pairs in route order (sorted by name) after ch
    NUL), its type (regular files only: no symlinks or other special entries), its compression
    ratio, the declared total uncompressed size; then each entry is read in bounded chunks, so an
    archive that lies about its sizes is stopped at the limit, not after inflating it;
-4. every image: recognised by its content (an accepted format whatever its name), its declared
-   size read from the header and checked against the pixel limit before a pixel is allocated (a
-   16383x16383 WebP renamed .png is a 413 having decoded nothing), then decoded; names without an
-   image extension refused;
+4. every image: recognised by its content (an accepted format whatever its name), its header read
+   and checked against the pixel limit and the decode budget before a pixel is allocated (a
+   16383x16383 WebP renamed .png is a 413 having decoded nothing, a 16x16 TIFF with a 16000x16000
+   tile a 400, a JPEG of 1000 scans a 413: :func:`service.vpr.images.check_header`), then decoded --
+   in a decoder process under its CPU deadline and the caller's per-key bound when its header
+   declares more work than a few ms (:mod:`service.decoding`); names without an image extension refused;
 5. an empty upload, and duplicate names (the order would be ambiguous).
 
 Each rejection is an :class:`UploadRejected` carrying the HTTP status (400 for malformed, 413 for
