@@ -3,7 +3,8 @@ tree (``--before``: a worktree with its own venv; after: this one), a fresh serv
 
 Per case, key A's robot sends the hostile file from two streams at once (``once``: two concurrent
 ``LocalizeOnce`` calls instead), ``--repeat`` times each, while key B's robot streams an ordinary VGA
-JPEG frame after frame on its own stream. Measured:
+JPEG frame after frame on its own stream; both score with SAD alone (the cheapest technique), so the
+cost shown is the decode's. Measured:
 
 - **peak RSS**: the largest sum of ``VmRSS`` over the server and all its child processes (decoder
   and technique processes), sampled every 20 ms during the case, minus the same sum just before it
@@ -148,7 +149,7 @@ def run_case(tree: Path, case: str, repeat: int) -> dict:
         server = Server(tree, d)
         target = f"127.0.0.1:{server.grpc_port}"
         try:
-            opts = {"method": "single", "techniques": ["sad", "hog"]}
+            opts = {"method": "single", "techniques": ["sad"]}  # the cheapest technique: the cost shown is the decode's
             with LocalizationClient(target, keys["a"]) as c:  # warm both keys' paths
                 assert "error" not in c.localize_once("warm-a", MAP, good, **opts)
             settle(server.proc.pid)  # the decoder processes (after) have imported and idle
