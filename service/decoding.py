@@ -46,6 +46,8 @@ from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from .vpr import images
 from .vpr.images import ImageError, ImageInput, ImageTooLarge
 
@@ -90,7 +92,9 @@ def _child(conn, memory_bytes: int) -> None:
         data, needs, what, max_pixels = pickle.loads(request)
         try:
             out = images.decode_for(data, needs, what, max_pixels)
-            answer: tuple = ("ok", out)
+            arrays: list = []  # distinct arrays (techniques sharing a scale share one), sent raw after the answer
+            index = {key: _index_of(arrays, image) for key, image in out.items()}
+            answer: tuple = ("ok", index, [(a.shape, a.dtype.str) for a in arrays])
         except ImageTooLarge as exc:
             answer = ("err", "too_large", str(exc))
         except ImageError as exc:
@@ -98,6 +102,30 @@ def _child(conn, memory_bytes: int) -> None:
         except MemoryError:
             answer = ("err", "too_large", f"{what}: decoding needs more memory than a decode may take")
         conn.send_bytes(pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL))
+        if answer[0] == "ok":
+            for array in arrays:  # the pixels straight from the array: no pickled copy on either side
+                _write_all(conn.fileno(), array.data.cast("B"))
+
+
+def _index_of(arrays: list, image) -> int:
+    for i, a in enumerate(arrays):
+        if a is image:
+            return i
+    arrays.append(np.ascontiguousarray(image))
+    return len(arrays) - 1
+
+
+def _write_all(fd: int, view: memoryview) -> None:
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_into(fd: int, view: memoryview) -> None:
+    while view:
+        n = os.readv(fd, [view])
+        if n == 0:
+            raise EOFError("decoder process closed its end")
+        view = view[n:]
 
 
 def _limit_data(memory_bytes: int) -> None:
@@ -382,6 +410,15 @@ class DecoderPool:
                 raise DecodeTimeout(f"{job.what}: decoding takes more than {self.cpu_seconds:g} s of CPU; "
                                     "not decoded")
         if answer[0] == "ok":
-            return answer[1]
+            try:
+                arrays = []
+                for shape, dtype in answer[2]:  # read straight into the arrays the caller gets
+                    array = np.empty(shape, dtype=np.dtype(dtype))
+                    _read_into(conn.fileno(), array.data.cast("B"))
+                    arrays.append(array)
+            except (EOFError, OSError):
+                self._stop(slot, kill=True)
+                raise ImageError(f"{job.what}: the decoder process was lost; not decoded") from None
+            return {key: arrays[i] for key, i in answer[1].items()}
         kind, message = answer[1], answer[2]
         raise (ImageTooLarge if kind == "too_large" else ImageError)(message)

@@ -239,7 +239,8 @@ def test_a_16bit_rgba_png_frame_is_answered_without_a_16bit_frame_in_memory(serv
     straight to 8 bits; the server's own peak grows by less than one 16-bit copy of it (128 MB)."""
     pid = server["served"].proc.pid
     with LocalizationClient(server["grpc"], server["keys"]["a"]) as client:
-        with client.session("png16", MAP, method="single", techniques=["sad", "hog"]) as session:
+        # SAD alone: the growth measured is the decode's, not HOG's full-resolution gradients
+        with client.session("png16", MAP, method="single", techniques=["sad"]) as session:
             assert "error" not in session.localize(server["good"])
             before = vm_hwm_kb(pid)
             for _ in range(3):
@@ -369,6 +370,15 @@ def test_the_pool_kills_a_stuck_decode_and_bounds_each_key():
             assert f.result(300)[0].shape == (4096, 4096, 3)
         assert pool.peak_per_key == 1
         assert order.index("b0") < order.index("a1"), order  # b did not wait behind a's queue
+        # the arrays come back as the in-process decoder gives them (shared scales stay shared)
+        rng = np.random.default_rng(0)
+        for data in (cv2.imencode(".jpg", rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))[1].tobytes(),
+                     png16(300, 200)):
+            needs = {"a": ImageInput(size=(64, 32)), "b": ImageInput(color=True, size=(256, 128)), "c": None,
+                     "d": ImageInput(size=(64, 32))}
+            got, ref = pool.decode_for(data, needs, "x", LIMIT, key="c"), images.decode_for(data, needs, "x", LIMIT)
+            assert all(np.array_equal(got[k], ref[k]) and got[k].dtype == ref[k].dtype for k in needs)
+            assert got["a"] is got["d"]
     finally:
         pool.close()
     strict = DecoderPool(processes=1, cpu_seconds=0.1).start()
