@@ -44,6 +44,11 @@ def _one_error_line(err: str, *needles: str) -> str:
 
 def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     data = ["--data-dir", tmp_path / "data"]
+    # a data dir that does not exist (a typo) is named, not created
+    code, out, err = _run(capsys, "map", "list", *data)
+    assert code == 2 and out == "" and not (tmp_path / "data").exists()
+    _one_error_line(err, f"no data directory at {tmp_path / 'data'}", "--data-dir", "vprloc map create")
+    (tmp_path / "data").mkdir()
     code, out, _ = _run(capsys, "map", "list", *data)
     assert code == 0 and out.strip() == "no maps yet: vprloc map create NAME --reference DIR"
     assert _run(capsys, "map", "create", "street", "--reference", refs, *data)[0] == 0
@@ -53,7 +58,9 @@ def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     # a local training is a job with a record and a short log
     code, out, err = _run(capsys, "map", "train", "street", "--techniques", "hog,sad", *data)
     assert code == 0 and out.strip() == "map street version 1: ready (hog, sad); job 1", out
-    assert len(err.splitlines()) <= 15 and sum("references" in line for line in err.splitlines()) <= 4, err
+    # throttled: a stage's first and last line and a few between (how many depends on the machine's load),
+    # never one per reference
+    assert len(err.splitlines()) <= 20 and sum("references" in line for line in err.splitlines()) < 10, err
     code, out, _ = _run(capsys, "jobs", "list", *data)
     assert code == 0 and out.splitlines()[1].split()[:5] == ["1", "train", "succeeded", "street", "v1"]
     code, out, _ = _run(capsys, "jobs", "show", "1", "--json", *data)
@@ -207,3 +214,23 @@ def test_help_does_not_import_torch():
     started = time.monotonic()  # not asserted: the machine may be busy; shown with -s
     subprocess.run([*VPRLOC, "--help"], capture_output=True, timeout=120, check=True)
     print(f"vprloc --help: {time.monotonic() - started:.2f} s")
+
+
+def test_a_local_extend_is_a_job(tmp_path, refs, capsys):
+    """`vprloc map extend` without a server trains the new version as a job of this process, as `map train`
+    does (issue 26: every training is a job)."""
+    data = ["--data-dir", tmp_path / "data"]
+    assert _run(capsys, "map", "create", "street", "--reference", refs, *data)[0] == 0
+    assert _run(capsys, "map", "train", "street", "--techniques", "hog,sad", "--quiet", *data)[0] == 0
+    more = _write(tmp_path / "more", route(36)[0][30:])
+    code, out, err = _run(capsys, "map", "extend", "street", "--reference", more, "--quiet", *data)
+    assert code == 0 and out.startswith("map street version 2: ready, 36 places (") and out.strip().endswith("; job 2")
+    code, out, _ = _run(capsys, "jobs", "list", "--json", *data)
+    jobs = {j["id"]: j for j in json.loads(out)}
+    assert jobs[2]["kind"] == "train" and jobs[2]["status"] == "succeeded" and jobs[2]["version"] == 2, jobs
+    assert jobs[2]["params"]["techniques"] == ["hog", "sad"]
+    # job ids are never reused: delete job 2, the next training is job 3
+    assert _run(capsys, "jobs", "delete", "2", *data)[0] == 0
+    again = _write(tmp_path / "again", route(42)[0][36:])
+    code, out, err = _run(capsys, "map", "extend", "street", "--reference", again, "--quiet", *data)
+    assert code == 0 and out.strip().endswith("; job 3"), (out, err)

@@ -16,6 +16,7 @@ from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
 from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from service.store import ModelsStore
 from tests.support.server import RunningServer, build_map, encode_all
+from tests.support.waits import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +204,25 @@ def test_reflection_lists_the_service(server):
     channel.close()
 
 
+def test_the_client_starts_fresh_unless_asked_to_resume_as_vprloc_localize_does(client, trained):
+    """The Python client and `vprloc localize` agree (issue 26): a second run of a robot starts a new
+    sequence, so its first answers are not the previous run's last place; ``resume=True`` continues."""
+    from service.cli import build_parser
+
+    _, _, queries = trained
+    frames = encode_all(queries[:4], ".jpg")
+    with client.session("robot-fresh", "route") as s:
+        for f in frames[:3]:
+            s.localize(f)
+    with client.session("robot-fresh", "route") as s:
+        assert not s.info["resumed"] and s.info["frames"] == 0
+        s.localize(frames[0])
+    with client.session("robot-fresh", "route", resume=True) as s:
+        assert s.info["resumed"] and s.info["frames"] == 1
+    localize = build_parser().parse_args(["localize", "--map", "m", "--query", "q"])
+    assert localize.resume is False  # `vprloc localize` resumes only with --resume
+
+
 def test_reconnect_resumes_the_sequence(client, trained):
     _, _, queries = trained
     frames = encode_all(queries[:6], ".jpg")
@@ -210,7 +230,7 @@ def test_reconnect_resumes_the_sequence(client, trained):
         for f in frames[:3]:
             s.localize(f)
         first_id = s.info["session_id"]
-    with client.session("robot-resume", "route") as s:
+    with client.session("robot-resume", "route", resume=True) as s:
         assert s.info["resumed"] and s.info["session_id"] == first_id and s.info["frames"] == 3
         s.localize(frames[3])
     info = client.get_session("robot-resume", "route")
@@ -277,7 +297,7 @@ def test_graceful_shutdown_answers_accepted_frames_and_sessions_resume_after_res
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
     with RunningServer(settings) as srv:
         with LocalizationClient(srv.grpc_target, key) as c:
-            with c.session("robot-restart", "route") as s:
+            with c.session("robot-restart", "route", resume=True) as s:
                 assert s.info["resumed"] and s.info["frames"] == 5
                 assert "error" not in s.localize(frames[5])
 
@@ -332,11 +352,11 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
                     assert "error" not in s.localize(f)
                 v2 = store.create_version("route", upload).version
                 store.train_version("route", v2, techniques=("hog", "sad"))
-                deadline = time.time() + 20
-                while srv.ctx.registry.current_version("route") != v2 and time.time() < deadline:
-                    assert "error" not in s.localize(frames[4])  # the open stream keeps answering
-                    time.sleep(0.1)
-                assert srv.ctx.registry.current_version("route") == v2
+                def swapped():  # the event: the watcher swapped v2 in; the open stream keeps answering meanwhile
+                    assert "error" not in s.localize(frames[4])
+                    return srv.ctx.registry.current_version("route") == v2
+
+                wait_for(swapped, "the server never swapped v2 in")
                 for f in frames[5:]:
                     answer = s.localize(f)
                     assert "error" not in answer
@@ -348,10 +368,8 @@ def test_new_version_swaps_in_without_breaking_open_streams(trained, tmp_path):
             store.train_version("route", v3, techniques=("sad",))
             artifact = next((local / "maps" / "route" / f"v{v3}" / "artifacts").glob("*.safetensors"))
             artifact.write_bytes(artifact.read_bytes()[:100])
-            deadline = time.time() + 60  # the event: the registry tried v3 and recorded why it failed
-            while not srv.ctx.registry.last_error("route") and time.time() < deadline:
-                time.sleep(0.1)
-            assert srv.ctx.registry.last_error("route")
+            # the event: the registry tried v3 and recorded why it failed
+            wait_for(lambda: srv.ctx.registry.last_error("route"), "the registry never tried the corrupt v3")
             assert srv.ctx.registry.current_version("route") == v2
             with c.session("robot-after", "route") as s3:
                 assert s3.info["map_version"] == v2
