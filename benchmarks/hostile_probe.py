@@ -1,5 +1,6 @@
 """Issue 22, cases 3, 4, 5, 7 and 8, before/after in one run: a real ``vprloc serve`` of each tree
-(``--before``: a worktree with its own venv; after: this one), a fresh server and data dir per case.
+(``--before``: a worktree with its own venv; after: this one): per tree one server and data dir for
+cases 3 to 7, run one after the other, and one for case 8 (PostgreSQL behind a proxy).
 
 In every case key B's robot (the *victim*) streams an ordinary frame after frame on its own stream
 while the attack runs, and one legitimate call is timed during the attack. Measured per case:
@@ -92,7 +93,10 @@ def free_port() -> int:
 
 
 def tree_python(tree: Path) -> str:
-    return str(tree / ".venv" / "bin" / "python")
+    """The tree's own venv; a checkout without one (a plain worktree of this tree) runs on this python,
+    from its own folder (``-m`` and ``-c`` put the working directory first on the path)."""
+    venv = tree / ".venv" / "bin" / "python"
+    return str(venv) if venv.exists() else sys.executable
 
 
 def status_kb(pid: int, field: str) -> int:
@@ -234,16 +238,20 @@ def attack_squat(server, keys, good, data_dir):
 def attack_flood(server, keys, good, data_dir):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    channel = grpc.insecure_channel(server.target)
-    stub = health_pb2_grpc.HealthStub(channel)
-    watches = [stub.Watch(health_pb2.HealthCheckRequest(service="")) for _ in range(600)]
-    time.sleep(3)  # the flood is in place
+    # 8 connections of 75 streams: one HTTP/2 connection would queue most streams on the client side
+    channels = [grpc.insecure_channel(server.target, options=[("grpc.use_local_subchannel_pool", 1)])
+                for _ in range(8)]
+    watches = [health_pb2_grpc.HealthStub(ch).Watch(health_pb2.HealthCheckRequest(service=""))
+               for ch in channels for _ in range(75)]
+    time.sleep(5)  # the flood is in place
     with LocalizationClient(server.target, keys["a"]) as c:
         result = timed(lambda: c.localize_once("once", MAP, good))
+    refused = sum(1 for w in watches if w.done() and w.code() == grpc.StatusCode.RESOURCE_EXHAUSTED)
     for w in watches:
         w.cancel()
-    channel.close()
-    return result, {}
+    for ch in channels:
+        ch.close()
+    return result, {"watches_refused": refused}
 
 
 def attack_leaks(server, keys, good, data_dir):
@@ -274,14 +282,14 @@ def attack_leaks(server, keys, good, data_dir):
 
 
 def attack_slowloris(server, keys, good, data_dir):
-    socks, stop = [], threading.Event()
+    socks, stop, refused = [], threading.Event(), 0
     for _ in range(3000):
         try:
             s = socket.create_connection(("127.0.0.1", server.http_port), timeout=5)
             s.sendall(b"GET /api/v1/health/live HTTP/1.1\r\nHost: x\r\nX-Slow: ")
             socks.append(s)
         except OSError:
-            break
+            refused += 1
 
     def drip():
         while not stop.is_set():
@@ -296,13 +304,27 @@ def attack_slowloris(server, keys, good, data_dir):
     import httpx
 
     log0 = server.log.stat().st_size
-    result = timed(lambda: httpx.get(f"http://127.0.0.1:{server.http_port}/api/v1/health/live", timeout=60)
-                   .raise_for_status() and {"http": "200"})
+    attempts = [0]
+
+    def get_until_answered():  # a client retrying as a browser or load balancer does, until it is served
+        deadline = time.monotonic() + 90
+        while True:
+            attempts[0] += 1
+            try:
+                response = httpx.get(f"http://127.0.0.1:{server.http_port}/api/v1/health/live", timeout=60)
+                return {"error": f"HTTP {response.status_code}"} if response.status_code != 200 else {}
+            except httpx.TransportError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+    result = timed(get_until_answered)
+    result = (result[0], "HTTP 200" if result[1] == "match" else result[1], result[2])
     with LocalizationClient(server.target, keys["a"]) as c:
         frame = timed(lambda: c.localize_once("once", MAP, good))
     stop.set()
     t.join(10)
-    extra = {"slow_connections_opened": len(socks), "frame_during": frame[:2],
+    extra = {"slow_connections_opened": len(socks), "slow_connections_refused": refused,
+             "frame_during": frame[:2], "http_attempts": attempts[0],
              "server_fds_now": fds(server.proc.pid),
              "log_growth_kb": round((server.log.stat().st_size - log0) / 1024, 1)}
     for s in socks:
@@ -358,14 +380,17 @@ def drop_database(url: str, admin: str) -> None:
     engine.dispose()
 
 
-def run_case(tree: Path, case: str) -> dict:
+def run_cases(tree: Path, cases: list[str]) -> list[dict]:
+    """The cases on one server of ``tree`` (one data dir and set of keys), one after the other: the
+    victim's stream and the peak RSS are taken afresh for each case. ``hung-db`` needs a server of its
+    own (PostgreSQL behind the proxy): give it alone."""
     with tempfile.TemporaryDirectory(prefix="hostile-probe-") as tmp:
         d = Path(tmp)
         db, proxy = None, None
-        if case == "hung-db":
+        if "hung-db" in cases:
             db = postgres_database()
             if db is None:
-                return {"case": case, "skipped": "no PostgreSQL at 127.0.0.1:5432"}
+                return [{"case": "hung-db", "skipped": "no PostgreSQL at 127.0.0.1:5432"}]
         try:
             out = subprocess.run([tree_python(tree), "-c", SETUP, str(d), db[0] if db else ""], cwd=tree,
                                  check=True, capture_output=True, text=True,
@@ -379,19 +404,23 @@ def run_case(tree: Path, case: str) -> dict:
                 proxy = TcpProxy("127.0.0.1", 5432)
                 url = make_url(db[0]).set(port=proxy.port).render_as_string(hide_password=False)
             server = Server(tree, d, d / "server.log", url)
+            rows = []
             try:
                 with LocalizationClient(server.target, keys["a"]) as c:  # warm the map and key A
                     c.localize_once("warm", MAP, good)
-                victim = Victim(server, keys["b"], good).start()
-                attack = {"squat": attack_squat, "flood": attack_flood, "leaks": attack_leaks,
-                          "slowloris": attack_slowloris, "hung-db": attack_hung_db}[case]
-                kwargs = {"proxy": proxy} if case == "hung-db" else {}
-                (seconds, outcome, details), extra = attack(server, keys, good, d, **kwargs)
-                row = {"case": case, **victim.finish(), "time_to_answer_s": seconds, "outcome": outcome,
-                       "details": details, **extra}
+                for case in cases:
+                    victim = Victim(server, keys["b"], good).start()
+                    attack = {"squat": attack_squat, "flood": attack_flood, "leaks": attack_leaks,
+                              "slowloris": attack_slowloris, "hung-db": attack_hung_db}[case]
+                    kwargs = {"proxy": proxy} if case == "hung-db" else {}
+                    (seconds, outcome, details), extra = attack(server, keys, good, d, **kwargs)
+                    rows.append({"case": case, **victim.finish(), "time_to_answer_s": seconds, "outcome": outcome,
+                                 "details": details, **extra, "load_avg": [round(x, 2) for x in os.getloadavg()]})
+                    print(json.dumps({"tree": str(tree), **rows[-1]}), flush=True)
+                    time.sleep(12 if case == "slowloris" else 1)  # the slow connections are cut meanwhile
             finally:
                 server.stop()
-            return row
+            return rows
         finally:
             if proxy is not None:
                 proxy.close()
@@ -410,12 +439,11 @@ def main() -> None:
                                     text=True).stdout.strip() for name, t in trees.items()}
     print(cpu_line(), flush=True)
     rows = []
-    for case in args.cases:
+    groups = [[c for c in args.cases if c != "hung-db"], [c for c in args.cases if c == "hung-db"]]
+    for group in [g for g in groups if g]:
         for name, tree in trees.items():  # interleaved: the machine's load falls on both trees
-            row = {"tree": name, "commit": commits[name], **run_case(tree, case),
-                   "load_avg": [round(x, 2) for x in os.getloadavg()]}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            rows += [{"tree": name, "commit": commits[name], **row} for row in run_cases(tree, group)]
+    rows.sort(key=lambda r: (CASES.index(r["case"]), r["tree"] != "before"))
     print(f"\n{'case':<10} {'tree':<7} {'peak RSS +MB':>12} {'victim gap s':>12} {'answer s':>9}  outcome")
     for r in rows:
         if "skipped" in r:
