@@ -3,11 +3,12 @@ tree (``--before``: a worktree with its own venv; after: this one), a fresh serv
 
 Per case, key A's robot sends the hostile file from two streams at once (``once``: two concurrent
 ``LocalizeOnce`` calls instead), ``--repeat`` times each, while key B's robot streams an ordinary VGA
-JPEG frame after frame on its own stream. Measured:
+JPEG frame after frame on its own stream; both score with SAD alone (the cheapest technique), so the
+cost shown is the decode's. Measured:
 
 - **peak RSS**: the largest sum of ``VmRSS`` over the server and all its child processes (decoder
   and technique processes), sampled every 20 ms during the case, minus the same sum just before it
-  (the server's own ``VmHWM`` growth beside it);
+  once the tree has settled (the server's own ``VmHWM`` growth beside it);
 - **victim gap**: the longest time key B's robot waited between two answers during the attack;
 - **time to answer**: the attacker's slowest hostile frame (its answer: error code or match).
 
@@ -101,6 +102,18 @@ def tree_rss_kb(pid: int) -> int:
     return sum(status_kb(p, "VmRSS") for p in [pid, *descendants(pid)])
 
 
+def settle(pid: int, timeout: float = 120.0) -> None:
+    """Wait until the server's process tree stops growing: its RSS within 2 MB over one second."""
+    deadline = time.monotonic() + timeout
+    last = tree_rss_kb(pid)
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        now = tree_rss_kb(pid)
+        if abs(now - last) < 2048:
+            return
+        last = now
+
+
 class Server:
     def __init__(self, tree: Path, data_dir: Path):
         self.grpc_port, self.http_port = free_port(), free_port()
@@ -136,9 +149,10 @@ def run_case(tree: Path, case: str, repeat: int) -> dict:
         server = Server(tree, d)
         target = f"127.0.0.1:{server.grpc_port}"
         try:
-            opts = {"method": "single", "techniques": ["sad", "hog"]}
+            opts = {"method": "single", "techniques": ["sad"]}  # the cheapest technique: the cost shown is the decode's
             with LocalizationClient(target, keys["a"]) as c:  # warm both keys' paths
                 assert "error" not in c.localize_once("warm-a", MAP, good, **opts)
+            settle(server.proc.pid)  # the decoder processes (after) have imported and idle
             base_rss = tree_rss_kb(server.proc.pid)
             base_hwm = status_kb(server.proc.pid, "VmHWM")
             peak = [base_rss]
