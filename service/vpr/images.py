@@ -485,7 +485,8 @@ def _decode(data: bytes, what: str, header: Header, f: int, color: bool) -> np.n
     # IMREAD_UNCHANGED ignores EXIF orientation; the other reads must too, or they would differ.
     if f > 1:
         flags = _REDUCED[(color, f)] | cv2.IMREAD_IGNORE_ORIENTATION
-    elif header.wide:  # the high byte of each sample (as UNCHANGED >> 8), alpha dropped, no 16-bit frame
+    elif header.wide:  # the high byte of each sample (as UNCHANGED >> 8), alpha dropped, no 16-bit frame;
+        # identical for PNG, PNM and grey TIFF; OpenCV's 8-bit read of a 16-bit colour TIFF rounds (<= 1 off)
         flags = (cv2.IMREAD_GRAYSCALE if header.channels == 1 else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
     else:
         flags = cv2.IMREAD_UNCHANGED
