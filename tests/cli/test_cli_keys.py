@@ -32,7 +32,7 @@ def test_keys_on_the_database(tmp_path, capsys, monkeypatch):
     assert header.split() == ["PREFIX", "SCOPE", "NAME", "CREATED", "LAST", "USED", "REVOKED"]
     assert row.split()[:3] == [key_prefix(robot), "robot", "robot-17"] and row.split()[-1] == "-"
     assert robot not in out and hashlib.sha256(robot.encode()).hexdigest() not in out
-    code, out, _ = _run(capsys, "keys", "revoke", key_prefix(robot), *data)
+    code, out, _ = _run(capsys, "keys", "revoke", *data, "--", key_prefix(robot))
     assert code == 0 and f"revoked robot key {key_prefix(robot)} (robot-17)" in out
     code, out, _ = _run(capsys, "keys", "list", "--json", *data)
     (entry,) = json.loads(out)
@@ -56,7 +56,7 @@ def test_keys_through_the_api(tmp_path, sqlite_url, monkeypatch, capsys):
         assert alice not in out and admin not in out
         code, out, _ = _run(capsys, "keys", "list", *remote)
         assert code == 0 and key_prefix(alice) in out and "operator" in out
-        code, out, _ = _run(capsys, "keys", "revoke", key_prefix(alice), *remote)
+        code, out, _ = _run(capsys, "keys", "revoke", *remote, "--", key_prefix(alice))
         assert code == 0 and "revoked operator key" in out
         assert server.ctx.keys.verify(alice) is None
         # an operator key may not manage keys: one line, exit 2

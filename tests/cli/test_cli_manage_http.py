@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import httpx
 import pytest
 
 from service.client import LocalizationClient
@@ -31,7 +32,8 @@ def test_verbs_through_the_api(tmp_path, sqlite_url, monkeypatch, capsys):
     ref_files, query_files, _, _ = route(20)
     refs, queries = _write(tmp_path / "refs", ref_files), _write(tmp_path / "queries", query_files)
     with api_server(tmp_path / "data", sqlite_url, monkeypatch) as server:
-        remote = ["--http", server.http_url, "--key", server.create_key("operator")]
+        operator = server.create_key("operator")  # the CLI's key and the test's own HTTP calls': one creator
+        remote = ["--http", server.http_url, "--key", operator]
         code, out, _ = _run(capsys, "map", "create", "street", "--reference", refs, *remote)
         assert code == 0 and out == "map street version 1: 20 places, status created\n"
         # map train --http: the job id and its dashboard page; jobs logs --follow follows it to the end
@@ -56,8 +58,12 @@ def test_verbs_through_the_api(tmp_path, sqlite_url, monkeypatch, capsys):
         assert err.splitlines()[0].endswith(f"uploading the queries in {queries}")
         assert err.splitlines()[1] == f"evaluation job 2 queued for map street v1: {server.http_url}/ui/evaluations/2"
         assert len(err.splitlines()) <= 15, err
-        http = client(server)
-        output = Path(http.get("/api/v1/evaluations/2").json()["job"]["params"]["output_dir"])
+        http = httpx.Client(base_url=server.http_url, headers={"authorization": f"Bearer {operator}"}, timeout=60)
+        job = http.get("/api/v1/evaluations/2").json()["job"]
+        assert "output_dir" not in job["params"]  # a server folder: never shown to clients
+        from service.db.models import Job
+        with server.ctx.db() as db:  # the server's own record of where the files are
+            output = Path(db.get(Job, 2).params["output_dir"])
         assert output.is_dir()
         assert _run(capsys, "jobs", "delete", "2", *remote)[:2] == (0, "deleted job 2\n")
         assert not output.parent.exists() and http.get("/api/v1/evaluations/2").status_code == 404

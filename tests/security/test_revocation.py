@@ -63,9 +63,9 @@ def test_revoking_a_key_ends_its_open_streams_within_the_cache_ttl(server, how):
         for s in (streaming, other_stream):
             assert "error" not in s.localize(frames[0])
         if how == "http":
-            proc = vprloc("keys", "revoke", key_prefix(robot), "--http", server.http_url, "--key", server.admin)
+            proc = vprloc("keys", "revoke", "--http", server.http_url, "--key", server.admin, "--", key_prefix(robot))
         else:
-            proc = vprloc("keys", "revoke", key_prefix(robot), "--data-dir", server.settings.data_dir)
+            proc = vprloc("keys", "revoke", "--data-dir", server.settings.data_dir, "--", key_prefix(robot))
         assert proc.returncode == 0, proc.stderr
         assert f"revoked robot key {key_prefix(robot)}" in proc.stdout
         err, ended_at = _stream_until_refused(streaming, frames)
@@ -89,8 +89,8 @@ def test_revoking_a_key_ends_its_open_streams_within_the_cache_ttl(server, how):
 def test_revoking_twice_and_unknown_prefixes(server):
     robot = server.create_key("robot")
     prefix = key_prefix(robot)
-    assert vprloc("keys", "revoke", prefix, "--data-dir", server.settings.data_dir).returncode == 0
-    again = vprloc("keys", "revoke", prefix, "--http", server.http_url, "--key", server.admin)
+    assert vprloc("keys", "revoke", "--data-dir", server.settings.data_dir, "--", prefix).returncode == 0
+    again = vprloc("keys", "revoke", "--http", server.http_url, "--key", server.admin, "--", prefix)
     assert again.returncode == 0 and "was already revoked at" in again.stdout
     for args in (["zzzzzzzz", "--data-dir", server.settings.data_dir],
                  ["zzzzzzzz", "--http", server.http_url, "--key", server.admin]):

@@ -335,11 +335,19 @@ def test_live_sessions_update_without_reload(page, server, shots):
             screenshot(page, shots, "sessions")
 
 
-def test_a_failed_job_shows_its_reason(page, server):
-    from service.db.models import Job, JobKind, JobStatus, utcnow
+def test_a_failed_job_shows_its_reason(page, server, operator_key):
+    from sqlalchemy import select
+
+    from service.api.schemas import CREATOR_PARAM
+    from service.auth import key_prefix
+    from service.db.models import ApiKey, Job, JobKind, JobStatus, utcnow
 
     with server.ctx.db() as db, db.begin():
-        job = Job(kind=JobKind.TRAIN, status=JobStatus.FAILED, params={"map": "route", "version": 1, "techniques": ["hog"]},
+        # started by the signed-in operator's key: only that key (or an admin) may cancel it (routers/jobs.py)
+        key_id = db.scalars(select(ApiKey.id).where(ApiKey.prefix == key_prefix(operator_key))).one()
+        creator = {CREATOR_PARAM: {"key_id": key_id, "prefix": key_prefix(operator_key)}}
+        job = Job(kind=JobKind.TRAIN, status=JobStatus.FAILED,
+                  params={"map": "route", "version": 1, "techniques": ["hog"], **creator},
                   created_at=utcnow(), started_at=utcnow(), finished_at=utcnow(), attempts=3, max_attempts=3,
                   progress=0.4, stage="fit:hog", message="worker died",
                   error="worker died 3 times (last: killed by signal 9, out of memory?)", log_tail="[ 0.1s] fit:hog: 8/20")
