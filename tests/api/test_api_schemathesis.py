@@ -31,15 +31,17 @@ def fuzzed_server(tmp_path_factory) -> Iterator[tuple[RunningServer, str]]:
             yield server, server.create_key("admin")
 
 
-def fuzz_every_operation(server: RunningServer, headers: dict[str, str], examples: int) -> list[str]:
-    """Run ``examples`` generated requests against every operation of the spec; returns the failures.
+def fuzz_every_operation(server: RunningServer, key: str, headers: dict[str, str], examples: int) -> list[str]:
+    """Run ``examples`` generated requests with ``headers`` against every operation of the spec (read with
+    ``key``: the spec itself needs one); returns the failures.
 
     (schemathesis' own pytest integration, ``from_fixture``, does not run under pytest 9 yet, so the
     operations are driven through hypothesis here.)
     """
     from hypothesis import given
 
-    schema = schemathesis.openapi.from_url(f"{server.http_url}/openapi.json", headers=headers)  # needs a key
+    schema = schemathesis.openapi.from_url(f"{server.http_url}/openapi.json",
+                                           headers={"authorization": f"Bearer {key}"})  # the spec needs a key
     failures: list[str] = []
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 12, [op.label for op in operations]
@@ -59,10 +61,10 @@ def fuzz_every_operation(server: RunningServer, headers: dict[str, str], example
 
 def test_no_server_errors(fuzzed_server):
     server, key = fuzzed_server
-    failures = fuzz_every_operation(server, {"authorization": f"Bearer {key}"}, examples=30)
+    failures = fuzz_every_operation(server, key, {"authorization": f"Bearer {key}"}, examples=30)
     assert failures == []
 
 
 def test_no_server_errors_without_a_key(fuzzed_server):
-    server, _ = fuzzed_server
-    assert fuzz_every_operation(server, {}, examples=5) == []
+    server, key = fuzzed_server
+    assert fuzz_every_operation(server, key, {}, examples=5) == []
