@@ -158,8 +158,10 @@ def test_one_key_flooding_never_denies_another_keys_robots(trained):
     evict A's own idle sessions, never B's; B's robots are served throughout and a new B robot
     opens fine."""
     data_dir, frames = trained
+    # max_frame_age_ms=0: B's frames are never answered STALE while A's 30 opens keep a loaded 2-core machine
+    # busy (what is checked is that B is served, not how fast)
     settings = Settings(data_dir=data_dir, max_streams_per_key=8, max_sessions=12, stream_idle_s=0,
-                        session_ttl_s=300)
+                        session_ttl_s=300, max_frame_age_ms=0)
     with RunningServer(settings) as srv:
         key_a, key_b = srv.create_key("robot"), srv.create_key("robot")
         with LocalizationClient(srv.grpc_target, key_a) as a, LocalizationClient(srv.grpc_target, key_b) as b:

@@ -387,7 +387,10 @@ def test_admin_evaluates_a_server_side_folder(browser, server):
     page.click("#eval-form button[type=submit]")
     page.wait_for_url(re.compile(r"/ui/evaluations/\d+$"), timeout=60_000)
     check_results(page, ["hog", "sic(hog)"])
-    expect(page.locator("main > p").nth(1)).to_contain_text(str(folder))
+    # the page names the queries by their folder's name, never the server path (issue 22: no server paths
+    # in client-visible text, an admin's included)
+    expect(page.locator("main > p").nth(1)).to_contain_text("Queries: queries")
+    assert str(folder) not in page.content()
     context.close()
 
 
