@@ -304,11 +304,6 @@ def _settings(args):
         session_store_prefix=getattr(args, "session_store_prefix", None),
         session_lease_ms=getattr(args, "session_lease_ms", None),
         session_write_every=getattr(args, "session_write_every", None),
-        http_header_timeout_s=getattr(args, "http_header_timeout_s", None),
-        http_max_connections=getattr(args, "http_max_connections", None),
-        max_open_rpcs=getattr(args, "max_open_rpcs", None),
-        key_check_timeout_s=getattr(args, "key_check_timeout_s", None),
-        max_batch=getattr(args, "max_batch", None), max_batch_delay_us=getattr(args, "max_batch_delay_us", None),
     )
     return load_settings(**{**_generated_settings(args, skip=set(explicit)), **explicit})
 
@@ -1300,7 +1295,8 @@ class _Parser(argparse.ArgumentParser):
 
 #: Settings fields of the client verbs (not flags of `vprloc serve`), and those serve spells otherwise.
 _NOT_SERVE_FLAGS = {"grpc", "http", "api_key", "tls_ca", "tls_client_cert", "tls_client_key", "auth",
-                    "dataset_roots"}
+                    "dataset_roots",
+                    "session_store_secret"}  # environment only: a secret on the command line shows in `ps`
 
 
 def settings_flags(parser: argparse.ArgumentParser) -> None:
@@ -1462,13 +1458,6 @@ def build_parser() -> argparse.ArgumentParser:
                          "repeatable (VPRLOC_DATASET_ROOTS, ':'-separated; default: none, query_path refused)")
     sv.add_argument("--technique-processes", type=_positive_int,
                     help="worker processes per such technique (VPRLOC_TECHNIQUE_PROCESSES; default 2)")
-    sv.add_argument("--max-batch", type=_count,
-                    help="frames of different robots waiting for the same technique and map version scored "
-                         "together, at most (only where batch scores equal single-frame ones bit for bit); 1: each "
-                         "frame alone (VPRLOC_MAX_BATCH; default 16)")
-    sv.add_argument("--max-batch-delay-us", type=_positive_int,
-                    help="microseconds a worker waits after a batch's first frame for more; 0: it takes what is "
-                         "waiting (VPRLOC_MAX_BATCH_DELAY_US; default 0)")
     sv.add_argument("--max-frame-age-ms", type=_non_negative_float,
                     help="a streamed frame that waited this long for the technique workers gets a STALE "
                          "error answer instead of a late match; 0: never (VPRLOC_MAX_FRAME_AGE_MS; default 250)")
@@ -1487,18 +1476,6 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--key-cache-s", type=_positive_float,
                     help="a verified API key is trusted this long: a revoked key's calls and open streams end "
                          "within it (VPRLOC_KEY_CACHE_S; default 5)")
-    sv.add_argument("--key-check-timeout-s", type=_positive_float,
-                    help="a key check waits this long for the database, then the call gets UNAVAILABLE; streams "
-                         "whose key is cached go on (VPRLOC_KEY_CHECK_TIMEOUT_S; default 3)")
-    sv.add_argument("--max-open-rpcs", type=_count,
-                    help="concurrent health and reflection calls (open without a key), on top of the "
-                         "authenticated calls' share (VPRLOC_MAX_OPEN_RPCS; default 32)")
-    sv.add_argument("--http-header-timeout-s", type=_positive_float,
-                    help="an HTTP request's line and headers must arrive within this long, or the connection "
-                         "is closed (VPRLOC_HTTP_HEADER_TIMEOUT_S; default 10)")
-    sv.add_argument("--http-max-connections", type=_count,
-                    help="open HTTP connections at most; beyond, new ones are closed at once "
-                         "(VPRLOC_HTTP_MAX_CONNECTIONS; default 1024)")
     sv.add_argument("--session-checkpoint-s", type=_positive_float,
                     help="changed sessions are written to the data dir this often, so a crash costs at most "
                          "this much sequence state (VPRLOC_SESSION_CHECKPOINT_S; default 5)")
