@@ -23,8 +23,8 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("models_store"), description="models store and SQLite file")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/vprloc.sqlite")
     host: str = Field("127.0.0.1", description="address both servers bind to")
-    http_port: int = Field(8000, ge=0, le=65535)
-    grpc_port: int = Field(50051, ge=0, le=65535)
+    http_port: int = Field(8000, ge=0, le=65535, description="HTTP API and dashboard port (0: any free one)")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port robots stream to (0: any free one)")
     auth: bool = Field(True, description="require API keys (off only for local experiments)")
     # TLS (server side): both gRPC and HTTP (and so the dashboard) over TLS when a certificate is given
     tls_cert: Path | None = Field(None, description="server certificate chain (PEM); with tls_key: TLS on")

@@ -2,7 +2,7 @@
 robot sessions servers hold.
 
 The schema is owned by the Alembic migrations in ``migrations/versions``; these classes describe
-the same tables for the ORM, and ``tests/test_db.py`` checks with Alembic's autogenerate compare
+the same tables for the ORM, and ``tests/db/test_db.py`` checks with Alembic's autogenerate compare
 that the two agree on both SQLite and PostgreSQL. Change a model, write the migration, run the test.
 
 Conventions, so the tables read the same everywhere:

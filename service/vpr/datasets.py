@@ -6,7 +6,7 @@ A *traversal* is a folder of images, one per place, in route order = filename or
 OpenCV (``cv2.imdecode`` on the file's bytes, via `images.decode_image`) to grayscale or BGR uint8 and
 names the file in every error: empty, truncated, corrupt or not an image at all. (Truncation is
 detected by OpenCV's decoders, which in the pinned OpenCV 4.x report a truncated PNG, JPEG, BMP, TIFF
-or PNM as undecodable; ``tests/test_datasets.py`` checks each format.)
+or PNM as undecodable; ``tests/vpr/test_datasets.py`` checks each format.)
 
 `synthetic_route` draws a route procedurally so the demo and fast tests need no downloaded data: a
 side-looking camera moves along a street whose buildings, trees, poles, skyline and road markings
@@ -17,7 +17,7 @@ foliage colours, and per frame a small shift, blur, sensor noise and now and the
 Everything is deterministic from the seed. Measured on 200 places, seeds 0 to 4: SAD on 64x32
 patch-normalised frames reaches R@1 0.37 to 0.56 at tolerance 1 (chance: 0.015). With daylight
 queries (same shifts, blur, noise and vehicles) it reaches 0.975 to 0.995: the dusk-and-autumn
-appearance change, combined with the shifts, is what makes the route hard. ``tests/test_datasets.py``
+appearance change, combined with the shifts, is what makes the route hard. ``tests/vpr/test_datasets.py``
 keeps seed 0 in range.
 """
 from __future__ import annotations

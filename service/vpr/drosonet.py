@@ -11,7 +11,8 @@ RegionDrosoNet). One DrosoNet maps a 64x32 grayscale image ``x`` (2048 values) t
 An ensemble holds T such nets; net ``t`` reads input slot ``region_of_net[t]`` (one slot, the whole
 image, for DrosoNet and Voting; 41 region slots for RegionDrosoNet).
 
-Decisions where the thesis is silent (ALGORITHMS.md), each measured in the issue notes:
+Decisions where the thesis is silent (``docs/design.md``, "Where the thesis is silent"), each measured on
+Nordland (the grids are in ``benchmarks/results/``):
 
 - **Input scale.** ``x`` is the uint8 area-resized image (0..255). The top-50% threshold is invariant
   to positive scaling, so this equals the thesis's [0, 1] input, and keeps ``F`` an exact integer.
@@ -23,11 +24,12 @@ Decisions where the thesis is silent (ALGORITHMS.md), each measured in the issue
 - **Training.** Cross-entropy, Adam, one image per place; each net is trained independently (the loss
   is the sum over nets of each net's mean loss). ``TrainSchedule.thesis()`` is the thesis's schedule
   (lr 1e-3, 200 epochs; full batch as FlyNet, the thesis not giving a batch size). The default,
-  ``DEFAULT_SCHEDULE`` (lr 1e-2, 60 full-batch epochs), was chosen on the Nordland dev block
-  (1000 places, winter vs summer, tolerance 1), RegionDrosoNet R@1 / VPR-Bench AUC / standard AUC:
-  thesis schedule 0.322 / 0.604 / 0.193; lr 1e-2 x 30 epochs 0.306 / 0.603; x 60 epochs 0.359 / 0.681
-  / 0.244 (seed 1: 0.357 / 0.682); x 100 epochs 0.371 / 0.703 / 0.260; lr 2e-2 x 60 0.321 / 0.589;
-  mini-batches of 32, lr 1e-3 x 30 epochs 0.326 / 0.627 but 5x slower (Adam updates all of W per step).
+  ``DEFAULT_SCHEDULE`` (lr 1e-2, 60 full-batch epochs) was chosen on the Nordland tuning block
+  (places 0..999, winter vs summer, tolerance 1) by ``benchmarks/tuning/schedule.py``
+  (``results/tuning/schedule.json``; rule: the largest mean R@1 over three votes, within 0.005 of it
+  the fewest epochs): lr 1e-2 x 60 epochs 0.489, x 120 epochs 0.493, the thesis's 1e-3 x 200 0.478.
+  Full batches: mini-batches of 32 take about 5x longer for the same accuracy (Adam updates all of W
+  at every step).
   The thesis's schedule is under-trained (Adam moves a weight by about lr per step: 200 x 1e-3).
 - **8-bit weights** (ch. 3.1.1, "dynamic quantization"): per-net symmetric int8 ``W``
   (one scale per net, like PyTorch's per-tensor dynamic quantization). Inference uses the int8 values

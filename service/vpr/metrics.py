@@ -39,7 +39,7 @@ Details that matter for exact figures:
 
 With these rules the VPR-Bench similarity matrices of the corridor dataset (match = argmax,
 confidence = max similarity) reproduce the published figures to 3 decimals, e.g. AUC HOG 0.697,
-AMOSNet 0.954; EP HOG 0.519, CALC 0.611; R@1 NetVLAD 0.676 (see ``tests/test_metrics.py``).
+AMOSNet 0.954; EP HOG 0.519, CALC 0.611; R@1 NetVLAD 0.676 (see ``tests/vpr/test_metrics.py``).
 """
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ sequential consistency of the running ones degrades:
 - The first selection happens at the start of the sequence, with all techniques.
 - Defaults (Table 5.2, "best ratio"): K = 200, F = 25, E = 0.7, W = 3, P = 0.01.
 
-Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the first two):
+Gap-filling decisions (the thesis leaves these open; ``docs/design.md``, "A-MuSIC", fixes the first two):
 
 1. The error is ``epsilon_t = -theta_m^t / (F + 1)`` (lower consistency = higher error), theta_m^t
    being technique t's own SIC maximum on that frame (not only the chosen technique's).
@@ -39,10 +39,10 @@ Gap-filling decisions (the thesis leaves these open; ALGORITHMS.md fixes the fir
    if *every* active technique fails on a frame, a re-selection with all techniques starts on the
    next frame. Failed frames during a selection do not count in M.
 
-7. ``error="theta"`` is ALGORITHMS.md's ``-theta_m / (F+1)`` (the thesis preset). It is a moving sum
+7. ``error="theta"`` is decision 1's ``-theta_m / (F+1)`` (the thesis preset). It is a moving sum
    over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
    are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
-   frames at P = 0.01; Nordland dev: 11 against 4). ``error="current"`` uses only the current
+   frames at P = 0.01; Nordland validation block: 11 against 4). ``error="current"`` uses only the current
    frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
    without the overlap -- and is the default.
 
@@ -78,7 +78,7 @@ from .music import DEFAULT_RELIABILITY, DEFAULT_RULE, MuSIC
 
 ERRORS = ("theta", "current")
 #: Table 5.2's "best ratio" configuration (K = 200, F = 25, E = 0.7, W = 3, P = 0.01) with the
-#: thesis's choice rule and confidence (ch. 5.1.2, Eq. 5.2) and ALGORITHMS.md's error
+#: thesis's choice rule and confidence (ch. 5.1.2, Eq. 5.2) and decision 1's error
 #: (-theta_m / (F+1)): ``;preset=thesis``.
 THESIS = {"k": 200, "f": 25, "w": 3, "e": 0.7, "p": 0.01, "rule": "theta", "confidence": "theta",
           "error": "theta", "select_frames": None, "clip": "none",

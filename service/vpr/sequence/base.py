@@ -40,11 +40,11 @@ N_RANKED = 10
 #: The ``"agree"`` reliability flag of SIC, MuSIC and A-MuSIC: the match lies within ``AGREE_TOL`` places of
 #: the previous match moved one place forward, on ``AGREE_FRAMES`` frames in a row. Chosen on the
 #: Nordland tuning block (places 0..999; ``benchmarks/tuning/sequence.py reliable``,
-#: ``results/tuning/reliable.json``, with the sequence defaults of this round): the most mean
+#: ``results/tuning/reliable.json``, with the default sequence parameters): the most mean
 #: coverage with a precision of the flagged matches >= 0.99 for MuSIC and for SIC of each of
 #: RegionDrosoNet, HOG and SAD. Minimum precision / mean coverage: 8 frames +-2 0.990 / 0.974 (just
 #: under 0.99), 12 frames +-2 0.994 / 0.965 (the default; MuSIC 1.000 / 0.980), 12 frames +-1 0.993 /
-#: 0.928, 20 frames +-1 (the previous default) 1.000 / 0.890. A stopped robot (map or query frames
+#: 0.928, 20 frames +-1 1.000 / 0.890. A stopped robot (map or query frames
 #: standing still) breaks the agreement and the flag: not handled here. The single-frame, SeqSLAM
 #: and MPF flag (:class:`SequenceAgreement`) keeps 5 frames +-2: it was not re-measured.
 AGREE_TOL = 2

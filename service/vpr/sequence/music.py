@@ -12,11 +12,12 @@ Choice rules (``rule=``):
 - ``"zmargin"`` (ours) -- that margin divided by the std of theta over the K candidates: the margin
   in the technique's own units, scale-free like ``standing`` but blind to the place's neighbours.
 
-Why calibrate: theta sums z-scores, and a technique whose z-scored vectors are heavier-tailed gets
-larger theta whatever its accuracy. On the validation block (places 1000..1999, HOG + SAD, F = 20)
-the thesis rule picks SAD on all 1000 frames (R@1 0.842, below HOG+SIC's 0.927; zmargin 0.941), as
-ALGORITHMS.md describes. The default is the tuning block's choice (``DEFAULT_RULE``, ``sic.py``): on
-the tuning block with RegionDrosoNet, HOG and SAD at F = 80 zmargin 0.964 against theta 0.939.
+Why the other rules exist: theta sums z-scores, and a technique whose z-scored vectors are
+heavier-tailed gets larger theta whatever its accuracy (``docs/design.md``, "SIC and MuSIC"). On
+unclipped vectors (validation block, places 1000..1999, HOG + SAD, F = 20) the thesis rule picks SAD
+on all 1000 frames (R@1 0.842, below HOG+SIC's 0.927; zmargin 0.941). The default clip (``clip=floor``,
+``sic.py``) takes those tails away, and on the tuning block the thesis's rule is the best again
+(``DEFAULT_RULE``, ``sic.py``: ``results/tuning/rule.json``).
 
 Gap-filling decisions:
 
@@ -53,9 +54,8 @@ from .sic import (CONFIDENCES, DEFAULT_RELIABILITY, DEFAULT_RULE,
 
 #: Parameter sets of ``;preset=``. ``thesis`` is the thesis exactly (ch. 5.2.3, ``sic.THESIS``).
 #: There is one default: the constructor's (``sic.DEFAULT_*``), chosen on the tuning block.
-#: ``tuned`` is a deprecated alias of that default (no keys of its own), kept so that method
-#: strings stored before it was merged into the default (session checkpoints, scripts) still parse
-#: and mean what is now measured best; it will be removed.
+#: ``tuned`` is a deprecated alias of that default (no keys of its own): a stored method string
+#: that names it (a session checkpoint, a script) parses and means the default.
 PRESETS = {"thesis": dict(THESIS), "tuned": {}}
 
 

@@ -18,7 +18,7 @@ Baseline for SIC (thesis ch. 5.3.1, Table 5.3, Fig. 5.5). One technique's per-fr
 
 Decisions for the online setting (OpenSeqSLAM searches offline, with future frames):
 
-- Only past frames are used: the trajectory *ends* at the current frame (ALGORITHMS.md).
+- Only past frames are used: the trajectory *ends* at the current frame (``docs/design.md``, "SeqSLAM and MPF").
 - Each enhanced column is shifted so its minimum is 0 (OpenSeqSLAM shifts the whole matrix by its
   global minimum, which an online method cannot know); the shift adds the same constant to every
   full trajectory, so the argmin is unchanged and the uniqueness ratio stays in [0, 1].
@@ -26,8 +26,8 @@ Decisions for the online setting (OpenSeqSLAM searches offline, with future fram
   trajectory alike (the score is the mean over the frames present). A trajectory that leaves the map
   (n - floor(v j) < 0) gets, for that frame, the frame's mean enhanced difference -- a neutral value
   -- instead of OpenSeqSLAM's infinite penalty, so the first places of the map can still be matched.
-  (Averaging over the in-map terms only was tried first: on synthetic routes it pulled matches to the
-  first places of the map, whose shorter trajectories have more extreme means.)
+  (Averaging over the in-map terms only pulls matches to the first places of the map on synthetic
+  routes: their shorter trajectories have more extreme means.)
 - ``ds`` counts the frames of the trajectory including the current one.
 - ``reliable`` is the sequence-agreement flag of ``base.SequenceAgreement`` (SeqSLAM has no other).
 """

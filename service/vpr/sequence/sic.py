@@ -31,11 +31,11 @@ Implementation (the search is independent of N for fixed K, thesis Fig. 5.5):
 
 Gap-filling decisions (not in the thesis; each is an option or a documented default):
 
-- ``K`` is capped at N (ALGORITHMS.md: "K = 200, or N when smaller").
+- ``K`` is capped at N (K = 200, or N when smaller; ``docs/design.md``, "SIC and MuSIC").
 - Frames are identified by a per-sequence clock, so a technique that did not run on some frames
   (A-MuSIC inactive techniques, failures) simply has those terms skipped.
 - ``refine=True``: after choosing m, the match becomes the place with the best *current* similarity
-  inside [m-W, m+W] (ALGORITHMS.md: with W = 3 theta is flat around the true place and the argmax
+  inside [m-W, m+W] (``docs/design.md``: with W = 3 theta is flat around the true place and the argmax
   wanders up to W places; refining recovers most of that). The ranked list starts with the refined
   match.
 - ``directions="both"``: also score the backward trajectory (k+f instead of k-f) and keep, per
@@ -435,9 +435,9 @@ RELIABILITY_RULES = ("agree", "standing", "margin", "agree+standing", "none")
 
 #: The default choice rule (MuSIC; for SIC it only names the ``confidence="score"`` value), chosen
 #: on the tuning block with the clip, prediction, F = 80 and W = 1 above (``rule.json``: the larger
-#: MuSIC R@1, then its standard AUC): theta 0.993, standing 0.991, margin 0.987, zmargin 0.984. The
-#: thesis's rule lost before because theta sums z-scores and a heavy-tailed technique (SAD) got larger
-#: theta whatever its accuracy; the clip takes those tails away.
+#: MuSIC R@1, then its standard AUC): theta 0.993, standing 0.991, margin 0.987, zmargin 0.984. On
+#: unclipped vectors theta loses (a heavy-tailed technique such as SAD gets larger theta whatever its
+#: accuracy); the clip takes those tails away.
 DEFAULT_RULE = "theta"
 #: The default confidence, chosen with the rule: MuSIC standard AUC 0.993 with "theta" (the thesis's
 #: Eq. 5.2), 0.992 with "score".

@@ -53,9 +53,9 @@ queries; the benchmark and the CI test do so. (This module does not change the p
 
 Checked against VPR-Bench's precomputed CoHOG matrix of the corridor dataset (computed with the real
 skimage and hog.pyx): correlation 0.99983, largest difference 0.0028, same top-1 match on 96% of the
-queries, R@1 0.631 against 0.622 (tests/test_baselines.py).
+queries, R@1 0.631 against 0.622 (tests/vpr/test_baselines.py).
 
-Measured on the Nordland dev data (winter vs summer, tolerance 1): the full block (places
+Measured on the Nordland validation block (winter vs summer, tolerance 1): all of it (places
 1000..1999) R@1 0.080 against HOG's 0.500 (benchmarks/baselines_nordland.py); places 1000..1099 R@1
 0.24 (HOG 0.73), ``magnitude="l2"`` 0.25, entropy threshold 0 (every region counts) 0.20. CoHOG's
 best-match-anywhere regions discard the layout HOG keeps, and Nordland's 64x32 frames are blown up

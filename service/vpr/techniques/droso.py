@@ -233,12 +233,10 @@ class Voting(_DrosoFamily):
 #: 0..999, winter vs summer, tolerance 1) by ``benchmarks/tuning/vote.py`` on the nets of the default
 #: schedule (``benchmarks/tuning/schedule.py``; results/tuning/{schedule,vote}.json), rule fixed
 #: before the run: the largest R@1, within 0.005 of it the largest standard AUC. R@1 / VPR-Bench AUC
-#: / standard AUC: softmax T=1 K=20 (the thesis) 0.471 / 0.817 / 0.385; softmax T=0.5 K=20 (the
-#: previous default, whose T had been measured on the validation block) 0.476 / 0.842 / 0.401; Borda
-#: K=20 0.520 / 0.848 / 0.441; reciprocal rank K=50 offset 5 0.525 / 0.851 / 0.447 (the default);
-#: reciprocal K=20 offset 5 0.522 / 0.852 / 0.445. A rank vote reads only each net's order, so a
-#: net whose softmax is flat counts as much as a peaked one. Checked under the sequences (not used
-#: for the choice): MuSIC 0.963 -> 0.965, SIC(RegionDrosoNet) 0.921 -> 0.906 at the old SIC defaults.
+#: / standard AUC: softmax T=1 K=20 (the thesis) 0.471 / 0.817 / 0.385; softmax T=0.5 K=20 0.476 /
+#: 0.842 / 0.401; Borda K=20 0.520 / 0.848 / 0.441; reciprocal rank K=50 offset 5 0.525 / 0.851 / 0.447
+#: (the default); reciprocal K=20 offset 5 0.522 / 0.852 / 0.445. A rank vote reads only each net's
+#: order, so a net whose softmax is flat counts as much as a peaked one.
 VOTE_RULE = "reciprocal"
 VOTE_TOP_K = 50
 VOTE_OFFSET = 5.0

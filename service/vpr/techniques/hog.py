@@ -16,7 +16,7 @@ Decisions recorded here:
   ``cv2.imread`` (OpenCV's HOG then takes, per pixel, the channel with the largest gradient);
   ``grayscale=False`` reproduces that. Measured against VPR-Bench's precomputed corridor matrix
   (111 x 111): colour correlation 0.996, largest difference 0.009, R@1 0.486 (VPR-Bench 0.477);
-  grayscale correlation 0.949, R@1 0.505. Nordland dev block (places 1000..1999, winter vs summer,
+  grayscale correlation 0.949, R@1 0.505. Nordland validation block (places 1000..1999, winter vs summer,
   tolerance 1): R@1 0.500 either way.
 - Resizing uses :func:`service.vpr.images.resize_gray` (area interpolation when shrinking, bilinear
   when enlarging); VPR-Bench always uses ``cv2.resize``'s default bilinear. For frames smaller than

@@ -18,7 +18,7 @@ Decisions recorded here:
 - OpenSeqSLAM rounds the normalised patches back to integers around 127 (``127 + round(z)``), which
   quantises z-scores to whole units; we keep them as float32. The population standard deviation is
   used (MATLAB's ``std`` uses N - 1): that scales every value by the same constant and changes no ranking.
-- Measured on the Nordland dev block (places 1000..1999, winter queries against the summer map,
+- Measured on the Nordland validation block (places 1000..1999, winter queries against the summer map,
   tolerance 1, single-frame R@1): z-score 8x8 (the default) 0.118; the same rounded as OpenSeqSLAM does
   0.086; min-max 8x8 0.314; z-score 16x16 0.202; raw grey levels without normalisation 0.045.
   A figure of 0.22 sometimes quoted for SAD there is the one with the roles swapped (summer queries
