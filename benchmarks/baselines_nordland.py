@@ -1,7 +1,7 @@
 """Training-free baselines (HOG, CoHOG, SAD) on the Nordland dev block: single-frame accuracy and timing.
 
 Data: ../shared/data/nordland (read in place), summer = reference map, winter = queries, the dev
-block = sorted file names [1000:2000] (ALGORITHMS.md, "Measured on the Nordland dev data"); ground
+block = sorted file names [1000:2000] (the validation block, docs/design.md "Evaluation protocol"); ground
 truth: the aligned place +- 1 (tolerance 1).
 
 For every technique: fit on the references; then, one query at a time, time ``encode`` (pre-processing

@@ -2,7 +2,7 @@
 
 Tuning block: places 0..999 of ../shared/data/nordland, where every default was chosen
 (``sequence_tuning.py``, ``region_drosonet_tuning.py``); validation block: places 1000..1999,
-never used for a choice. Winter queries against the summer map, tolerance 1 (ALGORITHMS.md).
+never used for a choice. Winter queries against the summer map, tolerance 1 (docs/design.md, "Evaluation protocol").
 
 Rows: single frame (RegionDrosoNet, Voting, DrosoNet, HOG, SAD, CoHOG), SIC of each, MuSIC and
 A-MuSIC over (region_drosonet, hog, sad), MPF over the same, SeqSLAM(sad). Two parameter sets:

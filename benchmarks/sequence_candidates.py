@@ -7,7 +7,7 @@ maximum. This measures what that changes: for each method and M, R@1, both AUCs,
 fraction of frames whose match equals the whole-vector method's match, plus how often the true
 place (tolerance 1) is among a frame's M best (what the fill of the other windows depends on).
 
-Protocol (ALGORITHMS.md): M is chosen on the tuning block (places 0..999) and reported on the
+Protocol (docs/design.md, "Evaluation protocol"): M is chosen on the tuning block (places 0..999) and reported on the
 validation block (1000..1999); winter queries against summer references, tolerance 1. The
 techniques' similarity matrices come from ``quality_cache.py`` (computed once, cached).
 

@@ -1,13 +1,13 @@
 """The sequence layer on the Nordland dev block (HOG and SAD): where the defaults were chosen.
 
 Data: ../shared/data/nordland (read in place), summer = map, winter = queries, dev block = places
-1000..1999 (ALGORITHMS.md), ground truth +- 1. The HOG and SAD similarity matrices are computed here
+1000..1999 (docs/design.md, "Evaluation protocol"), ground truth +- 1. The HOG and SAD similarity matrices are computed here
 with the service's own techniques (``service.vpr.techniques``; about a minute) and kept in memory
 only. Then every method replays the 1000 queries one at a time through its online object.
 
 Sections as in ``sequence_corridor.py``: single frame; SIC (thesis, Table 5.2's F=25 W=3 with and
 without refinement, tuned); MuSIC(hog, sad) with every choice rule and both confidences (the
-thesis-rule failure ALGORITHMS.md describes, and its fix); A-MuSIC presets and a small grid; MPF;
+thesis-rule failure docs/design.md describes, "SIC and MuSIC"); A-MuSIC presets and a small grid; MPF;
 SeqSLAM; the reliability flag's precision.
 
     python benchmarks/sequence_nordland.py

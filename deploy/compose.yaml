@@ -6,7 +6,7 @@
 #   vprloc localize --map office --query run2/ --key $KEY --grpc 127.0.0.1:50051,127.0.0.1:50052
 #   docker compose -f deploy/compose.yaml --profile ray up -d      # also a Ray head for training jobs
 #
-# Every command here is one the README documents (vprloc migrate / serve / worker / keys, ray start);
+# Every vprloc command here is one the README documents (vprloc migrate / serve / worker / keys);
 # every setting is a VPRLOC_<NAME> variable (service/config.py). What is shared, and how:
 # - sessions: Redis (VPRLOC_SESSION_STORE). A replica holds a robot's session under a lease that
 #   lapses VPRLOC_SESSION_LEASE_MS after its last frame; a robot whose replica dies reconnects to the
@@ -16,7 +16,7 @@
 #   immutable directories with checksums, written by a temporary-directory-then-rename, and every
 #   replica's version watcher (VPRLOC_VERSION_WATCH_S) swaps a newly trained version in for new sessions
 #   while open streams keep theirs. On several hosts the volume must be a shared filesystem (NFS, CephFS,
-#   EFS) with atomic rename; see the README's replicas section for what an object store would need.
+#   EFS) with atomic rename; docs/design.md ("The models store") says what an object store would need.
 # - jobs: run by the `worker` service only (VPRLOC_JOBS_EMBEDDED=0 on the replicas), locally or on Ray.
 #
 # Plaintext is served on the compose network (VPRLOC_INSECURE=1): put TLS in front, or mount a

@@ -1,5 +1,5 @@
 """Decodes of untrusted images that can be stopped: a small pool of decoder processes, each decode
-under a CPU deadline, with a bound on the processes one API key holds (issue 22).
+under a CPU deadline, with a bound on the processes one API key holds.
 
 The header pass (:func:`service.vpr.images.read_header` / :func:`~service.vpr.images.check_header`)
 bounds what a decode may allocate and how many passes a JPEG's entropy decoder makes, before any

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import inspect
 import re
+from pathlib import Path
 
 from service.client import StreamSession
 from service.config import Settings
@@ -81,7 +82,8 @@ def _design_headings() -> set[str]:
 
 def test_the_code_cites_design_text_that_is_in_the_repository():
     headings, bad = _design_headings(), []
-    for path in sorted((REPO / "service").rglob("*.py")):
+    sources = [p for top in ("service", "tests", "benchmarks", "scripts") for p in (REPO / top).rglob("*.py")]
+    for path in sorted(p for p in sources if p != Path(__file__).resolve()):
         text = path.read_text()
         where = path.relative_to(REPO)
         if re.search(r"ALGORITHMS\.md|DESIGN\.md|STYLE\.md|issue notes", text):

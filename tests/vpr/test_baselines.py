@@ -650,12 +650,12 @@ def recall_at_1(S: np.ndarray, tolerance: int = 1) -> float:
 
 @pytest.mark.realdata
 def test_nordland_dev_block_hog_and_sad(nordland_dir):
-    """Places 1000..1999, winter against summer, tolerance 1 (ALGORITHMS.md measured HOG 0.50)."""
+    """Places 1000..1999, winter against summer, tolerance 1 (the expected HOG R@1 there is 0.50)."""
     refs, queries = nordland_block(nordland_dir, 1000, 1000)
     hog = recall_at_1(HOG().fit(refs).score_batch(queries))
     sad = recall_at_1(SAD().fit(refs).score_batch(queries))
     assert 0.47 <= hog <= 0.53, hog  # measured 0.500 (benchmarks/baselines_nordland.py)
-    assert 0.09 <= sad <= 0.15, sad  # measured 0.118; ALGORITHMS.md's 0.22 is the transposed figure (sad.py)
+    assert 0.09 <= sad <= 0.15, sad  # measured 0.118; the 0.22 sometimes quoted is the transposed figure (sad.py)
     assert 0.28 <= recall_at_1(SAD(mode="minmax").fit(refs).score_batch(queries)) <= 0.35  # measured 0.314
 
 

@@ -38,7 +38,7 @@ def test_region_drosonet_beats_voting_beats_drosonet(nordland_block):
 
 
 def test_int8_model_keeps_the_float_ranking_on_real_data(nordland_block):
-    """ALGORITHMS.md: what counts is an int8 model whose scores match the float model's ranking."""
+    """Thesis ch. 3.1.1 (8-bit weights): what counts is an int8 model whose scores match the float model's ranking."""
     refs, queries = nordland_block
     q8 = make_technique("region_drosonet", seed=0).fit(refs)
     fl = make_technique("region_drosonet", seed=0, quantize=False).fit(refs)

@@ -67,7 +67,7 @@ def test_degradation_triggers_a_reselection_with_all_techniques():
 
 
 def test_thesis_error_also_finds_the_degradation_but_triggers_spuriously():
-    """epsilon = -theta_m/(F+1) (ALGORITHMS.md) is a moving sum over F+1 frames: consecutive errors
+    """epsilon = -theta_m/(F+1) (docs/design.md, "A-MuSIC") is a moving sum over F+1 frames: consecutive errors
     are strongly autocorrelated, which the t-test does not know, so it also fires on a steady route.
     The ``current`` error (the f = 0 term only) does not have that problem."""
     steady = three_techniques()
