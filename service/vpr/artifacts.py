@@ -1,4 +1,5 @@
-"""Model files of fitted techniques: safetensors arrays plus a JSON manifest. Never pickle.
+"""Model files of fitted techniques: safetensors arrays plus a JSON manifest. Never pickle. The
+DrosoNet family stores its 8-bit weights as the thesis quantises them (ch. 3.1.1).
 
 A model saved at ``path`` (a name without extension) is two files:
 

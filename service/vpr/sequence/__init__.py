@@ -1,4 +1,4 @@
-"""The sequence layer: online methods that turn per-frame similarity vectors into matches.
+"""The sequence layer (thesis ch. 5): online methods that turn per-frame similarity vectors into matches.
 
 Every method takes one frame at a time (``wanted()`` / ``step()``, see ``base.py``) and batch
 evaluation replays frames through the same object (``replay.py``). Methods: single frame, SIC

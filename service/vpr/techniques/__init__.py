@@ -1,4 +1,5 @@
-"""Registry of the VPR techniques, by the names the CLI and the API use: the one list of them.
+"""Registry of the VPR techniques (thesis ch. 2.1.1 baselines, ch. 3-4 DrosoNet family), by the names
+the CLI and the API use: the one list of them.
 
 Each entry maps a method name to the module and class implementing :class:`~.base.Technique`; what
 is known about a technique (parameters and their bounds, fit cost, whether it needs a user file, the
