@@ -67,6 +67,13 @@ def test_every_path_the_docs_name_exists():
     assert missing == []
 
 
+def test_every_path_of_the_readme_layout_exists():
+    layout = README.split("## Layout", 1)[1].split("```")[1]
+    named = set(re.findall(r"(?<![\w/])((?:service|tests|scripts|benchmarks|docs|deploy|proto)/[\w./]*)", layout))
+    assert len(named) >= 10, named
+    assert sorted(p for p in named if not (REPO / p).exists()) == []
+
+
 def test_every_benchmark_command_and_result_exists():
     scripts = set(re.findall(r"python (benchmarks/[\w/]+\.py)", BENCHMARKS))
     results = set(re.findall(r"`([\w/]+\.json)`", BENCHMARKS))
