@@ -24,7 +24,6 @@ RANK = {
     "rpc": 4, "api": 4, "web": 4,
     "client": 5, "http_client": 5, "app": 5,
     "demo": 6,
-    "cli_recordings": 6.5,  # the command line's recordings (service/cli_recordings.py)
     "cli": 7,
 }
 

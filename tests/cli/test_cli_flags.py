@@ -8,7 +8,9 @@ import shlex
 
 import pytest
 
-from service.cli import _NOT_SERVE_FLAGS, _settings, build_parser
+from service.cli import build_parser
+from service.cli.settings import NOT_SERVE_FLAGS as _NOT_SERVE_FLAGS
+from service.cli.settings import settings_from as _settings
 from service.config import Settings
 from tests.support import REPO
 

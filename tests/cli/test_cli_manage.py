@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import main, new_log_lines
+from service.cli import main
+from service.cli.jobs import new_log_lines
 from service.config import Settings
 from service.db.engine import make_engine, migrate, session_factory
 from service.db.models import JobKind
@@ -182,7 +183,7 @@ def test_a_full_disk_is_one_line_with_exit_1(capsys):
 
 
 def test_an_unexpected_failure_leaves_its_traceback_in_a_file():
-    from service.cli import _crash_report
+    from service.cli.failures import crash_report as _crash_report
 
     try:
         {}["missing"]

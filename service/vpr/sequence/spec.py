@@ -83,7 +83,8 @@ _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
                 "enhance_window": _positive_int, "match_window": _positive_int},
     "mpf": {"seq_len": _positive_int, "max_jump": _positive_int, "match_window": _positive_int},
 }
-_ONE_TECHNIQUE = ("single", "sic", "seqslam")
+#: Kinds that take exactly one technique.
+ONE_TECHNIQUE_KINDS = ("single", "sic", "seqslam")
 KINDS = tuple(k for k in _KEYS if k != "single")
 
 
@@ -161,7 +162,7 @@ def parse(text: str) -> MethodSpec:
             raise ValueError(f"bad technique name {t!r} in {text!r}")
     if len(set(techniques)) != len(techniques):
         raise ValueError(f"duplicate technique in {text!r}")
-    if kind in _ONE_TECHNIQUE and len(techniques) != 1:
+    if kind in ONE_TECHNIQUE_KINDS and len(techniques) != 1:
         raise ValueError(f"{kind}(...) takes exactly one technique, got {len(techniques)}")
     allowed = _KEYS[kind]
     params: dict[str, Any] = {}

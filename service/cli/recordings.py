@@ -1,10 +1,11 @@
 """The command line's robot recordings: a reference or a query that is a recording instead of a folder.
 
-``vprloc map create/extend``, ``vprloc localize`` and ``vprloc eval`` take, where they took a folder
+``vprloc map create/extend``, ``vprloc localize`` and ``vprloc eval`` take, where they take a folder
 of images, a recording (a ROS 1 ``.bag``, a ROS 2 bag folder or ``.db3`` file, an ``.mcap`` file) and
 its camera topic (``--image-topic T``), optionally a pose topic (``--pose-topic P``) and a spacing
 (``--every 0.5s`` / ``--every 2m``); see :mod:`service.recordings`. Beside a folder, ``--poses
-poses.csv`` gives one pose per image (:func:`service.vpr.poses.read_poses_csv`).
+poses.csv`` gives one pose per image (:func:`service.vpr.poses.read_poses_csv`). :func:`flags` adds
+these flags to a verb.
 
 What a recording is is decided by the path: a file (a ``.bag``, ``.mcap`` or ``.db3``; any other
 file is refused by content, in one line) or a folder holding ``metadata.yaml``. Every image of a
@@ -30,6 +31,28 @@ class UsageError(ValueError):
     """Flags that do not fit the inputs (a topic for a folder, a recording without one): exit 2."""
 
 
+def flags(p, what: str, query: bool = False, poses_csv: bool = True) -> None:
+    """The flags of a reference or query that is a robot recording (``what`` names it in the help)."""
+    g = p.add_argument_group("recordings (a ROS 1 .bag, a ROS 2 bag folder or .db3, an .mcap with ROS 2 "
+                             "CDR messages)")
+    g.add_argument("--image-topic", metavar="T", help=f"the camera topic of {what} (sensor_msgs/Image or "
+                                                      "CompressedImage)")
+    g.add_argument("--pose-topic", metavar="P", help="its poses (nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                                                     "PoseWithCovarianceStamped, sensor_msgs/NavSatFix), "
+                                                     "interpolated at each image's time stamp")
+    g.add_argument("--every", metavar="SPACING", help="keep a frame every SPACING: 0.5s, 500ms (time) or 2m "
+                                                      "(distance, needs --pose-topic); default every frame")
+    if query:
+        g.add_argument("--query-image-topic", metavar="T", help="the query's camera topic when it differs")
+        g.add_argument("--query-pose-topic", metavar="P", help="the query's pose topic when it differs")
+    if poses_csv:
+        g.add_argument("--poses", metavar="CSV", help="beside a folder of images: one pose per image (columns x, "
+                                                      "y[, z][, qx, qy, qz, qw | yaw][, frame_id][, image], or "
+                                                      "latitude, longitude[, altitude])")
+    if query and poses_csv:
+        g.add_argument("--query-poses", metavar="CSV", help="beside the query folder: one pose per query image")
+
+
 def is_recording(path: str | Path) -> bool:
     """Whether ``path`` is read as a recording: a file, or a folder with ``metadata.yaml`` (a ROS 2 bag)."""
     p = Path(path)
@@ -40,14 +63,14 @@ def is_recording(path: str | Path) -> bool:
 
 def limits_of(settings):
     """The recordings' image limits: the frames' (``max_frame_pixels``, ``max_frame_bytes``)."""
-    from .recordings import Limits
+    from ..recordings import Limits
 
     return Limits(max_pixels=settings.max_frame_pixels, max_bytes=settings.max_frame_bytes)
 
 
 def image_topics_hint(path: Path) -> str:
     """`` (its image topics: /a, /b)`` for a recording that can be opened, else ``""``."""
-    from .recordings import IMAGE_TYPES, RecordingError, list_topics
+    from ..recordings import IMAGE_TYPES, RecordingError, list_topics
 
     try:
         topics = [t.name for t in list_topics(path).values() if t.msgtype in IMAGE_TYPES]
@@ -111,7 +134,7 @@ def load(path: str | Path, flag: str, settings, image_topic: str | None = None, 
     """A folder of images (with ``poses_csv``) or a recording's topic as a :class:`Traversal`; every
     problem is one line (a :class:`~service.recordings.RecordingError`, a PosesError, a
     :class:`UsageError`, all ValueErrors) and nothing is kept of a bad input."""
-    from .recordings import read_recording
+    from ..recordings import read_recording
 
     p = Path(path)
     if check_flags(p, flag, image_topic, pose_topic, every, poses_csv):
@@ -125,12 +148,12 @@ def load(path: str | Path, flag: str, settings, image_topic: str | None = None, 
         if say is not None:
             say.close()
         return Traversal(rec.images(), rec.qualified_names(), rec.poses, rec.summary())
-    from .vpr.datasets import list_images
+    from ..vpr.datasets import list_images
 
     images = [(f.name, f.read_bytes()) for f in list_images(p)]
     poses = None
     if poses_csv:
-        from .vpr.poses import read_poses_csv
+        from ..vpr.poses import read_poses_csv
 
         poses = read_poses_csv(poses_csv, [name for name, _ in images])
     return Traversal(images, None, poses, {"folder": str(p), **({"poses_csv": str(poses_csv)} if poses_csv else {})})
@@ -171,7 +194,7 @@ def query_frames(path: str | Path, settings, image_topic: str | None, pose_topic
     p = Path(path)
     if check_flags(p, "--query", image_topic, pose_topic, every):
         assert image_topic is not None
-        from .recordings import Recording, iter_frames
+        from ..recordings import Recording, iter_frames
 
         with Recording(p) as rec:
             fmt = rec.format
@@ -180,14 +203,14 @@ def query_frames(path: str | Path, settings, image_topic: str | None, pose_topic
                   for f in iter_frames(p, image_topic, pose_topic, every, limits_of(settings)))
         return frames, (count if every is None and pose_topic is None else None), \
             f"{p.name} ({fmt}), {image_topic}" + (f", poses from {pose_topic}" if pose_topic else "")
-    from .vpr.datasets import list_images
+    from ..vpr.datasets import list_images
 
     files = list_images(p)
     return (QueryFrame(f.read_bytes(), label=f.name) for f in files), len(files), f"{p}: {len(files)} images"
 
 
 def _image_types():
-    from .recordings import IMAGE_TYPES
+    from ..recordings import IMAGE_TYPES
 
     return IMAGE_TYPES
 
@@ -233,12 +256,12 @@ def localize_errors(answers: list[dict[str, Any]], query_poses: list[dict[str, A
     are known for at least one frame: a :func:`service.vpr.position_error.position_error_metrics` dict."""
     import numpy as np
 
-    from .vpr.poses import distances
+    from ..vpr.poses import distances
 
     pairs = [(a.get("pose"), q) for a, q in zip(answers, query_poses) if q is not None]
     if not pairs:
         return None
-    from .vpr.position_error import position_error_metrics
+    from ..vpr.position_error import position_error_metrics
 
     errors = []
     for answer_pose, query_pose in pairs:
@@ -253,7 +276,7 @@ def localize_errors(answers: list[dict[str, Any]], query_poses: list[dict[str, A
 def _one(pose: dict[str, Any]):
     import numpy as np
 
-    from .vpr.poses import Poses
+    from ..vpr.poses import Poses
 
     if "latitude" in pose:
         return Poses("geo", np.asarray([[pose["latitude"], pose["longitude"], pose.get("altitude", 0.0)]]))

@@ -1,0 +1,6 @@
+"""``python -m service.cli``: the ``vprloc`` command."""
+import sys
+
+from . import main
+
+sys.exit(main())
