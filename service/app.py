@@ -93,6 +93,15 @@ class ServiceContext:
                                     memory_bytes=DECODE_BYTES_PER_PIXEL * largest + (64 << 20),
                                     inline_work=settings.decode_inline_work)
         self.executor_settings = executor_settings or ExecutorSettings()
+        from .ops import OpsContext
+
+        #: what the use cases (service.ops) work on: the front doors reach the store and the database through it
+        self.ops = OpsContext(store=self.store, db=self.db, data_dir=self.data_dir,
+                              default_techniques=tuple(settings.default_techniques),
+                              max_attempts=self.executor_settings.max_attempts,
+                              timeout_s=self.executor_settings.default_timeout_s,
+                              session_ttl_s=settings.session_ttl_s, sessions_on=self.robots_on, registry=self.registry,
+                              live=self.sessions)
         self.executor: Any = None  # a service.jobs executor once started (unless VPRLOC_JOBS_EMBEDDED=0)
         self.localizer = Localizer(self.registry, self.sessions, self.pools, self.metrics,
                                    settings.max_frame_bytes, settings.max_frame_pixels, decoders=self.decoders)
@@ -194,7 +203,7 @@ class ServiceContext:
                 await asyncio.sleep(0.02)
             self.http_port = self.http.servers[0].sockets[0].getsockname()[1]
             if self.executor_settings.embedded:
-                from .jobs import make_executor
+                from .ops.jobs import make_executor
 
                 # started once gRPC is up; workers are spawned (never forked) so serving latency holds;
                 # with the Ray executor each worker is a Ray driver (this process never connects to Ray)

@@ -34,6 +34,7 @@ from sqlalchemy import exc as sa_exc
 from .auth import KeyStoreUnavailable
 from .jobs.manage import JobActive, JobNotFound
 from .logs import Throttle
+from .ops.errors import Conflict, Forbidden, Invalid, NotFound, TooLarge
 from .recordings.errors import ImageMessageTooLarge, RecordingError
 from .serving.sessions import (
     LeaseLost,
@@ -131,6 +132,12 @@ ERRORS: dict[type[Exception], Rule] = {
     # jobs (deleting one that is queued or running, or one that does not exist)
     JobNotFound: Rule(404, Code.NOT_FOUND),
     JobActive: Rule(409, Code.FAILED_PRECONDITION),
+    # the use cases' refusals (service.ops)
+    NotFound: Rule(404, Code.NOT_FOUND),
+    Forbidden: Rule(403, Code.PERMISSION_DENIED),
+    Conflict: Rule(409, Code.FAILED_PRECONDITION),
+    Invalid: Rule(400, Code.INVALID_ARGUMENT),
+    TooLarge: Rule(413, Code.RESOURCE_EXHAUSTED),
     # the front doors' own refusals (status from the instance, see RequestRejected)
     RequestRejected: Rule(400, Code.INVALID_ARGUMENT),
     # the key check could not be done (the database hung or is down): logged, throttled, where it happened

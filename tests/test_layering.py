@@ -1,10 +1,11 @@
-"""The package's layers point one way: cli -> app -> api / rpc / web -> serving, jobs -> store, db -> vpr.
+"""The package's layers point one way: cli -> app -> api / rpc / web -> ops -> serving, jobs -> store, db -> vpr.
 
 Read from the import graph of ``service/`` (:mod:`scripts.import_graph`, lazy imports included), so a
 lower module importing a higher one fails here, however deep in a function the import sits.
 """
 from __future__ import annotations
 
+import ast
 import importlib.util
 
 from tests.support import REPO
@@ -20,6 +21,7 @@ RANK = {
     "db": 1, "store": 1, "recordings": 1, "metrics": 1, "progress": 1, "logs": 1, "plots": 1, "tls": 1,
     "config": 2, "auth": 2, "startup": 3,
     "jobs": 3, "serving": 3,
+    "ops": 3.25,  # the use cases, once each, under every front door (issue 23)
     "errors": 3.5,  # the one error table: above the store and serving (their exceptions), below the front doors
     "rpc": 4, "api": 4, "web": 4,
     "client": 5, "http_client": 5, "app": 5,
@@ -53,3 +55,51 @@ def test_imports_point_down_the_layers():
 
 def test_no_import_circle_anywhere():
     assert import_graph.circles(import_graph.graph()) == []
+
+
+def test_the_import_graph_has_no_circle_counting_type_checking_imports():
+    assert import_graph.circles(import_graph.graph(type_checking=True)) == []
+
+
+def test_routers_import_no_router():
+    routers = "service.api.routers."
+    edges = import_graph.graph(type_checking=True)
+    bad = sorted((m, t) for m, targets in edges.items() if m.startswith(routers)
+                 for t in targets if t.startswith(routers))
+    assert bad == [], "a router imports another (share through service.ops or service.api): " + ", ".join(
+        f"{m} -> {t}" for m, t in bad)
+
+
+def _calls(path, name: str) -> list[int]:
+    """Lines of ``path`` that call a function or method called ``name``."""
+    tree = ast.parse(path.read_text(), str(path))
+    return [node.lineno for node in ast.walk(tree) if isinstance(node, ast.Call)
+            and (getattr(node.func, "attr", None) == name or getattr(node.func, "id", None) == name)]
+
+
+def _package_files():
+    return sorted((REPO / "service").rglob("*.py"))
+
+
+#: Callers of sync_version not yet converted to service.ops: the command line, being split into a
+#: package by verb (issue 23); its local mode is to call service.ops instead. Remove once it does.
+SYNC_VERSION_PENDING = ("service/cli.py", "service/cli/")
+
+
+def test_only_the_operations_layer_calls_the_store_s_database_copy():
+    callers = {}
+    for path in _package_files():
+        rel = path.relative_to(REPO).as_posix()
+        lines = _calls(path, "sync_version")
+        if lines and not rel.startswith("service/ops/") and not rel.startswith(SYNC_VERSION_PENDING):
+            callers[rel] = lines
+    assert callers == {}, f"call service.ops.versions.sync instead: {callers}"
+
+
+def test_routers_run_no_queries():
+    queries = {}
+    for path in sorted((REPO / "service" / "api" / "routers").glob("*.py")):
+        lines = [ln for name in ("select", "execute", "scalars", "scalar") for ln in _calls(path, name)]
+        if lines:
+            queries[path.name] = sorted(lines)
+    assert queries == {}, f"a router queries the database itself (move it to service.ops): {queries}"

@@ -72,6 +72,7 @@ def create_app(ctx) -> FastAPI:
                               "`authorization: Bearer <API key>`. A server fault is answered with an "
                               "`error_id` that finds its details in the server's log.")
     app.state.ctx = ctx
+    app.state.ops = ctx.ops  # what the routes' use cases work on (service.ops)
     if getattr(ctx, "upload_limits", None) is None:
         ctx.upload_limits = UploadLimits()
     # A middleware added later runs first: the catch-all, then the key, then the body size.
@@ -86,7 +87,17 @@ def create_app(ctx) -> FastAPI:
     for exc_type in errors.ERRORS:
         app.add_exception_handler(exc_type, mapped_error)
 
-    app.include_router(health.router)
-    for router in (maps.router, jobs.router, evaluations.router, sessions.router, keys.router):
-        app.include_router(router, prefix=API_PREFIX)
+    include_routes(app)
     return app
+
+
+#: Every router of the API and the prefix it is mounted under (the health probes and ``/metrics``
+#: name their own paths).
+ROUTERS = ((health.router, ""), (maps.router, API_PREFIX), (jobs.router, API_PREFIX),
+           (evaluations.router, API_PREFIX), (sessions.router, API_PREFIX), (keys.router, API_PREFIX))
+
+
+def include_routes(app: FastAPI) -> None:
+    """Add every route of the API (:data:`ROUTERS`) to ``app``."""
+    for router, prefix in ROUTERS:
+        app.include_router(router, prefix=prefix)

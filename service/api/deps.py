@@ -1,4 +1,8 @@
-"""Dependencies injected into the routers: the service context, a DB session, the caller.
+"""Dependencies injected into the routers: the use cases' context, the server's state, the caller.
+
+A route does its work through :mod:`service.ops` with the :data:`Ops` context (the models store, the
+database, the defaults, the live sessions); :data:`Ctx` is the server's own state, for what only a
+server has (upload limits and decoders, the key store, the sessions and metrics registries, readiness).
 
 Auth is the gRPC side's: an API key sent as ``authorization: Bearer <key>``, verified by
 :class:`service.auth.KeyStore` (once per request, from the headers, by
@@ -8,36 +12,56 @@ With auth switched off (``--no-auth``, local experiments only) every caller is a
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Annotated
+from collections.abc import Callable
+from typing import Annotated, Protocol
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from sqlalchemy.orm import Session
 
-from ..auth import AUTH_DISABLED, Principal
+from ..auth import AUTH_DISABLED, KeyStore, Principal
+from ..config import Settings
 from ..db.models import Scope
-from .uploads import PRINCIPAL_STATE
+from ..decoding import DecoderPool
+from ..metrics import Metrics
+from ..ops import OpsContext
+from ..serving.sessions import SessionRegistry
+from ..store import MapRegistry
+from .uploads import PRINCIPAL_STATE, UploadLimits
 
-if TYPE_CHECKING:
-    from ..app import ServiceContext
+class ServerState(Protocol):
+    """What the routes read of the running server besides the use cases' context (the
+    :class:`service.app.ServiceContext` has these; the routes reach the store and the database
+    only through :data:`Ops`)."""
+
+    settings: Settings
+    keys: KeyStore
+    upload_limits: UploadLimits
+    decoders: DecoderPool
+    registry: MapRegistry
+    sessions: SessionRegistry
+    metrics: Metrics
+    started: bool
+    draining: bool
+    maps_ready: bool
+    ops: OpsContext
+
 
 bearer = HTTPBearer(auto_error=False, description="an API key: `authorization: Bearer vprloc_...`")
 
 
-def get_ctx(request: Request) -> ServiceContext:
-    """The running :class:`service.app.ServiceContext`."""
+def get_ctx(request: Request) -> ServerState:
+    """The running server's state (a :class:`service.app.ServiceContext`)."""
     return request.app.state.ctx
 
 
-Ctx = Annotated["ServiceContext", Depends(get_ctx)]
+def get_ops(request: Request) -> OpsContext:
+    """What the use cases work on (:class:`service.ops.OpsContext`)."""
+    return request.app.state.ops
+
+
+Ctx = Annotated[ServerState, Depends(get_ctx)]
+Ops = Annotated[OpsContext, Depends(get_ops)]
 _Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-
-
-def get_db(ctx: Ctx) -> Iterator[Session]:
-    """A database session for the request, closed afterwards."""
-    with ctx.db() as session:
-        yield session
 
 
 def current_principal(request: Request, ctx: Ctx, credentials: _Credentials) -> Principal:
@@ -78,4 +102,3 @@ def require_scope(scope: Scope | str) -> Callable[..., Principal]:
 Reader = Annotated[Principal, Depends(require_scope(Scope.ROBOT))]
 Operator = Annotated[Principal, Depends(require_scope(Scope.OPERATOR))]
 Admin = Annotated[Principal, Depends(require_scope(Scope.ADMIN))]
-DB = Annotated[Session, Depends(get_db)]

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
+from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field
 
 from .. import errors
 from ..db.models import Job, JobKind, JobStatus
+from ..ops.jobs import CREATOR_PARAM
 from ..store.models_store import VersionInfo
 
 MAP_NAME = r"^[a-z0-9][a-z0-9_.-]{0,63}$"
@@ -26,7 +28,7 @@ class VersionOut(BaseModel):
 
     map: str
     version: int
-    status: str = Field(description="created | training | ready | failed")
+    status: str = Field(description="created | training | ready | failed | cancelled")
     n_places: int
     techniques: dict[str, dict[str, Any]] = Field(
         description="technique -> {fit_seconds, bytes, resident_bytes, params}; resident_bytes: what the "
@@ -131,8 +133,8 @@ class JobOut(BaseModel):
 
 #: Job parameters a client never sees: the server's folders, the uploaded ground truth (large), who started it.
 HIDDEN_PARAMS = frozenset({"ground_truth", "queries_dir", "output_dir", "created_by"})
-#: The job parameter recording the API key that started a job (``{"key_id": ..., "prefix": ...}``).
-CREATOR_PARAM = "created_by"
+#: A job's id in a route's path.
+JobId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 
 def creator_of(job: Job) -> str | None:

@@ -34,7 +34,7 @@ import zlib
 from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path, PurePosixPath
 
-from fastapi import HTTPException
+from fastapi import HTTPException, UploadFile
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -65,6 +65,14 @@ class UploadLimits(BaseSettings):
 
 class UploadRejected(RequestRejected):
     """An upload refused before anything was stored; ``status`` is the HTTP status to answer."""
+
+
+async def read_parts(parts: Sequence[UploadFile] | None) -> list[tuple[str, bytes]]:
+    """``(filename, bytes)`` of the uploaded file parts (the body size is already bounded)."""
+    out = []
+    for part in parts or []:
+        out.append((part.filename or "", await part.read()))
+    return out
 
 
 def check_name(name: str, limits: UploadLimits, what: str = "entry") -> str:

@@ -87,12 +87,13 @@ class UTCDateTime(TypeDecorator[datetime]):
 
 
 class MapVersionStatus(str, enum.Enum):
-    """Life cycle of a map version: ``created -> training -> ready | failed``."""
+    """Life cycle of a map version: ``created -> training -> ready | failed | cancelled``."""
 
     CREATED = "created"
     TRAINING = "training"
     READY = "ready"
     FAILED = "failed"
+    CANCELLED = "cancelled"  # its training was cancelled (migration 0005)
 
 
 class JobKind(str, enum.Enum):

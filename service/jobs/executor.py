@@ -41,10 +41,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from ..db.engine import make_engine, session_factory
 from ..db.models import Job, JobKind, JobStatus
 from ..store.models_store import ModelsStore, StoreError
-from . import catalog
 from .config import ExecutorSettings
 from .queue import JobQueue, executor_id, worker_id_of
-from .worker import EXIT_BACKEND_UNAVAILABLE, KINDS, Backend, run_job
+from .worker import EXIT_BACKEND_UNAVAILABLE, KINDS, Backend, VersionMirror, run_job
 
 log = logging.getLogger("vprloc.jobs")
 
@@ -98,14 +97,18 @@ class LocalExecutor:
         settings: executor settings (default: from ``VPRLOC_JOBS_*``).
         on_finished: called in the supervisor thread with each job row that reached an end state
             here, e.g. to refresh the server's map registry after a training.
+        mirror: keeps a trained version's database row in step with the store, in the supervisor and
+            in each worker process (:data:`~service.jobs.worker.VersionMirror`; a module-level
+            function, handed to spawned processes); without one nothing is mirrored.
     """
 
     #: what the worker processes do the work with (made in each process from the settings)
     backend: ClassVar[type[Backend]] = Backend
 
     def __init__(self, database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
-                 on_finished: Callable[[Job], None] | None = None) -> None:
+                 on_finished: Callable[[Job], None] | None = None, mirror: VersionMirror | None = None) -> None:
         self.database_url = database_url
+        self.mirror = mirror
         self.data_dir = Path(data_dir).resolve()
         self.settings = settings or ExecutorSettings()
         self.on_finished = on_finished
@@ -180,7 +183,7 @@ class LocalExecutor:
         process = self._mp.Process(
             target=run_job, name=f"vprloc-job-{job.id}", daemon=True,
             args=(self.database_url, str(self.data_dir), job.id, executor_id(), os.getpid(),
-                  self.settings.model_dump(), self.backend),
+                  self.settings.model_dump(), self.backend, self.mirror),
         )
         process.start()
         timeout = job.timeout_seconds or self.settings.default_timeout_s
@@ -249,8 +252,10 @@ class LocalExecutor:
                 log.exception("on_finished hook failed for job %s", run.job_id)
 
     def _mirror(self, params: dict) -> None:
+        if self.mirror is None:
+            return
         try:
-            catalog.sync_version(self.sessions, self.store.version_info(params["map"], int(params["version"])))
+            self.mirror(self.sessions, self.store, params["map"], int(params["version"]), False)
         except (StoreError, KeyError, ValueError):
             pass
 

@@ -52,7 +52,7 @@ from ..vpr.drosonet import DrosoEnsemble, TrainSchedule
 from .config import ExecutorSettings
 from .executor import LocalExecutor
 from .net_training import NetProgress, TrainedNets, fit_with
-from .worker import Backend, BackendUnavailable
+from .worker import Backend, BackendUnavailable, VersionMirror
 
 log = logging.getLogger("vprloc.jobs")
 
@@ -251,10 +251,10 @@ class RayExecutor(LocalExecutor):
     backend: ClassVar[type[Backend]] = RayBackend
 
     def __init__(self, database_url: str, data_dir: str | os.PathLike[str], settings: ExecutorSettings | None = None,
-                 on_finished: Callable | None = None) -> None:
+                 on_finished: Callable | None = None, mirror: VersionMirror | None = None) -> None:
         if not ray_available():
             raise RuntimeError("the Ray executor needs ray: pip install 'vprloc[ray]'")
-        super().__init__(database_url, data_dir, settings, on_finished)
+        super().__init__(database_url, data_dir, settings, on_finished, mirror)
 
     def describe(self) -> str:
         return f"on the Ray cluster at {self.settings.ray_address or 'auto'}"

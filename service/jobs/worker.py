@@ -31,9 +31,11 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
 
 from ..db.engine import make_engine, session_factory
 from ..db.models import Evaluation, JobKind, JobStatus
@@ -52,6 +54,12 @@ EXIT_ORPHANED = 4
 #: Exit status of a worker whose backend could not start (e.g. the Ray cluster is unreachable).
 EXIT_BACKEND_UNAVAILABLE = 5
 LOG_LINES = 200
+
+
+#: ``mirror(sessions, store, map, version, training)``: bring a version's database row in step with the
+#: store (``training``: a worker starts training it). The executor's owner gives it
+#: (:func:`service.ops.jobs.make_executor`); without one nothing is mirrored.
+VersionMirror = Callable[[sessionmaker[Session], ModelsStore, str, int, bool], None]
 
 
 class JobCancelled(Exception):
@@ -144,8 +152,9 @@ def _die_with_parent() -> None:
         pass
 
 
-class _Reporter:
-    """The progress callback of one job: throttled DB writes, a log tail, the cancel check."""
+class Reporter:
+    """The progress callback of one job: throttled DB writes, a log tail, the cancel check (raises
+    :class:`JobCancelled` once a cancel was requested)."""
 
     def __init__(self, queue: JobQueue, job_id: int, worker: str, interval_s: float,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -184,8 +193,24 @@ class _Reporter:
             raise JobCancelled("cancel requested")
 
 
+#: The name the command line imports (service/cli.py, until its local mode calls service.ops).
+_Reporter = Reporter
+
+
+def beat_here(queue: JobQueue, job_id: int, worker: str, every_s: float, reporter: Reporter,
+              stop: threading.Event) -> None:
+    """Heartbeat of a job the calling process runs itself (:meth:`JobQueue.start_here`), from a thread
+    until ``stop``: a cancel request sets ``reporter.cancelled`` (its next progress call raises)."""
+    while not stop.wait(every_s):
+        try:
+            if queue.heartbeat(job_id, worker):
+                reporter.cancelled.set()
+        except Exception:  # a database hiccup: try again next beat; staleness decides in the end
+            log.exception("heartbeat of job %s failed", job_id)
+
+
 def _heartbeat(queue: JobQueue, job_id: int, worker: str, parent_pid: int, every_s: float,
-               reporter: _Reporter, stop: threading.Event) -> None:
+               reporter: Reporter, stop: threading.Event) -> None:
     while not stop.wait(every_s):
         if os.getppid() != parent_pid:
             os._exit(EXIT_ORPHANED)  # the executor died: its restart recovers this job
@@ -201,9 +226,10 @@ def _heartbeat(queue: JobQueue, job_id: int, worker: str, parent_pid: int, every
 
 
 def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent_pid: int,
-            settings: dict[str, Any], backend_class: type[Backend] = Backend) -> None:
+            settings: dict[str, Any], backend_class: type[Backend] = Backend,
+            mirror: VersionMirror | None = None) -> None:
     """Process entry point (must be importable for spawn): run job ``job_id`` claimed by ``executor``
-    with a ``backend_class(settings)``."""
+    with a ``backend_class(settings)``; ``mirror`` keeps a trained version's row in step with the store."""
     _die_with_parent()
     if os.getppid() != parent_pid:
         os._exit(EXIT_ORPHANED)
@@ -217,7 +243,7 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
     job = queue.get(job_id)
     assert job is not None
     store = ModelsStore(Path(data_dir))
-    reporter = _Reporter(queue, job_id, worker, config.progress_interval_s)
+    reporter = Reporter(queue, job_id, worker, config.progress_interval_s)
     reporter.log(f"attempt {job.attempts} of {job.max_attempts} in worker {worker}")
     stop = threading.Event()
     beat = threading.Thread(target=_heartbeat, daemon=True,
@@ -234,7 +260,7 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
         reporter.log(f"running {backend.describe()}")
         status, result, error = JobStatus.SUCCEEDED, None, None
         try:
-            result = _dispatch(job.kind, dict(job.params), store, sessions, job_id, reporter, backend)
+            result = _dispatch(job.kind, dict(job.params), store, sessions, job_id, reporter, backend, mirror)
         except JobCancelled:
             status, error = JobStatus.CANCELLED, "cancelled on request"
         except _JobLost:
@@ -242,8 +268,8 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
         except Exception as exc:  # the job's own failure: recorded, not retried
             status, error = JobStatus.FAILED, _describe(exc)
             reporter.log(traceback.format_exc(limit=8))
-        if job.kind in KINDS and KINDS[job.kind].writes_version:
-            _mirror(store, sessions, job.params)
+        if job.kind in KINDS and KINDS[job.kind].writes_version and mirror is not None:
+            mirror(sessions, store, job.params["map"], int(job.params["version"]), False)
         reporter.log(f"{status.value}" + (f": {error}" if error else ""))
         queue.finish(job_id, worker, status, result=result, error=error,
                      message=error or "done", log_tail=reporter.tail)
@@ -255,24 +281,14 @@ def run_job(database_url: str, data_dir: str, job_id: int, executor: str, parent
 
 
 def _dispatch(kind: JobKind, params: dict[str, Any], store: ModelsStore, sessions, job_id: int,
-              reporter: _Reporter, backend: Backend) -> dict[str, Any]:
+              reporter: Reporter, backend: Backend, mirror: VersionMirror | None = None) -> dict[str, Any]:
     spec = kind_spec(kind)
-    if spec.writes_version:
-        _mirror(store, sessions, params, training=True)
+    if spec.writes_version and mirror is not None:
+        mirror(sessions, store, params["map"], int(params["version"]), True)
     extra = {"fit": backend.fit} if spec.fits and backend.fit is not None else {}
     output = spec.task(store, params, reporter, **extra)
     return spec.record(sessions, job_id, params, output) if spec.record is not None else output
 
-
-def _mirror(store: ModelsStore, sessions, params: dict[str, Any], training: bool = False) -> None:
-    """Bring the version's row in step with the store (``training`` while this worker starts)."""
-    try:
-        info = store.version_info(params["map"], int(params["version"]))
-    except StoreError:
-        return
-    if training and info.status != "ready":
-        info = replace(info, status="training", error=None)
-    catalog.sync_version(sessions, info)
 
 
 def _describe(exc: BaseException) -> str:

@@ -11,7 +11,7 @@ from typing import Any, Literal
 MANIFEST_FORMAT = "vprloc-map-version"
 MANIFEST_VERSION = 1
 
-Status = Literal["created", "training", "ready", "failed"]
+Status = Literal["created", "training", "ready", "failed", "cancelled"]
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,7 @@ class VersionInfo:
         if data.get("format_version", MANIFEST_VERSION) != MANIFEST_VERSION:
             raise ValueError(f"manifest format version {data.get('format_version')} is not supported")
         status = data["status"]
-        if status not in ("created", "training", "ready", "failed"):
+        if status not in ("created", "training", "ready", "failed", "cancelled"):
             raise ValueError(f"unknown status {status!r}")
         techniques = {
             str(name): TechniqueRecord(

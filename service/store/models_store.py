@@ -14,7 +14,8 @@ reference images, one name per place and, once trained, one model file per techn
     <root>/locks/<map>.last        the last version number issued for the map
     <root>/tmp/                    staging areas (same filesystem as maps/, so renames are atomic)
 
-A version goes ``created -> training -> ready`` or ``-> failed``; a failed version may be trained
+A version goes ``created -> training -> ready``, ``-> failed`` or, when the training is cancelled
+(its progress callback raises), ``-> cancelled``; a failed or cancelled version may be trained
 again; a ready version never changes.
 
 Guarantees (POSIX filesystem with rename and flock; Linux local disks and NFSv4 qualify):
@@ -256,10 +257,10 @@ class ModelsStore:
         ``params`` gives constructor parameters per technique, e.g. ``{"region_drosonet":
         {"epochs": 40, "lr": 0.005}}``; ``seed`` goes to every technique that takes one and is not
         given one in ``params``. While running the status is ``training``. On any exception,
-        including one raised by ``progress`` (cancellation, recorded as ``cancelled: ...``), the
-        version is marked ``failed`` with the error, no ``artifacts/`` is left, and the exception
+        the version is marked ``failed`` with the error — or ``cancelled`` with its reason when
+        ``progress`` raised it (a cancellation) —, no ``artifacts/`` is left, and the exception
         propagates unchanged. A ready version, or one another process is training, raises
-        :class:`VersionConflict`; a failed one may be trained again. ``fit`` replaces how each
+        :class:`VersionConflict`; a failed or cancelled one may be trained again. ``fit`` replaces how each
         technique is fitted (see :data:`FitFunction`); everything else, saving included, is unchanged.
         """
         unfitted = build_techniques(techniques, params, seed)
@@ -293,13 +294,14 @@ class ModelsStore:
                 self._write_info(info)
             except BaseException as exc:
                 shutil.rmtree(staging, ignore_errors=True)
-                if report.raised(exc):
-                    error = f"cancelled: {exc}" if str(exc) else "cancelled"
+                status: Status
+                if report.raised(exc):  # the progress callback stopped it: cancelled, with its reason
+                    status, error = "cancelled", str(exc) or None
                 else:
-                    error = describe(exc)
+                    status, error = "failed", describe(exc)
                 try:
                     self._clear_artifacts(vdir)
-                    self._write_info(replace(info, status="failed", techniques={}, ready_at=None, error=error))
+                    self._write_info(replace(info, status=status, techniques={}, ready_at=None, error=error))
                 except OSError:
                     pass  # the lock is released below: recover() will mark it failed
                 raise

@@ -23,11 +23,13 @@ from .render import HERE
 def mount_dashboard(app: FastAPI, ctx) -> None:
     """Add the dashboard to the API's app (``ctx`` is the running ServiceContext, on ``app.state``)."""
     app.state.ctx = ctx
+    app.state.ops = ctx.ops  # what the pages' use cases work on (service.ops)
+
     def key_id_of(key: str) -> int | None:
         principal = ctx.keys.verify(key)
         return None if principal is None else principal.key_id
 
-    app.state.web_sessions = DbWebSessions(ctx.db, key_id_of)  # every replica, across restarts
+    app.state.web_sessions = DbWebSessions(ctx.ops.db, key_id_of)  # every replica, across restarts
     app.add_middleware(CookieBearer, sessions=app.state.web_sessions)
     app.state.web_client = httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://vprloc.internal",
                                              timeout=60)

@@ -20,14 +20,23 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from ..auth import AUTH_DISABLED, KeyStoreUnavailable, verify_off_loop
 from ..db.models import Scope
-from ..vpr.techniques import trainable_names
+from ..ops import OpsContext
+from ..vpr.sequence.spec import KINDS, ONE_TECHNIQUE_KINDS
+from ..vpr.techniques import DEFAULT_TECHNIQUES, trainable_names
 from .auth import COOKIE, DbWebSessions, WebSessions
 from .figures import loss_curves, make_thumbnail, results_csv, svg_plot, trajectory_svg
 from .render import HERE, ApiError, DashboardRoute, NeedSignIn, Viewer, error_page, relative, render
 
-#: Methods offered by the evaluation form (more can be typed in).
-METHOD_CHOICES = ("region_drosonet", "hog", "sad", "cohog", "sic(hog)", "seqslam(hog)",
-                  "music(region_drosonet,hog,sad)", "a_music(region_drosonet,hog,sad)", "mpf(region_drosonet,hog,sad)")
+
+
+def method_choices() -> tuple[str, ...]:
+    """Methods the evaluation form offers (more can be typed in), from the registries: every technique
+    an evaluation can fit (:func:`~service.vpr.techniques.trainable_names`; not those needing a user
+    file), then each sequence method (:data:`~service.vpr.sequence.spec.KINDS`) over the default
+    techniques, a one-technique method over the first cheap one."""
+    one = DEFAULT_TECHNIQUES[1]
+    every = ",".join(DEFAULT_TECHNIQUES)
+    return trainable_names() + tuple(f"{kind}({one if kind in ONE_TECHNIQUE_KINDS else every})" for kind in KINDS)
 
 router = APIRouter(route_class=DashboardRoute, include_in_schema=False)
 #: Trajectories the sessions page draws besides those robots localize on (the served versions of maps with poses).
@@ -39,6 +48,11 @@ MAX_SESSION_PLOTS = 6
 def get_ctx(request: Request):
     """The running :class:`service.app.ServiceContext`."""
     return request.app.state.ctx
+
+
+def get_ops(request: Request) -> OpsContext:
+    """What the use cases work on (:class:`service.ops.OpsContext`): the store, the defaults."""
+    return request.app.state.ops
 
 
 def get_web_sessions(request: Request) -> WebSessions | DbWebSessions:
@@ -62,6 +76,7 @@ def get_viewer(request: Request) -> Viewer:
 
 
 CtxDep = Annotated[Any, Depends(get_ctx)]  # service.app.ServiceContext (a higher layer: not imported)
+OpsDep = Annotated[OpsContext, Depends(get_ops)]
 SessionsDep = Annotated[WebSessions | DbWebSessions, Depends(get_web_sessions)]
 ViewerDep = Annotated[Viewer, Depends(get_viewer)]
 
@@ -148,7 +163,7 @@ async def maps_page(request: Request, viewer: ViewerDep) -> Response:
 
 
 @router.get("/ui/maps/{name}")
-async def map_page(request: Request, name: str, viewer: ViewerDep, ctx: CtxDep) -> Response:
+async def map_page(request: Request, name: str, viewer: ViewerDep, ops: OpsDep) -> Response:
     doc = await viewer.api(f"/maps/{quote(name)}")
     jobs = (await viewer.api("/jobs", map=name, limit=20))["jobs"]
     robots = (await viewer.api("/sessions"))["sessions"] if any(v.get("has_poses") for v in doc["versions"]) else []
@@ -159,7 +174,7 @@ async def map_page(request: Request, name: str, viewer: ViewerDep, ctx: CtxDep) 
         if v.get("has_poses"):
             v["trajectory"] = await trajectory_of(viewer, name, v["version"], robots)
     return render(request, "map.html", map=doc, jobs=jobs, techniques=trainable_names(),
-                  default_techniques=list(ctx.settings.default_techniques))
+                  default_techniques=list(ops.default_techniques))
 
 
 async def trajectory_of(viewer: Viewer, name: str, version: int, sessions: list[dict]) -> Markup | None:
@@ -177,9 +192,9 @@ async def trajectory_of(viewer: Viewer, name: str, version: int, sessions: list[
 
 
 @router.get("/ui/maps/{name}/versions/{version}/thumbs/{index}")
-async def thumbnail(name: str, version: int, index: int, viewer: ViewerDep, ctx: CtxDep) -> Response:
+async def thumbnail(name: str, version: int, index: int, viewer: ViewerDep, ops: OpsDep) -> Response:
     await viewer.api(f"/maps/{quote(name)}/versions/{version}")  # 404s and scopes as the API
-    data = await run_in_threadpool(make_thumbnail, ctx.store, name, version, index)
+    data = await run_in_threadpool(make_thumbnail, ops.store, name, version, index)
     if data is None:
         return Response(status_code=404)
     return Response(data, media_type="image/jpeg", headers={"cache-control": "private, max-age=3600"})
@@ -222,7 +237,7 @@ async def loss_svg(job_id: int, viewer: ViewerDep) -> Response:
 async def evaluations_page(request: Request, viewer: ViewerDep) -> Response:
     evaluations = (await viewer.api("/evaluations", limit=100))["evaluations"]
     maps = (await viewer.api("/maps"))["maps"]
-    return render(request, "evaluations.html", evaluations=evaluations, maps=maps, methods=METHOD_CHOICES,
+    return render(request, "evaluations.html", evaluations=evaluations, maps=maps, methods=method_choices(),
                   is_admin=viewer.is_admin)
 
 

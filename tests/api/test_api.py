@@ -135,10 +135,10 @@ def test_cancel_a_running_training_within_seconds(server):
     # no wall-clock bound: a busy machine may take longer, the event is what counts
     assert done["error"] == "cancelled on request", done
     version = http.get("/api/v1/maps/slow/versions/1").json()
-    assert version["status"] == "failed" and version["error"].startswith("cancelled"), version  # between epochs
+    assert version["status"] == "cancelled" and version["error"] == "cancel requested", version  # between epochs
     assert not (server.ctx.store.version_info("slow", 1).path / "artifacts").exists()
     assert http.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 409
-    # a cancelled (failed) version can be trained again
+    # a cancelled version can be trained again
     again = train(http, "slow", techniques=("hog",), params={})
     assert wait_job(http, again["id"])[0]["status"] == "succeeded"
 

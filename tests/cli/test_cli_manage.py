@@ -172,7 +172,8 @@ def test_a_local_training_is_cancelled_from_another_shell(tmp_path, refs, capsys
     _one_error_line(rest.strip().splitlines()[-1], "training job 1 cancelled")
     job = json.loads(_run(capsys, "jobs", "show", "1", "--json", *data)[1])
     assert job["status"] == "cancelled" and "cancelled" in job["log_tail"].splitlines()[-1]
-    assert json.loads(_run(capsys, "map", "show", "street", "--json", *data)[1])["versions"][0]["status"] != "ready"
+    assert json.loads(_run(capsys, "map", "show", "street", "--json", *data)[1])["versions"][0]["status"] == "cancelled"
+    assert "cancelled" in _run(capsys, "map", "show", "street", *data)[1]
 
 
 def test_a_full_disk_is_one_line_with_exit_1(capsys):

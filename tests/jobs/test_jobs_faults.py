@@ -15,7 +15,10 @@ from pathlib import Path
 import httpx
 import pytest
 
+from sqlalchemy import select
+
 from service.auth import KeyStore
+from service.db.models import Map, MapVersion, MapVersionStatus
 from service.db.engine import make_engine, migrate, session_factory
 from service.jobs.queue import pid_alive, pids_of
 from tests.support.api import TEST_ENV, api_server, client, route, train, upload, wait_job
@@ -138,8 +141,12 @@ def test_cancel_stops_a_training_at_its_next_epoch_even_with_no_grace(tmp_path, 
         assert done["status"] == "cancelled" and done["error"] == "cancelled on request", done
         wait_dead(pid)
         version = http.get("/api/v1/maps/route/versions/1").json()
-        assert "cancelled" in version["error"] and "died" not in version["error"], version
-        assert_clean_version(server.ctx.data_dir, "route", 1, "failed")
+        assert version["status"] == "cancelled" and version["error"] == "cancel requested", version
+        assert_clean_version(server.ctx.data_dir, "route", 1, "cancelled")
+        # the database's copy says so too (the worker's mirror, through service.ops)
+        with server.ctx.db() as db:
+            row = db.scalars(select(MapVersion).join(Map).where(Map.name == "route")).one()
+        assert row.status is MapVersionStatus.CANCELLED and row.error == "cancel requested"
 
 
 class ServerProcess:

@@ -182,7 +182,7 @@ def test_duplicate_file_names_are_refused_as_place_names(store, upload):
 
 # ------------------------------------------------------------------------- training failures
 
-def test_cancel_from_progress_leaves_failed_version_without_artifacts(store, upload):
+def test_cancel_from_progress_leaves_cancelled_version_without_artifacts(store, upload):
     store.create_version("street", upload)
 
     class Cancelled(Exception):
@@ -195,7 +195,7 @@ def test_cancel_from_progress_leaves_failed_version_without_artifacts(store, upl
     with pytest.raises(Cancelled):
         store.train_version("street", 1, techniques=("sad", "hog", "cohog"), progress=progress)
     info = store.version_info("street", 1)
-    assert info.status == "failed" and info.error == "cancelled: operator asked" and info.techniques == {}
+    assert info.status == "cancelled" and info.error == "operator asked" and info.techniques == {}
     vdir = info.path
     assert not (vdir / "artifacts").exists()
     assert not [p for p in vdir.iterdir() if p.name.startswith(("artifacts.tmp", ".manifest"))]

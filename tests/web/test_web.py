@@ -306,6 +306,12 @@ def test_cancel_a_running_training_job(page, files, shots):
     row = page.locator(f"tr[data-job-row='{job}']")
     expect(row.locator(".badge")).to_have_text("cancelled")
     STATE["cancelled_job"] = job
+    # the version says so, may be trained again, and is not offered for evaluation
+    page.goto("/ui/maps/route")
+    expect(page.locator("#v2 .badge")).to_have_text("cancelled")
+    expect(page.locator("#v2 form[data-train]")).to_be_visible()
+    page.goto("/ui/evaluations")
+    assert page.locator("#eval-map option[value='route@2']").count() == 0
 
 
 def test_live_sessions_update_without_reload(page, server, shots):
@@ -332,6 +338,16 @@ def test_live_sessions_update_without_reload(page, server, shots):
             assert row.locator("td").nth(3).inner_text()  # the active techniques
             assert re.fullmatch(r"\d+\.\d ms", row.locator("td").nth(5).inner_text())
             assert page.evaluate("window.__sameDocument === true")
+            # at 1280 px the table stays inside its card (scrolling inside it if it must), the page never sideways
+            fit = page.evaluate("""(() => {
+                const table = document.querySelector('#sessions-table'), card = table.closest('.card');
+                const wrap = table.closest('.table-wrap'), root = document.documentElement;
+                return {card: card.getBoundingClientRect().right, wrap: wrap.getBoundingClientRect().right,
+                        cardOverflow: card.scrollWidth - card.clientWidth, page: root.scrollWidth - root.clientWidth,
+                        table: table.getBoundingClientRect().width, wrapWidth: wrap.clientWidth};
+            })()""")
+            print("sessions table at 1280 px:", fit)
+            assert fit["wrap"] <= fit["card"] and fit["cardOverflow"] <= 0 and fit["page"] <= 0, fit
             screenshot(page, shots, "sessions")
 
 

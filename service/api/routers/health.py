@@ -17,10 +17,11 @@ from prometheus_client import Gauge
 
 from ... import errors
 from ...auth import Principal
-from ...jobs.executor import queue_depth
 from ...db.models import Scope
+from ...ops import jobs as job_ops
+from ...ops import maps as map_ops
 from ...vpr import cpu
-from ..deps import Ctx, Reader, require_scope
+from ..deps import Ctx, Ops, Reader, require_scope
 
 router = APIRouter(tags=["health"])
 
@@ -41,9 +42,9 @@ def ready(ctx: Ctx) -> Response:
 
 
 @router.get("/api/v1/health/maps", summary="Per-map readiness: whether each map has a loaded version")
-def maps_ready(_: Reader, ctx: Ctx) -> dict:
+def maps_ready(_: Reader, ctx: Ctx, ops: Ops) -> dict:
     maps = {}
-    for name in ctx.store.list_maps():
+    for name in map_ops.names(ops):
         last_error = ctx.registry.last_error(name)
         maps[name] = {"ready": bool(ctx.registry.ready(name)), "version": ctx.registry.current_version(name),
                       "last_error": None if last_error is None else errors.public_text(last_error)}
@@ -56,10 +57,10 @@ def info(_: Reader) -> dict:
 
 
 @router.get("/metrics", include_in_schema=False)
-def metrics(_: Annotated[Principal, Depends(require_scope(Scope.METRICS))], ctx: Ctx) -> Response:
+def metrics(_: Annotated[Principal, Depends(require_scope(Scope.METRICS))], ctx: Ctx, ops: Ops) -> Response:
     ctx.metrics.models_loaded.set(len(ctx.registry.loaded()))
     ctx.metrics.active_sessions.set(len(ctx.sessions))
-    _jobs_queued(ctx).set(queue_depth(ctx.db))
+    _jobs_queued(ctx).set(job_ops.queued(ops))
     return Response(ctx.metrics.render(), media_type="text/plain; version=0.0.4")
 
 

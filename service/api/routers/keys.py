@@ -9,11 +9,12 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Path, status
+from fastapi import APIRouter, Path, status
 from pydantic import BaseModel, Field
 
 from ...auth import KeyInfo
-from ..deps import Admin, Ctx
+from ...ops import keys as key_ops
+from ..deps import Admin, Ops
 from ..schemas import Problem
 
 router = APIRouter(prefix="/keys", tags=["keys"], responses={401: {"model": Problem}, 403: {"model": Problem}})
@@ -53,28 +54,19 @@ class KeyRevoked(KeyOut):
 
 
 @router.get("", response_model=KeyList, summary="List API keys (never the keys themselves)")
-def list_keys(_: Admin, ctx: Ctx) -> KeyList:
-    return KeyList(keys=[KeyOut.of(info) for info in ctx.keys.describe()])
+def list_keys(_: Admin, ops: Ops) -> KeyList:
+    return KeyList(keys=[KeyOut.of(info) for info in key_ops.list_keys(ops)])
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=KeyCreated,
              responses={400: {"model": Problem}}, summary="Create an API key (shown once)")
-def create_key(request: KeyCreate, _: Admin, ctx: Ctx) -> KeyCreated:
-    try:
-        plaintext, row = ctx.keys.create(request.scope, request.name)
-    except ValueError as exc:
-        raise HTTPException(status.HTTP_400_BAD_REQUEST, str(exc)) from None
-    return KeyCreated(key=plaintext, **KeyInfo.of(row).to_dict())
+def create_key(request: KeyCreate, _: Admin, ops: Ops) -> KeyCreated:
+    plaintext, info = key_ops.create(ops, request.scope, request.name)
+    return KeyCreated(key=plaintext, **info.to_dict())
 
 
 @router.post("/{prefix}/revoke", response_model=KeyRevoked,
              responses={400: {"model": Problem}, 404: {"model": Problem}}, summary="Revoke an API key")
-def revoke_key(prefix: Prefix, _: Admin, ctx: Ctx) -> KeyRevoked:
-    try:
-        now = ctx.keys.revoke(prefix)
-        info = ctx.keys.info(prefix)
-    except ValueError as exc:
-        raise HTTPException(status.HTTP_400_BAD_REQUEST, str(exc)) from None
-    except LookupError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+def revoke_key(prefix: Prefix, _: Admin, ops: Ops) -> KeyRevoked:
+    now, info = key_ops.revoke(ops, prefix)
     return KeyRevoked(revoked_now=now, **info.to_dict())

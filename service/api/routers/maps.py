@@ -1,7 +1,7 @@
 """Maps and map versions: upload a reference traversal (zip or image list), list, read, delete.
 
-The models store's files are the truth; each change is mirrored into the ``maps`` and
-``map_versions`` rows (:mod:`service.jobs.catalog`) so jobs can reference versions.
+Each route is a use case of :mod:`service.ops.maps` / :mod:`service.ops.versions`; here the upload's
+parts are read and checked (:mod:`service.api.uploads`) and the answers shaped.
 """
 from __future__ import annotations
 
@@ -10,14 +10,16 @@ import tempfile
 from pathlib import Path as FilePath
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, HTTPException, Path, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 from fastapi.concurrency import run_in_threadpool
 
-from ...jobs import catalog, manage
+from ...ops import maps as map_ops
+from ...ops import versions as version_ops
+from ...ops.maps import MapState
 from ...vpr.poses import read_poses_csv
-from ..deps import Ctx, Operator, Reader
+from ..deps import Ctx, Ops, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
-from ..uploads import UploadRejected, collect_images, read_uploaded_recording, save_recording
+from ..uploads import UploadRejected, collect_images, read_parts, read_uploaded_recording, save_recording
 
 router = APIRouter(prefix="/maps", tags=["maps"], responses={401: {"model": Problem}, 403: {"model": Problem}})
 
@@ -25,19 +27,10 @@ MapName = Annotated[str, Path(pattern=MAP_NAME, description="map name: a-z 0-9 _
 VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 
-def map_out(ctx, name: str) -> MapOut:
+def map_out(state: MapState) -> MapOut:
     """A map's versions from the store, with its newest ready one."""
-    versions = ctx.store.versions(name)
-    ready = [v.version for v in versions if v.ready]
-    return MapOut(name=name, versions=[VersionOut.of(v) for v in versions], ready_version=max(ready) if ready else None)
-
-
-async def read_parts(parts: list[UploadFile] | None) -> list[tuple[str, bytes]]:
-    """``(filename, bytes)`` of the uploaded file parts (the body size is already bounded)."""
-    out = []
-    for part in parts or []:
-        out.append((part.filename or "", await part.read()))
-    return out
+    return MapOut(name=state.name, versions=[VersionOut.of(v) for v in state.versions],
+                  ready_version=state.ready_version)
 
 
 def parse_place_names(text: str | None) -> list[str] | None:
@@ -56,31 +49,23 @@ def parse_place_names(text: str | None) -> list[str] | None:
 
 
 @router.get("", response_model=MapList, summary="List maps and their versions")
-def list_maps(_: Reader, ctx: Ctx) -> MapList:
-    return MapList(maps=[map_out(ctx, name) for name in ctx.store.list_maps()])
+def list_maps(_: Reader, ops: Ops) -> MapList:
+    return MapList(maps=[map_out(state) for state in map_ops.list_all(ops)])
 
 
 @router.get("/{name}", response_model=MapOut, responses={404: {"model": Problem}}, summary="Read a map")
-def read_map(name: MapName, _: Reader, ctx: Ctx) -> MapOut:
-    return map_out(ctx, name)
+def read_map(name: MapName, _: Reader, ops: Ops) -> MapOut:
+    return map_out(map_ops.read(ops, name))
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}},
                summary="Delete a map and all its versions")
-def delete_map(name: MapName, _: Operator, ctx: Ctx) -> Response:
-    """409 with the reason while a version serves a live session, has a queued or running job, or is
-    being trained."""
-    manage.delete_map(ctx.store, ctx.db, name, sessions_on=lambda m, v: sessions_on(ctx, m, v),
-                      ttl_s=ctx.settings.session_ttl_s)
-    ctx.registry.evict(name)
+def delete_map(name: MapName, _: Operator, ops: Ops) -> Response:
+    """409 with the reason while a version serves a live session (on this server or any other that
+    publishes its sessions to the database), has a queued or running job, or is being trained."""
+    map_ops.delete(ops, name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
-
-
-def sessions_on(ctx, map_name: str, version: int) -> list[str]:
-    """The robots whose live session is on this map version, on this server or any other that
-    publishes its sessions to the database (service.db.live)."""
-    return ctx.robots_on(map_name, version)
 
 
 @router.post(
@@ -98,6 +83,7 @@ async def create_version(
     name: MapName,
     principal: Operator,
     ctx: Ctx,
+    ops: Ops,
     files: Annotated[list[UploadFile] | None, File(description="reference images")] = None,
     archive: Annotated[UploadFile | None, File(description="a zip of reference images")] = None,
     place_names: Annotated[str | None, Form(description="JSON list of names or one per line")] = None,
@@ -136,8 +122,7 @@ async def create_version(
         if poses is not None:
             text = (await poses.read()).decode("utf-8-sig", errors="replace")
             place_poses = read_poses_csv(None, [n for n, _ in images], text=text)
-    info = await run_in_threadpool(ctx.store.create_version, name, images, names, description, extends, place_poses)
-    await run_in_threadpool(catalog.sync_version, ctx.db, info)
+    info = await run_in_threadpool(map_ops.create_version, ops, name, images, names, description, extends, place_poses)
     return VersionOut.of(info)
 
 
@@ -152,27 +137,21 @@ def _read_recording(ctx, parts: list[tuple[str, bytes]], image_topic: str, pose_
 
 @router.get("/{name}/versions/{version}", response_model=VersionOut, responses={404: {"model": Problem}},
             summary="Read a map version")
-def read_version(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> VersionOut:
-    return VersionOut.of(ctx.store.version_info(name, version))
+def read_version(name: MapName, version: VersionNumber, _: Reader, ops: Ops) -> VersionOut:
+    return VersionOut.of(version_ops.read(ops, name, version))
 
 
 @router.get("/{name}/versions/{version}/poses", responses={404: {"model": Problem}},
             summary="The poses of a version's places, in route order (404 when its places have none)")
-def read_poses(name: MapName, version: VersionNumber, _: Reader, ctx: Ctx) -> dict:
+def read_poses(name: MapName, version: VersionNumber, _: Reader, ops: Ops) -> dict:
     """``{"kind": "xyz" | "geo", "frame_id", "position": [[x, y, z] | [lat, lon, alt], ...],
     "orientation": [[x, y, z, w], ...] | null}``, one row per place."""
-    poses = ctx.store.place_poses(name, version)
-    if poses is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"map '{name}' v{version}: its places have no poses")
-    return poses.to_json()
+    return version_ops.poses(ops, name, version).to_json()
 
 
 @router.delete("/{name}/versions/{version}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
                responses={404: {"model": Problem}, 409: {"model": Problem}}, summary="Delete a map version")
-def delete_version(name: MapName, version: VersionNumber, _: Operator, ctx: Ctx) -> Response:
+def delete_version(name: MapName, version: VersionNumber, _: Operator, ops: Ops) -> Response:
     """409 with the reason while it serves a live session, has a queued or running job, or is being trained."""
-    manage.delete_version(ctx.store, ctx.db, name, version, sessions_on=lambda m, v: sessions_on(ctx, m, v),
-                          ttl_s=ctx.settings.session_ttl_s)
-    if ctx.registry.current_version(name) == version:
-        ctx.registry.evict(name)
+    version_ops.delete(ops, name, version)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

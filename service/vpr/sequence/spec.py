@@ -84,7 +84,10 @@ _KEYS: dict[str, dict[str, Callable[[str], Any]]] = {
     "mpf": {"seq_len": _positive_int, "max_jump": _positive_int, "match_window": _positive_int},
 }
 _ONE_TECHNIQUE = ("single", "sic", "seqslam")
+#: The sequence methods, each wrapping techniques: ``kind(technique, ...; key=value ...)``.
 KINDS = tuple(k for k in _KEYS if k != "single")
+#: The sequence methods that wrap exactly one technique.
+ONE_TECHNIQUE_KINDS = tuple(k for k in KINDS if k in _ONE_TECHNIQUE)
 
 
 @dataclass(frozen=True)
