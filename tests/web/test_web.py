@@ -20,7 +20,7 @@ from service.config import Settings
 from service.vpr.datasets import synthetic_route
 from tests.support import SHARED_DATA
 from tests.support.server import RunningServer, encode_all
-from tests.support.waits import patience_s
+from tests.support.waits import patience_s, wait_for
 from tests.support.web import (AXE_JS, WEB_TEST_ENV, axe_violations, chromium, require_browser, screenshot, sign_in,
                                zip_bytes)
 
@@ -297,6 +297,11 @@ def test_cancel_a_running_training_job(page, files, shots):
     expect(page.locator("#v2 .badge")).to_have_text("created")
     job = start_training(page, 2, ("region_drosonet",), epochs=1000)
     expect(page.locator("#job-live [data-field=status]")).to_have_text("running", timeout=120_000)
+    # past an epoch (a cancel before the training began leaves the version 'created': nothing was trained)
+    def message() -> str:
+        return page.request.get(f"/api/v1/jobs/{job}").json()["message"] or ""
+
+    wait_for(lambda: "epoch" in message(), f"job {job} never reached an epoch", progress=message)
     page.click("#job-live [data-cancel]")
     expect(page.locator("#job-live [data-field=status]")).to_have_text("cancelled", timeout=60_000)
     expect(page.locator("#job-live [data-cancel]")).to_be_hidden()

@@ -46,7 +46,6 @@ router = APIRouter(prefix="/evaluations", tags=["evaluations"],
                    responses={401: {"model": Problem}, 403: {"model": Problem}})
 
 
-
 def evaluation_out(request: Request, ops: OpsContext, job: Job) -> EvaluationOut:
     plots = (job.result or {}).get("plots", [])
     urls = {key: str(request.url_for("evaluation_plot", job_id=job.id, plot=key))
