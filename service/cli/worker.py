@@ -18,7 +18,7 @@ def run(args) -> int:
     import signal
 
     from ..db.engine import ensure_schema
-    from ..jobs import make_executor
+    from ..ops.jobs import make_executor  # mirrors each trained version into the database
 
     settings = settings_from(args)
     Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
