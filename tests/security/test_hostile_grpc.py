@@ -2,7 +2,9 @@
 
 - **Case 4** (unauthenticated stream flood): health watches and reflection streams without a key get
   a small cap of their own (RESOURCE_EXHAUSTED beyond it) and a lifetime; a valid robot's calls are
-  answered throughout, even when the flood is larger than the whole authenticated share.
+  answered throughout, even when the flood is larger than the whole authenticated share. A refused
+  reflection stream of grpc's asyncio client gets RESOURCE_EXHAUSTED too, never INTERNAL (the soak's
+  leftover).
 - **Case 5** (protobuf decode errors): an undecodable unary request is INVALID_ARGUMENT, not
   UNKNOWN "Unexpected <class DecodeError>".
 - **Also seen**: a garbage first message is INVALID_ARGUMENT (not INTERNAL); a corrupt frame after
@@ -12,6 +14,7 @@
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 
@@ -25,6 +28,7 @@ from service.config import Settings
 from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
 from tests.security import quick_map
 from tests.support.server import RunningServer
+from tests.support.waits import wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -135,6 +139,48 @@ def test_idle_reflection_streams_are_capped_and_end_at_their_lifetime(server):
     finally:
         stop.set()
         channel.close()
+
+
+def test_refused_reflection_streams_of_an_asyncio_client_get_resource_exhausted(server):
+    """The soak's reflection attacker (grpc's asyncio client: one request, then idle) beyond the cap:
+    every refused stream ends RESOURCE_EXHAUSTED. Refused at once, about one in twenty reached the
+    client as INTERNAL "Internal error from Core" (its request write completed after the status)."""
+    async def run() -> list[str]:
+        release = asyncio.Event()
+
+        def idle_requests():
+            async def requests():
+                yield reflection_pb2.ServerReflectionRequest(list_services="")
+                await release.wait()
+            return requests()
+
+        async def outcome(stub, held: asyncio.Event | None = None) -> str:
+            try:
+                async for _ in stub.ServerReflectionInfo(idle_requests()):
+                    if held is not None:
+                        held.set()
+                return "OK"
+            except grpc.aio.AioRpcError as err:
+                return err.code().name
+
+        async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+            stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+            # the calls of the tests before have ended (a cancelled call leaves the server's count late)
+            await asyncio.to_thread(wait_for, lambda: server.ctx.grpc.auth.open_calls == 0, "no open calls left")
+            held = [asyncio.Event() for _ in range(OPEN_CAP)]
+            holders = [asyncio.create_task(outcome(stub, h)) for h in held]
+            for h in held:  # the cap is taken: each holder got its answer
+                await asyncio.wait_for(h.wait(), 120)
+            assert server.ctx.grpc.auth.open_calls == OPEN_CAP
+            codes: list[str] = []
+            for _ in range(300 // OPEN_CAP):  # 296 refused streams, as many at a time as may wait to be refused
+                codes += await asyncio.gather(*(outcome(stub) for _ in range(OPEN_CAP)))
+            release.set()
+            await asyncio.gather(*holders)
+            return codes
+
+    codes = asyncio.run(run())
+    assert codes == ["RESOURCE_EXHAUSTED"] * len(codes), {c: codes.count(c) for c in set(codes)}
 
 
 def test_an_undecodable_unary_request_is_invalid_argument(server):
