@@ -373,8 +373,8 @@ class ServiceContext:
         never waits on the disk; each tick's writes stop starting after one interval, the rest
         follow on the next tick), so a crash costs a robot at most a few seconds of sequence state."""
         interval = self.settings.session_checkpoint_s
-        if self.sessions.shared:  # renews the leases of streaming sessions well before they lapse
-            interval = min(interval, self.settings.session_lease_ms / 3000)
+        if self.sessions.store.lease_ms:  # renews the leases of streaming sessions well before they lapse
+            interval = min(interval, self.sessions.store.lease_ms / 3000)
         while True:
             await asyncio.sleep(interval)
             try:

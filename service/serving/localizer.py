@@ -69,10 +69,8 @@ class Localizer:
         opening = functools.partial(
             self.sessions.open, robot_id, map_id, loaded.version, len(loaded.place_names),
             tuple(loaded.techniques), options, reset=reset, costs=costs, caller=caller, hold=hold)
-        if self.sessions.shared:  # a lease to take (maybe waiting out a dead replica's) and a read
-            session, resumed = await loop.run_in_executor(self.sessions.io, opening)
-        else:
-            session, resumed = opening()
+        # off the loop: a shared store's lease (maybe waiting out a dead replica's) and read are round trips
+        session, resumed = await loop.run_in_executor(self.sessions.io, opening)
         self.metrics.active_sessions.set(len(self.sessions))
         return session, loaded, resumed
 
@@ -190,7 +188,7 @@ class Localizer:
             }
             session.last = {"seq": frame.seq, "sent_at": frame.sent_at, "answer": answer}
             session.record(answer)
-            if self.sessions.shared:  # written before it is answered; LeaseLost if another replica took it
+            if session.lease_token:  # written before it is answered; LeaseLost if another replica took it
                 await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
         self._child(self.metrics.frames, map_label, "answered").inc()
         self._child(self.metrics.latency, map_label).observe(latency_ms / 1e3)

@@ -241,7 +241,6 @@ class RedisSessionStore(SessionStore):
         max_bytes: a stored session larger than this is refused unread (``MAX_STATE_BYTES``).
     """
 
-    shared = True
     #: kept for the benchmarks' records: whole snapshots are written only on a new lease or epoch
     full_every = 0
 

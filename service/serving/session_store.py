@@ -7,10 +7,12 @@ that opened it), which map version it runs on, its options, counters and the seq
 the plain fields as JSON text, the arrays as arrays; never pickle, so a tampered file cannot run
 code), so any store that can keep bytes under a key can hold sessions.
 
-:class:`SessionStore` is the interface the session registry checkpoints through: ``save`` /
-``delete`` of one session, ``load`` of all. :class:`FileSessionStore` (the default) keeps one file
-per session in a folder; a store shared by several replicas (Redis: ``SET`` / ``DEL`` /
-``SCAN`` of the same bytes) fits the same interface.
+:class:`SessionStore` is the one interface the session registry keeps sessions through, whatever the
+store: checkpoints (``save`` / ``delete`` of one session, ``load`` of all at start) and leases with
+write-through (``acquire`` / ``renew`` / ``release``, ``fetch``, ``prepare`` / ``commit``).
+:class:`FileSessionStore` (one server, the default) keeps one file per session in a folder and grants
+every lease at once; :class:`~service.serving.redis_store.RedisSessionStore` (replicas) leases
+sessions under fencing tokens; :class:`NoSessionStore` keeps nothing.
 
 The file store's writes are atomic: the bytes go to a temporary file in the same folder, which is
 flushed and fsynced, then renamed over the session's file (``os.replace``), and the folder is
@@ -31,7 +33,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -183,9 +185,28 @@ def join(meta: dict, arrays: dict[str, np.ndarray]) -> SessionSnapshot:
 
 
 class SessionStore(ABC):
-    """Keeps one snapshot per (robot_id, map_id). Implementations must make each ``save`` atomic:
-    a reader (or a restart after a crash) sees the previous snapshot or the new one, never a mix."""
+    """Where a :class:`~service.serving.sessions.SessionRegistry` keeps its sessions, one snapshot per
+    (robot_id, map_id). The registry calls the same methods whatever the store; which store a server
+    uses is chosen in one place (``ServiceContext._session_store``). Two implementations:
 
+    - :class:`FileSessionStore` (one server): the registry checkpoints the changed sessions every few
+      seconds (:meth:`save`) and reads them back at start (:meth:`load`). It grants every session at
+      once under token 0 (:meth:`acquire`: no other server writes it, nothing to fence) and
+      :meth:`fetch` has nothing the registry does not hold already.
+    - :class:`~service.serving.redis_store.RedisSessionStore` (replicas): a session is leased to one
+      replica under a fencing token >= 1, read when its robot opens it (:meth:`fetch`) and written
+      through under that token before each answer (:meth:`prepare`, :meth:`commit`); :meth:`load`
+      reads nothing and :meth:`save` is refused (every write carries a token).
+
+    The registry writes a session held under a token >= 1 through (and renews its lease while it
+    streams), and checkpoints a session held under token 0. Each write must be atomic: a reader (or a
+    restart after a crash) sees the previous snapshot or the new one, never a mix.
+    """
+
+    #: how long a lease lasts after its last renewal, in ms (0: this store grants no leases)
+    lease_ms: int = 0
+
+    # -- checkpoints: sessions held under token 0 -------------------------------------------------
     @abstractmethod
     def save(self, snapshot: SessionSnapshot) -> None:
         """Store ``snapshot``, replacing the one of the same robot and map."""
@@ -196,7 +217,7 @@ class SessionStore(ABC):
 
     @abstractmethod
     def load(self) -> Iterator[SessionSnapshot]:
-        """Every stored snapshot; unreadable ones are skipped (and logged), never raised."""
+        """Every stored snapshot to restore at start; unreadable ones are skipped (and logged), never raised."""
 
     def sync(self) -> None:
         """Make the saves and deletes so far durable (called after each batch)."""
@@ -204,29 +225,73 @@ class SessionStore(ABC):
     def recover(self) -> None:
         """Clear what a crash mid-write left behind (called once at start, before :meth:`load`)."""
 
+    # -- leases and write-through: sessions held under a token >= 1 -------------------------------
+    @abstractmethod
+    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]:
+        """Hold the robot's session: (token, fresh), fresh when this call took it (give it back with
+        :meth:`release`); :class:`~service.serving.sessions.SessionBusy` when another holder keeps it."""
 
-class SharedSessionStore(Protocol):
-    """What a store shared by replicas adds to :class:`SessionStore` (``shared = True``): leases
-    with fencing tokens, a read of one session, fenced writes (``service.serving.redis_store``)."""
+    @abstractmethod
+    def renew(self, robot_id: str, map_id: str, token: int) -> bool:
+        """Extend the lease held under ``token``; False when another holder took it."""
 
-    shared: bool
+    @abstractmethod
+    def release(self, robot_id: str, map_id: str, token: int) -> None:
+        """Give the lease held under ``token`` up (nothing when it is no longer held)."""
 
-    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]: ...
+    @abstractmethod
+    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None:
+        """The stored session another holder may have written since, and its writer's token; None
+        when there is none (or it is unreadable)."""
 
-    def renew(self, robot_id: str, map_id: str, token: int) -> bool: ...
+    @abstractmethod
+    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> Any:
+        """What stores ``snapshot`` under ``token``, taken while the caller holds the session still
+        (its arrays may be the live buffers); ``epoch`` names the session's sequence state."""
 
-    def release(self, robot_id: str, map_id: str, token: int) -> None: ...
-
-    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None: ...
-
-    def write(self, snapshot: SessionSnapshot, token: int) -> None: ...
-
-    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> Any: ...
-
-    def commit(self, pending: Any) -> bool: ...
+    @abstractmethod
+    def commit(self, pending: Any) -> bool:
+        """Write :meth:`prepare`'s result; False when it must be prepared again with ``epoch`` None,
+        :class:`~service.serving.sessions.LeaseLost` when another holder took the session since."""
 
 
-class FileSessionStore(SessionStore):
+class _Unleased:
+    """The lease side of a store no other server writes: every session is granted at once under
+    token 0, and nothing is stored that the registry does not hold already."""
+
+    def acquire(self, robot_id: str, map_id: str) -> tuple[int, bool]:
+        return 0, False
+
+    def renew(self, robot_id: str, map_id: str, token: int) -> bool:
+        return True
+
+    def release(self, robot_id: str, map_id: str, token: int) -> None:
+        return None
+
+    def fetch(self, robot_id: str, map_id: str) -> tuple[SessionSnapshot, int] | None:
+        return None
+
+
+class NoSessionStore(_Unleased, SessionStore):
+    """Keeps nothing: the registry of a server or tool that does not persist sessions."""
+
+    def save(self, snapshot: SessionSnapshot) -> None:
+        return None
+
+    def delete(self, robot_id: str, map_id: str) -> None:
+        return None
+
+    def load(self) -> Iterator[SessionSnapshot]:
+        return iter(())
+
+    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> Any:
+        return None
+
+    def commit(self, pending: Any) -> bool:
+        return True
+
+
+class FileSessionStore(_Unleased, SessionStore):
     """One ``<hash>.session`` file per robot and map in ``folder`` (created on first save).
 
     The file name is a hash of (robot_id, map_id): robot ids may hold any character, and the name
@@ -243,10 +308,17 @@ class FileSessionStore(SessionStore):
         return self.folder / f"{digest}{self.SUFFIX}"
 
     def save(self, snapshot: SessionSnapshot) -> None:
+        self.commit(self.prepare(snapshot, 0))
+
+    def prepare(self, snapshot: SessionSnapshot, token: int, epoch: int | None = None) -> tuple[Path, bytes]:
+        """The session's file and its bytes (encoded now: the snapshot may hold the live arrays)."""
+        return self.path(snapshot.robot_id, snapshot.map_id), encode(snapshot)
+
+    def commit(self, pending: tuple[Path, bytes]) -> bool:
+        """Write the file atomically (a temporary file, fsynced, renamed over it)."""
+        final, data = pending
         self.folder.mkdir(parents=True, exist_ok=True)
-        final = self.path(snapshot.robot_id, snapshot.map_id)
         tmp = final.with_name(f".{final.stem}.{uuid.uuid4().hex[:8]}.tmp")
-        data = encode(snapshot)
         try:
             with open(tmp, "wb") as f:
                 f.write(data)
@@ -256,6 +328,7 @@ class FileSessionStore(SessionStore):
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
+        return True
 
     def delete(self, robot_id: str, map_id: str) -> None:
         self.path(robot_id, map_id).unlink(missing_ok=True)

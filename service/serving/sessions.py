@@ -20,15 +20,17 @@ newer version being swapped in never changes an open session under its feet.
   is streaming. A stream *holds* its session from inside :meth:`SessionRegistry.open` (``hold=True``,
   under the registry's lock) until :meth:`SessionRegistry.release`: the cap is checked and the
   session counted in one step, and a session just opened is never evicted before its stream counts.
-- **Persistence.** :meth:`SessionRegistry.checkpoint` writes the sessions that changed since their
-  last checkpoint to a :class:`service.serving.session_store.SessionStore` (atomically, one
-  session at a time, within a time budget) and removes those that are gone;
+- **Persistence.** The registry keeps sessions through one interface,
+  :class:`service.serving.session_store.SessionStore`, and never asks which store it is: a session
+  the store grants under token 0 is checkpointed, one granted under a lease token is written through.
+  :meth:`SessionRegistry.checkpoint` writes the sessions that changed since their last checkpoint
+  (atomically, one session at a time, within a time budget) and removes those that are gone;
   :meth:`SessionRegistry.restore` reads them back at start, so a robot that reconnects within the
   TTL resumes from its last checkpoint, after a clean stop or a crash.
-- **Replicas.** With a store shared by several servers (``shared``: :mod:`service.serving.redis_store`)
-  a session is not restored at start but read when its robot opens it, under a **lease** (one
-  replica at a time; it lapses ``lease_ms`` after the last frame, so a killed replica's robots move
-  after that) and a **fencing token**; each frame's new state is written through before the frame is
+- **Replicas.** A store shared by several servers (:mod:`service.serving.redis_store`) restores
+  nothing at start: a session is read when its robot opens it, under a **lease** (one replica at a
+  time; it lapses ``lease_ms`` after the last frame, so a killed replica's robots move after that)
+  and a **fencing token** >= 1; each frame's new state is written through before the frame is
   answered (:meth:`SessionRegistry.write_through`, every ``write_every`` frames), so another
   replica resumes from the last answered frame. A replica's local copy is used again only while
   the store says it wrote last; a write under a stale token is refused (:class:`LeaseLost`) and ends
@@ -45,13 +47,14 @@ import logging
 from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from ..vpr.sequence.spec import build as build_method
 from ..vpr.sequence.spec import parse as parse_method
-from .session_store import SessionSnapshot, SessionStore, SharedSessionStore, copy_state
+from .session_store import NoSessionStore, SessionSnapshot, SessionStore, copy_state
 
 if TYPE_CHECKING:
     from ..auth import Principal
@@ -255,9 +258,11 @@ class SessionRegistry:
         ttl_s: an idle session (no open stream) lives this long after its last frame.
         max_sessions: live sessions at most.
         clock: wall-clock seconds (tests pass a fake one).
-        store: where :meth:`checkpoint` writes and :meth:`restore` reads (None: nowhere); a shared
-            store (``store.shared``) leases sessions and is written through instead.
-        write_every: with a shared store, frames between two write-throughs (1: every frame).
+        store: the :class:`~service.serving.session_store.SessionStore` sessions are kept in (None:
+            nowhere). A session it grants under token 0 is checkpointed (:meth:`checkpoint`) and
+            restored at start (:meth:`restore`); one granted under a lease token >= 1 (a store shared
+            by replicas) is read on open and written through (:meth:`write_through`).
+        write_every: frames between two write-throughs of a leased session (1: every frame).
     """
 
     def __init__(self, ttl_s: float = 300.0, max_sessions: int = 256, clock: Callable[[], float] = time.time,
@@ -266,14 +271,10 @@ class SessionRegistry:
         #: places SIC keeps per frame and technique in these sessions (None: by map size, sic.py)
         self.candidates = candidates
         self.max_sessions = int(max_sessions)
-        self.store = store
-        #: a store shared by replicas (service.serving.redis_store): sessions are leased, read on open
-        #: and written through every ``write_every`` frames
-        self.shared = bool(getattr(store, "shared", False))
-        self._shared: SharedSessionStore = store if self.shared else None  # type: ignore[assignment]
+        self.store: SessionStore = store if store is not None else NoSessionStore()
         self.write_every = max(1, int(write_every))
-        #: threads for the shared store's round trips (the event loop never waits on them)
-        self.io = ThreadPoolExecutor(8, thread_name_prefix="session-store") if self.shared else None
+        #: threads for the store's calls on open and per frame (the event loop never waits on them)
+        self.io = ThreadPoolExecutor(8, thread_name_prefix="session-store")
         self._clock = clock
         self._lock = threading.Lock()
         self._sessions: dict[tuple[str, str], Session] = {}
@@ -311,23 +312,21 @@ class SessionRegistry:
         options = options.validate(available)
         robot_id = scoped_robot_id(caller.key_id, robot_id)
         key = (robot_id, map_id)
-        if not self.shared:
-            return self._opened(self._open(key, map_version, n_places, options, caller, reset, costs, hold, None))
-        # Shared store: take the lease (waiting for a dead replica's to lapse), then read the stored
+        # Take the lease (a shared store may wait for a dead replica's to lapse), then read the stored
         # state unless this replica's copy is the newest (it holds the token the store was written with).
-        token, fresh = self._shared.acquire(robot_id, map_id)
+        token, fresh = self.store.acquire(robot_id, map_id)
         try:
             with self._lock:
                 current = self._sessions.get(key)
-            claim: dict[str, Any] = {"token": token, "saved": None, "stale": False}
+            claim = _Claim(token)
             if current is None or current.lease_token != token:
-                got = self._shared.fetch(robot_id, map_id)
+                got = self.store.fetch(robot_id, map_id)
                 if got is not None and (current is None or got[1] != current.lease_token):
-                    claim["saved"], claim["stale"] = got[0], current is not None
+                    claim.saved, claim.stale = got[0], current is not None
             return self._opened(self._open(key, map_version, n_places, options, caller, reset, costs, hold, claim))
         except BaseException:
             if fresh:
-                self._shared.release(robot_id, map_id, token)
+                self.store.release(robot_id, map_id, token)
             raise
 
     def _opened(self, result: tuple[Session, bool]) -> tuple[Session, bool]:
@@ -335,17 +334,15 @@ class SessionRegistry:
             self.on_open()
         return result
 
-    def _open(self, key, map_version, n_places, options, caller, reset, costs, hold, claim):
+    def _open(self, key, map_version, n_places, options, caller, reset, costs, hold, claim: "_Claim"):
         robot_id, map_id = key
         now = self._clock()
         with self._lock:
             self._expire(now)
             current = self._sessions.get(key)
-            saved = self._restored.get(key)
-            if claim is not None:
-                saved = claim["saved"]
-                if claim["stale"] and current is not None:  # another replica stepped it since: theirs wins
-                    current = None
+            saved = claim.saved if claim.saved is not None else self._restored.get(key)
+            if claim.stale:  # another replica stepped it since: theirs wins
+                current = None
             holder = current or saved
             if holder is not None and holder.owner_key_id != caller.key_id and not _is_admin(caller):
                 raise SessionNotYours(
@@ -354,8 +351,7 @@ class SessionRegistry:
             owner = (holder.owner_key_id, holder.owner_prefix) if holder is not None else (caller.key_id, caller.prefix)
             if current and not reset and current.map_version == map_version and current.options == options:
                 current.last_seen = now
-                if claim is not None:
-                    current.lease_token = claim["token"]
+                current.lease_token = claim.token
                 if hold:
                     current.streams += 1
                 return current, True
@@ -373,17 +369,18 @@ class SessionRegistry:
                     log.warning("saved session of robot %s on %s does not load (%s); starting afresh",
                                 robot_id, map_id, exc)
                     method = new_method(options, n_places, costs, self.candidates)
+            base = saved if resumed else None  # the snapshot it resumes from
             session = Session(
-                session_id=saved.session_id if resumed else uuid.uuid4().hex[:16], robot_id=robot_id,
+                session_id=base.session_id if base else uuid.uuid4().hex[:16], robot_id=robot_id,
                 map_id=map_id, map_version=map_version, n_places=n_places, options=options, method=method,
-                frames=saved.frames if resumed else 0, dropped=saved.dropped if resumed else 0,
+                frames=base.frames if base else 0, dropped=base.dropped if base else 0,
                 owner_key_id=owner[0], owner_prefix=owner[1],
             )
-            if resumed:
-                session.last = dict(saved.last)
+            if base is not None:
+                session.last = dict(base.last)
             session.last_seen = now
-            if claim is not None:
-                session.lease_token = claim["token"]
+            if claim.token:  # leased: what the store holds now is the written state
+                session.lease_token = claim.token
                 session.saved_changes = session.changes if resumed else 0
                 session.saved_frames = session.frames
             if hold:
@@ -392,24 +389,25 @@ class SessionRegistry:
             return session, resumed
 
     def release(self, session: Session) -> None:
-        """One stream of ``session`` ended (the other half of ``open(..., hold=True)``). With a shared
-        store the last stream's end writes what is not written yet and gives the lease up, so the
+        """One stream of ``session`` ended (the other half of ``open(..., hold=True)``). For a leased
+        session the last stream's end writes what is not written yet and gives the lease up, so the
         robot's next stream may open on any replica at once."""
         with self._lock:
             session.streams = max(0, session.streams - 1)
             last = session.streams == 0
-        if self.shared and last and session.lease_token:
+        if last and session.lease_token:
             try:
                 if session.changes != session.saved_changes:
                     self.write_through(session, force=True)
-                self._shared.release(session.robot_id, session.map_id, session.lease_token)
+                self.store.release(session.robot_id, session.map_id, session.lease_token)
             except SessionError as exc:  # taken over, or the store is down: nothing more to give up
                 log.info("releasing robot %s on %s: %s", session.robot_id, session.map_id, exc)
 
     def write_through(self, session: Session, force: bool = False) -> bool:
-        """With a shared store, write the session under its lease token when ``write_every`` frames
-        went unwritten (or ``force``); :class:`LeaseLost` when another replica took it over."""
-        if not self.shared or not session.lease_token:
+        """Write a leased session under its token when ``write_every`` frames went unwritten (or
+        ``force``); :class:`LeaseLost` when another replica took it over. False for a session not
+        held under a lease (checkpointed instead)."""
+        if not session.lease_token:
             return False
         if not force and session.frames - session.saved_frames < self.write_every:
             return False
@@ -417,8 +415,8 @@ class SessionRegistry:
             for epoch in (session.epoch, None):  # None: a full write, when rows found nothing to go onto
                 with session.lock:  # the new rows are read from the live ring buffers, held still
                     changes, frames = session.changes, session.frames
-                    pending = self._shared.prepare(session.view(), session.lease_token, epoch)
-                if self._shared.commit(pending):
+                    pending = self.store.prepare(session.view(), session.lease_token, epoch)
+                if self.store.commit(pending):
                     break
             session.saved_changes, session.saved_at, session.saved_frames = changes, time.monotonic(), frames
         return True
@@ -441,7 +439,7 @@ class SessionRegistry:
                     robot_id = session.robot_id
         if session is None and saved is not None:
             session = self._detached(saved)
-        if self.shared and (session is None or session.streams == 0):
+        if session is None or session.streams == 0:
             session = self._stored(robot_id, map_id, session)  # whichever replica stepped it last
         if session is None:
             raise SessionNotFound(f"no live session for robot '{plain}' on map '{map_id}' under key "
@@ -452,9 +450,9 @@ class SessionRegistry:
         return session
 
     def _stored(self, robot_id: str, map_id: str, local: Session | None) -> Session | None:
-        """Shared store: ``local`` if this replica wrote the stored state last, else a detached copy of
-        the stored session (not registered here; ``detached``), or None when there is none."""
-        got = self._shared.fetch(robot_id, map_id)
+        """``local`` if the store holds nothing newer (this replica wrote the stored state last), else a
+        detached copy of the stored session (not registered here; ``detached``), or None when there is none."""
+        got = self.store.fetch(robot_id, map_id)
         if got is None:
             return local
         snapshot, fence = got
@@ -483,17 +481,17 @@ class SessionRegistry:
         return session
 
     def reset(self, robot_id: str, map_id: str, *, caller: "Principal") -> Session:
-        """Restart the robot's sequence. With a shared store a session this replica does not hold
-        is reset under a lease of its own (:class:`SessionBusy` while another replica streams it)."""
+        """Restart the robot's sequence. A session no stream holds is reset under a lease of its own
+        (with a shared store: :class:`SessionBusy` while another replica streams it)."""
         session = self.get(robot_id, map_id, caller=caller)
         robot_id = session.robot_id  # the registry's name of it
-        if session.detached and not self.shared:  # restored, not resumed yet: its robot starts afresh
+        if session.detached:  # restored or read, not resumed yet: its saved snapshot goes, its robot starts afresh
             with self._lock:
-                self._restored.pop((robot_id, map_id), None)
-                self._gone.add((robot_id, map_id))
+                if self._restored.pop((robot_id, map_id), None) is not None:
+                    self._gone.add((robot_id, map_id))
         token, fresh = 0, False
-        if self.shared and session.streams == 0:
-            token, fresh = self._shared.acquire(robot_id, map_id)
+        if session.streams == 0:
+            token, fresh = self.store.acquire(robot_id, map_id)
             session.lease_token = token
         try:
             with session.lock:
@@ -508,7 +506,7 @@ class SessionRegistry:
                 self.write_through(session, force=True)
         finally:
             if fresh:
-                self._shared.release(robot_id, map_id, token)
+                self.store.release(robot_id, map_id, token)
         return session
 
     def list(self) -> list[Session]:
@@ -539,50 +537,47 @@ class SessionRegistry:
     # -- persistence across restarts -------------------------------------------------------------
     def checkpoint(self, budget_s: float | None = None) -> int:
         """Write every session changed since its last checkpoint to the store (longest-unsaved
-        first) and delete the snapshots of sessions that are gone; returns how many were written.
+        first), delete the snapshots of sessions that are gone, and renew the lease of every
+        streaming leased session (writing it through when it changed, so a robot that pauses keeps
+        its session here); returns how many were written.
 
         Runs in a thread of its own (the server's checkpoint task): it holds the registry's lock
         only to pick the sessions and each session's lock only to copy its state. With
-        ``budget_s`` no new write starts after that many seconds; the rest wait for the next call.
+        ``budget_s`` no new checkpoint write starts after that many seconds; the rest wait for the
+        next call (leases are renewed whatever the budget: they must not lapse).
         """
-        if self.store is None:
-            return 0
-        if self.shared:
-            return self._renew_leases()
         with self._checkpoint_lock:
             t0 = time.monotonic()
             with self._lock:
                 self._expire(self._clock())
                 gone = [k for k in self._gone if k not in self._sessions and k not in self._restored]
                 self._gone.clear()
-                dirty = sorted((s for s in self._sessions.values() if s.changes != s.saved_changes),
-                               key=lambda s: s.saved_at)
+                held = [s for s in self._sessions.values() if s.lease_token and s.streams > 0]
+                dirty = sorted((s for s in self._sessions.values()
+                                if not s.lease_token and s.changes != s.saved_changes), key=lambda s: s.saved_at)
+            written = self._renew_leases(held)
             for robot_id, map_id in gone:
                 self.store.delete(robot_id, map_id)
-            written = 0
+            saved = 0
             for session in dirty:
-                if written and budget_s is not None and time.monotonic() - t0 > budget_s:
+                if saved and budget_s is not None and time.monotonic() - t0 > budget_s:
                     break  # at least one per call, so every session is written eventually
                 snapshot, changes = session.snapshot()
                 self.store.save(snapshot)
                 session.saved_changes, session.saved_at = changes, time.monotonic()
-                written += 1
-            if gone or written:
+                saved += 1
+            if gone or saved:
                 self.store.sync()
-            return written
+            return written + saved
 
-    def _renew_leases(self) -> int:
-        """Shared store: renew the lease of every streaming session (writing it when it changed), so
-        a robot that pauses keeps its session here; returns how many were written."""
-        with self._lock:
-            self._expire(self._clock())
-            held = [s for s in self._sessions.values() if s.streams > 0 and s.lease_token]
+    def _renew_leases(self, held: "Iterable[Session]") -> int:
+        """Renew the leases of ``held`` (writing those that changed); returns how many were written."""
         written = 0
         for session in held:
             try:
                 if session.changes != session.saved_changes:
                     written += self.write_through(session, force=True)
-                elif not self._shared.renew(session.robot_id, session.map_id, session.lease_token):
+                elif not self.store.renew(session.robot_id, session.map_id, session.lease_token):
                     log.info("robot %s on %s was taken over by another replica", session.robot_id, session.map_id)
             except SessionError as exc:  # taken over (its next frame ends the stream), or the store is down
                 log.info("renewing robot %s on %s: %s", session.robot_id, session.map_id, exc)
@@ -591,8 +586,6 @@ class SessionRegistry:
     def restore(self) -> int:
         """Read the store's snapshots (those within the TTL; older ones are deleted); each resumes
         when its robot reconnects under its owner's key (or an admin's) with the same options."""
-        if self.store is None:
-            return 0
         now = self._clock()
         count = 0
         self.store.recover()
@@ -604,6 +597,17 @@ class SessionRegistry:
                 self._restored[snapshot.key] = snapshot
                 count += 1
         return count
+
+
+@dataclass
+class _Claim:
+    """What :meth:`SessionRegistry.open` learnt from the store before opening: the lease token it
+    holds the session under (0: not leased), the stored state another replica wrote since (if any),
+    and whether that makes this replica's own copy stale."""
+
+    token: int
+    saved: SessionSnapshot | None = None
+    stale: bool = False
 
 
 def _plain_options(options: SessionOptions) -> dict:
