@@ -365,10 +365,8 @@ class ModelsStore:
                 fit(tech, references, progress)
                 return
             progress(0.0, f"{tech.name}: appending {new} places to v{base.version}'s {base.n_places}")
-            grown = self.load_artifact(info.map, base.version, tech.name)
-            grown.extend(references, progress=progress)  # the new references only (``first``)
-            tech._load_arrays(grown.arrays(), grown.n_places)
-            tech._n_places = grown.n_places
+            # the new references only (``first``)
+            tech.extend_from(self.load_artifact(info.map, base.version, tech.name), references, progress=progress)
 
         return extension_fit, first
 

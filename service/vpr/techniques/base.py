@@ -183,6 +183,18 @@ class Technique(abc.ABC):
     def _extend(self, references: list[np.ndarray], progress) -> None:
         raise NotImplementedError
 
+    def extend_from(self, base: "Technique", references: Sequence[np.ndarray], progress=None) -> "Technique":
+        """Become ``base`` (a fitted technique of this class with these parameters, e.g. the model
+        of the version a new one extends) grown by ``references`` (:meth:`extend`): places
+        ``0 .. base.n_places - 1`` are the base's, the new references follow; returns self.
+        ``base`` is grown in place on the way (pass a copy to keep it)."""
+        if type(base) is not type(self) or base.params() != self.params():
+            raise ValueError(f"{self.name}: cannot grow from a {base.name} fitted with other parameters")
+        base.extend(references, progress=progress)
+        self._load_arrays(base.arrays(), base.n_places)
+        self._n_places = base.n_places
+        return self
+
     @property
     def n_places(self) -> int:
         if self._n_places is None:
