@@ -49,7 +49,8 @@ def test_imports_point_down_the_layers():
     edges = import_graph.graph()
     upward = sorted((m, t) for m, targets in edges.items() for t in targets
                     if _part(t) != _part(m) and RANK[_part(t)] >= RANK[_part(m)])
-    assert upward == [], "a module imports one of its own rank or higher: " + ", ".join(f"{m} -> {t}" for m, t in upward)
+    assert upward == [], "a module imports one of its own rank or higher: " + ", ".join(
+        f"{m} -> {t}" for m, t in upward)
 
 
 def test_no_import_circle_anywhere():
@@ -80,19 +81,34 @@ def _package_files():
     return sorted((REPO / "service").rglob("*.py"))
 
 
-#: Callers of sync_version not yet converted to service.ops: the command line, being split into a
-#: package by verb (issue 23); its local mode is to call service.ops instead. Remove once it does.
-SYNC_VERSION_PENDING = ("service/cli.py", "service/cli/")
-
-
 def test_only_the_operations_layer_calls_the_store_s_database_copy():
     callers = {}
     for path in _package_files():
         rel = path.relative_to(REPO).as_posix()
         lines = _calls(path, "sync_version")
-        if lines and not rel.startswith("service/ops/") and not rel.startswith(SYNC_VERSION_PENDING):
+        if lines and not rel.startswith("service/ops/"):
             callers[rel] = lines
     assert callers == {}, f"call service.ops.versions.sync instead: {callers}"
+
+
+def test_no_module_imports_a_private_name_of_another_part():
+    """``from ..jobs.worker import _Reporter`` in the command line: a part of the package uses another's
+    public names only (inside one part, its modules may share private ones)."""
+    found = []
+    for path in _package_files():
+        rel = path.relative_to(REPO)
+        if rel.parts[:3] == ("service", "rpc", "gen"):
+            continue
+        package = rel.parts[:-1] if rel.name == "__init__.py" else rel.with_suffix("").parts[:-1]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            base = (package[: len(package) - node.level + 1] if node.level else ()) + tuple(
+                (node.module or "").split(".") if node.module else ())
+            private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+            if private and base[:2] != rel.parts[:2] and base[:1] == ("service",):
+                found.append(f"{rel.as_posix()}:{node.lineno} {'.'.join(base)}.{private[0]}")
+    assert found == [], f"private names imported across parts of the package: {found}"
 
 
 def test_routers_run_no_queries():

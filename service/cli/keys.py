@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import sys
 
-from .failures import CLIError, RuntimeFailure
+from .failures import CLIError
 from .output import table, when
 from .parsing import enum_values
 from .remote import api_client
 from .settings import CLIENT_TLS, STORE, flags, settings_from
-from .target import open_database, over_http
+from .target import Here, over_http
 
 
 def register(sub) -> None:
@@ -50,15 +50,9 @@ def _over_http(args, settings) -> bool:
     return True
 
 
-def _key_store(settings):
-    """A KeyStore on the settings' database (the embedded SQLite default migrates itself) and its engine."""
-    from ..auth import KeyStore
-
-    db, engine = open_database(settings)
-    return KeyStore(db), engine
-
-
 def create(args) -> int:
+    from ..ops import keys as key_ops
+
     settings = settings_from(args)
     name = args.name or f"{args.scope} key"
     if _over_http(args, settings):
@@ -66,11 +60,8 @@ def create(args) -> int:
             created = api.create_key(args.scope, name)
         plaintext, prefix = created["key"], created["prefix"]
     else:
-        store, engine = _key_store(settings)
-        try:
-            plaintext, key = store.create(args.scope, name)
-        finally:
-            engine.dispose()
+        with Here(settings) as here:
+            plaintext, key = key_ops.create(here.ops, args.scope, name)
         prefix = key.prefix
     print(f"created {args.scope} key {prefix}... (shown once; store it now)", file=sys.stderr)
     print(plaintext)
@@ -78,41 +69,37 @@ def create(args) -> int:
 
 
 def list_keys(args) -> int:
+    from ..ops import keys as key_ops
+
     settings = settings_from(args)
     if _over_http(args, settings):
         with api_client(settings) as api:
-            keys = api.list_keys()
+            listed = api.list_keys()
     else:
-        store, engine = _key_store(settings)
-        try:
-            keys = [info.to_dict() for info in store.describe()]
-        finally:
-            engine.dispose()
+        with Here(settings) as here:
+            listed = [info.to_dict() for info in key_ops.list_keys(here.ops)]
     if args.json:
-        print(json.dumps(keys, indent=1))
+        print(json.dumps(listed, indent=1))
         return 0
     table(("PREFIX", "SCOPE", "NAME", "CREATED", "LAST USED", "REVOKED"),
           [(k["prefix"], k["scope"], k["name"], when(k["created_at"]), when(k["last_used_at"]), when(k["revoked_at"]))
-           for k in keys])
-    if not keys:
+           for k in listed])
+    if not listed:
         print("(no keys)", file=sys.stderr)
     return 0
 
 
 def revoke(args) -> int:
+    from ..ops import keys as key_ops
+
     settings = settings_from(args)
     if _over_http(args, settings):
         with api_client(settings) as api:
             info = api.revoke_key(args.prefix)
     else:
-        store, engine = _key_store(settings)
-        try:
-            now = store.revoke(args.prefix)
-            info = {**store.info(args.prefix).to_dict(), "revoked_now": now}
-        except LookupError as exc:
-            raise RuntimeFailure(str(exc)) from None
-        finally:
-            engine.dispose()
+        with Here(settings) as here:
+            now, key = key_ops.revoke(here.ops, args.prefix)
+        info = {**key.to_dict(), "revoked_now": now}
     if info["revoked_now"]:
         print(f"revoked {info['scope']} key {info['prefix']} ({info['name']}): its calls and open streams "
               f"end within the servers' key cache (VPRLOC_KEY_CACHE_S)")

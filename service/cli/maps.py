@@ -17,7 +17,7 @@ from .output import Reporter, poses_note, size, table, when
 from .parsing import count, non_negative_int, technique_params
 from .remote import api_client, dashboard_url, follow_job, read_upload
 from .settings import CLIENT, STORE, THROUGH_API, flags, settings_from, techniques_from
-from .target import Local, fetch, manage_flags, manager, require_migrated
+from .target import Here, Local, fetch, manage_flags, manager
 from .training import train_here
 
 
@@ -76,7 +76,7 @@ def register(sub) -> None:
 
 
 def create(args) -> int:
-    from ..store import ModelsStore
+    from ..ops import maps as map_ops
 
     settings = settings_from(args)
     names = None
@@ -101,9 +101,9 @@ def create(args) -> int:
                    args.poses, say=say)
     if ref.source.get("format"):
         say.line(ref.describe())
-    require_migrated(settings)
-    info = ModelsStore(settings.data_dir).create_version(args.name, ref.images, place_names=names or ref.names,
-                                                         description=ref.description, poses=ref.poses)
+    with Here(settings) as here:
+        info = map_ops.create_version(here.ops, args.name, ref.images, place_names=names or ref.names,
+                                   description=ref.description, place_poses=ref.poses)
     print(f"map {info.map} version {info.version}: {info.n_places} places, status {info.status}"
           f"{poses_note({'poses': info.poses})}")
     return 0
@@ -125,10 +125,12 @@ def train(args) -> int:
             print(f"training job {job['id']}: {job['status']}" + (f": {job['error']}" if job["error"] else ""))
             return 0 if job["status"] == "succeeded" else 1
     with Local(settings) as local:
-        return train_here(local, args.name, args.version, techniques, args.seed, say, args.params)
+        return train_here(local.ops, args.name, args.version, techniques, args.seed, say, args.params)
 
 
 def extend(args) -> int:
+    from ..ops import maps as map_ops
+
     settings = settings_from(args)
     if settings.http:  # upload the new places as a version extending the base, then train it like the base
         return _extend_over_http(args, settings)
@@ -140,12 +142,11 @@ def extend(args) -> int:
         say.line(new.describe())
     t0 = time.perf_counter()
     with Local(settings) as local:
-        store = local.store
-        base = _extend_base(store, args.name, args.base_version)
-        created = store.create_version(args.name, new.images, place_names=new.names, extends=base.version,
-                                       poses=new.poses)
+        base = _extend_base(local.ops, args.name, args.base_version)
+        created = map_ops.create_version(local.ops, args.name, new.images, place_names=new.names,
+                                         extends=base.version, place_poses=new.poses)
         params = {n: {k: v for k, v in r.params.items() if k != "indices_sha"} for n, r in base.techniques.items()}
-        return train_here(local, args.name, created.version, tuple(base.techniques), 0, say, params,
+        return train_here(local.ops, args.name, created.version, tuple(base.techniques), 0, say, params,
                           done=lambda info, job_id: f"map {info.map} version {info.version}: {info.status}, "
                           f"{info.n_places} places ({info.description}) in {time.perf_counter() - t0:.1f} s; "
                           f"job {job_id}")
@@ -180,16 +181,18 @@ def _extend_over_http(args, settings) -> int:
     return 0
 
 
-def _extend_base(store, name: str, base_version: int | None):
+def _extend_base(ops, name: str, base_version: int | None):
     """The ready version a local `map extend` grows (default: the newest ready one)."""
+    from ..ops import maps as map_ops
+    from ..ops import versions
     from ..store import VersionNotReady
 
     if base_version is None:
-        ready = [v for v in store.versions(name) if v.ready]
+        ready = [v for v in map_ops.read(ops, name).versions if v.ready]
         if not ready:
             raise VersionNotReady(f"map '{name}' has no ready version to extend")
         return ready[-1]
-    base = store.version_info(name, base_version)
+    base = versions.read(ops, name, base_version)
     if not base.ready:
         raise VersionNotReady(f"map '{name}' v{base_version} is {base.status}, not a ready version to extend")
     return base

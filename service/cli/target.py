@@ -1,5 +1,6 @@
-"""Where a management verb acts: the data directory and its database (:class:`Local`), or a server's
-HTTP API (:class:`Remote`, ``--http``), with the same answers either way.
+"""Where a management verb acts: the data directory and its database (:class:`Local`, through the use
+cases of :mod:`service.ops`), or a server's HTTP API (:class:`Remote`, ``--http``), with the same
+answers either way (the routers answer from the same use cases and schemas).
 
 The embedded SQLite default migrates itself; a ``--database-url`` must be migrated already
 (``vprloc migrate``). Running servers publish their live sessions to the database
@@ -8,6 +9,7 @@ The embedded SQLite default migrates itself; a ``--database-url`` must be migrat
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from .failures import MIGRATE_HINT, CLIError, RuntimeFailure
@@ -70,28 +72,33 @@ def open_database(settings):
     return session_factory(engine), engine
 
 
-class Local:
-    """The management verbs on the data directory and its database directly (no server)."""
+class Here:
+    """The use cases' context (:class:`service.ops.OpsContext`) over the data directory and its database,
+    opened on first use: no loaded maps, and the robots a delete refuses on are those the running
+    servers publish."""
 
     def __init__(self, settings) -> None:
-        from ..store import ModelsStore
-
-        self.settings = settings
-        data_dir = Path(settings.data_dir)
-        if not data_dir.is_dir():  # a typo'd --data-dir: say so instead of making that folder
-            raise CLIError(f"no data directory at {data_dir.resolve()}: give the real one with --data-dir DIR "
-                           "(VPRLOC_DATA_DIR; default ./models_store), or make a new one with "
-                           f"`vprloc map create NAME --reference DIR --data-dir {settings.data_dir}`")
         require_migrated(settings)
-        self.store = ModelsStore(settings.data_dir)
+        self.settings = settings
+        self._ops = None
         self._engine = None
-        self._db = None
 
     @property
-    def db(self):
-        if self._db is None:
-            self._db, self._engine = open_database(self.settings)
-        return self._db
+    def ops(self):
+        if self._ops is None:
+            from ..config import ExecutorSettings
+            from ..db import live
+            from ..ops import OpsContext
+            from ..store import ModelsStore
+
+            db, self._engine = open_database(self.settings)
+            executor = ExecutorSettings()
+            self._ops = OpsContext(
+                store=ModelsStore(self.settings.data_dir), db=db, data_dir=Path(self.settings.data_dir),
+                default_techniques=tuple(self.settings.default_techniques), max_attempts=executor.max_attempts,
+                timeout_s=executor.default_timeout_s, session_ttl_s=self.settings.session_ttl_s,
+                sessions_on=lambda map_name, version: live.robots_on(db, map_name, version))
+        return self._ops
 
     def close(self) -> None:
         if self._engine is not None:
@@ -103,82 +110,82 @@ class Local:
     def __exit__(self, *exc) -> None:
         self.close()
 
+
+class Local(Here):
+    """The management verbs on an existing data directory (no server)."""
+
+    def __init__(self, settings) -> None:
+        data_dir = Path(settings.data_dir)
+        if not data_dir.is_dir():  # a typo'd --data-dir: say so instead of making that folder
+            raise CLIError(f"no data directory at {data_dir.resolve()}: give the real one with --data-dir DIR "
+                           "(VPRLOC_DATA_DIR; default ./models_store), or make a new one with "
+                           f"`vprloc map create NAME --reference DIR --data-dir {settings.data_dir}`")
+        super().__init__(settings)
+
     def list_maps(self) -> list[dict]:
-        return [self.get_map(name) for name in self.store.list_maps()]
+        from ..ops import maps
+
+        return [_map_doc(state) for state in maps.list_all(self.ops)]
 
     def get_map(self, name: str) -> dict:
-        from ..api.schemas import VersionOut
+        from ..ops import maps
 
-        versions = self.store.versions(name)
-        ready = [v.version for v in versions if v.ready]
-        return {"name": name, "versions": [VersionOut.of(v).model_dump(mode="json") for v in versions],
-                "ready_version": max(ready) if ready else None}
+        return _map_doc(maps.read(self.ops, name))
 
-    def _robots_on(self, map_name: str, version: int) -> list[str]:
+    def _deleting(self, map_name: str):
+        """The context of a delete on ``map_name``: a refusal names the session TTL of the servers holding it."""
         from ..db import live
 
-        return live.robots_on(self.db, map_name, version)  # what every running server published
-
-    def _ttl(self, map_name: str) -> float:
-        """The session TTL of the servers holding the map (what a refusal names), else this one's."""
-        from ..db import live
-
-        return live.session_ttl(self.db, map_name) or self.settings.session_ttl_s
+        return replace(self.ops, session_ttl_s=live.session_ttl(self.ops.db, map_name) or self.settings.session_ttl_s)
 
     def delete_map(self, name: str) -> None:
-        from ..jobs import manage
+        from ..ops import maps
 
-        manage.delete_map(self.store, self.db, name, sessions_on=self._robots_on, ttl_s=self._ttl(name))
+        maps.delete(self._deleting(name), name)
 
     def delete_version(self, name: str, version: int) -> None:
-        from ..jobs import manage
+        from ..ops import versions
 
-        manage.delete_version(self.store, self.db, name, version, sessions_on=self._robots_on, ttl_s=self._ttl(name))
+        versions.delete(self._deleting(name), name, version)
 
     def list_jobs(self, kind=None, status=None, map_name=None, limit=50) -> list[dict]:
-        from sqlalchemy import select
+        from ..db.models import JobKind, JobStatus
+        from ..ops import jobs
 
-        from ..db.models import Job, JobKind, JobStatus
-
-        query = select(Job).order_by(Job.created_at.desc(), Job.id.desc())
-        if kind:
-            query = query.where(Job.kind == JobKind(kind))
-        if status:
-            query = query.where(Job.status == JobStatus(status))
-        with self.db() as session:
-            jobs = [j for j in session.scalars(query) if map_name is None or (j.params or {}).get("map") == map_name]
-        return [self._out(j) for j in jobs[:limit]]
+        found = jobs.list_jobs(self.ops, JobKind(kind) if kind else None, JobStatus(status) if status else None,
+                               map_name, limit)
+        return [_job_doc(j) for j in found]
 
     def job(self, job_id: int) -> dict:
-        from ..db.models import Job
-        from ..jobs.manage import JobNotFound
+        from ..ops import jobs
 
-        with self.db() as session:
-            job = session.get(Job, job_id)
-        if job is None:
-            raise JobNotFound(f"no job {job_id}")
-        return self._out(job)
+        return _job_doc(jobs.get(self.ops, job_id))
 
     def cancel_job(self, job_id: int) -> dict:
-        from ..jobs.queue import JobQueue
+        from ..ops import jobs
 
-        job = self.job(job_id)
-        if job["status"] not in ("queued", "running"):
-            raise RuntimeFailure(f"job {job_id} has already {job['status']}")
-        JobQueue(self.db).cancel(job_id)
-        return self.job(job_id)
+        return _job_doc(jobs.cancel(self.ops, job_id))
 
     def delete_job(self, job_id: int) -> None:
-        from ..jobs import manage
+        from ..ops import jobs
 
-        manage.delete_job(self.db, job_id, Path(self.settings.data_dir))
+        jobs.delete(self.ops, job_id)
 
-    @staticmethod
-    def _out(job) -> dict:
-        from ..api.schemas import JobOut
-        from ..db.models import utcnow
 
-        return JobOut.of(job, utcnow()).model_dump(mode="json")
+def _map_doc(state) -> dict:
+    """A map as the API answers it (:class:`service.api.schemas.MapOut`)."""
+    from ..api.schemas import MapOut, VersionOut
+
+    return MapOut(name=state.name, versions=[VersionOut.of(v) for v in state.versions],
+                  ready_version=state.ready_version).model_dump(mode="json")
+
+
+def _job_doc(job) -> dict:
+    """A job as the API answers it (:class:`service.api.schemas.JobOut`)."""
+    from ..api.schemas import JobOut
+    from ..db.models import utcnow
+
+    return JobOut.of(job, utcnow()).model_dump(mode="json")
 
 
 class Remote:
