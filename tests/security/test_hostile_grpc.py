@@ -99,7 +99,8 @@ def test_a_key_less_health_watch_flood_leaves_the_robots_calls_alone(server):
         assert done.wait(120), outcomes  # the held ones end by their lifetime, not by us
         assert outcomes.get("RESOURCE_EXHAUSTED", 0) + outcomes.get("DEADLINE_EXCEEDED", 0) == 200, outcomes
         assert outcomes.get("DEADLINE_EXCEEDED", 0) <= OPEN_CAP, outcomes
-        assert server.ctx.grpc.auth.open_calls == 0
+        # the server counts a call ended once its handler has unwound, just after the client has its status
+        wait_for(lambda: server.ctx.grpc.auth.open_calls == 0, "the held watches end on the server", patience=120)
     finally:
         for w in watches:
             w.cancel()
