@@ -67,6 +67,12 @@ def test_every_path_the_docs_name_exists():
     assert missing == []
 
 
+def test_every_test_file_the_code_names_exists():
+    named = {(path.relative_to(REPO), m) for path in (REPO / "service").rglob("*.py")
+             for m in re.findall(r"tests/[\w/]+\.py", path.read_text())}
+    assert sorted(f"{where}: {m}" for where, m in named if not (REPO / m).exists()) == []
+
+
 def test_every_path_of_the_readme_layout_exists():
     layout = README.split("## Layout", 1)[1].split("```")[1]
     named = set(re.findall(r"(?<![\w/])((?:service|tests|scripts|benchmarks|docs|deploy|proto)/[\w./]*)", layout))

@@ -2,7 +2,7 @@
 
 protoc names modules after the proto's path (``vprloc/v1/localization.proto`` -> ``vprloc.v1``); the
 stubs live in ``service/rpc/gen/vprloc/v1/``, so the one absolute import protoc writes into the
-``*_pb2_grpc.py`` file is rewritten to the package path. ``tests/test_rpc_stubs.py`` regenerates into
+``*_pb2_grpc.py`` file is rewritten to the package path. ``tests/rpc/test_rpc.py`` regenerates them into
 a temporary folder and fails if the committed stubs differ (stale).
 """
 from __future__ import annotations
