@@ -80,9 +80,10 @@ class Settings(BaseSettings):
                                 "it the process is killed and replaced and the image refused (TOO_LARGE / 413)")
     decodes_per_key: int = Field(1, ge=1, description="decoder processes one API key may hold at once; its other "
                                  "decodes wait for its own")
-    decode_inline_work: int = Field(8_000_000, ge=0, description="pixels x JPEG scans up to which a decode runs in "
-                                    "the server's threads (bounded by the header pass); above, in a decoder "
-                                    "process; 0: every encoded frame and upload")
+    decode_inline_work: int = Field(8_000_000, ge=0, description="pixels x JPEG scans (x 4 for WebP, the slowest "
+                                    "decoder per pixel) up to which a decode runs in the server's threads (its CPU "
+                                    "bounded by this through the header pass: 0.45-0.6 s at 8 M measured here); above, "
+                                    "in a decoder process; 0: every encoded frame and upload")
     session_candidates: int | None = Field(
         None, ge=0, le=100_000, description="places SIC keeps per frame and technique in a session (candidate "
         "sets, service/vpr/candidates.py); 0: whole vectors; default: whole vectors up to 20 000 places, 200 above")

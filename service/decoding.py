@@ -4,8 +4,8 @@ under a CPU deadline, with a bound on the processes one API key holds.
 The header pass (:func:`service.vpr.images.read_header` / :func:`~service.vpr.images.check_header`)
 bounds what a decode may allocate and how many passes a JPEG's entropy decoder makes, before any
 pixel exists. What it cannot bound exactly is the CPU a decoder spends on a legal file, so every
-decode whose declared work (pixels x scans) is above ``inline_work`` runs here instead of in the
-server's threads:
+decode whose declared work (pixels x scans x the format's weight, :func:`declared_work`) is above
+``inline_work`` runs here instead of in the server's threads:
 
 - a :class:`DecoderPool` keeps ``processes`` spawned processes (they import only the algorithm
   library); a decode is sent to one with the bytes, the needs and the pixel limit, and answered
@@ -26,8 +26,10 @@ server's threads:
 
 Callers in threads use :meth:`DecoderPool.decode_for`, callers on an event loop
 :meth:`DecoderPool.decode_for_async` (no thread is held while a decode waits). Decodes at or below
-``inline_work`` (a VGA frame, 1080p once) run where the caller is: their cost is bounded by the
-header pass at a few ms.
+``inline_work`` (a VGA frame, 1080p once) run where the caller is: the header pass bounds their CPU
+by inline_work x the costliest format's CPU per unit of work, measured (benchmarks/inline_decode_bound.py,
+AMD EPYC, 2 cores, load ~20) at 0.45-0.6 s for the default 8 M (a 16-bit BGRA LZW TIFF; a PNG ~0.3 s; a 1080p
+JPEG of noise at q100 ~80 ms, a VGA one ~12 ms). A smaller ``decode_inline_work`` tightens that bound linearly.
 """
 from __future__ import annotations
 
@@ -65,14 +67,31 @@ class DecoderBusy(ImageError):
     """The key already has as many decodes waiting as it may queue (or one waited past its time)."""
 
 
+#: CPU per declared pixel of a format's decoder relative to a JPEG scan's, where it is well above it
+#: (benchmarks/inline_decode_bound.py: noise at 8 M pixels, full decode, thread CPU on an AMD EPYC
+#: at load ~20, two runs: lossy WebP 1112-1145 ms against 312-378 ms for a 4:4:4 q100 JPEG; every other
+#: format and depth at most ~1.3x the JPEG: 16-bit BGRA PNG 300-334 ms, 16-bit BGRA LZW TIFF 382-443 ms,
+#: lossless WebP 214-221 ms).
+#: WebP is weighted as a whole (lossy or not), which only sends a lossless one to the pool sooner.
+DECODE_WEIGHT: dict[str, int] = {"WEBP": 4}
+
+
+def declared_work(header: images.Header) -> int:
+    """What a decode costs as its header declares it, in JPEG-scan pixels: pixels x scans x the format's
+    weight (:data:`DECODE_WEIGHT`). At most ``inline_work`` of it runs in the caller's thread, so an
+    inline decode's CPU is bounded by inline_work x the costliest format's CPU per unit (measured
+    above: ~55-75 ns here, 0.45-0.6 s at the default 8 M)."""
+    return header.pixels * header.scans * DECODE_WEIGHT.get(header.fmt, 1)
+
+
 def is_heavy(data: bytes, inline_work: int) -> bool:
-    """Does decoding ``data`` declare more work (pixels x scans) than ``inline_work``? False for
-    bytes whose header cannot be read (the caller's own decode refuses them in one line)."""
+    """Does decoding ``data`` declare more work (:func:`declared_work`) than ``inline_work``? False
+    for bytes whose header cannot be read (the caller's own decode refuses them in one line)."""
     try:
         header = images.read_header(data)
     except ImageError:
         return False
-    return header.pixels * header.scans > inline_work
+    return declared_work(header) > inline_work
 
 
 # ----------------------------------------------------------------------------- the decoder process

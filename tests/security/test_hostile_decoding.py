@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from service.client import LocalizationClient
+from service import decoding
 from service.decoding import DecoderPool, DecodeTimeout
 from service.vpr import images
 from service.vpr.images import ImageError, ImageInput, ImageTooLarge, check_header, decode_image, read_header
@@ -393,3 +394,27 @@ def test_the_pool_kills_a_stuck_decode_and_bounds_each_key():
         assert strict.pids() and strict.pids() != before
     finally:
         strict.close()
+
+
+def test_the_inline_bound_counts_the_decoders_cost_per_pixel():
+    """Which decodes stay in the caller's thread (service.decoding.is_heavy): the declared work is
+    pixels x scans x the format's weight (lossy WebP decodes ~4x slower per pixel than a JPEG scan,
+    benchmarks/inline_decode_bound.py), so at the same size and threshold a JPEG stays inline and a
+    WebP goes to the decoder pool; a progressive JPEG counts every scan; unreadable bytes stay with the
+    caller's own one-line refusal."""
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    jpeg = cv2.imencode(".jpg", image)[1].tobytes()
+    webp = cv2.imencode(".webp", image, [cv2.IMWRITE_WEBP_QUALITY, 90])[1].tobytes()
+    progressive = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    pixels = 640 * 480
+    assert decoding.declared_work(read_header(jpeg)) == pixels
+    assert decoding.declared_work(read_header(webp)) == 4 * pixels
+    scans = read_header(progressive).scans
+    assert scans > 1 and decoding.declared_work(read_header(progressive)) == scans * pixels
+    threshold = 2 * pixels
+    assert not decoding.is_heavy(jpeg, threshold)
+    assert decoding.is_heavy(webp, threshold)
+    assert decoding.is_heavy(progressive, threshold)
+    assert not decoding.is_heavy(b"not an image", 0)
+    assert not decoding.is_heavy(jpeg, pixels) and decoding.is_heavy(jpeg, pixels - 1)
