@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _OPTS, _active_units, _add_rows, _vote_row, exp_below, vote_scratch
+from ._kernels import (BORDA, SOFTMAX, _OPTS, _active_units, _add_rows, _rank_vote_row, _vote_row, exp_below,
+                       vote_scratch)
 
 LANES = 16  # queries per block: two uint64 words of input bytes per pixel
 _EVEN = np.uint64(0x00FF00FF00FF00FF)
@@ -120,7 +121,7 @@ def _lane_sums(acc, lane, sums):
 
 
 @njit(**_OPTS)
-def votes(xw, n_queries, region, idx, center, centered, n_active, wq, scale, k, out):
+def votes(xw, n_queries, region, idx, center, centered, n_active, wq, scale, k, rule, offset, out):
     """:func:`service.vpr._kernels.region_votes` of every query of a batch: xw from :func:`lane_blocks`,
     out (Q, N) float64. Net by net, so each net's int8 W is read from memory once per batch."""
     n_nets, hidden = idx.shape[0], idx.shape[1]
@@ -141,7 +142,10 @@ def votes(xw, n_queries, region, idx, center, centered, n_active, wq, scale, k, 
                 _lane_sums(acc, lane, sums)
                 c = _active_units(sums, center[t], centered, n_active, f, keys, act)
                 _add_rows(wq[t], act, c, a)
-                _vote_row(a, scale[t], k, logits, e, gmax, cand, vals, out[b * LANES + lane])
+                if rule == SOFTMAX:
+                    _vote_row(a, scale[t], k, logits, e, gmax, cand, vals, out[b * LANES + lane])
+                else:
+                    _rank_vote_row(a, k, rule == BORDA, offset, gmax, cand, vals, out[b * LANES + lane])
     return out
 
 

@@ -411,10 +411,16 @@ def vote_scratch(n_places):
             np.empty(n_places, np.int32), np.empty(n_places, np.int16))
 
 
+#: the ``rule`` argument of the fused kernels: the softmax vote, or a rank vote (:func:`_rank_vote_row`)
+SOFTMAX, BORDA, RECIPROCAL = 0, 1, 2
+
+
 @njit(**_OPTS)
-def region_votes(x, region, idx, center, centered, n_active, wq, scale, k, out):
+def region_votes(x, region, idx, center, centered, n_active, wq, scale, k, rule, offset, out):
     """One query, every stage fused per net (Fig. 3.1 and Eq. 4.3-4.4): F = xH - center, O = top
-    n_active of F, a = Wq O (int16, exact), then the net's top-K softmax vote into ``out`` (N,) float64."""
+    n_active of F, a = Wq O (int16, exact), then the net's top-K vote into ``out`` (N,) float64: the
+    softmax of scale * a (``rule`` SOFTMAX) or a rank vote (BORDA, RECIPROCAL with ``offset``), equal
+    bit for bit to ``votes.rank_vote`` of the integer logits."""
     n_nets, hidden = idx.shape[0], idx.shape[1]
     n_places = wq.shape[2]
     k = min(k, n_places)
@@ -429,21 +435,70 @@ def region_votes(x, region, idx, center, centered, n_active, wq, scale, k, out):
         _project_sums(x[region[t]], idx[t], sums)
         c = _active_units(sums, center[t], centered, n_active, f, keys, act)
         _add_rows(wq[t], act, c, acc)
-        _vote_row(acc, scale[t], k, logits, e, gmax, cand, vals, out)
+        if rule == SOFTMAX:
+            _vote_row(acc, scale[t], k, logits, e, gmax, cand, vals, out)
+        else:
+            _rank_vote_row(acc, k, rule == BORDA, offset, gmax, cand, vals, out)
     return out
 
 
 @njit(**_OPTS)
-def int_topk_vote_batch(a, scale, k, out):
-    """:func:`region_votes`'s vote for a batch: a (Q, T, N) int16 = Wq O per query and net."""
+def _rank_vote_row(a, k, borda, offset, gmax, cand, vals, out):
+    """Add a net's rank vote (:mod:`service.vpr.votes`) to ``out``: a (N,) int16 exact logits, k <= N.
+    A kept place (a >= the k-th largest value, ties kept) of rank r (kept places with a strictly larger
+    value) adds (k - r) / k (``borda``) or 1 / (offset + r + 1) (reciprocal), in float64 as NumPy does.
+    gmax (_GROUPS,) int16, cand (N,) int32 and vals (N,) int16 are scratch."""
+    n = a.shape[0]
+    if 4 * k > _GROUPS or n < 2 * _GROUPS:
+        thr = _kth_largest_i16(a, k)
+        c = 0
+        for i in range(n):  # branch-free compaction of the kept places
+            cand[c] = i
+            c += 1 if a[i] >= thr else 0
+    else:
+        c0 = _top_candidates(a, k, gmax, cand)
+        for j in range(c0):
+            vals[j] = a[cand[j]]
+        thr = _kth_largest_i16(vals[:c0], k)
+        c = 0
+        for j in range(c0):
+            cand[c] = cand[j]
+            c += 1 if vals[j] >= thr else 0
+    for j in range(c):
+        vals[j] = a[cand[j]]
+    for j in range(c):
+        v = vals[j]
+        r = 0
+        for i in range(c):
+            r += 1 if vals[i] > v else 0
+        if borda:
+            w = np.float64(k - r) / np.float64(k)
+        else:
+            w = 1.0 / (offset + np.float64(r) + 1.0)
+        out[cand[j]] += w
+
+
+@njit(**_OPTS)
+def int_votes_batch(a, scale, k, rule, offset, out):
+    """:func:`region_votes`'s vote (``rule``, ``offset`` as there) for a batch: a (Q, T, N) int16 = Wq O
+    per query and net."""
     n_queries, n_nets, n_places = a.shape
     k = min(k, n_places)
     logits, e, gmax, cand, vals = vote_scratch(n_places)
     for q in range(n_queries):
         out[q, :] = 0.0
         for t in range(n_nets):
-            _vote_row(a[q, t], scale[t], k, logits, e, gmax, cand, vals, out[q])
+            if rule == SOFTMAX:
+                _vote_row(a[q, t], scale[t], k, logits, e, gmax, cand, vals, out[q])
+            else:
+                _rank_vote_row(a[q, t], k, rule == BORDA, offset, gmax, cand, vals, out[q])
     return out
+
+
+@njit(**_OPTS)
+def int_topk_vote_batch(a, scale, k, out):
+    """:func:`int_votes_batch` with the softmax vote."""
+    return int_votes_batch(a, scale, k, SOFTMAX, 0.0, out)
 
 
 # -- pre-processing (ch. 4.1.2): exact integer area resizes ------------------------------------------

@@ -484,7 +484,7 @@ class DrosoEnsemble:
         x = self._check_inputs(x, batched=False)
         out = np.empty(self.n_places, np.float64)
         return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self._centered(), self.n_active,
-                                     self.wq, self._vote_scale(temperature), int(k), out)
+                                     self.wq, self._vote_scale(temperature), int(k), _kernels.SOFTMAX, 0.0, out)
 
     def _vote_scale(self, temperature: float) -> np.ndarray:
         """The int8 logits' per-net factors divided by the vote temperature (float32, as the kernels read)."""
@@ -507,11 +507,47 @@ class DrosoEnsemble:
         paths = cpu.paths()
         if paths["projection"] == "gather" and paths["logits"] == "gather":
             return _batch_kernels.votes(_batch_kernels.lane_blocks(x), x.shape[0], self.region_of_net, self.idx,
-                                        self.center, self._centered(), self.n_active, self.wq, scale, int(k), out)
+                                        self.center, self._centered(), self.n_active, self.wq, scale, int(k),
+                                        _kernels.SOFTMAX, 0.0, out)
         o = self.codes_batch(x).numpy()
         if paths["logits"] == "gather":
             return _batch_kernels.votes_from_codes(o, self.wq, scale, int(k), out)
         return _kernels.int_topk_vote_batch(self._int_logits_of_codes(o, paths["logits"]), scale, int(k), out)
+
+    def rank_votes(self, x: np.ndarray, k: int, rule: str, offset: float = 0.0) -> np.ndarray:
+        """(N,) float64 rank vote (``rule`` borda or reciprocal, :mod:`service.vpr.votes`) of one input,
+        every stage fused per net (:func:`service.vpr._kernels.region_votes`); equal bit for bit
+        to ``votes.rank_vote`` of the exact integer logits. int8 ensembles only."""
+        x = self._check_inputs(x, batched=False)
+        code = self._rank_rule(rule)
+        out = np.empty(self.n_places, np.float64)
+        return _kernels.region_votes(x, self.region_of_net, self.idx, self.center, self._centered(), self.n_active,
+                                     self.wq, self.scale, int(k), code, float(offset), out)
+
+    def rank_votes_batch(self, x: np.ndarray, k: int, rule: str, offset: float = 0.0) -> np.ndarray:
+        """(Q, N) float64: :meth:`rank_votes` of each input of a batch, bit-identical per query, on the
+        CPU's paths (:mod:`service.vpr.cpu`; with ``gather`` for both, every stage fused per net)."""
+        x = self._check_inputs(x, batched=True)
+        code = self._rank_rule(rule)
+        if x.shape[0] == 1:
+            return self.rank_votes(x[0], k, rule, offset)[None]
+        out = np.empty((x.shape[0], self.n_places), np.float64)
+        paths = cpu.paths()
+        if paths["projection"] == "gather" and paths["logits"] == "gather":
+            return _batch_kernels.votes(_batch_kernels.lane_blocks(x), x.shape[0], self.region_of_net, self.idx,
+                                        self.center, self._centered(), self.n_active, self.wq, self.scale, int(k),
+                                        code, float(offset), out)
+        a = self.int_logits_batch(x).numpy()
+        return _kernels.int_votes_batch(a, self.scale, int(k), code, float(offset), out)
+
+    def _rank_rule(self, rule: str) -> int:
+        """The kernels' code of a rank ``rule`` (:data:`service.vpr._kernels.BORDA` or RECIPROCAL), once
+        the ensemble is checked to run the fused rank vote."""
+        if not self.quantize or self.wq is None:
+            raise RuntimeError("the fused rank vote needs a trained int8 (quantised) ensemble")
+        if rule not in ("borda", "reciprocal"):
+            raise ValueError(f"a rank vote is borda or reciprocal, got {rule!r}")
+        return _kernels.BORDA if rule == "borda" else _kernels.RECIPROCAL
 
     # -- persistence -----------------------------------------------------------------------------
     def config(self) -> dict:

@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from service.vpr import _kernels, cpu
+from service.vpr import _kernels, cpu, votes
 from service.vpr.drosonet import DrosoEnsemble, TrainSchedule
 
 COMBOS = list(itertools.product(cpu.PATHS["projection"], cpu.PATHS["logits"]))
@@ -89,6 +89,41 @@ def test_every_batch_path_equals_the_single_frame_kernels(ensemble, projection, 
         for n in (1, 16, 17):
             assert np.array_equal(ens.topk_votes_batch(queries[:n], 20, 0.5),
                                   np.stack([ens.topk_votes(xq, 20, 0.5) for xq in queries[:n]]))
+
+
+@pytest.mark.parametrize("projection,logits", COMBOS)
+def test_fused_rank_votes_equal_numpys_on_every_path(ensemble, projection, logits):
+    """The rank votes (borda, reciprocal: the default) fused per net, alone and in batches on every
+    kernel path, equal service.vpr.votes.rank_vote of the exact integer logits bit for bit, with
+    the candidates shortcut (small k) and the full pass (k > 32), ties included (the repeated and
+    the all-black queries); a bad rule is refused in one line."""
+    ens, queries = ensemble
+    a = np.stack([ens.int_logits_batch(xq[None]).numpy()[0] for xq in queries])
+    for rule, k, offset in (("reciprocal", 50, 5.0), ("reciprocal", 20, 0.0), ("borda", 7, 0.0),
+                            ("borda", 200, 0.0), ("reciprocal", 600, 1.5)):
+        want = votes.rank_vote(a, rule, k, offset)
+        single = np.stack([ens.rank_votes(xq, k, rule, offset) for xq in queries])
+        assert np.array_equal(single, want), (rule, k)
+        with cpu.forced(projection=projection, logits=logits):
+            assert np.array_equal(ens.rank_votes_batch(queries, k, rule, offset), want), (rule, k)
+            for n in (1, 16, 17):
+                assert np.array_equal(ens.rank_votes_batch(queries[:n], k, rule, offset), want[:n]), (rule, k, n)
+    with pytest.raises(ValueError, match="a rank vote is borda or reciprocal, got 'softmax'"):
+        ens.rank_votes(queries[0], 20, "softmax")
+
+
+def test_rank_vote_kernel_with_heavy_ties():
+    """Integer logits with few distinct values (ties at and above the k-th), both branches of the
+    kernel: equal to NumPy's rank vote."""
+    rng = np.random.default_rng(8)
+    for n in (50, 600):
+        a = rng.integers(-3, 4, (4, 6, n)).astype(np.int16)
+        a[0, 0] = 7  # one net all equal
+        for rule, k in (("borda", 5), ("reciprocal", 30), ("borda", n)):
+            out = np.empty((4, n))
+            code = _kernels.BORDA if rule == "borda" else _kernels.RECIPROCAL
+            got = _kernels.int_votes_batch(a, np.ones(6, np.float32), k, code, 2.0, out)
+            assert np.array_equal(got, votes.rank_vote(a, rule, k, 2.0)), (n, rule, k)
 
 
 def test_single_frame_vote_equals_the_full_pass(ensemble):
