@@ -81,3 +81,36 @@ def test_region_drosonet_borda_single_and_batch_agree_and_follow_the_definition(
     soft = make_technique("region_drosonet", seed=2, vote="softmax", top_k=5, **FAST).fit(refs)
     assert not np.allclose(np.argsort(-soft.score_batch(queries[:6]), axis=1)[:, :5],
                            np.argsort(-batch, axis=1)[:, :5])
+
+
+@pytest.mark.parametrize("rule", ["borda", "reciprocal"])
+def test_compiled_rank_vote_equals_the_loop_with_ties(rule):
+    """The served kernels (service/vpr/_vote_kernels.py) against the definition, with many ties and K
+    both below and above the number of distinct values."""
+    from service.vpr import _vote_kernels
+
+    rng = np.random.default_rng(9)
+    a = rng.integers(-6, 7, size=(3, 5, 300)).astype(np.int16)
+    for k in (1, 7, 50, 400):
+        out = np.empty((3, 300))
+        got = _vote_kernels.int_rank_vote_batch(a, k, rule == "borda", 2.0, out)
+        for q in range(3):
+            np.testing.assert_allclose(got[q], _loop_rank_vote(a[q], rule, min(k, 300), offset=2.0), rtol=1e-12)
+
+
+def test_region_drosonet_default_vote_served_path_equals_the_definition():
+    """The default vote (reciprocal rank, K = VOTE_TOP_K) on one frame goes through the fused kernel
+    (projection, binarisation, Wq O, rank vote per net); it equals the loop over the exact integer
+    logits of the batch path, and the batch path's own compiled vote."""
+    from service.vpr.techniques.droso import VOTE_OFFSET, VOTE_RULE, VOTE_TOP_K
+
+    refs = blob_images(60)
+    queries = noisy(refs)
+    tech = make_technique("region_drosonet", seed=3, **FAST).fit(refs)
+    assert (tech.vote, tech.top_k, tech.vote_offset) == (VOTE_RULE, VOTE_TOP_K, VOTE_OFFSET)
+    ints = tech.ensemble.int_logits_batch(tech.encode_batch(queries[:5])).numpy()
+    batch = tech.score_batch(queries[:5])
+    for q in range(5):
+        want = _loop_rank_vote(ints[q], VOTE_RULE, min(VOTE_TOP_K, 60), offset=VOTE_OFFSET)
+        np.testing.assert_allclose(tech.score(queries[q]), want, rtol=1e-6)
+        np.testing.assert_allclose(batch[q], want, rtol=1e-6)

@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .. import _kernels, votes
+from .. import _kernels, _vote_kernels, votes
 from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
 from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout, check_image, droso_input
 from .base import SEED, Param, Technique
@@ -316,28 +316,29 @@ class RegionDrosoNet(_DrosoFamily):
         out = np.empty((logits.shape[0], logits.shape[2]), np.float64)
         return _kernels.topk_vote_batch(softmax(self._tempered(logits)), self.top_k, out)
 
-    def _int_logits(self, encoded: np.ndarray) -> np.ndarray:
-        """(T, N) int16 ``Wq O`` of one encoded query (the single-frame kernels' logits over the
-        per-net scale, recovered exactly: |Wq O| < 2**15)."""
-        logits, scale = self.ensemble.logits(encoded), self.ensemble.scale
-        assert scale is not None  # quantised and trained
-        return np.rint(logits / scale[:, None]).astype(np.int16)
-
     # int8 ensembles (the default) vote from the exact integer logits, every stage fused per net
     def match(self, encoded: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super().match(encoded)
-        if self.vote != "softmax":  # rank votes read the exact integer logits
-            return votes.rank_vote(self._int_logits(encoded), self.vote, self.top_k,
-                                   self.vote_offset).astype(np.float32)
+        if self.vote != "softmax":  # rank votes read the exact integer logits, fused per net
+            e = self.ensemble
+            x = e._check_inputs(encoded, batched=False)
+            out = np.empty(e.n_places, np.float64)
+            return _vote_kernels.region_rank_votes(x, e.region_of_net, e.idx, e.center, e._centered(), e.n_active,
+                                                   e.wq, self.top_k, self.vote == "borda", self.vote_offset,
+                                                   out).astype(np.float32)
         return self.ensemble.topk_votes(encoded, self.top_k, self.vote_temperature).astype(np.float32)
 
     def _match_block(self, block: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super()._match_block(block)
         if self.vote != "softmax":
+            if block.shape[0] == 1:  # one query: the single-frame kernel
+                return self.match(block[0])[None]
             a = self.ensemble.int_logits_batch(block).numpy()
-            return votes.rank_vote(a, self.vote, self.top_k, self.vote_offset).astype(np.float32)
+            out = np.empty((a.shape[0], a.shape[2]), np.float64)
+            return _vote_kernels.int_rank_vote_batch(a, self.top_k, self.vote == "borda", self.vote_offset,
+                                                     out).astype(np.float32)
         return self.ensemble.topk_votes_batch(block, self.top_k, self.vote_temperature).astype(np.float32)
 
     def params(self):
