@@ -51,9 +51,9 @@ def load(data: Path):
     return mats, gt, costs
 
 
-def run(method, mats, gt) -> dict:
+def run(method, mats, gt, evidence=None) -> dict:
     q = next(iter(mats.values())).shape[0]
-    r = replay(method, from_matrices(mats), q)
+    r = replay(method, from_matrices(mats), q, evidence=evidence)
     ok = gt.correct_mask(r.matches[:, None])[:, 0]
     rel = r.reliable
     out = {k: round(float(v), 4) for k, v in r.evaluate(gt).items() if v is not None}

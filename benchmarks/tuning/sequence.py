@@ -67,10 +67,10 @@ def fixed(upto: str) -> dict:
     return out
 
 
-def run(method, mats, gt) -> dict:
+def run(method, mats, gt, evidence=None) -> dict:
     from sequence_corridor import run as replay_run
 
-    r = replay_run(method, mats, gt)
+    r = replay_run(method, mats, gt, evidence)
     return {k: r[k] for k in (*KEYS, "technique_runs", "reselections", "reliable_coverage", "reliable_precision")
             if k in r}
 

@@ -79,3 +79,19 @@ def test_thesis_presets_are_the_thesis():
                                   "reliable"])
 def test_every_choice_has_its_json(name):
     winner(name)
+
+
+def test_vote_under_the_sequence_defaults_and_the_evidence_thresholds():
+    """vote_sequences.json re-scored the vote grid under today's SIC / MuSIC defaults: its winner is the
+    vote in code. evidence.json chose "off" (no evidence unless a caller passes it); the thresholds
+    and ``hold`` are its best setting with evidence on."""
+    from service.vpr.sequence import evidence
+
+    vote = winner("vote_sequences")
+    p = make_technique("region_drosonet").params()
+    assert (p["vote"], p["top_k"], p["vote_offset"]) == (vote["vote"], vote["top_k"], vote["offset"])
+    assert winner("evidence") == "off"
+    doc = json.loads((RESULTS / "evidence.json").read_text())["winner_with_evidence"]
+    assert (evidence.STILL_GRAY, evidence.BLANK_STD, sic.DEFAULT_HOLD) == (doc["still_gray"], doc["blank_std"],
+                                                                           doc["hold"])
+    assert sic.SIC("a", 10).hold is sic.DEFAULT_HOLD and a_music.AMuSIC(["a"], 10)._music.hold is sic.DEFAULT_HOLD

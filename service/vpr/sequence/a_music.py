@@ -42,9 +42,11 @@ Gap-filling decisions (the thesis leaves these open; ``docs/design.md``, "A-MuSI
 7. ``error="theta"`` is decision 1's ``-theta_m / (F+1)`` (the thesis preset). It is a moving sum
    over F+1 frames, so consecutive errors are strongly autocorrelated, which the t-test assumes they
    are not: on steady routes it fires spuriously (synthetic steady route: 3 re-selections in 300
-   frames at P = 0.01; Nordland validation block: 11 against 4). ``error="current"`` uses only the current
-   frame's own term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity
-   without the overlap -- and is the default.
+   frames at P = 0.01; Nordland tuning block, ``amusic.json``, E = 0.7 with F-frame selections: 4
+   re-selections at P = 0.01 and 0.05, against 1 and 2 with ``current``, at 57 % of MuSIC's runs
+   against 44 % and 49 %, R@1 0.992 all). ``error="current"`` uses only the current frame's own
+   term of theta_m (f = 0, the z-scored window maximum at m) -- the same quantity without the
+   overlap -- and is the tuning block's choice (``amusic.json``).
 
 Beyond the thesis (ch. 5.4 and 6.2.2) -- a per-frame latency budget:
 
@@ -143,14 +145,14 @@ class AMuSIC:
                  budget_ms: float | None = None, error: str = DEFAULT_ERROR,
                  select_frames: int | None = DEFAULT_SELECT_FRAMES, candidates: int | None = None,
                  clip: str | None = None, predict: bool | None = None, select_history: str = DEFAULT_SELECT_HISTORY,
-                 **reliability: Any) -> None:
+                 void: Any = None, repeats: Any = None, hold: bool = False, **reliability: Any) -> None:
         rel = {**DEFAULT_RELIABILITY, **reliability}
         unknown = set(rel) - set(DEFAULT_RELIABILITY)
         if unknown:
             raise ValueError(f"unknown A-MuSIC option(s) {sorted(unknown)}")
         self._music = MuSIC(techniques, n_places, k=k, f=f, w=w, rule=rule, confidence=confidence,
                             refine=refine, directions=directions, candidates=candidates, clip=clip,
-                            predict=predict, **rel)
+                            predict=predict, void=void, repeats=repeats, hold=hold, **rel)
         if int(f) < 1:
             raise ValueError("A-MuSIC needs F >= 1 (the selection window and the t-test use F frames)")
         if not 0.0 < float(e) <= 1.0:
@@ -237,7 +239,8 @@ class AMuSIC:
     def _start_selection(self) -> None:
         self._phase = "select"
         self._sel_n = 0           # frames with a match in this selection window (M)
-        self._sel_seen = 0        # frames of the window so far
+        self._sel_seen = 0        # frames of the window so far that carry evidence
+        self._sel_frames = 0      # frames of the window so far stored in SIC's history
         self._sel_counts = {t: 0 for t in self.techniques}
         self._sel_errors: list[np.ndarray] = []
 
@@ -252,16 +255,20 @@ class AMuSIC:
     def wanted(self) -> list[str]:
         return list(self._eligible() if self._phase == "select" else self._active)
 
-    def step(self, vectors: Mapping[str, Any]) -> FrameResult:
+    def step(self, vectors: Mapping[str, Any], evidence: bool = True) -> FrameResult:
+        """One frame; ``evidence=False`` (a blank frame, a robot standing still: ``evidence.py``): the
+        frame is matched, but it does not count in a selection nor enter the t-test's windows, and it
+        holds the reliability flag; a match on a void place is treated the same."""
         running = tuple(self.wanted())
         selecting = self._phase == "select"
         if selecting and self.select_history == "equal":
             # rho from equal histories: only this stage's frames, on which every technique ran
-            chosen = self._music.evaluate(vectors, running, history=self._sel_seen + 1).technique
-            ev = self._music.evaluate(vectors, running, again=True)
+            chosen = self._music.evaluate(vectors, running, history=self._sel_frames + 1, evidence=evidence).technique
+            ev = self._music.evaluate(vectors, running, again=True, evidence=evidence)
         else:
-            ev = self._music.evaluate(vectors, running)
+            ev = self._music.evaluate(vectors, running, evidence=evidence)
             chosen = ev.technique
+        self._music.with_evidence(ev, evidence)
         reliable = self._music.judge(ev)
         F = self.F
         if self.error == "theta":  # epsilon (gap-filling 1)
@@ -269,12 +276,16 @@ class AMuSIC:
         else:
             errors = {t: -c for t, c in ev.current.items()}
         notes = list(ev.notes)
+        if not ev.evidence:
+            notes.append("no evidence on this frame: not counted by the selection or the t-test")
         if selecting:
-            self._sel_seen += 1
-            if chosen:
-                self._sel_counts[chosen] += 1
-                self._sel_n += 1
-            self._sel_errors.append(np.array([errors.get(t, np.nan) for t in self.techniques]))
+            self._sel_frames += 0 if ev.held else 1  # frames of the stage in SIC's history
+            if ev.evidence:  # the stage lasts until select_frames frames with evidence
+                self._sel_seen += 1
+                if chosen:
+                    self._sel_counts[chosen] += 1
+                    self._sel_n += 1
+                self._sel_errors.append(np.array([errors.get(t, np.nan) for t in self.techniques]))
             if self._sel_seen >= self.select_frames:
                 self._finish_selection()
                 notes.append(f"selection done: rho={self._rho}, active={list(self._active)}")
@@ -283,7 +294,7 @@ class AMuSIC:
                 notes.append("every active technique failed: re-selection with all techniques")
                 self._reselections += 1
                 self._start_selection()
-            else:
+            elif ev.evidence:
                 self._chp.append(np.array([errors.get(t, np.nan) for t in self._active]))
                 if len(self._chp) >= F and self._trigger():  # _trigger also replaces ch by ch'
                     notes.append(f"t-test p={self._last_p:.3g} < P={self.P}: re-selection")
@@ -355,7 +366,7 @@ class AMuSIC:
         return {
             "kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
             "params": self.params, "music": music, "costs": dict(self.costs),
-            "phase": self._phase, "sel_n": self._sel_n, "sel_seen": self._sel_seen,
+            "phase": self._phase, "sel_n": self._sel_n, "sel_seen": self._sel_seen, "sel_frames": self._sel_frames,
             "sel_counts": dict(self._sel_counts),
             "sel_errors": (np.stack(self._sel_errors) if self._sel_errors
                            else np.zeros((0, len(self.techniques)))),
@@ -379,6 +390,7 @@ class AMuSIC:
             raise ValueError(f"bad phase {self._phase!r} in state dict")
         self._sel_n = int(state["sel_n"])
         self._sel_seen = int(state["sel_seen"])
+        self._sel_frames = int(state.get("sel_frames", self._sel_seen))  # saved before frames without evidence
         self._sel_counts = {t: int(state["sel_counts"][t]) for t in self.techniques}
         self._sel_errors = [np.asarray(r, dtype=np.float64) for r in np.asarray(state["sel_errors"])]
         self._active = tuple(state["active"])

@@ -44,8 +44,8 @@ N_RANKED = 10
 #: coverage with a precision of the flagged matches >= 0.99 for MuSIC and for SIC of each of
 #: RegionDrosoNet, HOG and SAD. Minimum precision / mean coverage: 8 frames +-2 0.990 / 0.974 (just
 #: under 0.99), 12 frames +-2 0.994 / 0.965 (the default; MuSIC 1.000 / 0.980), 12 frames +-1 0.993 /
-#: 0.928, 20 frames +-1 1.000 / 0.890. A stopped robot (map or query frames
-#: standing still) breaks the agreement and the flag: not handled here. The single-frame, SeqSLAM
+#: 0.928, 20 frames +-1 1.000 / 0.890. Frames that carry no evidence (a robot
+#: standing still, a blank frame) hold the flag when the caller says so (``evidence.py``). The single-frame, SeqSLAM
 #: and MPF flag (:class:`SequenceAgreement`) keeps 5 frames +-2: it was not re-measured.
 AGREE_TOL = 2
 AGREE_FRAMES = 12

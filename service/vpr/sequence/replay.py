@@ -68,8 +68,14 @@ class ReplayResult:
 
 
 def replay(method, score_fn: ScoreFn, n_frames: int,
-           progress: Callable[[int, int], None] | None = None) -> ReplayResult:
-    """Run ``n_frames`` frames through ``method`` (from its current state) and collect the results."""
+           progress: Callable[[int, int], None] | None = None, evidence=None) -> ReplayResult:
+    """Run ``n_frames`` frames through ``method`` (from its current state) and collect the results.
+    ``evidence``: optional (n_frames,) bool, False where a frame carries no evidence (``evidence.py``),
+    passed to the methods that take it (SIC, MuSIC, A-MuSIC)."""
+    if evidence is not None:
+        evidence = np.asarray(evidence, dtype=bool)
+        if evidence.shape != (n_frames,):
+            raise ValueError(f"evidence has shape {evidence.shape}, expected ({n_frames},)")
     results: list[FrameResult] = []
     runs: dict[str, int] = {t: 0 for t in getattr(method, "techniques", ())}
     times = np.empty(n_frames)
@@ -85,7 +91,7 @@ def replay(method, score_fn: ScoreFn, n_frames: int,
             except Exception as exc:  # a failing technique is data, not a crash
                 vectors[name] = exc
         t0 = time.perf_counter()
-        r = method.step(vectors)
+        r = method.step(vectors) if evidence is None else method.step(vectors, evidence=bool(evidence[q]))
         times[q] = (time.perf_counter() - t0) * 1e3
         results.append(r)
         if r.reselected and not prev_reselected and q > 0:

@@ -71,6 +71,7 @@ import numpy as np
 from ..candidates import Candidates, check_candidates
 from . import _kernels as _k
 from .base import AGREE_FRAMES, AGREE_TOL, FrameResult, N_RANKED, check_state, clean_vector, pad_ranked
+from .evidence import check_places
 
 #: The thesis's SIC / MuSIC parameters (ch. 5.2.3: K = 200, F = 20 "for fair comparison with
 #: SeqSLAM", W = 1), its choice rule (the largest theta_m, ch. 5.1.2) and its confidence (theta_m,
@@ -141,6 +142,11 @@ def _expected_maxima(n: int) -> np.ndarray:
 #: F = 80 zmargin): MuSIC 0.965 either way, SIC RegionDrosoNet / HOG / SAD 0.906 / 0.840 / 0.830
 #: unclipped, 0.907 / 0.918 / 0.836 clipped (a window far below the frame's best says only "not
 #: here", and its depth was noise).
+#: ``hold=True``: a frame the caller says carries no evidence (``evidence.py``) is not matched: the
+#: previous place is held (:meth:`SICCore._held`). ``hold=False`` (the default): it is matched and
+#: stored as any frame, and only the reliability flag and A-MuSIC's selection and t-test leave it
+#: out. Chosen on the tuning block (``evidence.json``).
+DEFAULT_HOLD = False
 CLIPS = ("none", "floor")
 DEFAULT_CLIP = "floor"
 #: ``predict=True``: each frame's candidates also hold the places the sequence predicts (the
@@ -396,6 +402,14 @@ class SICBank:
                         stats[:, 2].astype(np.int64), stats[:, 3].copy(), stats[:, 4].copy(),
                         ranked, flags != 2, degenerate, stats[:, 5].copy(), stats[:, 6].copy())
 
+    def hold(self, t: int, shift: int) -> None:
+        """Frame ``t`` passes with nothing stored: the techniques that matched frame t - 1 keep their
+        match moved ``shift`` places forward, as their match of frame t (for the predicted places)."""
+        on = self.last_frame == t - 1
+        self.last_match[on] = np.minimum(self.last_match[on] + int(shift), self.n_places - 1)
+        self.last_frame[on] = t
+        self._before = None
+
     def _with_predicted(self, p: int, t: int, k: int) -> int:
         """With ``predict``: add to the k candidates in ``self._cand`` (increasing) the places the
         sequence predicts, technique p's previous match + 1 +- W (when it matched frame t - 1), so a
@@ -465,6 +479,11 @@ class Evaluation:
     current: dict[str, float] = field(default_factory=dict)
     standing: float = 0.0
     margin: float = 0.0
+    #: False: the frame carries no evidence (``evidence.py``): flagged by the caller, or its match is a
+    #: void map place
+    evidence: bool = True
+    #: True: the frame was not stored (no evidence from the caller: the previous place held)
+    held: bool = False
 
 
 class SICCore:
@@ -487,7 +506,8 @@ class SICCore:
                  reliable_tol: int = AGREE_TOL,
                  reliable_frames: int = AGREE_FRAMES,
                  candidates: int | None = None, clip: str | None = None,
-                 predict: bool | None = None) -> None:
+                 predict: bool | None = None, void: Any = None, repeats: Any = None,
+                 hold: bool = DEFAULT_HOLD) -> None:
         techniques = tuple(str(t) for t in techniques)
         if not techniques:
             raise ValueError("MuSIC needs at least one technique")
@@ -512,6 +532,12 @@ class SICCore:
         self.reliable_tol = int(reliable_tol)
         self.reliable_frames = int(reliable_frames)
         self._index = {t: i for i, t in enumerate(techniques)}
+        #: map places whose reference frame is blank (``evidence.void_places``): a match there carries
+        #: no evidence; map places whose frame repeats the one before (``evidence.map_repeats``): one
+        #: physical place with the one before. Map data, not parameters: not in ``params`` nor in the state.
+        self.void = check_places(void, self.n_places, "void")
+        self.repeats = check_places(repeats, self.n_places, "repeats")
+        self.hold = bool(hold)
         self._candidates_asked = None if candidates is None else int(candidates)
         self._clip_asked = clip
         self._predict_asked = None if predict is None else bool(predict)
@@ -535,6 +561,8 @@ class SICCore:
             out["clip"] = self._clip_asked
         if self._predict_asked is not None:
             out["predict"] = self._predict_asked
+        if self.hold != DEFAULT_HOLD:  # absent by default, so states saved before it still load
+            out["hold"] = self.hold
         return out
 
     @property
@@ -560,33 +588,48 @@ class SICCore:
     def reset(self) -> None:
         self._bank.reset()
         self._frame = 0
+        self._clock = 0  # SIC's history clock: frames with evidence only
         self._prev_match = -1
         self._agree_run = 0
+        self._prev: tuple[str, float, tuple[int, ...]] = ("", float("-inf"), ())
+        self._last_held: Evaluation | None = None
 
     # -- online interface --------------------------------------------------------------------
     def wanted(self) -> list[str]:
         return list(self.techniques)
 
-    def step(self, vectors: Mapping[str, Any]) -> FrameResult:
-        ev = self.evaluate(vectors, self.techniques)
+    def step(self, vectors: Mapping[str, Any], evidence: bool = True) -> FrameResult:
+        """One frame; ``evidence=False``: the caller knows the frame carries no evidence (a blank
+        frame, a robot standing still: ``evidence.py``), so it holds the reliability flag."""
+        ev = self.with_evidence(self.evaluate(vectors, self.techniques, evidence=evidence), evidence)
         return FrameResult(ev.match, ev.confidence, ev.technique, self.techniques, False,
                            self.techniques, self.judge(ev), ev.ranked, ev.failed, ev.frame,
                            ev.scores, ev.notes)
 
     # -- the algorithm -----------------------------------------------------------------------
     def evaluate(self, vectors: Mapping[str, Any], allowed: Sequence[str], history: int | None = None,
-                 again: bool = False) -> Evaluation:
+                 again: bool = False, evidence: bool = True) -> Evaluation:
         """Run SIC on the ``allowed`` techniques' vectors of this frame and choose one. ``history``:
         theta over at most this many frames; ``again``: the same frame as the previous call (the
-        clock does not move; A-MuSIC's selection scores a frame on equal histories, then in full)."""
+        clock does not move; A-MuSIC's selection scores a frame on equal histories, then in full);
+        ``evidence=False``: the frame carries no evidence (``evidence.py``); with ``hold`` it is not
+        matched, see :meth:`_held`."""
         unknown = [name for name in vectors if name not in self._index]
         if unknown:
             raise ValueError(f"unknown technique(s) {unknown}; this method runs {list(self.techniques)}")
-        if again:
-            t = self._frame - 1
-        else:
-            t = self._frame
+        frame = self._frame - 1 if again else self._frame
+        if not again:
             self._frame += 1
+        if not evidence and self.hold and self._prev_match >= 0:
+            if not again or self._last_held is None:
+                self._last_held = self._held(frame)
+            return self._last_held
+        self._last_held = None
+        if again:
+            t = self._clock - 1
+        else:
+            t = self._clock
+            self._clock += 1
         failed: list[str] = []
         notes: list[str] = []
         present: list[int] = []
@@ -610,7 +653,7 @@ class SICCore:
                 rows.append(v)
         if not present:
             match = min(self._prev_match + 1, self.n_places - 1) if self._prev_match >= 0 else 0
-            return Evaluation(t, "", int(match), float("-inf"), pad_ranked([match]), tuple(failed),
+            return Evaluation(frame, "", int(match), float("-inf"), pad_ranked([match]), tuple(failed),
                               tuple(notes))
         out = self._bank.observe(t, present, rows, history)
         n = np.maximum(out.n_frames, 1)
@@ -632,18 +675,54 @@ class SICCore:
         name = self.techniques[present[c]]
         names = [self.techniques[p] for p in present]
         conf = float(out.theta_m[c]) if self.confidence == "theta" else float(score[c])
-        return Evaluation(t, name, int(out.match[c]), conf, pad_ranked(out.ranked[c]), tuple(failed),
+        self._prev = (name, conf, tuple(int(r) for r in out.ranked[c]))
+        return Evaluation(frame, name, int(out.match[c]), conf, pad_ranked(out.ranked[c]), tuple(failed),
                           tuple(notes), {nm: float(s) for nm, s in zip(names, score)},
                           {nm: float(s) for nm, s in zip(names, out.theta_m)},
                           {nm: float(s) for nm, s in zip(names, out.current)},
                           standing=float(out.standing[c]), margin=float(out.margin[c] / n[c]))
 
+    def _held(self, frame: int) -> Evaluation:
+        """A frame without evidence (a robot standing still, a blank frame): nothing is stored (SIC's
+        history clock does not move, so the history stays consecutive places, Eq. 5.1) and the robot
+        stays on its place: the previous match, or the place after it when the map's own traversal
+        stood still from there (``repeats``: map place prev + 1 or prev + 2 repeats the one before it,
+        one physical place, so the frame alignment moves on); then SIC's clock moves one frame with
+        nothing stored (Eq. 5.1's terms of that frame are skipped), so the stored frames stay aligned
+        with the map's places.
+        The technique, confidence and ranking are the previous frame's."""
+        prev = self._prev_match
+        nxt = prev + 1
+        match = prev
+        if nxt < self.n_places and self.repeats is not None and self.repeats[nxt:nxt + 2].any():
+            match = nxt
+            self._bank.hold(self._clock, 1)
+            self._clock += 1
+        name, conf, ranked = self._prev
+        return Evaluation(frame, name, int(match), conf, pad_ranked([match] + [r for r in ranked if r != match]),
+                          (), ("no evidence on this frame: the previous place held",), evidence=False,
+                          held=True)
+
+    def with_evidence(self, ev: Evaluation, evidence: bool = True) -> Evaluation:
+        """``ev`` marked as carrying no evidence when the caller says so or its match is a void place."""
+        ev.evidence = bool(evidence) and not (self.void is not None and bool(self.void[ev.match]))
+        return ev
+
     def judge(self, ev: Evaluation) -> bool:
-        """The reliability flag of one evaluated frame (updates the agreement run)."""
-        predicted = self._prev_match + 1 if self._prev_match >= 0 else None
-        agrees = (predicted is not None and ev.technique != ""
-                  and abs(ev.match - min(predicted, self.n_places - 1)) <= self.reliable_tol)
-        self._agree_run = self._agree_run + 1 if agrees else 0
+        """The reliability flag of one evaluated frame (updates the agreement run).
+
+        A frame with evidence agrees when its match is within ``reliable_tol`` of the previous match
+        moved one place forward. A frame without (``ev.evidence`` False, ``evidence.py``) neither
+        grows nor restarts the run when its match stays within ``reliable_tol`` of the previous match
+        or of the place after it (a robot standing still, or creeping): the flag it had is held. A
+        match that leaves that range restarts the run either way."""
+        prev, tol, last = self._prev_match, self.reliable_tol, self.n_places - 1
+        if not ev.evidence:
+            stays = prev >= 0 and ev.technique != "" and prev - tol <= ev.match <= min(prev + 1, last) + tol
+            self._agree_run = self._agree_run if stays else 0
+        else:
+            agrees = prev >= 0 and ev.technique != "" and abs(ev.match - min(prev + 1, last)) <= tol
+            self._agree_run = self._agree_run + 1 if agrees else 0
         self._prev_match = ev.match
         if ev.technique == "":
             return False
@@ -671,7 +750,8 @@ class SICCore:
     def _state(self, copy: bool) -> dict[str, Any]:
         state = {"kind": self.kind, "techniques": list(self.techniques), "n_places": self.n_places,
                  "params": self.params, "frame": self._frame, "prev_match": self._prev_match,
-                 "agree_run": self._agree_run}
+                 "agree_run": self._agree_run, "clock": self._clock, "prev_technique": self._prev[0],
+                 "prev_confidence": self._prev[1], "prev_ranked": list(self._prev[2])}
         state.update({f"sic_{k}": v for k, v in self._bank.state_arrays(copy).items()})
         return state
 
@@ -683,6 +763,10 @@ class SICCore:
         self._frame = int(state["frame"])
         self._prev_match = int(state["prev_match"])
         self._agree_run = int(state["agree_run"])
+        # states saved before frames without evidence: every frame was stored
+        self._clock = int(state.get("clock", self._frame))
+        self._prev = (str(state.get("prev_technique", "")), float(state.get("prev_confidence", float("-inf"))),
+                      tuple(int(r) for r in state.get("prev_ranked", ())))
 
 
 
