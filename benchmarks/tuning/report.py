@@ -10,6 +10,7 @@ whole vectors on the tuning block (R@1, share of frames with the same match), an
 still gets wrong on the tuning block, each with what the data shows there.
 
     nice -n 10 python benchmarks/tuning/report.py
+    nice -n 10 python benchmarks/tuning/report.py --failing-only   # every sequence method's wrong frames
 
 Writes benchmarks/results/tuning/report.json.
 """
@@ -88,13 +89,15 @@ def candidates_vs_whole(mats: dict, seq: dict, gt) -> dict:
     return out
 
 
-def failing_frames(mats: dict, seq: dict, gt) -> list[dict]:
-    """MuSIC's wrong frames on the tuning block, in runs, with what the data shows."""
+def failing_frames(mats: dict, seq: dict, gt, method=None) -> list[dict]:
+    """The wrong frames of ``method`` (default MuSIC) on the tuning block, in runs, with what the data shows."""
     from quality_cache import block
 
     from service.vpr.sequence import from_matrices, replay
 
-    r = replay(MuSIC(TECHS, COUNT, **seq), from_matrices(mats), COUNT)
+    method = method or MuSIC(TECHS, COUNT, **seq)
+    used = {t: mats[t] for t in method.techniques}
+    r = replay(method, from_matrices(used), COUNT)
     ok = gt.correct_mask(r.matches[:, None])[:, 0]
     refs, queries = block(TUNING, COUNT)
     gray = lambda im: im.mean(axis=2) if im.ndim == 3 else im  # noqa: E731
@@ -134,6 +137,24 @@ def failing_frames(mats: dict, seq: dict, gt) -> list[dict]:
 
 def main() -> None:
     gt = ground_truth()
+    if sys.argv[1:] == ["--failing-only"]:  # the wrong frames of every sequence method (tuning block only)
+        import json
+
+        from common import RESULTS
+
+        path = RESULTS / "report.json"
+        doc = json.loads(path.read_text())
+        _, seq_new, am_new = new_settings()
+        mats = block_rows(TUNING, {**winner("schedule"), **winner("vote")}, seq_new, am_new, gt)[1]
+        methods = {"SIC(RegionDrosoNet)": SIC("region_drosonet", COUNT, **seq_new),
+                   "SIC(HOG)": SIC("hog", COUNT, **seq_new),
+                   "MuSIC": MuSIC(TECHS, COUNT, **seq_new), "A-MuSIC": AMuSIC(TECHS, COUNT, **{**seq_new, **am_new})}
+        doc["failing_frames_tuning_new"] = {k: failing_frames(mats, seq_new, gt, m) for k, m in methods.items()}
+        doc["failing_command"] = "nice -n 10 python benchmarks/tuning/report.py --failing-only"
+        path.write_text(json.dumps(doc, indent=1))
+        for k, runs in doc["failing_frames_tuning_new"].items():
+            print(k, sum(r["count"] for r in runs), [(r["frames"], r["why"]) for r in runs])
+        return
     if sys.argv[1:] == ["--candidates-only"]:  # re-measure only the comparison (no validation figure)
         import json
 

@@ -34,17 +34,18 @@ def test_frame_evidence_sequence_by_hand():
     rng = np.random.default_rng(1)
     a = rng.integers(0, 256, (64, 128)).astype(np.float32)
     b = rng.integers(0, 256, (64, 128)).astype(np.float32)
-    frames = [a, a + 1.0, b, b, np.zeros((64, 128)), a]
-    # a is new; a + 1 changes every pixel by 1 < 2 gray levels (still); b is new; b again is still;
+    frames = [a, a + 0.5, b, b, np.zeros((64, 128)), a]
+    # a is new; a + 0.5 changes every pixel by 0.5 < STILL_GRAY = 1 gray level (still); b is new; b again
+    # is still;
     # black is blank; a after black changed by far more than 2
     np.testing.assert_array_equal(ev.frame_evidence(frames), [True, False, True, False, False, True])
     judge = ev.FrameEvidence()
     judge.observe(a)
     saved = judge.state()
     judge.reset()
-    assert judge.observe(a + 1.0)  # after a reset the first frame has evidence
+    assert judge.observe(a + 0.5)  # after a reset the first frame has evidence
     judge.load(saved)
-    assert not judge.observe(a + 1.0)  # restored: the previous frame is a again
+    assert not judge.observe(a + 0.5)  # restored: the previous frame is a again
 
 
 @pytest.mark.parametrize("bad", [np.zeros((8, 8)), np.zeros((4, 4, 4, 4))])
