@@ -8,7 +8,7 @@ import time
 
 from .output import table, when
 from .parsing import count, enum_values, positive
-from .target import fetch, manage_flags, manager
+from .target import answer, manage_flags, manager
 
 
 def register(sub) -> None:
@@ -45,21 +45,19 @@ def _row(j: dict) -> tuple[str, ...]:
 
 
 def list_jobs(args) -> int:
-    jobs = fetch(args, lambda where: where.list_jobs(kind=args.kind, status=args.status, map_name=args.map,
-                                                     limit=args.limit))
-    if jobs is None:
-        return 0
-    table(("ID", "KIND", "STATUS", "MAP", "DONE", "RAN", "CREATED", "STAGE / ERROR"), [_row(j) for j in jobs],
-          "no jobs")
-    return 0
+    return answer(args, lambda where: where.list_jobs(kind=args.kind, status=args.status, map_name=args.map,
+                                                      limit=args.limit),
+                  lambda jobs: table(("ID", "KIND", "STATUS", "MAP", "DONE", "RAN", "CREATED", "STAGE / ERROR"),
+                                     [_row(j) for j in jobs], "no jobs"))
 
 
 def show(args) -> int:
+    return answer(args, lambda where: where.job(args.id), _print_job)
+
+
+def _print_job(j: dict) -> None:
     from ..http_client import stage_text
 
-    j = fetch(args, lambda where: where.job(args.id))
-    if j is None:
-        return 0
     target = f"map {j['map']} v{j['version']}" if j.get("map") else "no map"
     print(f"job {j['id']}: {j['kind']} {target}, {j['status']}, {round(100 * j['progress'])}% "
           f"(attempt {j['attempts']} of {j['max_attempts']})")
@@ -73,7 +71,6 @@ def show(args) -> int:
     if j["error"]:
         print(f"  error:    {j['error']}")
     print(f"  log:      vprloc jobs logs {j['id']}")
-    return 0
 
 
 def cancel(args) -> int:

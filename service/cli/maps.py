@@ -17,7 +17,7 @@ from .output import Reporter, poses_note, size, table, when
 from .parsing import count, non_negative_int, technique_params
 from .remote import api_client, dashboard_url, follow_job, read_upload
 from .settings import CLIENT, STORE, THROUGH_API, flags, settings_from, techniques_from
-from .target import Here, Local, fetch, manage_flags, manager
+from .target import Here, Local, answer, manage_flags, manager
 from .training import train_here
 
 
@@ -199,9 +199,10 @@ def _extend_base(ops, name: str, base_version: int | None):
 
 
 def list_maps(args) -> int:
-    maps = fetch(args, lambda where: where.list_maps())
-    if maps is None:
-        return 0
+    return answer(args, lambda where: where.list_maps(), _print_maps)
+
+
+def _print_maps(maps: list[dict]) -> None:
     rows = []
     for m in maps:
         newest = m["versions"][-1] if m["versions"] else None
@@ -211,13 +212,13 @@ def list_maps(args) -> int:
                      ",".join(newest["techniques"]) if newest and newest["techniques"] else "-"))
     table(("MAP", "VERSIONS", "SERVING", "NEWEST", "PLACES", "TECHNIQUES"), rows,
           "no maps yet: vprloc map create NAME --reference DIR")
-    return 0
 
 
 def show(args) -> int:
-    m = fetch(args, lambda where: where.get_map(args.name))
-    if m is None:
-        return 0
+    return answer(args, lambda where: where.get_map(args.name), _print_map)
+
+
+def _print_map(m: dict) -> None:
     serving = f"robots localize against v{m['ready_version']}" if m["ready_version"] else "no version is ready yet"
     print(f"map {m['name']}: {len(m['versions'])} version(s), {serving}")
     rows = []
@@ -229,7 +230,6 @@ def show(args) -> int:
                      size(models), techniques + (f" ({v['error']})" if v.get("error") else "")))
     table(("VERSION", "STATUS", "PLACES", "POSES", "CREATED", "MODELS", "TECHNIQUES (fit time)"), rows,
           "(no versions)")
-    return 0
 
 
 def _poses_cell(version: dict) -> str:

@@ -40,14 +40,15 @@ def manager(args):
     return Remote(settings) if over_http(args, settings) else Local(settings)
 
 
-def fetch(args, get):
-    """``get(where)`` from where the verb acts; with ``--json`` it is printed as JSON and None returned."""
+def answer(args, get, text) -> int:
+    """Print ``get(where)`` from where the verb acts: as JSON with ``--json``, else ``text(doc)``."""
     with manager(args) as where:
         doc = get(where)
     if getattr(args, "json", False):
         print(json.dumps(doc, indent=1))
-        return None
-    return doc
+    else:
+        text(doc)
+    return 0
 
 
 def require_migrated(settings) -> None:
