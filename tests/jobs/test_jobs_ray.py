@@ -2,7 +2,7 @@
 
 * a training through ``vprloc worker`` selected by ``RAY_ADDRESS`` produces byte-identical model files
   to the same training through ``vprloc worker --executor local`` (RAY_ADDRESS still set);
-* a cancel stops the Ray tasks between epochs (no task left running, the version failed, not stuck);
+* a cancel stops the Ray tasks between epochs (no task left running, the version cancelled, not stuck);
 * a task whose Ray worker process is killed is rerun by Ray: the job succeeds in its first attempt
   with the same model;
 * a killed driver (the job's worker process) is requeued by the executor and its Ray tasks die with it.
@@ -275,7 +275,7 @@ def test_ray_cancel_stops_the_tasks_between_epochs(ray_cluster, jobs_db):
     print(f"\ncancel -> cancelled in {stopped_after:.1f} s")
     wait_until(lambda: not slice_task_pids(), "a Ray training task is still running after the cancel")
     info = ModelsStore(data).version_info("route", 1)
-    assert info.status == "failed" and "cancelled" in info.error, info
+    assert info.status == "cancelled", info  # the version says so (not 'failed', not stuck in training)
     assert not (info.path / "artifacts").exists()
 
 
