@@ -71,10 +71,11 @@ def test_default_a_music_keeps_music_quality_with_fewer_runs(scored):
 
 
 def test_reliable_flag_precision(scored):
-    """The default flag (20 agreeing frames, +-1; chosen on the tuning block for a precision >= 0.99)
-    here: precision among flagged matches MuSIC 1.000 (coverage 0.78), SIC(HOG) 0.996 (0.52),
-    SIC(SAD) 1.000 (0.86); the flagged matches are more often right than all matches."""
-    for method, floor, cover in ((f"music({TECHS})", 0.99, 0.65), ("sic(hog)", 0.98, 0.4), ("sic(sad)", 0.98, 0.7)):
+    """The default flag (``base.AGREE_FRAMES`` = 12 agreeing frames, +-2; chosen on the tuning block for
+    a precision >= 0.99) here, measured: precision among flagged matches 1.000 for MuSIC, SIC(HOG) and
+    SIC(SAD), coverage 0.976 / 0.974 / 0.966. Thresholds: precision 0.99 (measured - 0.01), coverage
+    measured - 0.05; the flagged matches are at least as often right as all matches."""
+    for method, floor, cover in ((f"music({TECHS})", 0.99, 0.92), ("sic(hog)", 0.99, 0.92), ("sic(sad)", 0.99, 0.91)):
         m = _run(method, scored)
         assert m["precision_flagged"] is not None and m["precision_flagged"] >= floor, (method, m)
         assert m["coverage"] >= cover, (method, m)
