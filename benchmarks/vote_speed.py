@@ -7,7 +7,7 @@ Rows (every one from a decoded 640x480 grayscale frame to the (N,) similarity, `
 - ``softmax T=0.5 K=20``: the fused softmax kernel (``_kernels.region_votes``);
 - ``reciprocal K=50, NumPy``: the rank vote as it was served before this benchmark, float logits from
   the single-frame kernels, back to int16, then ``votes.rank_vote`` in NumPy (rebuilt here);
-- ``reciprocal K=50, fused``: the served path now (``_vote_kernels.region_rank_votes``);
+- ``reciprocal K=50, fused``: the served path now (``_kernels.region_votes`` with the rank rule);
 - ``borda K=20, fused``.
 
 Also the batch path (``score_batch`` of 64 queries, one thread) for the softmax and the reciprocal vote.

@@ -85,15 +85,16 @@ def test_region_drosonet_borda_single_and_batch_agree_and_follow_the_definition(
 
 @pytest.mark.parametrize("rule", ["borda", "reciprocal"])
 def test_compiled_rank_vote_equals_the_loop_with_ties(rule):
-    """The served kernels (service/vpr/_vote_kernels.py) against the definition, with many ties and K
-    both below and above the number of distinct values."""
-    from service.vpr import _vote_kernels
+    """The served kernels (service/vpr/_kernels.py's rank vote) against the definition, with many ties and
+    K both below and above the number of distinct values."""
+    from service.vpr import _kernels
 
     rng = np.random.default_rng(9)
     a = rng.integers(-6, 7, size=(3, 5, 300)).astype(np.int16)
     for k in (1, 7, 50, 400):
         out = np.empty((3, 300))
-        got = _vote_kernels.int_rank_vote_batch(a, k, rule == "borda", 2.0, out)
+        code = _kernels.BORDA if rule == "borda" else _kernels.RECIPROCAL
+        got = _kernels.int_votes_batch(a, np.ones(5, np.float32), k, code, 2.0, out)
         for q in range(3):
             np.testing.assert_allclose(got[q], _loop_rank_vote(a[q], rule, min(k, 300), offset=2.0), rtol=1e-12)
 

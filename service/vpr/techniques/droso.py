@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .. import _kernels, _vote_kernels, votes
+from .. import _kernels, votes
 from ..drosonet import DEFAULT_SCHEDULE, DrosoEnsemble, TrainSchedule, indices_digest
 from ..images import DROSO_SIZE, REGION_GRIDS, ImageInput, RegionLayout, check_image, droso_input
 from .base import SEED, Param, Technique
@@ -319,24 +319,14 @@ class RegionDrosoNet(_DrosoFamily):
         if not self.quantize:
             return super().match(encoded)
         if self.vote != "softmax":  # rank votes read the exact integer logits, fused per net
-            e = self.ensemble
-            x = e._check_inputs(encoded, batched=False)
-            out = np.empty(e.n_places, np.float64)
-            return _vote_kernels.region_rank_votes(x, e.region_of_net, e.idx, e.center, e._centered(), e.n_active,
-                                                   e.wq, self.top_k, self.vote == "borda", self.vote_offset,
-                                                   out).astype(np.float32)
+            return self.ensemble.rank_votes(encoded, self.top_k, self.vote, self.vote_offset).astype(np.float32)
         return self.ensemble.topk_votes(encoded, self.top_k, self.vote_temperature).astype(np.float32)
 
     def _match_block(self, block: np.ndarray) -> np.ndarray:
         if not self.quantize:
             return super()._match_block(block)
         if self.vote != "softmax":
-            if block.shape[0] == 1:  # one query: the single-frame kernel
-                return self.match(block[0])[None]
-            a = self.ensemble.int_logits_batch(block).numpy()
-            out = np.empty((a.shape[0], a.shape[2]), np.float64)
-            return _vote_kernels.int_rank_vote_batch(a, self.top_k, self.vote == "borda", self.vote_offset,
-                                                     out).astype(np.float32)
+            return self.ensemble.rank_votes_batch(block, self.top_k, self.vote, self.vote_offset).astype(np.float32)
         return self.ensemble.topk_votes_batch(block, self.top_k, self.vote_temperature).astype(np.float32)
 
     def params(self):
