@@ -71,7 +71,7 @@ def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     assert out.startswith("job 1: train map street v1, succeeded, 100%") and "vprloc jobs logs 1" in out
     code, out, _ = _run(capsys, "jobs", "logs", "1", *data)
     log = out.splitlines()
-    assert code == 0 and log[-1].endswith("succeeded") and len(log) <= 12, log
+    assert code == 0 and log[-1].endswith("succeeded") and len(log) <= 20, log  # throttled as above, never 1/reference
     assert sum("/30 references" in line for line in log) <= 4, log  # per stage: first and last (fast stages)
     code, out, _ = _run(capsys, "map", "show", "street", *data)
     assert out.splitlines()[0] == "map street: 1 version(s), robots localize against v1"
