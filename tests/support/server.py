@@ -10,6 +10,7 @@ import cv2
 from service.app import ServiceContext
 from service.config import Settings
 from service.vpr.datasets import synthetic_route
+from tests.support.waits import patience_s
 
 FAST_PARAMS = {"region_drosonet": {"epochs": 8, "lr": 1e-2, "batch_size": 16}}
 
@@ -40,8 +41,12 @@ class RunningServer:
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.ctx: ServiceContext | None = None
 
-    def call(self, coro, timeout: float = 60.0):
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+    def call(self, coro, timeout: float | None = None):
+        """Run ``coro`` on the server's loop and wait for its result; the outer bound is the tests'
+        patience (``VPRLOC_TEST_PATIENCE_S``): a start that spawns worker processes on a loaded machine
+        is slow, not stuck."""
+        bound = patience_s() if timeout is None else timeout
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(bound)
 
     def __enter__(self) -> "RunningServer":
         self.thread.start()
