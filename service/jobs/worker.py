@@ -193,10 +193,6 @@ class Reporter:
             raise JobCancelled("cancel requested")
 
 
-#: The name the command line imports (service/cli.py, until its local mode calls service.ops).
-_Reporter = Reporter
-
-
 def beat_here(queue: JobQueue, job_id: int, worker: str, every_s: float, reporter: Reporter,
               stop: threading.Event) -> None:
     """Heartbeat of a job the calling process runs itself (:meth:`JobQueue.start_here`), from a thread
