@@ -43,7 +43,7 @@ from quality_protocol import rdn_params  # noqa: E402
 
 from service.vpr.evaluation import evaluate_methods  # noqa: E402
 from service.vpr.metrics import GroundTruth  # noqa: E402
-from service.vpr.sequence import sic  # noqa: E402
+from service.vpr.sequence import bank, sic  # noqa: E402
 from cpu_record import with_cpu  # noqa: E402
 
 BLOCKS = {"tuning": 0, "validation": 1000}
@@ -112,7 +112,7 @@ def main() -> int:
 
     res = {"protocol": "winter vs summer, tolerance 1; M chosen on tuning, reported on validation",
            "load_avg_1m_start": os.getloadavg()[0], "blocks": {}}
-    sic.FILL = args.fill
+    bank.FILL = args.fill  # SICBank reads it
     res["fill"] = args.fill
     for b in args.blocks:
         res["blocks"][b] = run_block(b, BLOCKS[b], say, args.fill)

@@ -180,9 +180,9 @@ def test_the_method_string_takes_candidates_and_checks_them():
 def test_a_window_with_no_kept_place_reads_the_fill(fill, monkeypatch):
     """Frame 0 keeps places 0..4; frame 1 peaks at place 30, so its trajectory's window in frame 0
     (places 28..30) holds no kept place and reads the fill of frame 0's other places."""
-    from service.vpr.sequence import sic
+    from service.vpr.sequence import bank
 
-    monkeypatch.setattr(sic, "FILL", fill)
+    monkeypatch.setattr(bank, "FILL", fill)
     rng = np.random.default_rng(5)
     n = 50
     v0 = rng.normal(0, 1, n).astype(np.float32)
