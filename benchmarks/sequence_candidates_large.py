@@ -9,7 +9,8 @@ The technique is ``droso_tags`` (the only one here whose map builds at this size
 Rows, all SIC with the defaults (K = 200, F = 80, W = 1):
 
 - ``whole``: the exact tags' whole (N,) vectors (what SIC read before candidate sets);
-- ``kept M``: the same vectors reduced to their M best places (exact reduction);
+- ``kept M``: the same vectors reduced to their M best places (exact reduction); at the default M
+  (``sic.DEFAULT_CANDIDATES``, also the whole vectors' clip) it is the same method as ``whole``;
 - ``index kept M``: the HNSW index's M best (``DrosoTags.match_candidates``: mean and std estimated
   on 1 024 places), what a server with the index hands a session; no step reads all N values;
 - ``index 1000, kept 200``: the index asked for 1000, the session keeping the best 200 of them.
@@ -47,9 +48,11 @@ from service.vpr.candidates import Candidates  # noqa: E402
 from service.vpr.datasets import load_traversal  # noqa: E402
 from service.vpr.images import to_gray  # noqa: E402
 from service.vpr.sequence import SIC, replay  # noqa: E402
+from service.vpr.sequence.sic import DEFAULT_CANDIDATES  # noqa: E402
 from cpu_record import with_cpu  # noqa: E402
 
-KEPT = (200, 1000)
+#: The default M (the whole vectors' clip too, so ``kept M`` is the same method as ``whole``), then larger sets.
+KEPT = (DEFAULT_CANDIDATES, 200, 1000)
 WARMUP = 40
 
 
