@@ -77,6 +77,15 @@ def enum_values(module: str, name: str) -> LaterChoices:
     return LaterChoices(make)
 
 
+def every_parser(parser: argparse.ArgumentParser) -> Iterator[argparse.ArgumentParser]:
+    """Every parser of the tree under ``parser``, the top one first (each sub-parser once, aliases aside)."""
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                yield from every_parser(sub)
+
+
 def leaf_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
     """The parser of the verb ``args`` were parsed for (``vprloc map delete``'s, not ``vprloc``'s)."""
     while True:

@@ -9,6 +9,7 @@ import shlex
 import pytest
 
 from service.cli import build_parser
+from service.cli.parsing import every_parser
 from service.cli.settings import NOT_SERVE_FLAGS as _NOT_SERVE_FLAGS
 from service.cli.settings import settings_from as _settings
 from service.config import Settings
@@ -17,17 +18,8 @@ from tests.support import REPO
 README = (REPO / "README.md").read_text()
 
 
-def _subparsers(parser: argparse.ArgumentParser):
-    """Every parser of the tree, the top one first."""
-    yield parser
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for sub in dict.fromkeys(action.choices.values()):
-                yield from _subparsers(sub)
-
-
 def _serve_parser() -> argparse.ArgumentParser:
-    return next(p for p in _subparsers(build_parser()) if p.prog.endswith(" serve"))
+    return next(p for p in every_parser(build_parser()) if p.prog.endswith(" serve"))
 
 
 def test_every_server_setting_is_a_flag_of_serve():
@@ -135,7 +127,7 @@ _OTHER_PROGRAMS = {"--head", "--num-cpus", "--include-dashboard", "--once"}
 
 def test_every_flag_the_readme_names_exists():
     ours = set()
-    for parser in _subparsers(build_parser()):
+    for parser in every_parser(build_parser()):
         ours |= set(parser._option_string_actions)
     scripts = "".join(p.read_text() for p in (REPO / "benchmarks").glob("*.py"))
     named = set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", README))
