@@ -141,7 +141,7 @@ def test_with_auth_off_the_pages_need_no_sign_in(tmp_path, monkeypatch):
 
 
 def test_the_evaluations_form_offers_only_trained_versions(server):
-    """Failed, training and untrained versions cannot be evaluated: the form does not offer them."""
+    """Failed, cancelled and untrained versions cannot be evaluated: the form does not offer them."""
     from tests.support.api import route
 
     store = server.ctx.store
@@ -149,15 +149,23 @@ def test_the_evaluations_form_offers_only_trained_versions(server):
     ready = store.create_version("evalform", files)
     store.train_version("evalform", ready.version, techniques=("hog",))
     failed = store.create_version("evalform", files)
+    cancelled = store.create_version("evalform", files)
 
-    def fail(*_):
+    def broken_fit(*_):
         raise RuntimeError("a training that failed")
 
+    def cancel(*_):
+        raise RuntimeError("cancelled on request")
+
     with pytest.raises(RuntimeError):
-        store.train_version("evalform", failed.version, techniques=("hog",), progress=fail)
+        store.train_version("evalform", failed.version, techniques=("hog",), fit=broken_fit)
+    with pytest.raises(RuntimeError):
+        store.train_version("evalform", cancelled.version, techniques=("hog",), progress=cancel)
     untrained = store.create_version("evalform", files)
     assert store.version_info("evalform", failed.version).status == "failed"
+    assert store.version_info("evalform", cancelled.version).status == "cancelled"
     http, _ = signed_in(server)
     page = http.get("/ui/evaluations").text
     assert f'value="evalform@{ready.version}"' in page
-    assert f'value="evalform@{failed.version}"' not in page and f'value="evalform@{untrained.version}"' not in page
+    for unready in (failed, cancelled, untrained):
+        assert f'value="evalform@{unready.version}"' not in page
