@@ -1,6 +1,14 @@
 """Faults of the job system, for real: kill -9 of a worker process, of the whole server, of a
 ``vprloc worker``, timeouts. After each: no job left running, no half-written artifact, the map
 version ready or failed (never stuck in training), and a retried job succeeds.
+
+Backends: the quick scenarios (a kill without attempts left, a timeout, a cancel) run on SQLite and
+PostgreSQL; each costly one (servers and workers started, a training done twice) on one of them, the
+two shared out: kill -9 of a worker and a separate ``vprloc worker`` beside ``vprloc serve`` on SQLite
+(two processes on one database file), kill -9 of the server and a graceful restart on PostgreSQL. The
+queue's statements they rely on (claim, the reaper's and the recovery's take-back, a graceful take-back
+that spends no attempt, fencing) run on both backends in tests/jobs/test_queue_recovery.py, and
+tests/api/test_api.py runs whole trainings and cancels through the executor on both.
 """
 from __future__ import annotations
 
@@ -9,7 +17,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -74,6 +81,7 @@ def assert_clean_version(data_dir: Path, name: str, version: int, status: str | 
     assert not [p for p in (data_dir / "tmp").iterdir()], "staging leftovers in tmp/"
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # one backend: see the docstring
 def test_kill_worker_mid_training_is_retried(tmp_path, database_url, monkeypatch):
     refs = route(20)[0]
     with api_server(tmp_path / "data", database_url, monkeypatch) as server:
@@ -184,6 +192,7 @@ def _key(database_url: str) -> str:
         engine.dispose()
 
 
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)  # one backend: see the docstring
 def test_kill_server_mid_training_then_restart(tmp_path, database_url):
     migrate(database_url)
     key = _key(database_url)
@@ -219,6 +228,7 @@ def test_kill_server_mid_training_then_restart(tmp_path, database_url):
     assert_clean_version(data, "route", 1, "ready")
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # one backend: see the docstring
 def test_vprloc_worker_runs_jobs_and_survives_kill(tmp_path, database_url):
     """A server without an executor and a separate ``vprloc worker``; kill -9 the worker, start another."""
     migrate(database_url)
@@ -245,6 +255,7 @@ def test_vprloc_worker_runs_jobs_and_survives_kill(tmp_path, database_url):
     assert_clean_version(data, "route", 1, "ready")
 
 
+@pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)  # one backend: see the docstring
 def test_graceful_restart_requeues_without_spending_an_attempt(tmp_path, database_url, monkeypatch):
     data = tmp_path / "data"
     with api_server(data, database_url, monkeypatch) as server:
@@ -254,6 +265,13 @@ def test_graceful_restart_requeues_without_spending_an_attempt(tmp_path, databas
         pid = worker_pid(wait_mid_training(http, job["id"]))
         server.stop()  # SIGTERM-like shutdown: the executor stops its workers and requeues their jobs
         wait_dead(pid)
+    engine = make_engine(database_url)
+    with session_factory(engine)() as session:
+        from service.db.models import Job
+
+        row = session.get(Job, job["id"])  # requeued by the stop (not finished before it), no attempt spent
+        assert (row.status.value, row.attempts) == ("queued", 0), (row.status, row.attempts, row.message)
+    engine.dispose()
     with api_server(data, database_url, monkeypatch) as server:
         http = client(server)
         done, _ = wait_job(http, job["id"])

@@ -67,3 +67,34 @@ def test_a_job_whose_worker_died_on_this_host_is_requeued_at_once(queue, db_sess
     finally:
         other_executor.kill()
         other_executor.wait()
+
+
+def test_take_back_requeues_fences_the_old_worker_and_fails_without_attempts_left(queue):
+    """What the executor's reaper does with a dead worker's job (tests/jobs/test_jobs_faults.py kills them
+    for real on one backend each; the statements run here on both)."""
+    job = queue.submit(JobKind.TRAIN, {"map": "m", "version": 1}, max_attempts=2)
+    assert queue.claim("host:1").attempts == 1
+    assert queue.reassign(job.id, "host:1", "host:1/2")
+    lost = queue.take_back(job.id, "host:1/2", "its worker process exited (-9)")
+    assert lost is not None and lost.status == JobStatus.QUEUED and "attempt 1 of 2 lost" in lost.reason
+    # the old worker is fenced off: its writes are refused
+    assert queue.heartbeat(job.id, "host:1/2") is None
+    assert queue.report(job.id, "host:1/2", 0.5, "fit", "epoch 2", "") is None
+    assert not queue.finish(job.id, "host:1/2", JobStatus.SUCCEEDED)
+    again = queue.claim("host:3")
+    assert again is not None and again.id == job.id and again.attempts == 2
+    failed = queue.take_back(job.id, "host:3", "its worker process exited (-9)")
+    assert failed is not None and failed.status == JobStatus.FAILED and "failed after 2 attempt(s)" in failed.reason
+    row = queue.get(job.id)
+    assert row.status == JobStatus.FAILED and row.finished_at is not None and row.worker_id is None
+
+
+def test_a_graceful_take_back_spends_no_attempt(queue):
+    """A stopping executor gives its running jobs back (``count_attempt=False``), on both backends."""
+    job = queue.submit(JobKind.TRAIN, {"map": "m", "version": 1}, max_attempts=1)
+    assert queue.claim("host:1").attempts == 1
+    back = queue.take_back(job.id, "host:1", "the executor stopped", count_attempt=False)
+    assert back is not None and back.status == JobStatus.QUEUED
+    row = queue.get(job.id)
+    assert (row.status, row.attempts, row.worker_id, row.stage) == (JobStatus.QUEUED, 0, None, "queued")
+    assert queue.claim("host:2").attempts == 1  # its one attempt is still there
