@@ -103,6 +103,20 @@ def run_cli(*args, timeout: float = 300, env: dict | None = None) -> subprocess.
                           env={**os.environ, **(env or {})})
 
 
+def run_cli_here(capfd, monkeypatch, *args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``vprloc ARGS`` in this process with ``env`` added (each subprocess would pay the torch import):
+    its exit code and what it wrote to file descriptors 1 and 2 (capfd: C-level output such as
+    gRPC's own logging is counted too), as a CompletedProcess."""
+    from tests.support.cli import run_cli as run_main
+
+    capfd.readouterr()  # only this command's output
+    with monkeypatch.context() as mp:
+        for name, value in (env or {}).items():
+            mp.setenv(name, value)
+        code, out, err = run_main(capfd, *args)
+    return subprocess.CompletedProcess(["vprloc", *map(str, args)], code, out, err)
+
+
 class Served:
     """A `vprloc serve` process; its output is collected by a thread, ``wait_ready`` waits for the
     ready line (or the process's end)."""

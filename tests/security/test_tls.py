@@ -3,6 +3,7 @@ the dashboard, plaintext refused where TLS is on, bad certificate files and plai
 refused at start in one line."""
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import ssl
@@ -18,7 +19,7 @@ from service.http_client import ApiClient
 from service.startup import StartupError, check_exposure, is_loopback, preflight
 from service.tls import TLSConfigError, load_client_tls, load_server_tls
 from service.web.auth import COOKIE
-from tests.security.support import MAP, Served, free_port, make_certs, make_key, make_map, run_cli
+from tests.security.support import MAP, Served, free_port, make_certs, make_key, make_map, run_cli_here
 from tests.support.server import RunningServer, encode_all
 
 pytestmark = pytest.mark.timeout(300)
@@ -334,47 +335,49 @@ def served_tls(tmp_path_factory, certs):
 
 
 @pytest.mark.slow
-def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs):
+def test_cli_verbs_with_tls_ca_against_a_real_server(served_tls, certs, capfd, monkeypatch):
+    cli = functools.partial(run_cli_here, capfd, monkeypatch)  # in this process: no torch import each
     srv = served_tls["tls"]
     assert "(TLS)" in srv.stdout[-1] and "HTTP https://0.0.0.0:" in srv.stdout[-1]
-    ok = run_cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot,
-                 "--tls-ca", certs.ca, "--quiet")
+    ok = cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot,
+             "--tls-ca", certs.ca, "--quiet")
     assert ok.returncode == 0 and ok.stdout.strip().endswith("6/6 frames answered"), ok.stderr
-    plain = run_cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot, "--quiet")
+    plain = cli("localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot, "--quiet")
     assert plain.returncode == 1 and plain.stderr.startswith("vprloc: error: UNAVAILABLE: ")
     assert len(plain.stderr.strip().splitlines()) == 1
     assert "--tls-ca FILE" in plain.stderr, plain.stderr  # the fix, named (issue 26)
-    created = run_cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
-                      "--key", srv.operator, env={"VPRLOC_TLS_CA": str(certs.ca)})
+    created = cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
+                  "--key", srv.operator, env={"VPRLOC_TLS_CA": str(certs.ca)})
     assert created.returncode == 0 and ": 6 places" in created.stdout, created.stderr
-    untrusted = run_cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
-                        "--key", srv.operator)
+    untrusted = cli("map", "create", "cli-tls", "--reference", srv.queries, "--http", srv.https,
+                    "--key", srv.operator)
     assert untrusted.returncode == 1 and len(untrusted.stderr.strip().splitlines()) == 1
     assert untrusted.stderr.startswith(f"vprloc: error: cannot talk to the HTTP API {srv.https}: ")
     assert "CERTIFICATE_VERIFY_FAILED" in untrusted.stderr and "--tls-ca FILE" in untrusted.stderr
     # http:// to a TLS server: "Server disconnected without sending a response" no more: use https://
-    wrong_scheme = run_cli("map", "list", "--http", srv.https.replace("https", "http"), "--key", srv.operator)
+    wrong_scheme = cli("map", "list", "--http", srv.https.replace("https", "http"), "--key", srv.operator)
     assert wrong_scheme.returncode == 1 and len(wrong_scheme.stderr.strip().splitlines()) == 1, wrong_scheme.stderr
     assert f"use {srv.https}" in wrong_scheme.stderr and "--tls-ca" in wrong_scheme.stderr, wrong_scheme.stderr
-    over_plain = run_cli("map", "train", MAP, "--http", srv.https.replace("https", "http"), "--key", srv.operator,
-                         "--tls-ca", certs.ca)
+    over_plain = cli("map", "train", MAP, "--http", srv.https.replace("https", "http"), "--key", srv.operator,
+                     "--tls-ca", certs.ca)
     assert over_plain.returncode == 2 and "need an https:// URL" in over_plain.stderr
-    evaluated = run_cli("eval", "--http", srv.https, "--key", srv.operator, "--map", "no-such-map", "--query",
-                        srv.queries, "--methods", "hog", "--tls-ca", certs.ca, "--quiet")
+    evaluated = cli("eval", "--http", srv.https, "--key", srv.operator, "--map", "no-such-map", "--query",
+                    srv.queries, "--methods", "hog", "--tls-ca", certs.ca, "--quiet")
     # the TLS handshake worked: the API itself answered (the map does not exist)
     assert evaluated.returncode == 1 and evaluated.stderr.startswith("vprloc: error: HTTP 404"), evaluated.stderr
 
 
 @pytest.mark.slow
-def test_cli_localize_with_a_client_certificate_against_mutual_tls(served_tls, certs):
+def test_cli_localize_with_a_client_certificate_against_mutual_tls(served_tls, certs, capfd, monkeypatch):
+    cli = functools.partial(run_cli_here, capfd, monkeypatch)  # in this process: no torch import each
     srv = served_tls["mtls"]
     assert "(mutual TLS)" in srv.stdout[-1]
     base = ["localize", "--map", MAP, "--query", srv.queries, "--grpc", srv.grpc, "--key", srv.robot,
             "--tls-ca", certs.ca, "--quiet"]
-    ok = run_cli(*base, "--tls-client-cert", certs.client_cert, "--tls-client-key", certs.client_key)
+    ok = cli(*base, "--tls-client-cert", certs.client_cert, "--tls-client-key", certs.client_key)
     assert ok.returncode == 0 and ok.stdout.strip().endswith("6/6 frames answered"), ok.stderr
-    by_env = run_cli(*base, env={"VPRLOC_TLS_CLIENT_CERT": str(certs.client_cert),
-                                 "VPRLOC_TLS_CLIENT_KEY": str(certs.client_key)})
+    by_env = cli(*base, env={"VPRLOC_TLS_CLIENT_CERT": str(certs.client_cert),
+                             "VPRLOC_TLS_CLIENT_KEY": str(certs.client_key)})
     assert by_env.returncode == 0, by_env.stderr
-    refused = run_cli(*base)
+    refused = cli(*base)
     assert refused.returncode == 1 and refused.stderr.startswith("vprloc: error: UNAVAILABLE: ")

@@ -27,6 +27,7 @@ from service.db import live
 from service.db.engine import default_database_url, make_engine, migrate, session_factory
 from service.store import ModelsStore
 from tests.support import REPO
+from tests.support.cli import run_cli
 from tests.support.server import build_map, encode_all
 from tests.support.waits import wait_for, wait_ready_line
 
@@ -35,12 +36,15 @@ TTL_S = 4
 WATCH_S = 0.5
 
 
-@pytest.fixture
-def served(tmp_path):
-    """(data dir, a running `vprloc serve` with its output reader, robot key, admin key, query frames)."""
-    data = tmp_path / "data"
-    _, queries = build_map(data, "street", places=30)
-    build_map(data, "alley", places=30, seed=1)
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """(data dir, a running `vprloc serve` with its output reader, robot key, admin key, query frames),
+    shared by the module's tests: the first deletes 'street' and streams on 'alley', the second then
+    deletes 'alley' behind the server's back. The techniques do not matter here: hog and sad (no
+    training)."""
+    data = tmp_path_factory.mktemp("ghost") / "data"
+    _, queries = build_map(data, "street", places=30, techniques=("hog", "sad"))
+    build_map(data, "alley", places=30, seed=1, techniques=("hog", "sad"))
     url = default_database_url(data)
     migrate(url)
     engine = make_engine(url)
@@ -67,9 +71,11 @@ def served(tmp_path):
         proc.wait(60)
 
 
-def local_delete(data, *args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service.cli", "map", "delete", *args, "--data-dir", str(data)],
-                          cwd=REPO, capture_output=True, text=True, timeout=300)
+def local_delete(capsys, data, *args) -> subprocess.CompletedProcess:
+    """`vprloc map delete ARGS --data-dir DATA`, run in this process (not the server's: it sees the
+    server's robots only through the database); no torch import per call."""
+    code, out, err = run_cli(capsys, "map", "delete", *args, "--data-dir", data)
+    return subprocess.CompletedProcess(["vprloc", "map", "delete", *map(str, args)], code, out, err)
 
 
 def robots_on(data, map_name: str, version: int) -> list[str]:
@@ -80,14 +86,14 @@ def robots_on(data, map_name: str, version: int) -> list[str]:
         engine.dispose()
 
 
-def test_a_local_delete_sees_the_servers_robots_and_the_server_drops_a_deleted_map(served):
+def test_a_local_delete_sees_the_servers_robots_and_the_server_drops_a_deleted_map(served, capsys):
     data, proc, reader, target, http_url, robot_key, admin_key, frames = served
     with LocalizationClient(target, robot_key) as client:
         with client.session("robot-1", "street") as session:
             assert "error" not in session.localize(frames[0])
             # the server published the session as it opened: no wait needed, the row is there
             assert robots_on(data, "street", 1) == ["robot-1"]
-            local = local_delete(data, "street")
+            local = local_delete(capsys, data, "street")
             assert local.returncode == 1 and local.stdout == "", (local, reader.text()[-3000:])
             lines = local.stderr.strip().splitlines()
             assert len(lines) == 1 and "robot robot-1" in lines[0] and f"{TTL_S:g} s after its last frame" in lines[0]
@@ -95,12 +101,12 @@ def test_a_local_delete_sees_the_servers_robots_and_the_server_drops_a_deleted_m
             # exactly as through the server's API
             refused = httpx.delete(f"{http_url}/api/v1/maps/street", headers={"authorization": f"Bearer {admin_key}"})
             assert refused.status_code == 409 and "robot robot-1" in refused.text, refused.text
-            again = local_delete(data, "street", "--version", "1")
+            again = local_delete(capsys, data, "street", "--version", "1")
             assert again.returncode == 1, (again, robots_on(data, "street", 1), reader.text()[-3000:])
             assert "error" not in session.localize(frames[1])  # still served
         # the stream ended; the idle session lives TTL_S more, and a local delete is refused until then
         wait_for(lambda: robots_on(data, "street", 1) == [], "the idle session never ended")
-        done = local_delete(data, "street")
+        done = local_delete(capsys, data, "street")
         assert done.returncode == 0 and "deleted map street" in done.stdout, done
         # the server notices (its version watch), says so once, and answers NOT_FOUND
         reader.wait_line(r"map 'street' was deleted from the store", "the server never noticed the delete")
@@ -114,7 +120,7 @@ def test_a_local_delete_sees_the_servers_robots_and_the_server_drops_a_deleted_m
                 assert "error" not in other.localize(frame)
         reader.wait_line(r"stream closed", "the alley stream never closed")
     text = reader.text()
-    assert text.count("was deleted from the store") == 1, text[-3000:]
+    assert text.count("map 'street' was deleted from the store") == 1, text[-3000:]
     assert "Traceback" not in text and "MapNotFound" not in text.replace("map 'street' was deleted", ""), text[-3000:]
 
 

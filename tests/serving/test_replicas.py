@@ -52,9 +52,9 @@ def corridor_map(tmp_path_factory):
     return data_dir, queries, GroundTruth.from_json(corridor / "ground_truth.json")
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def prefix():
-    """A Redis key prefix of this test's own, deleted afterwards."""
+    """A Redis key prefix of this module's own (its replicas are shared by its tests), deleted afterwards."""
     store = RedisSessionStore(REDIS_URL, prefix=redis_key_prefix())
     if not store.ping():
         pytest.skip(f"no Redis at {REDIS_URL} (set VPRLOC_TEST_REDIS_URL)")
@@ -99,25 +99,61 @@ class Replica:
         self.log.close()
 
 
-@pytest.fixture
-def replicas(corridor_map, postgres_url, prefix, tmp_path):
-    data_dir = corridor_map[0]
-    migrate(postgres_url)
-    engine = make_engine(postgres_url)
+@pytest.fixture(scope="module")
+def robot_key(module_postgres_url):
+    migrate(module_postgres_url)
+    engine = make_engine(module_postgres_url)
     try:
-        key = KeyStore(session_factory(engine)).create("robot", "replica test")[0]
+        return KeyStore(session_factory(engine)).create("robot", "replica test")[0]
     finally:
         engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def replica_pair(corridor_map, module_postgres_url, prefix, robot_key, tmp_path_factory):
+    """Two replicas shared by the module's tests (each start loads and warms the corridor map: the
+    costly part); a test that kills or drains one gets it replaced before the next test (``replicas``)."""
+    data_dir, logs = corridor_map[0], tmp_path_factory.mktemp("replica-logs")
+    pair: list[Replica] = []
     started = []
+
+    def start(i: int) -> Replica:
+        replica = Replica(data_dir, module_postgres_url, prefix, logs / f"replica{i}-{len(started)}.log")
+        started.append(replica)
+        return replica
+
     try:
-        for i in (1, 2):
-            started.append(Replica(data_dir, postgres_url, prefix, tmp_path / f"replica{i}.log"))
-        for replica in started:
-            replica.wait_ready()
-        yield started, key
+        yield pair, start
     finally:
         for replica in started:
             replica.stop()
+
+
+@pytest.fixture
+def replicas(replica_pair, robot_key):
+    """Two live replicas serving corridor v1 (one a test killed or drained before is replaced first)."""
+    pair, start = replica_pair
+    fresh = []
+    for i in (0, 1):
+        if i == len(pair):
+            pair.append(start(i + 1))
+            fresh.append(pair[i])
+        elif pair[i].process.poll() is not None:
+            pair[i].stop()
+            pair[i] = start(i + 1)
+            fresh.append(pair[i])
+    for replica in fresh:
+        replica.wait_ready()
+    for replica in pair:  # a version a test trained and deleted is gone: both serve v1 again
+        wait_for(lambda r=replica: _served_version(r, robot_key) == 1, "replica never went back to v1",
+                 alive=lambda r=replica: r.process.poll() is None)
+    yield list(pair), robot_key
+
+
+def _served_version(replica: Replica, key: str) -> int:
+    maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers={"authorization": f"Bearer {key}"},
+                     timeout=30).json()
+    return maps["maps"]["corridor"]["version"]
 
 
 def stream(client: LocalizationClient, robot: str, queries, kill_after: int | None = None, replica=None):
@@ -254,11 +290,9 @@ def test_a_version_trained_into_the_shared_store_is_served_by_every_replica(repl
 
 def _served_by_both(one, two, c1, c2, old, key, version, queries):
     """Both replicas report ``version`` and open new sessions on it; ``old`` streams on."""
-    headers = {"authorization": f"Bearer {key}"}
     for replica in (one, two):  # each watcher picks it up (VPRLOC_VERSION_WATCH_S, 1 s here)
         def serves(replica=replica):
-            maps = httpx.get(f"{replica.http_url}/api/v1/health/maps", headers=headers, timeout=30).json()
-            return maps["maps"]["corridor"]["version"] == version
+            return _served_version(replica, key) == version
 
         wait_for(serves, f"replica never served version {version}", alive=lambda r=replica: r.process.poll() is None)
     for frame in queries[1:4]:
@@ -271,9 +305,9 @@ def _served_by_both(one, two, c1, c2, old, key, version, queries):
 
 @pytest.mark.realdata
 def test_vprloc_localize_with_two_addresses_survives_a_killed_replica(replicas, corridor_map, prefix, tmp_path,
-                                                                       postgres_url):
+                                                                       module_postgres_url):
     (one, two), key = replicas
-    engine = make_engine(postgres_url)
+    engine = make_engine(module_postgres_url)
     try:  # the store names a robot within its key (service.serving.sessions.scoped_robot_id)
         stored_as = scoped_robot_id(KeyStore(session_factory(engine)).verify(key).key_id, "cli-robot")
     finally:

@@ -8,7 +8,7 @@ import pytest
 
 from service.store import InvalidUpload, MapRegistry, ModelsStore, VersionNotReady
 from service.vpr.datasets import synthetic_route, write_traversal
-from tests.cli.test_cli_e2e import run
+from tests.support.cli import run_cli
 from tests.store.test_store import _encode
 
 FAST_DROSO = {"epochs": 3, "lr": 1e-2}
@@ -86,14 +86,20 @@ def test_extend_refuses_a_map_without_a_ready_version_and_an_empty_upload(route,
     assert [v.version for v in store.versions("street")] == [1]
 
 
-def test_vprloc_map_extend(route, tmp_path):
+def test_vprloc_map_extend(route, tmp_path, capsys):
+    """`vprloc map create / train / extend` on a data dir, run in this process (each subprocess would
+    import torch again)."""
     refs, _ = route
     data = tmp_path / "data"
     write_traversal(tmp_path / "base", refs[:8])
     write_traversal(tmp_path / "more", refs[8:], prefix="more-")
-    run("map", "create", "street", "--reference", tmp_path / "base", "--data-dir", data)
-    run("map", "train", "street", "--techniques", "droso_tags,sad", "--data-dir", data, "--quiet")
-    out = run("map", "extend", "street", "--reference", tmp_path / "more", "--data-dir", data, "--quiet").stdout
+    for args in (("map", "create", "street", "--reference", tmp_path / "base", "--data-dir", data),
+                 ("map", "train", "street", "--techniques", "droso_tags,sad", "--data-dir", data, "--quiet")):
+        code, _, err = run_cli(capsys, *args)
+        assert code == 0, err
+    code, out, err = run_cli(capsys, "map", "extend", "street", "--reference", tmp_path / "more", "--data-dir", data,
+                             "--quiet")
+    assert code == 0, err
     assert "version 2: ready, 14 places (v1 + 6 places)" in out
-    bad = run("map", "extend", "nowhere", "--reference", tmp_path / "more", "--data-dir", data, check=False)
-    assert bad.returncode != 0 and "nowhere" in bad.stderr
+    code, _, err = run_cli(capsys, "map", "extend", "nowhere", "--reference", tmp_path / "more", "--data-dir", data)
+    assert code != 0 and "nowhere" in err

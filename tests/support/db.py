@@ -8,6 +8,7 @@ Load them for the whole suite with ``pytest_plugins = ["tests.support.db"]`` in
   ``vprloc_test``, see tests/support/isolation.py), created for the test and dropped after it, so
   parallel runs never share state. Skipped, saying why, when PostgreSQL is
   unreachable; set ``VPRLOC_REQUIRE_POSTGRES=1`` to make that a failure instead (e.g. in CI).
+* ``module_postgres_url``: the same, made once for a test module and dropped after its last test.
 * ``database_url``: parametrised over both (test ids ``[sqlite]`` and ``[postgresql]``).
 * ``migrated_database_url``: ``database_url`` brought to the newest migration.
 * ``db_sessions``: a session factory on ``migrated_database_url`` (engine disposed afterwards).
@@ -21,6 +22,7 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 from sqlalchemy import create_engine
@@ -77,9 +79,10 @@ def sqlite_url(tmp_path) -> str:
     return f"sqlite:///{tmp_path / 'vprloc.sqlite'}"
 
 
-@pytest.fixture
-def postgres_url() -> Iterator[str]:
-    """URL of a new, empty PostgreSQL database, dropped after the test (open connections too)."""
+@contextmanager
+def throwaway_postgres() -> Iterator[str]:
+    """URL of a new, empty PostgreSQL database, dropped on leaving (open connections too); skips (or
+    fails, with ``VPRLOC_REQUIRE_POSTGRES=1``) when PostgreSQL is unreachable."""
     admin_url = _admin_url_or_skip()
     name = database_name()
     admin = create_engine(admin_url, poolclass=NullPool, isolation_level="AUTOCOMMIT")
@@ -94,6 +97,20 @@ def postgres_url() -> Iterator[str]:
                 connection.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
     finally:
         admin.dispose()
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """URL of a new, empty PostgreSQL database, dropped after the test (open connections too)."""
+    with throwaway_postgres() as url:
+        yield url
+
+
+@pytest.fixture(scope="module")
+def module_postgres_url() -> Iterator[str]:
+    """As ``postgres_url``, shared by one module's tests (e.g. servers started once per module)."""
+    with throwaway_postgres() as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -27,7 +27,8 @@ def build_map(data_dir: Path, name: str = "route", places: int = 40, seed: int =
     refs, queries = synthetic_route(places, seed=seed)
     store = ModelsStore(data_dir)
     info = store.create_version(name, [(f"p{i:04d}.png", b) for i, b in enumerate(encode_all(refs))])
-    store.train_version(name, info.version, techniques=techniques, params=FAST_PARAMS, seed=seed)
+    params = {t: p for t, p in FAST_PARAMS.items() if t in techniques}  # (params of a technique not trained: refused)
+    store.train_version(name, info.version, techniques=techniques, params=params, seed=seed)
     return refs, queries
 
 
