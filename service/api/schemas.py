@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from .. import errors
 from ..db.models import Job, JobKind, JobStatus
 from ..ops.jobs import CREATOR_PARAM
+from ..ops.maps import MapState
 from ..store.models_store import VersionInfo
 
 MAP_NAME = r"^[a-z0-9][a-z0-9_.-]{0,63}$"
@@ -61,6 +62,12 @@ class MapOut(BaseModel):
     name: str
     versions: list[VersionOut]
     ready_version: int | None = Field(description="the newest ready version (what robots localize against)")
+
+    @classmethod
+    def of(cls, state: MapState) -> MapOut:
+        """A map's versions from the store, with its newest ready one."""
+        return cls(name=state.name, versions=[VersionOut.of(v) for v in state.versions],
+                   ready_version=state.ready_version)
 
 
 class MapList(BaseModel):

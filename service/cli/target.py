@@ -175,10 +175,9 @@ class Local(Here):
 
 def _map_doc(state) -> dict:
     """A map as the API answers it (:class:`service.api.schemas.MapOut`)."""
-    from ..api.schemas import MapOut, VersionOut
+    from ..api.schemas import MapOut
 
-    return MapOut(name=state.name, versions=[VersionOut.of(v) for v in state.versions],
-                  ready_version=state.ready_version).model_dump(mode="json")
+    return MapOut.of(state).model_dump(mode="json")
 
 
 def _job_doc(job) -> dict:

@@ -220,8 +220,14 @@ class LocalExecutor:
             self._end(run, JobStatus.FAILED, f"timed out after {run.timeout_s:g} s")
 
     def _end(self, run: _Running, status: JobStatus, message: str) -> None:
-        """Record the end of a job whose worker was stopped here (cancel after grace, timeout)."""
+        """Record the end of a job whose worker was stopped here (cancel after grace, timeout); a
+        cancelled training's version says ``cancelled``, not ``failed``."""
         self._running.pop(run.job_id, None)
+        if status == JobStatus.CANCELLED and run.kind in KINDS and KINDS[run.kind].writes_version:
+            try:
+                self.store.cancel_stopped_training(str(run.params["map"]), int(run.params["version"]), message)
+            except (KeyError, ValueError, TypeError):
+                pass  # params without a version: recover() below cleans up
         self._clean_store(run)
         if not self.queue.finish(run.job_id, run.worker, status, error=message, message=message):
             self.queue.finish(run.job_id, executor_id(), status, error=message, message=message)

@@ -443,6 +443,28 @@ class ModelsStore(StoreReader):
                     os.close(fd)
         shutil.rmtree(doomed, ignore_errors=True)
 
+    def cancel_stopped_training(self, map_name: str, version: int, reason: str) -> bool:
+        """Mark ``cancelled`` (with ``reason``) a version whose training was cancelled and then stopped by
+        force (its worker never reached an epoch boundary within the grace period): call after the
+        trainer is dead, before :meth:`recover` would call it ``failed``. True if the version said
+        ``training``; False when it is gone, being trained by a live process, or already ended."""
+        try:
+            vdir = self._version_dir(map_name, version)
+        except StoreError:
+            return False
+        lock_fd = try_flock(vdir / ".lock")
+        if lock_fd is None:
+            return False  # a live trainer holds it
+        try:
+            info = self._read_info(vdir)
+            if info.status != "training":
+                return False
+            self._clear_artifacts(vdir)
+            self._write_info(replace(info, status="cancelled", techniques={}, ready_at=None, error=reason))
+            return True
+        finally:
+            os.close(lock_fd)
+
     # -- recovery ------------------------------------------------------------------------------
     def recover(self) -> RecoveryReport:
         """Clean up after processes that died: call at start-up (safe while other processes work).

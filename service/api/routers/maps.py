@@ -15,7 +15,6 @@ from fastapi.concurrency import run_in_threadpool
 
 from ...ops import maps as map_ops
 from ...ops import versions as version_ops
-from ...ops.maps import MapState
 from ...vpr.poses import read_poses_csv
 from ..deps import Ctx, Ops, Operator, Reader
 from ..schemas import MAP_NAME, MapList, MapOut, Problem, VersionOut
@@ -25,12 +24,6 @@ router = APIRouter(prefix="/maps", tags=["maps"], responses={401: {"model": Prob
 
 MapName = Annotated[str, Path(pattern=MAP_NAME, description="map name: a-z 0-9 _ . - (1-64)")]
 VersionNumber = Annotated[int, Path(ge=1, le=2**31 - 1)]
-
-
-def map_out(state: MapState) -> MapOut:
-    """A map's versions from the store, with its newest ready one."""
-    return MapOut(name=state.name, versions=[VersionOut.of(v) for v in state.versions],
-                  ready_version=state.ready_version)
 
 
 def parse_place_names(text: str | None) -> list[str] | None:
@@ -50,12 +43,12 @@ def parse_place_names(text: str | None) -> list[str] | None:
 
 @router.get("", response_model=MapList, summary="List maps and their versions")
 def list_maps(_: Reader, ops: Ops) -> MapList:
-    return MapList(maps=[map_out(state) for state in map_ops.list_all(ops)])
+    return MapList(maps=[MapOut.of(state) for state in map_ops.list_all(ops)])
 
 
 @router.get("/{name}", response_model=MapOut, responses={404: {"model": Problem}}, summary="Read a map")
 def read_map(name: MapName, _: Reader, ops: Ops) -> MapOut:
-    return map_out(map_ops.read(ops, name))
+    return MapOut.of(map_ops.read(ops, name))
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
