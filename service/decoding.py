@@ -181,6 +181,7 @@ class _Slot:
     def __init__(self) -> None:
         self.proc: Any = None
         self.conn: Any = None
+        self.starting: Any = None  # a process spawned but not ready yet (close() ends it)
 
 
 class DecoderPool:
@@ -232,6 +233,9 @@ class DecoderPool:
             self._queue.clear()
             self._cond.notify_all()
         for slot in self._slots:
+            starting = slot.starting
+            if starting is not None and starting.is_alive():
+                starting.kill()  # still importing: its driver stops waiting for "ready" (not 10 s per thread)
             self._stop(slot, kill=False)
         for thread in self._threads:
             thread.join(10)
@@ -368,10 +372,13 @@ class DecoderPool:
         proc = self._ctx.Process(target=_child, args=(child, self.memory_bytes), daemon=True, name="vprloc-decoder")
         proc.start()
         child.close()
+        slot.starting = proc
         try:
-            ready = parent.poll(120) and parent.recv_bytes() == b"ready"
+            ready = not self._closed and parent.poll(120) and parent.recv_bytes() == b"ready"
         except (EOFError, OSError):
             ready = False
+        finally:
+            slot.starting = None
         if not ready:
             proc.kill()
             proc.join(5)

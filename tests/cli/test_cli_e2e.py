@@ -6,11 +6,10 @@ import os
 import socket
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import pytest
 
+from tests.support.cli import run_cli
 from tests.support.waits import wait_ready_line
 
 VPRLOC = [sys.executable, "-m", "service.cli"]
@@ -53,9 +52,10 @@ def served(tmp_path):
 
 
 @pytest.mark.realdata
-def test_corridor_through_the_cli(corridor_dir, served, tmp_path):
-    """map create -> map train -> serve -> localize over gRPC: R@1 >= 0.9 with the default session, and the
-    same per-frame answers as `vprloc eval` gives for that method."""
+def test_corridor_through_the_cli(corridor_dir, served, tmp_path, capsys):
+    """map create -> map train -> serve -> localize over gRPC, each a real `vprloc` process: R@1 >= 0.9 with
+    the default session, and the same per-frame answers as `vprloc eval` gives for that method (the eval,
+    the reference figures, runs as ``main(argv)`` in this process: one Python + torch import less)."""
     data_dir, target, start = served
     run("map", "create", "corridor", "--reference", corridor_dir / "reference", "--data-dir", data_dir)
     run("map", "train", "corridor", "--data-dir", data_dir, "--quiet")
@@ -73,15 +73,21 @@ def test_corridor_through_the_cli(corridor_dir, served, tmp_path):
     # the same method through `vprloc eval`
     ev = tmp_path / "eval.json"
     method = "a_music(region_drosonet,hog,sad)"  # what a session runs: the defaults
-    run("eval", "--reference", corridor_dir / "reference", "--query", corridor_dir / "query",
-        "--ground-truth", corridor_dir / "ground_truth.json", "--methods", method, "--json", ev, "--quiet")
+    code, _, err = run_cli(capsys, "eval", "--reference", corridor_dir / "reference", "--query", corridor_dir / "query",
+                           "--ground-truth", corridor_dir / "ground_truth.json", "--methods", method, "--json", ev,
+                           "--quiet")
+    assert code == 0, err
     evaluated = json.loads(ev.read_text())["methods"][method]["per_query"]["match"]
     served_matches = [f["place_index"] for f in frames]
     agree = sum(a == b for a, b in zip(evaluated, served_matches))
     assert agree == len(frames), f"{agree}/{len(frames)} frames agree"
 
 
-def test_eval_bad_arguments_give_one_line_errors(tmp_path):
+def test_eval_bad_arguments_give_one_line_errors(tmp_path, capsys):
+    """Each bad argument ends `vprloc eval` with exit status 2 and one last stderr line ``vprloc: error: ...``
+    naming it. The cases run ``main(argv)`` in this process (the argument and error handling under test is
+    that code; a process each cost a Python + torch import); the first also runs as a real ``vprloc``
+    process, which holds the contract for the exit status and stderr of the command itself."""
     (tmp_path / "ref").mkdir()
     cases = [
         (["eval", "--reference", tmp_path / "missing", "--query", tmp_path / "ref", "--tolerance", 1,
@@ -94,13 +100,19 @@ def test_eval_bad_arguments_give_one_line_errors(tmp_path):
          "no <Technique>.npy"),
     ]
     for args, needle in cases:
-        proc = run(*args, check=False)
-        assert proc.returncode == 2, (args, proc.stderr)
-        last = proc.stderr.strip().splitlines()[-1]
+        code, _, err = run_cli(capsys, *args)
+        assert code == 2, (args, err)
+        last = err.strip().splitlines()[-1]
         assert last.startswith("vprloc: error:") and needle in last, last
+    args, needle = cases[0]
+    proc = run(*args, check=False)
+    assert proc.returncode == 2, (args, proc.stderr)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("vprloc: error:") and needle in last, last
 
 
-def test_eval_names_an_unreadable_image(tmp_path):
+def test_eval_names_an_unreadable_image(tmp_path, capsys):
+    """In this process (``main(argv)``): the exit status and the line are the command's, see above."""
     import cv2
     import numpy as np
 
@@ -109,9 +121,9 @@ def test_eval_names_an_unreadable_image(tmp_path):
         for i in range(3):
             cv2.imwrite(str(tmp_path / name / f"{i:03d}.png"), np.full((32, 64), 40 * i, np.uint8))
     (tmp_path / "qry" / "001.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
-    proc = run("eval", "--reference", tmp_path / "ref", "--query", tmp_path / "qry", "--tolerance", 0,
-               "--methods", "sad", check=False)
-    assert proc.returncode == 2 and "001.png" in proc.stderr.strip().splitlines()[-1]
+    code, _, err = run_cli(capsys, "eval", "--reference", tmp_path / "ref", "--query", tmp_path / "qry",
+                           "--tolerance", 0, "--methods", "sad")
+    assert code == 2 and "001.png" in err.strip().splitlines()[-1]
 
 
 @pytest.mark.realdata
@@ -128,8 +140,11 @@ def test_eval_precomputed_corridor_json(corridor_dir, tmp_path):
     assert (tmp_path / "pr.png").stat().st_size > 10_000
 
 
-def test_demo_once(tmp_path):
-    proc = run("demo", "--once", "--places", 40, "--data-dir", tmp_path / "d", "--grpc-port", free_port(),
-               "--http-port", free_port(), "--quiet", timeout=900)
-    line = [l for l in proc.stdout.splitlines() if "R@1" in l][-1]
-    assert float(line.split("=")[-1]) >= 0.8, proc.stdout
+def test_demo_once(tmp_path, capsys):
+    """`vprloc demo --once` as ``main(argv)`` in this process (its server, training and robot are the same;
+    the command as a real process is test_corridor_through_the_cli's)."""
+    code, out, err = run_cli(capsys, "demo", "--once", "--places", 40, "--data-dir", tmp_path / "d", "--grpc-port",
+                             free_port(), "--http-port", free_port(), "--quiet")
+    assert code == 0, err
+    line = [text for text in out.splitlines() if "R@1" in text][-1]
+    assert float(line.split("=")[-1]) >= 0.8, out
