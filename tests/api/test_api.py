@@ -29,8 +29,14 @@ def server(tmp_path, database_url, monkeypatch):
         yield srv
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 def test_upload_train_evaluate_equals_run_live(server):
-    """Through HTTP only: upload, train (progress moves), evaluate; the numbers are run_live's."""
+    """Through HTTP only: upload, train (progress moves), evaluate; the numbers are run_live's.
+
+    On SQLite only: the numbers and the progress do not depend on the database. On PostgreSQL the same
+    server trains through its executor and reports (test_cancel_a_running_training_within_seconds below, a
+    whole hog training included), runs an evaluation job (test_auth_missing_wrong_key_and_scopes) and
+    mirrors a training into the database (tests/ops/test_ops.py)."""
     ref_files, query_files, refs, queries = route(20)
     http = client(server, "operator")
     created = upload(http, "route", ref_files)

@@ -1,6 +1,8 @@
 """Bad input through the HTTP API: each is refused with a 4xx and a clear message, nothing is stored.
 
-Runs on SQLite and PostgreSQL like the rest of the API suite.
+Runs on SQLite and PostgreSQL like the rest of the API suite. The refusals share one server per backend
+(none may store anything: each checks the store is still empty); the two tests that upload a map first
+have a server of their own.
 """
 from __future__ import annotations
 
@@ -12,12 +14,28 @@ import httpx
 import pytest
 
 from tests.support.api import api_server, as_parts, client, png_header_only, route, upload, zip_of
+from tests.support.db import backend_url
 
 pytestmark = pytest.mark.timeout(300)
 
 
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def refusing(request, tmp_path_factory):
+    """A server on each backend for the tests that store nothing."""
+    folder = tmp_path_factory.mktemp(f"uploads-{request.param}")
+    with backend_url(request.param, folder) as url, pytest.MonkeyPatch.context() as patch:
+        with api_server(folder / "data", url, patch) as srv:
+            yield srv
+
+
 @pytest.fixture
-def server(tmp_path, database_url, monkeypatch):
+def server(refusing):
+    assert refusing.ctx.store.list_maps() == [], "an earlier test stored something"
+    return refusing
+
+
+@pytest.fixture
+def own_server(tmp_path, database_url, monkeypatch):
     with api_server(tmp_path / "data", database_url, monkeypatch) as srv:
         yield srv
 
@@ -127,7 +145,8 @@ def test_chunked_body_over_the_limit(server, http):
     assert_rejected(server, response, 413, "limit")
 
 
-def test_evaluation_bad_inputs(server, http, refs):
+def test_evaluation_bad_inputs(own_server, refs):
+    server, http = own_server, client(own_server, "operator")
     queries = route(8)[1]
     upload(http, "m", refs)
     form = {"map": "m", "methods": "hog"}
@@ -152,7 +171,8 @@ def test_evaluation_bad_inputs(server, http, refs):
     assert not (server.ctx.data_dir / "evaluations").exists() or not any((server.ctx.data_dir / "evaluations").iterdir())
 
 
-def test_training_bad_inputs(server, http, refs):
+def test_training_bad_inputs(own_server, refs):
+    http = client(own_server, "operator")
     upload(http, "m", refs)
     cases = [
         ({"map": "m", "techniques": ["nope"]}, 400, "unknown technique"),

@@ -44,6 +44,16 @@ def api_server(data_dir: Path, database_url: str, monkeypatch: pytest.MonkeyPatc
         yield server
 
 
+@contextmanager
+def module_api_server(folder: Path) -> Iterator[RunningServer]:
+    """:func:`api_server` for a module-scoped fixture (no per-test ``monkeypatch``): the test settings for
+    its lifetime, a SQLite database in ``folder`` (e.g. ``tmp_path_factory.mktemp(...)``), data in
+    ``folder / "data"``. For tests that leave nothing behind (refusals) or use names of their own."""
+    with pytest.MonkeyPatch.context() as patch:
+        with api_server(folder / "data", f"sqlite:///{folder / 'vprloc.sqlite'}", patch) as server:
+            yield server
+
+
 def client(server: RunningServer, scope: str | None = "operator") -> httpx.Client:
     """An httpx client of the server with a fresh key of ``scope`` (None: no key)."""
     headers = {"authorization": f"Bearer {server.create_key(scope)}"} if scope else {}

@@ -22,7 +22,8 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from pathlib import Path
 
 import pytest
 from sqlalchemy import create_engine
@@ -104,6 +105,14 @@ def postgres_url() -> Iterator[str]:
     """URL of a new, empty PostgreSQL database, dropped after the test (open connections too)."""
     with throwaway_postgres() as url:
         yield url
+
+
+def backend_url(backend: str, folder: Path) -> AbstractContextManager[str]:
+    """An empty database of ``backend`` ("sqlite": a file in ``folder``; "postgresql": see
+    :func:`throwaway_postgres`), for a fixture parametrised over both wider than one test."""
+    if backend == "sqlite":
+        return nullcontext(f"sqlite:///{folder / 'vprloc.sqlite'}")
+    return throwaway_postgres()
 
 
 @pytest.fixture(scope="module")
