@@ -7,10 +7,10 @@ at the end), each holding its lease as a streaming robot does. Then every robot 
 at ``--rate`` Hz for ``--seconds`` on one asyncio loop, exactly as the server's frame path does it:
 ``method.step`` under the session's lock, then ``write_through`` (the ring rows the frame wrote,
 read from the live buffers and signed, with the metadata: one ``EVALSHA`` carrying them: fence
-check, lease renewal, ``HSET``) on the registry's store threads awaited from the loop. The
-**added latency** of a frame is the time from the end of its step to the write's completion (what
-a robot waits longer for its answer); the same loop without a store is the baseline, run in the
-same process, and its figure is the loop's own scheduling noise. p50 / p99 over every frame
+check, lease renewal, ``HSET``) on the registry's write threads (``SessionRegistry.writes``)
+awaited from the loop. The **added latency** of a frame is the time from the end of its step to
+the write's completion (what a robot waits longer for its answer); the same loop without a store
+is the baseline, run in the same process, and its figure is the loop's own scheduling noise. p50 / p99 over every frame
 (with ``--write-every`` k, the frames that write and those that do not), plus the whole
 snapshot's bytes, the median bytes of one frame's write (``delta_bytes_median``; ``full_every``
 0: whole snapshots only on a new lease or a reset) and the frames that missed their slot (the
@@ -82,7 +82,7 @@ async def run(reg: SessionRegistry, sessions, places: int, rate: float, seconds:
             session.changes += 1
             t0 = time.perf_counter()
             if shared:
-                await loop.run_in_executor(reg.io, reg.write_through, session)
+                await loop.run_in_executor(reg.writes, reg.write_through, session)
                 written.append(reg.store.last_write[1])  # type: ignore[union-attr]
             else:
                 await asyncio.sleep(0)  # the baseline: one trip through the loop, no store
@@ -183,6 +183,7 @@ def main() -> None:
                     for session in sessions:
                         reg.release(session)
                     reg.io.shutdown()
+                    reg.writes.shutdown()
                 print(f"{places:5d} places  every {write_every}  {label:8s}  frames {len(added):6d}  late {late:4d}  "
                       f"p50 {pct(added, 50):7.3f} ms  p99 {pct(added, 99):7.3f} ms", flush=True)
             print(f"{places:5d} places  every {write_every}  snapshot {row['snapshot_bytes']} bytes  "

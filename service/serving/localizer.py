@@ -189,7 +189,7 @@ class Localizer:
             session.last = {"seq": frame.seq, "sent_at": frame.sent_at, "answer": answer}
             session.record(answer)
             if session.lease_token:  # written before it is answered; LeaseLost if another replica took it
-                await loop.run_in_executor(self.sessions.io, self.sessions.write_through, session)
+                await loop.run_in_executor(self.sessions.writes, self.sessions.write_through, session)
         self._child(self.metrics.frames, map_label, "answered").inc()
         self._child(self.metrics.latency, map_label).observe(latency_ms / 1e3)
         return answer

@@ -151,6 +151,8 @@ class _Layout:
     small: list[str]
     rings: list[tuple[str, list[str]]]
     signature: tuple  # the rings' arrays, types and shapes: rows go onto a write of the same signature
+    #: where each ring is in the state: (keys from the state to its dict, the frame_of key, the members' keys)
+    places: list[tuple[tuple, str, list[str]]]
 
 
 @dataclass
@@ -160,7 +162,7 @@ class _Chain:
 
     token: int
     epoch: int
-    signature: tuple
+    layout: _Layout
     frame_of: list[np.ndarray]
 
 
@@ -180,45 +182,107 @@ class PendingWrite:
         return sum(len(f) for f in self.fields[1::2])
 
 
-def _rings(plain, arrays: dict[str, np.ndarray], out: list[tuple[str, list[str]]]) -> None:
+def _rings(plain, arrays: dict[str, np.ndarray], out: list[tuple[str, list[str]]],
+           places: list[tuple[tuple, str, list[str]]], at: tuple = ()) -> None:
     """Find the ring buffers of a split state (``SICBank.state_arrays``' layout): in a dict holding
-    ``<p>frame_of`` (a 2-D integer array), every other array ``<p>*`` with the same first two axes."""
+    ``<p>frame_of`` (a 2-D integer array), every other array ``<p>*`` with the same first two axes.
+    Only dicts and lists are walked into; ``places`` gets where each ring is (``at``: the keys that
+    lead to ``plain``)."""
     if isinstance(plain, list):
-        for v in plain:
-            _rings(v, arrays, out)
+        for i, v in enumerate(plain):
+            if isinstance(v, (dict, list)):
+                _rings(v, arrays, out, places, (*at, i))
         return
     if not isinstance(plain, dict) or set(plain) == {ARRAY_KEY}:
         return
-    refs = {k: v[ARRAY_KEY] for k, v in plain.items() if isinstance(v, dict) and set(v) == {ARRAY_KEY}}
+    refs: dict[str, str] = {}
+    inner = []
+    for k, v in plain.items():
+        if isinstance(v, dict):
+            if len(v) == 1 and ARRAY_KEY in v:
+                refs[k] = v[ARRAY_KEY]
+            else:
+                inner.append(k)
+        elif isinstance(v, list):
+            inner.append(k)
     for k, name in refs.items():
         fo = arrays[name]
         if not k.endswith("frame_of") or fo.ndim != 2 or fo.dtype.kind not in "iu" or fo.size == 0:
             continue
         p = k[: -len("frame_of")]
-        members = [m for kk, m in refs.items() if kk != k and kk.startswith(p)
-                   and arrays[m].ndim >= 2 and arrays[m].shape[:2] == fo.shape]
-        if members:
-            out.append((name, members))
-    for v in plain.values():
-        _rings(v, arrays, out)
+        keys = [kk for kk, m in refs.items() if kk != k and kk.startswith(p)
+                and arrays[m].ndim >= 2 and arrays[m].shape[:2] == fo.shape]
+        if keys:
+            out.append((name, [refs[kk] for kk in keys]))
+            places.append((at, k, keys))
+    for k in inner:
+        _rings(plain[k], arrays, out, places, (*at, k))
 
 
-def layout_of(meta: dict, arrays: dict[str, np.ndarray]) -> _Layout:
-    rings: list[tuple[str, list[str]]] = []
-    _rings(meta.get("state"), arrays, rings)
-    in_ring = {m for _, members in rings for m in members}
+def layout_of(meta: dict, arrays: dict[str, np.ndarray], known: _Layout | None = None) -> _Layout:
+    """Which arrays of a split snapshot are ring buffers (stored row by row) and which go whole into
+    the record. ``known``: this session's layout at its previous write, kept without a walk when the
+    state still holds the same arrays at the same keys with the same types and shapes (a session's
+    layout changes only with its structure: that is what a write-through pays per frame otherwise)."""
     for name, a in arrays.items():
         if a.dtype.kind not in "biuf":
             raise ValueError(f"session state array {name} is of type {a.dtype}, not numeric")
+    if known is not None and _still(known, meta.get("state"), arrays):
+        rings, places = known.rings, known.places
+    else:
+        rings, places = [], []
+        _rings(meta.get("state"), arrays, rings, places)
+    in_ring = {m for _, members in rings for m in members}
     small = [n for n in arrays if n not in in_ring]
-    signature = tuple((fo, arrays[fo].shape, tuple((m, arrays[m].dtype.str, arrays[m].shape) for m in members))
-                      for fo, members in rings)
-    return _Layout(small, rings, signature)
+    return _Layout(small, rings, _signature(rings, arrays), places)
 
 
-def _row(a: np.ndarray, i: int) -> bytes:
-    """Row ``i`` of ``a``'s first two axes flattened (a view of the live buffer, then its bytes)."""
-    return a.reshape(a.shape[0] * a.shape[1], -1)[i].tobytes()
+def _signature(rings: list[tuple[str, list[str]]], arrays: dict[str, np.ndarray]) -> tuple:
+    return tuple((fo, arrays[fo].shape, tuple((m, arrays[m].dtype.str, arrays[m].shape) for m in members))
+                 for fo, members in rings)
+
+
+def _still(layout: _Layout, state, arrays: dict[str, np.ndarray]) -> bool:
+    """Whether ``state`` (split) has ``layout``'s rings where it had them: each ring's dict at the same
+    keys, its ``frame_of`` and members under the same keys naming the same arrays, of the same
+    types and shapes. Then the walk would find these rings again (it may find more: a new array
+    under a ring's prefix stays whole in the record, which any reader reads)."""
+    try:
+        for (fo, members), (at, fo_key, keys) in zip(layout.rings, layout.places, strict=True):
+            d = state
+            for k in at:
+                d = d[k]
+            if d[fo_key] != {ARRAY_KEY: fo} or arrays[fo].dtype.kind not in "iu":
+                return False
+            if any(d[k] != {ARRAY_KEY: m} for k, m in zip(keys, members, strict=True)):
+                return False
+        return _signature(layout.rings, arrays) == layout.signature
+    except (KeyError, IndexError, TypeError):
+        return False
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """``a`` with its first two axes flattened, one row each (a view of the live buffer)."""
+    return a.reshape(a.shape[0] * a.shape[1], -1)
+
+
+class _WholeCommands:
+    """Packs a command into one buffer, sent with one ``sendall``: redis-py's own packer sends every
+    value over 6000 bytes (each ring row) as a piece of its own, and each piece's ``sendall``
+    gives the GIL up and must take it back (behind the event loop's thread and the other writers)."""
+
+    def __init__(self) -> None:
+        self._pack = None
+
+    def bind(self, encode) -> None:
+        """Use the client's own encoding of arguments (``Redis.get_encoder``)."""
+        from redis.connection import PythonRespSerializer
+
+        self._pack = PythonRespSerializer(6000, encode).pack
+
+    def pack(self, *args) -> list[bytes]:
+        assert self._pack is not None, "bind() the client's encoder first"
+        return [b"".join(self._pack(*args))]
 
 
 def holder_id() -> str:
@@ -264,11 +328,14 @@ class RedisSessionStore(SessionStore):
         self.max_bytes = int(max_bytes)
         self._chains: dict[tuple[str, str], _Chain] = {}  # what this holder last wrote, per session
         self._chains_lock = threading.Lock()
+        self._key_cache: dict[tuple[str, str], tuple[str, str, str]] = {}  # the three keys of each session
         #: the mode and bytes of this store's last write ('full' or 'rows'), for tests and benchmarks
         self.last_write: tuple[str, int] = ("", 0)
         self._errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+        packer = _WholeCommands()
         self.redis = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
-                                          health_check_interval=30)
+                                          health_check_interval=30, command_packer=packer)
+        packer.bind(self.redis.get_encoder().encode)
         self._acquire = self.redis.register_script(_ACQUIRE)
         self._save = self.redis.register_script(_SAVE)
         self._fetch = self.redis.register_script(_FETCH)
@@ -280,8 +347,14 @@ class RedisSessionStore(SessionStore):
         return hashlib.sha256(json.dumps([robot_id, map_id]).encode()).hexdigest()[:32]
 
     def _keys(self, robot_id: str, map_id: str) -> tuple[str, str, str]:
-        h = self._hash(robot_id, map_id)
-        return f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}"
+        keys = self._key_cache.get((robot_id, map_id))
+        if keys is None:
+            h = self._hash(robot_id, map_id)
+            keys = f"{self.prefix}l:{h}", f"{self.prefix}f:{h}", f"{self.prefix}s:{h}"
+            if len(self._key_cache) >= 4096:  # robots come and go: a bound, not an eviction policy
+                self._key_cache.clear()
+            self._key_cache[(robot_id, map_id)] = keys
+        return keys
 
     def _mac(self, session_key: str, field: bytes, body: bytes) -> bytes:
         """A field's signature: bound to this session's key and the field's name, so no field moves
@@ -442,21 +515,24 @@ class RedisSessionStore(SessionStore):
         keys = list(self._keys(*key))
         session_key = keys[2]
         meta, arrays = split(snapshot)
-        layout = layout_of(meta, arrays)
         with self._chains_lock:
             chain = self._chains.pop(key, None)
+        layout = layout_of(meta, arrays, chain.layout if chain is not None else None)
         rows_mode = (chain is not None and epoch is not None and chain.token == token and chain.epoch == epoch
-                     and chain.signature == layout.signature)
+                     and chain.layout.signature == layout.signature)
         fields: list[bytes] = []
         frame_of = []
         for g, (fo_name, members) in enumerate(layout.rings):
             flat = arrays[fo_name].reshape(-1)
-            changed = (np.flatnonzero(flat != chain.frame_of[g]) if rows_mode and chain is not None
+            changed = (np.flatnonzero(flat != chain.frame_of[g]).tolist() if rows_mode and chain is not None
                        else range(len(flat)))
-            for i in changed:
-                row = flat[i:i + 1].astype(_FRAME_ID).tobytes() + b"".join(_row(arrays[m], int(i)) for m in members)
-                name = b"r%d:%d" % (g, i)
-                fields += [name, self._mac(session_key, name, row) + row]
+            if len(changed):
+                ids = flat.astype(_FRAME_ID, copy=False)
+                views = [_rows(arrays[m]) for m in members]  # once per write, not per row
+                for i in changed:
+                    row = b"".join([ids[i:i + 1].tobytes(), *[v[i].tobytes() for v in views]])
+                    name = b"r%d:%d" % (g, i)
+                    fields += [name, self._mac(session_key, name, row) + row]
             frame_of.append(flat.copy())
         header = json.dumps({"meta": meta, "token": int(token),
                              "arrays": [[n, a.dtype.str, list(a.shape)] for n, a in arrays.items()],
@@ -464,7 +540,7 @@ class RedisSessionStore(SessionStore):
         body = b"".join([_MAGIC, len(header).to_bytes(4, "big"), header,
                          *(np.ascontiguousarray(arrays[n]).tobytes() for n in layout.small)])
         fields += [b"m", self._mac(session_key, b"m", body) + body]
-        chain_after = None if epoch is None else _Chain(int(token), int(epoch), layout.signature, frame_of)
+        chain_after = None if epoch is None else _Chain(int(token), int(epoch), layout, frame_of)
         return PendingWrite(key, keys, int(token), "rows" if rows_mode else "full", fields, chain_after)
 
     def commit(self, pending: PendingWrite) -> bool:

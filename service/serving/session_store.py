@@ -368,8 +368,18 @@ def copy_state(obj):
     return obj
 
 
+#: values :func:`_split_arrays` keeps as they are (exact types: a numpy scalar is a float subclass)
+_PLAIN = frozenset({str, int, float, bool, type(None)})
+
+
 def _split_arrays(obj, arrays: dict[str, np.ndarray]):
-    """``obj`` with numpy arrays replaced by references to entries of ``arrays``."""
+    """``obj`` with numpy arrays replaced by references to entries of ``arrays``. Plain values are
+    kept without a call of their own (a write-through splits a session's state on every frame)."""
+    kind = type(obj)
+    if kind is dict:
+        return {k: v if type(v) in _PLAIN else _split_arrays(v, arrays) for k, v in obj.items()}
+    if kind is list or kind is tuple:
+        return [v if type(v) in _PLAIN else _split_arrays(v, arrays) for v in obj]
     if isinstance(obj, np.ndarray):
         name = f"a{len(arrays)}"
         arrays[name] = obj

@@ -273,8 +273,14 @@ class SessionRegistry:
         self.max_sessions = int(max_sessions)
         self.store: SessionStore = store if store is not None else NoSessionStore()
         self.write_every = max(1, int(write_every))
-        #: threads for the store's calls on open and per frame (the event loop never waits on them)
+        #: threads for the store's calls on open (a lease may wait out a dead replica's: several at once)
         self.io = ThreadPoolExecutor(8, thread_name_prefix="session-store")
+        #: threads for the per-frame write-throughs, apart from ``io``: opens waiting out dead replicas'
+        #: leases (up to ``wait_s`` each) never hold the threads the streaming robots' writes need.
+        #: Eight: at 64 robots x 5 Hz on a loaded 2-core machine 1, 2 and 8 threads gave p50 278 / 253
+        #: / 182 ms added (benchmarks/session_store_cost.py, 1000 places; the store's CPU per write is
+        #: what bounds it there, and more threads overlap more round trips)
+        self.writes = ThreadPoolExecutor(8, thread_name_prefix="session-write")
         self._clock = clock
         self._lock = threading.Lock()
         self._sessions: dict[tuple[str, str], Session] = {}
