@@ -51,7 +51,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -272,7 +272,7 @@ class _WholeCommands:
     gives the GIL up and must take it back (behind the event loop's thread and the other writers)."""
 
     def __init__(self) -> None:
-        self._pack = None
+        self._pack: Callable[..., list] | None = None
 
     def bind(self, encode) -> None:
         """Use the client's own encoding of arguments (``Redis.get_encoder``)."""
