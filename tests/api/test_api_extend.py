@@ -16,7 +16,11 @@ def server(tmp_path, database_url, monkeypatch):
         yield srv
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 def test_a_version_that_extends_another_is_trained_by_appending(server, tmp_path):
+    """On SQLite only: what a version extends is the models store's (no database column); trainings through
+    the executor on PostgreSQL are tests/api/test_api.py::test_cancel_a_running_training_within_seconds's
+    and tests/jobs/test_jobs_faults.py's. The refusals below run on both."""
     ref_files, _, refs, _ = route(16)
     http = client(server, "operator")
     upload(http, "street", ref_files[:10])

@@ -10,7 +10,7 @@ import httpx
 import pytest
 
 from tests.support import shared_data
-from tests.support.api import api_server
+from tests.support.api import api_server, module_api_server
 from tests.support.cli import run_cli, write_files
 from tests.support.recordings import bad_recordings, read_images, write_recording
 
@@ -94,39 +94,46 @@ def test_map_create_extend_and_eval_through_the_api(recordings, tmp_path, sqlite
         assert [row[0] for row in got["position"]] == [0.0, 3.0, 6.0, 9.0, 12.0] and len(got["orientation"]) == 5
 
 
+@pytest.fixture(scope="module")
+def refusing(tmp_path_factory):
+    """One server for the refusals below: none of them may store anything, so each sees an empty store
+    (and checks it stayed so)."""
+    with module_api_server(tmp_path_factory.mktemp("refusing")) as server:
+        yield server
+
+
 @pytest.mark.parametrize("kind", ["truncated", "unknown topic", "unsupported encoding", "topic without images",
                                   "out of order", "huge image"])
-def test_each_bad_recording_through_the_api_is_one_line_and_nothing_is_stored(recordings, tmp_path, sqlite_url,
-                                                                              monkeypatch, capsys, kind):
+def test_each_bad_recording_through_the_api_is_one_line_and_nothing_is_stored(recordings, refusing, capsys, kind):
     path, topic, said = recordings["bad"][kind]
-    with api_server(tmp_path / "data", sqlite_url, monkeypatch) as server:
-        key = server.create_key("operator")
-        remote = ["--http", server.http_url, "--key", key]
-        code, out, err = run_cli(capsys, "map", "create", "bad", "--reference", path, "--image-topic", topic, *remote)
-        status = 413 if kind == "huge image" else 400
-        assert (code, out) == (2, "")
-        assert err.count("\n") == 1 and err.startswith(f"vprloc: error: HTTP {status}: ") and said in err, err
-        assert "/tmp" not in err  # the server's scratch folders are not shown
-        listed = httpx.get(f"{server.http_url}/api/v1/maps", headers={"authorization": f"Bearer {key}"}).json()
-        assert listed["maps"] == []
-        assert not (tmp_path / "data" / "maps" / "bad").exists()
+    server = refusing
+    key = server.create_key("operator")
+    remote = ["--http", server.http_url, "--key", key]
+    code, out, err = run_cli(capsys, "map", "create", "bad", "--reference", path, "--image-topic", topic, *remote)
+    status = 413 if kind == "huge image" else 400
+    assert (code, out) == (2, "")
+    assert err.count("\n") == 1 and err.startswith(f"vprloc: error: HTTP {status}: ") and said in err, err
+    assert "/tmp" not in err  # the server's scratch folders are not shown
+    listed = httpx.get(f"{server.http_url}/api/v1/maps", headers={"authorization": f"Bearer {key}"}).json()
+    assert listed["maps"] == []
+    assert not (server.settings.data_dir / "maps" / "bad").exists()
 
 
-def test_api_refuses_mixed_or_incomplete_recording_uploads(recordings, tmp_path, sqlite_url, monkeypatch):
-    with api_server(tmp_path / "data", sqlite_url, monkeypatch) as server:
-        headers = {"authorization": f"Bearer {server.create_key('operator')}"}
-        bag = recordings["more"]
-        url = f"{server.http_url}/api/v1/maps/m/versions"
-        part = ("recording", (bag.name, bag.read_bytes(), "application/octet-stream"))
-        cases = [
-            ({}, [part], "a recording needs its image_topic"),
-            ({"image_topic": CAM}, [part, ("files", ("a.png", b"x", "image/png"))], "either images"),
-            ({"image_topic": CAM}, [part, ("recording", ("b.bag", b"x", "application/octet-stream"))],
-             "metadata.yaml is missing"),
-            ({"pose_topic": "/odom"}, [("files", ("a.png", b"x", "image/png"))], "apply to a recording upload"),
-            ({"image_topic": CAM, "every": "fast"}, [part], "give a spacing with its unit"),
-        ]
-        for data, files, said in cases:
-            r = httpx.post(url, data=data, files=files, headers=headers, timeout=60)
-            assert r.status_code == 400 and said in r.json()["detail"], (said, r.text)
-        assert httpx.get(f"{server.http_url}/api/v1/maps", headers=headers).json()["maps"] == []
+def test_api_refuses_mixed_or_incomplete_recording_uploads(recordings, refusing):
+    server = refusing
+    headers = {"authorization": f"Bearer {server.create_key('operator')}"}
+    bag = recordings["more"]
+    url = f"{server.http_url}/api/v1/maps/m/versions"
+    part = ("recording", (bag.name, bag.read_bytes(), "application/octet-stream"))
+    cases = [
+        ({}, [part], "a recording needs its image_topic"),
+        ({"image_topic": CAM}, [part, ("files", ("a.png", b"x", "image/png"))], "either images"),
+        ({"image_topic": CAM}, [part, ("recording", ("b.bag", b"x", "application/octet-stream"))],
+         "metadata.yaml is missing"),
+        ({"pose_topic": "/odom"}, [("files", ("a.png", b"x", "image/png"))], "apply to a recording upload"),
+        ({"image_topic": CAM, "every": "fast"}, [part], "give a spacing with its unit"),
+    ]
+    for data, files, said in cases:
+        r = httpx.post(url, data=data, files=files, headers=headers, timeout=60)
+        assert r.status_code == 400 and said in r.json()["detail"], (said, r.text)
+    assert httpx.get(f"{server.http_url}/api/v1/maps", headers=headers).json()["maps"] == []
