@@ -3,9 +3,14 @@
 * a training through ``vprloc worker`` selected by ``RAY_ADDRESS`` produces byte-identical model files
   to the same training through ``vprloc worker --executor local`` (RAY_ADDRESS still set);
 * a cancel stops the Ray tasks between epochs (no task left running, the version cancelled, not stuck);
-* a task whose Ray worker process is killed is rerun by Ray: the job succeeds in its first attempt
-  with the same model;
-* a killed driver (the job's worker process) is requeued by the executor and its Ray tasks die with it.
+* a task whose Ray worker process is killed is rerun by Ray, the job keeping its attempt; then a killed
+  driver (the job's worker process) is requeued by the executor, its Ray tasks die with it, and the
+  second attempt's model equals a local training's, byte for byte.
+
+The recovery test's kills are gated, not raced: the training task that is not killed is frozen
+(SIGSTOP) from the moment both tasks are seen running until the driver is dead, so the job cannot end
+before the kills however short its training; the training only has to outlast the test's look at the
+running tasks (a few polls), not the kill sequence.
 """
 from __future__ import annotations
 
@@ -45,7 +50,9 @@ PLACES = 40
 #: Trainings of the 82 nets on 40 places (full batch, ~2 ms per epoch on one core). The slow ones use a
 #: tiny learning rate: once the nets fit (loss ~1e-3) an epoch costs ~40x more, whatever the executor.
 QUICK = {"region_drosonet": {"epochs": 10, "lr": 1e-2}}
-SLOW = {"region_drosonet": {"epochs": 3000, "lr": 1e-6}}
+#: The recovery test's: each task trains for seconds (its 41 nets on one core), ample for the test to see it
+#: run; one of them is then frozen until the kills are done (see the module docstring).
+RECOVERY = {"region_drosonet": {"epochs": 400, "lr": 1e-6}}
 ENDLESS = {"region_drosonet": {"epochs": 1_000_000, "lr": 1e-6}}
 #: Executor settings of the tests: quick polls, heartbeats and progress writes.
 FAST_ENV = {"VPRLOC_JOBS_POLL_S": "0.2", "VPRLOC_JOBS_HEARTBEAT_S": "0.5", "VPRLOC_JOBS_STALE_S": "6",
@@ -174,7 +181,8 @@ def start_training_on_ray(queue: JobQueue, params: dict) -> int:
     """Submit a training of version 1 and wait until both of its Ray tasks run; returns the job id."""
     job_id = submit_train(queue, 1, params)
     wait_epochs(queue, job_id)
-    wait_until(lambda: len(slice_task_pids()) == 2, "the two training tasks are not running")
+    wait_until(lambda: len(slice_task_pids()) == 2, "the two training tasks are not running",
+               alive=lambda: queue.get(job_id).status == JobStatus.RUNNING)
     return job_id
 
 
@@ -192,9 +200,10 @@ def slice_task_pids() -> set[int]:
     return pids
 
 
-def wait_until(predicate, what: str) -> None:
-    """The event ``predicate()``; the patience (VPRLOC_TEST_PATIENCE_S) is only an outer bound."""
-    wait_for(predicate, what)
+def wait_until(predicate, what: str, alive=None) -> None:
+    """The event ``predicate()``; the patience (VPRLOC_TEST_PATIENCE_S) is only an outer bound; fails at
+    once when ``alive()`` turns false (what it waits on is gone)."""
+    wait_for(predicate, what, alive=alive)
 
 
 def model_files(data: Path, version: int) -> dict[str, str]:
@@ -282,26 +291,39 @@ def test_ray_cancel_stops_the_tasks_between_epochs(ray_cluster, jobs_db):
 def test_ray_recovery_dead_task_is_rerun_dead_driver_is_requeued(ray_cluster, jobs_db):
     """One training: a task's Ray worker is killed (Ray reruns the task, the job keeps its attempt),
     then the driver is killed (the executor requeues the job, Ray stops the driver's tasks); the
-    second attempt's model equals a local training's."""
+    second attempt's model equals a local training's.
+
+    The other task is frozen (SIGSTOP) from before the first kill until the driver is dead: the driver
+    needs its result, so the first attempt cannot end before the kills (the gate), whatever the machine's
+    speed; it runs again (SIGCONT) before the check that Ray stopped the dead driver's tasks."""
     data, url, queue = jobs_db
-    params = SLOW
+    params = RECOVERY
     executor = ray_executor(data, url, ray_cluster)
     executor.start()
+    frozen = None
     try:
         job_id = start_training_on_ray(queue, params)
         first = slice_task_pids()
-        os.kill(min(first), signal.SIGKILL)
-        wait_until(lambda: slice_task_pids() - first, "Ray did not rerun the killed task")
+        frozen, victim = sorted(first)
+        os.kill(frozen, signal.SIGSTOP)
+        os.kill(victim, signal.SIGKILL)
+        running = lambda: queue.get(job_id).status == JobStatus.RUNNING  # noqa: E731
+        wait_until(lambda: slice_task_pids() - first, "Ray did not rerun the killed task", alive=running)
         job = queue.get(job_id)
         assert job.status == JobStatus.RUNNING and job.attempts == 1, (job.status, job.attempts)
+        assert frozen in slice_task_pids()  # still its task: the first attempt cannot have ended
 
         tasks_before = slice_task_pids()
         driver = executor.running_jobs[job_id]
         os.kill(driver, signal.SIGKILL)
         wait_until(lambda: not pid_alive(driver), "the driver did not die")
+        os.kill(frozen, signal.SIGCONT)  # a running task again: Ray must stop it, and the rerun one
         wait_until(lambda: not any(pid_alive(p) for p in tasks_before), "the dead driver's Ray tasks still run")
-        job = wait_status(queue, job_id)  # the second attempt trains all 3000 epochs again
+        frozen = None
+        job = wait_status(queue, job_id)  # the second attempt trains the whole schedule again
     finally:
+        if frozen is not None and pid_alive(frozen):
+            os.kill(frozen, signal.SIGCONT)
         executor.stop()
     assert job.status == JobStatus.SUCCEEDED, (job.error, job.log_tail)
     assert job.attempts == 2, job.attempts
