@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -43,6 +44,26 @@ def _one_error_line(err: str, *needles: str) -> str:
     return lines[0]
 
 
+def _assert_throttled(log: list[str], counted: str) -> None:
+    """The log's ``k/n`` lines of each stage follow service.progress.Throttle, however long the stage took:
+    its first and last line and, between them, a line per 10 % at most once a second (read from the
+    ``[  1.6s]`` stamps), so never one per reference."""
+    from service.progress import Throttle
+
+    throttle = Throttle()
+    stages: dict[str, list[float]] = {}
+    for line in log:
+        match = re.match(r"\[\s*([0-9.]+)s\] (\S+): .*" + re.escape(counted), line)
+        if match:
+            stages.setdefault(match[2], []).append(float(match[1]))
+    assert stages, log
+    for stage, stamps in stages.items():
+        assert len(stamps) <= round(1 / throttle.step) + 2, (stage, log)
+        between = stamps[1:-1]  # the step lines (the last is the stage's end, printed at once)
+        gaps = [b - a for a, b in zip(stamps, between)]
+        assert all(gap >= throttle.min_gap_s - 0.1 for gap in gaps), (stage, gaps, log)  # stamps: 0.1 s steps
+
+
 def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     data = ["--data-dir", tmp_path / "data"]
     # a data dir that does not exist (a typo) is named, not created
@@ -72,7 +93,7 @@ def test_create_train_list_show_logs_delete(tmp_path, refs, capsys):
     code, out, _ = _run(capsys, "jobs", "logs", "1", *data)
     log = out.splitlines()
     assert code == 0 and log[-1].endswith("succeeded") and len(log) <= 20, log  # throttled as above, never 1/reference
-    assert sum("/30 references" in line for line in log) <= 4, log  # per stage: first and last (fast stages)
+    _assert_throttled(log, "/30 references")
     code, out, _ = _run(capsys, "map", "show", "street", *data)
     assert out.splitlines()[0] == "map street: 1 version(s), robots localize against v1"
     assert out.splitlines()[2].split()[:3] == ["v1", "ready", "30"] and "hog" in out and "sad" in out
