@@ -193,7 +193,7 @@ def main() -> int:
     print(f"{'score (frame -> voted match)':32s} {ours:9.3f} {ours_t['cpu_ms']:9.3f}")
     print(f"{'per-net PyTorch baseline':32s} {base_ms:9.3f} {base_t['cpu_ms']:9.3f}   speed-up x{base_ms / ours:.1f} "
           f"(cpu x{base_t['cpu_ms'] / ours_t['cpu_ms']:.1f}), argmax agreement {agree:.2f} (same function)")
-    print(f"thesis (12900K): 9 ms per match")
+    print("thesis (12900K): 9 ms per match")
     print(f"batch, both cores: {throughput:.0f} queries/s end to end "
           f"(pre-processing alone {enc_qps:.0f}/s, nets+vote alone {match_qps:.0f}/s)")
     print(f"model size (int8): {tech.nbytes() / 1e6:.2f} MB ({tech.nbytes() / 2**20:.2f} MiB)")

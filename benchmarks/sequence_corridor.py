@@ -31,7 +31,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.vpr.metrics import GroundTruth, evaluate, evaluate_similarity  # noqa: E402
+from service.vpr.metrics import GroundTruth, evaluate_similarity  # noqa: E402
 from service.vpr.sequence import (MPF, SIC, AMuSIC, MuSIC, SeqSLAM, from_matrices,  # noqa: E402
                                   replay)
 from service.vpr.sequence.a_music import PRESETS as A_PRESETS  # noqa: E402

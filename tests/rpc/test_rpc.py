@@ -1,7 +1,6 @@
 """The gRPC server end to end over loopback: a real server, the real client, real image bytes."""
 from __future__ import annotations
 
-import time
 import zlib
 
 import cv2
@@ -13,7 +12,6 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from service.client import LocalizationClient, encode_frame
 from service.config import Settings
 from service.rpc.gen.vprloc.v1 import localization_pb2 as pb
-from service.rpc.gen.vprloc.v1 import localization_pb2_grpc as pb_grpc
 from service.store import ModelsStore
 from tests.support.server import RunningServer, build_map, encode_all
 from tests.support.waits import wait_for

@@ -2,8 +2,6 @@
 loaded and warmed; ready after; a named map that never loads keeps the replica out of rotation."""
 from __future__ import annotations
 
-import time
-
 import grpc
 import httpx
 from grpc_health.v1 import health_pb2, health_pb2_grpc
