@@ -223,12 +223,7 @@ class LocalExecutor:
         """Record the end of a job whose worker was stopped here (cancel after grace, timeout); a
         cancelled training's version says ``cancelled``, not ``failed``."""
         self._running.pop(run.job_id, None)
-        if status == JobStatus.CANCELLED and run.kind in KINDS and KINDS[run.kind].writes_version:
-            try:
-                self.store.cancel_stopped_training(str(run.params["map"]), int(run.params["version"]), message)
-            except (KeyError, ValueError, TypeError):
-                pass  # params without a version: recover() below cleans up
-        self._clean_store(run)
+        self._clean_store(run, cancelled=message if status == JobStatus.CANCELLED else None)
         if not self.queue.finish(run.job_id, run.worker, status, error=message, message=message):
             self.queue.finish(run.job_id, executor_id(), status, error=message, message=message)
         self._notify(run)
@@ -241,9 +236,15 @@ class LocalExecutor:
             run.process.kill()
             run.process.join(TERMINATE_GRACE_S)
 
-    def _clean_store(self, run: _Running) -> None:
-        """After a training worker stopped (killed or finished): recover its version, mirror it."""
+    def _clean_store(self, run: _Running, cancelled: str | None = None) -> None:
+        """After a training worker stopped (killed or finished): recover its version, mirror it. With
+        ``cancelled`` (the reason) a version left training says ``cancelled``, not ``failed``."""
         if run.kind in KINDS and KINDS[run.kind].writes_version:
+            if cancelled is not None:
+                try:
+                    self.store.cancel_stopped_training(str(run.params["map"]), int(run.params["version"]), cancelled)
+                except (KeyError, ValueError, TypeError):
+                    pass  # params without a version: recover() below cleans up
             self.store.recover()
             self._mirror(run.params)
 
