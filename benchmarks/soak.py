@@ -1,10 +1,10 @@
 """Soak (issue 22): 64 robots x 2.5 Hz for 20 minutes against ``vprloc serve``, attackers beside them.
 
 The server runs in a process of its own (``python -m service.cli serve``, SQLite, no job executor) on a
-map of ``--places`` synthetic 160x120 references with HOG and SAD. The robots are ``grpc.aio`` streams in
-this process (``--robots`` over ``--robots / 8`` robot keys, ``--hz`` each, distinct JPEG frames encoded
-once, random phases); a robot whose stream ends reconnects (counted). The attackers run in a second
-process (``--attack``), all the time:
+map of ``--places`` synthetic 160x120 references with ``--techniques`` (default HOG and SAD). The robots
+are ``grpc.aio`` streams in this process (``--robots`` over ``--robots / 8`` robot keys, ``--hz`` each,
+distinct JPEG frames encoded once, random phases); a robot whose stream ends reconnects (counted). The
+attackers run in a second process (``--attack``), all the time:
 
 - **bombs**: two streams of a key sending PNGs whose header declares 60000x60000 pixels, 5 Hz each;
 - **fuzz**: undecodable protobuf bytes as ``LocalizeOnce`` calls, 20/s, from another key;
@@ -14,10 +14,14 @@ process (``--attack``), all the time:
   (reopened when the server cuts them).
 
 Every minute it prints and records the server's RSS, open file descriptors and threads (``/proc``), the
-robots' answer-latency p50/p99 (frame sent -> its answer, client side), answers, STALE and other error
-answers, reconnects, the longest gap between two answers of one robot, and the server's log growth.
-The JSON (``benchmarks/results/soak.json``) holds the rows, the attackers' outcome counts and whether RSS,
-fds, threads and p99 stay within 10 % from minute 2 to the end. Run niced on a shared machine:
+robots' answer-latency p50/p99 (frame sent -> its answer, client side) and the server's own (the answers'
+``latency_ms``: frame received -> answer ready), answers, STALE and other error answers, reconnects, the
+longest gap between two answers of one robot, the server's log growth, and the cores each process used
+(server, attackers, this generator: ``/proc/<pid>/stat``), so a tail that moves can be told from a cost
+that grows. The JSON (``benchmarks/results/soak.json``) holds the rows, the attackers' outcome counts,
+whether RSS, fds, threads and p99 stay within 10 % from minute 2 to the end, the same over pooled
+5-minute windows (at 64 x 2.5 Hz a minute's p99 rests on its ~96 slowest answers), and the rank correlation of each
+with the minute (a trend is a correlation near +1). Run niced on a shared machine:
 
     nice -n 10 python benchmarks/soak.py                       # 64 robots x 2.5 Hz, 20 minutes
     python benchmarks/soak.py --robots 8 --minutes 2           # a quick look
@@ -68,7 +72,7 @@ def bomb_png(width: int = 60000, height: int = 60000) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + idat + chunk(b"IEND", b"")
 
 
-def setup(data_dir: Path, places: int, robot_keys: int) -> dict:
+def setup(data_dir: Path, places: int, robot_keys: int, techniques: tuple[str, ...] = ("hog", "sad")) -> dict:
     import cv2
 
     from service.auth import KeyStore
@@ -80,7 +84,7 @@ def setup(data_dir: Path, places: int, robot_keys: int) -> dict:
     store = ModelsStore(data_dir)
     info = store.create_version(MAP, [(f"p{i:04d}.png", cv2.imencode(".png", r)[1].tobytes())
                                       for i, r in enumerate(refs)])
-    store.train_version(MAP, info.version, techniques=("hog", "sad"), seed=0)
+    store.train_version(MAP, info.version, techniques=techniques, seed=0)
     url = default_database_url(data_dir)
     migrate(url)
     engine = make_engine(url)
@@ -108,6 +112,26 @@ def start_server(data_dir: Path, grpc_port: int, http_port: int, log_path: Path)
     return proc
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (0.0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def spearman(values: list[float]) -> float | None:
+    """Rank correlation of ``values`` with their order (ties broken by order): +1 rises, -1 falls."""
+    n = len(values)
+    if n < 3:
+        return None
+    ranks = [0] * n
+    for rank, i in enumerate(sorted(range(n), key=lambda i: values[i])):
+        ranks[i] = rank
+    return round(1 - 6 * sum((r - i) ** 2 for i, r in enumerate(ranks)) / (n * (n * n - 1)), 2)
+
+
 def proc_stats(pid: int) -> dict:
     status = Path(f"/proc/{pid}/status").read_text()
     fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
@@ -123,6 +147,7 @@ class Stats:
 
     def reset(self) -> None:
         self.latencies: list[float] = []
+        self.server_ms: list[float] = []
         self.errors: Counter = Counter()
         self.answers = 0
         self.max_gap = 0.0
@@ -170,6 +195,7 @@ async def robot(index: int, target: str, key: str, frames: list[bytes], hz: floa
                             t0 = sent.pop(response.match.seq, None)
                             if t0 is not None:
                                 stats.latencies.append(now - t0)
+                            stats.server_ms.append(response.match.latency_ms)
                         else:
                             stats.errors[response.error.code or "error"] += 1
                             sent.pop(response.error.seq, None)
@@ -299,8 +325,12 @@ async def attack(args) -> None:
 
 
 # ---------------------------------------------------------------------------------------- the soak
-def flat(values: list[float]) -> dict:
-    tail = values[1:]  # from minute 2
+def pct(values: list[float], q: float, scale: float = 1.0) -> float | None:
+    return round(scale * float(np.percentile(values, q)), 1) if values else None
+
+
+def flat(values: list[float], skip: int = 1) -> dict:
+    tail = values[skip:]  # from minute 2
     if not tail or min(tail) <= 0:
         return {"min": min(tail) if tail else None, "max": max(tail) if tail else None, "within_10pct": None}
     spread = (max(tail) - min(tail)) / min(tail)
@@ -310,7 +340,7 @@ def flat(values: list[float]) -> dict:
 async def soak(args) -> None:
     work = Path(tempfile.mkdtemp(prefix="vprloc-soak-"))
     data_dir = work / "data"
-    made = setup(data_dir, args.places, max(1, args.robots // 8))
+    made = setup(data_dir, args.places, max(1, args.robots // 8), tuple(args.techniques.split(",")))
     grpc_port, http_port = free_port(), free_port()
     log_path = work / "server.log"
     server = start_server(data_dir, grpc_port, http_port, log_path)
@@ -324,35 +354,45 @@ async def soak(args) -> None:
                                      str(http_port), "--keys-file", str(keys_file), "--minutes", str(args.minutes),
                                      "--out-attack", str(attack_out)], cwd=REPO)
     print(cpu_line(), flush=True)
-    print(f"soak: {args.robots} robots x {args.hz} Hz for {args.minutes} min, attackers "
+    print(f"soak: {args.robots} robots x {args.hz} Hz for {args.minutes} min over {args.techniques}, attackers "
           f"{'off' if args.no_attack else 'on'}; server pid {server.pid}", flush=True)
-    header = (f"{'min':>3} {'RSS MB':>7} {'fds':>5} {'thr':>4} {'p50 ms':>7} {'p99 ms':>7} {'answers':>8} "
-              f"{'stale':>6} {'other':>6} {'recon':>5} {'gap s':>6} {'log KB':>7} {'load':>5}")
+    header = (f"{'min':>3} {'RSS MB':>7} {'fds':>5} {'thr':>4} {'p50 ms':>7} {'p99 ms':>7} {'srv p99':>7} "
+              f"{'answers':>8} {'stale':>6} {'other':>6} {'recon':>5} {'gap s':>6} {'log KB':>7} {'cores':>14} "
+              f"{'load':>5}")
     print(header, flush=True)
     stats = Stats()
     stop = asyncio.Event()
     robots = [asyncio.create_task(robot(i, target, made["robots"][i % len(made["robots"])], made["frames"], args.hz,
                                         stats, stop)) for i in range(args.robots)]
-    rows = []
+    rows, minute_latencies, minute_server_ms = [], [], []
+    pids = {"server": server.pid, "attackers": attacker.pid if attacker else None, "generator": os.getpid()}
+    cpu_before = {who: cpu_seconds(pid) if pid else 0.0 for who, pid in pids.items()}
     t0 = time.monotonic()
     try:
         for minute in range(1, args.minutes + 1):
             await asyncio.sleep(max(0.0, t0 + minute * 60 - time.monotonic()))
             with stats.lock:
-                lat = sorted(stats.latencies)
+                lat, server_ms = stats.latencies, stats.server_ms
                 errors, answers, gap, recon = dict(stats.errors), stats.answers, stats.max_gap, stats.reconnects
                 stats.reset()
+            cpu_now = {who: cpu_seconds(pid) if pid else 0.0 for who, pid in pids.items()}
+            cores = {who: round((cpu_now[who] - cpu_before[who]) / 60, 2) for who in pids}
+            cpu_before = cpu_now
+            minute_latencies.append(lat)
+            minute_server_ms.append(server_ms)
             row = {"minute": minute, **proc_stats(server.pid),
-                   "p50_ms": round(1e3 * float(np.percentile(lat, 50)), 1) if lat else None,
-                   "p99_ms": round(1e3 * float(np.percentile(lat, 99)), 1) if lat else None,
+                   "p50_ms": pct(lat, 50, 1e3), "p99_ms": pct(lat, 99, 1e3),
+                   "server_p50_ms": pct(server_ms, 50), "server_p99_ms": pct(server_ms, 99), "cores": cores,
                    "answers": answers, "stale": errors.get("STALE", 0),
                    "other_errors": sum(v for k, v in errors.items() if k != "STALE"), "errors": errors,
                    "reconnects": recon, "longest_gap_s": round(gap, 2),
                    "log_kb": round(log_path.stat().st_size / 1024, 1), "load": round(os.getloadavg()[0], 1)}
             rows.append(row)
+            shares = "/".join(f"{cores[who]:.2f}" for who in pids)
             print(f"{minute:>3} {row['rss_mb']:>7} {row['fds']:>5} {row['threads']:>4} {row['p50_ms']!s:>7} "
-                  f"{row['p99_ms']!s:>7} {answers:>8} {row['stale']:>6} {row['other_errors']:>6} {recon:>5} "
-                  f"{row['longest_gap_s']:>6} {row['log_kb']:>7} {row['load']:>5}", flush=True)
+                  f"{row['p99_ms']!s:>7} {row['server_p99_ms']!s:>7} {answers:>8} {row['stale']:>6} "
+                  f"{row['other_errors']:>6} {recon:>5} {row['longest_gap_s']:>6} {row['log_kb']:>7} {shares:>14} "
+                  f"{row['load']:>5}", flush=True)
     finally:
         stop.set()
         await asyncio.gather(*robots, return_exceptions=True)
@@ -362,16 +402,31 @@ async def soak(args) -> None:
         server.wait(60)
     attack = json.loads(attack_out.read_text()) if attack_out.exists() else {}
     log_lines = log_path.read_text(errors="replace").splitlines()
+    windows = []  # pooled 5-minute windows from minute 2 (the last one may be shorter)
+    for start in range(1, len(rows), 5):
+        lat = [x for m in minute_latencies[start:start + 5] for x in m]
+        srv = [x for m in minute_server_ms[start:start + 5] for x in m]
+        windows.append({"minutes": [start + 1, min(start + 5, len(rows))], "p50_ms": pct(lat, 50, 1e3),
+                        "p99_ms": pct(lat, 99, 1e3), "server_p99_ms": pct(srv, 99), "samples": len(lat)})
     doc = with_cpu({
         "command": " ".join(sys.argv), "robots": args.robots, "hz": args.hz, "minutes": args.minutes,
-        "places": args.places, "attackers": not args.no_attack, "rows": rows, "attack_outcomes": attack,
+        "places": args.places, "techniques": args.techniques, "attackers": not args.no_attack, "rows": rows,
+        "attack_outcomes": attack, "windows_5min": windows,
         "flat_from_minute_2": {k: flat([r[k] for r in rows if r[k] is not None])
-                               for k in ("rss_mb", "fds", "threads", "p99_ms")},
+                               for k in ("rss_mb", "fds", "threads", "p99_ms", "server_p99_ms")},
+        "flat_windows_5min": {k: flat([w[k] for w in windows if w[k] is not None], skip=0)
+                              for k in ("p99_ms", "server_p99_ms")},
+        "trend_from_minute_2": {k: spearman([r[k] for r in rows[1:] if r[k] is not None])
+                                for k in ("rss_mb", "p50_ms", "p99_ms", "server_p99_ms")}
+                               | {f"{who}_cores": spearman([r["cores"][who] for r in rows[1:]]) for who in pids},
         "server_log": {"lines": len(log_lines), "error_lines": sum('"level": "error"' in ln for ln in log_lines),
                        "traceback_lines": sum("Traceback" in ln for ln in log_lines)},
     })
     print("flat from minute 2 (within 10 %):",
           {k: v["within_10pct"] for k, v in doc["flat_from_minute_2"].items()}, flush=True)
+    print("pooled 5-minute windows:", [(w["minutes"], w["p99_ms"], w["server_p99_ms"]) for w in windows],
+          "within 10 %:", {k: v["within_10pct"] for k, v in doc["flat_windows_5min"].items()}, flush=True)
+    print("rank correlation with the minute:", doc["trend_from_minute_2"], flush=True)
     print("attackers:", attack, flush=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = Path(args.out)
@@ -385,6 +440,7 @@ def main() -> None:
     p.add_argument("--hz", type=float, default=2.5)
     p.add_argument("--minutes", type=int, default=20)
     p.add_argument("--places", type=int, default=200)
+    p.add_argument("--techniques", default="hog,sad", help="what the map is trained with (default hog,sad)")
     p.add_argument("--no-attack", action="store_true")
     p.add_argument("--out", default=str(RESULTS / "soak.json"))
     # the attacker process
