@@ -1,10 +1,11 @@
 """The CPU beside every benchmark's figures: its model, the flags that decide speed (avx2, fma, avx512f,
 avx512_vnni, avx512_bf16, amx), torch's vector ISA, the DrosoNet kernel path of each operation chosen
 for it (service/vpr/cpu.py) and the load average. Every script under benchmarks/ writes it as the
-"cpu" entry of its JSON (``with_cpu(doc)``)."""
+"cpu" entry of its JSON (``with_cpu(doc)``); ``process_cpu_seconds`` reads a process's CPU time."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from service.vpr import cpu
 
@@ -28,3 +29,10 @@ def cpu_line() -> str:
     kernels = ", ".join(f"{k} {v}" for k, v in r["kernels"].items())
     return (f"CPU {r['model']} ({flags}; torch {r['torch_capability']}, {r['cores']} cores); kernels {kernels}; "
             f"load {r['load_avg'][0]:.1f}")
+
+
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far, from /proc/<pid>/stat (fields 14 and 15);
+    raises OSError once the process is gone."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

@@ -68,7 +68,7 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from cpu_record import with_cpu  # noqa: E402
+from cpu_record import process_cpu_seconds, with_cpu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -202,8 +202,7 @@ class ServerProcess:
         if self.proc is None or self.proc.returncode is not None:
             return self.cpu_done
         try:
-            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return self.cpu_done + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            return self.cpu_done + process_cpu_seconds(self.proc.pid)
         except (OSError, IndexError):
             return float("nan")
 

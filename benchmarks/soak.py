@@ -20,8 +20,8 @@ longest gap between two answers of one robot, the server's log growth, and the c
 (server, attackers, this generator: ``/proc/<pid>/stat``), so a tail that moves can be told from a cost
 that grows. The JSON (``benchmarks/results/soak.json``) holds the rows, the attackers' outcome counts,
 whether RSS, fds, threads and p99 stay within 10 % from minute 2 to the end, the same over pooled
-5-minute windows (at 64 x 2.5 Hz a minute's p99 rests on its ~96 slowest answers), and the rank correlation of each
-with the minute (a trend is a correlation near +1). Run niced on a shared machine:
+5-minute windows (at 64 x 2.5 Hz a minute's p99 rests on its ~96 slowest answers), and the rank
+correlation of each with the minute (a trend is a correlation near +1). Run niced on a shared machine:
 
     nice -n 10 python benchmarks/soak.py                       # 64 robots x 2.5 Hz, 20 minutes
     python benchmarks/soak.py --robots 8 --minutes 2           # a quick look
@@ -43,7 +43,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from cpu_record import cpu_line, with_cpu  # noqa: E402
+from cpu_record import cpu_line, process_cpu_seconds, with_cpu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -115,10 +115,9 @@ def start_server(data_dir: Path, grpc_port: int, http_port: int, log_path: Path)
 def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process so far (0.0 once it is gone)."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return process_cpu_seconds(pid)
     except OSError:
         return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def spearman(values: list[float]) -> float | None:
