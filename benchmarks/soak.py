@@ -1,7 +1,9 @@
 """Soak (issue 22): 64 robots x 2.5 Hz for 20 minutes against ``vprloc serve``, attackers beside them.
 
 The server runs in a process of its own (``python -m service.cli serve``, SQLite, no job executor) on a
-map of ``--places`` synthetic 160x120 references with ``--techniques`` (default HOG and SAD). The robots
+map of ``--places`` synthetic 160x120 references with ``--techniques`` (default ``region_drosonet``, the
+thesis's technique, trained at set-up in seconds; ``hog,sad`` costs ~9 ms of CPU a frame, VPR-Bench's HOG
+at 512x512, so 64 x 2.5 Hz of it alone keeps 1.5 of 2 cores busy and its tail is the machine's). The robots
 are ``grpc.aio`` streams in this process (``--robots`` over ``--robots / 8`` robot keys, ``--hz`` each,
 distinct JPEG frames encoded once, random phases); a robot whose stream ends reconnects (counted). The
 attackers run in a second process (``--attack``), all the time:
@@ -13,15 +15,18 @@ attackers run in a second process (``--attack``), all the time:
 - **slow HTTP clients**: 300 connections sending a request line and then a header byte every 5 s
   (reopened when the server cuts them).
 
-Every minute it prints and records the server's RSS, open file descriptors and threads (``/proc``), the
-robots' answer-latency p50/p99 (frame sent -> its answer, client side) and the server's own (the answers'
+Every minute it prints and records the server's RSS, open file descriptors and threads (``/proc``, read
+every 5 s: the row holds the minute's largest, since the slow clients' connections come and go), the robots'
+answer-latency p50/p99 (frame sent -> its answer, client side) and the server's own (the answers'
 ``latency_ms``: frame received -> answer ready), answers, STALE and other error answers, reconnects, the
 longest gap between two answers of one robot, the server's log growth, and the cores each process used
-(server, attackers, this generator: ``/proc/<pid>/stat``), so a tail that moves can be told from a cost
-that grows. The JSON (``benchmarks/results/soak.json``) holds the rows, the attackers' outcome counts,
-whether RSS, fds, threads and p99 stay within 10 % from minute 2 to the end, the same over pooled
-5-minute windows (at 64 x 2.5 Hz a minute's p99 rests on its ~96 slowest answers), and the rank
-correlation of each with the minute (a trend is a correlation near +1). Run niced on a shared machine:
+(server, attackers, this generator: ``/proc/<pid>/stat``), so a tail that moves can be told from a cost that
+grows, and what stalls the whole server, from its ``/metrics`` (``stalls``: event-loop ticks that ran over
+20/50/100 ms late, garbage collections by generation with their seconds, session checkpoints). The JSON
+(``benchmarks/results/soak.json``) holds the rows, the attackers' outcome counts, whether RSS, fds, threads
+and p99 stay within 10 % from minute 2 to the end, the same over pooled 5-minute windows (at 64 x 2.5 Hz a
+minute's p99 rests on its ~96 slowest answers), and the rank correlation of each with the minute (a trend is
+a correlation near +1). Run niced on a shared machine:
 
     nice -n 10 python benchmarks/soak.py                       # 64 robots x 2.5 Hz, 20 minutes
     python benchmarks/soak.py --robots 8 --minutes 2           # a quick look
@@ -72,7 +77,7 @@ def bomb_png(width: int = 60000, height: int = 60000) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + idat + chunk(b"IEND", b"")
 
 
-def setup(data_dir: Path, places: int, robot_keys: int, techniques: tuple[str, ...] = ("hog", "sad")) -> dict:
+def setup(data_dir: Path, places: int, robot_keys: int, techniques: tuple[str, ...] = ("region_drosonet",)) -> dict:
     import cv2
 
     from service.auth import KeyStore
@@ -90,7 +95,8 @@ def setup(data_dir: Path, places: int, robot_keys: int, techniques: tuple[str, .
     engine = make_engine(url)
     keys = KeyStore(session_factory(engine))
     made = {"robots": [keys.create("robot", f"soak robots {i}")[0] for i in range(robot_keys)],
-            "bomb": keys.create("robot", "soak bomber")[0], "fuzz": keys.create("robot", "soak fuzzer")[0]}
+            "bomb": keys.create("robot", "soak bomber")[0], "fuzz": keys.create("robot", "soak fuzzer")[0],
+            "metrics": keys.create("metrics", "soak scrape")[0]}
     engine.dispose()
     made["frames"] = [cv2.imencode(".jpg", q, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for q in queries]
     return made
@@ -118,6 +124,47 @@ def cpu_seconds(pid: int) -> float:
         return process_cpu_seconds(pid)
     except OSError:
         return 0.0
+
+
+def scrape(http_port: int, key: str) -> dict[tuple, float]:
+    """The server's ``/metrics`` histograms: {(sample name, labels without le, le): value}."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    req = urllib.request.Request(f"http://127.0.0.1:{http_port}/metrics", headers={"Authorization": f"Bearer {key}"})
+    with urllib.request.urlopen(req, timeout=30) as resp:
+        text = resp.read().decode()
+    out: dict[tuple, float] = {}
+    for family in text_string_to_metric_families(text):
+        if family.type != "histogram":
+            continue
+        for sample in family.samples:
+            labels = tuple(sorted((k, v) for k, v in sample.labels.items() if k != "le"))
+            out[(sample.name, labels, sample.labels.get("le"))] = sample.value
+    return out
+
+
+def pauses(before: dict[tuple, float], now: dict[tuple, float]) -> dict:
+    """One minute of what stalls the whole server, from two scrapes: event-loop ticks that ran late by
+    more than 20 / 50 / 100 ms, garbage collections by generation (count, seconds, how many took over
+    50 ms) and session checkpoints (count, seconds)."""
+    def delta(name: str, le: str | None = None, labels: tuple = ()) -> float:
+        return now.get((name, labels, le), 0.0) - before.get((name, labels, le), 0.0)
+
+    lag = "vprloc_event_loop_lag_seconds"
+    ticks = delta(f"{lag}_count")
+    out = {"loop_ticks": int(ticks), "loop_late_s": round(delta(f"{lag}_sum"), 2)}
+    for ms, le in ((20, "0.02"), (50, "0.05"), (100, "0.1")):
+        out[f"loop_late_over_{ms}ms"] = int(ticks - delta(f"{lag}_bucket", le))
+    for gen in ("0", "1", "2"):
+        labels = (("generation", gen),)
+        n = delta("vprloc_gc_pause_seconds_count", labels=labels)
+        out[f"gc{gen}"] = {"n": int(n), "s": round(delta("vprloc_gc_pause_seconds_sum", labels=labels), 3),
+                           "over_50ms": int(n - delta("vprloc_gc_pause_seconds_bucket", "0.05", labels))}
+    out["checkpoints"] = int(delta("vprloc_session_checkpoint_seconds_count"))
+    out["checkpoint_s"] = round(delta("vprloc_session_checkpoint_seconds_sum"), 2)
+    return out
 
 
 def spearman(values: list[float]) -> float | None:
@@ -357,15 +404,24 @@ async def soak(args) -> None:
           f"{'off' if args.no_attack else 'on'}; server pid {server.pid}", flush=True)
     header = (f"{'min':>3} {'RSS MB':>7} {'fds':>5} {'thr':>4} {'p50 ms':>7} {'p99 ms':>7} {'srv p99':>7} "
               f"{'answers':>8} {'stale':>6} {'other':>6} {'recon':>5} {'gap s':>6} {'log KB':>7} {'cores':>14} "
-              f"{'load':>5}")
+              f"{'load':>5} {'lag50':>5} {'gc2 n/s':>10} {'ckpt n/s':>9}")
     print(header, flush=True)
     stats = Stats()
     stop = asyncio.Event()
     robots = [asyncio.create_task(robot(i, target, made["robots"][i % len(made["robots"])], made["frames"], args.hz,
                                         stats, stop)) for i in range(args.robots)]
+    samples: list[dict] = []  # the server's RSS, fds and threads every 5 s: a minute's row holds its largest
+
+    async def sample() -> None:
+        while not stop.is_set():
+            samples.append(proc_stats(server.pid))
+            await asyncio.sleep(5)
+
+    sampler = asyncio.create_task(sample())
     rows, minute_latencies, minute_server_ms = [], [], []
     pids = {"server": server.pid, "attackers": attacker.pid if attacker else None, "generator": os.getpid()}
     cpu_before = {who: cpu_seconds(pid) if pid else 0.0 for who, pid in pids.items()}
+    scraped = await asyncio.to_thread(scrape, http_port, made["metrics"])
     t0 = time.monotonic()
     try:
         for minute in range(1, args.minutes + 1):
@@ -377,24 +433,31 @@ async def soak(args) -> None:
             cpu_now = {who: cpu_seconds(pid) if pid else 0.0 for who, pid in pids.items()}
             cores = {who: round((cpu_now[who] - cpu_before[who]) / 60, 2) for who in pids}
             cpu_before = cpu_now
+            scrape_now = await asyncio.to_thread(scrape, http_port, made["metrics"])
+            stalls = pauses(scraped, scrape_now)
+            scraped = scrape_now
             minute_latencies.append(lat)
             minute_server_ms.append(server_ms)
-            row = {"minute": minute, **proc_stats(server.pid),
+            taken, samples[:] = samples[:] or [proc_stats(server.pid)], []
+            held = {k: max(t[k] for t in taken) for k in ("rss_mb", "fds", "threads")}
+            row = {"minute": minute, **held, "fds_min": min(t["fds"] for t in taken),
                    "p50_ms": pct(lat, 50, 1e3), "p99_ms": pct(lat, 99, 1e3),
                    "server_p50_ms": pct(server_ms, 50), "server_p99_ms": pct(server_ms, 99), "cores": cores,
                    "answers": answers, "stale": errors.get("STALE", 0),
                    "other_errors": sum(v for k, v in errors.items() if k != "STALE"), "errors": errors,
                    "reconnects": recon, "longest_gap_s": round(gap, 2),
-                   "log_kb": round(log_path.stat().st_size / 1024, 1), "load": round(os.getloadavg()[0], 1)}
+                   "log_kb": round(log_path.stat().st_size / 1024, 1), "load": round(os.getloadavg()[0], 1),
+                   "stalls": stalls}
             rows.append(row)
             shares = "/".join(f"{cores[who]:.2f}" for who in pids)
             print(f"{minute:>3} {row['rss_mb']:>7} {row['fds']:>5} {row['threads']:>4} {row['p50_ms']!s:>7} "
                   f"{row['p99_ms']!s:>7} {row['server_p99_ms']!s:>7} {answers:>8} {row['stale']:>6} "
                   f"{row['other_errors']:>6} {recon:>5} {row['longest_gap_s']:>6} {row['log_kb']:>7} {shares:>14} "
-                  f"{row['load']:>5}", flush=True)
+                  f"{row['load']:>5} {stalls['loop_late_over_50ms']:>5} {stalls['gc2']['n']:>3}/"
+                  f"{stalls['gc2']['s']:<6} {stalls['checkpoints']:>3}/{stalls['checkpoint_s']:<5}", flush=True)
     finally:
         stop.set()
-        await asyncio.gather(*robots, return_exceptions=True)
+        await asyncio.gather(*robots, sampler, return_exceptions=True)
         if attacker is not None:
             attacker.wait(120)
         server.terminate()
@@ -439,7 +502,8 @@ def main() -> None:
     p.add_argument("--hz", type=float, default=2.5)
     p.add_argument("--minutes", type=int, default=20)
     p.add_argument("--places", type=int, default=200)
-    p.add_argument("--techniques", default="hog,sad", help="what the map is trained with (default hog,sad)")
+    p.add_argument("--techniques", default="region_drosonet",
+                   help="what the map is trained with (default region_drosonet; hog,sad is the CPU-bound mix)")
     p.add_argument("--no-attack", action="store_true")
     p.add_argument("--out", default=str(RESULTS / "soak.json"))
     # the attacker process

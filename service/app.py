@@ -217,6 +217,8 @@ class ServiceContext:
         self._preload_task = asyncio.create_task(self._preload_maps())
         self._watch_task = asyncio.create_task(self._watch_versions())
         self._checkpoint_task = asyncio.create_task(self._checkpoint_sessions())
+        self._loop_task = asyncio.create_task(self.metrics.watch_loop())  # vprloc_event_loop_lag_seconds
+        self.metrics.watch_gc()
         self._sessions_changed = asyncio.Event()
         loop = asyncio.get_running_loop()
 
@@ -387,7 +389,8 @@ class ServiceContext:
         while True:
             await asyncio.sleep(interval)
             try:
-                await asyncio.to_thread(self.sessions.checkpoint, interval)
+                with self.metrics.checkpoint_seconds.time():
+                    await asyncio.to_thread(self.sessions.checkpoint, interval)
             except Exception:
                 log.exception("checkpointing sessions failed; retrying in %g s", interval)
 
@@ -395,9 +398,11 @@ class ServiceContext:
         """Graceful: gRPC drains first (accepted frames answered), sessions are saved, HTTP stops."""
         self.draining = True
         for task in (getattr(self, "_watch_task", None), getattr(self, "_checkpoint_task", None),
-                     getattr(self, "_preload_task", None), getattr(self, "_publish_task", None)):
+                     getattr(self, "_preload_task", None), getattr(self, "_publish_task", None),
+                     getattr(self, "_loop_task", None)):
             if task is not None:
                 task.cancel()
+        self.metrics.unwatch_gc()
         if self.executor is not None:
             await asyncio.to_thread(self.executor.stop)  # running jobs are requeued for the next start
             self.executor = None
@@ -420,6 +425,15 @@ class ServiceContext:
         self.started = False
 
 
+async def _freeze_when_ready(ctx: ServiceContext) -> None:
+    """Once the served maps are loaded, take what this process holds out of the garbage collector's
+    full passes (:mod:`service.heap`: those passes stalled every robot for ~270 ms twice a minute)."""
+    from .heap import freeze_startup_heap
+
+    await ctx.wait_ready()
+    log.info("garbage collector: %d start-up objects frozen", freeze_startup_heap())
+
+
 async def serve(settings: Settings, ready_message: bool = True, executor_settings=None) -> None:
     preflight(settings)  # ServiceContext.start binds for real (and checks again)
     ctx = ServiceContext(settings, executor_settings)
@@ -428,10 +442,12 @@ async def serve(settings: Settings, ready_message: bool = True, executor_setting
         tls = "" if ctx.tls is None else " (mutual TLS)" if ctx.tls.mutual else " (TLS)"
         print(f"vprloc serving: gRPC {settings.host}:{ctx.grpc_port}{tls}, HTTP {ctx.http_scheme}://{settings.host}:"
               f"{ctx.http_port} (data in {ctx.data_dir})", flush=True)
+    freeze = asyncio.create_task(_freeze_when_ready(ctx))
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     await stop.wait()
+    freeze.cancel()
     print("vprloc: shutting down (draining streams)", flush=True)
     await ctx.stop()

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from .heap import freeze_startup_heap
 from .vpr import images
 from .vpr.images import ImageError, ImageInput, ImageTooLarge
 
@@ -102,6 +103,7 @@ def _child(conn, memory_bytes: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server's Ctrl-C is the server's
     if memory_bytes > 0:
         _limit_data(memory_bytes)
+    freeze_startup_heap()  # full collections walk only what decoding makes (service.heap)
     conn.send_bytes(b"ready")  # imported: decodes from here on are timed from their own start
     while True:
         try:

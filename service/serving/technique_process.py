@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..heap import freeze_startup_heap
 from ..vpr.candidates import Candidates
 from .frames import FrameInput, check_deadline, decode_frame
 
@@ -51,6 +52,7 @@ def main(conn, data_dir: str, max_frame_bytes: int, max_frame_pixels: int, max_b
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when its workers stop (Ctrl-C drains)
     init(data_dir, max_frame_bytes, max_frame_pixels)
     _STATE["max_batch"] = max(1, int(max_batch))
+    freeze_startup_heap()  # imported: full collections walk only what scoring makes (service.heap)
     ops: dict[str, Callable[..., Any]] = {"score": score, "warm": warm, "ready": ready}
     while True:
         try:
