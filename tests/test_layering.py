@@ -17,6 +17,7 @@ _spec.loader.exec_module(import_graph)
 #: Rank of each top-level part of the package: a module may import only parts of a lower rank (or its own).
 RANK = {
     "vpr": 0,
+    "heap": 0.25,  # the garbage collector kept off the serving path: imports only gc (issue 22)
     "decoding": 0.5,  # decoder processes: the algorithm library's decoder, stoppable (issue 22)
     "db": 1, "store": 1, "recordings": 1, "metrics": 1, "progress": 1, "logs": 1, "plots": 1, "tls": 1,
     "config": 2, "auth": 2, "startup": 3,
