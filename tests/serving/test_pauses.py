@@ -16,9 +16,8 @@ import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from service.auth import KeyStore
 from service.client import LocalizationClient
-from service.db.engine import default_database_url, make_engine, migrate, session_factory
+from tests.security.support import make_key
 from tests.support import REPO
 from tests.support.server import build_map, encode_all
 from tests.support.waits import wait_for, wait_ready_line
@@ -55,14 +54,7 @@ def histograms(text: str) -> dict[tuple[str, tuple], float]:
 def test_a_served_process_is_frozen_and_its_pauses_are_on_metrics(tmp_path):
     data = tmp_path / "data"
     _, queries = build_map(data, "street", places=20, techniques=("hog", "sad"))
-    url = default_database_url(data)
-    migrate(url)
-    engine = make_engine(url)
-    try:
-        keys = KeyStore(session_factory(engine))
-        robot, scrape_key = keys.create("robot", "pause robot")[0], keys.create("metrics", "pause scrape")[0]
-    finally:
-        engine.dispose()
+    robot, scrape_key = make_key(data, "robot"), make_key(data, "metrics")
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(data), "--grpc-port", "0", "--http-port",
          "0", "--session-checkpoint-s", "0.2"],
